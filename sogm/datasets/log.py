@@ -96,6 +96,23 @@ def read_frame(path: str | Path, stamp: float | None = None) -> Frame:
     return frame.validate(path)
 
 
+def load_labels(path: str | Path, n_points: int | None = None) -> np.ndarray | None:
+    """(N,) uint8 per-point labels from a .npy file, None when it does not exist; SogmError if corrupt
+    or (given n_points) not one label per point."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        labels = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise SogmError(f"corrupt label file: {e}", path) from None
+    if labels.ndim != 1 or not np.issubdtype(labels.dtype, np.integer):
+        raise SogmError(f"labels must be a 1-D integer array, got {labels.dtype} {labels.shape}", path)
+    if n_points is not None and len(labels) != n_points:
+        raise SogmError(f"has {len(labels)} labels for a frame of {n_points} points", path)
+    return labels.astype(np.uint8, copy=False)
+
+
 class Session:
     """One session of a log: a directory of frames, its meta.json, optional poses and gt."""
 
@@ -115,6 +132,8 @@ class Session:
             meta = json.loads(p.read_text())
         except json.JSONDecodeError as e:
             raise SogmError(f"corrupt JSON: {e}", p) from None
+        if not isinstance(meta, dict):
+            raise SogmError("meta.json must hold a JSON object", p)
         if meta.get("role") not in ROLES:
             raise SogmError(f"meta.json 'role' must be one of {ROLES}, got {meta.get('role')!r}", p)
         return meta
@@ -139,6 +158,9 @@ class Session:
             if not pairs:
                 raise SogmError("session has no frames", d)
             pairs.sort()
+            dup = [a for a, b in zip(pairs, pairs[1:]) if a[0] == b[0]]
+            if dup:
+                raise SogmError(f"two frame files have stamp {dup[0][0]:.6f}", d / f"{dup[0][1]}.ply")
             self._stamps = np.array([s for s, _ in pairs])
             self._names = [n for _, n in pairs]
         return self._stamps
@@ -163,6 +185,10 @@ class Session:
         p = self.root / "gt" / "poses.txt"
         return self._poses_for_frames(p) if p.exists() else None
 
+    def poses_from_file(self, path: str | Path) -> np.ndarray:
+        """(N, 4, 4) poses for every frame from any TUM file (e.g. annotation/<id>/poses.txt)."""
+        return self._poses_for_frames(Path(path))
+
     def _poses_for_frames(self, path: Path) -> np.ndarray:
         stamps, poses = read_tum(path)
         idx = np.searchsorted(stamps, self.stamps)
@@ -177,8 +203,9 @@ class Session:
         return poses[idx]
 
     def gt_labels(self, i: int) -> np.ndarray | None:
-        p = self.root / "gt" / "labels" / f"{self._names[i] if self._names else stamp_name(self.stamps[i])}.npy"
-        return np.load(p) if p.exists() else None
+        """(N,) uint8 true labels of the i-th frame, or None when the session has none."""
+        self.stamps  # refresh the file names
+        return load_labels(self.root / "gt" / "labels" / f"{self._names[i]}.npy")
 
     def has_gt(self) -> bool:
         return (self.root / "gt").is_dir()
@@ -213,7 +240,7 @@ class Log:
             raise SogmError("not a sogm log (no sessions/ directory)", self.root)
 
     def session_ids(self) -> list[str]:
-        return sorted(p.name for p in (self.root / "sessions").iterdir() if p.is_dir())
+        return sorted(p.name for p in (self.root / "sessions").iterdir() if p.is_dir() and not p.name.startswith("."))
 
     def session(self, session_id: str) -> Session:
         p = self.root / "sessions" / session_id

@@ -23,6 +23,21 @@ _NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": 
               "u4": "uint", "f4": "float", "f8": "double"}
 
 
+def _header_lines(data: bytes, path: Path) -> tuple[list[str], int]:
+    """Header lines up to 'end_header' and the offset where the body starts (LF or CRLF endings)."""
+    lines, pos = [], 0
+    while True:
+        nl = data.find(b"\n", pos)
+        line = data[pos:] if nl < 0 else data[pos:nl]
+        text = line.decode("ascii", errors="replace").strip()
+        if text == "end_header":
+            return lines, len(data) if nl < 0 else nl + 1
+        if nl < 0:
+            raise SogmError("corrupt PLY header (no end_header)", path)
+        lines.append(text)
+        pos = nl + 1
+
+
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
     """Return {property name: (N,) array} for the vertex element of a PLY file."""
     path = Path(path)
@@ -32,13 +47,11 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
         raise SogmError("file not found", path) from None
     except OSError as e:
         raise SogmError(f"cannot read: {e.strerror}", path) from None
+    if not data:
+        raise SogmError("empty file", path)
     if not data.startswith(b"ply"):
         raise SogmError("not a PLY file (missing 'ply' magic)", path)
-    end = data.find(b"end_header")
-    if end < 0:
-        raise SogmError("corrupt PLY header (no end_header)", path)
-    body_start = data.find(b"\n", end) + 1
-    header = data[:end].decode("ascii", errors="replace").splitlines()
+    header, body_start = _header_lines(data, path)
     fmt, count, props, in_vertex, seen_other_before = None, None, [], False, False
     for line in header:
         tok = line.split()
@@ -56,10 +69,12 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
             elif count is None:
                 seen_other_before = True
         elif tok[0] == "property" and in_vertex:
-            if tok[1] == "list":
+            if len(tok) > 1 and tok[1] == "list":
                 raise SogmError("PLY vertex list properties are not supported", path)
             if len(tok) != 3 or tok[1] not in _PLY_TYPES:
                 raise SogmError(f"corrupt PLY header: bad property line {line!r}", path)
+            if any(tok[2] == name for name, _ in props):
+                raise SogmError(f"corrupt PLY header: vertex property {tok[2]!r} occurs twice", path)
             props.append((tok[2], _PLY_TYPES[tok[1]]))
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise SogmError(f"unsupported PLY format {fmt!r}", path)
@@ -97,6 +112,9 @@ def write_ply(path: str | Path, fields: dict[str, np.ndarray]) -> None:
         a = np.asarray(fields[name])
         if a.ndim != 1 or len(a) != n:
             raise SogmError(f"field {name!r} has shape {a.shape}, expected ({n},)", path)
+        if a.dtype.str[1:] not in _NP_TO_PLY or not name or any(c.isspace() for c in name):
+            raise SogmError(f"field {name!r} of dtype {a.dtype} cannot be written to PLY "
+                            f"(types: {', '.join(sorted(_NP_TO_PLY))})", path)
         cols.append(a.astype(a.dtype.newbyteorder("<")))
     dtype = np.dtype([(name, c.dtype) for name, c in zip(names, cols)])
     rec = np.empty(n, dtype=dtype)

@@ -34,19 +34,23 @@ def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
     write_text(path, "\n".join(lines) + "\n")
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM file -> (stamps (N,), poses (N, 4, 4)). Stamps must increase strictly."""
+def _read_rows(path: Path, width: int, what: str) -> np.ndarray:
+    """Numeric rows of a whitespace/comma separated text file; '#' lines are comments."""
     path = Path(path)
-    if not path.exists():
-        raise SogmError("pose file not found", path)
+    try:
+        text = path.read_text(errors="replace")
+    except FileNotFoundError:
+        raise SogmError("pose file not found", path) from None
+    except OSError as e:
+        raise SogmError(f"cannot read pose file: {e.strerror}", path) from None
     rows = []
-    for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+    for i, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
         parts = line.replace(",", " ").split()
-        if len(parts) != 8:
-            raise SogmError(f"line {i}: expected 8 values 't x y z qx qy qz qw', got {len(parts)}", path)
+        if len(parts) != width:
+            raise SogmError(f"line {i}: expected {width} values {what}, got {len(parts)}", path)
         try:
             rows.append([float(p) for p in parts])
         except ValueError:
@@ -55,7 +59,17 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise SogmError("pose file has no poses", path)
     rows = np.array(rows)
     if not np.isfinite(rows).all():
-        raise SogmError("pose file contains NaN or inf", path)
+        i = int(np.argmin(np.isfinite(rows).all(axis=1)))
+        raise SogmError(f"pose {i + 1} contains NaN or inf", path)
+    return rows
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM file -> (stamps (N,), poses (N, 4, 4)). Stamps must increase strictly."""
+    path = Path(path)
+    if not path.exists():
+        raise SogmError("pose file not found", path)
+    rows = _read_rows(path, 8, "'t x y z qx qy qz qw'")
     if np.any(np.diff(rows[:, 0]) <= 0):
         i = int(np.argmax(np.diff(rows[:, 0]) <= 0)) + 1
         raise SogmError(f"pose stamps are not strictly increasing (pose {i + 1})", path)
@@ -67,15 +81,7 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def read_kitti_poses(path: str | Path) -> np.ndarray:
     """KITTI poses: one row of 12 values (3x4, row-major) per frame -> (N, 4, 4)."""
-    path = Path(path)
-    if not path.exists():
-        raise SogmError("pose file not found", path)
-    try:
-        vals = np.loadtxt(path, ndmin=2)
-    except ValueError as e:
-        raise SogmError(f"corrupt KITTI pose file: {e}", path) from None
-    if vals.shape[1] != 12:
-        raise SogmError(f"KITTI poses need 12 values per row, got {vals.shape[1]}", path)
+    vals = _read_rows(Path(path), 12, "(3x4 row-major)")
     poses = np.tile(np.eye(4), (len(vals), 1, 1))
     poses[:, :3, :] = vals.reshape(-1, 3, 4)
     return poses

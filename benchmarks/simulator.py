@@ -1,0 +1,76 @@
+"""Simulator speed: frames/s and rays/s per preset, with a breakdown (static cast, people, crowd, writing).
+
+    .venv/bin/python benchmarks/simulator.py [--frames 60] [--preset vlp32] [--crowd MEDIUM]
+
+Peers measured in the same run: the bare open3d cast of the same rays against the static scene
+(the floor for any ray-casting simulator), and the full `simulate()` including file writing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+import open3d as o3d
+
+from sogm.datasets.simulator import Simulation, simulate
+
+
+def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
+    sim = Simulation(seed, preset, crowd, session_index=1, autopilot=True, duration=frames * 0.1 + 5)
+    sim.step()  # warm-up
+    t = time.perf_counter()
+    n_pts = 0
+    for _ in range(frames):
+        f = sim.step()
+        n_pts += len(f)
+    dt_step = (time.perf_counter() - t) / frames
+    rays = sim.preset.columns * sim.preset.rings
+    # peer: the bare static cast of one sweep's rays
+    d = sim.lidar.dirs.reshape(-1, 3).astype(np.float32)
+    r = o3d.core.Tensor(np.concatenate([np.broadcast_to(sim.robot_pose[:3, 3].astype(np.float32), d.shape), d], 1))
+    sim.lidar.scene.cast_rays(r)
+    t = time.perf_counter()
+    for _ in range(10):
+        sim.lidar.scene.cast_rays(r)
+    dt_cast = (time.perf_counter() - t) / 10
+    # crowd only
+    t = time.perf_counter()
+    for _ in range(frames):
+        sim.step(render=False)
+    dt_crowd = (time.perf_counter() - t) / frames
+    return {"preset": preset, "crowd": crowd, "people": sim.n_people, "rays": rays, "pts": n_pts / frames,
+            "step_s": dt_step, "cast_s": dt_cast, "crowd_s": dt_crowd}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", nargs="*", default=["vlp32", "os0-64"])
+    ap.add_argument("--crowd", default="MEDIUM")
+    args = ap.parse_args()
+    print(f"load: {os.getloadavg()[0]:.2f} (1 min), cpus: {os.cpu_count()}, open3d {o3d.__version__}")
+    for preset in args.preset:
+        b = bench(preset, args.crowd, args.frames, args.seed)
+        print(f"[{preset} {b['crowd']}, {b['people']} people] step (sweep+crowd, no I/O): {1 / b['step_s']:.1f} frames/s, "
+              f"{b['rays'] / b['step_s'] / 1e6:.2f} M rays/s, {b['pts']:.0f} points/frame | "
+              f"bare static cast: {1 / b['cast_s']:.1f} frames/s (sim step = {b['step_s'] / b['cast_s']:.1f}x bare cast) | "
+              f"crowd step alone: {b['crowd_s'] * 1e3:.2f} ms")
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        simulate(d, sessions=1, frames=args.frames, seed=args.seed, preset="vlp32", crowd=args.crowd, progress=False)
+        total = time.perf_counter() - t
+        t = time.perf_counter()
+        simulate(d + "/b", sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
+        tiny = time.perf_counter() - t
+    print(f"simulate(sessions=1, frames={args.frames}, vlp32) end to end incl. world, planning, writing: "
+          f"{total:.2f} s = {args.frames / total:.1f} frames/s")
+    print(f"tiny_log fixture simulate(sessions=2, frames=20): {tiny:.2f} s")
+
+
+if __name__ == "__main__":
+    main()

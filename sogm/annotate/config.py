@@ -1,0 +1,35 @@
+"""Settings of the annotation pipeline. Defaults are physical quantities, not fitted to one scene."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+
+@dataclass(frozen=True)
+class AnnotateConfig:
+    # --- voxels ----------------------------------------------------------------------------------
+    voxel: float = 0.1  # m, cell of the session occupancy statistics
+    # --- ray tracing (per frame, polar range image) --------------------------------------------
+    margin_abs: float = 0.12  # m, range noise + voxel centroid spread, cleared space stops this short of a hit
+    margin_est_poses: float = 0.08  # m, added to margin_abs when the poses were estimated (alignment error)
+    margin_bins: float = 2.0  # angular margin in azimuth bins (beam width, bin quantisation), times the range
+    grazing_deg: float = 75.0  # surfaces seen at a larger incidence angle are never cleared
+    min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored
+    # --- ground ----------------------------------------------------------------------------------
+    ground_cell: float = 0.5  # m, cell of the ground height grid
+    ground_band: float = 0.12  # m, points of near-horizontal surfaces this close above the ground are ground
+    ground_tight: float = 0.05  # m, any point this close above the ground is ground (about 3 range sigmas)
+    ground_max_step: float = 0.25  # m, a cell higher than its neighbourhood by more is not ground (tables)
+    ground_normal_deg: float = 20.0  # ground candidates have normals this close to vertical
+    # --- classification ------------------------------------------------------------------------
+    min_observations: int = 3  # free + occupied observations needed to decide a voxel
+    dynamic_free_ratio: float = 0.2  # seen free in at least this share of its observations -> dynamic
+    static_free_ratio: float = 0.05  # seen free in at most this share -> static (between: undecided)
+    min_free: int = 2  # and at least this many free observations
+    permanent_free_ratio: float = 0.5  # a map voxel seen free this often in another session is not permanent
+    # --- sparse morphology (per frame, among points that are neither ground nor permanent) ------
+    smooth_radius: float = 0.3  # m
+    smooth_iterations: int = 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)

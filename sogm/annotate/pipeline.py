@@ -1,0 +1,327 @@
+"""`annotate_log`: poses -> map -> per-session labels, resumable, sessions in parallel processes.
+
+Every stage reads back what the previous stage wrote (poses.txt, trace.npz, map.npz), so a run that was
+killed midway and rerun computes from the very same inputs and gives the same labels.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+from tqdm import tqdm
+
+from sogm.annotate import output as out
+from sogm.annotate.classify import DYNAMIC, STATIC, permanent_candidates, seen_free_elsewhere, voxel_state
+from sogm.annotate.config import AnnotateConfig
+from sogm.annotate.morphology import vote
+from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
+from sogm.annotate.voxels import dilate, lookup, voxel_keys
+from sogm.datasets.log import Log
+from sogm.datasets.poses import write_tum
+from sogm.errors import SogmError
+from sogm.io import save_npy, save_npz, write_json
+from sogm.labels import LABEL_NAMES, Label
+
+MAP_VERSION = 1
+
+
+# ---- helpers -------------------------------------------------------------------------------------
+def _pmap(fn, jobs: list[tuple], workers: int) -> list:
+    """fn(*job) for every job, in `workers` processes when > 1 (spawned: safe with open3d/torch)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(*j) for j in jobs]
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as ex:
+        return list(ex.map(fn, *zip(*jobs)))
+
+
+def _poses_info(log: Log, sid: str) -> dict:
+    p = out.session_dir(log, sid) / "poses.json"
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def _margin(cfg: AnnotateConfig, info: dict) -> float:
+    return cfg.margin_abs + (cfg.margin_est_poses if info.get("source") != "given" else 0.0)
+
+
+def _load_trace(log: Log, sid: str) -> SessionTrace | None:
+    p = out.session_dir(log, sid) / "trace.npz"
+    if not p.exists():
+        return None
+    with np.load(p) as d:
+        return SessionTrace.from_arrays(d) if int(d.get("version", 0)) == MAP_VERSION else None
+
+
+def _save_trace(log: Log, sid: str, tr: SessionTrace) -> SessionTrace:
+    arrays = tr.to_arrays()
+    arrays["version"] = np.array(MAP_VERSION)
+    arrays["timings"] = np.array([tr.timings.get("voxels_s", 0.0), tr.timings.get("ray_tracing_s", 0.0)])
+    save_npz(out.session_dir(log, sid) / "trace.npz", **arrays)
+    return _load_trace(log, sid)
+
+
+def _trace_timings(log: Log, sid: str) -> dict:
+    with np.load(out.session_dir(log, sid) / "trace.npz") as d:
+        t = d["timings"]
+    return {"voxels_s": float(t[0]), "ray_tracing_s": float(t[1])}
+
+
+# ---- stage 1: poses ------------------------------------------------------------------------------
+def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float]:
+    from sogm.annotate.odometry import estimate_poses
+
+    t0 = time.perf_counter()
+    poses = estimate_poses(Log(root).session(sid), min_range, progress)
+    return poses, time.perf_counter() - t0
+
+
+def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 60) -> np.ndarray:
+    from sogm.annotate.frames import world_points
+
+    s = log.session(sid)
+    idx = np.unique(np.linspace(0, len(s) - 1, min(len(s), max_frames)).round().astype(int))
+    return np.vstack([world_points(s.read_frame(i), poses[i], None) for i in idx])
+
+
+def ensure_poses(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> None:
+    """annotation/<sid>/poses.txt for every session: given poses as they are, else kiss-icp + alignment."""
+    sids = log.session_ids()
+    map_sid = log.map_session().id
+    todo = [s for s in sids if not out.poses_path(log, s).exists()]
+    if not todo:
+        return
+    given = {s: log.session(s).poses() for s in sids}  # validates every poses.txt (SogmError names the file)
+    all_given = all(given[s] is not None for s in sids)
+    est = [s for s in todo if given[s] is None]
+    results = dict(zip(est, _pmap(_odometry_job, [(str(log.root), s, cfg.min_range, progress) for s in est],
+                                  workers)))
+    map_poses = given[map_sid] if given[map_sid] is not None else None
+    if map_sid in results:
+        map_poses = results[map_sid][0]
+    elif map_poses is None:  # the map's estimated poses were written by an earlier run
+        map_poses = out.annotation_poses(log, map_sid)
+    target = None
+    for sid in todo:
+        s = log.session(sid)
+        info = {"source": "given" if given[sid] is not None else "kiss-icp"}
+        poses = given[sid] if given[sid] is not None else results[sid][0]
+        if sid in results:
+            info["odometry_s"] = results[sid][1]
+        if sid != map_sid and not all_given:
+            if target is None:
+                target = _session_cloud(log, map_sid, map_poses)
+            from sogm.annotate.align import align_to_map
+
+            t0 = time.perf_counter()
+            T, fit = align_to_map(_session_cloud(log, sid, poses), poses[0, :3, 3], target, map_poses[:, :3, 3])
+            poses = T @ poses
+            info.update(aligned_to=map_sid, alignment_fitness=fit, alignment_s=time.perf_counter() - t0)
+        write_json(out.session_dir(log, sid) / "poses.json", info)
+        write_tum(out.poses_path(log, sid), s.stamps, poses)  # written last: marks the poses done
+
+
+# ---- stage 2: the permanent map ------------------------------------------------------------------
+def _trace_job(root: str, sid: str, cfg: AnnotateConfig, progress: bool) -> None:
+    log = Log(root)
+    if _load_trace(log, sid) is not None:
+        return
+    src = FrameSource(log.session(sid), out.annotation_poses(log, sid))
+    _save_trace(log, sid, trace_session(src, cfg, _margin(cfg, _poses_info(log, sid)), progress))
+
+
+def _cross_job(root: str, sid: str, cfg: AnnotateConfig, cand: dict, progress: bool) -> None:
+    """How session `sid` saw every permanent candidate of the log: own statistics where it hit the voxel
+    itself, else ray traced against its frames. -> annotation/<sid>/cross.npz (free, occ) per candidate."""
+    log = Log(root)
+    path = out.session_dir(log, sid) / "cross.npz"
+    if path.exists():
+        with np.load(path) as d:
+            if np.array_equal(d["keys"], cand["keys"]):
+                return
+    tr = _load_trace(log, sid)
+    own = lookup(tr.keys, cand["keys"])
+    free = np.where(own >= 0, tr.free[np.maximum(own, 0)], 0).astype(np.int32)
+    occ = np.where(own >= 0, tr.occ[np.maximum(own, 0)], 0).astype(np.int32)
+    # Voxels this session hit but did not trace (its ground) say nothing about the candidate.
+    novel = np.flatnonzero(own < 0)
+    t0 = time.perf_counter()
+    if len(novel):
+        src = FrameSource(log.session(sid), out.annotation_poses(log, sid))
+        f, o = observe(src, tr.sensor, cand["points"][novel], cand["normals"][novel], cfg,
+                       _margin(cfg, _poses_info(log, sid)), progress, "map check")
+        free[novel], occ[novel] = f, o
+    save_npz(path, keys=cand["keys"], free=free, occ=occ, seconds=np.array(time.perf_counter() - t0))
+
+
+def _map_meta(log: Log, cfg: AnnotateConfig) -> dict:
+    return {"version": MAP_VERSION, "sessions": log.session_ids(), "map_session": log.map_session().id,
+            "config": cfg.to_dict()}
+
+
+def ensure_map(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> None:
+    """The permanent map: every session's static voxels (the mapping session's first), minus every
+    voxel that any session saw free. Objects moved between sessions leave it; structure stays."""
+    mdir = out.map_dir(log)
+    want = _map_meta(log, cfg)
+    if (mdir / "map.npz").exists():
+        have = json.loads((mdir / "meta.json").read_text()) if (mdir / "meta.json").exists() else {}
+        if {k: have.get(k) for k in want} != want:
+            raise SogmError("annotation was built with other sessions or settings; rerun with --force",
+                            mdir / "meta.json")
+        return
+    map_sid = want["map_session"]
+    sids = [map_sid] + [s for s in log.session_ids() if s != map_sid]
+    _pmap(_trace_job, [(str(log.root), s, cfg, progress) for s in sids], workers)
+    keys, pts, nrm, origin = [], [], [], []
+    for k, s in enumerate(sids):
+        tr = _load_trace(log, s)
+        c = permanent_candidates(voxel_state(tr.free, tr.occ, cfg), tr.hits, tr.ground)
+        keys.append(tr.keys[c]), pts.append(tr.centroids[c]), nrm.append(tr.normals[c])
+        origin.append(np.full(int(c.sum()), k))
+    keys, pts, nrm, origin = map(np.concatenate, (keys, pts, nrm, origin))
+    keys, first = np.unique(keys, return_index=True)  # first nomination wins: the mapping session's
+    cand = {"keys": keys, "points": pts[first], "normals": nrm[first]}
+    _pmap(_cross_job, [(str(log.root), s, cfg, cand, progress) for s in sids], workers)
+    removed = np.zeros(len(keys), bool)
+    removed_by = {}
+    for s in sids:
+        with np.load(out.session_dir(log, s) / "cross.npz") as d:
+            gone = seen_free_elsewhere(d["free"], d["occ"], cfg)
+        removed_by[s] = int(gone.sum())
+        removed |= gone
+    keep = ~removed
+    meta = dict(want, candidates=int(len(keys)), permanent=int(keep.sum()), removed_by_session=removed_by,
+                nominated_by_session={s: int((origin[first] == k).sum()) for k, s in enumerate(sids)})
+    write_json(mdir / "meta.json", meta)
+    mtr = _load_trace(log, map_sid)
+    save_npz(mdir / "map.npz", permanent_keys=keys[keep], permanent_points=cand["points"][keep],
+             permanent_normals=cand["normals"][keep], **mtr.ground_model.to_arrays())  # last: marks it done
+
+
+def load_map(log: Log) -> dict:
+    with np.load(out.map_dir(log) / "map.npz") as d:
+        return {k: d[k] for k in d.files}
+
+
+# ---- stage 3: labels of one session --------------------------------------------------------------
+def _voxel_labels(tr: SessionTrace, perm_keys: np.ndarray, cfg: AnnotateConfig, single: bool):
+    """(V,) uint8 label per session voxel and (V,) float score for the vote (1 dynamic, 0 static, nan)."""
+    state = voxel_state(tr.free, tr.occ, cfg)
+    near_perm = lookup(dilate(perm_keys, 1), tr.keys) >= 0
+    lab = np.full(len(tr.keys), Label.UNCERTAIN, np.uint8)
+    lab[state == STATIC] = Label.PERMANENT if single else Label.MOVABLE
+    lab[state == DYNAMIC] = Label.DYNAMIC
+    lab[near_perm & (state != DYNAMIC)] = Label.PERMANENT
+    lab[tr.ground] = Label.GROUND
+    score = np.full(len(tr.keys), np.nan)
+    score[lab == Label.DYNAMIC] = 1.0
+    score[lab == Label.MOVABLE] = 0.0
+    if single:
+        score[(state == STATIC) & ~near_perm & ~tr.ground] = 0.0
+    return lab, score
+
+
+def label_frame(f, pw: np.ndarray, tr: SessionTrace, vlab: np.ndarray, vscore: np.ndarray,
+                cfg: AnnotateConfig, static_label: int) -> np.ndarray:
+    """(N,) uint8 labels of one frame from its world points (N, 3) and the session's voxel decisions."""
+    idx = lookup(tr.keys, voxel_keys(pw, cfg.voxel))
+    lab = np.where(idx >= 0, vlab[np.maximum(idx, 0)], Label.UNCERTAIN).astype(np.uint8)
+    flat = np.zeros(len(pw), bool) if len(tr.keys) == 0 else flat_normals(tr.normals[np.maximum(idx, 0)], cfg)
+    lab[tr.ground_model.is_ground(pw, cfg.ground_band, flat, cfg.ground_tight)] = Label.GROUND
+    near = np.linalg.norm(f.points, axis=1) < cfg.min_range
+    lab[near] = Label.UNCERTAIN
+    new = np.flatnonzero(~near & ((lab == Label.DYNAMIC) | (lab == Label.MOVABLE) | (lab == Label.UNCERTAIN)
+                                  | ((lab == Label.PERMANENT) & np.isfinite(vscore[np.maximum(idx, 0)]))))
+    if len(new):
+        s = vote(pw[new], vscore[np.maximum(idx[new], 0)], cfg.smooth_radius, cfg.smooth_iterations)
+        lab[new] = np.where(np.isnan(s), Label.UNCERTAIN, np.where(s >= 0.5, Label.DYNAMIC, static_label))
+    return lab
+
+
+def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = True) -> dict:
+    log = Log(root)
+    t0 = time.perf_counter()
+    session = log.session(sid)
+    info = _poses_info(log, sid)
+    poses = out.annotation_poses(log, sid)
+    tr = _load_trace(log, sid)
+    if tr is None:  # cache deleted: own statistics suffice for labelling
+        _trace_job(root, sid, cfg, progress)
+        tr = _load_trace(log, sid)
+    m = load_map(log)
+    single = len(log.session_ids()) == 1
+    vlab, vscore = _voxel_labels(tr, m["permanent_keys"], cfg, single)
+    static_label = Label.PERMANENT if single else Label.MOVABLE
+    src = FrameSource(session, poses, budget_mb=0)
+    counts = np.zeros(len(Label), np.int64)
+    for i in tqdm(range(len(session)), desc=f"labels {sid}", disable=not progress, leave=False):
+        f, pw = src.get(i)
+        lab = label_frame(f, pw, tr, vlab, vscore, cfg, static_label)
+        counts += np.bincount(lab, minlength=len(Label))
+        save_npy(out.labels_path(log, sid, f.stamp), lab)
+    t_lab = time.perf_counter() - t0
+    timings = dict(_trace_timings(log, sid), labels_s=t_lab)
+    cross = out.session_dir(log, sid) / "cross.npz"
+    if cross.exists():
+        with np.load(cross) as d:
+            timings["map_check_s"] = float(d["seconds"])
+    for k in ("odometry_s", "alignment_s"):
+        if k in info:
+            timings[k] = info[k]
+    total = sum(timings.values())
+    warnings = []
+    if single:
+        warnings.append("single-session log: movable (3) needs other sessions to tell it from permanent; "
+                        "static points of this session are labelled permanent")
+    if info.get("alignment_fitness", 1.0) < 0.5:
+        warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
+    travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
+    if travel < 0.1:
+        warnings.append("the sensor never moves (static lidar): free space comes from one viewpoint only")
+    n = int(counts.sum())
+    report = {
+        "session": sid, "role": session.role, "frames": len(session), "points": n,
+        "counts": {LABEL_NAMES[k]: int(c) for k, c in enumerate(counts)},
+        "shares": {LABEL_NAMES[k]: round(float(c) / max(n, 1), 5) for k, c in enumerate(counts)},
+        "poses": info, "travel_m": round(travel, 3), "timings_s": {k: round(v, 4) for k, v in timings.items()},
+        "frames_per_s": round(len(session) / max(total, 1e-9), 3), "warnings": warnings,
+        "sensor": tr.sensor.to_dict(), "voxels": int(len(tr.keys)), "config": cfg.to_dict(),
+    }
+    write_json(out.report_path(log, sid), report)  # last: marks the session finished
+    return report
+
+
+# ---- entry point ---------------------------------------------------------------------------------
+def annotate_log(log_or_path, workers: int = 1, session: str | None = None, progress: bool = True,
+                 force: bool = False, config: AnnotateConfig | None = None) -> dict:
+    """Annotate every session of a log (or only `session`); returns {session id: report dict}.
+
+    Finished sessions (report.json present) are skipped; `force` rebuilds everything from scratch."""
+    log = out.as_log(log_or_path)
+    cfg = config or AnnotateConfig()
+    sids = log.session_ids()
+    if not sids:
+        raise SogmError("log has no sessions", log.root / "sessions")
+    if session is not None:
+        log.session(session)  # raises naming the missing session
+    if force and log.annotation_dir.exists():
+        shutil.rmtree(log.annotation_dir)
+    for s in sids:  # fail early on broken sessions, before any work
+        sess = log.session(s)
+        sess.meta
+        sess.stamps
+    targets = [session] if session is not None else sids
+    todo = [s for s in targets if not out.is_annotated(log, s)]
+    if todo:
+        t0 = time.perf_counter()
+        ensure_poses(log, cfg, workers, progress)
+        ensure_map(log, cfg, workers, progress)
+        _pmap(label_session, [(str(log.root), s, cfg, progress) for s in todo], workers)
+        if progress:
+            print(f"annotated {len(todo)} session(s) of {log.root} in {time.perf_counter() - t0:.1f} s "
+                  f"-> {log.annotation_dir}")
+    return {s: out.read_report(log, s) for s in targets}

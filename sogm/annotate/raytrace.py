@@ -1,0 +1,140 @@
+"""Free space per frame by a polar range image (one row per lidar ring, one column per azimuth bin).
+
+For one frame, each bin keeps the minimum range of its returns, then the minimum over its two azimuth
+neighbours (a beam is wider than its bin; this stops rays from clearing thin or edge structure).
+A query point of the session (a voxel centroid) that falls in a bin is
+    free      if its range r < R_bin - margin(R_bin)   (the beam passed through it)
+    occupied  if |r - R_bin| <= margin(R_bin)           (the beam stopped at it)
+    unknown   otherwise (occluded, out of the field of view, or no return in that bin),
+with margin(R) = margin_abs + R * margin_bins * bin_width (range noise, beam width, pose error).
+Surfaces seen at grazing incidence are never cleared. Everything is vectorised over points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SensorModel:
+    """Binning of a spinning lidar: ring elevation edges (R+1,) ascending, the rings' beam elevations
+    (R,) (radians), and the number of azimuth bins."""
+
+    ring_edges: np.ndarray
+    ring_centres: np.ndarray
+    n_azimuth: int
+
+    @property
+    def n_rings(self) -> int:
+        return len(self.ring_edges) - 1
+
+    @property
+    def azimuth_step(self) -> float:
+        return 2 * np.pi / self.n_azimuth
+
+    def to_dict(self) -> dict:
+        return {"ring_elevations_deg": np.degrees(self.ring_centres).round(3).tolist(), "n_azimuth": self.n_azimuth}
+
+    def bins(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sensor-frame (N, 3) -> (range (N,), flat bin index (N,) (-1 outside the vertical field of view),
+        angle (N,) between the point's elevation and its ring's beam elevation)."""
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        rho = np.hypot(x, y)
+        r = np.sqrt(rho * rho + z * z)
+        el = np.arctan2(z, rho)
+        ring = np.searchsorted(self.ring_edges, el) - 1
+        az = ((np.arctan2(y, x) + np.pi) / self.azimuth_step).astype(np.int64)
+        az = np.minimum(az, self.n_azimuth - 1)
+        ok = (ring >= 0) & (ring < self.n_rings)
+        ring = np.clip(ring, 0, self.n_rings - 1)
+        return r, np.where(ok, ring * self.n_azimuth + az, -1), np.abs(el - self.ring_centres[ring])
+
+
+def _elevation_centres_from_rings(el: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    ids, inv = np.unique(ring, return_inverse=True)
+    order = np.argsort(inv, kind="stable")
+    splits = np.cumsum(np.bincount(inv))[:-1]
+    return np.sort(np.array([np.median(g) for g in np.split(el[order], splits)]))
+
+
+def _elevation_centres_from_gaps(el: np.ndarray, resolution: float = np.radians(0.05)) -> np.ndarray | None:
+    """Rings as clusters of elevation angles separated by empty histogram bins; None if not ring-like."""
+    lo, hi = el.min(), el.max()
+    nb = int((hi - lo) / resolution) + 3
+    hist = np.bincount(((el - lo) / resolution).astype(np.int64) + 1, minlength=nb)
+    occ = hist > max(1, 0.02 * hist.max())
+    edges = np.flatnonzero(np.diff(occ.astype(np.int8)))  # run starts/ends
+    starts, ends = edges[::2] + 1, edges[1::2] + 1
+    if len(starts) < 4 or len(starts) > 512:
+        return None
+    centres = [np.average(np.arange(s, e), weights=hist[s:e]) for s, e in zip(starts, ends)]
+    centres = lo + (np.array(centres) - 1 + 0.5) * resolution
+    gaps = np.diff(centres)
+    if gaps.min() < 0.25 * np.median(gaps):
+        return None  # irregular: not a set of discrete rings
+    return centres
+
+
+def estimate_sensor(frames: list[np.ndarray], rings: list[np.ndarray | None], max_azimuth: int = 3600) -> SensorModel:
+    """Fit the binning to a few sensor-frame frames (N_i, 3), using the ring field where present.
+
+    Without rings, elevations are clustered; when they do not form rings (solid-state sensors),
+    uniform 0.5 deg elevation bins are used.
+    """
+    pts = np.concatenate(frames)
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    el = np.arctan2(pts[:, 2], rho)
+    have_rings = all(r is not None for r in rings)
+    if have_rings:
+        centres = _elevation_centres_from_rings(el, np.concatenate(rings))
+    else:
+        centres = _elevation_centres_from_gaps(el)
+    if centres is None or len(centres) < 2:
+        step = np.radians(0.5)
+        edges = np.arange(el.min() - step / 2, el.max() + step, step)
+        centres = (edges[1:] + edges[:-1]) / 2
+        n_rows = len(edges) - 1
+    else:
+        mid = (centres[1:] + centres[:-1]) / 2
+        first, last = centres[0] - (mid[0] - centres[0]), centres[-1] + (centres[-1] - mid[-1])
+        edges = np.concatenate([[first], mid, [last]])
+        n_rows = len(centres)
+    # Azimuth columns: points per ring and frame (a spinning lidar fires the same number per ring).
+    per_row = len(pts) / max(len(frames), 1) / n_rows
+    n_az = int(np.clip(round(per_row), 90, max_azimuth))
+    return SensorModel(edges.astype(np.float64), np.asarray(centres, np.float64), n_az)
+
+
+def range_image(sensor: SensorModel, pts: np.ndarray, min_range: float) -> np.ndarray:
+    """Sensor-frame returns (N, 3) -> (R, A) float32 minimum range per bin, dilated over +-1 azimuth bin;
+    inf where a bin has no return (no information there)."""
+    r, b, _ = sensor.bins(pts)
+    ok = (b >= 0) & (r >= min_range)
+    img = np.full(sensor.n_rings * sensor.n_azimuth, np.inf, np.float32)
+    np.minimum.at(img, b[ok], r[ok].astype(np.float32))
+    img = img.reshape(sensor.n_rings, sensor.n_azimuth)
+    return np.minimum(img, np.minimum(np.roll(img, 1, 1), np.roll(img, -1, 1)))
+
+
+def trace(sensor: SensorModel, image: np.ndarray, queries: np.ndarray, normals: np.ndarray | None,
+          margin_abs: float, margin_bins: float, grazing_cos: float, beam_reach: float
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """Observe sensor-frame query points (M, 3) with unit normals (M, 3) in one frame's range image.
+
+    Only queries within `beam_reach` (m, half a voxel) of a ring's beam cone are observed: between
+    widely spaced rings nothing passed (without this, floors and ceilings seen between two rings
+    would be cleared by the farther ring's hit). Returns (free (M,) bool, occupied (M,) bool)."""
+    r, b, off = sensor.bins(queries)
+    inside = (b >= 0) & (r * np.sin(off) <= beam_reach + r * sensor.azimuth_step)
+    big = image.reshape(-1)[np.where(inside, b, 0)]
+    known = inside & np.isfinite(big)
+    big = np.where(known, big, 0.0)
+    margin = margin_abs + big * (margin_bins * sensor.azimuth_step)
+    free = known & (r < big - margin)
+    occ = known & (np.abs(r - big) <= margin)
+    if normals is not None:
+        cos_inc = np.abs(np.einsum("ij,ij->i", normals, queries)) / np.maximum(r, 1e-6)
+        free &= cos_inc >= grazing_cos
+    return free, occ

@@ -1,0 +1,101 @@
+"""`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM).
+
+    sogm costmap RUN FRAMES --out DIR [--index I ...]   predict with a trained run on a session's frames
+    sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
+                                                        optional 'stamps' (N,), 'poses' (N,3) x,y,yaw)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sogm.config import GridConfig
+from sogm.costmap.nav2 import Nav2Costmap
+from sogm.costmap.risk import RiskConfig, compute_risk
+from sogm.errors import SogmError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", nargs="?", help="trained run directory (sogm.predict.Predictor.from_run)")
+    p.add_argument("frames", nargs="?", help="a log session directory (sessions/<id>) with frames/ and poses.txt")
+    p.add_argument("--sogm", type=Path, help="npz with precomputed SOGMs instead of RUN FRAMES")
+    p.add_argument("--index", type=int, nargs="*", help="frame indices to predict at (default: the last frame)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--no-png", action="store_true", help="write only the npz files")
+    for name, default in RiskConfig().__dict__.items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
+
+
+def _yaw_pose(T: np.ndarray) -> np.ndarray:
+    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+def _load_sogms(path: Path):
+    if not path.exists():
+        raise SogmError("no such file", path)
+    try:
+        with np.load(path) as z:
+            if "sogm" not in z:
+                raise SogmError(f"npz has no 'sogm' array (keys: {', '.join(z.files) or 'none'})", path)
+            sogm = z["sogm"]
+            stamps = z["stamps"] if "stamps" in z else None
+            poses = z["poses"] if "poses" in z else None
+    except (OSError, ValueError) as e:
+        raise SogmError(f"cannot read npz: {e}", path) from None
+    if sogm.ndim == 4:
+        sogm = sogm[None]
+    if sogm.ndim != 5:
+        raise SogmError(f"'sogm' has shape {sogm.shape}, expected (T,3,H,W) or (N,T,3,H,W)", path)
+    n = len(sogm)
+    stamps = np.zeros(n) if stamps is None else np.atleast_1d(stamps).astype(float)
+    poses = np.zeros((n, 3)) if poses is None else np.asarray(poses, float).reshape(n, 3)
+    if len(stamps) != n:
+        raise SogmError(f"'stamps' has {len(stamps)} entries for {n} SOGMs", path)
+    for i in range(n):
+        yield sogm[i], float(stamps[i]), poses[i]
+
+
+def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None):
+    from sogm.datasets.log import Session
+    from sogm.predict import Predictor
+
+    session = Session(Path(frames_dir))
+    poses = session.poses()
+    if poses is None:
+        raise SogmError("session has no poses.txt (run `sogm annotate` or give poses)", session.root)
+    k = GridConfig().n_input_frames
+    indices = [len(session) - 1] if not indices else indices
+    for i in indices:
+        if not k - 1 <= i < len(session):
+            raise SogmError(f"index {i} needs {k - 1} earlier frames and must be < {len(session)}", session.root)
+    predictor = Predictor.from_run(run)
+    for i in indices:
+        window = list(range(i - k + 1, i + 1))
+        sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
+        yield np.asarray(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.sogm is not None:
+        if args.run or args.frames:
+            raise SogmError("give either RUN FRAMES or --sogm, not both")
+        source, what = _load_sogms(args.sogm), str(args.sogm)
+    elif args.run and args.frames:
+        source, what = _predict_sogms(args.run, args.frames, args.index), f"{args.run} on {args.frames}"
+    else:
+        raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
+    cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
+    written = 0
+    for i, (sogm, stamp, pose) in enumerate(tqdm(source, desc="costmaps", unit="sogm")):
+        maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)
+        cm = Nav2Costmap.from_risk(maps)
+        cm.save_npz(args.out / f"costmap_{i:06d}.npz")
+        if not args.no_png:
+            cm.save_png(args.out / f"costmap_{i:06d}.png")
+        written += 1
+    print(f"read {what}; wrote {written} costmap(s) (npz{'' if args.no_png else ' + png'}) to {args.out}")
+    return 0

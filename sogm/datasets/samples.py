@@ -1,0 +1,232 @@
+"""Training samples: 3 merged lidar frames around the robot and their future SOGM, a collate, a sampler.
+
+A sample at frame i (stamp s_i):
+    points    (N, 3) float32   frames at s_i - 0.2, s_i - 0.1, s_i moved into the sensor frame at s_i with the
+                               poses of `source`, kept within grid.radius (horizontal), each frame grid-subsampled
+                               at `input_dl` (the KP-FCNN's first cell; one point per voxel and frame)
+    features  (N, 3) float32   one-hot frame index, column 0 = oldest frame, last column = current frame
+    labels3d  (N,)   int64     sogm.labels.Label of each point (0 uncertain is ignored by the losses)
+    sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
+    future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
+    meta      dict             log root, session id, frame index, stamp
+Only frames whose input frames exist (within half a dt of their stamps) are samples; frames with a partial
+future are kept (mask the loss with future_valid) unless full_future_only.
+
+Augmentation (train only): one random z-rotation, x-flip, scale and point noise per sample, applied to the
+points and to every grid of the target through the same 2 x 2 map (grids resampled bilinearly; cells that the
+rotation brings in from outside the original square are 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from sogm.config import GridConfig
+from sogm.datasets.log import Log
+from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, pack_keys, source_available,
+                                       source_labels, source_poses)
+from sogm.errors import SogmError
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    rotate: bool = True  # uniform z-rotation in [0, 2 pi)
+    flip_prob: float = 0.5  # probability of x -> -x
+    scale: tuple[float, float] = (0.99, 1.01)
+    noise_std: float = 0.005  # m, Gaussian noise on the points only
+
+
+def grid_subsample_indices(points: np.ndarray, dl: float) -> np.ndarray:
+    """Index of one point per voxel of size dl (the first in the input order), sorted. points: (N, 3)."""
+    _, first = np.unique(pack_keys(np.floor(points / dl).astype(np.int64)), return_index=True)
+    return np.sort(first)
+
+
+def augmentation_matrix(rng: np.random.Generator, cfg: AugmentConfig) -> tuple[np.ndarray, float]:
+    """A random 2 x 2 map of (x, y) (rotation @ flip, times the scale) and the scale (which also scales z)."""
+    theta = rng.uniform(0, 2 * np.pi) if cfg.rotate else 0.0
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    flip = np.diag([-1.0 if rng.random() < cfg.flip_prob else 1.0, 1.0])
+    scale = rng.uniform(*cfg.scale)
+    return scale * rot @ flip, scale
+
+
+def transform_grids(grids: torch.Tensor, a: np.ndarray, grid: GridConfig) -> torch.Tensor:
+    """Resample grids (..., H, W) so that the content at sensor (x, y) moves to a @ (x, y).
+
+    Normalised grid_sample coordinates (align_corners=True) are proportional to (x, y) with the same factor on
+    both axes (the robot in the centre cell), so the sampling map is simply a^-1.
+    """
+    shape = grids.shape
+    flat = grids.reshape(1, -1, shape[-2], shape[-1])
+    inv = torch.as_tensor(np.linalg.inv(a), dtype=flat.dtype)
+    theta = torch.cat([inv, torch.zeros(2, 1, dtype=flat.dtype)], dim=1)[None]
+    sample_at = F.affine_grid(theta, list(flat.shape), align_corners=True)
+    out = F.grid_sample(flat, sample_at, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.reshape(shape).clamp_(0, 1)
+
+
+def _nearest_frames(stamps: np.ndarray, want: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    j = np.clip(np.searchsorted(stamps, want), 0, len(stamps) - 1)
+    prev = np.clip(j - 1, 0, len(stamps) - 1)
+    j = np.where(np.abs(stamps[prev] - want) < np.abs(stamps[j] - want), prev, j)
+    return j, np.abs(stamps[j] - want) <= tolerance
+
+
+class SOGMDataset(torch.utils.data.Dataset):
+    """Samples of every usable frame of the chosen sessions (see the module docstring for an item's fields).
+
+    logs: Log objects or roots. source: labels and poses of the inputs ("annotation" or "gt").
+    target_source: labels of the target SOGM (default: source). sessions: session ids to use (default: every
+    session of each log that has labels of both sources). The SOGM caches are built on construction if missing.
+    """
+
+    def __init__(self, logs: Sequence[Log | str | Path] | Log | str | Path, source: str = "annotation",
+                 grid: GridConfig = GridConfig(), augment: bool = False, sessions: Sequence[str] | None = None,
+                 seed: int = 0, *, target_source: str | None = None, input_dl: float | None = 0.12,
+                 full_future_only: bool = False, augment_config: AugmentConfig = AugmentConfig(),
+                 progress: bool = False):
+        if isinstance(logs, (Log, str, Path)):
+            logs = [logs]
+        self.logs = [lg if isinstance(lg, Log) else Log(lg) for lg in logs]
+        self.source, self.target_source = source, target_source or source
+        self.grid, self.augment, self.seed, self.input_dl = grid, augment, seed, input_dl
+        self.augment_config = augment_config
+        self.epoch = 0
+        self._sessions: list[tuple[Log, str, np.ndarray]] = []  # (log, sid, poses)
+        index: list[tuple[int, int, np.ndarray]] = []  # (session slot, frame i, input frame indices)
+        for log in self.logs:
+            if sessions is None:
+                sids = [s for s in log.session_ids()
+                        if source_available(log, s, self.source) and source_available(log, s, self.target_source)]
+            else:
+                sids = [s for s in sessions if s in log.session_ids()]
+            for sid in sids:
+                for src in {self.source, self.target_source}:
+                    build_sogm_labels(log, sid, source=src, grid=grid, progress=progress)
+                stamps = log.session(sid).stamps
+                poses = source_poses(log, sid, self.source)
+                slot = len(self._sessions)
+                self._sessions.append((log, sid, poses))
+                offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
+                for i in range(len(stamps)):
+                    j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
+                    if not ok.all() or len(np.unique(j)) != len(j):
+                        continue
+                    if full_future_only and not self._valid(log, sid, i).all():
+                        continue
+                    index.append((slot, i, j))
+        if sessions is not None:
+            found = {sid for _, sid, _ in self._sessions}
+            missing = [s for s in sessions if s not in found]
+            if missing:
+                raise SogmError(f"session(s) {', '.join(missing)} not found in "
+                                f"{', '.join(str(lg.root) for lg in self.logs)}")
+        if not index:
+            raise SogmError(f"no usable frames (need {grid.n_input_frames} consecutive frames and labels of source "
+                            f"{self.source!r}) in {', '.join(str(lg.root) for lg in self.logs)}")
+        self._index = index
+
+    def _valid(self, log: Log, sid: str, i: int) -> np.ndarray:
+        return load_sogm(log, sid, i, self.target_source, self.grid, return_valid=True)[1]
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Augmentations depend on (seed, epoch, index) only, so any number of workers gives the same samples."""
+        self.epoch = epoch
+
+    def frame_ids(self) -> list[tuple[str, str, int]]:
+        """(log root, session id, frame index) of every sample, in order."""
+        return [(str(self._sessions[s][0].root), self._sessions[s][1], i) for s, i, _ in self._index]
+
+    def input_points(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The merged input of sample k, unaugmented: points (N, 3) float32, frame index (N,) int64, labels (N,)."""
+        slot, i, frames = self._index[k]
+        log, sid, poses = self._sessions[slot]
+        session = log.session(sid)
+        inv = np.linalg.inv(poses[i])
+        pts, idx, labs = [], [], []
+        for f, j in enumerate(frames):
+            frame = session.read_frame(int(j))
+            labels = source_labels(log, sid, int(j), self.source)
+            if len(labels) != len(frame):
+                raise SogmError(f"{len(labels)} labels for {len(frame)} points", session.frame_path(int(j)))
+            rel = inv @ poses[j]
+            p = frame.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
+            keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < self.grid.radius)
+            if self.input_dl:
+                keep = keep[grid_subsample_indices(p[keep], self.input_dl)]
+            pts.append(p[keep])
+            idx.append(np.full(len(keep), f, np.int64))
+            labs.append(labels[keep].astype(np.int64))
+        return np.concatenate(pts).astype(np.float32), np.concatenate(idx), np.concatenate(labs)
+
+    def __getitem__(self, k: int) -> dict:
+        slot, i, _ = self._index[k]
+        log, sid, _ = self._sessions[slot]
+        points, frame_idx, labels = self.input_points(k)
+        sogm, valid = load_sogm(log, sid, i, self.target_source, self.grid, return_valid=True)
+        sogm = torch.from_numpy(sogm)
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, k])
+            a, scale = augmentation_matrix(rng, self.augment_config)
+            points = points.copy()
+            points[:, :2] = points[:, :2] @ a.T.astype(np.float32)
+            points[:, 2] *= scale
+            points += rng.normal(0, self.augment_config.noise_std, points.shape).astype(np.float32)
+            keep = np.hypot(points[:, 0], points[:, 1]) < self.grid.radius
+            points, frame_idx, labels = points[keep], frame_idx[keep], labels[keep]
+            sogm = transform_grids(sogm, a, self.grid)
+        features = np.eye(self.grid.n_input_frames, dtype=np.float32)[frame_idx]
+        return {"points": torch.from_numpy(np.ascontiguousarray(points)), "features": torch.from_numpy(features),
+                "labels3d": torch.from_numpy(labels), "sogm": sogm, "future_valid": torch.from_numpy(valid),
+                "meta": {"log": str(log.root), "session": sid, "frame": int(i),
+                         "stamp": float(log.session(sid).stamps[i])}}
+
+    def has_dynamic(self) -> np.ndarray:
+        """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""
+        out = np.zeros(len(self), bool)
+        for k, (slot, i, _) in enumerate(self._index):
+            log, sid, _ = self._sessions[slot]
+            sogm, valid = load_sogm(log, sid, i, self.target_source, self.grid, return_valid=True)
+            out[k] = sogm[valid, 2].max() > 0
+        return out
+
+
+def collate_sogm(samples: list[dict], num_layers: int = 5, first_dl: float = 0.12, conv_radius: float = 2.5,
+                 neighbor_limits: Sequence[int] | None = None, pyramid: bool = True) -> dict:
+    """Stack samples into one batch: points (N, 3), features (N, C), labels3d (N,), lengths (B,) int64,
+    sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of the points
+    (sogm.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
+    batch = {"points": torch.cat([s["points"] for s in samples]),
+             "features": torch.cat([s["features"] for s in samples]),
+             "labels3d": torch.cat([s["labels3d"] for s in samples]),
+             "lengths": torch.tensor([len(s["points"]) for s in samples], dtype=torch.int64),
+             "sogm": torch.stack([s["sogm"] for s in samples]),
+             "future_valid": torch.stack([s["future_valid"] for s in samples]),
+             "meta": [s["meta"] for s in samples]}
+    if pyramid:
+        from sogm.kpconv import build_pyramid
+
+        with torch.no_grad():
+            batch["pyramid"] = build_pyramid(batch["points"], batch["lengths"], num_layers, first_dl, conv_radius,
+                                             neighbor_limits)
+    return batch
+
+
+def dynamic_weighted_sampler(dataset: SOGMDataset, weight: float = 20.0, num_samples: int | None = None,
+                             seed: int = 0) -> torch.utils.data.WeightedRandomSampler:
+    """Draw samples with replacement, frames whose future holds dynamic occupancy `weight` times more often."""
+    w = np.where(dataset.has_dynamic(), float(weight), 1.0)
+    generator = torch.Generator().manual_seed(seed)
+    return torch.utils.data.WeightedRandomSampler(torch.from_numpy(w), num_samples or len(dataset),
+                                                  replacement=True, generator=generator)
+

@@ -1,0 +1,216 @@
+"""Pedestrians: ORCA (pyrvo) for local avoidance, geodesic distance fields for wayfinding.
+
+People walk between points of interest at their own preferred speed (0.5-1.6 m/s), some in groups
+that walk side by side, and some stand still for a while (at a goal, or chatting for long periods).
+The robot is one more ORCA agent, so people react to it as to anyone else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyrvo
+
+from sogm.datasets.simulator.body import people_mesh
+from sogm.datasets.simulator.navgrid import NavGrid
+from sogm.errors import SogmError
+
+CROWDS = {"NONE": 0.0, "LOW": 2.0, "MEDIUM": 5.0, "HIGH": 10.0}  # people per 100 m^2 of free floor
+MAX_SPEED = 1.6
+_DIRS = np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
+                  np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))], -1)
+
+
+def crowd_density(name: str) -> float:
+    key = str(name).upper()
+    if key not in CROWDS:
+        raise SogmError(f"unknown crowd level {name!r} (choose from {', '.join(CROWDS)})")
+    return CROWDS[key]
+
+
+@dataclass
+class CrowdState:
+    """Everything that changes per step, (A, ...) arrays."""
+
+    xy: np.ndarray
+    vel: np.ndarray
+    heading: np.ndarray
+    phase: np.ndarray
+    swing: np.ndarray
+
+
+class Crowd:
+    """A seeded crowd in one session's world. `step(dt, robot_xy, robot_vel)` advances it."""
+
+    def __init__(self, world, n: int, rng: np.random.Generator, dt: float, robot_xy: np.ndarray,
+                 robot_radius: float, n_poi: int = 24):
+        self.world, self.rng, self.dt, self.n = world, rng, dt, n
+        self.nav = NavGrid(world, inflate=0.3, resolution=0.2)
+        self.poi = world.sample_free(rng, n_poi, inflate=0.5, min_sep=2.0)
+        self._fields: dict[int, np.ndarray] = {}
+        # persons
+        self.height = rng.uniform(1.5, 1.9, n)
+        self.width = np.clip(0.25 * self.height + rng.normal(0, 0.02, n), 0.36, 0.52)
+        self.radius = 0.5 * self.width + 0.06
+        slow = rng.random(n) < 0.1
+        self.pref_speed = np.where(slow, rng.uniform(0.5, 0.8, n), np.clip(rng.normal(1.25, 0.18, n), 0.75, 1.55))
+        self.reflectivity = rng.uniform(0.05, 0.6, n).astype(np.float32)
+        # groups of 2-4 walk together: member 0 leads, the others keep a slot beside or behind
+        self.group = np.arange(n)
+        self.slot = np.zeros((n, 2))
+        i = 0
+        while i < n:
+            size = int(rng.choice([1, 1, 1, 2, 2, 3, 4])) if n - i > 1 else 1
+            size = min(size, n - i)
+            for k in range(1, size):
+                self.group[i + k] = i
+                self.slot[i + k] = [(-0.7 if k == 3 else 0.0), 0.65 * (1 if k % 2 else -1) * (1 if k < 3 else 0)]
+                self.pref_speed[i + k] = self.pref_speed[i]
+            i += size
+        self.leader = self.group == np.arange(n)
+        # start positions: leaders anywhere free, followers next to their leader
+        start = world.sample_free(rng, int(self.leader.sum()), inflate=0.45, min_sep=1.2,
+                                  avoid=np.atleast_2d(robot_xy), avoid_dist=2.5)
+        if len(start) < self.leader.sum():
+            raise SogmError(f"world too small for {n} people")
+        xy = np.zeros((n, 2))
+        xy[self.leader] = start
+        heading = rng.uniform(-np.pi, np.pi, n)
+        heading[~self.leader] = heading[self.group[~self.leader]]
+        for a in np.flatnonzero(~self.leader):
+            xy[a] = self._slot_xy(a, xy, heading)
+        bad = world.clearance(xy) < self.radius + 0.05
+        xy[bad] = world.sample_free(rng, int(bad.sum()), inflate=0.45, min_sep=0.0).reshape(-1, 2)[: int(bad.sum())]
+        self.goal = rng.integers(0, len(self.poi), n)
+        self.goal[~self.leader] = self.goal[self.group[~self.leader]]
+        # some people stand still for a while from the start (chatting, waiting), long or short
+        self.wait_left = np.where(rng.random(n) < 0.25, rng.exponential(20.0, n), 0.0)
+        self.wait_left[~self.leader] = self.wait_left[self.group[~self.leader]]
+        self.state = CrowdState(xy, np.zeros((n, 2)), heading, rng.uniform(0, 2 * np.pi, n), np.zeros(n))
+        self._init_orca(robot_xy, robot_radius)
+
+    # ---- set-up ---------------------------------------------------------------------------
+    def _init_orca(self, robot_xy, robot_radius):
+        self.sim = pyrvo.RVOSimulator(self.dt, 3.0, 10, 2.0, 0.4, 0.3, MAX_SPEED)
+        for a in range(self.n):
+            self.sim.add_agent((float(self.state.xy[a, 0]), float(self.state.xy[a, 1])))
+            self.sim.set_agent_radius(a, float(self.radius[a]))
+            self.sim.set_agent_max_speed(a, float(min(MAX_SPEED, 1.2 * self.pref_speed[a])))
+        self.robot_id = self.sim.add_agent((float(robot_xy[0]), float(robot_xy[1])))
+        self.sim.set_agent_radius(self.robot_id, float(robot_radius + 0.15))
+        self.sim.set_agent_max_speed(self.robot_id, 3.0)
+        boxes, circles = self.world.footprints()
+        for x, y, hx, hy, yaw in boxes:
+            c, s = np.cos(yaw), np.sin(yaw)
+            corners = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]  # counter-clockwise
+            self.sim.add_obstacle([(float(x + c * a - s * b), float(y + s * a + c * b)) for a, b in corners])
+        for x, y, r in circles:
+            a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+            rr = r / np.cos(np.pi / 8)
+            self.sim.add_obstacle([(float(x + rr * np.cos(t)), float(y + rr * np.sin(t))) for t in a])
+        self.sim.process_obstacles()
+
+    def _field(self, k: int) -> np.ndarray:
+        if k not in self._fields:
+            self._fields[k] = self.nav.distance_fields(self.poi[k:k + 1])[0]
+        return self._fields[k]
+
+    def _slot_xy(self, a: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        l = self.group[a]
+        c, s = np.cos(heading[l]), np.sin(heading[l])
+        return xy[l] + np.array([c * self.slot[a, 0] - s * self.slot[a, 1], s * self.slot[a, 0] + c * self.slot[a, 1]])
+
+    # ---- stepping -------------------------------------------------------------------------
+    def _wayfinding(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit direction (A, 2) down each agent's goal field, and the remaining distance (A,)."""
+        out = np.zeros((self.n, 2))
+        rem = np.zeros(self.n)
+        for k in np.unique(self.goal):
+            m = self.goal == k
+            f = self._field(int(k))
+            probe = xy[m, None, :] + 0.6 * _DIRS[None]  # (M, 32, 2)
+            r, c = self.nav.cell(probe.reshape(-1, 2))
+            d = f[r, c].reshape(-1, 32)
+            r0, c0 = self.nav.cell(xy[m])
+            rem[m] = f[r0, c0]
+            best = np.argmin(d, 1)
+            # refine between the best direction and its neighbours (parabola through three samples)
+            dl, d0, dr = d[np.arange(len(best)), (best - 1) % 32], d[np.arange(len(best)), best], d[np.arange(len(best)), (best + 1) % 32]
+            den = dl - 2 * d0 + dr
+            ok = np.isfinite(den) & (den > 1e-9)
+            shift = np.zeros(len(best))
+            shift[ok] = 0.5 * (dl[ok] - dr[ok]) / den[ok]
+            ang = 2 * np.pi * (best + np.clip(shift, -0.5, 0.5)) / 32
+            out[m] = np.stack([np.cos(ang), np.sin(ang)], -1)
+            direct = np.hypot(*(self.poi[k] - xy[m]).T)
+            close = direct < 1.0
+            if close.any():
+                out[np.flatnonzero(m)[close]] = (self.poi[k] - xy[m][close]) / np.maximum(direct[close, None], 1e-6)
+            rem[m] = np.where(np.isfinite(rem[m]), rem[m], direct)
+        return out, rem
+
+    def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> CrowdState:
+        """Advance by dt; returns the new state (the previous one is kept in self.prev)."""
+        st, n, dt, rng = self.state, self.n, self.dt, self.rng
+        direction, remaining = self._wayfinding(st.xy)
+        lead = self.leader
+        arrived = lead & (remaining < 0.6) & (self.wait_left <= 0)
+        for a in np.flatnonzero(arrived):  # pause at the goal (sometimes long), then pick a new one
+            self.wait_left[a] = rng.exponential(8.0) if rng.random() < 0.45 else 0.0
+            choices = np.flatnonzero(np.hypot(*(self.poi - self.poi[self.goal[a]]).T) > 4.0)
+            self.goal[a] = int(rng.choice(choices)) if len(choices) else int(rng.integers(len(self.poi)))
+        members = ~lead
+        self.goal[members] = self.goal[self.group[members]]
+        self.wait_left[members] = self.wait_left[self.group[members]]
+        waiting = self.wait_left > 0
+        pref = direction * self.pref_speed[:, None]
+        for a in np.flatnonzero(members):  # followers: walk with the group, pulled towards their slot
+            d = self._slot_xy(a, st.xy, st.heading) - st.xy[a]
+            pref[a] = pref[self.group[a]] + 0.8 * d
+            sp = np.hypot(*pref[a])
+            if sp > self.pref_speed[a] * 1.15:
+                pref[a] *= self.pref_speed[a] * 1.15 / sp
+        pref[waiting] = 0.0
+        for a in range(n):
+            self.sim.set_agent_pref_velocity(a, (float(pref[a, 0]), float(pref[a, 1])))
+        self.sim.set_agent_position(self.robot_id, (float(robot_xy[0]), float(robot_xy[1])))
+        self.sim.set_agent_velocity(self.robot_id, (float(robot_vel[0]), float(robot_vel[1])))
+        self.sim.set_agent_pref_velocity(self.robot_id, (float(robot_vel[0]), float(robot_vel[1])))
+        self.sim.do_step()
+        xy = np.array([[p.x, p.y] for p in (self.sim.get_agent_position(a) for a in range(n))]).reshape(n, 2)
+        vel = (xy - st.xy) / dt
+        # never inside an obstacle: ORCA can be pushed through thin walls by a dense crowd
+        inside = self.world.clearance(xy) < self.radius * 0.8
+        if inside.any():
+            xy[inside] = st.xy[inside]
+            vel[inside] = 0.0
+            for a in np.flatnonzero(inside):
+                self.sim.set_agent_position(a, (float(xy[a, 0]), float(xy[a, 1])))
+                self.sim.set_agent_velocity(a, (0.0, 0.0))
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        # heading turns towards the walking direction (people do not spin on the spot)
+        target = np.where(speed > 0.15, np.arctan2(vel[:, 1], vel[:, 0]), st.heading)
+        dh = (target - st.heading + np.pi) % (2 * np.pi) - np.pi
+        heading = st.heading + np.clip(dh, -4.0 * dt, 4.0 * dt)
+        # gait: one cycle per ~1.3 step lengths; swing grows with speed
+        phase = st.phase + 2 * np.pi * speed * dt / (0.75 * self.height)
+        swing = np.clip(0.45 * speed / 1.3, 0.0, 0.5)
+        self.wait_left = np.maximum(self.wait_left - dt, 0.0)
+        self.prev = st
+        self.state = CrowdState(xy, vel, heading, phase, swing)
+        return self.state
+
+    def interpolate(self, alpha: float) -> CrowdState:
+        """State at fraction alpha in [0, 1] of the last step (linear; heading on the circle)."""
+        a, b = self.prev, self.state
+        dh = (b.heading - a.heading + np.pi) % (2 * np.pi) - np.pi
+        return CrowdState(a.xy + alpha * (b.xy - a.xy), b.vel, a.heading + alpha * dh,
+                          a.phase + alpha * (b.phase - a.phase), a.swing + alpha * (b.swing - a.swing))
+
+    def mesh(self, st: CrowdState, idx: np.ndarray | None = None):
+        """People meshes (all, or those in idx): vertices, triangles, person per triangle, reflectivity per person."""
+        keep = np.arange(self.n) if idx is None else np.asarray(idx)
+        v, f, owner = people_mesh(st.xy[keep], st.heading[keep], st.phase[keep], st.swing[keep],
+                                  self.height[keep], self.width[keep])
+        return v, f, keep[owner], self.reflectivity

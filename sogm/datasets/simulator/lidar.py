@@ -1,0 +1,216 @@
+"""A spinning lidar rendered by ray casting (open3d RaycastingScene), with a rolling sweep.
+
+The static scene (ground, permanent, movable: one geometry each, so the geometry id is the class) is
+built once per session. Each sweep casts every ray against it from the sensor pose at that ray's own
+column time; people are cast per azimuth slice against a small scene of their bodies at the slice's
+time. Returns are then perturbed like a real sensor: range noise, random dropouts, and dropouts on
+dark or grazing surfaces (a simple received-power model); no-returns are dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from sogm.errors import SogmError
+from sogm.labels import Label
+
+# VLP-32C laser elevations (deg), denser near the horizon; ring 0 is the lowest.
+_VLP32C_ELEVATIONS = [-25.0, -15.64, -11.31, -8.84, -7.25, -6.15, -5.33, -4.67, -4.0, -3.67, -3.33, -3.0,
+                      -2.67, -2.33, -2.0, -1.67, -1.33, -1.0, -0.67, -0.33, 0.0, 0.33, 0.67, 1.0, 1.33, 1.67,
+                      2.33, 3.33, 4.67, 7.0, 10.33, 15.0]
+
+
+@dataclass(frozen=True)
+class LidarPreset:
+    name: str
+    elevations_deg: tuple[float, ...]
+    columns: int  # azimuth steps per revolution
+    rate_hz: float
+    min_range: float
+    max_range: float
+    height: float  # sensor above the ground, m
+    range_sigma: float  # m
+    dropout: float  # random no-return probability per ray
+    slices: int  # azimuth slices in which people are re-posed during a sweep
+
+    @property
+    def rings(self) -> int:
+        return len(self.elevations_deg)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def meta(self) -> dict:
+        """The sensor block of a session's meta.json."""
+        return {"name": self.name, "rings": self.rings,
+                "vfov_deg": [float(min(self.elevations_deg)), float(max(self.elevations_deg))],
+                "elevations_deg": [float(e) for e in self.elevations_deg], "columns": self.columns,
+                "rate_hz": self.rate_hz, "min_range": self.min_range, "max_range": self.max_range,
+                "height": self.height, "azimuth_step_deg": 360.0 / self.columns, "range_sigma": self.range_sigma,
+                "spin": "clockwise, sweep starts behind the sensor (-x)",
+                "points_frame": "sensor frame at each point's own time (not deskewed); time = seconds after stamp"}
+
+
+PRESETS = {
+    "vlp32": LidarPreset("vlp32", tuple(_VLP32C_ELEVATIONS), 1800, 10.0, 0.1, 30.0, 0.6, 0.015, 0.005, 12),
+    "os0-64": LidarPreset("os0-64", tuple(np.round(np.linspace(-45.0, 45.0, 64), 4).tolist()), 1024, 10.0, 0.3, 50.0,
+                          0.6, 0.02, 0.005, 12),
+}
+
+
+def get_preset(name: str) -> LidarPreset:
+    if name not in PRESETS:
+        raise SogmError(f"unknown lidar preset {name!r} (choose from {', '.join(PRESETS)})")
+    return PRESETS[name]
+
+
+@dataclass
+class Sweep:
+    """One rendered sweep, column-major (time order). N returns."""
+
+    points: np.ndarray  # (N, 3) float32, sensor frame at each point's time
+    time: np.ndarray  # (N,) float32 in [0, period)
+    ring: np.ndarray  # (N,) uint16
+    intensity: np.ndarray  # (N,) float32 0..255
+    labels: np.ndarray  # (N,) uint8 Label
+    instance: np.ndarray  # (N,) int32: person index for dynamic points, thing index for static, -1 ground
+
+
+class Lidar:
+    """Renders sweeps of one session's static world plus moving people."""
+
+    def __init__(self, preset: LidarPreset, world):
+        self.preset = preset
+        el = np.deg2rad(np.asarray(preset.elevations_deg))
+        # clockwise spin starting behind the sensor
+        az = np.pi - 2 * np.pi * np.arange(preset.columns) / preset.columns
+        self.col_time = (np.arange(preset.columns) / preset.columns * preset.period)  # (C,)
+        ce = np.cos(el)
+        self.azimuth, self.cos_el, self.sin_el = az, ce.astype(np.float32), np.sin(el).astype(np.float32)
+        # (C, R, 3) unit directions in the sensor frame
+        self.dirs = np.stack([ce[None, :] * np.cos(az)[:, None], ce[None, :] * np.sin(az)[:, None],
+                              np.broadcast_to(np.sin(el)[None, :], (preset.columns, len(el)))], -1).astype(np.float32)
+        self.slice_bounds = np.linspace(0, preset.columns, preset.slices + 1).astype(int)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.gid_label = {}
+        self.tri_thing: dict[int, np.ndarray] = {}
+        self.thing_refl = np.array([t.reflectivity for t in world.things] + [world.floor_reflectivity], np.float32)
+        for label, (v, f, owner) in world.meshes_by_label().items():
+            if len(f) == 0:
+                continue
+            gid = self.scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+            self.gid_label[gid] = label
+            # ground owner -1 indexes the floor reflectivity (last entry)
+            self.tri_thing[gid] = owner.astype(np.int64)
+        n = max(self.gid_label) + 2
+        self._label_lut = np.zeros(n, np.uint8)
+        for gid, lab in self.gid_label.items():
+            self._label_lut[gid] = lab
+        self._owner_offset = np.zeros(n, np.int64)
+        self._owners = np.concatenate([self.tri_thing[g] for g in sorted(self.tri_thing)])
+        off = 0
+        for g in sorted(self.tri_thing):
+            self._owner_offset[g] = off
+            off += len(self.tri_thing[g])
+
+    def column_of_azimuth(self, az: np.ndarray) -> np.ndarray:
+        """Fractional column index of sensor-frame azimuths (rad)."""
+        C = self.preset.columns
+        return ((np.pi - az) * C / (2 * np.pi)) % C
+
+    def sweep(self, poses: np.ndarray, people_at, rng: np.random.Generator) -> Sweep:
+        """Render one sweep.
+
+        poses (C, 4, 4): T_world_sensor at each column's time (self.col_time after the stamp).
+        people_at(k) -> None or (vertices (V, 3) float32, triangles (F, 3) uint32, person per triangle
+        (F,), reflectivity per person (P,), the columns of slice k where people may be hit) for slice k
+        of self.preset.slices (columns self.slice_bounds[k] .. self.slice_bounds[k + 1] - 1).
+        """
+        p = self.preset
+        C, R = p.columns, p.rings
+        rays = np.empty((C, R, 6), np.float32)
+        rays[..., :3] = poses[:, None, :3, 3]
+        rot = poses[:, :3, :3]
+        if np.allclose(rot[:, 2, 2], 1.0):  # planar motion: rotate the column azimuths only
+            world_az = self.azimuth + np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
+            rays[..., 3] = np.cos(world_az)[:, None] * self.cos_el[None]
+            rays[..., 4] = np.sin(world_az)[:, None] * self.cos_el[None]
+            rays[..., 5] = self.sin_el[None]
+        else:
+            for i in range(3):
+                rays[..., 3 + i] = sum(self.dirs[..., j] * rot[:, None, i, j] for j in range(3))
+        rays = rays.reshape(-1, 6)
+        hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        t_hit = hit["t_hit"].numpy()
+        valid = np.flatnonzero(t_hit <= p.max_range)  # inf (no hit) fails too
+        r = t_hit[valid]
+        gid = hit["geometry_ids"].numpy()[valid].astype(np.int64)
+        prim = hit["primitive_ids"].numpy()[valid].astype(np.int64)
+        normal = hit["primitive_normals"].numpy()[valid]
+        labels = self._label_lut[gid]
+        thing = self._owners[self._owner_offset[gid] + prim]
+        refl = self.thing_refl[thing]  # thing -1 (ground) -> the floor's reflectivity
+        # people: per slice of columns, against their bodies at that slice's time
+        extra = []
+        full_t = None
+        for k in range(p.slices):
+            people = people_at(k)
+            if people is None:
+                continue
+            v, f, owner, prefl, cols = people
+            if len(cols) == 0:
+                continue
+            ray_idx = (cols[:, None] * R + np.arange(R)[None]).ravel()
+            sc = o3d.t.geometry.RaycastingScene()
+            sc.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+            ph = sc.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays[ray_idx])))
+            pt = ph["t_hit"].numpy()
+            if full_t is None:
+                full_t = np.where(np.isfinite(t_hit), t_hit, np.inf)
+            closer = np.flatnonzero(pt < np.minimum(full_t[ray_idx], p.max_range))
+            if len(closer) == 0:
+                continue
+            extra.append((ray_idx[closer], pt[closer], ph["primitive_normals"].numpy()[closer],
+                          owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)], prefl))
+        if extra:
+            # merge: people hits replace static hits of the same ray
+            ids = np.concatenate([e[0] for e in extra])
+            pos = np.searchsorted(valid, ids)
+            pos_c = np.minimum(pos, len(valid) - 1)
+            replace = (len(valid) > 0) & (valid[pos_c] == ids) if len(valid) else np.zeros(len(ids), bool)
+            pt = np.concatenate([e[1] for e in extra])
+            pn = np.concatenate([e[2] for e in extra])
+            pid = np.concatenate([e[3] for e in extra])
+            pr = np.concatenate([e[4][e[3]] for e in extra])
+            rp = pos_c[replace]
+            r[rp], normal[rp], labels[rp], refl[rp], thing[rp] = pt[replace], pn[replace], int(Label.DYNAMIC), pr[replace], pid[replace]
+            new = ~replace
+            if new.any():
+                valid = np.concatenate([valid, ids[new]])
+                order = np.argsort(valid, kind="stable")
+                valid = valid[order]
+                r = np.concatenate([r, pt[new]])[order]
+                normal = np.concatenate([normal, pn[new]])[order]
+                labels = np.concatenate([labels, np.full(int(new.sum()), int(Label.DYNAMIC), np.uint8)])[order]
+                refl = np.concatenate([refl, pr[new]])[order]
+                thing = np.concatenate([thing, pid[new]])[order]
+        # sensor effects
+        n = len(valid)
+        u = rng.random(n, dtype=np.float32)
+        noise = rng.normal(0.0, p.range_sigma, n).astype(np.float32)
+        cos_inc = np.abs(np.einsum("ni,ni->n", normal, rays[valid, 3:]))
+        # received power ~ reflectivity * cos(incidence) / range^2 against a detection floor
+        power = refl * cos_inc / np.maximum(r / 10.0, 0.3) ** 2
+        p_return = np.clip(power / 0.012, 0.0, 1.0) * (1.0 - p.dropout)
+        keep = (r >= p.min_range) & (u < p_return)
+        rn = r[keep] + noise[keep]
+        idx = valid[keep]
+        pts = self.dirs.reshape(-1, 3)[idx].astype(np.float32) * rn[:, None]
+        inten = np.clip(255.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) + rng.normal(0, 2.0, len(idx)), 0, 255)
+        col, ring = np.divmod(idx, R)
+        return Sweep(pts, self.col_time[col].astype(np.float32), ring.astype(np.uint16),
+                     np.round(inten).astype(np.float32), labels[keep].astype(np.uint8), thing[keep].astype(np.int32))

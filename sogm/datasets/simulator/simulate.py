@@ -1,0 +1,83 @@
+"""`simulate`: record a multi-session log with exact ground truth under sessions/<id>/gt/."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sogm.datasets.log import Log, Session
+from sogm.datasets.simulator.crowd import crowd_density
+from sogm.datasets.simulator.lidar import get_preset
+from sogm.datasets.simulator.robot import ROBOT_RADIUS, poses_from_xy_yaw
+from sogm.datasets.simulator.simulation import Simulation
+from sogm.errors import SogmError
+from sogm.io import save_npz
+
+FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for SOGM futures)
+
+
+def session_id(index: int) -> str:
+    return f"s{index:02d}_{'map' if index == 0 else 'run'}"
+
+
+def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 0, preset: str = "vlp32",
+             crowd: str = "MEDIUM", progress: bool = True, with_poses: bool = False,
+             layout: str | None = None) -> Log:
+    """Simulate `sessions` sessions of `frames` sweeps each into the log at `out`; returns the Log.
+
+    Session 0 is the mapping session (few or no people), the rest are runs. Same arguments give
+    byte-identical files. Finished sessions (same arguments) are skipped on a rerun.
+    with_poses=True also writes poses.txt (a copy of the true poses) for the "poses given" case.
+    """
+    if sessions < 1 or frames < 1:
+        raise SogmError(f"need sessions >= 1 and frames >= 1, got sessions={sessions}, frames={frames}")
+    lidar = get_preset(preset)
+    crowd_density(crowd)
+    log = Log(out, create=True)
+    bar = tqdm(total=sessions * frames, desc="simulate", unit="frame", disable=not progress)
+    for s in range(sessions):
+        sid = session_id(s)
+        params = {"seed": int(seed), "frames": int(frames), "preset": preset, "crowd": str(crowd).upper(),
+                  "session_index": s, "with_poses": bool(with_poses), "layout": layout}
+        root = log.root / "sessions" / sid
+        if (root / "meta.json").exists():
+            old = Session(root).meta
+            if old.get("simulator") == params:
+                bar.update(frames)
+                continue
+            raise SogmError(f"session {sid} was simulated with other arguments {old.get('simulator')}; "
+                            "choose another --out or delete it", root)
+        if root.exists():  # an interrupted earlier run of ours: start the session again
+            shutil.rmtree(root)
+        _simulate_session(Session(root), params, lidar, bar)
+    bar.close()
+    return log
+
+
+def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
+    s, frames = params["session_index"], params["frames"]
+    sim = Simulation(params["seed"], params["preset"], params["crowd"], s, autopilot=True,
+                     duration=frames * lidar.period + FUTURE_HORIZON, layout=params["layout"])
+    stamps, poses = [], []
+    for _ in range(frames):
+        stamps.append(sim.stamp)
+        poses.append(sim.robot_pose)
+        frame = sim.step()
+        session.write_frame(frame)
+        session.write_gt_labels(frame.stamp, sim.last_labels)
+        bar.update(1)
+    for _ in range(int(round(FUTURE_HORIZON / lidar.period))):  # people keep walking past the last frame
+        sim.step(render=False)
+    stamps, poses = np.array(stamps), np.array(poses)
+    session.write_poses(stamps, poses, gt=True)
+    if params["with_poses"]:
+        session.write_poses(stamps, poses, gt=False)
+    save_npz(session.root / "gt" / "agents.npz", **sim.tracks())
+    sim.world.save(session.root / "gt" / "world.json")
+    meta = {"role": "map" if s == 0 else "run", "source": "simulator", "sensor": lidar.meta(),
+            "simulator": params, "layout": sim.world.layout, "robot_radius": ROBOT_RADIUS,
+            "people": sim.n_people, "frames": frames}
+    session.write_meta(meta)

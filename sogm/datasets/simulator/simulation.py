@@ -1,0 +1,229 @@
+"""One simulated session, stepped one lidar sweep at a time (open loop or closed loop).
+
+    sim = Simulation(seed=0, preset="vlp32", crowd="MEDIUM", session_index=1)
+    frame = sim.step((0.8, 0.1))          # (v, omega) for drive="twist", (vx, vy) for drive="xy"
+    sim.robot_pose, sim.agents(), sim.min_clearance(), sim.goal, sim.last_labels
+
+With autopilot=True the robot follows a smooth planned tour (what `simulate` records); step() then
+takes no command. Worlds, crowds and the lidar are the same classes in both cases.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from sogm.datasets.log import Frame
+from sogm.datasets.simulator.crowd import Crowd, crowd_density
+from sogm.datasets.simulator.lidar import Lidar, Sweep, get_preset
+from sogm.datasets.simulator.robot import ROBOT_RADIUS, Trajectory, integrate_twist, plan_tour, poses_from_xy_yaw
+from sogm.datasets.simulator.world import World, permanent_world, session_world
+from sogm.errors import SogmError
+
+EPOCH = 1_750_000_000.0  # stamps look like a real recording's (float64 seconds)
+
+
+@lru_cache(maxsize=4)
+def _base_world(seed: int, layout: str | None) -> World:
+    return permanent_world(seed, layout)
+
+
+def session_stamp0(session_index: int) -> float:
+    """First stamp of a session: sessions are recorded a day apart."""
+    return EPOCH + 86400.0 * session_index
+
+
+class Simulation:
+    """A session's world, crowd, robot and lidar, advanced one sweep (1 / rate_hz seconds) per step."""
+
+    def __init__(self, seed: int = 0, preset: str = "vlp32", crowd: str = "MEDIUM", session_index: int = 1,
+                 drive: str = "twist", autopilot: bool = False, duration: float = 60.0,
+                 n_people: int | None = None, layout: str | None = None):
+        if drive not in ("twist", "xy"):
+            raise SogmError(f"drive must be 'twist' or 'xy', got {drive!r}")
+        if session_index < 0:
+            raise SogmError(f"session_index must be >= 0, got {session_index}")
+        self.seed, self.session_index, self.drive = int(seed), int(session_index), drive
+        self.preset = get_preset(preset)
+        self.crowd_level = str(crowd).upper()
+        density = crowd_density(crowd)
+        self.base_world = _base_world(self.seed, layout)
+        self.world = session_world(self.base_world, self.seed, self.session_index)
+        self.lidar = Lidar(self.preset, self.world)
+        self.dt = self.preset.period
+        self.autopilot, self.duration = autopilot, float(duration)
+        free_area = float(self.world.free_component(0.45)[0].sum()) * 0.01
+        if n_people is None:
+            rng = np.random.default_rng([self.seed, 0xBEE, self.session_index])
+            if self.session_index == 0:  # the mapping session: few or no people
+                n_people = int(rng.integers(0, 3)) if density > 0 else 0
+            else:
+                n_people = int(round(density * free_area / 100.0 * rng.uniform(0.8, 1.2)))
+        self.n_people = int(n_people)
+        self.reset()
+
+    # ---- state ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to the session's start: same robot start, goal and crowd (seeded)."""
+        base = [self.seed, self.session_index]
+        self._rng_lidar = np.random.default_rng(base + [1])
+        rng_robot = np.random.default_rng(base + [2])
+        rng_crowd = np.random.default_rng(base + [3])
+        self.trajectory: Trajectory | None = None
+        if self.autopilot:
+            self.trajectory = plan_tour(self.world, rng_robot, length=self.duration * 1.2 + 5.0)
+            xy, yaw = self.trajectory.at(np.array([0.0]))
+            self._xy, self._yaw = xy[0], float(yaw[0])
+        else:
+            self._xy = self.world.sample_free(rng_robot, 1, inflate=ROBOT_RADIUS + 0.3)[0]
+            self._yaw = float(rng_robot.uniform(-np.pi, np.pi))
+        far = self.world.sample_free(rng_robot, 16, inflate=ROBOT_RADIUS + 0.3)
+        self.goal = far[int(np.argmax(np.hypot(*(far - self._xy).T)))]
+        self._vel = np.zeros(2)
+        self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS)
+        self.stamp0 = session_stamp0(self.session_index)
+        self.k = 0  # steps taken
+        self.last_sweep: Sweep | None = None
+        self.track_t, self.track_xy, self.track_vel = [self.stamp0], [self.crowd.state.xy.copy()], [self.crowd.state.vel.copy()]
+
+    @property
+    def time(self) -> float:
+        """Seconds since the session started."""
+        return self.k * self.dt
+
+    @property
+    def stamp(self) -> float:
+        return round(self.stamp0 + self.time, 6)
+
+    @property
+    def robot_pose(self) -> np.ndarray:
+        """(4, 4) T_world_sensor now."""
+        return poses_from_xy_yaw(self._xy[None], np.array([self._yaw]), self.preset.height)[0]
+
+    @property
+    def robot_velocity(self) -> np.ndarray:
+        return self._vel.copy()
+
+    @property
+    def last_labels(self) -> np.ndarray | None:
+        return None if self.last_sweep is None else self.last_sweep.labels
+
+    def agents(self) -> dict[str, np.ndarray]:
+        """People now: xy (A, 2), vel (A, 2), radius (A,), height (A,), heading (A,)."""
+        st = self.crowd.state
+        return {"xy": st.xy.copy(), "vel": st.vel.copy(), "radius": self.crowd.radius.copy(),
+                "height": self.crowd.height.copy(), "heading": st.heading.copy()}
+
+    def min_clearance(self, radius: float = ROBOT_RADIUS) -> float:
+        """Smallest gap (m) between the robot disc and any obstacle or person; negative when colliding."""
+        d = float(self.world.clearance(self._xy[None])[0]) - radius
+        if self.n_people:
+            st = self.crowd.state
+            d = min(d, float(np.min(np.hypot(*(st.xy - self._xy).T) - self.crowd.radius)) - radius)
+        return d
+
+    def collides(self, radius: float = ROBOT_RADIUS) -> bool:
+        return self.min_clearance(radius) < 0.0
+
+    def occupancy_grid(self, resolution: float = 0.1, inflate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Static obstacles of this session: (H, W) bool (row = y) and the xy of cell (0, 0)'s centre."""
+        occ, origin = self.world.occupancy(0.1)
+        if resolution != 0.1 or inflate > 0:
+            from scipy import ndimage
+            dist = ndimage.distance_transform_edt(~occ) * 0.1
+            H, W = occ.shape
+            ys = origin[1] - 0.05 + resolution * (np.arange(int(np.ceil(H * 0.1 / resolution))) + 0.5)
+            xs = origin[0] - 0.05 + resolution * (np.arange(int(np.ceil(W * 0.1 / resolution))) + 0.5)
+            r = np.clip(np.round((ys - origin[1]) / 0.1).astype(int), 0, H - 1)
+            c = np.clip(np.round((xs - origin[0]) / 0.1).astype(int), 0, W - 1)
+            occ = dist[np.ix_(r, c)] <= inflate + 0.05
+            origin = np.array([xs[0], ys[0]])
+        return occ, origin
+
+    # ---- stepping -------------------------------------------------------------------------
+    def _motion(self, cmd) -> tuple[np.ndarray, np.ndarray]:
+        """Robot xy (C+1, 2) and yaw (C+1,) at every column time of this step and at its end."""
+        tau = np.append(self.lidar.col_time, self.dt)
+        if self.trajectory is not None and cmd is None:
+            return self.trajectory.at(self.time + tau)
+        if cmd is None:
+            raise SogmError("step() needs a velocity command unless autopilot=True")
+        a, b = float(cmd[0]), float(cmd[1])
+        if not (np.isfinite(a) and np.isfinite(b)):
+            raise SogmError(f"velocity command must be finite, got {cmd!r}")
+        if self.drive == "twist":
+            return integrate_twist(self._xy, self._yaw, a, b, tau)
+        xy = self._xy + tau[:, None] * np.array([a, b])
+        yaw = np.full(len(tau), np.arctan2(b, a) if np.hypot(a, b) > 1e-3 else self._yaw)
+        return xy, yaw
+
+    def step(self, cmd=None, dt: float | None = None, render: bool = True) -> Frame | None:
+        """Advance one sweep period; returns the sweep (a Frame in the sensor frame) recorded over it.
+
+        cmd: (v, omega) for drive="twist" or world (vx, vy) for drive="xy"; None with autopilot.
+        The step length is the lidar period (dt, if given, must equal it). render=False skips the lidar.
+        """
+        if dt is not None and abs(dt - self.dt) > 1e-9:
+            raise SogmError(f"step dt must equal the lidar period {self.dt} s, got {dt}")
+        xy, yaw = self._motion(cmd)
+        vel = (xy[-1] - xy[0]) / self.dt
+        stamp = self.stamp
+        self.crowd.step(xy[0], vel)
+        frame = None
+        if render:
+            poses = poses_from_xy_yaw(xy[:-1], yaw[:-1], self.preset.height)
+            people_at = self._people_at(xy, yaw)
+            sw = self.lidar.sweep(poses, people_at, self._rng_lidar)
+            self.last_sweep = sw
+            frame = Frame(stamp, sw.points, sw.time, sw.ring, sw.intensity)
+        self._xy, self._yaw, self._vel = xy[-1].copy(), float(yaw[-1]), vel
+        self.k += 1
+        self.track_t.append(self.stamp)
+        self.track_xy.append(self.crowd.state.xy.copy())
+        self.track_vel.append(self.crowd.state.vel.copy())
+        return frame
+
+    def _people_at(self, xy: np.ndarray, yaw: np.ndarray):
+        """The slice callback of Lidar.sweep: people posed at the slice's mid time, and the columns
+        of the slice where a ray can hit someone (people are small: most columns are skipped)."""
+        if self.n_people == 0:
+            return lambda k: None
+        C, bounds, lidar = self.preset.columns, self.lidar.slice_bounds, self.lidar
+
+        def people_at(k):
+            a, b = int(bounds[k]), int(bounds[k + 1])
+            st = self.crowd.interpolate(0.5 * (a + b) / C)
+            rel = st.xy - xy[a]
+            dist = np.hypot(rel[:, 0], rel[:, 1])
+            near = dist < self.preset.max_range + 0.5
+            if not near.any():
+                return None
+            az = np.arctan2(rel[near, 1], rel[near, 0]) - yaw[a]
+            centre = lidar.column_of_azimuth(az)
+            # half width of a body (0.35 m incl. swinging arms and motion within the slice) + 1 deg
+            half = (np.arcsin(np.clip(0.45 / np.maximum(dist[near], 1e-3), 0, 1)) + np.deg2rad(1.0)) * C / (2 * np.pi)
+            cols = np.arange(a, b)
+            off = np.abs((cols[None, :] - centre[:, None] + C / 2) % C - C / 2)  # (P, cols) circular
+            hit = off <= half[:, None]
+            used = hit.any(1)
+            if not used.any():
+                return None
+            who = np.flatnonzero(near)[used]
+            sub = self.crowd.mesh(st, idx=who)
+            return (*sub, cols[hit.any(0)])
+
+        return people_at
+
+    @property
+    def done(self) -> bool:
+        """True when the robot is within 0.5 m of the goal."""
+        return bool(np.hypot(*(self._xy - self.goal)) < 0.5)
+
+    def tracks(self) -> dict[str, np.ndarray]:
+        """Pedestrian tracks so far, in the layout of gt/agents.npz."""
+        n = self.n_people
+        T = len(self.track_t)
+        return {"t": np.array(self.track_t, np.float64), "xy": np.array(self.track_xy).reshape(T, n, 2),
+                "vel": np.array(self.track_vel).reshape(T, n, 2), "present": np.ones((T, n), bool),
+                "radius": self.crowd.radius.copy(), "height": self.crowd.height.copy()}

@@ -1,0 +1,147 @@
+"""The main job: simulate -> annotate -> SOGM labels -> train `small` -> evaluate -> costmaps -> report.
+
+Every stage writes a marker under OUT/.stages/ when it finishes, so a rerun resumes at the first
+unfinished stage (stages that resume internally, like annotation and training, also pick up midway).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from sogm.io import write_json, write_text
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sessions", type=int, default=4, help="simulated sessions (1 mapping + runs)")
+    p.add_argument("--frames", type=int, default=150, help="frames per session")
+    p.add_argument("--crowd", default="MEDIUM", choices=["LOW", "MEDIUM", "HIGH"])
+    p.add_argument("--train-minutes", type=float, default=15.0, help="training time budget")
+    p.add_argument("--nav-episodes", type=int, default=4, help="navigation episodes per predictor")
+    p.add_argument("--fast", action="store_true", help="tiny end-to-end run for CI (a few minutes)")
+
+
+class Stages:
+    """Markers that make the main job resumable stage by stage."""
+
+    def __init__(self, out: Path):
+        self.dir = out / ".stages"
+
+    def done(self, name: str) -> bool:
+        return (self.dir / name).exists()
+
+    def run(self, name: str, fn) -> None:
+        if self.done(name):
+            print(f"[demo] {name}: already done, skipping")
+            return
+        t0 = time.perf_counter()
+        print(f"[demo] {name} ...", flush=True)
+        fn()
+        write_text(self.dir / name, f"{time.perf_counter() - t0:.1f} s\n")
+        print(f"[demo] {name}: done in {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def run(args) -> int:
+    if args.fast:
+        args.sessions, args.frames = min(args.sessions, 3), min(args.frames, 40)
+        args.train_minutes, args.nav_episodes = min(args.train_minutes, 1.5), min(args.nav_episodes, 1)
+    out: Path = args.out
+    log_dir, run_dir, report = out / "log", out / "train", out / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    stages = Stages(out)
+    summary: dict = {"args": {k: str(v) for k, v in vars(args).items()}}
+
+    def simulate():
+        from sogm.datasets.simulator import simulate as sim
+
+        # the last session is held out for evaluation; a different seed would be a different world
+        sim(log_dir, sessions=args.sessions, frames=args.frames, seed=args.seed, crowd=args.crowd)
+
+    def annotate():
+        from sogm.annotate import annotate_log
+
+        annotate_log(log_dir, workers=2)
+
+    def sogm_labels():
+        from sogm.datasets.log import Log
+        from sogm.datasets.sogm_labels import build_sogm_labels
+
+        log = Log(log_dir)
+        for sid in log.session_ids():
+            build_sogm_labels(log, sid, source="annotation")
+            build_sogm_labels(log, sid, source="gt")
+
+    def train():
+        from sogm.train import main as train_main
+
+        from sogm.datasets.log import Log
+
+        sessions = Log(log_dir).session_ids()
+        train_main([str(log_dir), "--preset", "small", "--out", str(run_dir), "--max-minutes",
+                    str(args.train_minutes), "--val-sessions", sessions[-1], "--seed", str(args.seed),
+                    "--resume"])
+
+    def evaluate():
+        from sogm.evaluate import main as eval_main
+        from sogm.datasets.log import Log
+
+        held_out = Log(log_dir).session_ids()[-1]
+        eval_main([str(run_dir), str(log_dir), "--sessions", held_out, "--json", str(report / "metrics.json"),
+                   "--png", str(report / "ap_vs_horizon.png")])
+
+    def costmaps():
+        from sogm.costmap.cli import main as costmap_main
+        from sogm.datasets.log import Log
+
+        held_out = Log(log_dir).session_ids()[-1]
+        costmap_main([str(run_dir), str(log_dir), "--session", held_out, "--out", str(report / "costmaps")])
+
+    def navigate():
+        from sogm.plan.nav import main as nav_main
+
+        nav_main(["--episodes", str(args.nav_episodes), "--predictor", "all", "--run", str(run_dir),
+                  "--out", str(report / "nav"), "--seed", str(args.seed)])
+
+    def render():
+        from sogm.datasets.log import Log
+        from sogm.viz import overview_png
+        from sogm.viz.cli import main as view_main
+
+        log = Log(log_dir)
+        overview_png(log, report / "overview.png")
+        view_main([str(log_dir), "--out", str(report / "demo.rrd"), "--run", str(run_dir)])
+
+    for name, fn in [("simulate", simulate), ("annotate", annotate), ("sogm_labels", sogm_labels),
+                     ("train", train), ("evaluate", evaluate), ("costmaps", costmaps),
+                     ("navigate", navigate), ("render", render)]:
+        stages.run(name, fn)
+        summary.setdefault("stages", {})[name] = (stages.dir / name).read_text().strip()
+
+    write_json(report / "summary.json", summary)
+    write_text(report / "SUMMARY.md", _summary_markdown(report))
+    print(f"[demo] report in {report}")
+    return 0
+
+
+def _summary_markdown(report: Path) -> str:
+    lines = ["# sogm demo report", ""]
+    metrics = report / "metrics.json"
+    if metrics.exists():
+        m = json.loads(metrics.read_text())
+        lines += ["## Dynamic AP (held-out session)", "", "| method | 1 s | 2 s | 3 s | 4 s | mean 0.1-4 s |",
+                  "|---|---|---|---|---|---|"]
+        for method, chans in m.get("methods", {}).items():
+            s = chans.get("dynamic", {}).get("summary", {}).get("ap", {})
+            if s:
+                lines.append(f"| {method} | " + " | ".join(f"{s.get(k, float('nan')):.3f}"
+                                                          for k in ("1s", "2s", "3s", "4s", "mean")) + " |")
+        lines.append("")
+    nav = report / "nav" / "table.md"
+    if nav.exists():
+        lines += ["## Navigation", "", nav.read_text(), ""]
+    lines += ["Files: overview.png, ap_vs_horizon.png, metrics.json, costmaps/, nav/, demo.rrd", ""]
+    return "\n".join(lines)

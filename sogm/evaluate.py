@@ -1,0 +1,209 @@
+"""`sogm eval RUN LOG... --json OUT [--png PLOT]`: a trained run and the baselines, scored on the same frames.
+
+Target: the SOGM built from simulator truth where the log has gt/ (so annotation errors count against every
+method), else the annotation-derived SOGM. Inputs (points, poses, the input-frame labels the baselines use):
+the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
+Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), static world,
+constant velocity, and the annotation-derived future SOGM (the ceiling; only on annotated logs).
+
+The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
+"n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...], ...}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from sogm.config import GridConfig
+from sogm.errors import SogmError
+from sogm.io import atomic_path, write_json
+from sogm.metrics import SOGMMetrics, to_json_safe, with_summaries
+
+Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
+
+
+class ModelMethod:
+    """A trained run as an evaluation method: collate the samples with the run's pyramid settings, predict."""
+
+    name = "model"
+
+    def __init__(self, run_dir: str | Path, device: str | None = None):
+        from sogm.predict import Predictor
+
+        self.predictor = Predictor.from_run(run_dir, device=device)
+        self.grid: GridConfig = self.predictor.config.grid
+
+    def __call__(self, samples: list) -> torch.Tensor:
+        from sogm.datasets.samples import collate_sogm
+
+        b = self.predictor.config.backbone
+        batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
+                             neighbor_limits=b.neighbor_limits)
+        return self.predictor.predict_batch(batch).float().cpu()
+
+
+def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
+             indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None) -> dict:
+    """Score every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
+
+    -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}.
+    """
+    from tqdm import tqdm
+
+    grid = grid or getattr(dataset, "grid", None) or GridConfig()
+    idx = list(range(len(dataset))) if indices is None else list(indices)
+    if not idx:
+        raise SogmError("nothing to evaluate: the dataset is empty")
+    acc = {name: SOGMMetrics(grid.n_steps, grid.channels, n_bins) for name in methods}
+    spent = {name: 0.0 for name in methods}
+    for start in tqdm(range(0, len(idx), batch_size), desc="eval", unit="batch", disable=not progress):
+        samples = [dataset[k] for k in idx[start:start + batch_size]]
+        target = torch.stack([s["sogm"] for s in samples])
+        valid = torch.stack([s["future_valid"] for s in samples])
+        for name, method in methods.items():
+            t0 = time.perf_counter()
+            pred = method(samples)
+            spent[name] += time.perf_counter() - t0
+            if tuple(pred.shape) != tuple(target.shape):
+                raise SogmError(f"method {name!r} returned shape {tuple(pred.shape)}, expected {tuple(target.shape)}")
+            acc[name].update(pred.detach().float().cpu(), target, valid)
+    return {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in acc.items()},
+            "horizons_s": [round(k * grid.dt, 6) for k in range(grid.n_steps)], "n_frames": len(idx),
+            "ms_per_frame": {name: 1000 * s / len(idx) for name, s in spent.items()}}
+
+
+def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
+    """PNG of AP vs horizon, one panel per channel, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    horizons = np.asarray(results["horizons_s"])
+    channels = list(next(iter(results["methods"].values())).keys())
+    fig, axes = plt.subplots(1, len(channels), figsize=(4.2 * len(channels), 3.6), squeeze=False)
+    for ax, ch in zip(axes[0], channels):
+        for name, per in results["methods"].items():
+            ap = np.array([np.nan if v is None else v for v in per[ch]["ap"]], float)
+            ax.plot(horizons[1:], ap[1:], label=name, lw=1.6)
+        ax.set_title(ch)
+        ax.set_xlabel("horizon (s)")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("AP")
+    axes[0][-1].legend(fontsize=8, loc="upper right")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+
+def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") -> str:
+    rows = [f"{channel} {metric}: method | 1 s | 2 s | 3 s | 4 s | mean 0.1-4 s"]
+    for name, per in results["methods"].items():
+        s = per[channel]["summary"][metric]
+        rows.append(f"  {name:<20} " + " ".join("  n/a " if s[k] is None or s[k] != s[k] else f"{s[k]:.3f}"
+                                                 for k in ("1s", "2s", "3s", "4s", "mean")))
+    return "\n".join(rows)
+
+
+# ---- command line ----------------------------------------------------------------------------------------------
+def _choose_sources(log, sids: list[str], input_source: str, target_source: str) -> tuple[str, str]:
+    from sogm.datasets.sogm_labels import source_available
+
+    if target_source == "auto":
+        target_source = "gt" if all(source_available(log, s, "gt") for s in sids) else "annotation"
+    if input_source == "auto":
+        input_source = "annotation" if all(source_available(log, s, "annotation") for s in sids) else "gt"
+    return input_source, target_source
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help='a training run folder, or "none" for the baselines only')
+    parser.add_argument("logs", nargs="+", type=Path, metavar="LOG")
+    parser.add_argument("--json", type=Path, required=True, help="write the metrics here")
+    parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
+    parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
+    parser.add_argument("--methods", nargs="*", default=None,
+                        help="subset of: model static constant_velocity annotation_ceiling")
+    parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
+    parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
+    parser.add_argument("--device", default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    from torch.utils.data import ConcatDataset
+
+    from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
+    from sogm.datasets.log import Log
+    from sogm.datasets.samples import SOGMDataset
+    from sogm.datasets.sogm_labels import source_available
+
+    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device)
+    grid = model.grid if model is not None else GridConfig()
+    input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
+    datasets, sources, annotated = [], {}, True
+    for root in args.logs:
+        log = Log(root)
+        sids = [s for s in (args.sessions or log.session_ids()) if s in log.session_ids()]
+        if not sids:
+            continue
+        input_source, target_source = _choose_sources(log, sids, args.input_source, args.target_source)
+        annotated &= all(source_available(log, s, "annotation") for s in sids)
+        datasets.append(SOGMDataset([log], source=input_source, target_source=target_source, grid=grid,
+                                    sessions=sids, input_dl=input_dl, progress=True))
+        sources[str(log.root)] = {"input": input_source, "target": target_source, "sessions": sids}
+        print(f"eval: {log.root}: sessions {', '.join(sids)}; inputs from {input_source}, target from "
+              f"{target_source}; {len(datasets[-1])} frames")
+    if not datasets:
+        raise SogmError(f"none of the sessions {args.sessions} is in {', '.join(map(str, args.logs))}")
+    dataset = ConcatDataset(datasets)
+    methods: dict[str, Method] = {}
+    if model is not None:
+        methods["model"] = model
+    methods["static"] = StaticWorld(grid)
+    methods["constant_velocity"] = ConstantVelocity(grid)
+    if annotated:
+        methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
+    if args.methods:
+        unknown = set(args.methods) - set(methods)
+        if unknown:
+            raise SogmError(f"unknown or unavailable method(s) {sorted(unknown)}; available: {sorted(methods)}")
+        methods = {k: v for k, v in methods.items() if k in args.methods}
+    n = len(dataset)
+    indices = None
+    if args.max_frames and args.max_frames < n:
+        indices = np.unique(np.linspace(0, n - 1, args.max_frames).round().astype(int)).tolist()
+    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid)
+    results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt}})
+    results = to_json_safe(results)
+    write_json(args.json, results)
+    print(format_table(results))
+    print(f"eval: {results['n_frames']} frames, metrics -> {args.json}")
+    if args.png:
+        plot_ap(results, args.png, title=f"AP vs horizon ({results['n_frames']} frames)")
+        print(f"eval: plot -> {args.png}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point for scripts/eval.py and the main job (same options as `sogm eval`)."""
+    parser = argparse.ArgumentParser(prog="sogm eval", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SogmError as e:
+        print(f"sogm eval: error: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,157 @@
+"""Batch-aware radius neighbour search in pure torch (CPU and CUDA), by cell lists.
+
+Why cell lists and not a tree: everything stays vectorised tensor ops (sort, searchsorted, gathers), so the
+same code runs on any device without a compiled extension. Supports are bucketed by a sort on their cell key
+(cell edge = radius, batch index in the key so batch elements never mix); each occupied query cell looks up its
+27 neighbouring cells once, and every query of that cell tests the same candidate list. The in-radius pairs are
+then ordered by one sort on an exact integer key (query rank, float bits of the squared distance).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from sogm.errors import SogmError
+
+# Pairs (query, candidate) processed at once; bounds the peak memory of one search (~40 bytes per pair).
+_PAIRS_PER_CHUNK = 1 << 22
+
+
+def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> None:
+    if points.dim() != 2 or points.shape[1] != 3:
+        raise SogmError(f"{name} must have shape (N, 3), got {tuple(points.shape)}")
+    if lengths.dim() != 1 or lengths.dtype not in (torch.int64, torch.int32):
+        raise SogmError(f"{name} lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
+    if int(lengths.sum()) != points.shape[0]:
+        raise SogmError(f"{name} lengths sum to {int(lengths.sum())} but there are {points.shape[0]} points")
+
+
+def batch_index(lengths: torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
+    """(N,) long: the batch element of every stacked point, from lengths (B,)."""
+    lengths = lengths.to(device if device is not None else lengths.device, torch.long)
+    return torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths)
+
+
+def ragged_arange(starts: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+    """Concatenation of arange(starts[i], starts[i] + counts[i]) for all i, without a Python loop."""
+    total = int(counts.sum())
+    offsets = torch.cumsum(counts, 0) - counts  # exclusive cumsum
+    # repeat_interleave(counts) (row ids) has a much faster kernel than repeat_interleave(values, counts).
+    rows = torch.repeat_interleave(counts, output_size=total)
+    return (starts - offsets).index_select(0, rows).add_(torch.arange(total, device=starts.device))
+
+
+def _cell_keys(points: torch.Tensor, batch: torch.Tensor, origin: torch.Tensor, cell: float, dims: torch.Tensor):
+    """Integer cell key per point; cell coordinates are offset by 1 so the 27 neighbours never go negative."""
+    ijk = torch.floor((points - origin) / cell).long() + 1
+    return ((batch * dims[0] + ijk[:, 0]) * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+
+
+def _chunks(per_item: torch.Tensor, budget: int) -> list[tuple[int, int]]:
+    """Split items 0..len-1 into consecutive runs whose summed per_item stays within budget (>= 1 item each)."""
+    ends = torch.cumsum(per_item, 0)
+    marks = torch.arange(budget, int(ends[-1]) + budget, budget, device=per_item.device)
+    cuts = torch.searchsorted(ends, marks, right=True).clamp_(1, len(per_item)).unique().tolist()
+    spans, q0 = [], 0
+    for q1 in cuts + [len(per_item)]:
+        if q1 > q0:
+            spans.append((q0, q1))
+            q0 = q1
+    return spans
+
+
+@torch.no_grad()
+def radius_neighbors(
+    queries: torch.Tensor,
+    supports: torch.Tensor,
+    q_lengths: torch.Tensor,
+    s_lengths: torch.Tensor,
+    radius: float,
+    limit: int | None,
+) -> torch.Tensor:
+    """Neighbours of each query among the supports of the same batch element, nearer than `radius` (strict).
+
+    queries (M, 3), supports (N, 3) float; q_lengths, s_lengths (B,) long.
+    Returns (M, limit) long: support indices sorted by increasing distance (equal distances: by cell, then
+    index), the nearest `limit` kept, the rest padded with the shadow index N. limit=None keeps all
+    (the width is then the largest count).
+    """
+    _check_stacked(queries, q_lengths, "queries")
+    _check_stacked(supports, s_lengths, "supports")
+    if len(q_lengths) != len(s_lengths):
+        raise SogmError(f"queries have {len(q_lengths)} batch elements but supports have {len(s_lengths)}")
+    if not radius > 0:
+        raise SogmError(f"radius must be positive, got {radius}")
+    if limit is not None and limit < 1:
+        raise SogmError(f"limit must be >= 1 or None, got {limit}")
+    device = queries.device
+    m, n = queries.shape[0], supports.shape[0]
+    if m == 0 or n == 0:
+        return torch.full((m, limit or 0), n, dtype=torch.long, device=device)
+    supports = supports.to(queries.dtype)
+    q_batch = batch_index(q_lengths, device)
+    s_batch = batch_index(s_lengths, device)
+
+    # One grid for the whole batch; the batch index is the most significant part of the key.
+    lo = torch.minimum(queries.min(0).values, supports.min(0).values)
+    hi = torch.maximum(queries.max(0).values, supports.max(0).values)
+    dims = (torch.floor((hi - lo) / radius).long() + 3).cpu()
+    if float(dims.double().prod()) * len(q_lengths) > 2**62:
+        raise SogmError(f"radius {radius} is too small for a cloud spanning {(hi - lo).tolist()} m")
+    s_key = _cell_keys(supports, s_batch, lo, radius, dims)
+    q_key = _cell_keys(queries, q_batch, lo, radius, dims)
+
+    # Bucket supports by cell: sorted copy of their coordinates, one (start, count) per occupied cell.
+    s_key, s_order = torch.sort(s_key, stable=True)
+    s_xyz = supports[s_order].T.contiguous()  # (3, N) so each coordinate gathers as a fast 1-D index_select
+    cell_key, cell_count = torch.unique_consecutive(s_key, return_counts=True)
+    cell_start = torch.cumsum(cell_count, 0) - cell_count
+
+    # Group queries by cell; each occupied query cell gathers its 27 neighbouring cells once.
+    q_key, q_order = torch.sort(q_key, stable=True)
+    q_xyz = queries[q_order].T.contiguous()
+    qcell_key, qcell_inverse, qcell_count = torch.unique_consecutive(q_key, return_inverse=True, return_counts=True)
+    d = torch.arange(-1, 2, device=device)
+    offsets = ((d[:, None, None] * int(dims[1]) + d[None, :, None]) * int(dims[2]) + d[None, None, :]).reshape(-1)
+    nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27), ascending along dim 1
+    pos = torch.searchsorted(cell_key, nb_key).clamp_(max=len(cell_key) - 1)
+    found = cell_key[pos] == nb_key
+    nb_start = cell_start[pos]
+    nb_count = torch.where(found, cell_count[pos], torch.zeros_like(pos))
+    cand = ragged_arange(nb_start.reshape(-1), nb_count.reshape(-1))  # positions in s_sorted, per query cell
+    cand_len = nb_count.sum(1)  # (Uq,)
+    cand_off = torch.cumsum(cand_len, 0) - cand_len
+
+    # Every query tests its cell's candidates; in chunks of queries to bound memory.
+    per_query = cand_len[qcell_inverse]  # (M,)
+    r2 = radius * radius
+    keep_q, keep_s, keep_d = [], [], []
+    for q0, q1 in _chunks(per_query, _PAIRS_PER_CHUNK):
+        counts = per_query[q0:q1]
+        pair_q = torch.repeat_interleave(counts, output_size=int(counts.sum())).add_(q0)
+        pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts))
+        d2 = torch.zeros(len(pair_q), dtype=queries.dtype, device=device)
+        for axis in range(3):  # per-axis 1-D gathers: a (T, 3) gather and a sum over dim 1 are several times slower
+            diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis].index_select(0, pair_q))
+            d2.addcmul_(diff, diff)
+        inside = torch.nonzero(d2 < r2).squeeze(1)
+        keep_q.append(pair_q.index_select(0, inside))
+        keep_s.append(pair_s.index_select(0, inside))
+        keep_d.append(d2.index_select(0, inside))
+    pair_q, pair_s, d2 = torch.cat(keep_q), torch.cat(keep_s), torch.cat(keep_d)
+
+    # Sort pairs by (query rank, distance) with one exact integer key: non-negative float32 bits are monotone.
+    dist_bits = d2.float().view(torch.int32).long()
+    order = torch.argsort((pair_q << 31) | dist_bits)
+    pair_q, pair_s = pair_q.index_select(0, order), pair_s.index_select(0, order)
+    count = torch.bincount(pair_q, minlength=m)
+    width = int(count.max()) if limit is None else limit
+    rank = torch.arange(len(pair_q), device=device) - (torch.cumsum(count, 0) - count)[pair_q]
+    kept = rank < width
+    kept = torch.nonzero(kept).squeeze(1)
+    flat = pair_q.index_select(0, kept).mul_(width).add_(rank.index_select(0, kept))
+    out_sorted = torch.full((m * width,), n, dtype=torch.long, device=device)
+    out_sorted.scatter_(0, flat, s_order.index_select(0, pair_s.index_select(0, kept)))
+    out = torch.empty((m, width), dtype=torch.long, device=device)
+    out[q_order] = out_sorted.view(m, width)  # rows back to the callers' query order
+    return out

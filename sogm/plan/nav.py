@@ -1,0 +1,369 @@
+"""Closed-loop navigation among simulated crowds: `sogm nav --episodes N --predictor P --out DIR`.
+
+Each episode: a seeded simulated session (sogm.datasets.simulator), a goal ~11 m away across the building.
+Every `replan_period` s the robot takes a lidar sweep, fills an SOGM with one predictor
+(sogm.plan.predictors), turns it into risk maps (sogm.costmap) and plans through them (sogm.plan.
+spatiotemporal); between replans it follows the plan. People react to the robot (it is an ORCA agent).
+
+Metrics (per episode; the table averages them):
+    success          reached the goal (within goal_tolerance) before time_limit
+    collision ratio  % of 0.1 s steps with the robot disc overlapping a person
+    risk ratio       % of steps with a person closer than risk_margin to the robot disc
+    time to finish   s, successful episodes only
+    time stopped     % of steps with speed < 0.05 m/s
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+from tqdm import tqdm
+
+from sogm.config import GridConfig
+from sogm.costmap.nav2 import Nav2Costmap, disc_footprint
+from sogm.costmap.risk import RiskConfig, compute_risk, static_risk
+from sogm.errors import SogmError
+from sogm.io import write_json, write_text
+from sogm.plan.astar import cost_to_go
+from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world, yaw_rotation
+from sogm.plan.predictors import (PREDICTORS, DeepSOGM, GtSOGM, LinSOGM, NoPreds, Observation, Perceiver,
+                                  SogmBuilder)
+from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
+
+CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
+
+
+@dataclass(frozen=True)
+class NavConfig:
+    replan_period: float = 0.3  # s between replans (a multiple of the 0.1 s sim step)
+    time_limit: float = 40.0  # s
+    goal_distance: float = 11.0  # m of path from start to goal
+    goal_tolerance: float = 0.5  # m
+    lookahead: float = 0.6  # s along the plan for the velocity command
+    accel_max: float = 2.0  # m/s^2
+    risk_margin: float = 0.3  # m, person closer than this to the robot disc counts as risky
+    static_weight: float = 4.0  # global path: cost multiplier 1 + w * static risk
+    preset: str = "vlp32"
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    risk: RiskConfig = field(default_factory=RiskConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    crowd: str
+    predictor: str
+    people: int
+    success: bool
+    time_to_finish: float  # s (time_limit when it failed)
+    collision_ratio: float  # %
+    risk_ratio: float  # %
+    stopped_ratio: float  # %
+    static_contact_ratio: float  # % of steps touching a wall or object
+    path_length: float  # m
+    replans: int
+    plan_ms: float  # mean wall time of predictor + risk + plan per replan
+
+
+@dataclass
+class EpisodeTrace:
+    """What the viewer replays: per step robot/people; per replan the costmap and timed plan (world frame)."""
+
+    t: list = field(default_factory=list)
+    robot_xy: list = field(default_factory=list)
+    people_xy: list = field(default_factory=list)
+    people_radius: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    replan_t: list = field(default_factory=list)
+    replan_pose: list = field(default_factory=list)
+    plan_xy: list = field(default_factory=list)  # (K+1, 2) world
+    plan_t: list = field(default_factory=list)  # (K+1,) s after the replan
+    static_cost: list = field(default_factory=list)  # (H, W) uint8
+    dynamic_cost: list = field(default_factory=list)  # (T', H, W) uint8, every `layer_stride`-th layer
+    layer_stride: int = 5
+
+    def save(self, path: Path) -> None:
+        from sogm.io import save_npz
+
+        save_npz(path, t=np.array(self.t), robot_xy=np.array(self.robot_xy), people_xy=np.array(self.people_xy),
+                 people_radius=self.people_radius, goal=self.goal, replan_t=np.array(self.replan_t),
+                 replan_pose=np.array(self.replan_pose), plan_xy=np.array(self.plan_xy),
+                 plan_t=np.array(self.plan_t), static_cost=np.array(self.static_cost),
+                 dynamic_cost=np.array(self.dynamic_cost), layer_stride=np.int64(self.layer_stride))
+
+
+def make_builder(name: str, static_map: StaticMap, env, run: str | None) -> SogmBuilder:
+    if name == "nopreds":
+        return NoPreds(static_map)
+    if name == "linsogm":
+        return LinSOGM(static_map)
+    if name == "gtsogm":
+        return GtSOGM(static_map, env.future_for_oracle)
+    if name == "deepsogm":
+        if run is None:
+            raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
+        return DeepSOGM(static_map, run)
+    raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")
+
+
+class Navigator:
+    """The robot's brain for one episode: global cost-to-go, perception, SOGM, risk, plan, command."""
+
+    def __init__(self, env, predictor: str, cfg: NavConfig, run: str | None = None, grid: GridConfig | None = None):
+        self.env, self.cfg, self.grid = env, cfg, grid or GridConfig()
+        m = env.static_map
+        if abs(m.resolution - self.grid.dl) > 1e-9:
+            raise SogmError(f"static map resolution {m.resolution} must equal the SOGM cell {self.grid.dl}")
+        self.map = m
+        self.builder = make_builder(predictor, m, self, run)
+        self.perceiver = Perceiver(m, cfg.perception)
+        self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
+        blocked = binary_dilation(m.occupied, structure=disc_footprint(env.robot_radius + 0.05, m.resolution))
+        goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
+        self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
+                                     blocked, m.resolution, weight=cfg.static_weight)
+        self.robot_blocked = disc_footprint(env.robot_radius, self.grid.dl)
+        self.path = None  # last TimedPath (robot frame at plan time)
+        self.path_pose = None
+        self.path_time = 0.0
+        self.frames, self.raw_frames, self.sensor_poses = [], [], []
+        self.last_costmap: Nav2Costmap | None = None
+
+    # The GtSOGM oracle: the true future, with the robot moving on its current plan.
+    def future_for_oracle(self, n_steps: int, dt: float):
+        env = self.env
+        t = np.arange(n_steps) * dt
+        if self.path is not None:
+            tp = self.path.t + self.path_time - env.time
+            local = np.stack([np.interp(t, tp, self.path.xy[:, 0]), np.interp(t, tp, self.path.xy[:, 1])], -1)
+            robot_xy = robot_to_world(local, self.path_pose)
+        else:
+            robot_xy = np.repeat(env.xy[None], n_steps, 0)
+        return env.true_future(n_steps, robot_xy)
+
+    def observe(self, frame, dt: float) -> None:
+        T = self.env.T_world_sensor
+        self.perceiver.update(frame.points, T, dt)
+        self.raw_frames = (self.raw_frames + [frame])[-self.grid.n_input_frames:]
+        self.sensor_poses = (self.sensor_poses + [T])[-self.grid.n_input_frames:]
+
+    def replan(self) -> None:
+        env = self.env
+        pose = env.pose
+        obs = Observation(env.time, pose, [], self.sensor_poses, env.dt, self.raw_frames)
+        sogm = self.builder.predict(obs, self.perceiver)
+        maps = compute_risk(sogm, self.cfg.risk, self.grid, stamp=env.time, pose=pose)
+        centres = cell_centres_world(pose, self.grid)
+        ij = np.rint((centres - self.map.origin) / self.map.resolution).astype(int)
+        h, w = self.global_ctg.shape
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
+        terminal = np.full(centres.shape[:2], np.inf)
+        terminal[inside] = self.global_ctg[ij[inside][:, 1], ij[inside][:, 0]]
+        blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_blocked)
+        hg = self.grid.size // 2
+        origin = (-hg * self.grid.dl, -hg * self.grid.dl)
+        self.path = self.planner.plan(maps.risk, terminal, blocked=blocked, origin=origin)
+        self.path_pose, self.path_time = pose, env.time
+        self.last_maps = maps
+
+    def command(self, current_velocity: np.ndarray) -> np.ndarray:
+        """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""
+        cfg, env = self.cfg, self.env
+        if self.path is None:
+            return np.zeros(2)
+        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+            return np.zeros(2)
+        elapsed = env.time - self.path_time
+        p = self.path
+        tt = np.clip(elapsed + cfg.lookahead, p.t[1], p.t[-1])
+        target = np.array([np.interp(tt, p.t, p.xy[:, 0]), np.interp(tt, p.t, p.xy[:, 1])])
+        target_w = robot_to_world(target[None], self.path_pose)[0]
+        v = (target_w - env.xy) / max(tt - elapsed, env.dt)
+        speed = np.hypot(*v)
+        if speed > cfg.planner.v_max:
+            v *= cfg.planner.v_max / speed
+        dv = v - current_velocity
+        lim = cfg.accel_max * env.dt
+        n = np.hypot(*dv)
+        return current_velocity + (dv * lim / n if n > lim else dv)
+
+
+def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
+                trace: EpisodeTrace | None = None) -> EpisodeResult:
+    """One closed-loop episode; deterministic for a seed. Fills `trace` when given."""
+    from sogm.plan.simenv import NavSim
+
+    cfg = cfg or NavConfig()
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance)
+    nav = Navigator(env, predictor, cfg, run)
+    every = int(round(cfg.replan_period / env.dt))
+    if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
+        raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
+    frames_needed = nav.grid.n_input_frames if predictor == "deepsogm" else 1
+    n_steps = int(round(cfg.time_limit / env.dt))
+    vel = np.zeros(2)
+    collisions = risky = stopped = contact = 0
+    length, plan_s, replans, steps = 0.0, 0.0, 0, 0
+    success = False
+    if trace is not None:
+        trace.goal, trace.people_radius = env.goal.copy(), env.people()[1]
+    for k in range(n_steps):
+        render = (k % every) >= every - frames_needed  # sweeps just before each replan
+        prev = env.xy
+        frame = env.step(vel, render=render)
+        steps += 1
+        length += float(np.hypot(*(env.xy - prev)))
+        speed = float(np.hypot(*vel))
+        pc = env.person_clearance()
+        collisions += pc < 0
+        risky += pc < cfg.risk_margin
+        stopped += speed < 0.05
+        contact += env.static_clearance() < 0
+        if frame is not None:
+            nav.observe(frame, env.dt * (every if frames_needed == 1 else 1))
+        if trace is not None:
+            trace.t.append(env.time)
+            trace.robot_xy.append(env.xy)
+            trace.people_xy.append(env.people()[0])
+        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+            success = True
+            break
+        if (k + 1) % every == 0:
+            t0 = time.perf_counter()
+            nav.replan()
+            plan_s += time.perf_counter() - t0
+            replans += 1
+            if trace is not None:
+                _record(trace, nav)
+        vel = nav.command(vel)
+    n = max(steps, 1)
+    return EpisodeResult(seed, env.crowd_level, predictor, int(env.sim.n_people), success,
+                         env.time if success else cfg.time_limit, 100.0 * collisions / n, 100.0 * risky / n,
+                         100.0 * stopped / n, 100.0 * contact / n, length, replans,
+                         1e3 * plan_s / max(replans, 1))
+
+
+def _record(trace: EpisodeTrace, nav: Navigator) -> None:
+    cm = Nav2Costmap.from_risk(nav.last_maps)
+    trace.replan_t.append(nav.path_time)
+    trace.replan_pose.append(nav.path_pose.copy())
+    trace.plan_xy.append(robot_to_world(nav.path.xy, nav.path_pose))
+    trace.plan_t.append(nav.path.t.copy())
+    trace.static_cost.append(cm.static_cost)
+    trace.dynamic_cost.append(cm.dynamic_cost[::trace.layer_stride])
+
+
+# ---- many episodes ------------------------------------------------------------------------
+def episode_plan(episodes: int, seed0: int = 0, crowds=CROWD_LEVELS) -> list[tuple[int, str]]:
+    """(seed, crowd) for each episode: crowd levels cycle, seeds count up."""
+    return [(seed0 + i, crowds[i % len(crowds)]) for i in range(episodes)]
+
+
+def summarise(results: list[EpisodeResult]) -> dict:
+    if not results:
+        return {}
+    ok = [r for r in results if r.success]
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
+    return {"episodes": len(results), "success_rate": 100.0 * len(ok) / len(results),
+            "collision_ratio": mean([r.collision_ratio for r in results]),
+            "risk_ratio": mean([r.risk_ratio for r in results]),
+            "time_to_finish": mean([r.time_to_finish for r in ok]),
+            "stopped_ratio": mean([r.stopped_ratio for r in results]),
+            "static_contact_ratio": mean([r.static_contact_ratio for r in results]),
+            "plan_ms": mean([r.plan_ms for r in results])}
+
+
+def table(summaries: dict[str, dict]) -> str:
+    head = "| predictor | episodes | success % | collision ratio % | risk ratio % | time to finish s | time stopped % | wall contact % | replan ms |"
+    lines = [head, "|" + "---|" * 9]
+    for name, s in summaries.items():
+        lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "
+                     f"{s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | {s['stopped_ratio']:.1f} | "
+                     f"{s['static_contact_ratio']:.2f} | {s['plan_ms']:.0f} |")
+    return "\n".join(lines)
+
+
+def plot(results: dict[str, list[EpisodeResult]], path: Path) -> None:
+    """Bar charts of the metrics per predictor and crowd level."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sogm.io import atomic_path
+
+    metrics = [("collision_ratio", "collision ratio %"), ("risk_ratio", "risk ratio %"),
+               ("time_to_finish", "time to finish s"), ("stopped_ratio", "time stopped %")]
+    names = list(results)
+    crowds = sorted({r.crowd for rs in results.values() for r in rs}, key=lambda c: CROWD_LEVELS.index(c)
+                    if c in CROWD_LEVELS else 9)
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.6))
+    width = 0.8 / max(len(names), 1)
+    for ax, (key, label) in zip(axes, metrics):
+        for i, name in enumerate(names):
+            vals = []
+            for c in crowds:
+                rs = [r for r in results[name] if r.crowd == c and (key != "time_to_finish" or r.success)]
+                vals.append(np.mean([getattr(r, key) for r in rs]) if rs else np.nan)
+            ax.bar(np.arange(len(crowds)) + i * width, vals, width, label=name)
+        ax.set_xticks(np.arange(len(crowds)) + width * (len(names) - 1) / 2, crowds)
+        ax.set_title(label, fontsize=10)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+
+
+def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
+             traces: bool = False) -> list[EpisodeResult]:
+    """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused."""
+    results = []
+    for seed, crowd in tqdm(plan, desc=f"nav {predictor}", unit="ep"):
+        path = None if out is None else out / predictor / f"{seed:04d}_{crowd}.json"
+        if path is not None and path.exists():
+            results.append(EpisodeResult(**json.loads(path.read_text())))
+            continue
+        tr = EpisodeTrace() if traces else None
+        r = run_episode(seed, crowd, predictor, cfg, run, tr)
+        results.append(r)
+        if path is not None:
+            if tr is not None:
+                tr.save(path.with_suffix(".trace.npz"))
+            write_json(path, asdict(r))
+    return results
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--episodes", type=int, default=6, help="episodes per predictor (crowd levels cycle)")
+    p.add_argument("--predictor", nargs="+", default=["nopreds"], choices=PREDICTORS)
+    p.add_argument("--run", help="trained run directory (for deepsogm)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0, help="first episode seed")
+    p.add_argument("--crowd", nargs="+", default=list(CROWD_LEVELS), help="crowd levels to cycle through")
+    p.add_argument("--time-limit", type=float, default=NavConfig.time_limit)
+    p.add_argument("--replan-period", type=float, default=NavConfig.replan_period)
+    p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
+    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period)
+    plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
+    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace) for p in args.predictor}
+    summaries = {p: summarise(r) for p, r in results.items()}
+    text = table(summaries)
+    write_text(args.out / "table.md", text + "\n")
+    write_json(args.out / "summary.json", summaries)
+    plot(results, args.out / "metrics.png")
+    print(text)
+    print(f"wrote {args.out / 'table.md'}, summary.json, metrics.png and per-episode json under {args.out}")
+    return 0

@@ -1,0 +1,187 @@
+"""The robot's own perception for navigation: lidar points -> obstacle points -> points not in the static map
+-> clusters -> tracks with velocities. No ground-truth labels are read here.
+
+Frames: the world (z up), and the local grid (sogm.config.GridConfig) centred on the robot and rotated with its
+yaw: cell (r, c) has its centre at x = (c - H//2) dl, y = (r - H//2) dl in the robot frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import linear_sum_assignment
+
+from sogm.config import GridConfig
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    z_min: float = 0.15  # m above ground: lower points are ground
+    z_max: float = 1.9  # m: higher points are ceiling / overhangs that do not block
+    map_margin: float = 0.25  # m: points this close to a static-map obstacle belong to the map
+    cluster_gap: float = 0.36  # m: obstacle cells closer than this join one cluster
+    gate: float = 0.9  # m: largest centroid jump matched to an existing track in one frame
+    velocity_smoothing: float = 0.4  # weight of the newest velocity measurement
+    moving_speed: float = 0.3  # m/s: tracks faster than this are extrapolated
+    min_age: int = 2  # frames a track must be seen before its velocity counts
+    max_missed: int = 3  # frames a track survives unseen
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def world_to_robot(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(N, 2) world xy -> robot frame; pose (x, y, yaw)."""
+    return (np.asarray(xy, float) - pose[:2]) @ yaw_rotation(pose[2])
+
+
+def robot_to_world(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    return np.asarray(xy, float) @ yaw_rotation(pose[2]).T + pose[:2]
+
+
+def robot_xy_to_cells(xy: np.ndarray, grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) robot-frame xy -> (rows, cols) int and an inside-the-grid mask."""
+    h = grid.size
+    cols = np.rint(xy[:, 0] / grid.dl).astype(int) + h // 2
+    rows = np.rint(xy[:, 1] / grid.dl).astype(int) + h // 2
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+    return rows, cols, inside
+
+
+def cell_centres_world(pose: np.ndarray, grid: GridConfig) -> np.ndarray:
+    """(H, W, 2) world xy of every local-grid cell centre."""
+    h = grid.size
+    ax = (np.arange(h) - h // 2) * grid.dl
+    local = np.stack(np.meshgrid(ax, ax, indexing="xy"), -1).reshape(-1, 2)  # [r, c] -> (x = ax[c], y = ax[r])
+    return robot_to_world(local, pose).reshape(h, h, 2)
+
+
+@dataclass
+class StaticMap:
+    """A world raster of static obstacles (row = y), e.g. the permanent map; origin = world xy of cell (0, 0)'s centre."""
+
+    occupied: np.ndarray
+    origin: np.ndarray
+    resolution: float
+    _dist: np.ndarray | None = field(default=None, repr=False)
+
+    def distance(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) approximate distance (m) from world points to the nearest occupied cell (0 outside the raster)."""
+        if self._dist is None:
+            self._dist = ndimage.distance_transform_edt(~self.occupied) * self.resolution
+        ij = np.rint((np.asarray(xy) - self.origin) / self.resolution).astype(int)
+        h, w = self.occupied.shape
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < w) & (ij[:, 1] >= 0) & (ij[:, 1] < h)
+        d = np.zeros(len(ij))
+        d[ok] = self._dist[ij[ok, 1], ij[ok, 0]]
+        return d
+
+    def sample(self, xy: np.ndarray) -> np.ndarray:
+        """(...,) bool occupancy at world points (...,2) by nearest cell; outside the raster counts as occupied."""
+        ij = np.rint((np.asarray(xy) - self.origin) / self.resolution).astype(int)
+        h, w = self.occupied.shape
+        ok = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
+        out = np.ones(ij.shape[:-1], bool)
+        out[ok] = self.occupied[ij[ok][:, 1], ij[ok][:, 0]]
+        return out
+
+    def local(self, pose: np.ndarray, grid: GridConfig) -> np.ndarray:
+        """(H, W) float32 occupancy of the local grid around pose."""
+        return self.sample(cell_centres_world(pose, grid)).astype(np.float32)
+
+
+def obstacle_points(points_sensor: np.ndarray, T_world_sensor: np.ndarray, cfg: PerceptionConfig) -> np.ndarray:
+    """(N, 3) sensor-frame points -> (M, 2) world xy of points in the blocking height band."""
+    p = points_sensor @ T_world_sensor[:3, :3].T + T_world_sensor[:3, 3]
+    keep = (p[:, 2] > cfg.z_min) & (p[:, 2] < cfg.z_max)
+    return p[keep, :2]
+
+
+def new_points(xy_world: np.ndarray, static_map: StaticMap, cfg: PerceptionConfig) -> np.ndarray:
+    """The obstacle points not explained by the static map."""
+    return xy_world[static_map.distance(xy_world) > cfg.map_margin]
+
+
+def cluster(xy_world: np.ndarray, cfg: PerceptionConfig, cell: float = 0.12) -> tuple[np.ndarray, np.ndarray]:
+    """Connected components of the points on a `cell` raster, cells joined within cluster_gap.
+
+    Returns labels (N,) int in 0..K-1 and centroids (K, 2)."""
+    if len(xy_world) == 0:
+        return np.zeros(0, int), np.zeros((0, 2))
+    ij = np.floor(xy_world / cell).astype(np.int64)
+    ij -= ij.min(0)
+    shape = tuple(ij.max(0) + 1)
+    occ = np.zeros(shape, bool)
+    occ[ij[:, 0], ij[:, 1]] = True
+    n = max(1, int(round(cfg.cluster_gap / cell / 2)))
+    grown = ndimage.binary_dilation(occ, iterations=n)
+    lab, k = ndimage.label(grown, structure=np.ones((3, 3)))
+    labels = lab[ij[:, 0], ij[:, 1]] - 1
+    counts = np.bincount(labels, minlength=k)
+    cent = np.stack([np.bincount(labels, xy_world[:, d], minlength=k) for d in range(2)], 1)
+    keep = counts > 0
+    remap = np.cumsum(keep) - 1
+    return remap[labels], cent[keep] / counts[keep, None]
+
+
+@dataclass
+class Track:
+    id: int
+    position: np.ndarray
+    velocity: np.ndarray
+    age: int = 1
+    missed: int = 0
+
+
+class Tracker:
+    """Nearest-centroid tracks of the clusters of new points, with smoothed constant-velocity estimates."""
+
+    def __init__(self, cfg: PerceptionConfig | None = None):
+        self.cfg = cfg or PerceptionConfig()
+        self.tracks: list[Track] = []
+        self._next = 0
+
+    def update(self, centroids: np.ndarray, dt: float) -> np.ndarray:
+        """Match this frame's cluster centroids (K, 2); returns (K,) index into self.tracks for each cluster."""
+        cfg = self.cfg
+        k = len(centroids)
+        assign = np.full(k, -1)
+        if self.tracks and k:
+            pred = np.array([t.position + t.velocity * dt * (1 + t.missed) for t in self.tracks])
+            d = np.hypot(*(pred[:, None] - centroids[None]).transpose(2, 0, 1))
+            rows, cols = linear_sum_assignment(np.where(d < cfg.gate, d, 1e6))
+            ok = d[rows, cols] < cfg.gate
+            for ti, ci in zip(rows[ok], cols[ok]):
+                t = self.tracks[ti]
+                measured = (centroids[ci] - t.position) / (dt * (1 + t.missed))
+                a = cfg.velocity_smoothing if t.age > 1 else 1.0
+                t.velocity = a * measured + (1 - a) * t.velocity
+                t.position = centroids[ci].copy()
+                t.age += 1
+                t.missed = 0
+                assign[ci] = ti
+        matched = set(assign[assign >= 0].tolist())
+        for ti, t in enumerate(self.tracks):
+            if ti not in matched:
+                t.missed += 1
+        for ci in np.flatnonzero(assign < 0):
+            self.tracks.append(Track(self._next, centroids[ci].copy(), np.zeros(2)))
+            self._next += 1
+            assign[ci] = len(self.tracks) - 1
+        keep = [t.missed <= cfg.max_missed for t in self.tracks]
+        new_index = np.cumsum(keep) - 1
+        self.tracks = [t for t, kp in zip(self.tracks, keep) if kp]
+        return new_index[assign]
+
+    def velocities(self, index: np.ndarray) -> np.ndarray:
+        """(K, 2) velocity of the tracks at `index`, zero for young or slow tracks."""
+        cfg = self.cfg
+        v = np.array([t.velocity if t.age >= cfg.min_age else np.zeros(2) for t in self.tracks]).reshape(-1, 2)
+        v = v[index] if len(index) else np.zeros((0, 2))
+        slow = np.hypot(v[:, 0], v[:, 1]) < cfg.moving_speed
+        v[slow] = 0.0
+        return v

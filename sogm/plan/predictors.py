@@ -1,0 +1,169 @@
+"""The four ways the navigating robot fills its SOGM (41, 3, H, W) at each replan.
+
+All share the static channels: the robot's static map of the session cropped to the local grid (permanent
+channel). They differ in the dynamic channel, built from what the robot perceives (points not in the map):
+    NoPreds   current frame only: today's occupancy repeated at every future step
+    LinSOGM   clusters of new points tracked over frames; moving ones shifted at constant velocity
+    DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames; its static channels are
+              max'd with the map so that static risk is the same for every predictor
+    GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+
+from sogm.config import GridConfig
+from sogm.costmap.nav2 import disc_footprint
+from sogm.errors import SogmError
+from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, cluster, new_points,
+                                  obstacle_points, robot_xy_to_cells, world_to_robot)
+
+PREDICTORS = ("nopreds", "linsogm", "deepsogm", "gtsogm")
+
+
+@dataclass
+class Observation:
+    """What the robot has at a replan. frames: sensor-frame points (N, 3) of the last few sweeps, oldest first,
+    each with its T_world_sensor (4, 4); pose: (x, y, yaw) of the robot now; dt: s between the sweeps."""
+
+    stamp: float
+    pose: np.ndarray
+    frames: list
+    sensor_poses: list
+    dt: float
+    raw_frames: list | None = None  # sogm.datasets.log.Frame objects, for the network
+
+
+class Perceiver:
+    """Per-sweep perception shared by the perception-based predictors: new points, clusters, tracks."""
+
+    def __init__(self, static_map: StaticMap, cfg: PerceptionConfig | None = None):
+        self.map = static_map
+        self.cfg = cfg or PerceptionConfig()
+        self.tracker = Tracker(self.cfg)
+        self.last_new = np.zeros((0, 2))
+        self.last_labels = np.zeros(0, int)
+        self.last_tracks = np.zeros(0, int)
+
+    def update(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, dt: float) -> None:
+        xy = obstacle_points(points_sensor, T_world_sensor, self.cfg)
+        self.last_new = new_points(xy, self.map, self.cfg)
+        self.last_labels, centroids = cluster(self.last_new, self.cfg)
+        self.last_tracks = self.tracker.update(centroids, dt)
+
+    def point_velocities(self) -> np.ndarray:
+        """(N, 2) world velocity of every new point of the last sweep (its track's, 0 if not moving)."""
+        v = self.tracker.velocities(self.last_tracks)
+        return v[self.last_labels] if len(self.last_labels) else np.zeros((0, 2))
+
+
+def _rasterise(xy_robot: np.ndarray, layer_of_point: np.ndarray, n_layers: int, grid: GridConfig,
+               dilate: int) -> np.ndarray:
+    """(n_layers, H, W) float32 {0, 1}: cells hit by points (robot frame) in their layer, grown by `dilate` cells."""
+    h = grid.size
+    out = np.zeros((n_layers, h, h), bool)
+    r, c, ok = robot_xy_to_cells(xy_robot, grid)
+    out[layer_of_point[ok], r[ok], c[ok]] = True
+    if dilate > 0 and out.any():
+        out = binary_dilation(out, structure=disc_footprint(dilate * grid.dl, grid.dl)[None])
+    return out.astype(np.float32)
+
+
+class SogmBuilder:
+    """Common frame of every predictor: the static channel and the layer/time bookkeeping."""
+
+    name = "base"
+
+    def __init__(self, static_map: StaticMap, grid: GridConfig | None = None, body_dilation: int = 1):
+        self.map = static_map
+        self.grid = grid or GridConfig()
+        self.body_dilation = body_dilation
+
+    def empty(self, pose: np.ndarray) -> np.ndarray:
+        g = self.grid
+        s = np.zeros((g.n_steps, 3, g.size, g.size), np.float32)
+        s[:, 0] = self.map.local(pose, g)[None]
+        return s
+
+    def predict(self, obs: Observation, perceiver: Perceiver) -> np.ndarray:
+        raise NotImplementedError
+
+
+class NoPreds(SogmBuilder):
+    name = "nopreds"
+
+    def predict(self, obs, perceiver):
+        s = self.empty(obs.pose)
+        xy = world_to_robot(perceiver.last_new, obs.pose)
+        now = _rasterise(xy, np.zeros(len(xy), int), 1, self.grid, self.body_dilation)
+        s[:, 2] = now[0][None]
+        return s
+
+
+class LinSOGM(NoPreds):
+    name = "linsogm"
+
+    def predict(self, obs, perceiver):
+        g = self.grid
+        s = self.empty(obs.pose)
+        p, v = perceiver.last_new, perceiver.point_velocities()
+        t = np.arange(g.n_steps) * g.dt
+        xy = (p[None] + t[:, None, None] * v[None]).reshape(-1, 2)  # (T * N, 2)
+        layer = np.repeat(np.arange(g.n_steps), len(p))
+        s[:, 2] = _rasterise(world_to_robot(xy, obs.pose), layer, g.n_steps, g, self.body_dilation)
+        return s
+
+
+class GtSOGM(SogmBuilder):
+    """future(horizon_steps, dt) -> (T, A, 2) world xy and (A,) radii of the people: the simulator's truth."""
+
+    name = "gtsogm"
+
+    def __init__(self, static_map, future, grid=None, body_dilation: int = 1):
+        super().__init__(static_map, grid, body_dilation)
+        self.future = future
+
+    def predict(self, obs, perceiver):
+        g = self.grid
+        s = self.empty(obs.pose)
+        xy, radius = self.future(g.n_steps, g.dt)  # (T, A, 2), (A,)
+        if xy.size == 0:
+            return s
+        centres = cell_centres_world(obs.pose, g)  # (H, W, 2)
+        # distance of every cell to every person at every step, chunked over steps to bound memory
+        for k in range(g.n_steps):
+            d = np.hypot(centres[..., None, 0] - xy[k, :, 0], centres[..., None, 1] - xy[k, :, 1])
+            s[k, 2] = (d <= radius[None, None] + 0.5 * g.dl).any(-1)
+        return s
+
+
+class DeepSOGM(SogmBuilder):
+    """The trained network on the last `n_input_frames` sweeps; static channels max'd with the map."""
+
+    name = "deepsogm"
+
+    def __init__(self, static_map, run, grid=None, body_dilation: int = 1, device: str | None = None):
+        super().__init__(static_map, grid, body_dilation)
+        try:
+            from sogm.predict import Predictor
+        except ImportError as e:
+            raise SogmError(f"DeepSOGM needs sogm.predict.Predictor ({e})") from None
+        self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
+
+    def predict(self, obs, perceiver):
+        g = self.grid
+        if obs.raw_frames is None or len(obs.raw_frames) < g.n_input_frames:
+            return NoPreds.predict(self, obs, perceiver)  # the first replans, before 3 sweeps exist
+        frames = obs.raw_frames[-g.n_input_frames:]
+        poses = np.stack(obs.sensor_poses[-g.n_input_frames:])
+        sogm = np.asarray(self.predictor.predict_frames(frames, poses), np.float32)
+        if sogm.shape != (g.n_steps, 3, g.size, g.size):
+            raise SogmError(f"predictor returned {sogm.shape}, expected {(g.n_steps, 3, g.size, g.size)}")
+        s = self.empty(obs.pose)
+        s[:, 1] = np.maximum(sogm[:, 0], sogm[:, 1])  # the network's static view, beside the map
+        s[:, 2] = sogm[:, 2]
+        return s

@@ -1,0 +1,106 @@
+"""The navigation episode's view of `sogm.datasets.simulator.Simulation`: a start, a goal across the
+building, the static map the robot navigates with, and (for the GtSOGM oracle only) the true future.
+
+The simulator is stepped with drive="xy": the robot is a holonomic disc commanded by a world velocity
+(vx, vy); its heading follows the direction of motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sogm.datasets.simulator import ROBOT_RADIUS, Simulation
+from sogm.plan.astar import cost_to_go
+from sogm.plan.perception import StaticMap
+
+
+class NavSim:
+    """One episode's world. goal_distance: the goal is the free point whose path distance from the start is
+    nearest to this (m); the robot starts where the simulator puts it."""
+
+    def __init__(self, seed: int, crowd: str = "MEDIUM", preset: str = "vlp32", session_index: int = 1,
+                 goal_distance: float = 11.0, map_resolution: float = 0.12):
+        self.sim = Simulation(seed=seed, preset=preset, crowd=crowd, session_index=session_index, drive="xy")
+        self.seed, self.crowd_level = seed, str(crowd).upper()
+        occ, origin = self.sim.occupancy_grid(map_resolution)
+        self.static_map = StaticMap(occ, origin, map_resolution)
+        self.robot_radius = ROBOT_RADIUS
+        self.dt = self.sim.dt
+        self.goal = self._pick_goal(goal_distance)
+
+    def _pick_goal(self, distance: float) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, 0x60A1])
+        cands = self.sim.world.sample_free(rng, 48, inflate=self.robot_radius + 0.4, min_sep=0.5)
+        m = self.static_map
+        start = self.xy
+        cell = np.rint((start - m.origin) / m.resolution).astype(int)[::-1]
+        field = cost_to_go(np.zeros(m.occupied.shape), cell, m.occupied, m.resolution, weight=0.0)
+        ij = np.rint((cands - m.origin) / m.resolution).astype(int)
+        d = field[ij[:, 1], ij[:, 0]]
+        d = np.where(np.isfinite(d), d, 1e9)
+        return cands[int(np.argmin(np.abs(d - distance)))]
+
+    # ---- state ----------------------------------------------------------------------------
+    @property
+    def T_world_sensor(self) -> np.ndarray:
+        return self.sim.robot_pose
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.sim.robot_pose[:2, 3].copy()
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(x, y, yaw) of the robot."""
+        T = self.sim.robot_pose
+        return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+    @property
+    def time(self) -> float:
+        return self.sim.time
+
+    def people(self) -> tuple[np.ndarray, np.ndarray]:
+        a = self.sim.agents()
+        return a["xy"], a["radius"]
+
+    def person_clearance(self) -> float:
+        """Gap (m) between the robot disc and the nearest person (inf without people)."""
+        xy, r = self.people()
+        if len(xy) == 0:
+            return float("inf")
+        return float(np.min(np.hypot(*(xy - self.xy).T) - r)) - self.robot_radius
+
+    def static_clearance(self) -> float:
+        return float(self.sim.world.clearance(self.xy[None])[0]) - self.robot_radius
+
+    def step(self, velocity: np.ndarray, render: bool):
+        return self.sim.step((float(velocity[0]), float(velocity[1])), render=render)
+
+    # ---- the oracle -----------------------------------------------------------------------
+    def true_future(self, n_steps: int, robot_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n_steps, A, 2) people positions over the next n_steps sim steps (step 0 = now) and (A,) radii,
+        by rolling the crowd forward with the robot on `robot_xy` (n_steps, 2) and then restoring it exactly.
+
+        Written against the simulator's Crowd internals (state, prev, wait_left, goal, rng and the ORCA
+        agents); a snapshot/restore API in the simulator would replace this."""
+        crowd = self.sim.crowd
+        if crowd.n == 0:
+            return np.zeros((n_steps, 0, 2)), np.zeros(0)
+        orca = crowd.sim
+        ids = range(orca.get_num_agents())
+        saved_orca = [((p.x, p.y), (v.x, v.y)) for p, v in
+                      ((orca.get_agent_position(a), orca.get_agent_velocity(a)) for a in ids)]
+        saved = (crowd.state, getattr(crowd, "prev", None), crowd.wait_left.copy(), crowd.goal.copy(),
+                 crowd.rng.bit_generator.state)
+        out = [crowd.state.xy.copy()]
+        try:
+            for k in range(1, n_steps):
+                vel = (robot_xy[k] - robot_xy[k - 1]) / self.dt
+                out.append(crowd.step(robot_xy[k - 1], vel).xy.copy())
+        finally:
+            crowd.state, crowd.prev, crowd.wait_left, crowd.goal = saved[:4]
+            crowd.rng.bit_generator.state = saved[4]
+            for a, (p, v) in zip(ids, saved_orca):
+                orca.set_agent_position(a, p)
+                orca.set_agent_velocity(a, v)
+        return np.stack(out), crowd.radius.copy()

@@ -1,0 +1,217 @@
+"""`sogm predict`: the SOGM of one frame window from a trained run, with a latency breakdown.
+
+    sogm predict RUN LOG --session ID --frame I [--out FILE.npz] [--device cuda] [--repeat 5]
+
+Python:
+    p = Predictor.from_run("runs/small")
+    probs = p.predict_frames(frames, poses)     # 3 Frames (oldest first) + (3, 4, 4) T_world_sensor -> (41, 3, H, W)
+    p.last_latency                              # ms: pyramid, 3d, 2d, propagation, total
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sogm.errors import SogmError
+from sogm.unet2d.config import SOGMConfig
+from sogm.unet2d.network import SOGMNet
+
+STAGES = ("pyramid", "3d", "2d", "propagation")
+
+
+class _Clock:
+    """Stage timer; synchronises CUDA before each reading so that asynchronous kernels are counted."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.t = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.ms[name] = self.ms.get(name, 0.0) + 1000 * (now - self.t)
+        self.t = now
+
+
+def merge_frames(frames, poses: np.ndarray, radius: float, dl: float | None, n_input: int = 3):
+    """3 frames (oldest first) -> points (N, 3) float32 in the last frame's sensor frame within `radius`
+    (horizontal), each frame grid-subsampled at `dl`, and one-hot frame features (N, n_input) float32."""
+    from sogm.datasets.samples import grid_subsample_indices
+
+    poses = np.asarray(poses, np.float64)
+    if len(frames) != n_input or poses.shape != (n_input, 4, 4):
+        raise SogmError(f"need {n_input} frames and ({n_input}, 4, 4) poses, got {len(frames)} frames and poses "
+                        f"of shape {poses.shape}")
+    inv = np.linalg.inv(poses[-1])
+    pts, idx = [], []
+    for f, (frame, pose) in enumerate(zip(frames, poses)):
+        rel = inv @ pose
+        p = frame.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
+        p = p[np.hypot(p[:, 0], p[:, 1]) < radius]
+        if dl:
+            p = p[grid_subsample_indices(p, dl)]
+        pts.append(p)
+        idx.append(np.full(len(p), f))
+    idx = np.concatenate(idx)
+    if len(idx) == 0:
+        raise SogmError(f"no points within {radius} m of the sensor in the {n_input} frames")
+    return np.concatenate(pts).astype(np.float32), np.eye(n_input, dtype=np.float32)[idx]
+
+
+def find_checkpoint(run: Path, which: str = "best") -> Path:
+    for name in ([f"{which}.pt"] + (["last.pt"] if which == "best" else [])):
+        p = run / "checkpoints" / name
+        if p.exists():
+            return p
+    raise SogmError(f"run has no {which} checkpoint (train it first)", run / "checkpoints")
+
+
+class Predictor:
+    """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms)."""
+
+    def __init__(self, model: SOGMNet, device: torch.device | str | None = None):
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.model = model.to(self.device).eval()
+        self.config: SOGMConfig = model.config
+        self.last_latency: dict[str, float] = {}
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, device: torch.device | str | None = None,
+                 checkpoint: str = "best") -> "Predictor":
+        run = Path(run_dir)
+        cfg_path = run / "config.json"
+        if not cfg_path.exists():
+            raise SogmError("not a run folder (no config.json)", run)
+        config = SOGMConfig.from_dict(json.loads(cfg_path.read_text()), cfg_path)
+        path = find_checkpoint(run, checkpoint)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)["model"]
+        except Exception as e:
+            raise SogmError(f"cannot read checkpoint: {e}", path) from None
+        model = SOGMNet(config)
+        model.load_state_dict(state)
+        return cls(model, device)
+
+    @torch.inference_mode()
+    def _run(self, features: torch.Tensor, pyramid, clock: _Clock) -> torch.Tensor:
+        features = features.to(self.device)
+        point_features, _ = self.model.encode3d(features, pyramid)
+        clock.lap("3d")
+        state, init_logits, _ = self.model.decode2d(point_features, pyramid)
+        clock.lap("2d")
+        probs = torch.sigmoid(self.model.propagate(state, init_logits))
+        clock.lap("propagation")
+        return probs
+
+    def predict_batch(self, batch: dict) -> torch.Tensor:
+        """A collate_sogm batch (with its pyramid) -> probabilities (B, 41, 3, H, W) on the predictor's device."""
+        clock = _Clock(self.device)
+        pyramid = batch["pyramid"].to(self.device)
+        clock.lap("pyramid")
+        probs = self._run(batch["features"], pyramid, clock)
+        self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
+        return probs
+
+    def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) -> (41, 3, H, W)."""
+        from sogm.kpconv import build_pyramid
+
+        b = self.config.backbone
+        clock = _Clock(self.device)
+        points = torch.as_tensor(points, dtype=torch.float32).to(self.device)
+        lengths = torch.tensor([len(points)], dtype=torch.int64, device=self.device)
+        with torch.inference_mode():
+            pyramid = build_pyramid(points, lengths, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_limits)
+        clock.lap("pyramid")
+        probs = self._run(torch.as_tensor(features, dtype=torch.float32), pyramid, clock)
+        self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
+        return probs[0]
+
+    def predict_frames(self, frames, poses: np.ndarray) -> torch.Tensor:
+        """3 Frames (oldest first) and their (3, 4, 4) T_world_sensor -> probabilities (41, 3, H, W).
+
+        The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
+        t0 = time.perf_counter()
+        points, features = merge_frames(frames, poses, self.config.grid.radius, self.config.backbone.first_dl,
+                                        self.config.grid.n_input_frames)
+        merge_ms = 1000 * (time.perf_counter() - t0)
+        probs = self.predict_points(points, features)
+        self.last_latency["pyramid"] += merge_ms
+        self.last_latency["total"] += merge_ms
+        return probs
+
+
+def format_latency(ms: dict[str, float]) -> str:
+    return "  ".join(f"{k} {ms[k]:.1f} ms" for k in (*STAGES, "total") if k in ms)
+
+
+# ---- command line ------------------------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="a run folder written by `sogm train`")
+    p.add_argument("log", help="the log holding the frames")
+    p.add_argument("--session", required=True, help="session id")
+    p.add_argument("--frame", type=int, required=True, help="index of the current frame (the two before it are used too)")
+    p.add_argument("--out", help="write probabilities (41, 3, H, W) float16 and the latency to this .npz")
+    p.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
+    p.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    p.add_argument("--repeat", type=int, default=1, help="predict this many times and report the median latency")
+    p.add_argument("--poses", choices=("annotation", "gt", "log"), default=None,
+                   help="which poses merge the frames (default: the run's training source, else the log's poses.txt)")
+
+
+def session_poses(log, session_id: str, which: str) -> np.ndarray:
+    from sogm.datasets.sogm_labels import source_poses
+
+    if which == "log":
+        poses = log.session(session_id).poses()
+        if poses is None:
+            raise SogmError("session has no poses.txt", log.session(session_id).root)
+        return poses
+    return source_poses(log, session_id, which)
+
+
+def run(args) -> int:
+    from sogm.datasets.log import Log
+    from sogm.io import save_npz
+
+    run_dir = Path(args.run)
+    log = Log(args.log)
+    session = log.session(args.session)
+    n_in = 3
+    if not (n_in - 1 <= args.frame < len(session)):
+        raise SogmError(f"--frame must be in {n_in - 1} .. {len(session) - 1} (needs the {n_in - 1} frames before it)",
+                        session.root)
+    which = args.poses
+    if which is None:
+        info = run_dir / "run.json"
+        which = json.loads(info.read_text()).get("source", "annotation") if info.exists() else "annotation"
+    poses = session_poses(log, args.session, which)
+    idx = list(range(args.frame - n_in + 1, args.frame + 1))
+    frames = [session.read_frame(i) for i in idx]
+    predictor = Predictor.from_run(run_dir, args.device, args.checkpoint)
+    print(f"sogm predict: run {run_dir} ({predictor.config.preset}) on {predictor.device}; "
+          f"session {args.session} frames {idx[0]}..{idx[-1]} (poses: {which})", file=sys.stderr)
+    runs = []
+    for _ in range(max(1, args.repeat)):
+        probs = predictor.predict_frames(frames, poses[idx])
+        runs.append(predictor.last_latency)
+    latency = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    print(f"latency{' (median of %d)' % len(runs) if len(runs) > 1 else ''}: {format_latency(latency)}")
+    dyn = probs[:, -1]
+    print(f"dynamic occupancy: max p {dyn.max().item():.3f}, cells with p > 0.5 at 1/2/3/4 s: "
+          + "/".join(str(int((dyn[s] > 0.5).sum())) for s in (10, 20, 30, 40) if s < len(dyn)))
+    if args.out:
+        save_npz(args.out, probs=probs.cpu().numpy().astype(np.float16),
+                 latency_ms=json.dumps(latency), session=args.session, frame=args.frame,
+                 stamp=float(session.stamps[args.frame]), dl=predictor.config.grid.dl, dt=predictor.config.grid.dt)
+        print(f"wrote {args.out}", file=sys.stderr)
+    return 0

@@ -1,0 +1,500 @@
+"""`sogm train`: train a SOGM network on annotated (or simulator-truth) logs.
+
+    sogm train LOG... --preset small --out RUN [--epochs E --steps-per-epoch S --max-minutes M ...]
+    torchrun --nproc_per_node 2 -m sogm.train LOG... --out RUN      (DistributedDataParallel, gloo on CPU)
+
+A run directory holds config.json, checkpoints/{last,best}.pt, metrics.jsonl and tb/ (TensorBoard).
+Training is deterministic for a seed, and `--resume` continues exactly where the last checkpoint stopped:
+the checkpoint holds the model, optimiser, scheduler, AMP scaler, every RNG state and the position in the
+epoch; the sampler draws each epoch's frames from (seed, epoch) alone, and the loss draws its random
+negatives from (seed, step, rank), so an interrupted run and an uninterrupted one end with the same weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler
+from tqdm import tqdm
+
+from sogm.datasets.log import Log
+from sogm.errors import SogmError
+from sogm.io import atomic_path, write_json, write_text
+from sogm.unet2d.config import PRESETS, SOGMConfig, preset
+from sogm.unet2d.losses import SOGMLoss
+from sogm.unet2d.network import SOGMNet
+
+
+# ---- sampling -------------------------------------------------------------------------------------------------
+class WeightedEpochSampler(Sampler):
+    """Weighted sampling with replacement that is DistributedSampler-compatible and resumable.
+
+    Each epoch draws one global sequence of `num_samples * world_size` indices from `weights`, seeded by
+    (seed, epoch) only; rank r takes every world_size-th index starting at r, so ranks never share a draw.
+    `set_epoch(epoch, start)` skips the first `start` indices of this rank's share (resuming mid-epoch).
+    """
+
+    def __init__(self, weights, num_samples: int, seed: int = 0, rank: int = 0, world_size: int = 1):
+        self.weights = torch.as_tensor(weights, dtype=torch.float64)
+        if len(self.weights) == 0 or not (self.weights >= 0).all() or self.weights.sum() <= 0:
+            raise SogmError("sampler weights must be non-negative with a positive sum (is the dataset empty?)")
+        self.num_samples, self.seed, self.rank, self.world_size = num_samples, seed, rank, world_size
+        self.epoch, self.start = 0, 0
+
+    def set_epoch(self, epoch: int, start: int = 0) -> None:
+        self.epoch, self.start = epoch, start
+
+    def indices(self) -> list[int]:
+        g = torch.Generator().manual_seed(self.seed * 100_003 + self.epoch)
+        drawn = torch.multinomial(self.weights, self.num_samples * self.world_size, replacement=True, generator=g)
+        return drawn[self.rank::self.world_size].tolist()
+
+    def __iter__(self):
+        return iter(self.indices()[self.start:])
+
+    def __len__(self) -> int:
+        return self.num_samples - self.start
+
+
+def sample_weights(dataset, dynamic_weight: float) -> torch.Tensor:
+    """Per-item weights over-weighting frames with dynamic points (the dataset module's sampler decides which)."""
+    from sogm.datasets.samples import dynamic_weighted_sampler
+
+    sampler = dynamic_weighted_sampler(dataset, weight=dynamic_weight)
+    return torch.as_tensor(getattr(sampler, "weights", sampler), dtype=torch.float64)
+
+
+# ---- distributed ----------------------------------------------------------------------------------------------
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device_arg: str | None) -> tuple[Dist, torch.device]:
+    """Join the torchrun process group if there is one (nccl on CUDA, gloo on CPU) and pick the device."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    d = Dist(int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0")))
+    if device_arg:
+        device = torch.device(device_arg)
+    elif torch.cuda.is_available():
+        device = torch.device("cuda", d.local_rank)
+    else:
+        device = torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if d.enabled and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return d, device
+
+
+def all_reduce_sum(values: torch.Tensor, d: Dist) -> torch.Tensor:
+    if d.enabled:
+        values = values.clone()
+        dist.all_reduce(values)
+    return values
+
+
+# ---- checkpoints ----------------------------------------------------------------------------------------------
+def rng_states() -> dict:
+    s = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        s["cuda"] = torch.cuda.get_rng_state_all()
+    return s
+
+
+def set_rng_states(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    np.random.set_state(s["numpy"])
+    random.setstate(s["python"])
+    if "cuda" in s and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(s["cuda"])
+
+
+def save_checkpoint(path: Path, **state) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    if not path.exists():
+        raise SogmError("no checkpoint to resume from", path)
+    try:
+        return torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # a torn or foreign file
+        raise SogmError(f"cannot read checkpoint: {e}", path) from None
+
+
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    return model.module if hasattr(model, "module") else model
+
+
+# ---- data ----------------------------------------------------------------------------------------------------
+def split_sessions(logs: list[Log], val_sessions: list[str] | None) -> tuple[list[str], list[str]]:
+    """(train ids, validation ids). Default validation: the last session of the last log."""
+    all_ids = sorted({sid for log in logs for sid in log.session_ids()})
+    if not all_ids:
+        raise SogmError("the logs hold no sessions", logs[0].root / "sessions")
+    if val_sessions is None:
+        val_sessions = [logs[-1].session_ids()[-1]] if len(all_ids) > 1 else []
+    unknown = sorted(set(val_sessions) - set(all_ids))
+    if unknown:
+        raise SogmError(f"unknown validation session(s) {unknown} (have: {', '.join(all_ids)})", logs[0].root)
+    train_ids = [s for s in all_ids if s not in val_sessions]
+    if not train_ids:
+        raise SogmError("every session is held out for validation; nothing left to train on", logs[0].root)
+    return train_ids, list(val_sessions)
+
+
+def make_collate(config: SOGMConfig):
+    from sogm.datasets.samples import collate_sogm
+
+    b = config.backbone
+    return partial(collate_sogm, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
+                   neighbor_limits=b.neighbor_limits)
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    out = dict(batch)
+    for k in ("features", "labels3d", "sogm", "future_valid", "points", "lengths"):
+        if k in out:
+            out[k] = out[k].to(device, non_blocking=True)
+    out["pyramid"] = batch["pyramid"].to(device)
+    return out
+
+
+# ---- the loop ------------------------------------------------------------------------------------------------
+def amp_settings(device: torch.device, enabled: bool) -> tuple[bool, torch.dtype]:
+    """(use autocast, dtype) - bf16 where the GPU has it (no loss scaling needed), else fp16 with a scaler."""
+    if device.type != "cuda" or not enabled:
+        return False, torch.float32
+    return True, torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+
+
+def make_optimizer(model: torch.nn.Module, config: SOGMConfig) -> torch.optim.Optimizer:
+    t = config.train
+    if t.optimizer == "sgd":
+        return torch.optim.SGD(model.parameters(), lr=t.lr, momentum=t.momentum, weight_decay=t.weight_decay)
+    if t.optimizer == "adamw":
+        return torch.optim.AdamW(model.parameters(), lr=t.lr, weight_decay=t.weight_decay)
+    raise SogmError(f"unknown optimizer {t.optimizer!r} (have: sgd, adamw)")
+
+
+def loss_generator(seed: int, step: int, rank: int) -> torch.Generator:
+    """The random negatives of one step, independent of everything that ran before (exact resume)."""
+    return torch.Generator().manual_seed(((seed * 1_000_003 + step) * 101 + rank) % (2**63))
+
+
+def forward_loss(model, loss_fn, batch, amp: tuple[bool, torch.dtype], generator) -> dict:
+    device = batch["features"].device
+    with torch.autocast(device.type, dtype=amp[1], enabled=amp[0]):
+        out = model(batch["features"], batch["pyramid"])
+    terms = loss_fn(out, batch["labels3d"], batch["sogm"], batch["future_valid"], generator)
+    terms["logits"] = out.sogm.detach()  # for validation metrics; not a loss term
+    return terms
+
+
+LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop")
+
+
+@torch.no_grad()
+def validate(model, loss_fn, dataset, collate, config: SOGMConfig, d: Dist, device, amp, seed: int) -> dict:
+    """Mean loss terms and dynamic-channel AP / soft-IoU at 1, 2, 3, 4 s over (at most val_batches) batches."""
+    from sogm.unet2d.validation import StreamingSOGMMetrics
+
+    model.eval()
+    bs = config.train.batch_size
+    n_batches = min(config.train.val_batches, math.ceil(len(dataset) / bs))
+    # an even spread of frames over the validation sessions, split between ranks
+    picks = np.linspace(0, len(dataset) - 1, min(len(dataset), n_batches * bs)).round().astype(int)
+    mine = picks[d.rank::d.world_size].tolist()
+    loader = DataLoader(dataset, batch_sampler=[mine[i:i + bs] for i in range(0, len(mine), bs)], collate_fn=collate)
+    sums, count = None, 0
+    metrics = StreamingSOGMMetrics(config.grid)
+    for i, batch in enumerate(loader):
+        batch = to_device(batch, device)
+        terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, -1 - i, d.rank))
+        values = torch.stack([terms[k].detach().float() for k in LOSS_KEYS])
+        sums = values if sums is None else sums + values
+        count += 1
+        metrics.update(torch.sigmoid(terms["logits"].float()), batch["sogm"], batch["future_valid"])
+    model.train()
+    keys = LOSS_KEYS
+    if sums is None:
+        sums = torch.zeros(len(keys), device=device)
+    totals = all_reduce_sum(torch.cat([sums, torch.tensor([float(count)], device=device)]), d)
+    result = {f"val/{k}": (totals[j] / totals[-1].clamp(min=1)).item() for j, k in enumerate(keys)}
+    result.update({f"val/{k}": v for k, v in metrics.compute(d).items()})
+    return result
+
+
+class MetricsLog:
+    """metrics.jsonl + TensorBoard, on the main process only. On resume, lines after the checkpoint are dropped."""
+
+    def __init__(self, run: Path, enabled: bool, resume_step: int | None):
+        self.enabled = enabled
+        self.path = run / "metrics.jsonl"
+        self.writer = None
+        if not enabled:
+            return
+        if resume_step is not None and self.path.exists():
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            write_text(self.path, "".join(k + "\n" for k in kept))
+        elif self.path.exists():
+            self.path.unlink()
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(run / "tb"), purge_step=resume_step)
+
+    def log(self, step: int, epoch: int, values: dict) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"step": step, "epoch": epoch, **values}) + "\n")
+        for k, v in values.items():
+            if isinstance(v, (int, float)):
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = None, *, val_sessions=None,
+          source: str = "annotation", seed: int = 0, resume: bool = False, device: str | None = None,
+          max_minutes: float | None = None, max_steps: int | None = None, workers: int = 0,
+          progress: bool = True, epochs: int | None = None) -> dict:
+    """Train (or resume) a run in `out`; returns a summary dict. See the module docstring."""
+    from sogm.datasets.samples import SOGMDataset
+
+    run = Path(out)
+    d, dev = setup_distributed(device)
+    config_path = run / "config.json"
+    if resume:
+        if not config_path.exists():
+            raise SogmError("cannot resume: the run has no config.json", run)
+        config = SOGMConfig.from_dict(json.loads(config_path.read_text()), config_path)
+    elif config is None:
+        config = preset("small")
+    if epochs is not None and epochs != config.train.epochs:  # extending a run does not change its past
+        config = config.replace(train={"epochs": epochs})
+        if resume and d.main:
+            write_json(config_path, config.to_dict())
+    if not resume and (run / "checkpoints" / "last.pt").exists():
+        raise SogmError("run already has checkpoints; pass --resume to continue it or choose a new --out", run)
+    t = config.train
+    log_objs = [Log(p) for p in logs]
+    train_ids, val_ids = split_sessions(log_objs, val_sessions)
+    if d.main and not resume:
+        write_json(config_path, config.to_dict())
+        write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
+                                      "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
+                                      "world_size": d.world_size})
+
+    # the model's initial weights depend on the seed only (DDP also broadcasts rank 0's)
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+    # the inputs are subsampled at the backbone's first cell, so they are the pyramid's level 0
+    data_kw = dict(source=source, grid=config.grid, seed=seed, input_dl=config.backbone.first_dl)
+    train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
+    val_ds = SOGMDataset(logs, augment=False, sessions=val_ids, **data_kw) if val_ids else None
+    collate = make_collate(config)
+    sampler = WeightedEpochSampler(sample_weights(train_ds, t.dynamic_weight), t.steps_per_epoch * t.batch_size,
+                                   seed, d.rank, d.world_size)
+
+    model = SOGMNet(config).to(dev)
+    if d.enabled and dev.type == "cuda":
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    optimizer = make_optimizer(model, config)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=t.lr_decay)
+    amp = amp_settings(dev, t.amp)
+    scaler = torch.amp.GradScaler(dev.type, enabled=amp[0] and amp[1] == torch.float16)
+    loss_fn = SOGMLoss(config.loss)
+
+    epoch, step_in_epoch, global_step, best = 0, 0, 0, math.inf
+    if resume:
+        ck = load_checkpoint(run / "checkpoints" / "last.pt", dev)
+        model.load_state_dict(ck["model"])
+        optimizer.load_state_dict(ck["optimizer"])
+        scheduler.load_state_dict(ck["scheduler"])
+        scaler.load_state_dict(ck["scaler"])
+        epoch, step_in_epoch, global_step, best = ck["epoch"], ck["step_in_epoch"], ck["global_step"], ck["best"]
+        set_rng_states(ck["rng"][d.rank] if d.rank < len(ck["rng"]) else ck["rng"][0])
+        if ck.get("world_size", 1) != d.world_size:
+            raise SogmError(f"checkpoint was written by {ck.get('world_size', 1)} processes, resuming with "
+                            f"{d.world_size} would not continue exactly", run / "checkpoints" / "last.pt")
+    if d.enabled:
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    model.train()
+
+    metrics_log = MetricsLog(run, d.main, global_step if resume else None)
+    deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
+    stopped = "finished"
+
+    def checkpoint(name: str = "last.pt") -> None:
+        rngs = [None] * d.world_size
+        if d.enabled:
+            dist.all_gather_object(rngs, rng_states())
+        else:
+            rngs = [rng_states()]
+        if d.main:
+            save_checkpoint(run / "checkpoints" / name, model=unwrap(model).state_dict(),
+                            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                            scaler=scaler.state_dict(), epoch=epoch, step_in_epoch=step_in_epoch,
+                            global_step=global_step, best=best, rng=rngs, world_size=d.world_size,
+                            config=config.to_dict())
+
+    if d.main:
+        print(f"sogm train: {len(train_ds)} training frames ({', '.join(train_ids)}), "
+              f"{len(val_ds) if val_ds else 0} validation frames ({', '.join(val_ids) or 'none'}), "
+              f"preset {config.preset}, device {dev}, {d.world_size} process(es); writing {run}", file=sys.stderr)
+    t0 = time.monotonic()
+    if max_steps is not None and global_step >= max_steps:
+        stopped = "max_steps"
+    while epoch < t.epochs and stopped == "finished":
+        sampler.set_epoch(epoch, step_in_epoch * t.batch_size)
+        train_ds.set_epoch(epoch)  # augmentations are drawn from (seed, epoch, index)
+        loader = DataLoader(train_ds, batch_size=t.batch_size, sampler=sampler, collate_fn=collate,
+                            num_workers=workers, drop_last=True,
+                            generator=torch.Generator().manual_seed(seed * 7919 + epoch))
+        bar = tqdm(loader, total=t.steps_per_epoch, initial=step_in_epoch, desc=f"epoch {epoch + 1}/{t.epochs}",
+                   disable=not (progress and d.main), leave=False, dynamic_ncols=True)
+        for batch in bar:
+            batch = to_device(batch, dev)
+            terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, global_step, d.rank))
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(terms["total"]).backward()
+            scaler.unscale_(optimizer)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            global_step += 1
+            step_in_epoch += 1
+            if not torch.isfinite(terms["total"]):
+                raise SogmError(f"loss is not finite at step {global_step}; lower the learning rate", run)
+            bar.set_postfix(loss=f"{terms['total'].item():.3f}")
+            if global_step % t.log_every == 0 or step_in_epoch == t.steps_per_epoch:
+                metrics_log.log(global_step, epoch, {**{f"train/{k}": terms[k].item() for k in LOSS_KEYS},
+                                                     "train/grad_norm": float(grad_norm),
+                                                     "train/lr": optimizer.param_groups[0]["lr"],
+                                                     "time_s": time.monotonic() - t0})
+            out_of_time = deadline is not None and time.monotonic() > deadline
+            if d.enabled:  # every rank must stop at the same step
+                out_of_time = bool(all_reduce_sum(torch.tensor([float(out_of_time)], device=dev), d).item())
+            if (max_steps is not None and global_step >= max_steps) or out_of_time:
+                stopped = "max_steps" if not out_of_time else "max_minutes"
+                break
+        bar.close()
+        if stopped != "finished" and step_in_epoch < t.steps_per_epoch:
+            checkpoint()  # mid-epoch: resume picks up at step_in_epoch
+            break
+        values = {"train/epoch_time_s": time.monotonic() - t0}
+        if val_ds is not None:
+            values.update(validate(model, loss_fn, val_ds, collate, config, d, dev, amp, seed))
+        scheduler.step()
+        epoch, step_in_epoch = epoch + 1, 0
+        metrics_log.log(global_step, epoch, values)
+        score = values.get("val/total", math.inf)
+        if score < best:
+            best = score
+            checkpoint("best.pt")
+        checkpoint()
+        if d.main:
+            shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items() if k.startswith("val/") and
+                              ("total" in k or "ap" in k))
+            print(f"epoch {epoch}/{t.epochs} step {global_step}: {shown or 'no validation sessions'}",
+                  file=sys.stderr)
+    metrics_log.close()
+    summary = {"run": str(run), "stopped": stopped, "epoch": epoch, "global_step": global_step,
+               "best_val_total": best, "minutes": (time.monotonic() - t0) / 60}
+    if d.main:
+        write_json(run / "summary.json", summary)
+        print(f"sogm train: {stopped} at epoch {epoch}, step {global_step} after {summary['minutes']:.1f} min; "
+              f"checkpoints in {run / 'checkpoints'}", file=sys.stderr)
+    if d.enabled:
+        dist.barrier()
+        dist.destroy_process_group()
+    return summary
+
+
+# ---- command line ------------------------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("logs", nargs="+", help="log folders (with annotation/ or gt/)")
+    p.add_argument("--out", required=True, help="run folder (config.json, checkpoints/, metrics.jsonl, tb/)")
+    p.add_argument("--preset", default="small", choices=sorted(PRESETS))
+    p.add_argument("--config", help="a config.json (e.g. from another run) instead of --preset")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--steps-per-epoch", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
+    p.add_argument("--max-steps", type=int, help="stop (with a checkpoint) after this many steps in total")
+    p.add_argument("--val-sessions", help="comma-separated session ids held out for validation "
+                                          "(default: the last session of the last log)")
+    p.add_argument("--source", default="annotation", choices=("annotation", "gt"), help="which labels to learn")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+    p.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> SOGMConfig:
+    if args.config:
+        path = Path(args.config)
+        if not path.exists():
+            raise SogmError("no such config file", path)
+        config = SOGMConfig.from_dict(json.loads(path.read_text()), path)
+    else:
+        config = preset(args.preset)
+    overrides = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch),
+                                   ("batch_size", args.batch_size), ("lr", args.lr)) if v is not None}
+    return config.replace(train=overrides) if overrides else config
+
+
+def run(args) -> int:
+    config = None if args.resume else config_from_args(args)
+    val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
+    train(args.logs, args.out, config, val_sessions=val, source=args.source, seed=args.seed, resume=args.resume,
+          device=args.device, max_minutes=args.max_minutes, max_steps=args.max_steps, workers=args.workers,
+          progress=not args.no_progress, epochs=args.epochs)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point for `python -m sogm.train` and scripts/train.py (e.g. under torchrun)."""
+    parser = argparse.ArgumentParser(prog="sogm train", description="train a SOGM network")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except SogmError as e:
+        print(f"sogm train: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

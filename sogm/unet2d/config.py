@@ -1,0 +1,151 @@
+"""Typed configs for the SOGM network, its loss and its training, with the `paper` and `small` presets.
+
+One `SOGMConfig` holds everything a run needs; it round-trips through JSON (a run's config.json), so a
+trained run can be rebuilt without the command line that made it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from sogm.config import GridConfig
+from sogm.errors import SogmError
+
+
+@dataclass(frozen=True)
+class BackboneConfig:
+    """KP-FCNN settings (FACTS.md section 3 for `paper`)."""
+
+    first_features: int = 128
+    num_layers: int = 5
+    first_dl: float = 0.12  # m, first grid subsampling
+    conv_radius: float = 2.5  # in units of the layer's grid size
+    kp_extent: float = 1.2
+    num_kernel_points: int = 15
+    influence: str = "linear"
+    bn_momentum: float = 0.02
+    neighbor_limits: tuple[int, ...] | None = None  # per layer; None: the pyramid's own default
+    num_classes: int = 4  # ground, permanent, movable, dynamic (labels 1..4; 0 is ignored)
+
+
+@dataclass(frozen=True)
+class Net2DConfig:
+    """2D U-Net, heads and propagation."""
+
+    channels: tuple[int, int, int] = (128, 256, 512)  # per U-Net level
+    blocks_per_level: int = 2
+    bottleneck_ratio: int = 4  # ResNet bottleneck: inner width = channels // ratio
+    prop_channels: int = 128  # width of the propagated state
+    prop_blocks: int = 2  # ResNet blocks per propagation step
+    shared_propagation: bool = False  # True: one block applied 40 times (per-step heads still unshared)
+    bn_momentum: float = 0.02
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the loss terms (FACTS.md section 3). All of them are configurable."""
+
+    w_3d: float = 1.0  # 3D cross-entropy
+    w_init: float = 1.0  # BCE of the t = 0 head
+    w_merged: float = 1.0  # BCE of the merged head (static + max over future dynamic)
+    w_prop: float = 50.0  # masked BCE of the 40 propagation steps (50 in the original code)
+    class_weights: tuple[float, float, float] = (1.0, 1.0, 2.0)  # permanent, movable, dynamic
+    step_weight_first: float = 1.0  # per-step weight, linear from step 1 ...
+    step_weight_last: float = 2.0  # ... to step 40
+    pred_positive: float = 0.03  # pixels with sigmoid above this enter the propagation mask
+    gt_positive: float = 0.0  # pixels with target above this enter the mask
+    neg_ratio: float = 0.5  # random negatives per positive pixel
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    optimizer: str = "sgd"  # "sgd" | "adamw"
+    lr: float = 1e-2
+    momentum: float = 0.98
+    weight_decay: float = 1e-3
+    lr_decay: float = 0.1 ** (1 / 60)  # multiplied into lr after every epoch
+    grad_clip: float = 100.0
+    epochs: int = 250
+    steps_per_epoch: int = 500
+    batch_size: int = 6  # frames per batch (per process under DDP)
+    val_batches: int = 50  # at most this many validation batches per epoch
+    dynamic_weight: float = 20.0  # sampler over-weighting of frames with dynamic points
+    augment: bool = True
+    amp: bool = True  # used on CUDA only
+    log_every: int = 10  # steps between metric lines
+
+
+@dataclass(frozen=True)
+class SOGMConfig:
+    """Everything a run needs. `preset` names where it came from."""
+
+    preset: str = "paper"
+    grid: GridConfig = field(default_factory=GridConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    net2d: Net2DConfig = field(default_factory=Net2DConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def replace(self, **sections) -> "SOGMConfig":
+        """A copy with whole sections or fields of sections replaced: replace(train={"epochs": 3})."""
+        changes = {}
+        for name, value in sections.items():
+            current = getattr(self, name)
+            if isinstance(value, dict) and dataclasses.is_dataclass(current):
+                value = dataclasses.replace(current, **value)
+            changes[name] = value
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, where=None) -> "SOGMConfig":
+        sections = {"grid": GridConfig, "backbone": BackboneConfig, "net2d": Net2DConfig,
+                    "loss": LossConfig, "train": TrainConfig}
+        unknown = set(d) - set(sections) - {"preset"}
+        if unknown:
+            raise SogmError(f"unknown config section(s) {sorted(unknown)}", where)
+        kwargs = {"preset": d.get("preset", "custom")}
+        for name, typ in sections.items():
+            values = dict(d.get(name, {}))
+            names = {f.name for f in dataclasses.fields(typ)}
+            bad = set(values) - names
+            if bad:
+                raise SogmError(f"unknown field(s) {sorted(bad)} in config section {name!r}", where)
+            # JSON turns tuples into lists; frozen dataclasses want hashable tuples back
+            kwargs[name] = typ(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+        return cls(**kwargs)
+
+
+def paper_config() -> SOGMConfig:
+    """The original T-RO network and training (FACTS.md section 3). Meant for one GPU."""
+    return SOGMConfig(preset="paper")
+
+
+def small_config() -> SOGMConfig:
+    """The same architecture family, sized to train on a 2-core CPU and predict in <= 100 ms there.
+
+    Narrower and shallower everywhere, a coarser first subsampling (fewer 3D points), and one shared
+    propagation block (the 40 per-step heads stay separate, so each horizon keeps its own read-out).
+    """
+    return SOGMConfig(
+        preset="small",
+        backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.24),
+        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=16, prop_blocks=1, shared_propagation=True),
+        # AdamW instead of SGD(momentum 0.98): a CPU budget of minutes, not 250 x 500 steps, so we want the optimiser
+        # that converges in few steps without an lr search; momentum 0.98 at lr 1e-2 also diverges early on these
+        # narrow BatchNorm nets with batch 2. Decay per (short) epoch is gentler for the same reason.
+        train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.97, grad_clip=10.0,
+                          epochs=30, steps_per_epoch=50, batch_size=2, val_batches=10),
+    )
+
+
+PRESETS = {"paper": paper_config, "small": small_config}
+
+
+def preset(name: str) -> SOGMConfig:
+    if name not in PRESETS:
+        raise SogmError(f"unknown preset {name!r} (have: {', '.join(PRESETS)})")
+    return PRESETS[name]()

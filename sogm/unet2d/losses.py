@@ -1,0 +1,81 @@
+"""The SOGM loss: 3D cross-entropy + BCE of the t = 0 and merged heads + masked, weighted propagation BCE."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from sogm.unet2d.config import LossConfig
+
+
+def merged_target(sogm: torch.Tensor, future_valid: torch.Tensor) -> torch.Tensor:
+    """Static channels at t = 0 and the max over valid steps of the dynamic channel.
+
+    sogm: (B, T, 3, H, W), future_valid: (B, T) bool -> (B, 3, H, W).
+    """
+    dyn = torch.where(future_valid[:, :, None, None], sogm[:, :, -1], torch.zeros_like(sogm[:, :, -1]))
+    return torch.cat([sogm[:, 0, :-1], dyn.amax(dim=1, keepdim=False)[:, None]], dim=1)
+
+
+def propagation_mask(logits: torch.Tensor, target: torch.Tensor, cfg: LossConfig,
+                     generator: torch.Generator | None = None) -> torch.Tensor:
+    """Pixels that enter the propagation BCE: GT positives, predicted positives, and random negatives.
+
+    logits, target: (B, T, C, H, W) -> bool mask of the same shape. Random negatives are drawn per
+    (sample, step, channel) plane with probability neg_ratio * positives / other pixels, so their expected
+    count is neg_ratio times the GT positives. `generator` (CPU) makes the draw reproducible.
+    """
+    pos = target > cfg.gt_positive
+    predicted = torch.sigmoid(logits.detach().float()) > cfg.pred_positive
+    rest = ~(pos | predicted)
+    n_pos = pos.flatten(3).sum(-1).float()
+    n_rest = rest.flatten(3).sum(-1).clamp(min=1).float()
+    p = (cfg.neg_ratio * n_pos / n_rest).clamp(max=1.0)[..., None, None]
+    draw = torch.rand(logits.shape, generator=generator, device="cpu").to(logits.device)
+    return pos | predicted | (rest & (draw < p))
+
+
+def step_weights(n_steps: int, cfg: LossConfig, device=None) -> torch.Tensor:
+    """(n_steps,) linear from step_weight_first to step_weight_last."""
+    return torch.linspace(cfg.step_weight_first, cfg.step_weight_last, n_steps, device=device)
+
+
+class SOGMLoss(torch.nn.Module):
+    """loss(out: SOGMOutput, labels3d (N0,), sogm (B, 41, 3, H, W), future_valid (B, 41)) -> dict of scalars.
+
+    'total' is the weighted sum; the other entries are the unweighted terms (for logging).
+    labels3d holds sogm.labels.Label values; 0 (uncertain) is ignored, 1..4 map to the 3D classes 0..3.
+    """
+
+    def __init__(self, cfg: LossConfig):
+        super().__init__()
+        self.cfg = cfg
+
+    def forward(self, out, labels3d: torch.Tensor, sogm: torch.Tensor, future_valid: torch.Tensor,
+                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        logits = out.sogm.float()
+        sogm = sogm.to(logits.dtype)
+        class_w = torch.tensor(cfg.class_weights, device=logits.device)[:, None, None]  # (3, 1, 1)
+
+        target3d = labels3d.to(out.logits3d.device).long() - 1  # uncertain -> -1, ignored
+        if (target3d >= 0).any():
+            ce3d = F.cross_entropy(out.logits3d.float(), target3d, ignore_index=-1)
+        else:
+            ce3d = out.logits3d.sum() * 0.0
+
+        bce_init = (F.binary_cross_entropy_with_logits(logits[:, 0], sogm[:, 0], reduction="none") * class_w).mean()
+        merged = merged_target(sogm, future_valid)
+        bce_merged = (F.binary_cross_entropy_with_logits(out.merged.float(), merged, reduction="none")
+                      * class_w).mean()
+
+        prop_logits, prop_target = logits[:, 1:], sogm[:, 1:]
+        mask = propagation_mask(prop_logits, prop_target, cfg, generator)
+        mask &= future_valid[:, 1:, None, None, None].to(mask.device)
+        w = (step_weights(prop_logits.shape[1], cfg, logits.device)[:, None, None, None] * class_w) * mask
+        bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none")
+        bce_prop = (bce * w).sum() / mask.sum().clamp(min=1)
+
+        total = cfg.w_3d * ce3d + cfg.w_init * bce_init + cfg.w_merged * bce_merged + cfg.w_prop * bce_prop
+        return {"total": total, "ce3d": ce3d.detach(), "bce_init": bce_init.detach(),
+                "bce_merged": bce_merged.detach(), "bce_prop": bce_prop.detach()}

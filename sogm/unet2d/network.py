@@ -1,0 +1,76 @@
+"""SOGMNet: KP-FCNN -> max-pool projection -> 2D U-Net -> initial/merged heads -> 40 propagation steps."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from sogm.unet2d.config import SOGMConfig
+from sogm.unet2d.projection import project_max
+from sogm.unet2d.propagation import Propagation
+from sogm.unet2d.unet import UNet2D, conv_bn
+
+
+@dataclass
+class SOGMOutput:
+    """What SOGMNet returns. All are logits (apply sigmoid / softmax for probabilities)."""
+
+    logits3d: torch.Tensor  # (N0, num_classes): classes ground, permanent, movable, dynamic (labels 1..4)
+    sogm: torch.Tensor  # (B, 41, 3, H, W): step 0 from the initial head, 1..40 from propagation
+    merged: torch.Tensor  # (B, 3, H, W): static channels + max over the future of the dynamic one
+
+
+def build_backbone(config: SOGMConfig) -> nn.Module:
+    """The KP-FCNN of the config (sogm.kpconv)."""
+    from sogm.kpconv import KPFCNN
+
+    b = config.backbone
+    return KPFCNN(config.grid.n_input_frames, b.num_classes, first_features=b.first_features, num_layers=b.num_layers,
+                  first_dl=b.first_dl, conv_radius=b.conv_radius, kp_extent=b.kp_extent,
+                  num_kernel_points=b.num_kernel_points, influence=b.influence, bn_momentum=b.bn_momentum)
+
+
+class SOGMNet(nn.Module):
+    """The full SOGM network.
+
+    forward(features (N0, 3) one-hot frame index, pyramid) -> SOGMOutput, where the pyramid's level 0
+    (`pyramid.points[0]` (N0, 3) in the current sensor frame, `pyramid.lengths[0]` (B,)) holds the points
+    the features belong to. `backbone` defaults to the config's KP-FCNN; any module with the same
+    forward(features, pyramid) -> (point_features (N0, out_channels), logits3d) and `.out_channels` fits.
+    """
+
+    def __init__(self, config: SOGMConfig, backbone: nn.Module | None = None):
+        super().__init__()
+        self.config = config
+        n2 = config.net2d
+        self.backbone = build_backbone(config) if backbone is None else backbone
+        self.unet = UNet2D(self.backbone.out_channels, n2.channels, n2.blocks_per_level, n2.bottleneck_ratio,
+                           n2.bn_momentum)
+        c0, n_ch = self.unet.out_channels, len(config.grid.channels)
+        self.init_head = nn.Conv2d(c0, n_ch, 1)
+        self.merged_head = nn.Conv2d(c0, n_ch, 1)
+        self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum)
+        self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
+                                       n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum)
+
+    # The three stages are separate so that inference can time them one by one.
+    def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N0, C_in) -> point features (N0, C), 3D logits (N0, num_classes)."""
+        return self.backbone(features, pyramid)
+
+    def decode2d(self, point_features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Projection + U-Net + heads -> state (B, C_prop, H, W), initial logits (B, 3, H, W), merged (B, 3, H, W)."""
+        grid2d = project_max(point_features, pyramid.points[0], pyramid.lengths[0], self.config.grid)
+        x = self.unet(grid2d)
+        return self.to_state(x), self.init_head(x), self.merged_head(x)
+
+    def propagate(self, state: torch.Tensor, init_logits: torch.Tensor) -> torch.Tensor:
+        """-> (B, 41, 3, H, W): the initial logits followed by the 40 propagated steps."""
+        return torch.cat([init_logits[:, None], self.propagation(state)], dim=1)
+
+    def forward(self, features: torch.Tensor, pyramid) -> SOGMOutput:
+        point_features, logits3d = self.encode3d(features, pyramid)
+        state, init_logits, merged = self.decode2d(point_features, pyramid)
+        return SOGMOutput(logits3d, self.propagate(state, init_logits), merged)

@@ -1,0 +1,38 @@
+"""`sogm view LOG --out FILE.rrd`: a headless rerun recording of a log (and optionally a PNG overview)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sogm.errors import SogmError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", type=Path, help="log folder (with sessions/)")
+    p.add_argument("--out", type=Path, required=True, help="recording to write (.rrd); open with `rerun FILE.rrd`")
+    p.add_argument("--session", action="append", help="session id to show (repeatable; default: all)")
+    p.add_argument("--max-frames", type=int, help="show at most N evenly spaced frames per session")
+    p.add_argument("--png", type=Path, help="also write a top-down PNG overview of the (first or map) session")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sogm.viz.log_view import write_recording
+
+    if args.max_frames is not None and args.max_frames < 1:
+        raise SogmError(f"--max-frames must be at least 1, got {args.max_frames}")
+    if args.out.suffix != ".rrd":
+        raise SogmError("recording file must end in .rrd", args.out)
+    shown = write_recording(args.log, args.out, args.session, args.max_frames)
+    print(f"read {args.log}: {len(shown)} session(s)")
+    for s in shown:
+        print(f"  {s['session']}: {s['frames']} frames, {s['points']} points, labels: {', '.join(s['labels'])}, "
+              f"poses: {s['poses']}, pedestrians: {'yes' if s['pedestrians'] else 'no'}"
+              + (f", {s['disagreements']} annotation/gt disagreements" if s['disagreements'] else ""))
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
+    if args.png:
+        from sogm.viz.overview import overview_png
+
+        overview_png(args.log, args.png, session_id=args.session[0] if args.session else None)
+        print(f"wrote {args.png}")
+    return 0

@@ -1,0 +1,71 @@
+"""A PNG overview of a session: top-down points coloured by label plus the robot trajectory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sogm.datasets.log import Log
+from sogm.io import atomic_path
+from sogm.labels import LABEL_COLORS, LABEL_NAMES
+from sogm.viz.log_view import frame_labels, session_poses
+
+MAX_POINTS = 300_000
+
+
+def overview_png(log: Log | str | Path, out_png: str | Path, session_id: str | None = None,
+                 max_frames: int = 50, seed: int = 0) -> Path:
+    """Write a top-down map of one session (default: the map session) to `out_png`, atomically.
+
+    Points of up to `max_frames` evenly spaced frames go to the world frame (same poses as the
+    viewer) and are coloured by annotation, else gt labels (grey without labels); at most
+    MAX_POINTS are drawn, chosen with `seed`. Returns the PNG path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    log = log if isinstance(log, Log) else Log(log)
+    session = log.session(session_id) if session_id else log.map_session()
+    n = len(session)
+    idx = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int))
+    poses = session_poses(log, session)
+    xy, labels = [], []
+    for i in idx:
+        f = session.read_frame(int(i))
+        T = poses.poses[i]
+        w = f.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        ann, gt = frame_labels(log, session, int(i), len(f))
+        lab = ann if ann is not None else gt
+        xy.append(w[:, :2])
+        labels.append(np.full(len(f), 255, np.uint8) if lab is None else lab)
+    xy, labels = np.concatenate(xy), np.concatenate(labels)
+    if len(xy) > MAX_POINTS:
+        keep = np.random.default_rng(seed).choice(len(xy), MAX_POINTS, replace=False)
+        xy, labels = xy[keep], labels[keep]
+    lut = np.full((256, 3), 0.75)
+    for k, c in LABEL_COLORS.items():
+        lut[int(k)] = np.array(c) / 255.0
+
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
+    order = np.argsort(labels == 4, kind="stable")  # dynamic points on top
+    ax.scatter(xy[order, 0], xy[order, 1], s=0.3, c=lut[labels[order]], linewidths=0, rasterized=True)
+    traj = poses.poses[:, :2, 3]
+    ax.plot(traj[:, 0], traj[:, 1], color="orange", lw=1.5, label="robot")
+    ax.plot(traj[:1, 0], traj[:1, 1], "o", color="orange", ms=5)
+    for k in np.unique(labels):
+        if k in LABEL_NAMES:
+            ax.plot([], [], "s", color=lut[k], label=LABEL_NAMES[int(k)])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"session {session.id}: {len(idx)} of {n} frames, poses: {Path(poses.source).name}")
+    ax.legend(loc="upper right", fontsize=8, markerscale=2)
+    fig.tight_layout()
+    out_png = Path(out_png)
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return out_png

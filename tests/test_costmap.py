@@ -1,0 +1,112 @@
+"""Risk maps and nav2 costmaps from SOGMs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sogm.config import GridConfig
+from sogm.costmap import (INSCRIBED, LETHAL, NO_INFORMATION, Nav2Costmap, RiskConfig, compute_risk, hysteresis,
+                          radial_kernel, temporal_kernel)
+from sogm.errors import SogmError
+
+H = GridConfig().size
+
+
+def _sogm(wall_row=10, person_path=True):
+    s = np.zeros((41, 3, H, H), np.float32)
+    s[:, 0, wall_row, :] = 1.0
+    if person_path:
+        for t in range(41):
+            c = 20 + t
+            s[t, 2, 45:49, c:c + 4] = 0.9
+    return s
+
+
+def test_hysteresis_thresholds_and_continuity():
+    p = np.linspace(0, 1, 1001)
+    h = hysteresis(p)
+    assert np.all(h[p <= 0.15] == 0)
+    assert np.allclose(h[p >= 0.2], p[p >= 0.2], atol=1e-6)
+    assert np.all(np.diff(h) >= -1e-7) and np.max(np.abs(np.diff(h))) < 0.01  # monotone, no jump
+
+
+def test_kernels_follow_the_cubic_falloff():
+    k = radial_kernel(1.1, 0.12)
+    assert k.shape == (19, 19) and k[9, 9] == 1.0
+    assert k[9, 9 + 5] == pytest.approx((1 - 0.6 / 1.1) ** 3, rel=1e-5)
+    assert k[0, 0] == 0.0
+    kt = temporal_kernel(1.0, 0.1)
+    assert kt.shape == (21,) and kt[0] == 0 and kt[10] == 1 and kt[15] == pytest.approx(0.125)
+
+
+def test_static_risk_reads_one_at_a_wall_and_falls_off_with_the_static_radius():
+    m = compute_risk(_sogm(person_path=False))
+    assert m.static.shape == (H, H) and m.dynamic.shape == (41, H, H)
+    assert m.static[10, 47] == pytest.approx(1.0, abs=1e-4)
+    col = m.static[10:, 47]
+    assert np.all(np.diff(col[:12]) <= 1e-6)  # decreasing away from the wall
+    assert col[10] == 0.0 and col[8] > 0  # zero beyond 1.1 m (9 cells), positive inside
+    assert m.dynamic.max() == 0.0
+
+
+def test_dynamic_risk_follows_the_person_and_combines_low_and_high_terms():
+    s = _sogm()
+    m = compute_risk(s)
+    for t in (0, 20, 40):
+        r = m.dynamic[t]
+        peak = np.unravel_index(np.argmax(r), r.shape)
+        assert abs(peak[1] - (21.5 + t)) <= 2 and abs(peak[0] - 46.5) <= 1
+    assert m.dynamic.max() <= 1.0 and m.dynamic.max() > 0.4  # the high term dominates near the person
+    weak = s.copy()
+    weak[:, 2] = np.minimum(weak[:, 2], 0.3)  # below the high threshold: only the low term, capped at 0.4
+    assert compute_risk(weak).dynamic.max() <= 0.4 + 1e-6
+    faint = s.copy()
+    faint[:, 2] *= 0.15 / 0.9  # below the hysteresis: no risk at all
+    assert compute_risk(faint).dynamic.max() == 0.0
+
+
+def test_parameters_are_configurable():
+    s = _sogm()
+    wide = compute_risk(s, RiskConfig(static_radius=2.0))
+    assert wide.static[10 + 14, 47] > 0 and compute_risk(s).static[10 + 14, 47] == 0
+
+
+def test_nav2_values_and_npz_round_trip(tmp_path):
+    m = compute_risk(_sogm(), pose=np.array([1.0, 2.0, np.pi / 2]), stamp=12.5)
+    unknown = np.zeros((H, H), bool)
+    unknown[-3:] = True
+    c = Nav2Costmap.from_risk(m, unknown=unknown)
+    assert c.static_cost.dtype == np.uint8 and c.dynamic_cost.shape == (41, H, H)
+    assert np.all(c.static_cost[10, :] == LETHAL)
+    assert np.all(c.static_cost[11:13, :] == INSCRIBED) and np.all(c.static_cost[13, 5:-5] < INSCRIBED)
+    assert np.all(c.static_cost[-3:] == NO_INFORMATION)
+    free = (c.static_cost < INSCRIBED)
+    assert np.allclose(c.static_cost[free], np.rint(m.static[free] * 252), atol=0)
+    assert LETHAL in c.dynamic_cost[0, 45:49, 20:24]
+    # origin: outer corner of cell (0, 0); cell (r, c) centre x = (c - 47) dl in the robot frame
+    assert np.allclose(c.origin, [-47.5 * 0.12, -47.5 * 0.12, 0])
+    assert np.allclose(c.origin_world, [1.0 + 47.5 * 0.12, 2.0 - 47.5 * 0.12, np.pi / 2])
+    c.save_npz(tmp_path / "c.npz")
+    c.save_png(tmp_path / "c.png")
+    back = Nav2Costmap.load_npz(tmp_path / "c.npz")
+    assert np.array_equal(back.dynamic_cost, c.dynamic_cost) and back.stamp == 12.5 and back.frame_id == "base_link"
+    assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.parametrize("bad", [np.zeros((41, 2, H, H)), np.full((41, 3, H, H), 1.5), np.full((41, 3, H, H), np.nan)])
+def test_bad_sogms_raise(bad):
+    with pytest.raises(SogmError):
+        compute_risk(bad)
+
+
+def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
+    from sogm.cli import main
+
+    np.savez(tmp_path / "s.npz", sogm=_sogm())
+    assert main(["costmap", "--sogm", str(tmp_path / "s.npz"), "--out", str(tmp_path / "out")]) == 0
+    c = Nav2Costmap.load_npz(tmp_path / "out" / "costmap_000000.npz")
+    assert c.dynamic_cost.shape == (41, H, H)
+    assert (tmp_path / "out" / "costmap_000000.png").exists()
+    np.savez(tmp_path / "bad.npz", other=np.zeros(3))
+    assert main(["costmap", "--sogm", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2")]) == 2

@@ -1,0 +1,295 @@
+"""`sogm import` from folders of .ply / .pcd / KITTI .bin frames and from UTIn3D runs: real files, round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sogm.cli import main
+from sogm.datasets.importers import detect_format, import_log
+from sogm.datasets.importers.files import write_kitti_bin
+from sogm.datasets.importers.pcd import lzf_decompress, read_pcd, write_pcd
+from sogm.datasets.log import Log
+from sogm.datasets.ply import write_ply
+from sogm.datasets.poses import write_tum
+
+
+def cloud(n: int, seed: int, time: bool = True, ring: bool = True, intensity: bool = True) -> dict:
+    rng = np.random.default_rng(seed)
+    f = {"x": rng.uniform(-20, 20, n).astype(np.float32), "y": rng.uniform(-20, 20, n).astype(np.float32),
+         "z": rng.uniform(-1, 3, n).astype(np.float32)}
+    if intensity:
+        f["intensity"] = rng.uniform(0, 255, n).astype(np.float32)
+    if ring:
+        f["ring"] = rng.integers(0, 32, n).astype(np.uint16)
+    if time:
+        f["time"] = np.sort(rng.uniform(0, 0.1, n)).astype(np.float32)
+    return f
+
+
+def write_ascii_ply(path, fields: dict) -> None:
+    types = {np.dtype("float32"): "float", np.dtype("uint16"): "ushort", np.dtype("float64"): "double"}
+    head = ["ply", "format ascii 1.0", f"element vertex {len(fields['x'])}"]
+    head += [f"property {types[v.dtype]} {k}" for k, v in fields.items()]
+    rows = np.column_stack([v.astype(np.float64) for v in fields.values()])
+    body = "\n".join(" ".join(f"{x:.9g}" for x in r) for r in rows)
+    path.write_text("\n".join(head) + "\nend_header\n" + body + "\n")
+
+
+def lzf_compress(data: bytes) -> bytes:
+    """A small greedy LZF compressor (literal runs and back-references, overlapping or not)."""
+    out, lit, table, i, n = bytearray(), bytearray(), {}, 0, len(data)
+
+    def flush():
+        nonlocal lit
+        while lit:
+            out.append(len(lit[:32]) - 1)
+            out.extend(lit[:32])
+            lit = lit[32:]
+
+    while i < n:
+        j = table.get(data[i:i + 3]) if i + 3 <= n else None
+        if i + 3 <= n:
+            table[data[i:i + 3]] = i
+        if j is not None and i - j - 1 < 8192:
+            length = 0
+            while i + length < n and data[j + length] == data[i + length] and length < 264:
+                length += 1
+            if length >= 3:
+                flush()
+                off, ln = i - j - 1, length - 2
+                out.append(((min(ln, 7)) << 5) | (off >> 8))
+                if ln >= 7:
+                    out.append(ln - 7)
+                out.append(off & 0xFF)
+                i += length
+                continue
+        lit.append(data[i])
+        i += 1
+    flush()
+    return bytes(out)
+
+
+def write_compressed_pcd(path, fields: dict) -> None:
+    names = list(fields)
+    kinds = {np.dtype("float32"): ("F", 4), np.dtype("uint16"): ("U", 2)}
+    n = len(fields["x"])
+    raw = b"".join(np.ascontiguousarray(fields[k]).astype("<" + fields[k].dtype.str[1:]).tobytes() for k in names)
+    comp = lzf_compress(raw)
+    assert len(comp) < len(raw)  # the test data has repeats, so back-references are exercised
+    head = ["VERSION 0.7", "FIELDS " + " ".join(names), "SIZE " + " ".join(str(kinds[fields[k].dtype][1]) for k in names),
+            "TYPE " + " ".join(kinds[fields[k].dtype][0] for k in names), "COUNT " + " ".join("1" for _ in names),
+            f"WIDTH {n}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {n}", "DATA binary_compressed"]
+    path.write_bytes(("\n".join(head) + "\n").encode() + np.array([len(comp), len(raw)], "<u4").tobytes() + comp)
+
+
+def assert_frame_matches(frame, fields: dict, keep: np.ndarray | None = None):
+    keep = np.ones(len(fields["x"]), bool) if keep is None else keep
+    xyz = np.column_stack([fields["x"], fields["y"], fields["z"]])[keep]
+    np.testing.assert_allclose(frame.points, xyz, rtol=1e-6, atol=1e-6)
+    for name in ("ring", "intensity", "time"):
+        if name in fields:
+            np.testing.assert_allclose(getattr(frame, name), fields[name][keep], rtol=1e-6, atol=1e-6)
+        else:
+            assert getattr(frame, name) is None
+
+
+@pytest.mark.parametrize("writer", ["ply_binary", "ply_ascii", "pcd_binary", "pcd_ascii", "pcd_compressed"])
+def test_folder_round_trip(tmp_path, writer):
+    src = tmp_path / "src"
+    src.mkdir()
+    stamps = 1600000000.0 + 0.1 * np.arange(3)
+    clouds = [cloud(300, k) for k in range(3)]
+    for t, f in zip(stamps, clouds):
+        name = f"{t:.6f}"
+        if writer == "ply_binary":
+            write_ply(src / f"{name}.ply", f)
+        elif writer == "ply_ascii":
+            write_ascii_ply(src / f"{name}.ply", f)
+        elif writer == "pcd_compressed":
+            f["z"][:100] = 0.0  # repeats for LZF back-references
+            write_compressed_pcd(src / f"{name}.pcd", f)
+        else:
+            write_pcd(src / f"{name}.pcd", f, binary=writer == "pcd_binary")
+    assert detect_format(src) == "folder"
+    (summary,) = import_log(src, tmp_path / "log")
+    assert summary.written == 3 and summary.fields == ["x", "y", "z", "time", "ring", "intensity"]
+    s = Log(tmp_path / "log").session("src")
+    assert s.role == "map" and s.meta["format"].startswith("folder/")
+    np.testing.assert_allclose(s.stamps, stamps)
+    for k, f in enumerate(clouds):
+        assert_frame_matches(s.read_frame(k), f)
+    assert s.meta["sensor"]["rings"] == 32
+
+
+def test_pcd_reader_direct(tmp_path):
+    f = cloud(64, 9)
+    f["z"][:20] = 0.0
+    write_compressed_pcd(tmp_path / "c.pcd", f)
+    back = read_pcd(tmp_path / "c.pcd")
+    for k in f:
+        np.testing.assert_array_equal(back[k], f[k])
+    assert back["ring"].dtype == np.uint16
+    # an organised binary cloud with a COUNT 2 field and PCL's '_' padding
+    rec = np.zeros(4, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("_", "<f4"), ("rgb", "<f4", (2,))])
+    rec["x"] = [1, 2, 3, 4]
+    rec["rgb"][:, 0] = 7
+    hdr = ("VERSION .7\nFIELDS x y z _ rgb\nSIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 2\nWIDTH 2\nHEIGHT 2\n"
+           "POINTS 4\nDATA binary\n")
+    (tmp_path / "o.pcd").write_bytes(hdr.encode() + rec.tobytes())
+    o = read_pcd(tmp_path / "o.pcd")
+    assert list(o) == ["x", "y", "z", "rgb"]
+    np.testing.assert_array_equal(o["x"], [1, 2, 3, 4])
+    np.testing.assert_array_equal(o["rgb"], [7] * 4)
+
+
+def test_lzf_round_trip_overlapping_and_long_matches():
+    data = bytes(range(50)) + b"\0" * 700 + bytes(range(50)) * 3 + b"ab" * 100
+    comp = lzf_compress(data)
+    assert len(comp) < len(data) / 3
+    assert lzf_decompress(comp, len(data), "x") == data
+
+
+def test_kitti_folder_with_times_and_kitti_poses(tmp_path):
+    seq = tmp_path / "sequences" / "07"
+    (seq / "velodyne").mkdir(parents=True)
+    clouds = [cloud(200, k, time=False, ring=False) for k in range(4)]
+    for k, f in enumerate(clouds):
+        write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", np.column_stack([f["x"], f["y"], f["z"]]), f["intensity"])
+    times = np.array([0.0, 0.1037, 0.2071, 0.3105])
+    np.savetxt(seq / "times.txt", times)
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, 0, 3] = [0, 1, 2, 3]
+    poses[:, :3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.savetxt(tmp_path / "07.txt", poses[:, :3, :].reshape(4, 12))
+    (summary,) = import_log(seq, tmp_path / "log", poses=tmp_path / "07.txt")
+    s = Log(tmp_path / "log").session("07")
+    np.testing.assert_allclose(s.stamps, times)
+    np.testing.assert_allclose(s.poses(), poses, atol=1e-8)
+    for k, f in enumerate(clouds):
+        assert_frame_matches(s.read_frame(k), f)
+    assert s.meta["format"] == "folder/kitti" and summary.poses.startswith("4 (KITTI")
+
+
+def test_frame_numbers_without_times_use_the_rate(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in (0, 1, 2, 10):
+        write_ply(src / f"{k:06d}.ply", cloud(20, k))
+    (summary,) = import_log(src, tmp_path / "log", rate=20.0)
+    np.testing.assert_allclose(Log(tmp_path / "log").session("src").stamps, [0, 0.05, 0.1, 0.5])
+    assert any("frame numbers" in w for w in summary.warnings)
+
+
+def test_tum_poses_interpolated_at_frame_stamps(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    stamps = 10 + 0.1 * np.arange(5)
+    for k, t in enumerate(stamps):
+        write_ply(src / f"{t:.6f}.ply", cloud(30, k))
+    pose_t = np.array([9.95, 10.45])
+    poses = np.tile(np.eye(4), (2, 1, 1))
+    poses[1, :3, 3] = [5, 0, 0]
+    write_tum(tmp_path / "gt.txt", pose_t, poses)
+    import_log(src, tmp_path / "log", poses=tmp_path / "gt.txt", session_id="s1", role="run")
+    s = Log(tmp_path / "log").session("s1")
+    assert s.role == "run"
+    np.testing.assert_allclose(s.poses()[:, 0, 3], (stamps - 9.95) / 0.5 * 5, atol=1e-6)
+
+
+def test_absolute_and_integer_point_times_become_relative(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    t0 = 1700000000.25
+    f = cloud(50, 0, time=False)
+    rel = np.linspace(0, 0.099, 50)
+    write_ply(src / f"{t0:.6f}.ply", {**f, "timestamp": t0 + rel})  # absolute float64 seconds
+    g = cloud(50, 1, time=False)
+    write_ply(src / f"{t0 + 0.1:.6f}.ply", {**g, "t": (rel * 1e9).astype(np.uint32)})  # relative ns (Ouster)
+    import_log(src, tmp_path / "log")
+    s = Log(tmp_path / "log").session("src")
+    np.testing.assert_allclose(s.read_frame(0).time, rel, atol=1e-5)
+    np.testing.assert_allclose(s.read_frame(1).time, rel, atol=1e-6)
+
+
+def test_nan_points_dropped_and_counted_and_empty_frame_skipped(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    f = cloud(40, 0)
+    f["x"][:7] = np.nan
+    write_ply(src / "1.000000.ply", f)
+    g = cloud(10, 1)
+    g["z"][:] = np.nan
+    write_ply(src / "1.100000.ply", g)
+    write_ply(src / "1.200000.ply", cloud(10, 2))
+    (summary,) = import_log(src, tmp_path / "log")
+    assert (summary.written, summary.empty, summary.dropped) == (2, 1, 7)
+    assert any("1.100000.ply" in w and "no finite point" in w for w in summary.warnings)
+    s = Log(tmp_path / "log").session("src")
+    assert len(s) == 2
+    assert_frame_matches(s.read_frame(0), f, keep=np.arange(40) >= 7)
+
+
+def test_utin3d_runs_become_sessions(tmp_path):
+    root = tmp_path / "utin3d"
+    runs = ["2020-10-02_17-02-09", "2020-10-14_18-50-06"]
+    for r, run in enumerate(runs):
+        d = root / "runs" / run / "velodyne_frames"
+        d.mkdir(parents=True)
+        for k in range(3):
+            f = cloud(100, 10 * r + k)
+            f["time"] = f["time"].astype(np.float64)
+            write_ply(d / f"{1601650929.0 + r * 1e6 + 0.1 * k:.6f}.ply", f)
+    assert detect_format(root) == "utin3d"
+    assert main(["import", str(root), str(tmp_path / "log")]) == 0
+    log = Log(tmp_path / "log")
+    assert log.session_ids() == runs
+    assert [s.role for s in log.sessions()] == ["map", "run"]
+    assert log.map_session().id == runs[0]
+    assert all(len(s) == 3 and s.meta["format"] == "utin3d" for s in log.sessions())
+    # a later run added to the same log is a run: the log already has its map
+    more = tmp_path / "more" / "runs" / "2021-01-01_00-00-00" / "velodyne_frames"
+    more.mkdir(parents=True)
+    write_ply(more / "5.000000.ply", cloud(10, 99))
+    assert main(["import", str(tmp_path / "more"), str(tmp_path / "log"), "--format", "utin3d"]) == 0
+    assert Log(tmp_path / "log").session("2021-01-01_00-00-00").role == "run"
+
+
+def test_interrupted_import_resumes_and_session_appears_whole(tmp_path, monkeypatch):
+    import sogm.datasets.importers.files as files
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(5):
+        write_ply(src / f"{2 + 0.1 * k:.6f}.ply", cloud(50, k))
+    real, calls = files.read_points_file, []
+
+    def flaky(path):
+        calls.append(path)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(path)
+
+    monkeypatch.setattr(files, "read_points_file", flaky)
+    out = tmp_path / "log"
+    assert main(["import", str(src), str(out)]) == 130
+    assert not (out / "sessions" / "src").exists()  # no half session
+    assert len(list((out / ".import" / "src" / "frames").glob("*.ply"))) == 3
+    monkeypatch.setattr(files, "read_points_file", real)
+    (summary,) = import_log(src, out)
+    assert (summary.already, summary.written) == (3, 2)
+    assert len(Log(out).session("src")) == 5 and not (out / ".import").exists()
+    (again,) = import_log(src, out)  # rerun of a finished import: nothing new, role kept
+    assert (again.already, again.written) == (5, 0)
+    assert Log(out).session("src").role == "map"
+
+
+def test_cli_prints_what_it_read_and_wrote(tmp_path, capsys):
+    src = tmp_path / "src"
+    src.mkdir()
+    write_ply(src / "3.000000.ply", cloud(25, 0, time=False, ring=False, intensity=False))
+    assert main(["import", str(src), str(tmp_path / "log"), "--session-id", "bare"]) == 0
+    out = capsys.readouterr().out
+    assert "read " in out and "1 frames" in out and "wrote " in out and "fields x y z," in out
+    f = Log(tmp_path / "log").session("bare").read_frame(0)
+    assert f.time is None and f.ring is None and f.intensity is None and len(f) == 25

@@ -1,0 +1,150 @@
+"""Samples: merged input frames, targets in the same frame, augmentation that moves both alike, sampler, collate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from synthetic_sogm_log import make_log, people_positions, robot_pose
+
+from sogm.config import GridConfig
+from sogm.datasets.samples import (AugmentConfig, SOGMDataset, collate_sogm, dynamic_weighted_sampler,
+                                   transform_grids)
+from sogm.errors import SogmError
+from sogm.labels import Label
+
+GRID = GridConfig()
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    return make_log(tmp_path_factory.mktemp("samples") / "log", sessions=2, frames=16, empty_sessions=(1,))
+
+
+@pytest.fixture(scope="module")
+def dataset(log):
+    return SOGMDataset([log], source="gt", grid=GRID)
+
+
+def cells_of(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    half = GRID.size // 2
+    return np.round(points[:, 1] / GRID.dl).astype(int) + half, np.round(points[:, 0] / GRID.dl).astype(int) + half
+
+
+def test_item_fields(dataset):
+    assert len(dataset) == 2 * (16 - 2)  # the first two frames of each session lack inputs
+    item = dataset[0]
+    n = len(item["points"])
+    assert item["points"].shape == (n, 3) and item["points"].dtype == torch.float32
+    assert item["features"].shape == (n, 3) and torch.equal(item["features"].sum(1), torch.ones(n))
+    assert item["labels3d"].shape == (n,) and item["labels3d"].dtype == torch.int64
+    assert set(item["labels3d"].unique().tolist()) <= {int(lab) for lab in Label}
+    assert item["sogm"].shape == (41, 3, 95, 95) and item["future_valid"].shape == (41,)
+    assert item["future_valid"].dtype == torch.bool
+    assert torch.hypot(item["points"][:, 0], item["points"][:, 1]).max() < GRID.radius
+    assert item["meta"] == {"log": str(dataset.logs[0].root), "session": "s00", "frame": 2,
+                            "stamp": pytest.approx(0.2)}
+    assert all((item["features"][:, f] > 0).any() for f in range(3))
+
+
+def test_frames_are_merged_in_the_current_sensor_frame(dataset):
+    item = dataset[3]  # frame 5 of s00
+    t = item["meta"]["stamp"]
+    inv = np.linalg.inv(robot_pose(t))
+    pts, lab = item["points"].numpy(), item["labels3d"].numpy()
+    frame = item["features"].argmax(1).numpy()
+    pillar = np.array([2.0, 1.0]) @ inv[:2, :2].T + inv[:2, 3]
+    for f in range(3):  # the pillar's points of every input frame sit on the same circle
+        p = pts[(lab == Label.PERMANENT) & (frame == f)]
+        d = np.linalg.norm(p[:, :2] - pillar, axis=1)
+        ring = d[d < 0.6]
+        assert len(ring) > 5 and np.abs(ring - 0.3).max() < 0.02
+    # a walking person moved by velocity * 0.2 s between the oldest and the current frame
+    people = people_positions(t) @ inv[:2, :2].T + inv[:2, 3]
+    dyn = lab == Label.DYNAMIC
+    now, old = pts[dyn & (frame == 2)], pts[dyn & (frame == 0)]
+    near_now = np.linalg.norm(now[:, None, :2] - people[None], axis=2).argmin(1)
+    assert np.allclose(now[near_now == 0, :2].mean(0), people[0], atol=0.1)
+    old_centre = old[np.linalg.norm(old[:, :2] - people[0] + np.array([1.2 * 0.2, 0.0]) @ inv[:2, :2].T,
+                                    axis=1) < 0.5, :2].mean(0)
+    assert np.linalg.norm(old_centre - people[0]) == pytest.approx(0.24, abs=0.08)
+
+
+def _dynamic_points_in_dynamic_cells(item) -> float:
+    pts, lab = item["points"].numpy(), item["labels3d"].numpy()
+    now = pts[(lab == Label.DYNAMIC) & (item["features"][:, 2] > 0).numpy()]
+    r, c = cells_of(now)
+    inside = (r >= 0) & (r < GRID.size) & (c >= 0) & (c < GRID.size)
+    r, c = r[inside], c[inside]
+    return float((item["sogm"][0, 2].numpy()[r, c] > 0).mean())
+
+
+def test_augmentation_moves_points_and_grids_alike(log, dataset):
+    aug = SOGMDataset([log], source="gt", grid=GRID, augment=True, seed=3)
+    plain_fraction = _dynamic_points_in_dynamic_cells(dataset[4])
+    assert plain_fraction > 0.9
+    for k in (4, 9):
+        item = aug[k]
+        assert _dynamic_points_in_dynamic_cells(item) > 0.8
+        assert not torch.allclose(item["points"][:10], dataset[k]["points"][:10])
+    # deterministic per (seed, epoch, index); a new epoch draws a new augmentation
+    assert torch.equal(aug[4]["points"], aug[4]["points"])
+    first = aug[4]["points"]
+    aug.set_epoch(1)
+    assert not torch.equal(first, aug[4]["points"])
+
+
+def test_identity_augmentation_changes_nothing(log, dataset):
+    none = AugmentConfig(rotate=False, flip_prob=0.0, scale=(1.0, 1.0), noise_std=0.0)
+    aug = SOGMDataset([log], source="gt", grid=GRID, augment=True, augment_config=none)
+    a, b = aug[5], dataset[5]
+    assert torch.equal(a["points"], b["points"])
+    assert torch.allclose(a["sogm"], b["sogm"], atol=2e-5)  # float32 resampling
+
+
+def test_transform_grids_rotates_a_quarter_turn_exactly():
+    g = torch.zeros(2, 95, 95)
+    g[:, 47, 60] = 1.0  # a cell at x = +13 cells, y = 0
+    rot = np.array([[0.0, -1.0], [1.0, 0.0]])  # +90 deg: (x, y) -> (-y, x)
+    out = transform_grids(g, rot, GRID)
+    assert out[:, 60, 47].min() == pytest.approx(1.0, abs=1e-5)  # now at x = 0, y = +13 cells
+    assert out.sum() == pytest.approx(2.0, abs=1e-4)
+
+
+def test_sampler_overweights_frames_with_people(dataset):
+    has = dataset.has_dynamic()
+    sessions = [sid for _, sid, _ in dataset.frame_ids()]
+    assert has[np.array(sessions) == "s00"].all() and not has[np.array(sessions) == "s01"].any()
+    sampler = dynamic_weighted_sampler(dataset, weight=20, num_samples=2000, seed=1)
+    drawn = np.array(list(sampler))
+    share = has[drawn].mean()
+    assert share == pytest.approx(20 / 21, abs=0.03)  # equal counts of frames with and without people
+    assert np.array_equal(drawn, np.array(list(dynamic_weighted_sampler(dataset, 20, 2000, seed=1))))
+
+
+def test_collate_stacks_without_pyramid(dataset):
+    items = [dataset[k] for k in (0, 1, 20)]
+    batch = collate_sogm(items, pyramid=False)
+    n = sum(len(i["points"]) for i in items)
+    assert batch["points"].shape == (n, 3) and batch["features"].shape == (n, 3) and batch["labels3d"].shape == (n,)
+    assert batch["lengths"].tolist() == [len(i["points"]) for i in items]
+    assert batch["sogm"].shape == (3, 41, 3, 95, 95) and batch["future_valid"].shape == (3, 41)
+    assert [m["session"] for m in batch["meta"]] == ["s00", "s00", "s01"]
+    loader = torch.utils.data.DataLoader(dataset, batch_size=4, collate_fn=lambda s: collate_sogm(s, pyramid=False))
+    assert next(iter(loader))["sogm"].shape[0] == 4
+
+
+def test_sessions_filter_and_errors(log, tmp_path):
+    only = SOGMDataset([log], source="gt", sessions=["s01"])
+    assert {sid for _, sid, _ in only.frame_ids()} == {"s01"}
+    with pytest.raises(SogmError, match="not found"):
+        SOGMDataset([log], source="gt", sessions=["zz"])
+    with pytest.raises(SogmError, match="no usable frames"):
+        SOGMDataset([log], source="annotation")  # no annotation in the synthetic log
+    with pytest.raises(SogmError, match="no usable frames"):  # 16 frames never hold a 4 s future
+        SOGMDataset([log], source="gt", sessions=["s00"], full_future_only=True)
+    short = GridConfig(n_future=5)
+    full = SOGMDataset([make_log(tmp_path / "log", sessions=1, frames=10)], source="gt", grid=short,
+                       full_future_only=True)
+    assert [i for _, _, i in full.frame_ids()] == [2, 3, 4]  # frames 0, 1 lack inputs; 5.. lack a full future
+    assert all(full[k]["future_valid"].all() and full[k]["sogm"].shape[0] == 6 for k in range(len(full)))

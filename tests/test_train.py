@@ -1,0 +1,166 @@
+"""Training: the resumable weighted sampler, streaming validation AP, and exact resume of a tiny run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import average_precision_score
+from synthetic_sogm_log import make_log
+
+from sogm.config import GridConfig
+from sogm.errors import SogmError
+from sogm.train import WeightedEpochSampler, train
+from sogm.unet2d.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
+from sogm.unet2d.validation import StreamingSOGMMetrics
+
+GRID = GridConfig(radius=2.0, n_future=10)  # 23 x 23 cells, 11 steps
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors run faster on one thread than on two contended ones (and the sums stay bitwise stable)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_config(**train) -> SOGMConfig:
+    return SOGMConfig(
+        preset="test", grid=GRID,
+        backbone=BackboneConfig(first_features=8, num_layers=2, first_dl=0.24),
+        net2d=Net2DConfig(channels=(8, 8, 16), prop_channels=8, prop_blocks=1, bottleneck_ratio=2),
+        train=TrainConfig(**({"epochs": 2, "steps_per_epoch": 2, "batch_size": 2, "val_batches": 1,
+                              "log_every": 1} | train)))
+
+
+class _Pyr:
+    def __init__(self, points, lengths):
+        self.points, self.lengths = [points], [lengths]
+
+    def to(self, device):
+        return _Pyr(self.points[0].to(device), self.lengths[0].to(device))
+
+
+class _PointMLP(torch.nn.Module):
+    def __init__(self, *a, **k):
+        super().__init__()
+        self.out_channels = 8
+        self.mlp = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.LeakyReLU(0.1))
+        self.head = torch.nn.Linear(8, 4)
+
+    def forward(self, features, pyramid):
+        x = self.mlp(torch.cat([features, pyramid.points[0]], 1))
+        return x, self.head(x)
+
+
+@pytest.fixture(autouse=True)
+def fake_kpconv(monkeypatch):
+    import functools
+
+    import sogm.datasets.samples as samples
+    import sogm.train as train_mod
+    import sogm.unet2d.network as network
+
+    def collate(config):
+        def f(s):
+            b = samples.collate_sogm(s, pyramid=False)
+            b["pyramid"] = _Pyr(b["points"], b["lengths"])
+            return b
+        return f
+    monkeypatch.setattr(train_mod, "make_collate", collate)
+    monkeypatch.setattr(network, "build_backbone", lambda config: _PointMLP())
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    return make_log(tmp_path_factory.mktemp("train") / "log", sessions=2, frames=8)
+
+
+def test_sampler_is_seeded_split_between_ranks_and_resumable():
+    w = torch.tensor([1.0, 1.0, 3.0, 1.0])
+    one = WeightedEpochSampler(w, 8, seed=3)
+    one.set_epoch(2)
+    full = list(one)
+    again = WeightedEpochSampler(w, 8, seed=3)
+    again.set_epoch(2)
+    assert list(again) == full and len(full) == 8
+    again.set_epoch(3)
+    assert list(again) != full
+    ranks = [WeightedEpochSampler(w, 4, seed=3, rank=r, world_size=2) for r in range(2)]
+    for r in ranks:
+        r.set_epoch(2)
+    shares = [list(r) for r in ranks]
+    assert sorted(shares[0] + shares[1]) == sorted(full)  # the two ranks split one global draw
+    assert shares[0] == full[0::2]
+    ranks[1].set_epoch(2, start=3)
+    assert list(ranks[1]) == shares[1][3:] and len(ranks[1]) == 1
+    many = WeightedEpochSampler(w, 6000, seed=0)
+    assert abs(np.bincount(list(many), minlength=4)[2] / 6000 - 0.5) < 0.03  # drawn in proportion to its weight
+    with pytest.raises(SogmError):
+        WeightedEpochSampler(torch.zeros(3), 4)
+
+
+def test_streaming_ap_matches_sklearn():
+    g = torch.Generator().manual_seed(0)
+    target = (torch.rand(3, 11, 3, 20, 20, generator=g) > 0.9).float() * 0.5
+    probs = (0.6 * target + 0.5 * torch.rand(target.shape, generator=g)).clamp(0, 1)
+    valid = torch.ones(3, 11, dtype=torch.bool)
+    valid[2, 10] = False
+    m = StreamingSOGMMetrics(GRID, horizons=(0.5, 1.0))
+    m.update(probs[:2], target[:2], valid[:2])
+    m.update(probs[2:], target[2:], valid[2:])
+    out = m.compute()
+    for step, name in ((5, "0.5s"), (10, "1s")):
+        keep = valid[:, step]
+        y = (target[keep, step, 2] > 0.01).flatten().numpy()
+        p = probs[keep, step, 2].flatten().numpy()
+        assert abs(out[f"dyn_ap_{name}"] - average_precision_score(y, p)) < 0.02
+        inter = (probs[keep, step, 2] * target[keep, step, 2]).sum()
+        siou = inter / (probs[keep, step, 2].sum() + target[keep, step, 2].sum() - inter)
+        assert abs(out[f"dyn_siou_{name}"] - siou.item()) < 1e-6
+
+
+def weights(run) -> dict:
+    return torch.load(run / "checkpoints" / "last.pt", weights_only=False)["model"]
+
+
+def test_resume_continues_exactly(log, tmp_path):
+    cfg = tiny_config()
+    kw = dict(source="gt", seed=5, progress=False)
+    a = train([log.root], tmp_path / "a", cfg, **kw)
+    assert a["global_step"] == 4 and a["stopped"] == "finished"
+    # interrupted mid-epoch (step 3 of 4), then resumed
+    b1 = train([log.root], tmp_path / "b", cfg, max_steps=3, **kw)
+    assert b1["global_step"] == 3 and b1["stopped"] == "max_steps"
+    with pytest.raises(SogmError, match="resume"):
+        train([log.root], tmp_path / "b", cfg, **kw)
+    b2 = train([log.root], tmp_path / "b", resume=True, **kw)
+    assert b2["global_step"] == 4
+    wa, wb = weights(tmp_path / "a"), weights(tmp_path / "b")
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa), "resumed weights differ from the uninterrupted run"
+    # a different seed gives different weights (the comparison above can fail)
+    c = train([log.root], tmp_path / "c", cfg, **{**kw, "seed": 6})
+    wc = weights(tmp_path / "c")
+    assert c["global_step"] == 4 and not all(torch.equal(wa[k], wc[k]) for k in wa)
+
+    run = tmp_path / "b"
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    train_steps = [x["step"] for x in lines if "train/total" in x]
+    assert train_steps == [1, 2, 3, 4]  # no step logged twice across the resume
+    val = [x for x in lines if "val/total" in x]
+    assert len(val) == 2 and all(np.isfinite(x["val/total"]) for x in val)
+    assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
+    assert SOGMConfig.from_dict(json.loads((run / "config.json").read_text())) == cfg
+    assert (run / "checkpoints" / "best.pt").exists()
+
+
+def test_train_rejects_bad_input(log, tmp_path):
+    with pytest.raises(SogmError, match="nosuch"):
+        train([log.root], tmp_path / "x", tiny_config(), source="gt", val_sessions=["nosuch"], progress=False)
+    with pytest.raises(SogmError, match="config.json"):
+        train([log.root], tmp_path / "y", source="gt", resume=True, progress=False)

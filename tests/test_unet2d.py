@@ -1,0 +1,190 @@
+"""The 2D half of the network: projection, U-Net, propagation, SOGMNet shapes, the loss and the configs."""
+
+from __future__ import annotations
+
+import copy
+import json
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import nn
+
+from sogm.config import GridConfig
+from sogm.errors import SogmError
+from sogm.unet2d import (SOGMConfig, SOGMLoss, SOGMNet, UNet2D, merged_target, preset, project_max,
+                         propagation_mask)
+from sogm.unet2d.config import LossConfig, Net2DConfig
+from sogm.unet2d.unet import fold_batchnorm
+
+GRID = GridConfig(radius=1.0, n_future=4)  # 11 x 11 cells, 5 steps
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors run faster on one thread than on two contended ones."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+class PointMLP(nn.Module):
+    """Test fixture with the KP-FCNN forward contract: a per-point MLP over features and coordinates."""
+
+    def __init__(self, c_in: int = 3, out_channels: int = 8, num_classes: int = 4):
+        super().__init__()
+        self.out_channels = out_channels
+        self.mlp = nn.Sequential(nn.Linear(c_in + 3, out_channels), nn.LeakyReLU(0.1))
+        self.head = nn.Linear(out_channels, num_classes)
+
+    def forward(self, features, pyramid):
+        x = self.mlp(torch.cat([features, pyramid.points[0]], 1))
+        return x, self.head(x)
+
+
+def tiny_config(**net2d) -> SOGMConfig:
+    n2 = dict(channels=(8, 8, 16), prop_channels=8, prop_blocks=1, bottleneck_ratio=2) | net2d
+    return SOGMConfig(preset="test", grid=GRID, net2d=Net2DConfig(**n2))
+
+
+def random_batch(n=(40, 30), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.tensor(n)
+    pts = (torch.rand(int(lengths.sum()), 3, generator=g) - 0.5) * 2 * GRID.half_extent * 1.2
+    feats = nn.functional.one_hot(torch.randint(0, 3, (len(pts),), generator=g), 3).float()
+    return feats, SimpleNamespace(points=[pts], lengths=[lengths])
+
+
+def test_projection_max_per_cell_and_batch():
+    dl, h = GRID.dl, GRID.size
+    pts = torch.tensor([[0.0, 0.0, 0], [0.01, -0.01, 1], [dl, 2 * dl, 0], [5.0, 0, 0], [0.0, 0.0, 0]])
+    feats = torch.tensor([[-3.0, 1.0], [-2.0, 0.5], [4.0, 4.0], [9.0, 9.0], [7.0, -1.0]], requires_grad=True)
+    out = project_max(feats, pts, torch.tensor([4, 1]), GRID)
+    assert out.shape == (2, 2, h, h)
+    c = h // 2
+    # sample 0: centre cell holds the max of points 0 and 1 (negative maxima survive); (r, c) = (y, x) cells
+    assert out[0, :, c, c].tolist() == [-2.0, 1.0]
+    assert out[0, :, c + 2, c + 1].tolist() == [4.0, 4.0]
+    # point 3 is outside the grid and dropped; sample 1 has only point 4
+    assert out[1, :, c, c].tolist() == [7.0, -1.0]
+    assert (out != 0).sum() == 6
+    out.sum().backward()
+    # the gradient goes to the arg-max point of each cell and channel only
+    assert feats.grad.tolist() == [[0, 1], [1, 0], [1, 1], [0, 0], [1, 1]]
+
+
+def test_unet_keeps_odd_sizes_and_folds_batchnorm():
+    net = UNet2D(5, (8, 12, 16), blocks=2, ratio=2)
+    assert net(torch.randn(2, 5, 95, 95)).shape == (2, 8, 95, 95)
+    x = torch.randn(1, 5, 11, 11)
+    net(x)  # one training step of BatchNorm statistics, so that folding has something to fold
+    net.eval()
+    with torch.no_grad():
+        ref = net(x)
+        folded = fold_batchnorm(copy.deepcopy(net))
+        assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
+        assert ref.shape == (1, 8, 11, 11) and torch.allclose(folded(x), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_sogmnet_shapes_and_gradients(shared):
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(shared_propagation=shared), backbone=PointMLP())
+    feats, pyr = random_batch()
+    out = net(feats, pyr)
+    h = GRID.size
+    assert out.sogm.shape == (2, GRID.n_steps, 3, h, h)
+    assert out.merged.shape == (2, 3, h, h)
+    assert out.logits3d.shape == (len(feats), 4)
+    assert len(net.propagation.blocks) == (1 if shared else GRID.n_future)
+    assert len(net.propagation.heads) == GRID.n_future
+    out.sogm[:, -1].sum().backward()
+    assert net.backbone.mlp[0].weight.grad.abs().sum() > 0  # the last horizon reaches the 3D backbone
+
+
+def test_merged_target_and_mask():
+    sogm = torch.zeros(1, 3, 3, 4, 4)
+    sogm[0, :, 0, 0, 0] = 1.0  # permanent
+    sogm[0, 1, 2, 1, 1] = 0.3  # dynamic at step 1
+    sogm[0, 2, 2, 2, 2] = 0.5  # dynamic at step 2, which is past the end of the log
+    valid = torch.tensor([[True, True, False]])
+    m = merged_target(sogm, valid)
+    assert m[0, 0, 0, 0] == 1 and m[0, 2, 1, 1] == 0.3 and m[0, 2, 2, 2] == 0
+
+    cfg = LossConfig(neg_ratio=0.5)
+    target = torch.zeros(4, 5, 3, 40, 40)
+    target[:, :, :, :10, :10] = 1.0  # 100 positives per plane
+    logits = torch.full_like(target, -10.0)
+    logits[:, :, :, 30, 30] = 5.0  # one predicted positive per plane
+    mask = propagation_mask(logits, target, cfg, torch.Generator().manual_seed(0))
+    assert mask[..., :10, :10].all() and mask[..., 30, 30].all()
+    n_neg = mask.sum() - (target > 0).sum() - 4 * 5 * 3
+    assert abs(n_neg.item() / (0.5 * (target > 0).sum().item()) - 1) < 0.1
+
+
+def test_loss_terms_weights_and_ignore():
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(), backbone=PointMLP())
+    feats, pyr = random_batch()
+    out = net(feats, pyr)
+    h = GRID.size
+    sogm = torch.zeros(2, GRID.n_steps, 3, h, h)
+    sogm[:, :, 2, 3, 3] = 1.0
+    valid = torch.ones(2, GRID.n_steps, dtype=torch.bool)
+    labels = torch.randint(0, 5, (len(feats),))
+    g = lambda: torch.Generator().manual_seed(1)  # noqa: E731
+    terms = SOGMLoss(LossConfig())(out, labels, sogm, valid, g())
+    assert all(torch.isfinite(v) for v in terms.values())
+    no_prop = SOGMLoss(LossConfig(w_prop=0.0))(out, labels, sogm, valid, g())
+    assert torch.isclose(terms["total"] - no_prop["total"], 50 * terms["bce_prop"])
+    # uncertain points do not count: the 3D term is the cross-entropy over the labelled points alone
+    keep = labels > 0
+    expected = nn.functional.cross_entropy(out.logits3d[keep], labels[keep] - 1)
+    assert torch.isclose(terms["ce3d"], expected)
+    all_uncertain = SOGMLoss(LossConfig())(out, torch.zeros_like(labels), sogm, valid, g())
+    assert all_uncertain["ce3d"] == 0
+    # invalid future steps leave the propagation loss out
+    none_valid = SOGMLoss(LossConfig())(out, labels, sogm, torch.zeros_like(valid), g())
+    assert none_valid["bce_prop"] == 0
+
+
+def test_tiny_net_fits_one_sample():
+    """The whole stack learns: a moving blob's future is fitted on one sample."""
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(), backbone=PointMLP())
+    feats, pyr = random_batch((60, 60))
+    h = GRID.size
+    sogm = torch.zeros(2, GRID.n_steps, 3, h, h)
+    for t in range(GRID.n_steps):
+        sogm[:, t, 2, 5, 2 + t] = 1.0
+    sogm[:, :, 0, 0, :] = 1.0
+    valid = torch.ones(2, GRID.n_steps, dtype=torch.bool)
+    labels = torch.randint(1, 5, (len(feats),))
+    loss_fn = SOGMLoss(LossConfig())
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = None
+    for step in range(60):
+        terms = loss_fn(net(feats, pyr), labels, sogm, valid, torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        terms["total"].backward()
+        opt.step()
+        first = first if first is not None else terms["total"].item()
+    assert terms["total"].item() < 0.2 * first
+    with torch.no_grad():  # train-mode BatchNorm: 60 steps are too few for running stats at momentum 0.02
+        p = torch.sigmoid(net(feats, pyr).sogm)
+    assert p[0, 3, 2, 5, 5] > 0.5 and p[0, 3, 2, 5, 9] < 0.5
+
+
+def test_config_presets_round_trip():
+    for name in ("paper", "small"):
+        c = preset(name)
+        assert SOGMConfig.from_dict(json.loads(json.dumps(c.to_dict()))) == c
+    p = preset("paper")
+    assert p.net2d.channels == (128, 256, 512) and p.backbone.first_features == 128 and not p.net2d.shared_propagation
+    assert p.train.momentum == 0.98 and p.loss.w_prop == 50
+    with pytest.raises(SogmError):
+        preset("huge")
+    with pytest.raises(SogmError, match="bogus"):
+        SOGMConfig.from_dict({"train": {"bogus": 1}})
+    assert preset("small").replace(train={"epochs": 3}).train.epochs == 3
