@@ -70,16 +70,15 @@ def main() -> None:
     planner = SpatiotemporalPlanner(cfg)
     t_risk, maps = timed(lambda: compute_risk(sogm), args.repeats)
     blocked = binary_dilation(maps.static_occ >= 0.5, structure=disc_footprint(0.3, 0.12))
-    t_ctg, terminal = timed(lambda: cost_to_go(maps.static, goal, blocked), args.repeats)
-    risk = maps.risk
-    t_plan, path = timed(lambda: planner.plan(risk, terminal, blocked=blocked), args.repeats)
+    t_ctg, terminal = timed(lambda: cost_to_go(maps.static, goal, blocked, weight=cfg.w_static), args.repeats)
+    t_plan, path = timed(lambda: planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked), args.repeats)
     t_astar, p2 = timed(lambda: astar_2d(maps.static, (h // 2, h // 2), goal, blocked), args.repeats)
     t0 = time.perf_counter()
-    ref = heap_dijkstra(planner, risk, terminal, blocked=blocked)
+    ref = heap_dijkstra(planner, maps.dynamic, terminal, maps.static, blocked=blocked)
     t_heap = time.perf_counter() - t0
     full = t_risk + t_ctg + t_plan
 
-    print(f"grid {risk.shape[1]}x{risk.shape[2]}x{risk.shape[0]} (dl 0.12 m, dt 0.1 s); lattice {cfg.n_steps} steps "
+    print(f"grid {h}x{h}x{sogm.shape[0]} (dl 0.12 m, dt 0.1 s); lattice {cfg.n_steps} steps "
           f"of {cfg.dt} s x {len(planner.moves)} moves (v_max {cfg.v_max} m/s); threads {args.threads}; "
           f"load {os.getloadavg()[0]:.2f}")
     print(f"risk maps              {t_risk * 1e3:7.1f} ms")

@@ -34,45 +34,44 @@ class SOGMMetrics:
         self.n_steps, self.channels, self.n_bins = n_steps, tuple(channels), n_bins
         self.threshold = positive_threshold
         t, c = n_steps, len(self.channels)
-        self.hist = torch.zeros(t * c * 2 * n_bins, dtype=torch.float64)  # [t, c, positive?, bin]
-        self.sq_err = torch.zeros(t, c, dtype=torch.float64)
-        self.n_pixels = torch.zeros(t, dtype=torch.float64)  # per step (same for every channel)
-        self.iou_sum = torch.zeros(t, c, dtype=torch.float64)
-        self.iou_frames = torch.zeros(t, c, dtype=torch.float64)
+        self.hist = np.zeros(t * c * 2 * n_bins, np.int64)  # [t, c, positive?, bin]
+        self.sq_err = np.zeros((t, c))
+        self.n_pixels = np.zeros(t)  # per step (the same for every channel)
+        self.iou_sum = np.zeros((t, c))
+        self.iou_frames = np.zeros((t, c))
         self.n_frames = 0
 
-    @torch.no_grad()
-    def update(self, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> None:
-        pred, target, valid = torch.as_tensor(pred), torch.as_tensor(target), torch.as_tensor(valid)
-        pred = pred.to(target.device, torch.float32).clamp(0, 1)
-        target = target.float()
+    def update(self, pred, target, valid) -> None:
+        """Accumulate a batch (torch tensors or numpy arrays, any device; the sums run in numpy on the CPU)."""
+        pred, target, valid = (_numpy(pred, np.float32), _numpy(target, np.float32), _numpy(valid, bool))
         b, t, c, h, w = target.shape
         if pred.shape != target.shape or valid.shape != (b, t) or t != self.n_steps or c != len(self.channels):
-            raise ValueError(f"pred {tuple(pred.shape)}, target {tuple(target.shape)}, valid {tuple(valid.shape)} "
+            raise ValueError(f"pred {pred.shape}, target {target.shape}, valid {valid.shape} "
                              f"do not fit {self.n_steps} steps x {len(self.channels)} channels")
-        valid = valid.to(target.device, torch.bool)
-        pos = target > self.threshold
-        # histogram of (step, channel, positive, bin) over valid pixels
-        bins = (pred * self.n_bins).long().clamp_(max=self.n_bins - 1)
-        step_ch = (torch.arange(t, device=pred.device)[:, None] * c + torch.arange(c, device=pred.device))
-        flat = (step_ch[None, :, :, None, None] * 2 + pos.long()) * self.n_bins + bins
-        flat = flat[valid]  # (n_valid, C, H, W)
-        self.hist += torch.bincount(flat.reshape(-1), minlength=self.hist.numel()).double().cpu()
-        vmask = valid[:, :, None].double()
-        self.sq_err += (((pred - target) ** 2).sum((-1, -2)).double() * vmask).sum(0).cpu()
-        self.n_pixels += (valid.double() * h * w).sum(0).cpu()
-        posf = pos.float()
-        inter = (pred * posf).sum((-1, -2)).double()
-        union = pred.sum((-1, -2)).double() + posf.sum((-1, -2)).double() - inter
-        has = (posf.sum((-1, -2)) > 0) & valid[:, :, None]
-        self.iou_sum += torch.where(has, inter / union.clamp(min=1e-12), torch.zeros_like(inter)).sum(0).cpu()
-        self.iou_frames += has.double().sum(0).cpu()
+        step = np.nonzero(valid)[1]  # (n,) the step of every valid (frame, step) plane
+        p = np.clip(pred[valid], 0, 1)  # (n, C, H, W)
+        y = target[valid]
+        pos = y > self.threshold
+        # one histogram over (step, channel, positive, bin): a flat int32 key per pixel, one bincount
+        key = (p * self.n_bins).astype(np.int32)
+        np.minimum(key, self.n_bins - 1, out=key)
+        key += pos.astype(np.int32) * self.n_bins
+        key += (((step[:, None] * c + np.arange(c)) * 2 * self.n_bins).astype(np.int32))[:, :, None, None]
+        self.hist += np.bincount(key.ravel(), minlength=len(self.hist))
+        np.add.at(self.sq_err, step, np.square(p - y).sum((2, 3), dtype=np.float64))
+        np.add.at(self.n_pixels, step, float(h * w))
+        inter = (p * pos).sum((2, 3), dtype=np.float64)
+        n_pos = pos.sum((2, 3))
+        union = p.sum((2, 3), dtype=np.float64) + n_pos - inter
+        has = n_pos > 0  # frames with an empty target are skipped (Waymo)
+        np.add.at(self.iou_sum, step, np.where(has, inter / np.maximum(union, 1e-12), 0.0))
+        np.add.at(self.iou_frames, step, has.astype(np.float64))
         self.n_frames += b
 
     def compute(self) -> dict:
         """-> {channel: {metric: [value per step] (NaN where undefined), "n_positive": [...]}}."""
         t, c = self.n_steps, len(self.channels)
-        hist = self.hist.view(t, c, 2, self.n_bins).numpy()
+        hist = self.hist.reshape(t, c, 2, self.n_bins).astype(np.float64)
         neg, pos = hist[:, :, 0, ::-1], hist[:, :, 1, ::-1]  # highest score first
         tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
         n_pos = tp[..., -1]
@@ -82,13 +81,19 @@ class SOGMMetrics:
             ap = (np.diff(np.concatenate([np.zeros((t, c, 1)), tp], -1), axis=-1) * precision).sum(-1) / n_pos
             f1 = np.where(precision + recall > 0, 2 * precision * recall / (precision + recall), 0.0).max(-1)
             f1 = np.where(n_pos > 0, f1, np.nan)
-            mse = (self.sq_err / self.n_pixels[:, None]).numpy()
-            iou = (self.iou_sum / self.iou_frames).numpy()
+            mse = self.sq_err / self.n_pixels[:, None]
+            iou = self.iou_sum / self.iou_frames
         out = {}
         for k, name in enumerate(self.channels):
             out[name] = {"ap": ap[:, k].tolist(), "soft_iou": iou[:, k].tolist(), "best_f1": f1[:, k].tolist(),
                          "mse": mse[:, k].tolist(), "n_positive": n_pos[:, k].astype(int).tolist()}
         return out
+
+
+def _numpy(x, dtype) -> np.ndarray:
+    if torch.is_tensor(x):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=dtype)
 
 
 def summarise(per_step: list[float], dt: float = 0.1) -> dict:

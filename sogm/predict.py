@@ -22,6 +22,7 @@ import torch
 from sogm.errors import SogmError
 from sogm.unet2d.config import SOGMConfig
 from sogm.unet2d.network import SOGMNet
+from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
 
@@ -80,7 +81,7 @@ class Predictor:
 
     def __init__(self, model: SOGMNet, device: torch.device | str | None = None):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-        self.model = model.to(self.device).eval()
+        self.model = fold_batchnorm(model.to(self.device).eval())
         self.config: SOGMConfig = model.config
         self.last_latency: dict[str, float] = {}
 

@@ -201,9 +201,9 @@ def make_optimizer(model: torch.nn.Module, config: SOGMConfig) -> torch.optim.Op
     raise SogmError(f"unknown optimizer {t.optimizer!r} (have: sgd, adamw)")
 
 
-def loss_generator(seed: int, step: int, rank: int) -> torch.Generator:
+def loss_generator(seed: int, step: int, rank: int, device: torch.device) -> torch.Generator:
     """The random negatives of one step, independent of everything that ran before (exact resume)."""
-    return torch.Generator().manual_seed(((seed * 1_000_003 + step) * 101 + rank) % (2**63))
+    return torch.Generator(device).manual_seed(((seed * 1_000_003 + step) * 101 + rank) % (2**63))
 
 
 def forward_loss(model, loss_fn, batch, amp: tuple[bool, torch.dtype], generator) -> dict:
@@ -223,6 +223,7 @@ def validate(model, loss_fn, dataset, collate, config: SOGMConfig, d: Dist, devi
     """Mean loss terms and dynamic-channel AP / soft-IoU at 1, 2, 3, 4 s over (at most val_batches) batches."""
     from sogm.unet2d.validation import StreamingSOGMMetrics
 
+    model = unwrap(model)  # no gradient sync needed, and ranks may run different numbers of batches
     model.eval()
     bs = config.train.batch_size
     n_batches = min(config.train.val_batches, math.ceil(len(dataset) / bs))
@@ -234,7 +235,7 @@ def validate(model, loss_fn, dataset, collate, config: SOGMConfig, d: Dist, devi
     metrics = StreamingSOGMMetrics(config.grid)
     for i, batch in enumerate(loader):
         batch = to_device(batch, device)
-        terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, -1 - i, d.rank))
+        terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, -1 - i, d.rank, device))
         values = torch.stack([terms[k].detach().float() for k in LOSS_KEYS])
         sums = values if sums is None else sums + values
         count += 1
@@ -296,6 +297,10 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         if not config_path.exists():
             raise SogmError("cannot resume: the run has no config.json", run)
         config = SOGMConfig.from_dict(json.loads(config_path.read_text()), config_path)
+        info_path = run / "run.json"
+        if info_path.exists():  # continue with the run's own seed, labels and split, whatever the command line says
+            info = json.loads(info_path.read_text())
+            seed, source, val_sessions = info["seed"], info["source"], info["val_sessions"]
     elif config is None:
         config = preset("small")
     if epochs is not None and epochs != config.train.epochs:  # extending a run does not change its past
@@ -319,8 +324,12 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     random.seed(seed)
     # the inputs are subsampled at the backbone's first cell, so they are the pyramid's level 0
     data_kw = dict(source=source, grid=config.grid, seed=seed, input_dl=config.backbone.first_dl)
+    if d.enabled and not d.main:
+        dist.barrier()  # rank 0 builds the SOGM label caches first, so processes never race on them
     train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
     val_ds = SOGMDataset(logs, augment=False, sessions=val_ids, **data_kw) if val_ids else None
+    if d.enabled and d.main:
+        dist.barrier()
     collate = make_collate(config)
     sampler = WeightedEpochSampler(sample_weights(train_ds, t.dynamic_weight), t.steps_per_epoch * t.batch_size,
                                    seed, d.rank, d.world_size)
@@ -334,7 +343,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     scaler = torch.amp.GradScaler(dev.type, enabled=amp[0] and amp[1] == torch.float16)
     loss_fn = SOGMLoss(config.loss)
 
-    epoch, step_in_epoch, global_step, best = 0, 0, 0, math.inf
+    epoch, step_in_epoch, global_step, best, elapsed_before = 0, 0, 0, math.inf, 0.0
     if resume:
         ck = load_checkpoint(run / "checkpoints" / "last.pt", dev)
         model.load_state_dict(ck["model"])
@@ -342,6 +351,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         scheduler.load_state_dict(ck["scheduler"])
         scaler.load_state_dict(ck["scaler"])
         epoch, step_in_epoch, global_step, best = ck["epoch"], ck["step_in_epoch"], ck["global_step"], ck["best"]
+        elapsed_before = ck.get("elapsed_s", 0.0)
         set_rng_states(ck["rng"][d.rank] if d.rank < len(ck["rng"]) else ck["rng"][0])
         if ck.get("world_size", 1) != d.world_size:
             raise SogmError(f"checkpoint was written by {ck.get('world_size', 1)} processes, resuming with "
@@ -365,6 +375,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                             optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
                             scaler=scaler.state_dict(), epoch=epoch, step_in_epoch=step_in_epoch,
                             global_step=global_step, best=best, rng=rngs, world_size=d.world_size,
+                            elapsed_s=elapsed_before + time.monotonic() - t0,
                             config=config.to_dict())
 
     if d.main:
@@ -384,7 +395,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                    disable=not (progress and d.main), leave=False, dynamic_ncols=True)
         for batch in bar:
             batch = to_device(batch, dev)
-            terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, global_step, d.rank))
+            terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, global_step, d.rank, dev))
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(terms["total"]).backward()
             scaler.unscale_(optimizer)
@@ -400,7 +411,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                 metrics_log.log(global_step, epoch, {**{f"train/{k}": terms[k].item() for k in LOSS_KEYS},
                                                      "train/grad_norm": float(grad_norm),
                                                      "train/lr": optimizer.param_groups[0]["lr"],
-                                                     "time_s": time.monotonic() - t0})
+                                                     "time_s": elapsed_before + time.monotonic() - t0})
             out_of_time = deadline is not None and time.monotonic() > deadline
             if d.enabled:  # every rank must stop at the same step
                 out_of_time = bool(all_reduce_sum(torch.tensor([float(out_of_time)], device=dev), d).item())
@@ -411,7 +422,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         if stopped != "finished" and step_in_epoch < t.steps_per_epoch:
             checkpoint()  # mid-epoch: resume picks up at step_in_epoch
             break
-        values = {"train/epoch_time_s": time.monotonic() - t0}
+        values = {"time_s": elapsed_before + time.monotonic() - t0}
         if val_ds is not None:
             values.update(validate(model, loss_fn, val_ds, collate, config, d, dev, amp, seed))
         scheduler.step()
@@ -429,7 +440,13 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                   file=sys.stderr)
     metrics_log.close()
     summary = {"run": str(run), "stopped": stopped, "epoch": epoch, "global_step": global_step,
-               "best_val_total": best, "minutes": (time.monotonic() - t0) / 60}
+               "best_val_total": best, "minutes": (elapsed_before + time.monotonic() - t0) / 60,
+               "world_size": d.world_size}
+    if d.enabled:  # DDP keeps replicas identical; record the evidence
+        checksum = sum(p.detach().double().sum().item() for p in model.parameters())
+        sums = [None] * d.world_size
+        dist.all_gather_object(sums, checksum)
+        summary["rank_checksums"] = sums
     if d.main:
         write_json(run / "summary.json", summary)
         print(f"sogm train: {stopped} at epoch {epoch}, step {global_step} after {summary['minutes']:.1f} min; "

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.datasets.importers import import_log
 from sogm.datasets.importers.bags import write_bag
 from sogm.datasets.importers.files import write_kitti_bin
 from sogm.datasets.importers.pcd import write_pcd

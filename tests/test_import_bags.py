@@ -67,7 +67,8 @@ def test_organised_cloud_with_nan_padding_big_endian_and_ns_times(tmp_path):
     h, w = 4, 8
     rng = np.random.default_rng(3)
     fields = {"x": rng.normal(size=h * w), "y": rng.normal(size=h * w), "z": rng.normal(size=h * w),
-              "t": (np.arange(h * w) * 1000).astype(np.uint32), "reflectivity": rng.integers(0, 255, h * w).astype(np.uint16),
+              "t": (np.arange(h * w) * 1000).astype(np.uint32),
+              "reflectivity": rng.integers(0, 255, h * w).astype(np.uint16),
               "channel": np.repeat(np.arange(h), w).astype(np.uint8)}
     fields["x"][[0, 5, 9]] = np.nan  # no return
     bag = write_bag(tmp_path / "os.bag", "rosbag",

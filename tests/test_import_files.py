@@ -77,7 +77,8 @@ def write_compressed_pcd(path, fields: dict) -> None:
     raw = b"".join(np.ascontiguousarray(fields[k]).astype("<" + fields[k].dtype.str[1:]).tobytes() for k in names)
     comp = lzf_compress(raw)
     assert len(comp) < len(raw)  # the test data has repeats, so back-references are exercised
-    head = ["VERSION 0.7", "FIELDS " + " ".join(names), "SIZE " + " ".join(str(kinds[fields[k].dtype][1]) for k in names),
+    head = ["VERSION 0.7", "FIELDS " + " ".join(names),
+            "SIZE " + " ".join(str(kinds[fields[k].dtype][1]) for k in names),
             "TYPE " + " ".join(kinds[fields[k].dtype][0] for k in names), "COUNT " + " ".join("1" for _ in names),
             f"WIDTH {n}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {n}", "DATA binary_compressed"]
     path.write_bytes(("\n".join(head) + "\n").encode() + np.array([len(comp), len(raw)], "<u4").tobytes() + comp)
@@ -293,3 +294,32 @@ def test_cli_prints_what_it_read_and_wrote(tmp_path, capsys):
     assert "read " in out and "1 frames" in out and "wrote " in out and "fields x y z," in out
     f = Log(tmp_path / "log").session("bare").read_frame(0)
     assert f.time is None and f.ring is None and f.intensity is None and len(f) == 25
+
+
+def test_reimport_a_simulated_session_folder(tiny_log, tmp_path):
+    """A log's own frames/ folder is a folder of stamp-named .ply frames: importing it with the
+    session's TUM poses gives back the same frames and poses."""
+    s = tiny_log.sessions()[-1]
+    (summary,) = import_log(s.root / "frames", tmp_path / "log", poses=s.root / "gt" / "poses.txt",
+                            session_id="again")
+    back = Log(tmp_path / "log").session("again")
+    np.testing.assert_array_equal(back.stamps, s.stamps)
+    np.testing.assert_allclose(back.poses(), s.gt_poses(), atol=1e-6)
+    for i in (0, len(s) - 1):
+        a, b = s.read_frame(i), back.read_frame(i)
+        np.testing.assert_array_equal(a.points, b.points)
+        for k in ("time", "ring", "intensity"):
+            np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert summary.dropped == 0 and back.meta["sensor"]["rings"] == s.meta["sensor"]["rings"]
+
+
+def test_relative_time_conventions():
+    from sogm.datasets.importers.fields import relative_time
+
+    stamp, rel = 1700000000.5, np.array([0.0, 0.05, 0.099])
+    np.testing.assert_allclose(relative_time(rel.astype(np.float32), stamp), rel, atol=1e-7)  # Velodyne
+    np.testing.assert_allclose(relative_time(stamp + rel, stamp), rel, atol=1e-6)  # Hesai: epoch seconds
+    np.testing.assert_allclose(relative_time((rel * 1e9).astype(np.uint32), stamp), rel, atol=1e-9)  # Ouster
+    ns = (np.int64(1700000000500000000) + (rel * 1e9).astype(np.int64)).astype(np.uint64)
+    np.testing.assert_allclose(relative_time(ns, stamp), rel, atol=1e-6)  # Livox: epoch ns (integer)
+    np.testing.assert_allclose(relative_time(ns.astype(np.float64), stamp), rel, atol=1e-6)  # epoch ns (float)

@@ -64,7 +64,8 @@ def test_ply_header_edge_cases(tmp_path):
     assert read_ply(tmp_path / "c.ply")["x"][0] == 5
     # a face element after the vertices is ignored
     (tmp_path / "f.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
-                                     b"element face 1\nproperty list uchar int vertex_indices\nend_header\n1\n2\n2 0 1\n")
+                                     b"element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                                     b"1\n2\n2 0 1\n")
     np.testing.assert_array_equal(read_ply(tmp_path / "f.ply")["x"], [1, 2])
 
 

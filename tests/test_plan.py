@@ -7,7 +7,7 @@ import pytest
 
 from sogm.errors import SogmError
 from sogm.plan import PlannerConfig, SpatiotemporalPlanner, astar_2d, cost_to_go, move_set
-from sogm.plan.spatiotemporal import BLOCKED_COST, heap_dijkstra, step_risk
+from sogm.plan.spatiotemporal import footprint_max, heap_dijkstra
 
 
 def test_astar_goes_around_a_wall_and_matches_the_cost_to_go_field():
@@ -56,20 +56,35 @@ def test_sweep_is_exactly_the_time_expanded_dijkstra_optimum():
     rng = np.random.default_rng(0)
     planner = SpatiotemporalPlanner(PlannerConfig(dt=0.3, horizon=1.8), dl=0.12)
     for trial in range(3):
-        risk = _moving_obstacle() * rng.uniform(0.5, 1.0) + rng.uniform(0, 0.2, (41, 15, 15)).astype(np.float32)
+        dyn = _moving_obstacle() * rng.uniform(0.5, 1.0) + rng.uniform(0, 0.2, (41, 15, 15)).astype(np.float32)
+        static = rng.uniform(0, 1, (15, 15)).astype(np.float32)
         blocked = rng.uniform(size=(15, 15)) < 0.1
         blocked[7, 7] = False
-        terminal = cost_to_go(np.zeros((15, 15)), (7, 14), blocked)
-        path = planner.plan(risk, terminal, blocked=blocked)
-        assert path.cost == pytest.approx(heap_dijkstra(planner, risk, terminal, blocked=blocked), rel=1e-5)
+        terminal = cost_to_go(static, (7, 14), blocked, weight=planner.cfg.w_static)
+        path = planner.plan(dyn, terminal, static, blocked=blocked)
+        assert path.cost == pytest.approx(heap_dijkstra(planner, dyn, terminal, static, blocked=blocked), rel=1e-5)
         # the returned cells realise that cost
-        cfg = planner.cfg
-        cc = cfg.w_risk * cfg.dt * step_risk(risk, cfg) + BLOCKED_COST * blocked[None]
+        cell, per_m = planner.cell_costs(dyn, static, blocked)
         moves = np.diff(path.cells, axis=0)
-        real = sum(cc[k, r, c] for k, (r, c) in enumerate(path.cells[1:]))
-        real += cfg.w_motion * np.hypot(moves[:, 0], moves[:, 1]).sum() * 0.12
-        real += terminal[tuple(path.cells[-1])] / cfg.v_max
+        lengths = np.hypot(moves[:, 0], moves[:, 1]) * 0.12
+        real = sum(cell[k, r, c] + lengths[k] * per_m[r, c] for k, (r, c) in enumerate(path.cells[1:]))
+        real += terminal[tuple(path.cells[-1])] / planner.cfg.v_max
         assert real == pytest.approx(path.cost, rel=1e-5)
+
+
+def test_static_risk_is_charged_per_metre_so_corridors_are_entered():
+    h = 61
+    static = np.full((h, h), 0.6, np.float32)  # a uniformly risky corridor all the way to the goal
+    terminal = cost_to_go(static, (h // 2, h - 1), weight=4.0)
+    path = SpatiotemporalPlanner().plan(np.zeros((41, h, h)), terminal, static)
+    assert path.cells[-1, 1] - path.cells[0, 1] >= 24  # ~2 cells per 0.3 s step towards the goal, no waiting
+
+
+def test_footprint_max_covers_the_robot_disc():
+    r = np.zeros((1, 11, 11), np.float32)
+    r[0, 5, 5] = 1.0
+    m = footprint_max(r, 0.3, 0.12)
+    assert m[0, 5, 7] == 1.0 and m[0, 5, 8] == 0.0 and m[0, 7, 7] == 0.0
 
 
 def test_robot_waits_or_dodges_a_person_instead_of_walking_into_them():

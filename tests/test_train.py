@@ -37,44 +37,6 @@ def tiny_config(**train) -> SOGMConfig:
                               "log_every": 1} | train)))
 
 
-class _Pyr:
-    def __init__(self, points, lengths):
-        self.points, self.lengths = [points], [lengths]
-
-    def to(self, device):
-        return _Pyr(self.points[0].to(device), self.lengths[0].to(device))
-
-
-class _PointMLP(torch.nn.Module):
-    def __init__(self, *a, **k):
-        super().__init__()
-        self.out_channels = 8
-        self.mlp = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.LeakyReLU(0.1))
-        self.head = torch.nn.Linear(8, 4)
-
-    def forward(self, features, pyramid):
-        x = self.mlp(torch.cat([features, pyramid.points[0]], 1))
-        return x, self.head(x)
-
-
-@pytest.fixture(autouse=True)
-def fake_kpconv(monkeypatch):
-    import functools
-
-    import sogm.datasets.samples as samples
-    import sogm.train as train_mod
-    import sogm.unet2d.network as network
-
-    def collate(config):
-        def f(s):
-            b = samples.collate_sogm(s, pyramid=False)
-            b["pyramid"] = _Pyr(b["points"], b["lengths"])
-            return b
-        return f
-    monkeypatch.setattr(train_mod, "make_collate", collate)
-    monkeypatch.setattr(network, "build_backbone", lambda config: _PointMLP())
-
-
 @pytest.fixture(scope="module")
 def log(tmp_path_factory):
     return make_log(tmp_path_factory.mktemp("train") / "log", sessions=2, frames=8)

@@ -37,3 +37,43 @@ def permanent_candidates(state: np.ndarray, hits: np.ndarray, ground: np.ndarray
 def seen_free_elsewhere(free: np.ndarray, occ: np.ndarray, cfg: AnnotateConfig) -> np.ndarray:
     """(C,) counts from another session -> (C,) bool: that session saw the voxel empty."""
     return (free >= cfg.min_free) & (free >= cfg.permanent_free_ratio * np.maximum(free + occ, 1))
+
+
+def free_standing_objects(keys: np.ndarray, points: np.ndarray, ground_height: np.ndarray,
+                          max_height: float, max_extent: float) -> np.ndarray:
+    """(V,) bool: voxels of connected components (26-neighbourhood) that stand free of the building:
+    their top is lower than `max_height` above the ground and their horizontal extent (bounding-box
+    diagonal) below `max_extent`. Walls, pillars and ceilings reach higher or run longer; furniture
+    does not. Inputs: sorted keys (V,), centroids (V, 3), ground height under each (V,)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from sogm.annotate.voxels import ijk_to_key, key_to_ijk, lookup
+
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, bool)
+    ijk = key_to_ijk(keys)
+    offs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+                     if (a, b, c) > (0, 0, 0)])  # 13 forward neighbours: each edge once
+    rows, cols = [], []
+    for o in offs:
+        j = lookup(keys, ijk_to_key(ijk + o))
+        ok = j >= 0
+        rows.append(np.flatnonzero(ok))
+        cols.append(j[ok])
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    order = np.argsort(comp, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(comp[order]) != 0])
+    def red(f, a):
+        return f.reduceat(a[order], starts)
+    top = red(np.maximum, points[:, 2] - ground_height)
+    dx = red(np.maximum, points[:, 0]) - red(np.minimum, points[:, 0])
+    dy = red(np.maximum, points[:, 1]) - red(np.minimum, points[:, 1])
+    small = (top < max_height) & (np.hypot(dx, dy) < max_extent)
+    ids = comp[order][starts]
+    flag = np.zeros(comp.max() + 1, bool)
+    flag[ids[small]] = True
+    return flag[comp]

@@ -18,7 +18,7 @@ class AnnotateConfig:
     # --- ground ----------------------------------------------------------------------------------
     ground_cell: float = 0.5  # m, cell of the ground height grid
     ground_band: float = 0.12  # m, points of near-horizontal surfaces this close above the ground are ground
-    ground_tight: float = 0.05  # m, any point this close above the ground is ground (about 3 range sigmas)
+    ground_tight: float = 0.03  # m, any point this close above the ground is ground (2 range sigmas)
     ground_max_step: float = 0.25  # m, a cell higher than its neighbourhood by more is not ground (tables)
     ground_normal_deg: float = 20.0  # ground candidates have normals this close to vertical
     # --- classification ------------------------------------------------------------------------
@@ -27,6 +27,11 @@ class AnnotateConfig:
     static_free_ratio: float = 0.05  # seen free in at most this share -> static (between: undecided)
     min_free: int = 2  # and at least this many free observations
     permanent_free_ratio: float = 0.5  # a map voxel seen free this often in another session is not permanent
+    # Prior: building structure (walls, pillars, ceilings) is tall or long; a free-standing object lower
+    # than furniture_height and smaller than furniture_extent is movable even if no session moved it.
+    furniture_prior: bool = True
+    furniture_height: float = 2.0  # m above the ground (door height)
+    furniture_extent: float = 3.0  # m, bounding-box diagonal
     # --- sparse morphology (per frame, among points that are neither ground nor permanent) ------
     smooth_radius: float = 0.3  # m
     smooth_iterations: int = 2

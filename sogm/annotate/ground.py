@@ -50,10 +50,11 @@ def _window_percentile(a: np.ndarray, size: int, q: float) -> np.ndarray:
     pad = size // 2
     w = np.lib.stride_tricks.sliding_window_view(np.pad(a, pad, constant_values=np.nan), (size, size))
     w = w.reshape(*a.shape, -1)
-    out = np.full(a.shape, np.nan, np.float32)
-    has = np.isfinite(w).any(-1)
-    out[has] = np.nanpercentile(w[has], q, axis=-1)
-    return out
+    w = np.sort(np.where(np.isfinite(w), w, np.inf), axis=-1)  # nan -> inf sorts them last
+    n = np.isfinite(w).sum(-1)
+    pick = np.clip(np.round((n - 1) * q / 100.0).astype(np.int64), 0, w.shape[-1] - 1)
+    out = np.take_along_axis(w, pick[..., None], -1)[..., 0].astype(np.float32)
+    return np.where(n > 0, out, np.nan)
 
 
 def fit_ground(centroids: np.ndarray, normals: np.ndarray, cell: float, max_step: float,

@@ -105,7 +105,9 @@ def build_voxels(src: FrameSource, cfg: AnnotateConfig, progress: bool = True):
     normals = estimate_normals(cent, 3 * cfg.voxel)
     gm = fit_ground(cent, normals, cfg.ground_cell, cfg.ground_max_step, cfg.ground_normal_deg,
                     src.poses[:, 2, 3])
-    ground = gm.is_ground(cent, cfg.ground_band, flat_normals(normals, cfg), cfg.ground_tight)
+    # Voxels of the floor itself are not traced; a voxel at the foot of a wall mixes floor and wall
+    # points (centroid a few cm up, normal not vertical) and is traced like the wall.
+    ground = gm.is_ground(cent, cfg.ground_band, flat_normals(normals, cfg), 0.5 * cfg.ground_tight)
     return keys, cent, normals, hits, ground, gm, sensor
 
 

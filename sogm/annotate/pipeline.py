@@ -16,7 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.annotate import output as out
-from sogm.annotate.classify import DYNAMIC, STATIC, permanent_candidates, seen_free_elsewhere, voxel_state
+from sogm.annotate.classify import (DYNAMIC, STATIC, free_standing_objects, permanent_candidates,
+                                    seen_free_elsewhere, voxel_state)
 from sogm.annotate.config import AnnotateConfig
 from sogm.annotate.morphology import vote
 from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
@@ -24,7 +25,7 @@ from sogm.annotate.voxels import dilate, lookup, voxel_keys
 from sogm.datasets.log import Log
 from sogm.datasets.poses import write_tum
 from sogm.errors import SogmError
-from sogm.io import save_npy, save_npz, write_json
+from sogm.io import atomic_path, save_npy, write_json
 from sogm.labels import LABEL_NAMES, Label
 
 MAP_VERSION = 1
@@ -46,6 +47,13 @@ def _poses_info(log: Log, sid: str) -> dict:
 
 def _margin(cfg: AnnotateConfig, info: dict) -> float:
     return cfg.margin_abs + (cfg.margin_est_poses if info.get("source") != "given" else 0.0)
+
+
+def save_npz(path, **arrays) -> None:
+    """Atomic, uncompressed (these caches are read back at once; compression cost more than it saved)."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
 
 
 def _load_trace(log: Log, sid: str) -> SessionTrace | None:
@@ -194,10 +202,18 @@ def ensure_map(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> N
         removed_by[s] = int(gone.sum())
         removed |= gone
     keep = ~removed
+    mtr = _load_trace(log, map_sid)
+    furniture = np.zeros(len(keys), bool)
+    if cfg.furniture_prior and len(log.session_ids()) > 1:
+        k = np.flatnonzero(keep)
+        gh = mtr.ground_model.height_at(cand["points"][k, :2])
+        furniture[k] = free_standing_objects(keys[k], cand["points"][k], gh, cfg.furniture_height,
+                                             cfg.furniture_extent)
+        keep &= ~furniture
     meta = dict(want, candidates=int(len(keys)), permanent=int(keep.sum()), removed_by_session=removed_by,
+                removed_by_furniture_prior=int(furniture.sum()),
                 nominated_by_session={s: int((origin[first] == k).sum()) for k, s in enumerate(sids)})
     write_json(mdir / "meta.json", meta)
-    mtr = _load_trace(log, map_sid)
     save_npz(mdir / "map.npz", permanent_keys=keys[keep], permanent_points=cand["points"][keep],
              permanent_normals=cand["normals"][keep], **mtr.ground_model.to_arrays())  # last: marks it done
 

@@ -17,6 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 
+_LUT_PER_RAD = 180.0 / np.pi / 0.005
+_LUT_SIZE = int(np.pi * _LUT_PER_RAD) + 1
+
+
 @dataclass(frozen=True)
 class SensorModel:
     """Binning of a spinning lidar: ring elevation edges (R+1,) ascending, the rings' beam elevations
@@ -39,17 +43,35 @@ class SensorModel:
 
     def bins(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sensor-frame (N, 3) -> (range (N,), flat bin index (N,) (-1 outside the vertical field of view),
-        angle (N,) between the point's elevation and its ring's beam elevation)."""
+        angle (N,) between the point's elevation and its ring's beam elevation). float32 inside: speed."""
+        pts = np.asarray(pts, np.float32)
         x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
         rho = np.hypot(x, y)
         r = np.sqrt(rho * rho + z * z)
         el = np.arctan2(z, rho)
-        ring = np.searchsorted(self.ring_edges, el) - 1
-        az = ((np.arctan2(y, x) + np.pi) / self.azimuth_step).astype(np.int64)
+        ring = self._ring_lut()[np.clip(((el + np.pi / 2) * _LUT_PER_RAD).astype(np.int64), 0, _LUT_SIZE - 1)]
+        az = ((np.arctan2(y, x) + np.float32(np.pi)) * np.float32(1.0 / self.azimuth_step)).astype(np.int64)
         az = np.minimum(az, self.n_azimuth - 1)
-        ok = (ring >= 0) & (ring < self.n_rings)
-        ring = np.clip(ring, 0, self.n_rings - 1)
-        return r, np.where(ok, ring * self.n_azimuth + az, -1), np.abs(el - self.ring_centres[ring])
+        ok = ring >= 0
+        ring = np.maximum(ring, 0)
+        return r, np.where(ok, ring * self.n_azimuth + az, -1), np.abs(el - self._centres32()[ring])
+
+    def _ring_lut(self) -> np.ndarray:
+        """Ring index (-1 outside the field of view) for elevations quantised at 0.005 deg."""
+        lut = self.__dict__.get("_lut")
+        if lut is None:
+            el = (np.arange(_LUT_SIZE) + 0.5) / _LUT_PER_RAD - np.pi / 2
+            lut = np.searchsorted(self.ring_edges, el) - 1
+            lut[(lut < 0) | (lut >= self.n_rings)] = -1
+            object.__setattr__(self, "_lut", lut)
+        return lut
+
+    def _centres32(self) -> np.ndarray:
+        c = self.__dict__.get("_c32")
+        if c is None:
+            c = self.ring_centres.astype(np.float32)
+            object.__setattr__(self, "_c32", c)
+        return c
 
 
 def _elevation_centres_from_rings(el: np.ndarray, ring: np.ndarray) -> np.ndarray:
@@ -107,15 +129,26 @@ def estimate_sensor(frames: list[np.ndarray], rings: list[np.ndarray | None], ma
     return SensorModel(edges.astype(np.float64), np.asarray(centres, np.float64), n_az)
 
 
+DILATIONS = (1, 2, 4, 8, 16, 32)  # azimuth half-widths (bins) of the stacked range images
+
+
 def range_image(sensor: SensorModel, pts: np.ndarray, min_range: float) -> np.ndarray:
-    """Sensor-frame returns (N, 3) -> (R, A) float32 minimum range per bin, dilated over +-1 azimuth bin;
-    inf where a bin has no return (no information there)."""
+    """Sensor-frame returns (N, 3) -> (D, R, A) float32: the minimum range per bin, then its minimum over
+    +-k azimuth bins for every k in DILATIONS (a query takes the one that spans its voxel at its range);
+    inf where no return (no information there)."""
     r, b, _ = sensor.bins(pts)
     ok = (b >= 0) & (r >= min_range)
     img = np.full(sensor.n_rings * sensor.n_azimuth, np.inf, np.float32)
     np.minimum.at(img, b[ok], r[ok].astype(np.float32))
     img = img.reshape(sensor.n_rings, sensor.n_azimuth)
-    return np.minimum(img, np.minimum(np.roll(img, 1, 1), np.roll(img, -1, 1)))
+    out, cur, width = [], img, 0
+    for k in DILATIONS:  # grow the window by doubling: min over +-k from two shifted +-(k/2) windows
+        while width < k:
+            step = max(width, 1)
+            cur = np.minimum(cur, np.minimum(np.roll(cur, step, 1), np.roll(cur, -step, 1)))
+            width += step
+        out.append(cur)
+    return np.stack(out)
 
 
 def trace(sensor: SensorModel, image: np.ndarray, queries: np.ndarray, normals: np.ndarray | None,
@@ -123,18 +156,29 @@ def trace(sensor: SensorModel, image: np.ndarray, queries: np.ndarray, normals: 
           ) -> tuple[np.ndarray, np.ndarray]:
     """Observe sensor-frame query points (M, 3) with unit normals (M, 3) in one frame's range image.
 
-    Only queries within `beam_reach` (m, half a voxel) of a ring's beam cone are observed: between
-    widely spaced rings nothing passed (without this, floors and ceilings seen between two rings
-    would be cleared by the farther ring's hit). Returns (free (M,) bool, occupied (M,) bool)."""
+    A query may sit off its bin's beam by up to `lateral` = beam_reach + r * margin_bins * bin width
+    (half a voxel plus the beam's width); queries farther from the ring's beam cone are not observed
+    (between widely spaced rings nothing passed). On a surface seen at incidence theta that offset is a
+    range difference of lateral * tan(theta), so the margin grows with it; surfaces beyond `grazing_cos`
+    are never cleared. Returns (free (M,) bool, occupied (M,) bool)."""
     r, b, off = sensor.bins(queries)
-    inside = (b >= 0) & (r * np.sin(off) <= beam_reach + r * sensor.azimuth_step)
-    big = image.reshape(-1)[np.where(inside, b, 0)]
+    lateral = beam_reach + r * (margin_bins * sensor.azimuth_step)
+    inside = (b >= 0) & (r * np.sin(off) <= lateral)
+    # Azimuth window that spans +-beam_reach around the query at its range.
+    need = np.ceil(beam_reach / np.maximum(r * sensor.azimuth_step, 1e-6))
+    level = np.minimum(np.searchsorted(np.asarray(DILATIONS), need), len(DILATIONS) - 1)
+    plane = image.shape[1] * image.shape[2]
+    big = image.reshape(-1)[level * plane + np.where(inside, b, 0)]
     known = inside & np.isfinite(big)
     big = np.where(known, big, 0.0)
-    margin = margin_abs + big * (margin_bins * sensor.azimuth_step)
-    free = known & (r < big - margin)
-    occ = known & (np.abs(r - big) <= margin)
     if normals is not None:
-        cos_inc = np.abs(np.einsum("ij,ij->i", normals, queries)) / np.maximum(r, 1e-6)
-        free &= cos_inc >= grazing_cos
+        cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals, queries)) / np.maximum(r, 1e-6), 1e-3, 1.0)
+        tan_inc = np.sqrt(1.0 - cos_inc ** 2) / cos_inc
+        margin = margin_abs + lateral * np.maximum(tan_inc, 1.0)
+        clear_ok = cos_inc >= grazing_cos
+    else:
+        margin = margin_abs + lateral
+        clear_ok = True
+    free = known & (r < big - margin) & clear_ok
+    occ = known & (np.abs(r - big) <= margin)
     return free, occ

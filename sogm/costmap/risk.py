@@ -119,12 +119,27 @@ def temporal_kernel(radius: float, dt: float, power: float = 3.0) -> np.ndarray:
     return (np.clip(1.0 - np.abs(t) / radius, 0.0, 1.0) ** power).astype(np.float32)
 
 
-def _diffuse_space(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    """Zero-padded 'same' convolution over the last two axes; x (..., H, W)."""
-    k = kernel.reshape((1,) * (x.ndim - 2) + kernel.shape).astype(np.float64)
-    out = fftconvolve(x.astype(np.float64), k, mode="same", axes=(-2, -1))
-    out[out < 1e-9] = 0.0  # FFT round-off (~1e-15) would otherwise survive the static ^ (1/3) as ~1e-5
-    return out.astype(np.float32)
+def _diffuse_space(x: np.ndarray, kernel: np.ndarray, exact: bool = False) -> np.ndarray:
+    """Zero-padded 'same' convolution over the last two axes; x (..., H, W).
+
+    Identical layers (common: NoPreds repeats one layer, binary maps make the low and high inputs equal)
+    are convolved once. exact=True runs the FFT in float64 (for the static layer, whose ^ (1/3) magnifies
+    round-off); otherwise float32, with round-off below 1e-5 of the kernel sum cut to zero.
+    """
+    shape = x.shape
+    flat = np.ascontiguousarray(x.reshape(-1, *shape[-2:]))
+    keys = [layer.tobytes() for layer in flat]
+    first: dict[bytes, int] = {}
+    which = np.array([first.setdefault(k, len(first)) for k in keys])
+    unique = flat[[keys.index(k) for k in first]]
+    out = np.zeros(unique.shape, np.float32)
+    busy = unique.reshape(len(unique), -1).any(1)  # all-zero layers stay zero
+    if busy.any():
+        dtype = np.float64 if exact else np.float32
+        conv = fftconvolve(unique[busy].astype(dtype), kernel[None].astype(dtype), mode="same", axes=(-2, -1))
+        conv[conv < (1e-9 if exact else 1e-5 * float(kernel.sum()))] = 0.0
+        out[busy] = conv
+    return out[which].reshape(shape)
 
 
 def _disc_response(kernel: np.ndarray, dl: float, radius: float) -> float:
@@ -139,7 +154,7 @@ def static_risk(occupancy: np.ndarray, config: RiskConfig | None = None, dl: flo
     cfg = config or RiskConfig()
     ks = radial_kernel(cfg.static_radius, dl, cfg.kernel_power)
     wall_response = float(ks[:, ks.shape[1] // 2].sum())
-    out = np.clip(_diffuse_space(np.asarray(occupancy, np.float32), ks) / wall_response, 0.0, 1.0)
+    out = np.clip(_diffuse_space(np.asarray(occupancy, np.float32), ks, exact=True) / wall_response, 0.0, 1.0)
     return (out ** cfg.static_power).astype(np.float32)
 
 

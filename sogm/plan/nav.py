@@ -48,7 +48,6 @@ class NavConfig:
     lookahead: float = 0.6  # s along the plan for the velocity command
     accel_max: float = 2.0  # m/s^2
     risk_margin: float = 0.3  # m, person closer than this to the robot disc counts as risky
-    static_weight: float = 4.0  # global path: cost multiplier 1 + w * static risk
     preset: str = "vlp32"
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     risk: RiskConfig = field(default_factory=RiskConfig)
@@ -88,6 +87,10 @@ class EpisodeTrace:
     static_cost: list = field(default_factory=list)  # (H, W) uint8
     dynamic_cost: list = field(default_factory=list)  # (T', H, W) uint8, every `layer_stride`-th layer
     layer_stride: int = 5
+    map_occupied: np.ndarray | None = None  # the static map (row = y)
+    map_origin: np.ndarray | None = None  # world xy of cell (0, 0)'s centre
+    map_resolution: float = 0.12
+    dt: float = 0.1  # s between dynamic layers before striding
 
     def save(self, path: Path) -> None:
         from sogm.io import save_npz
@@ -96,7 +99,9 @@ class EpisodeTrace:
                  people_radius=self.people_radius, goal=self.goal, replan_t=np.array(self.replan_t),
                  replan_pose=np.array(self.replan_pose), plan_xy=np.array(self.plan_xy),
                  plan_t=np.array(self.plan_t), static_cost=np.array(self.static_cost),
-                 dynamic_cost=np.array(self.dynamic_cost), layer_stride=np.int64(self.layer_stride))
+                 dynamic_cost=np.array(self.dynamic_cost), layer_stride=np.int64(self.layer_stride),
+                 map_occupied=self.map_occupied, map_origin=self.map_origin,
+                 map_resolution=np.float64(self.map_resolution), dt=np.float64(self.dt))
 
 
 def make_builder(name: str, static_map: StaticMap, env, run: str | None) -> SogmBuilder:
@@ -128,7 +133,7 @@ class Navigator:
         blocked = binary_dilation(m.occupied, structure=disc_footprint(env.robot_radius + 0.05, m.resolution))
         goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
         self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
-                                     blocked, m.resolution, weight=cfg.static_weight)
+                                     blocked, m.resolution, weight=cfg.planner.w_static)
         self.robot_blocked = disc_footprint(env.robot_radius, self.grid.dl)
         self.path = None  # last TimedPath (robot frame at plan time)
         self.path_pose = None
@@ -169,7 +174,7 @@ class Navigator:
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_blocked)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
-        self.path = self.planner.plan(maps.risk, terminal, blocked=blocked, origin=origin)
+        self.path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.path_pose, self.path_time = pose, env.time
         self.last_maps = maps
 
@@ -214,6 +219,8 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     success = False
     if trace is not None:
         trace.goal, trace.people_radius = env.goal.copy(), env.people()[1]
+        trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
+        trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
     for k in range(n_steps):
         render = (k % every) >= every - frames_needed  # sweeps just before each replan
         prev = env.xy
@@ -356,6 +363,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
+    if "deepsogm" in args.predictor and not args.run:
+        raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace) for p in args.predictor}

@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import binary_dilation
 
 from sogm.config import GridConfig
 from sogm.costmap.nav2 import disc_footprint
@@ -63,14 +62,23 @@ class Perceiver:
 
 def _rasterise(xy_robot: np.ndarray, layer_of_point: np.ndarray, n_layers: int, grid: GridConfig,
                dilate: int) -> np.ndarray:
-    """(n_layers, H, W) float32 {0, 1}: cells hit by points (robot frame) in their layer, grown by `dilate` cells."""
+    """(n_layers, H, W) float32 {0, 1}: cells hit by points (robot frame) in their layer, grown by a disc of
+    `dilate` cells (a lidar sees only the near side of a person)."""
     h = grid.size
-    out = np.zeros((n_layers, h, h), bool)
-    r, c, ok = robot_xy_to_cells(xy_robot, grid)
-    out[layer_of_point[ok], r[ok], c[ok]] = True
-    if dilate > 0 and out.any():
-        out = binary_dilation(out, structure=disc_footprint(dilate * grid.dl, grid.dl)[None])
-    return out.astype(np.float32)
+    out = np.zeros((n_layers, h, h), np.float32)
+    r, c, _ = robot_xy_to_cells(xy_robot, grid)
+    near = (r >= -dilate) & (r < h + dilate) & (c >= -dilate) & (c < h + dilate)
+    p = h + 2 * dilate  # unique hit cells first (many points share a cell), then grow them
+    cells = np.unique((layer_of_point[near] * p + r[near] + dilate) * p + c[near] + dilate)
+    ll, rest = np.divmod(cells, p * p)
+    r, c = np.divmod(rest, p)
+    offsets = np.argwhere(disc_footprint(dilate * grid.dl, grid.dl)) - dilate  # (K, 2)
+    rr = (r[:, None] - dilate + offsets[None, :, 0]).ravel()
+    cc = (c[:, None] - dilate + offsets[None, :, 1]).ravel()
+    ll = np.repeat(ll, len(offsets))
+    ok = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < h)
+    out[ll[ok], rr[ok], cc[ok]] = 1.0
+    return out
 
 
 class SogmBuilder:

@@ -77,11 +77,13 @@ class NavSim:
         return self.sim.step((float(velocity[0]), float(velocity[1])), render=render)
 
     # ---- the oracle -----------------------------------------------------------------------
-    def true_future(self, n_steps: int, robot_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def true_future(self, n_steps: int, robot_xy: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(n_steps, A, 2) people positions over the next n_steps sim steps (step 0 = now) and (A,) radii,
         by rolling the crowd forward with the robot on `robot_xy` (n_steps, 2) and then restoring it exactly.
 
-        Written against the simulator's Crowd internals (state, prev, wait_left, goal, rng and the ORCA
+        stride > 1 rolls the crowd with `stride` sim steps per ORCA step (the same model at a coarser step,
+        linearly interpolated back to the sim step) to cut the oracle's cost; stride 1 is exact.
+        Written against the simulator's Crowd internals (dt, state, prev, wait_left, goal, rng and the ORCA
         agents); a snapshot/restore API in the simulator would replace this."""
         crowd = self.sim.crowd
         if crowd.n == 0:
@@ -92,15 +94,28 @@ class NavSim:
                       ((orca.get_agent_position(a), orca.get_agent_velocity(a)) for a in ids)]
         saved = (crowd.state, getattr(crowd, "prev", None), crowd.wait_left.copy(), crowd.goal.copy(),
                  crowd.rng.bit_generator.state)
+        knots = list(range(0, n_steps, stride))
+        if knots[-1] != n_steps - 1:
+            knots.append(n_steps - 1)
         out = [crowd.state.xy.copy()]
+        dt0 = crowd.dt
         try:
-            for k in range(1, n_steps):
-                vel = (robot_xy[k] - robot_xy[k - 1]) / self.dt
-                out.append(crowd.step(robot_xy[k - 1], vel).xy.copy())
+            for a, b in zip(knots[:-1], knots[1:]):
+                crowd.dt = (b - a) * dt0
+                orca.set_time_step(crowd.dt)
+                vel = (robot_xy[b] - robot_xy[a]) / crowd.dt
+                out.append(crowd.step(robot_xy[a], vel).xy.copy())
         finally:
+            crowd.dt = dt0
+            orca.set_time_step(dt0)
             crowd.state, crowd.prev, crowd.wait_left, crowd.goal = saved[:4]
             crowd.rng.bit_generator.state = saved[4]
             for a, (p, v) in zip(ids, saved_orca):
                 orca.set_agent_position(a, p)
                 orca.set_agent_velocity(a, v)
-        return np.stack(out), crowd.radius.copy()
+        at_knots = np.stack(out)  # (len(knots), A, 2)
+        knots = np.array(knots)
+        seg = np.clip(np.searchsorted(knots, np.arange(n_steps), side="right") - 1, 0, len(knots) - 2)
+        w = ((np.arange(n_steps) - knots[seg]) / (knots[seg + 1] - knots[seg]))[:, None, None]
+        future = (1 - w) * at_knots[seg] + w * at_knots[seg + 1]
+        return future, crowd.radius.copy()

@@ -2,18 +2,22 @@
 
 The lattice: space = the costmap cells (dl), time = planning steps of `dt` up to `horizon`. From a cell, one step
 moves by any integer offset (dr, dc) with |offset| * dl <= v_max * dt (waiting included), so every lattice path
-respects the speed limit. The robot's footprint enters through `blocked` (cells within robot_radius of a static
-obstacle; pass a dilated mask) and through the risk maps, which are already diffused over more than the radius.
+respects the speed limit. The robot's disc enters through `blocked` (cells within robot_radius of a static
+obstacle; pass a dilated mask) and through the dynamic risk, maximised over the disc around each cell.
 
 Objective, in seconds:
-    sum over steps k of  w_risk * dt * risk_k[cell_{k+1}]  +  w_motion * |move|
-    + terminal cost-to-go(cell_K) / v_max                       (the static remaining path, e.g. cost_to_go)
-where risk_k is the combined (static, dynamic) risk averaged over the SOGM layers in (k dt, (k+1) dt].
-Time itself costs nothing per step (every path spans the whole horizon); the terminal term rewards progress.
+    sum over steps k of   w_risk * dt * dyn_k[cell_{k+1}]                      (time spent near people)
+                        + |move| * (w_motion + w_static * static[cell_{k+1}] / v_max)   (metres near walls)
+    + terminal(cell_K) / v_max
+where dyn_k is the dynamic risk averaged over the SOGM layers in (k dt, (k+1) dt], then maximised over the robot
+disc, and terminal is the remaining static path cost in metres, e.g. sogm.plan.astar.cost_to_go with
+weight = w_static (each metre costs 1 + w_static * static risk). The static part is charged per metre in both
+terms, so driving along a corridor is always rewarded by its progress and never outweighed by its walls.
+Time itself costs nothing per step (every path spans the horizon); the terminal term rewards progress.
 
 Because time only moves forward, the time-expanded graph is a DAG: A* or Dijkstra on it reduces to one exact
 forward sweep per time layer, vectorised over all cells and moves (M x H x W per layer). The tests check the
-sweep against a plain heap Dijkstra on the same time-expanded graph.
+sweep against a plain heap Dijkstra on the same time-expanded graph (`heap_dijkstra`).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import maximum_filter
 
 from sogm.errors import SogmError
 
@@ -32,8 +37,10 @@ class PlannerConfig:
     v_max: float = 1.0  # m/s
     dt: float = 0.3  # s per planning step
     horizon: float = 3.9  # s, at most the SOGM horizon
-    w_risk: float = 6.0  # s of delay worth 1 s spent at risk 1
+    w_risk: float = 10.0  # s of delay worth 1 s spent at risk 1
+    robot_radius: float = 0.3  # m: a cell's risk is the max over the robot disc centred there
     w_motion: float = 0.02  # s per m moved, prefers standing still among equal options
+    w_static: float = 4.0  # extra cost per metre at static risk 1 (also the weight of the terminal cost_to_go)
     map_dt: float = 0.1  # s between risk layers
 
     def __post_init__(self):
@@ -80,6 +87,16 @@ def step_risk(risk: np.ndarray, cfg: PlannerConfig) -> np.ndarray:
     return risk[idx].reshape(k, per_step, *risk.shape[1:]).mean(1)
 
 
+def footprint_max(risk: np.ndarray, radius: float, dl: float) -> np.ndarray:
+    """(K, H, W) max of risk over a disc of `radius` around every cell, per layer."""
+    n = int(radius // dl)
+    if n == 0:
+        return risk
+    ax = np.arange(-n, n + 1) * dl
+    disc = np.hypot(ax[:, None], ax[None, :]) <= radius + 1e-9
+    return maximum_filter(risk, footprint=disc[None], mode="constant", cval=0.0)
+
+
 class SpatiotemporalPlanner:
     """Plans from the centre of a (T, H, W) risk map; reusable across replans with the same grid."""
 
@@ -87,21 +104,35 @@ class SpatiotemporalPlanner:
         self.cfg = config or PlannerConfig()
         self.dl = dl
         self.moves = move_set(self.cfg.v_max, self.cfg.dt, dl)
-        self.move_cost = self.cfg.w_motion * np.hypot(self.moves[:, 0], self.moves[:, 1]) * dl
 
-    def plan(self, risk: np.ndarray, terminal: np.ndarray, start=None, blocked: np.ndarray | None = None,
-             origin=(0.0, 0.0)) -> TimedPath:
-        """risk (T, H, W) in [0, 1] (layer k at k * map_dt); terminal (H, W) remaining path cost (m, inf allowed);
-        start (row, col), the centre cell by default; blocked (H, W) bool; origin: (x, y) of cell (0, 0)'s centre."""
+    def cell_costs(self, dynamic: np.ndarray, static: np.ndarray | None, blocked: np.ndarray | None):
+        """Per-step arrival cost (K, H, W) and per-metre static cost (H, W) of the objective."""
         cfg = self.cfg
-        risk = np.asarray(risk, dtype=np.float32)
-        if risk.ndim != 3 or terminal.shape != risk.shape[1:]:
-            raise SogmError(f"risk must be (T, H, W) and terminal (H, W), got {risk.shape} and {terminal.shape}")
-        _, h, w = risk.shape
-        sr, sc = (h // 2, w // 2) if start is None else (int(start[0]), int(start[1]))
-        cell_cost = cfg.w_risk * cfg.dt * step_risk(risk, cfg)  # (K, H, W)
+        cell = cfg.w_risk * cfg.dt * footprint_max(step_risk(dynamic, cfg), cfg.robot_radius, self.dl)
         if blocked is not None:
-            cell_cost = cell_cost + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
+            cell = cell + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
+        h, w = dynamic.shape[1:]
+        per_m = np.full((h, w), cfg.w_motion, np.float32)
+        if static is not None:
+            per_m = per_m + cfg.w_static * np.asarray(static, np.float32) / cfg.v_max
+        return cell.astype(np.float32), per_m
+
+    def plan(self, dynamic: np.ndarray, terminal: np.ndarray, static: np.ndarray | None = None, start=None,
+             blocked: np.ndarray | None = None, origin=(0.0, 0.0)) -> TimedPath:
+        """dynamic (T, H, W) risk in [0, 1] (layer k at k * map_dt); terminal (H, W) remaining path cost (m, inf
+        allowed); static (H, W) risk; start (row, col), the centre cell by default; blocked (H, W) bool;
+        origin: (x, y) of cell (0, 0)'s centre in the output frame."""
+        cfg = self.cfg
+        dynamic = np.asarray(dynamic, dtype=np.float32)
+        if dynamic.ndim != 3 or terminal.shape != dynamic.shape[1:]:
+            raise SogmError(f"dynamic risk must be (T, H, W) and terminal (H, W), got {dynamic.shape} "
+                            f"and {terminal.shape}")
+        if static is not None and static.shape != terminal.shape:
+            raise SogmError(f"static risk has shape {static.shape}, expected {terminal.shape}")
+        _, h, w = dynamic.shape
+        sr, sc = (h // 2, w // 2) if start is None else (int(start[0]), int(start[1]))
+        cell_cost, per_m = self.cell_costs(dynamic, static, blocked)
+        lengths = np.hypot(self.moves[:, 0], self.moves[:, 1]) * self.dl
         n = int(np.abs(self.moves).max())
         inf = np.float32(np.inf)
         padded = np.full((h + 2 * n, w + 2 * n), inf, np.float32)
@@ -113,14 +144,14 @@ class SpatiotemporalPlanner:
             padded[n:n + h, n:n + w] = cost
             for m, (dr, dc) in enumerate(self.moves):
                 # arriving at (r, c) by move (dr, dc) means coming from (r - dr, c - dc)
-                stacked[m] = padded[n - dr:n - dr + h, n - dc:n - dc + w] + self.move_cost[m]
+                stacked[m] = padded[n - dr:n - dr + h, n - dc:n - dc + w] + lengths[m] * per_m
             choices[k] = stacked.argmin(0)
             cost = np.take_along_axis(stacked, choices[k][None].astype(np.intp), 0)[0] + cell_cost[k]
         total = cost + np.asarray(terminal, np.float32) / cfg.v_max
         end = np.unravel_index(int(np.argmin(total)), total.shape)
         best = float(total[end])
         if not np.isfinite(best):  # the terminal field is unreachable everywhere: stand still
-            end, best = (sr, sc), float("inf")
+            best = float("inf")
             cells = np.tile([sr, sc], (cfg.n_steps + 1, 1))
         else:
             cells = np.empty((cfg.n_steps + 1, 2), int)
@@ -131,8 +162,8 @@ class SpatiotemporalPlanner:
         return TimedPath(cells, xy, np.arange(cfg.n_steps + 1) * cfg.dt, best)
 
 
-def heap_dijkstra(planner: SpatiotemporalPlanner, risk: np.ndarray, terminal: np.ndarray, start=None,
-                  blocked: np.ndarray | None = None) -> float:
+def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal: np.ndarray,
+                  static: np.ndarray | None = None, start=None, blocked: np.ndarray | None = None) -> float:
     """The same optimum by a plain heap Dijkstra over the time-expanded graph (k, r, c), one node at a time.
 
     A reference for the vectorised sweep (tests) and its peer in benchmarks/planner.py; returns the optimal cost.
@@ -140,13 +171,11 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, risk: np.ndarray, terminal: np
     import heapq
 
     cfg = planner.cfg
-    _, h, w = risk.shape
-    cell_cost = cfg.w_risk * cfg.dt * step_risk(np.asarray(risk, np.float32), cfg)
-    if blocked is not None:
-        cell_cost = cell_cost + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
-    cell_cost = cell_cost.tolist()
+    _, h, w = dynamic.shape
+    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked)
+    cell_cost, per_m = cell_cost.tolist(), per_m.tolist()
     terminal = (np.asarray(terminal, np.float64) / cfg.v_max).tolist()
-    steps = [(int(dr), int(dc), float(mc)) for (dr, dc), mc in zip(planner.moves, planner.move_cost)]
+    steps = [(int(dr), int(dc), float(np.hypot(dr, dc) * planner.dl)) for dr, dc in planner.moves]
     s = (0, h // 2, w // 2) if start is None else (0, int(start[0]), int(start[1]))
     best = {s: 0.0}
     heap = [(0.0, s)]
@@ -160,11 +189,11 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, risk: np.ndarray, terminal: np
             done = min(done, g + terminal[r][c])
             continue
         layer = cell_cost[k]
-        for dr, dc, mc in steps:
+        for dr, dc, length in steps:
             nr, nc = r + dr, c + dc
             if 0 <= nr < h and 0 <= nc < w:
                 nxt = (k + 1, nr, nc)
-                ng = g + mc + layer[nr][nc]
+                ng = g + length * per_m[nr][nc] + layer[nr][nc]
                 if ng < best.get(nxt, float("inf")):
                     best[nxt] = ng
                     heapq.heappush(heap, (ng, nxt))

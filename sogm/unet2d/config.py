@@ -133,10 +133,10 @@ def small_config() -> SOGMConfig:
     return SOGMConfig(
         preset="small",
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.24),
-        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=16, prop_blocks=1, shared_propagation=True),
-        # AdamW instead of SGD(momentum 0.98): a CPU budget of minutes, not 250 x 500 steps, so we want the optimiser
-        # that converges in few steps without an lr search; momentum 0.98 at lr 1e-2 also diverges early on these
-        # narrow BatchNorm nets with batch 2. Decay per (short) epoch is gentler for the same reason.
+        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=8, prop_blocks=1, shared_propagation=True),
+        # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (~1-2k steps), not 250 x 500 steps, and
+        # per-parameter step sizes make progress from the first steps without an lr search, where heavy momentum
+        # needs hundreds of steps to build up. The lr decays per (short) epoch: 0.97^30 ~ 0.4 over a run.
         train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.97, grad_clip=10.0,
                           epochs=30, steps_per_epoch=50, batch_size=2, val_batches=10),
     )

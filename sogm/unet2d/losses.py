@@ -23,7 +23,7 @@ def propagation_mask(logits: torch.Tensor, target: torch.Tensor, cfg: LossConfig
 
     logits, target: (B, T, C, H, W) -> bool mask of the same shape. Random negatives are drawn per
     (sample, step, channel) plane with probability neg_ratio * positives / other pixels, so their expected
-    count is neg_ratio times the GT positives. `generator` (CPU) makes the draw reproducible.
+    count is neg_ratio times the GT positives. `generator` (on the logits' device) makes the draw reproducible.
     """
     pos = target > cfg.gt_positive
     predicted = torch.sigmoid(logits.detach().float()) > cfg.pred_positive
@@ -31,7 +31,7 @@ def propagation_mask(logits: torch.Tensor, target: torch.Tensor, cfg: LossConfig
     n_pos = pos.flatten(3).sum(-1).float()
     n_rest = rest.flatten(3).sum(-1).clamp(min=1).float()
     p = (cfg.neg_ratio * n_pos / n_rest).clamp(max=1.0)[..., None, None]
-    draw = torch.rand(logits.shape, generator=generator, device="cpu").to(logits.device)
+    draw = torch.rand(logits.shape, generator=generator, device=logits.device)
     return pos | predicted | (rest & (draw < p))
 
 

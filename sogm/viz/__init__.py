@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 
-def overview_png(log, out_png, session_id=None, max_frames=50, seed=0):
+def overview_png(log, out_png, session_id=None, max_frames=50):
     """Top-down PNG of a session's points coloured by label plus the trajectory; see sogm.viz.overview."""
     from sogm.viz.overview import overview_png as _overview_png
 
-    return _overview_png(log, out_png, session_id=session_id, max_frames=max_frames, seed=seed)
+    return _overview_png(log, out_png, session_id=session_id, max_frames=max_frames)
 
 
 def write_recording(log_root, out, session_ids=None, max_frames=None):

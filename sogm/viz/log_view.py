@@ -115,11 +115,12 @@ def log_session(rec, log: Log, session_id: str, max_frames: int | None = None, p
                 progress: bool = True) -> dict:
     """Log one session into an open rerun RecordingStream; returns what was shown.
 
-    Call log_label_context(rec, prefix) once first (write_recording does). Frames are evenly
-    subsampled to at most `max_frames`.
+    Frames are evenly subsampled to at most `max_frames`. Logs the label colours under `prefix`
+    too (static; repeating it for several sessions is harmless).
     """
     import rerun as rr
 
+    log_label_context(rec, prefix)
     session = log.session(session_id)
     n = len(session)
     idx = np.arange(n) if not max_frames or max_frames >= n else \
@@ -127,8 +128,10 @@ def log_session(rec, log: Log, session_id: str, max_frames: int | None = None, p
     poses = session_poses(log, session)
     agents = load_agents(session)
     base = f"{prefix}/{session.id}"
-    positions = poses.poses[idx, :3, 3]
+    positions = poses.poses[:, :3, 3]  # the whole path, even when frames are subsampled
     rec.log(f"{base}/trajectory", rr.LineStrips3D([positions], colors=[(255, 200, 0)], radii=0.03), static=True)
+    rec.log(f"{base}/robot/axes", rr.Arrows3D(vectors=np.eye(3) * 0.5, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]),
+            static=True)  # in the robot frame, moved by the robot's Transform3D
     shown = {"session": session.id, "frames": len(idx), "poses": poses.source, "labels": set(), "points": 0,
              "disagreements": 0, "pedestrians": agents is not None}
     for i in tqdm(idx, desc=f"view {session.id}", unit="frame", leave=False, disable=not progress):
@@ -148,7 +151,6 @@ def log_session(rec, log: Log, session_id: str, max_frames: int | None = None, p
             shown["disagreements"] += int(diff.sum())
             rec.log(f"{base}/disagreement", rr.Points3D(world[diff], colors=[DISAGREE_COLOR], radii=2 * POINT_RADIUS))
         rec.log(f"{base}/robot", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-        rec.log(f"{base}/robot/axes", rr.Arrows3D(vectors=np.eye(3) * 0.5, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]))
         if agents is not None:
             centres, radii, heights = agents.at(frame.stamp)
             rec.log(f"{base}/pedestrians", rr.Cylinders3D(lengths=heights, radii=radii, centers=centres,
@@ -159,8 +161,11 @@ def log_session(rec, log: Log, session_id: str, max_frames: int | None = None, p
 
 
 def write_recording(log_root: str | Path, out: str | Path, session_ids: list[str] | None = None,
-                    max_frames: int | None = None) -> list[dict]:
-    """Write an .rrd recording of the log (all sessions unless given) atomically; returns log_session's dicts."""
+                    max_frames: int | None = None, extra: list | None = None) -> list[dict]:
+    """Write an .rrd recording of the log (all sessions unless given) atomically; returns log_session's dicts.
+
+    `extra`: callables `fn(rec, log)` that log more layers into the same recording (e.g. SOGMs of a
+    trained run) before it is closed; an error in one leaves no recording behind."""
     import rerun as rr
 
     log = Log(log_root)
@@ -177,9 +182,10 @@ def write_recording(log_root: str | Path, out: str | Path, session_ids: list[str
         rec.set_log_time_enabled(False)  # only the log's own timelines: same log -> same timelines
         rec.save(tmp)
         try:
-            log_label_context(rec)
             for sid in ids:
                 shown.append(log_session(rec, log, sid, max_frames))
+            for fn in extra or ():
+                fn(rec, log)
             rec.flush()
         finally:
             rec.disconnect()

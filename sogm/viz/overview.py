@@ -11,16 +11,46 @@ from sogm.io import atomic_path
 from sogm.labels import LABEL_COLORS, LABEL_NAMES
 from sogm.viz.log_view import frame_labels, session_poses
 
-MAX_POINTS = 300_000
+MAX_PIXELS = 1200  # longest image side
+# Drawing order: ground underneath, people on top (255 = no label).
+_DRAW_ORDER = (1, 0, 255, 2, 3, 4)
+
+
+def _colour_table() -> np.ndarray:
+    lut = np.full((256, 3), 0.75)
+    for k, c in LABEL_COLORS.items():
+        lut[int(k)] = np.array(c) / 255.0
+    return lut
+
+
+def _rasterise(xy: np.ndarray, labels: np.ndarray, resolution: float = 0.05) -> tuple[np.ndarray, list[float]]:
+    """Top-down RGB image (H, W, 3) of labelled points, white where empty, and its extent in metres."""
+    lo, hi = xy.min(0) - 0.5, xy.max(0) + 0.5
+    res = max(resolution, float((hi - lo).max()) / MAX_PIXELS)
+    size = np.ceil((hi - lo) / res).astype(int) + 1
+    ij = ((xy - lo) / res).astype(int)
+    image = np.ones((size[1], size[0], 3))
+    lut = _colour_table()
+    for k in _DRAW_ORDER:  # later classes paint over earlier ones
+        m = labels == k
+        image[ij[m, 1], ij[m, 0]] = lut[k]
+    return image, [lo[0], lo[0] + size[0] * res, lo[1], lo[1] + size[1] * res]
+
+
+def _short(path: str, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(root.resolve()))
+    except ValueError:
+        return path
 
 
 def overview_png(log: Log | str | Path, out_png: str | Path, session_id: str | None = None,
-                 max_frames: int = 50, seed: int = 0) -> Path:
+                 max_frames: int = 50) -> Path:
     """Write a top-down map of one session (default: the map session) to `out_png`, atomically.
 
     Points of up to `max_frames` evenly spaced frames go to the world frame (same poses as the
-    viewer) and are coloured by annotation, else gt labels (grey without labels); at most
-    MAX_POINTS are drawn, chosen with `seed`. Returns the PNG path.
+    viewer) and are rasterised at 5 cm (coarser for large maps) coloured by annotation, else gt
+    labels (grey without labels). Returns the PNG path.
     """
     import matplotlib
 
@@ -42,16 +72,11 @@ def overview_png(log: Log | str | Path, out_png: str | Path, session_id: str | N
         xy.append(w[:, :2])
         labels.append(np.full(len(f), 255, np.uint8) if lab is None else lab)
     xy, labels = np.concatenate(xy), np.concatenate(labels)
-    if len(xy) > MAX_POINTS:
-        keep = np.random.default_rng(seed).choice(len(xy), MAX_POINTS, replace=False)
-        xy, labels = xy[keep], labels[keep]
-    lut = np.full((256, 3), 0.75)
-    for k, c in LABEL_COLORS.items():
-        lut[int(k)] = np.array(c) / 255.0
+    image, extent = _rasterise(xy, labels)
+    lut = _colour_table()
 
     fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
-    order = np.argsort(labels == 4, kind="stable")  # dynamic points on top
-    ax.scatter(xy[order, 0], xy[order, 1], s=0.3, c=lut[labels[order]], linewidths=0, rasterized=True)
+    ax.imshow(image, extent=extent, origin="lower", interpolation="nearest")
     traj = poses.poses[:, :2, 3]
     ax.plot(traj[:, 0], traj[:, 1], color="orange", lw=1.5, label="robot")
     ax.plot(traj[:1, 0], traj[:1, 1], "o", color="orange", ms=5)
@@ -61,7 +86,7 @@ def overview_png(log: Log | str | Path, out_png: str | Path, session_id: str | N
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"session {session.id}: {len(idx)} of {n} frames, poses: {Path(poses.source).name}")
+    ax.set_title(f"session {session.id}: {len(idx)} of {n} frames, poses: {_short(poses.source, log.root)}")
     ax.legend(loc="upper right", fontsize=8, markerscale=2)
     fig.tight_layout()
     out_png = Path(out_png)

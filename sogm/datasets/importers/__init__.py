@@ -85,6 +85,8 @@ def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str |
     if poses is not None and len(sources) > 1:
         raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", src)
     pose_source = PoseSource(poses) if poses is not None else None
+    if out.exists() and not out.is_dir():
+        raise SogmError("output exists and is not a folder", out)
     if out.exists() and not (out / "sessions").is_dir() and any(out.iterdir()):
         raise SogmError("output folder exists and is not a sogm log (no sessions/)", out)
     log = Log(out, create=True)

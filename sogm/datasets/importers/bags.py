@@ -8,6 +8,7 @@ order. A message repeating an earlier stamp is skipped with a warning.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Iterator
 
@@ -34,13 +35,13 @@ def bag_kind(src: Path) -> str | None:
     meta = src / "metadata.yaml"
     if src.is_dir() and meta.is_file():
         text = meta.read_text(errors="replace")
-        return "mcap" if "storage_identifier: mcap" in text else "ros2"
+        return "mcap" if re.search(r"storage_identifier:\s*['\"]?mcap", text) else "ros2"
     return None
 
 
 def _fail(src: Path, what: str, err: BaseException) -> SogmError:
-    msg = str(err).strip() or type(err).__name__
-    return SogmError(f"cannot read {what}: {msg}", src)
+    msg = " ".join(str(err).split()) or type(err).__name__  # one line, as the CLI prints it
+    return SogmError(f"cannot read {what}: {msg[:300]}", src)
 
 
 class _BareMcap:
@@ -129,7 +130,7 @@ def bag_source(src: Path, kind: str, topic: str | None = None) -> SessionSource:
                     try:
                         msg = reader.deserialize(raw, conn.msgtype)
                     except Exception as e:
-                        raise SogmError(f"corrupt message {k} on {topic}: {e}", src) from None
+                        raise _fail(src, f"message {k} on {topic}", e) from None
                     stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
                     if stamp == 0:
                         stamp = t_ns * 1e-9

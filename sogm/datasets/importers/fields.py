@@ -50,7 +50,8 @@ def relative_time(t: np.ndarray, stamp: float) -> np.ndarray:
     """Per-point times -> float32 seconds since `stamp`.
 
     Integers are nanoseconds (Ouster `t`, Livox `timestamp`), floats are seconds (Velodyne `time`,
-    Hesai `timestamp`); values that look like epoch times are made relative to the stamp.
+    Hesai `timestamp`) unless they exceed 1e15 (float nanoseconds); values that look like epoch
+    times are made relative to the stamp.
     """
     if t.size == 0:
         return t.astype(np.float32)
@@ -62,6 +63,8 @@ def relative_time(t: np.ndarray, stamp: float) -> np.ndarray:
         return (t64 * 1e-9).astype(np.float32)
     t64 = t.astype(np.float64)
     finite = t64[np.isfinite(t64)]
+    if finite.size and np.abs(finite).max() > _ABSOLUTE_NS:  # float nanoseconds since the epoch (Livox)
+        return (t64 * 1e-9 - stamp).astype(np.float32)
     if finite.size and np.abs(finite).max() > _ABSOLUTE_SECONDS:
         return (t64 - stamp).astype(np.float32)
     return t64.astype(np.float32)

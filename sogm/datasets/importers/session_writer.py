@@ -32,6 +32,7 @@ class ImportSummary:
     session_id: str
     path: Path
     source: str
+    format: str = ""
     read: int = 0  # frames (files or messages) in the source
     written: int = 0
     already: int = 0  # already written by an earlier run
@@ -46,7 +47,7 @@ class ImportSummary:
 
     def lines(self) -> list[str]:
         n = self.written + self.already
-        out = [f"read {self.source}: {self.read} frames",
+        out = [f"read {self.source} ({self.format}): {self.read} frames",
                f"wrote {self.path}: {n} frames ({self.written} new, {self.already} already there), "
                f"{self.points} points, fields {' '.join(self.fields) or 'x y z'}, poses: {self.poses}"]
         skipped = [f"{self.empty} empty or all-NaN clouds"] if self.empty else []
@@ -78,8 +79,8 @@ def _sensor_stats(session_root: Path, names: list[str], stamps: np.ndarray) -> d
     pts = np.concatenate([f.points for f in frames]).astype(np.float64)
     rng = np.linalg.norm(pts, axis=1)
     elev = np.degrees(np.arctan2(pts[:, 2], np.linalg.norm(pts[:, :2], axis=1)))
-    stats = {"max_range_m": round(float(rng.max()), 3),
-             "vertical_fov_deg": [round(float(np.percentile(elev, 0.1)), 2),
+    stats = {"max_range": round(float(rng.max()), 3),
+             "vfov_deg": [round(float(np.percentile(elev, 0.1)), 2),
                                   round(float(np.percentile(elev, 99.9)), 2)],
              "rate_hz": round(float(1.0 / np.median(np.diff(stamps))), 3) if len(stamps) > 1 else None,
              "rings": None}
@@ -114,7 +115,7 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
     if poses is not None and src.stamps is not None:
         poses.for_frames(src.stamps, np.arange(len(src.stamps)))  # fail before writing any frame
 
-    summary = ImportSummary(session_id, final, src.source)
+    summary = ImportSummary(session_id, final, src.source, src.format)
     summary.warnings += src.notes
     names, stamps, indices, fields = [], [], [], set()
     seen: set[str] = set()

@@ -44,10 +44,14 @@ class Crowd:
     """A seeded crowd in one session's world. `step(dt, robot_xy, robot_vel)` advances it."""
 
     def __init__(self, world, n: int, rng: np.random.Generator, dt: float, robot_xy: np.ndarray,
-                 robot_radius: float, n_poi: int = 24):
+                 robot_radius: float, n_poi: int = 24, focus: np.ndarray | None = None):
+        """focus (M, 2): where the robot will be (its route); part of the crowd starts and walks near it."""
         self.world, self.rng, self.dt, self.n = world, rng, dt, n
         self.nav = NavGrid(world, inflate=0.3, resolution=0.2)
-        self.poi = world.sample_free(rng, n_poi, inflate=0.5, min_sep=2.0)
+        focus = np.atleast_2d(robot_xy) if focus is None else focus
+        n_near = n_poi // 2
+        self.poi = np.concatenate([world.sample_free(rng, n_poi - n_near, inflate=0.5, min_sep=2.0),
+                                   world.sample_free(rng, n_near, inflate=0.5, min_sep=2.0, near=focus, near_dist=4.0)])
         self._fields: dict[int, np.ndarray] = {}
         # persons
         self.height = rng.uniform(1.5, 1.9, n)
@@ -70,8 +74,13 @@ class Crowd:
             i += size
         self.leader = self.group == np.arange(n)
         # start positions: leaders anywhere free, followers next to their leader
-        start = world.sample_free(rng, int(self.leader.sum()), inflate=0.45, min_sep=1.2,
-                                  avoid=np.atleast_2d(robot_xy), avoid_dist=2.5)
+        n_lead = int(self.leader.sum())
+        n_focus = int(round(0.4 * n_lead))
+        start = np.concatenate([
+            world.sample_free(rng, n_focus, inflate=0.45, min_sep=1.2, avoid=np.atleast_2d(robot_xy), avoid_dist=2.5,
+                              near=focus, near_dist=6.0),
+            world.sample_free(rng, n_lead - n_focus, inflate=0.45, min_sep=1.2, avoid=np.atleast_2d(robot_xy),
+                              avoid_dist=2.5)])
         if len(start) < self.leader.sum():
             raise SogmError(f"world too small for {n} people")
         xy = np.zeros((n, 2))
@@ -201,12 +210,14 @@ class Crowd:
         self.state = CrowdState(xy, vel, heading, phase, swing)
         return self.state
 
-    def interpolate(self, alpha: float) -> CrowdState:
-        """State at fraction alpha in [0, 1] of the last step (linear; heading on the circle)."""
+    def interpolate(self, alpha: np.ndarray) -> CrowdState:
+        """States at fractions alpha (S,) in [0, 1] of the last step: fields (S, A, ...); linear, heading on the circle."""
         a, b = self.prev, self.state
+        w = np.asarray(alpha, float)[:, None]
         dh = (b.heading - a.heading + np.pi) % (2 * np.pi) - np.pi
-        return CrowdState(a.xy + alpha * (b.xy - a.xy), b.vel, a.heading + alpha * dh,
-                          a.phase + alpha * (b.phase - a.phase), a.swing + alpha * (b.swing - a.swing))
+        return CrowdState(a.xy[None] + w[..., None] * (b.xy - a.xy)[None], np.broadcast_to(b.vel, (len(w), *b.vel.shape)),
+                          a.heading[None] + w * dh[None], a.phase[None] + w * (b.phase - a.phase)[None],
+                          a.swing[None] + w * (b.swing - a.swing)[None])
 
     def mesh(self, st: CrowdState, idx: np.ndarray | None = None):
         """People meshes (all, or those in idx): vertices, triangles, person per triangle, reflectivity per person."""

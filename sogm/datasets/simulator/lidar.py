@@ -56,9 +56,9 @@ class LidarPreset:
 
 
 PRESETS = {
-    "vlp32": LidarPreset("vlp32", tuple(_VLP32C_ELEVATIONS), 1800, 10.0, 0.1, 30.0, 0.6, 0.015, 0.005, 12),
+    "vlp32": LidarPreset("vlp32", tuple(_VLP32C_ELEVATIONS), 1800, 10.0, 0.1, 30.0, 0.6, 0.015, 0.005, 10),
     "os0-64": LidarPreset("os0-64", tuple(np.round(np.linspace(-45.0, 45.0, 64), 4).tolist()), 1024, 10.0, 0.3, 50.0,
-                          0.6, 0.02, 0.005, 12),
+                          0.6, 0.02, 0.005, 8),
 }
 
 
@@ -66,6 +66,20 @@ def get_preset(name: str) -> LidarPreset:
     if name not in PRESETS:
         raise SogmError(f"unknown lidar preset {name!r} (choose from {', '.join(PRESETS)})")
     return PRESETS[name]
+
+
+BAND = 200.0  # m between the copies of the people of successive slices (> any sensor's range)
+
+
+@dataclass
+class PeopleBatch:
+    """People posed at every slice's time, in one mesh: slice k's bodies are lifted by k * BAND in z."""
+
+    vertices: np.ndarray  # (V, 3) float32
+    triangles: np.ndarray  # (F, 3) uint32
+    owner: np.ndarray  # (F,) person index of each triangle
+    reflectivity: np.ndarray  # (P,) per person
+    columns: np.ndarray  # (M,) columns where a ray may hit someone (others are not cast)
 
 
 @dataclass
@@ -95,6 +109,7 @@ class Lidar:
         self.dirs = np.stack([ce[None, :] * np.cos(az)[:, None], ce[None, :] * np.sin(az)[:, None],
                               np.broadcast_to(np.sin(el)[None, :], (preset.columns, len(el)))], -1).astype(np.float32)
         self.slice_bounds = np.linspace(0, preset.columns, preset.slices + 1).astype(int)
+        self.column_slice = np.searchsorted(self.slice_bounds, np.arange(preset.columns), side="right") - 1
         self.scene = o3d.t.geometry.RaycastingScene()
         self.gid_label = {}
         self.tri_thing: dict[int, np.ndarray] = {}
@@ -122,13 +137,11 @@ class Lidar:
         C = self.preset.columns
         return ((np.pi - az) * C / (2 * np.pi)) % C
 
-    def sweep(self, poses: np.ndarray, people_at, rng: np.random.Generator) -> Sweep:
+    def sweep(self, poses: np.ndarray, people: "PeopleBatch | None", rng: np.random.Generator) -> Sweep:
         """Render one sweep.
 
         poses (C, 4, 4): T_world_sensor at each column's time (self.col_time after the stamp).
-        people_at(k) -> None or (vertices (V, 3) float32, triangles (F, 3) uint32, person per triangle
-        (F,), reflectivity per person (P,), the columns of slice k where people may be hit) for slice k
-        of self.preset.slices (columns self.slice_bounds[k] .. self.slice_bounds[k + 1] - 1).
+        people: the bodies of every slice in one mesh (see PeopleBatch), or None.
         """
         p = self.preset
         C, R = p.columns, p.rings
@@ -154,55 +167,43 @@ class Lidar:
         labels = self._label_lut[gid]
         thing = self._owners[self._owner_offset[gid] + prim]
         refl = self.thing_refl[thing]  # thing -1 (ground) -> the floor's reflectivity
-        # people: per slice of columns, against their bodies at that slice's time
-        extra = []
-        full_t = None
-        for k in range(p.slices):
-            people = people_at(k)
-            if people is None:
-                continue
-            v, f, owner, prefl, cols = people
-            if len(cols) == 0:
-                continue
-            ray_idx = (cols[:, None] * R + np.arange(R)[None]).ravel()
+        if people is not None and len(people.columns):
+            # one scene holds every slice's bodies, slice k lifted by k * BAND; each ray is lifted with its
+            # slice, so it can only meet the bodies of its own time within the sensor's range
+            ids = (people.columns[:, None] * R + np.arange(R)[None]).ravel()
+            sub = rays[ids].copy()
+            sub[:, 2] += BAND * self.column_slice[people.columns].repeat(R)
             sc = o3d.t.geometry.RaycastingScene()
-            sc.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
-            ph = sc.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays[ray_idx])))
+            sc.add_triangles(o3d.core.Tensor.from_numpy(people.vertices), o3d.core.Tensor.from_numpy(people.triangles))
+            ph = sc.cast_rays(o3d.core.Tensor.from_numpy(sub))
             pt = ph["t_hit"].numpy()
-            if full_t is None:
-                full_t = np.where(np.isfinite(t_hit), t_hit, np.inf)
-            closer = np.flatnonzero(pt < np.minimum(full_t[ray_idx], p.max_range))
-            if len(closer) == 0:
-                continue
-            extra.append((ray_idx[closer], pt[closer], ph["primitive_normals"].numpy()[closer],
-                          owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)], prefl))
-        if extra:
-            # merge: people hits replace static hits of the same ray
-            ids = np.concatenate([e[0] for e in extra])
-            pos = np.searchsorted(valid, ids)
-            pos_c = np.minimum(pos, len(valid) - 1)
-            replace = (len(valid) > 0) & (valid[pos_c] == ids) if len(valid) else np.zeros(len(ids), bool)
-            pt = np.concatenate([e[1] for e in extra])
-            pn = np.concatenate([e[2] for e in extra])
-            pid = np.concatenate([e[3] for e in extra])
-            pr = np.concatenate([e[4][e[3]] for e in extra])
-            rp = pos_c[replace]
-            r[rp], normal[rp], labels[rp], refl[rp], thing[rp] = pt[replace], pn[replace], int(Label.DYNAMIC), pr[replace], pid[replace]
-            new = ~replace
-            if new.any():
-                valid = np.concatenate([valid, ids[new]])
-                order = np.argsort(valid, kind="stable")
-                valid = valid[order]
-                r = np.concatenate([r, pt[new]])[order]
-                normal = np.concatenate([normal, pn[new]])[order]
-                labels = np.concatenate([labels, np.full(int(new.sum()), int(Label.DYNAMIC), np.uint8)])[order]
-                refl = np.concatenate([refl, pr[new]])[order]
-                thing = np.concatenate([thing, pid[new]])[order]
+            full = np.where(t_hit <= p.max_range, t_hit, np.inf)
+            closer = np.flatnonzero(pt < np.minimum(full[ids], p.max_range))
+            if len(closer):
+                ids, pt = ids[closer], pt[closer]
+                pn = ph["primitive_normals"].numpy()[closer]
+                pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
+                pr = people.reflectivity[pid]
+                pos = np.minimum(np.searchsorted(valid, ids), max(len(valid) - 1, 0))
+                replace = valid[pos] == ids if len(valid) else np.zeros(len(ids), bool)
+                rp = pos[replace]
+                r[rp], normal[rp], refl[rp], thing[rp] = pt[replace], pn[replace], pr[replace], pid[replace]
+                labels[rp] = int(Label.DYNAMIC)
+                new = ~replace
+                if new.any():
+                    order = np.argsort(np.concatenate([valid, ids[new]]), kind="stable")
+                    valid = np.concatenate([valid, ids[new]])[order]
+                    r = np.concatenate([r, pt[new]])[order]
+                    normal = np.concatenate([normal, pn[new]])[order]
+                    labels = np.concatenate([labels, np.full(int(new.sum()), int(Label.DYNAMIC), np.uint8)])[order]
+                    refl = np.concatenate([refl, pr[new]])[order]
+                    thing = np.concatenate([thing, pid[new]])[order]
         # sensor effects
         n = len(valid)
         u = rng.random(n, dtype=np.float32)
-        noise = rng.normal(0.0, p.range_sigma, n).astype(np.float32)
-        cos_inc = np.abs(np.einsum("ni,ni->n", normal, rays[valid, 3:]))
+        noise = rng.standard_normal(n, dtype=np.float32) * np.float32(p.range_sigma)
+        d = rays[valid, 3:]
+        cos_inc = np.abs(normal[:, 0] * d[:, 0] + normal[:, 1] * d[:, 1] + normal[:, 2] * d[:, 2])
         # received power ~ reflectivity * cos(incidence) / range^2 against a detection floor
         power = refl * cos_inc / np.maximum(r / 10.0, 0.3) ** 2
         p_return = np.clip(power / 0.012, 0.0, 1.0) * (1.0 - p.dropout)
@@ -210,7 +211,8 @@ class Lidar:
         rn = r[keep] + noise[keep]
         idx = valid[keep]
         pts = self.dirs.reshape(-1, 3)[idx].astype(np.float32) * rn[:, None]
-        inten = np.clip(255.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) + rng.normal(0, 2.0, len(idx)), 0, 255)
+        inten = 255.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) + 2.0 * rng.standard_normal(len(idx), dtype=np.float32)
+        inten = np.clip(inten, 0, 255)
         col, ring = np.divmod(idx, R)
         return Sweep(pts, self.col_time[col].astype(np.float32), ring.astype(np.uint16),
                      np.round(inten).astype(np.float32), labels[keep].astype(np.uint8), thing[keep].astype(np.int32))

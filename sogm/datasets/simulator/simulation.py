@@ -16,7 +16,8 @@ import numpy as np
 
 from sogm.datasets.log import Frame
 from sogm.datasets.simulator.crowd import Crowd, crowd_density
-from sogm.datasets.simulator.lidar import Lidar, Sweep, get_preset
+from sogm.datasets.simulator.body import people_mesh
+from sogm.datasets.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
 from sogm.datasets.simulator.robot import ROBOT_RADIUS, Trajectory, integrate_twist, plan_tour, poses_from_xy_yaw
 from sogm.datasets.simulator.world import World, permanent_world, session_world
 from sogm.errors import SogmError
@@ -81,7 +82,9 @@ class Simulation:
         far = self.world.sample_free(rng_robot, 16, inflate=ROBOT_RADIUS + 0.3)
         self.goal = far[int(np.argmax(np.hypot(*(far - self._xy).T)))]
         self._vel = np.zeros(2)
-        self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS)
+        # part of the crowd starts and walks near where the robot will drive (its first 15 s)
+        focus = self._xy[None] if self.trajectory is None else self.trajectory.at(np.arange(0.0, 15.0, 1.0))[0]
+        self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS, focus=focus)
         self.stamp0 = session_stamp0(self.session_index)
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
@@ -173,8 +176,7 @@ class Simulation:
         frame = None
         if render:
             poses = poses_from_xy_yaw(xy[:-1], yaw[:-1], self.preset.height)
-            people_at = self._people_at(xy, yaw)
-            sw = self.lidar.sweep(poses, people_at, self._rng_lidar)
+            sw = self.lidar.sweep(poses, self._people_batch(xy, yaw), self._rng_lidar)
             self.last_sweep = sw
             frame = Frame(stamp, sw.points, sw.time, sw.ring, sw.intensity)
         self._xy, self._yaw, self._vel = xy[-1].copy(), float(yaw[-1]), vel
@@ -184,36 +186,35 @@ class Simulation:
         self.track_vel.append(self.crowd.state.vel.copy())
         return frame
 
-    def _people_at(self, xy: np.ndarray, yaw: np.ndarray):
-        """The slice callback of Lidar.sweep: people posed at the slice's mid time, and the columns
-        of the slice where a ray can hit someone (people are small: most columns are skipped)."""
+    def _people_batch(self, xy: np.ndarray, yaw: np.ndarray) -> PeopleBatch | None:
+        """Everyone posed at each slice's mid time, and the columns where a ray can hit someone
+        (people are small: most columns are never cast against them)."""
         if self.n_people == 0:
-            return lambda k: None
+            return None
         C, bounds, lidar = self.preset.columns, self.lidar.slice_bounds, self.lidar
-
-        def people_at(k):
-            a, b = int(bounds[k]), int(bounds[k + 1])
-            st = self.crowd.interpolate(0.5 * (a + b) / C)
-            rel = st.xy - xy[a]
-            dist = np.hypot(rel[:, 0], rel[:, 1])
-            near = dist < self.preset.max_range + 0.5
-            if not near.any():
-                return None
-            az = np.arctan2(rel[near, 1], rel[near, 0]) - yaw[a]
-            centre = lidar.column_of_azimuth(az)
-            # half width of a body (0.35 m incl. swinging arms and motion within the slice) + 1 deg
-            half = (np.arcsin(np.clip(0.45 / np.maximum(dist[near], 1e-3), 0, 1)) + np.deg2rad(1.0)) * C / (2 * np.pi)
-            cols = np.arange(a, b)
-            off = np.abs((cols[None, :] - centre[:, None] + C / 2) % C - C / 2)  # (P, cols) circular
-            hit = off <= half[:, None]
-            used = hit.any(1)
-            if not used.any():
-                return None
-            who = np.flatnonzero(near)[used]
-            sub = self.crowd.mesh(st, idx=who)
-            return (*sub, cols[hit.any(0)])
-
-        return people_at
+        S, P = len(bounds) - 1, self.n_people
+        a = bounds[:-1]
+        alpha = 0.5 * (bounds[:-1] + bounds[1:]) / C  # (S,)
+        st = self.crowd.interpolate(alpha)  # fields (S, P, ...)
+        rel = st.xy - xy[a][:, None, :]  # (S, P, 2)
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        centre = lidar.column_of_azimuth(np.arctan2(rel[..., 1], rel[..., 0]) - yaw[a][:, None])
+        # half width of a body (0.45 m incl. swinging arms and motion within the slice) + 1 deg
+        half = (np.arcsin(np.clip(0.45 / np.maximum(dist, 1e-3), 0, 1)) + np.deg2rad(1.0)) * C / (2 * np.pi)
+        width = int(np.max(np.diff(bounds)))
+        cols = a[:, None] + np.arange(width)[None]  # (S, W), may run past the slice: masked below
+        inside = cols < bounds[1:, None]
+        off = np.abs((cols[:, None, :] - centre[..., None] + C / 2) % C - C / 2)  # (S, P, W)
+        hit = (off <= half[..., None]) & inside[:, None, :] & (dist[..., None] < self.preset.max_range + 0.5)
+        used = hit.any(2)  # (S, P)
+        if not used.any():
+            return None
+        k, who = np.nonzero(used)
+        v, f, owner = people_mesh(st.xy[k, who], st.heading[k, who], st.phase[k, who], st.swing[k, who],
+                                  self.crowd.height[who], self.crowd.width[who])
+        verts_per = len(v) // len(k)
+        v[:, 2] += (BAND * np.repeat(k, verts_per)).astype(np.float32)
+        return PeopleBatch(v, f, who[owner], self.crowd.reflectivity, np.sort(cols[hit.any(1)]))
 
     @property
     def done(self) -> bool:

@@ -62,6 +62,7 @@ class World:
     ceiling: float | None
     floor_reflectivity: float
     seed: int = 0
+    rooms: list = field(default_factory=list)  # free-floor rectangles [x0, y0, x1, y1]; outside is blocked
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ---- geometry -------------------------------------------------------------------------
@@ -126,6 +127,12 @@ class World:
             w, h = int(np.ceil((x1 - x0) / resolution)), int(np.ceil((y1 - y0) / resolution))
             origin = np.array([x0 + resolution / 2, y0 + resolution / 2])
             occ = np.zeros((h, w), bool)
+            if self.rooms:  # everything outside the building's floor is blocked
+                occ[:] = True
+                for a, b, c, d in self.rooms:
+                    j0, j1 = int(np.ceil((b - origin[1]) / resolution)), int(np.floor((d - origin[1]) / resolution)) + 1
+                    i0, i1 = int(np.ceil((a - origin[0]) / resolution)), int(np.floor((c - origin[0]) / resolution)) + 1
+                    occ[max(j0, 0):max(j1, 0), max(i0, 0):max(i1, 0)] = False
             boxes, circles = self.footprints()
             _rasterize(occ, origin, resolution, list(boxes) + list(circles))
             occ[0, :] = occ[-1, :] = True
@@ -135,7 +142,8 @@ class World:
 
     def with_thing(self, thing: "Thing") -> "World":
         """A copy with one more thing; the occupancy raster is updated incrementally."""
-        w = World(self.layout, self.bounds, self.things + [thing], self.ceiling, self.floor_reflectivity, self.seed)
+        w = World(self.layout, self.bounds, self.things + [thing], self.ceiling, self.floor_reflectivity, self.seed,
+                  self.rooms)
         if "keep_clear" in self._cache:
             w._cache["keep_clear"] = self._cache["keep_clear"]
         if ("occ", RASTER) in self._cache and thing.footprint is not None:
@@ -160,10 +168,17 @@ class World:
         return self._cache[key]
 
     def sample_free(self, rng: np.random.Generator, n: int, inflate: float, min_sep: float = 0.0,
-                    avoid: np.ndarray | None = None, avoid_dist: float = 0.0) -> np.ndarray:
-        """n points (n, 2) in the largest free component, pairwise >= min_sep apart, >= avoid_dist from `avoid`."""
+                    avoid: np.ndarray | None = None, avoid_dist: float = 0.0,
+                    near: np.ndarray | None = None, near_dist: float = 8.0) -> np.ndarray:
+        """n points (n, 2) in the largest free component, pairwise >= min_sep apart, >= avoid_dist from
+        `avoid` and, if `near` (M, 2) is given, within near_dist of one of those points."""
         comp, origin = self.free_component(inflate)
         cells = np.argwhere(comp)
+        if near is not None and len(near):
+            cxy = origin + RASTER * cells[:, ::-1]
+            d = np.min(np.hypot(cxy[:, None, 0] - near[None, :, 0], cxy[:, None, 1] - near[None, :, 1]), 1)
+            if (d <= near_dist).any():
+                cells = cells[d <= near_dist]
         pts: list[np.ndarray] = []
         tries = 0
         while len(pts) < n and tries < 50 * n + 100:
@@ -181,6 +196,7 @@ class World:
     def to_dict(self) -> dict:
         return {"layout": self.layout, "bounds": list(self.bounds), "ceiling": self.ceiling,
                 "floor_reflectivity": self.floor_reflectivity, "seed": self.seed, "block_height": BLOCK_HEIGHT,
+                "rooms": [list(r) for r in self.rooms],
                 "label_names": {int(v): v.name.lower() for v in Label},
                 "things": [asdict(t) for t in self.things]}
 
@@ -195,7 +211,8 @@ class World:
             things = [Thing(t["name"], t["label"], t["reflectivity"], [Part(**p) for p in t["parts"]],
                             tuple(t["footprint"]) if t["footprint"] else None, t.get("uid", -1))
                       for t in d["things"]]
-            return cls(d["layout"], tuple(d["bounds"]), things, d["ceiling"], d["floor_reflectivity"], d.get("seed", 0))
+            return cls(d["layout"], tuple(d["bounds"]), things, d["ceiling"], d["floor_reflectivity"], d.get("seed", 0),
+                       [tuple(r) for r in d.get("rooms", [])])
         except FileNotFoundError:
             raise SogmError("world file not found", path) from None
         except (json.JSONDecodeError, KeyError, TypeError) as e:
@@ -413,7 +430,7 @@ def permanent_world(seed: int, layout: str | None = None) -> World:
         x0, y0, x1, y1 = bounds
         things.append(Thing("ceiling", int(Label.PERMANENT), float(rng.uniform(0.5, 0.85)),
                             [Part((x0 + x1) / 2, (y0 + y1) / 2, ceiling, ceiling + 0.1, (x1 - x0) / 2, (y1 - y0) / 2)]))
-    world = World(layout, bounds, things, ceiling, float(rng.uniform(0.15, 0.5)), seed)
+    world = World(layout, bounds, things, ceiling, float(rng.uniform(0.15, 0.5)), seed, list(plan.free))
     world._cache["keep_clear"] = np.array(plan.keep_clear, float).reshape(-1, 4)
     return world
 

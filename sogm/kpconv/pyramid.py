@@ -1,0 +1,114 @@
+"""The multi-scale input of KP-FCNN: per layer points, neighbours, pooling and upsampling indices."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+import torch
+
+from sogm.errors import SogmError
+from sogm.kpconv.neighbors import radius_neighbors
+from sogm.kpconv.subsampling import grid_subsample
+
+
+@dataclass
+class Pyramid:
+    """Per layer l = 0..L-1 (layer 0 = the input points, layer l subsampled at first_dl * 2**l):
+
+    points[l] (N_l, 3) float, lengths[l] (B,) long,
+    neighbors[l] (N_l, H_l): conv neighbours of layer-l points among layer-l points (radius conv_radius * dl_l),
+    pools[l] (N_{l+1}, H_l), l < L-1: layer-l neighbours of layer-(l+1) points (same radius), for strided blocks,
+    upsamples[l] (N_l, 1), l < L-1: nearest layer-(l+1) point of each layer-l point (radius 2 * conv radius).
+    All index matrices are sorted by distance and padded with the shadow index (the support count).
+    """
+
+    points: list[torch.Tensor] = field(default_factory=list)
+    lengths: list[torch.Tensor] = field(default_factory=list)
+    neighbors: list[torch.Tensor] = field(default_factory=list)
+    pools: list[torch.Tensor] = field(default_factory=list)
+    upsamples: list[torch.Tensor] = field(default_factory=list)
+
+    @property
+    def num_layers(self) -> int:
+        return len(self.points)
+
+    def to(self, device, non_blocking: bool = False) -> "Pyramid":
+        move = lambda ts: [t.to(device, non_blocking=non_blocking) for t in ts]  # noqa: E731
+        return Pyramid(move(self.points), move(self.lengths), move(self.neighbors), move(self.pools),
+                       move(self.upsamples))
+
+    def pin_memory(self) -> "Pyramid":
+        """So a DataLoader with pin_memory=True can pin a batch holding a pyramid."""
+        pin = lambda ts: [t.pin_memory() for t in ts]  # noqa: E731
+        return Pyramid(pin(self.points), pin(self.lengths), pin(self.neighbors), pin(self.pools),
+                       pin(self.upsamples))
+
+
+def _check_input(points: torch.Tensor, lengths: torch.Tensor, num_layers: int, neighbor_limits) -> None:
+    if points.dim() != 2 or points.shape[1] != 3 or not points.is_floating_point():
+        raise SogmError(f"pyramid points must be a float (N, 3) tensor, got {points.dtype} {tuple(points.shape)}")
+    if lengths.dim() != 1 or int(lengths.sum()) != points.shape[0]:
+        raise SogmError(f"pyramid lengths {lengths.tolist()[:8]} do not sum to the {points.shape[0]} points")
+    if num_layers < 1:
+        raise SogmError(f"a pyramid needs at least one layer, got num_layers={num_layers}")
+    if neighbor_limits is not None and len(neighbor_limits) < num_layers:
+        raise SogmError(f"{len(neighbor_limits)} neighbour limits given for {num_layers} layers")
+
+
+@torch.no_grad()
+def build_pyramid(
+    points: torch.Tensor,
+    lengths: torch.Tensor,
+    num_layers: int = 5,
+    first_dl: float = 0.12,
+    conv_radius: float = 2.5,
+    neighbor_limits: list[int] | None = None,
+) -> Pyramid:
+    """Build the pyramid on the device of `points` (CPU in a DataLoader collate, or GPU).
+
+    points (N, 3) float32: layer 0, normally already grid-subsampled at first_dl. lengths (B,) long.
+    neighbor_limits[l] caps the conv and pool neighbours of layer l (see neighbor_limits_from_data);
+    None keeps every neighbour (exact, but the widest row sets the width of the whole matrix).
+    """
+    _check_input(points, lengths, num_layers, neighbor_limits)
+    lengths = lengths.to(points.device, torch.long)
+    pyr = Pyramid()
+    dl = first_dl
+    for layer in range(num_layers):
+        radius = conv_radius * dl
+        limit = None if neighbor_limits is None else int(neighbor_limits[layer])
+        pyr.points.append(points)
+        pyr.lengths.append(lengths)
+        pyr.neighbors.append(radius_neighbors(points, points, lengths, lengths, radius, limit))
+        if layer == num_layers - 1:
+            break
+        dl *= 2.0
+        coarse, coarse_lengths, _, _ = grid_subsample(points, lengths, dl)
+        pyr.pools.append(radius_neighbors(coarse, points, coarse_lengths, lengths, radius, limit))
+        pyr.upsamples.append(radius_neighbors(points, coarse, lengths, coarse_lengths, 2.0 * radius, 1))
+        points, lengths = coarse, coarse_lengths
+    return pyr
+
+
+@torch.no_grad()
+def neighbor_limits_from_data(
+    samples: Iterable[tuple[torch.Tensor, torch.Tensor]],
+    num_layers: int = 5,
+    first_dl: float = 0.12,
+    conv_radius: float = 2.5,
+    percentile: float = 90.0,
+) -> list[int]:
+    """Per-layer neighbour limits: the `percentile` of the conv neighbour counts over the given samples.
+
+    samples: (points (N, 3), lengths (B,)) batches as they will reach build_pyramid (a few are enough).
+    One uncapped pyramid per sample; no calibration loop."""
+    counts: list[list[np.ndarray]] = [[] for _ in range(num_layers)]
+    for points, lengths in samples:
+        pyr = build_pyramid(points, lengths, num_layers, first_dl, conv_radius, None)
+        for layer, nb in enumerate(pyr.neighbors):
+            counts[layer].append((nb < nb.new_tensor(len(pyr.points[layer]))).sum(1).cpu().numpy())
+    if not counts[0]:
+        raise SogmError("neighbor_limits_from_data needs at least one sample")
+    return [max(1, int(np.ceil(np.percentile(np.concatenate(c), percentile)))) for c in counts]

@@ -1,0 +1,59 @@
+"""`sogm eval`: baselines-only runs on a synthetic log, the JSON layout, the PNG, errors."""
+
+from __future__ import annotations
+
+import json
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+from synthetic_sogm_log import make_log
+
+from sogm.cli import main as cli_main
+from sogm.evaluate import main as eval_main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory):
+    return make_log(tmp_path_factory.mktemp("eval_cli") / "log", sessions=2, frames=14, seed=4)
+
+
+def test_eval_baselines_only_writes_json_and_png(log, tmp_path, capsys):
+    out, png = tmp_path / "m.json", tmp_path / "ap.png"
+    rc = cli_main(["eval", "none", str(log.root), "--json", str(out), "--png", str(png), "--sessions", "s01",
+                   "--max-frames", "5"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert set(res["methods"]) == {"static", "constant_velocity"}  # no annotation: no ceiling, no model
+    assert res["n_frames"] == 5 and len(res["horizons_s"]) == 41 and res["horizons_s"][10] == 1.0
+    assert res["logs"][str(log.root)] == {"input": "gt", "target": "gt", "sessions": ["s01"]}
+    for per in res["methods"].values():
+        assert set(per) == {"permanent", "movable", "dynamic"}
+        for ch in per.values():
+            for metric in ("ap", "soft_iou", "best_f1", "mse"):
+                assert len(ch[metric]) == 41
+                assert set(ch["summary"][metric]) == {"1s", "2s", "3s", "4s", "mean"}
+        assert per["dynamic"]["ap"][0] > 0.5 and per["permanent"]["ap"][5] > 0.9
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "constant_velocity" in capsys.readouterr().out
+
+
+def test_eval_errors_are_one_line(log, tmp_path, capsys):
+    assert eval_main(["none", str(log.root), "--json", str(tmp_path / "m.json"), "--sessions", "zz"]) == 2
+    assert "zz" in capsys.readouterr().err
+    assert eval_main([str(tmp_path / "no_run"), str(log.root), "--json", str(tmp_path / "m.json")]) == 2
+    assert "config.json" in capsys.readouterr().err
+    assert eval_main(["none", str(log.root), "--json", str(tmp_path / "m.json"), "--methods", "oracle"]) == 2
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_script_is_a_thin_wrapper(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["eval.py", "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(ROOT / "scripts" / "eval.py"), run_name="__main__")
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    assert "--json" in out and "--png" in out

@@ -1,0 +1,95 @@
+"""SOGM metrics: AP and best F1 agree with scikit-learn, soft-IoU / MSE by hand, summaries and JSON safety."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import average_precision_score, precision_recall_curve
+
+from sogm.metrics import SOGMMetrics, summarise, to_json_safe, with_summaries
+
+CH = ("permanent", "movable", "dynamic")
+
+
+def random_batch(rng, b=3, t=5, h=8, quantise=None):
+    target = (rng.random((b, t, 3, h, h)) < 0.2) * rng.uniform(0.05, 1.0, (b, t, 3, h, h))
+    noisy = np.clip(0.5 * (target > 0) + 0.6 * rng.random(target.shape), 0, 1)
+    if quantise:
+        noisy = (np.floor(noisy * quantise).clip(max=quantise - 1) + 0.5) / quantise
+    return torch.tensor(noisy, dtype=torch.float32), torch.tensor(target, dtype=torch.float32)
+
+
+def test_ap_and_best_f1_equal_sklearn_on_binned_scores():
+    rng = np.random.default_rng(0)
+    m = SOGMMetrics(n_steps=5, channels=CH, n_bins=100)
+    preds, targets, valids = [], [], []
+    for _ in range(3):
+        p, y = random_batch(rng, quantise=100)
+        valid = torch.tensor(rng.random((3, 5)) < 0.7)
+        valid[:, 0] = True
+        m.update(p, y, valid)
+        preds.append(p), targets.append(y), valids.append(valid)
+    p, y, v = torch.cat(preds), torch.cat(targets), torch.cat(valids)
+    out = m.compute()
+    for t in range(5):
+        for c, name in enumerate(CH):
+            scores = p[v[:, t], t, c].reshape(-1).numpy()
+            truth = (y[v[:, t], t, c].reshape(-1) > 0.01).numpy()
+            assert out[name]["ap"][t] == pytest.approx(average_precision_score(truth, scores), abs=1e-9)
+            prec, rec, _ = precision_recall_curve(truth, scores)
+            f1 = np.max(np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0))
+            assert out[name]["best_f1"][t] == pytest.approx(f1, abs=1e-9)
+            assert out[name]["n_positive"][t] == truth.sum()
+
+
+def test_ap_close_to_sklearn_on_continuous_scores():
+    rng = np.random.default_rng(1)
+    p, y = random_batch(rng, b=4, t=2, h=16)
+    m = SOGMMetrics(n_steps=2, channels=CH)
+    m.update(p, y, torch.ones(4, 2, dtype=torch.bool))
+    ap = m.compute()["dynamic"]["ap"][1]
+    ref = average_precision_score((y[:, 1, 2] > 0.01).reshape(-1).numpy(), p[:, 1, 2].reshape(-1).numpy())
+    assert abs(ap - ref) < 0.005 and 0.3 < ref < 0.99
+
+
+def test_soft_iou_and_mse_by_hand():
+    y = torch.zeros(2, 2, 3, 4, 4)
+    y[0, :, 2, 1, 1] = 0.5  # frame 0: one positive cell per step in the dynamic channel; frame 1 empty
+    p = torch.zeros_like(y)
+    p[0, :, 2, 1, 1] = 0.5
+    p[0, :, 2, 2, 2] = 0.5  # half the mass on a negative cell
+    p[1, :, 2, 0, 0] = 1.0  # frame 1 has no positives: skipped by soft-IoU, counted by MSE
+    m = SOGMMetrics(n_steps=2, channels=CH)
+    m.update(p, y, torch.ones(2, 2, dtype=torch.bool))
+    out = m.compute()["dynamic"]
+    # inter = 0.5, sum p = 1.0, sum y (positive mask) = 1 -> 0.5 / (1 + 1 - 0.5)
+    assert out["soft_iou"] == pytest.approx([1 / 3, 1 / 3])
+    assert out["mse"][0] == pytest.approx((0.25 + 1.0) / (2 * 16))
+    assert math.isnan(m.compute()["permanent"]["soft_iou"][0])  # no positives anywhere
+    assert math.isnan(m.compute()["permanent"]["ap"][0])
+
+
+def test_invalid_steps_do_not_count():
+    y = torch.zeros(1, 3, 3, 4, 4)
+    y[0, 2, 2, 0, 0] = 1.0
+    m = SOGMMetrics(n_steps=3, channels=CH)
+    m.update(torch.zeros_like(y), y, torch.tensor([[True, True, False]]))
+    out = m.compute()["dynamic"]
+    assert out["n_positive"] == [0, 0, 0] and math.isnan(out["mse"][2])
+    with pytest.raises(ValueError):
+        m.update(torch.zeros(1, 2, 3, 4, 4), y, torch.ones(1, 3, dtype=torch.bool))
+
+
+def test_summaries_and_json():
+    per_step = [float(k) for k in range(41)]
+    s = summarise(per_step)
+    assert s == {"1s": 10.0, "2s": 20.0, "3s": 30.0, "4s": 40.0, "mean": pytest.approx(20.5)}
+    full = with_summaries({"dynamic": {"ap": per_step, "soft_iou": [math.nan] * 41, "best_f1": per_step,
+                                       "mse": per_step, "n_positive": [1] * 41}})
+    safe = to_json_safe(full)
+    assert safe["dynamic"]["summary"]["soft_iou"]["mean"] is None
+    json.dumps(safe, allow_nan=False)  # raises if a NaN survived

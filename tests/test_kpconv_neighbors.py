@@ -1,0 +1,91 @@
+"""Radius neighbours equal a brute-force search exactly: same indices, same order, same shadow padding."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from sogm.errors import SogmError
+from sogm.kpconv import radius_neighbors
+
+
+def brute_force(queries, supports, q_lengths, s_lengths, radius, limit):
+    """Full distance matrix per batch element; same float arithmetic (per-axis fused multiply-adds)."""
+    n = len(supports)
+    rows = []
+    q_start = s_start = 0
+    for mq, ns in zip(q_lengths.tolist(), s_lengths.tolist()):
+        q, s = queries[q_start:q_start + mq], supports[s_start:s_start + ns]
+        d2 = torch.zeros(mq, ns)
+        for axis in range(3):
+            diff = s[None, :, axis] - q[:, None, axis]
+            d2.addcmul_(diff, diff)
+        d2 = torch.where(d2 < radius * radius, d2, torch.full_like(d2, float("inf")))
+        d2, order = torch.sort(d2, dim=1, stable=True)
+        idx = torch.where(torch.isinf(d2), torch.full_like(order, n), order + s_start)
+        rows.append(idx)
+        q_start, s_start = q_start + mq, s_start + ns
+    width = max(int((r < n).sum(1).max()) if r.numel() else 0 for r in rows) if limit is None else limit
+    out = torch.full((len(queries), width), n, dtype=torch.long)
+    start = 0
+    for r in rows:
+        w = min(width, r.shape[1])
+        out[start:start + len(r), :w] = r[:, :w]
+        start += len(r)
+    return out
+
+
+@pytest.mark.parametrize("seed,radius,limit", [(0, 0.15, 12), (1, 0.3, 40), (2, 0.07, None), (3, 0.5, 5)])
+def test_matches_brute_force_on_batched_random_clouds(seed, radius, limit):
+    gen = torch.Generator().manual_seed(seed)
+    s_lengths = torch.tensor([700, 0, 450, 300])
+    q_lengths = torch.tensor([200, 50, 0, 300])
+    # Clouds of different extents and offsets, so cells of different batch elements overlap in space.
+    supports = torch.rand(int(s_lengths.sum()), 3, generator=gen) * torch.tensor([2.0, 1.0, 0.5])
+    queries = torch.rand(int(q_lengths.sum()), 3, generator=gen) * torch.tensor([2.2, 1.1, 0.6]) - 0.05
+    got = radius_neighbors(queries, supports, q_lengths, s_lengths, radius, limit)
+    want = brute_force(queries, supports, q_lengths, s_lengths, radius, limit)
+    assert got.shape == want.shape
+    assert torch.equal(got, want)
+    assert (got < len(supports)).any() and (got == len(supports)).any()  # both real and shadow entries
+
+
+def test_self_neighbours_put_each_point_first_and_respect_batches():
+    gen = torch.Generator().manual_seed(4)
+    pts = torch.rand(500, 3, generator=gen)
+    lengths = torch.tensor([260, 240])
+    nb = radius_neighbors(pts, pts, lengths, lengths, 0.2, 30)
+    assert torch.equal(nb[:, 0], torch.arange(500))
+    real = nb < 500
+    first = (nb < 260) & real
+    assert bool((first[:260] == real[:260]).all()) and not bool(first[260:].any())
+
+
+def test_small_chunks_give_the_same_result(monkeypatch):
+    import sogm.kpconv.neighbors as module
+
+    gen = torch.Generator().manual_seed(5)
+    pts = torch.rand(800, 3, generator=gen)
+    lengths = torch.tensor([800])
+    whole = radius_neighbors(pts, pts, lengths, lengths, 0.2, 25)
+    monkeypatch.setattr(module, "_PAIRS_PER_CHUNK", 1000)
+    assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.2, 25), whole)
+
+
+def test_far_clouds_and_empty_inputs():
+    pts = torch.tensor([[0.0, 0, 0], [1000.0, 1000, 1000]])
+    lengths = torch.tensor([2])
+    nb = radius_neighbors(pts, pts, lengths, lengths, 0.5, 3)
+    assert nb.tolist() == [[0, 2, 2], [1, 2, 2]]
+    empty = radius_neighbors(pts[:0], pts, torch.tensor([0]), lengths, 0.5, 3)
+    assert empty.shape == (0, 3)
+
+
+@pytest.mark.parametrize("kwargs", [dict(radius=0.0), dict(limit=0), dict(q_lengths=torch.tensor([1]))])
+def test_bad_input_raises(kwargs):
+    pts = torch.rand(4, 3)
+    args = dict(queries=pts, supports=pts, q_lengths=torch.tensor([4]), s_lengths=torch.tensor([4]),
+                radius=0.3, limit=2)
+    args.update(kwargs)
+    with pytest.raises(SogmError):
+        radius_neighbors(**args)

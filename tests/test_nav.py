@@ -1,0 +1,119 @@
+"""Perception, predictors, closed-loop navigation episodes and their replay (quick settings)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from sogm.config import GridConfig
+from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points, world_to_robot
+from sogm.plan.predictors import LinSOGM, NoPreds, Observation, Perceiver
+
+G = GridConfig()
+
+
+def _blob(centre, n=40, r=0.2, seed=0):
+    a = np.random.default_rng(seed).uniform(0, 2 * np.pi, n)
+    return np.asarray(centre) + r * np.stack([np.cos(a), np.sin(a)], 1)
+
+
+def _empty_map():
+    occ = np.zeros((200, 200), bool)
+    occ[:, 0] = True  # a wall at x = -12
+    return StaticMap(occ, np.array([-12.0, -12.0]), 0.12)
+
+
+def test_map_points_are_removed_and_clusters_found():
+    m = _empty_map()
+    wall = np.stack([np.full(50, -12.0), np.linspace(-5, 5, 50)], 1)
+    pts = np.concatenate([wall, _blob([1, 1]), _blob([4, -2], seed=1)])
+    new = new_points(pts, m, PerceptionConfig())
+    assert len(new) == 80
+    labels, cent = cluster(new, PerceptionConfig())
+    assert len(cent) == 2 and len(np.unique(labels)) == 2
+    assert np.allclose(np.sort(cent[:, 0]), [1, 4], atol=0.05)
+
+
+def test_tracker_estimates_constant_velocities():
+    tr = Tracker()
+    v_true = np.array([[1.0, 0.0], [0.0, -0.8]])
+    for k in range(8):
+        cent = np.array([[0.0, 0.0], [3.0, 3.0]]) + v_true * k * 0.3
+        idx = tr.update(cent, 0.3)
+    assert np.allclose(tr.velocities(idx), v_true, atol=0.05)
+    assert np.allclose(tr.velocities(tr.update(np.array([[9.0, 9.0]]), 0.3)), 0)  # a newcomer has no velocity
+
+
+def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
+    m = _empty_map()
+    p = Perceiver(m)
+    pose = np.array([0.0, 0.0, 0.0])
+    T = np.eye(4)
+    T[2, 3] = 0.6
+    for k in range(6):  # a person walking along +x at 1 m/s, seen every 0.3 s
+        xy = _blob([-2.0 + 0.3 * k, 1.0], seed=k)
+        p.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.3)
+    obs = Observation(0.0, pose, [], [], 0.3)
+    lin, no = LinSOGM(m).predict(obs, p), NoPreds(m).predict(obs, p)
+    assert lin.shape == (41, 3, G.size, G.size)
+    cols_now = np.nonzero(lin[0, 2].any(0))[0]
+    cols_4s = np.nonzero(lin[40, 2].any(0))[0]
+    assert abs((cols_4s.mean() - cols_now.mean()) * G.dl - 4.0) < 0.3  # 1 m/s for 4 s
+    assert np.array_equal(no[0, 2], no[40, 2]) and np.array_equal(no[0, 2], lin[0, 2])
+    assert lin[0, 0].sum() == 0  # the wall at x = -12 is outside the 95 x 95 grid
+
+
+def test_gtsogm_rasterises_the_given_future():
+    from sogm.plan.predictors import GtSOGM
+
+    m = _empty_map()
+    fut = lambda n, dt: (np.array([[[1.0 + k * dt, 0.0]] for k in range(n)]), np.array([0.25]))  # noqa: E731
+    s = GtSOGM(m, fut).predict(Observation(0.0, np.array([0.0, 0.0, np.pi / 2]), [], [], 0.1), None)
+    # robot yawed +90 deg: world +x is robot -y, so the person moves down the rows
+    rows0, rows4 = np.nonzero(s[0, 2].any(1))[0], np.nonzero(s[40, 2].any(1))[0]
+    assert abs((rows0.mean() - rows4.mean()) * G.dl - 4.0) < 0.15
+    assert abs(s[0, 2].sum() * G.dl**2 - np.pi * (0.25 + G.dl / 2) ** 2) < 0.03  # disc grown by half a cell
+
+
+def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
+    from sogm.plan.simenv import NavSim
+
+    a = NavSim(2, "MEDIUM")
+    v = np.array([0.4, -0.2])
+    path = a.xy + np.outer(np.arange(11) * 0.1, v)
+    future, radius = a.true_future(11, path)
+    assert future.shape == (11, a.sim.n_people, 2) and radius.shape == (a.sim.n_people,)
+    for _ in range(10):
+        a.step(v, render=False)
+    # stepping after the rollout reproduces it exactly: the crowd (ORCA agents, rng, goals) was restored
+    assert np.allclose(future[10], a.people()[0], atol=1e-9)
+
+
+def test_short_episode_and_its_replay(tmp_path):
+    from sogm.plan.nav import EpisodeTrace, NavConfig, run_episode
+    from sogm.viz.nav_view import load_trace, write_recording
+
+    tr = EpisodeTrace()
+    r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5), trace=tr)
+    assert r.replans == 5 and not r.success and r.time_to_finish == 1.5
+    assert 0 <= r.collision_ratio <= r.risk_ratio <= 100 and r.path_length > 0.1
+    assert len(tr.plan_xy) == 5 and tr.dynamic_cost[0].shape == (9, G.size, G.size)
+    tr.save(tmp_path / "t.npz")
+    out = write_recording(load_trace(tmp_path / "t.npz"), tmp_path / "ep.rrd")
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"RRF2"
+
+
+def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
+    from sogm.cli import main
+
+    args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
+            "--out", str(tmp_path)]
+    assert main(args) == 0
+    ep = json.loads((tmp_path / "nopreds" / "0000_LOW.json").read_text())
+    assert ep["replans"] == 3 and ep["predictor"] == "nopreds"
+    assert (tmp_path / "table.md").read_text().startswith("| predictor")
+    assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(args) == 0  # resumes from the json without rerunning
+    assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
+    assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2

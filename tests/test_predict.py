@@ -1,0 +1,65 @@
+"""Inference: Predictor from a run, frames -> SOGM, batch and frame paths agree, the CLI and its breakdown."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from synthetic_sogm_log import make_log
+from test_train import GRID, one_thread, tiny_config  # noqa: F401  (one_thread is an autouse fixture)
+
+from sogm.cli import main as cli
+from sogm.datasets.samples import SOGMDataset
+from sogm.predict import STAGES, Predictor
+from sogm.train import make_collate
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny run trained for 2 steps through the command line."""
+    tmp = tmp_path_factory.mktemp("predict")
+    log = make_log(tmp / "log", sessions=2, frames=8)
+    cfg = tmp / "tiny.json"
+    cfg.write_text(__import__("json").dumps(tiny_config().to_dict()))
+    rc = cli(["train", str(log.root), "--config", str(cfg), "--out", str(tmp / "run"), "--source", "gt",
+              "--max-steps", "2", "--no-progress"])
+    assert rc == 0
+    return log, tmp / "run"
+
+
+def test_predict_frames_matches_batch_path(trained):
+    log, run = trained
+    p = Predictor.from_run(run, device="cpu")
+    session = log.session("s01")
+    poses = session.gt_poses()
+    probs = p.predict_frames([session.read_frame(i) for i in (3, 4, 5)], poses[3:6])
+    h = GRID.size
+    assert probs.shape == (GRID.n_steps, 3, h, h)
+    assert probs.min() >= 0 and probs.max() <= 1
+    lat = p.last_latency
+    assert set(lat) == {*STAGES, "total"} and all(lat[k] > 0 for k in STAGES)
+    assert abs(lat["total"] - sum(lat[k] for k in STAGES)) < 1e-6
+
+    # the dataset path (merge, subsample, collate, pyramid) gives the same prediction for the same frame
+    cfg = p.config
+    ds = SOGMDataset([log], source="gt", grid=cfg.grid, sessions=["s01"], input_dl=cfg.backbone.first_dl)
+    k = [i for i, (_, sid, f) in enumerate(ds.frame_ids()) if f == 5][0]
+    batch = make_collate(cfg)([ds[k]])
+    from_batch = p.predict_batch(batch)
+    assert from_batch.shape == (1, *probs.shape)
+    assert torch.allclose(from_batch[0], probs, atol=1e-5)
+
+
+def test_predict_cli(trained, tmp_path, capsys):
+    log, run = trained
+    out = tmp_path / "pred.npz"
+    rc = cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "5", "--out", str(out),
+              "--device", "cpu", "--repeat", "2"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "latency (median of 2): pyramid" in printed and "propagation" in printed
+    z = np.load(out)
+    assert z["probs"].shape == (GRID.n_steps, 3, GRID.size, GRID.size) and int(z["frame"]) == 5
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "1"]) == 2
+    assert "--frame must be" in capsys.readouterr().err
+    assert cli(["predict", str(tmp_path), str(log.root), "--session", "s01", "--frame", "5"]) == 2

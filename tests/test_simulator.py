@@ -1,0 +1,214 @@
+"""The simulator: log layout, ground truth, determinism, realism constraints, interactive API."""
+
+from __future__ import annotations
+
+import filecmp
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sogm.cli import main
+from sogm.datasets.log import Log
+from sogm.datasets.simulator import ROBOT_RADIUS, Simulation, World, simulate
+from sogm.errors import SogmError
+from sogm.labels import Label
+
+
+def _labels(session) -> np.ndarray:
+    return np.concatenate([session.gt_labels(i) for i in range(len(session))])
+
+
+def _interp_poses(session, i: int, t: np.ndarray) -> np.ndarray:
+    """True pose at stamp + t for the points of frame i (xy, yaw interpolated between frames)."""
+    P = session.gt_poses()
+    j = min(i + 1, len(P) - 1)
+    a = t / 0.1 if j > i else np.zeros_like(t)
+    xy = P[i, :2, 3][None] + a[:, None] * (P[j, :2, 3] - P[i, :2, 3])[None]
+    y0, y1 = np.arctan2(P[i, 1, 0], P[i, 0, 0]), np.arctan2(P[j, 1, 0], P[j, 0, 0])
+    yaw = y0 + a * ((y1 - y0 + np.pi) % (2 * np.pi) - np.pi)
+    return xy, yaw
+
+
+def test_log_layout_and_label_lengths(tiny_log):
+    ids = tiny_log.session_ids()
+    assert ids == ["s00_map", "s01_run"]
+    assert [s.role for s in tiny_log.sessions()] == ["map", "run"]
+    for s in tiny_log.sessions():
+        meta = s.meta
+        for k in ("name", "rings", "vfov_deg", "rate_hz", "min_range", "max_range", "height", "azimuth_step_deg"):
+            assert k in meta["sensor"], k
+        assert len(s) == 20
+        assert s.poses() is None, "true poses must not be visible to the pipeline by default"
+        assert s.gt_poses().shape == (20, 4, 4)
+        for i in range(len(s)):
+            f = s.read_frame(i)
+            lab = s.gt_labels(i)
+            assert lab.dtype == np.uint8 and lab.shape == (len(f),)
+            assert set(np.unique(lab)) <= {1, 2, 3, 4}
+            assert f.time is not None and f.ring is not None and f.intensity is not None
+        a = np.load(s.root / "gt" / "agents.npz")
+        T, A = a["xy"].shape[:2]
+        assert a["t"].shape == (T,) and a["vel"].shape == (T, A, 2) and a["present"].shape == (T, A)
+        assert a["radius"].shape == (A,) and a["height"].shape == (A,)
+        assert T > 20 and np.all(np.diff(a["t"]) > 0)  # tracks run on past the last frame
+        assert np.isclose(a["t"][0], s.stamps[0])
+        World.load(s.root / "gt" / "world.json")
+    assert np.all(np.diff(tiny_log.session("s01_run").stamps) > 0.099)
+
+
+def test_all_four_classes_in_run_sessions(tiny_log):
+    counts = np.bincount(_labels(tiny_log.session("s01_run")), minlength=5)
+    assert np.all(counts[1:] > 0), counts
+    assert counts[Label.DYNAMIC] > 200, counts  # people are seen, not just grazed
+    assert tiny_log.session("s00_map").meta["people"] <= 2  # the mapping session is nearly empty
+
+
+@pytest.mark.parametrize("layout", ["office", "atrium", "hub"])
+def test_layout_families_give_all_classes(tmp_path, layout):
+    log = simulate(tmp_path, sessions=2, frames=4, seed=7, layout=layout, progress=False)
+    run = log.session("s01_run")
+    assert run.meta["layout"] == layout
+    assert np.all(np.bincount(_labels(run), minlength=5)[1:] > 0)
+
+
+def test_same_arguments_give_identical_bytes(tmp_path):
+    a = simulate(tmp_path / "a", sessions=2, frames=3, seed=11, progress=False, with_poses=True)
+    b = simulate(tmp_path / "b", sessions=2, frames=3, seed=11, progress=False, with_poses=True)
+    files = sorted(p.relative_to(a.root) for p in a.root.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b.root) for p in b.root.rglob("*") if p.is_file())
+    assert any(str(f).endswith(".ply") for f in files)
+    match, mismatch, errors = filecmp.cmpfiles(a.root, b.root, [str(f) for f in files], shallow=False)
+    assert not mismatch and not errors
+    # poses given: poses.txt is a copy of the truth
+    s = a.session("s01_run")
+    assert np.allclose(s.poses(), s.gt_poses())
+    c = simulate(tmp_path / "c", sessions=1, frames=1, seed=12, progress=False)
+    assert not filecmp.cmp(a.session("s00_map").frame_path(0), c.session("s00_map").frame_path(0), shallow=False)
+
+
+def test_people_heights_speeds_and_shapes(tiny_log):
+    s = tiny_log.session("s01_run")
+    a = np.load(s.root / "gt" / "agents.npz")
+    assert a["xy"].shape[1] >= 5
+    assert np.all((a["height"] >= 1.5) & (a["height"] <= 1.9))
+    speed = np.linalg.norm(a["vel"], axis=-1)
+    assert speed.max() <= 1.6 + 1e-6
+    walking = speed[speed > 0.3]
+    assert len(walking) and 0.5 <= np.median(walking) <= 1.6
+    # dynamic points, in the world: on bodies between the ground and the tallest head
+    P = s.gt_poses()
+    z = []
+    for i in range(len(s)):
+        f, lab = s.read_frame(i), s.gt_labels(i)
+        z.append((f.points[lab == Label.DYNAMIC] @ P[i, :3, :3].T + P[i, :3, 3])[:, 2])
+    z = np.concatenate(z)
+    assert z.min() > -0.1 and z.max() < 1.95 and np.ptp(z) > 0.8
+
+
+def test_robot_path_is_smooth_and_collision_free(tiny_log):
+    for s in tiny_log.sessions():
+        world = World.load(s.root / "gt" / "world.json")
+        P = s.gt_poses()
+        xy = P[:, :2, 3]
+        assert world.clearance(xy).min() > ROBOT_RADIUS
+        v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.1
+        assert 0.45 <= v.min() and v.max() <= 1.25, v
+        yaw = np.unwrap(np.arctan2(P[:, 1, 0], P[:, 0, 0]))
+        assert np.abs(np.diff(yaw)).max() / 0.1 < 1.5  # rad/s: no spinning on the spot
+        assert np.allclose(P[:, 2, 3], s.meta["sensor"]["height"])
+
+
+def test_movable_objects_change_between_sessions_permanent_do_not(tiny_log):
+    w0, w1 = (json.loads((s.root / "gt" / "world.json").read_text()) for s in tiny_log.sessions())
+    perm = lambda w: [t for t in w["things"] if t["label"] == Label.PERMANENT]  # noqa: E731
+    mov = lambda w: {(t["uid"], tuple(np.round(t["footprint"][1:3], 3))) for t in w["things"] if t["label"] == Label.MOVABLE}  # noqa: E731
+    assert perm(w0) == perm(w1)
+    m0, m1 = mov(w0), mov(w1)
+    assert m0 and m1 and m0 != m1
+    assert {u for u, _ in m0} - {u for u, _ in m1}, "some object is removed or moved"
+
+
+def test_rolling_sweep_times_and_geometry(tiny_log):
+    s = tiny_log.session("s01_run")
+    world = World.load(s.root / "gt" / "world.json")
+    rings = s.meta["sensor"]["rings"]
+    errs_own, errs_stamp = [], []
+    for i in range(0, len(s) - 1, 4):
+        f, lab = s.read_frame(i), s.gt_labels(i)
+        assert f.time.min() >= 0 and f.time.max() < 0.1 and np.all(np.diff(f.time) >= 0)
+        assert f.time.max() > 0.09  # the sweep covers the whole period
+        assert f.ring.max() < rings
+        wall = (lab == Label.PERMANENT) & (f.points[:, 2] > -0.3) & (f.points[:, 2] < 1.0)
+        xy, yaw = _interp_poses(s, i, f.time[wall].astype(float))
+        p = f.points[wall]
+        c, sn = np.cos(yaw), np.sin(yaw)
+        wx = np.stack([xy[:, 0] + c * p[:, 0] - sn * p[:, 1], xy[:, 1] + sn * p[:, 0] + c * p[:, 1]], 1)
+        errs_own.append(np.abs(world.clearance(wx)))
+        P = s.gt_poses()[i]
+        errs_stamp.append(np.abs(world.clearance((p @ P[:3, :3].T + P[:3, 3])[:, :2])))
+    own, stamp = np.concatenate(errs_own), np.concatenate(errs_stamp)
+    # points lie on the walls when placed with the pose at their own time (noise ~1.5 cm) ...
+    assert np.median(own) < 0.02 and np.quantile(own, 0.95) < 0.06
+    # ... and less well with the pose at the stamp: the sweep really rolls with the robot
+    assert np.median(stamp) > np.median(own)
+
+
+def test_presets():
+    for preset, rings, lo, hi in (("vlp32", 32, -25, 15), ("os0-64", 64, -45, 45)):
+        sim = Simulation(seed=1, preset=preset, crowd="LOW", session_index=1)
+        f = sim.step((0.5, 0.0))
+        assert sim.preset.rings == rings and sim.preset.meta()["vfov_deg"] == [lo, hi]
+        assert f.ring.max() == rings - 1 and len(f) > 0.3 * rings * sim.preset.columns
+        r = np.linalg.norm(f.points, axis=1)
+        assert r.min() >= sim.preset.min_range - 0.05 and r.max() <= sim.preset.max_range + 0.1
+        assert len(sim.last_labels) == len(f)
+    with pytest.raises(SogmError):
+        Simulation(preset="hdl64")
+
+
+def test_interactive_stepping_and_people_react_to_robot():
+    sim = Simulation(seed=2, crowd="HIGH", session_index=1)
+    x0 = sim.robot_pose[:2, 3].copy()
+    yaw0 = np.arctan2(sim.robot_pose[1, 0], sim.robot_pose[0, 0])
+    f = sim.step((1.0, 0.0))
+    assert np.allclose(sim.robot_pose[:2, 3] - x0, 0.1 * np.array([np.cos(yaw0), np.sin(yaw0)]), atol=1e-6)
+    assert f.stamp < sim.stamp and len(f) == len(sim.last_labels)
+    occ, origin = sim.occupancy_grid(0.2, inflate=ROBOT_RADIUS)
+    assert occ.dtype == bool and occ.ndim == 2 and origin.shape == (2,)
+    ag = sim.agents()
+    assert ag["xy"].shape == ag["vel"].shape == (sim.n_people, 2) and sim.n_people >= 10
+    assert isinstance(sim.collides(), bool) and np.isfinite(sim.min_clearance())
+    assert sim.goal.shape == (2,)
+    # the robot stands still among a dense crowd for 10 s: nobody walks into it
+    gaps = []
+    for _ in range(100):
+        sim.step((0.0, 0.0), render=False)
+        a = sim.agents()
+        gaps.append(np.min(np.linalg.norm(a["xy"] - sim.robot_pose[:2, 3], axis=1) - a["radius"]) - ROBOT_RADIUS)
+    assert min(gaps) > -0.05
+    sim.reset()
+    assert np.allclose(sim.robot_pose[:2, 3], x0)
+    with pytest.raises(SogmError):
+        sim.step((0.1, 0.0), dt=0.2)
+    with pytest.raises(SogmError):
+        sim.step(None)
+
+
+def test_cli_and_bad_arguments(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "2", "--quiet"]) == 0
+    assert len(Log(tmp_path / "log").session("s00_map")) == 2
+    # a rerun with the same arguments skips finished work; other arguments are refused
+    assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "2", "--quiet"]) == 0
+    assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "3", "--quiet"]) == 2
+    assert "other arguments" in capsys.readouterr().err
+    assert main(["simulate", "--out", str(tmp_path / "x"), "--frames", "0", "--quiet"]) == 2
+    with pytest.raises(SystemExit):
+        main(["simulate", "--out", str(tmp_path / "x"), "--preset", "nope"])
+    bad = tmp_path / "world.json"
+    bad.write_text("{not json")
+    with pytest.raises(SogmError, match="world.json"):
+        World.load(bad)
+    with pytest.raises(SogmError):
+        Simulation(crowd="PACKED")
