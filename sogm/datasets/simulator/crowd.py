@@ -87,8 +87,8 @@ class Crowd:
         xy[self.leader] = start
         heading = rng.uniform(-np.pi, np.pi, n)
         heading[~self.leader] = heading[self.group[~self.leader]]
-        for a in np.flatnonzero(~self.leader):
-            xy[a] = self._slot_xy(a, xy, heading)
+        f = np.flatnonzero(~self.leader)
+        xy[f] = self._slots(f, xy, heading)
         bad = world.clearance(xy) < self.radius + 0.05
         xy[bad] = world.sample_free(rng, int(bad.sum()), inflate=0.45, min_sep=0.0).reshape(-1, 2)[: int(bad.sum())]
         self.goal = rng.integers(0, len(self.poi), n)
@@ -120,43 +120,50 @@ class Crowd:
             self.sim.add_obstacle([(float(x + rr * np.cos(t)), float(y + rr * np.sin(t))) for t in a])
         self.sim.process_obstacles()
 
-    def _field(self, k: int) -> np.ndarray:
-        if k not in self._fields:
-            self._fields[k] = self.nav.distance_fields(self.poi[k:k + 1])[0]
-        return self._fields[k]
+    def _fields_for(self, goals: np.ndarray) -> np.ndarray:
+        """Geodesic distance fields (K, H, W) of all POIs; those of `goals` are computed on first use."""
+        if not hasattr(self, "_field_stack"):
+            self._field_stack = np.zeros((len(self.poi), *self.nav.shape), np.float32)
+            self._have = np.zeros(len(self.poi), bool)
+        need = np.unique(goals[~self._have[goals]])
+        if len(need):
+            self._field_stack[need] = self.nav.distance_fields(self.poi[need])
+            self._have[need] = True
+        return self._field_stack
 
-    def _slot_xy(self, a: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        l = self.group[a]
-        c, s = np.cos(heading[l]), np.sin(heading[l])
-        return xy[l] + np.array([c * self.slot[a, 0] - s * self.slot[a, 1], s * self.slot[a, 0] + c * self.slot[a, 1]])
+    def _slots(self, a: np.ndarray, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
+        """Where followers a (M,) should be: their slot in their leader's frame, (M, 2)."""
+        lead = self.group[a]
+        c, s = np.cos(heading[lead]), np.sin(heading[lead])
+        sx, sy = self.slot[a, 0], self.slot[a, 1]
+        return xy[lead] + np.stack([c * sx - s * sy, s * sx + c * sy], -1)
 
     # ---- stepping -------------------------------------------------------------------------
     def _wayfinding(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unit direction (A, 2) down each agent's goal field, and the remaining distance (A,)."""
-        out = np.zeros((self.n, 2))
-        rem = np.zeros(self.n)
-        for k in np.unique(self.goal):
-            m = self.goal == k
-            f = self._field(int(k))
-            probe = xy[m, None, :] + 0.6 * _DIRS[None]  # (M, 32, 2)
-            r, c = self.nav.cell(probe.reshape(-1, 2))
-            d = f[r, c].reshape(-1, 32)
-            r0, c0 = self.nav.cell(xy[m])
-            rem[m] = f[r0, c0]
-            best = np.argmin(d, 1)
-            # refine between the best direction and its neighbours (parabola through three samples)
-            dl, d0, dr = d[np.arange(len(best)), (best - 1) % 32], d[np.arange(len(best)), best], d[np.arange(len(best)), (best + 1) % 32]
+        fields = self._fields_for(self.goal)
+        n = self.n
+        probe = xy[:, None, :] + 0.6 * _DIRS[None]  # (A, 32, 2)
+        r, c = self.nav.cell(probe.reshape(-1, 2))
+        d = fields[np.repeat(self.goal, 32), r, c].reshape(n, 32).astype(float)
+        r0, c0 = self.nav.cell(xy)
+        rem = fields[self.goal, r0, c0].astype(float)
+        best = np.argmin(d, 1)
+        rows = np.arange(n)
+        dl, d0, dr = d[rows, (best - 1) % 32], d[rows, best], d[rows, (best + 1) % 32]
+        # refine between the best direction and its neighbours (parabola through three samples)
+        with np.errstate(invalid="ignore"):
             den = dl - 2 * d0 + dr
             ok = np.isfinite(den) & (den > 1e-9)
-            shift = np.zeros(len(best))
-            shift[ok] = 0.5 * (dl[ok] - dr[ok]) / den[ok]
-            ang = 2 * np.pi * (best + np.clip(shift, -0.5, 0.5)) / 32
-            out[m] = np.stack([np.cos(ang), np.sin(ang)], -1)
-            direct = np.hypot(*(self.poi[k] - xy[m]).T)
-            close = direct < 1.0
-            if close.any():
-                out[np.flatnonzero(m)[close]] = (self.poi[k] - xy[m][close]) / np.maximum(direct[close, None], 1e-6)
-            rem[m] = np.where(np.isfinite(rem[m]), rem[m], direct)
+        shift = np.zeros(n)
+        shift[ok] = 0.5 * (dl[ok] - dr[ok]) / den[ok]
+        ang = 2 * np.pi * (best + np.clip(shift, -0.5, 0.5)) / 32
+        out = np.stack([np.cos(ang), np.sin(ang)], -1)
+        to_goal = self.poi[self.goal] - xy
+        direct = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        close = direct < 1.0
+        out[close] = to_goal[close] / np.maximum(direct[close, None], 1e-6)
+        rem = np.where(np.isfinite(rem), rem, direct)
         return out, rem
 
     def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> CrowdState:
@@ -174,12 +181,13 @@ class Crowd:
         self.wait_left[members] = self.wait_left[self.group[members]]
         waiting = self.wait_left > 0
         pref = direction * self.pref_speed[:, None]
-        for a in np.flatnonzero(members):  # followers: walk with the group, pulled towards their slot
-            d = self._slot_xy(a, st.xy, st.heading) - st.xy[a]
-            pref[a] = pref[self.group[a]] + 0.8 * d
-            sp = np.hypot(*pref[a])
-            if sp > self.pref_speed[a] * 1.15:
-                pref[a] *= self.pref_speed[a] * 1.15 / sp
+        f = np.flatnonzero(members)
+        if len(f):  # followers: walk with the group, pulled towards their slot beside or behind the leader
+            d = self._slots(f, st.xy, st.heading) - st.xy[f]
+            pf = pref[self.group[f]] + 0.8 * d
+            sp = np.hypot(pf[:, 0], pf[:, 1])
+            cap = self.pref_speed[f] * 1.15
+            pref[f] = pf * np.minimum(1.0, cap / np.maximum(sp, 1e-9))[:, None]
         pref[waiting] = 0.0
         for a in range(n):
             self.sim.set_agent_pref_velocity(a, (float(pref[a, 0]), float(pref[a, 1])))

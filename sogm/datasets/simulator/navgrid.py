@@ -53,8 +53,12 @@ class NavGrid:
         self.graph = csr_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
 
     def cell(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ij = np.round((np.atleast_2d(xy) - self.origin) / self.resolution).astype(int)
-        return np.clip(ij[:, 1], 0, self.shape[0] - 1), np.clip(ij[:, 0], 0, self.shape[1] - 1)
+        """(row, col) of the cell holding each point (N, 2), clamped to the grid."""
+        ij = np.rint((np.atleast_2d(xy) - self.origin) / self.resolution).astype(np.int64)
+        r, c = ij[:, 1], ij[:, 0]
+        np.clip(r, 0, self.shape[0] - 1, out=r)
+        np.clip(c, 0, self.shape[1] - 1, out=c)
+        return r, c
 
     def xy(self, node: np.ndarray) -> np.ndarray:
         r, c = np.divmod(self.cell_of[node], self.shape[1])

@@ -1,0 +1,115 @@
+"""Grid subsampling properties (hypothesis): barycentres, means, majority labels, batches, order, translation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sogm.errors import SogmError
+from sogm.kpconv import grid_subsample
+
+
+@st.composite
+def stacked_clouds(draw):
+    seed = draw(st.integers(0, 2**31 - 1))
+    sizes = draw(st.lists(st.integers(0, 60), min_size=1, max_size=4))
+    dl = draw(st.sampled_from([0.05, 0.2, 0.5]))
+    rng = np.random.default_rng(seed)
+    # Dyadic coordinates (multiples of 1/64) make voxel boundaries and sums exact, so the reference is exact too.
+    pts = np.concatenate([rng.integers(-64, 64, (n, 3)) / 64.0 + 3 * b for b, n in enumerate(sizes)])
+    labels = rng.integers(-1, 3, len(pts))
+    feats = rng.normal(size=(len(pts), 2))
+    return pts.astype(np.float32).reshape(-1, 3), np.array(sizes), dl, labels, feats.astype(np.float32)
+
+
+def reference(pts, sizes, dl, labels, feats):
+    """Per batch element, np.unique over voxel coordinates from the element's minimum corner."""
+    out = []
+    start = 0
+    for n in sizes:
+        p, lab, f = pts[start:start + n], labels[start:start + n], feats[start:start + n]
+        start += n
+        if n == 0:
+            continue
+        ijk = np.floor((p - p.min(0)) / np.float32(dl)).astype(np.int64)
+        _, inv = np.unique(ijk, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        for v in range(inv.max() + 1):
+            members = inv == v
+            values, counts = np.unique(lab[members], return_counts=True)
+            out.append((p[members].mean(0), f[members].mean(0), values[np.argmax(counts)], n))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(stacked_clouds())
+def test_barycentres_means_and_majority_labels_match_a_per_voxel_reference(cloud):
+    pts, sizes, dl, labels, feats = cloud
+    got_p, got_len, got_f, got_l = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl,
+                                                 torch.from_numpy(feats), torch.from_numpy(labels))
+    want = reference(pts, sizes, dl, labels, feats)
+    assert got_len.sum() == len(want) == len(got_p)
+    # Per batch element, the set of (barycentre, mean feature, label) rows is the same.
+    start = 0
+    for b, n_out in enumerate(got_len.tolist()):
+        rows = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for p, f, l, _ in want
+                      if _ is not None and b == _batch_of(want, p, sizes))
+        mine = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for p, f, l in
+                      zip(got_p[start:start + n_out].numpy(), got_f[start:start + n_out].numpy(),
+                          got_l[start:start + n_out].numpy()))
+        assert mine == rows
+        start += n_out
+
+
+def _batch_of(want, p, sizes):
+    """Batch element of a barycentre: elements are 3 m apart and each spans under 2 m."""
+    del want
+    return int(np.floor((p[0] + 1.5) / 3.0))
+
+
+@settings(max_examples=30, deadline=None)
+@given(stacked_clouds(), st.integers(0, 2**31 - 1))
+def test_output_does_not_depend_on_point_order_within_elements(cloud, perm_seed):
+    pts, sizes, dl, labels, _ = cloud
+    rng = np.random.default_rng(perm_seed)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    perm = np.concatenate([s + rng.permutation(n) for s, n in zip(starts, sizes)]).astype(np.int64)
+    a = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl, labels=torch.from_numpy(labels))
+    b = grid_subsample(torch.from_numpy(pts[perm]), torch.from_numpy(sizes), dl,
+                       labels=torch.from_numpy(labels[perm]))
+    assert torch.equal(a[1], b[1]) and torch.equal(a[3], b[3])
+    torch.testing.assert_close(a[0], b[0], rtol=0, atol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(stacked_clouds(), st.integers(-8, 8), st.integers(-8, 8))
+def test_translating_an_element_translates_its_voxels(cloud, tx, tz):
+    pts, sizes, dl, _, _ = cloud
+    shift = np.array([tx, 0.5, tz], dtype=np.float32)  # exact in float32 with the dyadic coordinates
+    a = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl)
+    b = grid_subsample(torch.from_numpy(pts + shift), torch.from_numpy(sizes), dl)
+    assert torch.equal(a[1], b[1])
+    torch.testing.assert_close(b[0], a[0] + torch.from_numpy(shift), rtol=0, atol=1e-5)
+
+
+@settings(max_examples=30, deadline=None)
+@given(stacked_clouds())
+def test_voxels_hold_their_points_and_are_at_least_dl_apart_in_cells(cloud):
+    pts, sizes, dl, _, _ = cloud
+    out, lengths, _, _ = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl)
+    assert lengths.tolist() == [min(n, len(np.unique(np.floor((pts[s:s + n] - pts[s:s + n].min(0)) / np.float32(dl)),
+                                                       axis=0))) if n else 0
+                                for s, n in zip(np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes)]
+    assert bool((lengths <= torch.from_numpy(sizes)).all())
+
+
+def test_bad_input_raises():
+    with pytest.raises(SogmError):
+        grid_subsample(torch.rand(5, 3), torch.tensor([4]), 0.1)
+    with pytest.raises(SogmError):
+        grid_subsample(torch.rand(5, 3), torch.tensor([5]), 0.0)
+    with pytest.raises(SogmError):
+        grid_subsample(torch.rand(5, 2), torch.tensor([5]), 0.1)
