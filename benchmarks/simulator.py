@@ -22,12 +22,13 @@ from sogm.datasets.simulator import Simulation, simulate
 def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
     sim = Simulation(seed, preset, crowd, session_index=1, autopilot=True, duration=frames * 0.1 + 5)
     sim.step()  # warm-up
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     n_pts = 0
     for _ in range(frames):
         f = sim.step()
         n_pts += len(f)
     dt_step = (time.perf_counter() - t) / frames
+    cpu_step = (time.process_time() - c) / frames  # all threads: on a loaded machine steadier than wall time
     rays = sim.preset.columns * sim.preset.rings
     # peer: the bare static cast of one sweep's rays
     d = sim.lidar.dirs.reshape(-1, 3).astype(np.float32)
@@ -43,7 +44,7 @@ def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
         sim.step(render=False)
     dt_crowd = (time.perf_counter() - t) / frames
     return {"preset": preset, "crowd": crowd, "people": sim.n_people, "rays": rays, "pts": n_pts / frames,
-            "step_s": dt_step, "cast_s": dt_cast, "crowd_s": dt_crowd}
+            "step_s": dt_step, "cpu_s": cpu_step, "cast_s": dt_cast, "crowd_s": dt_crowd}
 
 
 def main() -> None:
@@ -57,18 +58,19 @@ def main() -> None:
     for preset in args.preset:
         b = bench(preset, args.crowd, args.frames, args.seed)
         print(f"[{preset} {b['crowd']}, {b['people']} people] step (sweep+crowd, no I/O): {1 / b['step_s']:.1f} frames/s, "
-              f"{b['rays'] / b['step_s'] / 1e6:.2f} M rays/s, {b['pts']:.0f} points/frame | "
+              f"{b['rays'] / b['step_s'] / 1e6:.2f} M rays/s, CPU {b['cpu_s'] * 1e3:.1f} ms/frame (all threads), "
+              f"{b['pts']:.0f} points/frame | "
               f"bare static cast: {1 / b['cast_s']:.1f} frames/s (sim step = {b['step_s'] / b['cast_s']:.1f}x bare cast) | "
               f"crowd step alone: {b['crowd_s'] * 1e3:.2f} ms")
     with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         simulate(d, sessions=1, frames=args.frames, seed=args.seed, preset="vlp32", crowd=args.crowd, progress=False)
-        total = time.perf_counter() - t
+        total, cpu = time.perf_counter() - t, time.process_time() - c
         t = time.perf_counter()
         simulate(d + "/b", sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
         tiny = time.perf_counter() - t
     print(f"simulate(sessions=1, frames={args.frames}, vlp32) end to end incl. world, planning, writing: "
-          f"{total:.2f} s = {args.frames / total:.1f} frames/s")
+          f"{total:.2f} s = {args.frames / total:.1f} frames/s (CPU {cpu / args.frames * 1e3:.1f} ms/frame)")
     print(f"tiny_log fixture simulate(sessions=2, frames=20): {tiny:.2f} s")
 
 

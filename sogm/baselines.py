@@ -73,10 +73,24 @@ class StaticWorld:
         return torch.from_numpy(np.stack([self.predict_one(s) for s in samples]).astype(np.float32))
 
 
-def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Mass-preserving Gaussian blur, clipped at 1: with positions uncertain by sigma (cells), a cell's
-    probability of being occupied is the occupancy convolved with the position density."""
-    return np.clip(gaussian_filter(img, sigma, mode="constant", truncate=3.0), 0, 1) if sigma > 0 else img
+def _blur(img: np.ndarray, sigma: float, mode: str = "mass") -> np.ndarray:
+    """Gaussian blur of an occupancy image, clipped at 1, with sigma in cells.
+
+    "mass": mass-preserving (with positions uncertain by sigma, a cell's probability of being occupied is the
+    occupancy convolved with the position density); "peak": scaled so that an isolated occupied cell keeps 1
+    at its centre (the blur only widens the footprint)."""
+    if sigma <= 0:
+        return img
+    out = gaussian_filter(img, sigma, mode="constant", truncate=3.0)
+    if mode == "peak":
+        out = out / gaussian_filter(_delta(img.shape), sigma, mode="constant", truncate=3.0).max()
+    return np.clip(out, 0, 1)
+
+
+def _delta(shape: tuple[int, ...]) -> np.ndarray:
+    d = np.zeros(shape, np.float32)
+    d[shape[0] // 2, shape[1] // 2] = 1.0
+    return d
 
 
 @dataclass(frozen=True)
@@ -90,6 +104,9 @@ class KalmanConfig:
     accel_std: float = 0.5  # m/s^2, white-noise acceleration (walkers change speed slowly)
     init_speed_std: float = 2.0  # m/s, velocity prior of a new track (walking speeds reach ~2 m/s)
     base_sigma: float = 0.5  # cells, blur at t = 0
+    max_speed: float = 2.5  # m/s; faster estimates (merged or split clusters) are scaled down to this
+    blur: str = "mass"  # see _blur
+    still_sigmas: float = 0.0  # speeds below this many posterior standard deviations are set to 0 (0: off)
 
 
 def _kf_matrices(dt: float, cfg: KalmanConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -169,13 +186,19 @@ class ConstantVelocity:
         groups: dict[bytes, list[int]] = {}
         for k, (_, cov, _) in enumerate(tracks):
             groups.setdefault(np.round(cov, 9).tobytes(), []).append(k)
+        for k, (state, cov, pts_k) in enumerate(tracks):
+            speed = np.hypot(*state[2:])
+            if speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3])):
+                tracks[k] = (np.concatenate([state[:2], [0.0, 0.0]]), cov, pts_k)
+            elif speed > cfg.max_speed:
+                tracks[k] = (np.concatenate([state[:2], state[2:] * cfg.max_speed / speed]), cov, pts_k)
         for ks in groups.values():
             cov = tracks[ks[0]][1].copy()
             for step in range(g.n_steps):
                 shifted = np.concatenate([tracks[k][2] + tracks[k][0][2:] * step * g.dt for k in ks])
                 pos_var = 0.5 * (cov[0, 0] + cov[1, 1])  # m^2
                 sigma = np.hypot(cfg.base_sigma, np.sqrt(pos_var) / g.dl)
-                img = _blur(occupancy(shifted, g), sigma)
+                img = _blur(occupancy(shifted, g), sigma, cfg.blur)
                 out[step, 2] = np.maximum(out[step, 2], img)
                 cov = f @ cov @ f.T + q
         return out

@@ -232,7 +232,7 @@ def validate(model, loss_fn, dataset, collate, config: SOGMConfig, d: Dist, devi
     mine = picks[d.rank::d.world_size].tolist()
     loader = DataLoader(dataset, batch_sampler=[mine[i:i + bs] for i in range(0, len(mine), bs)], collate_fn=collate)
     sums, count = None, 0
-    metrics = StreamingSOGMMetrics(config.grid)
+    metrics = StreamingSOGMMetrics(config.grid, device=device)
     for i, batch in enumerate(loader):
         batch = to_device(batch, device)
         terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, -1 - i, d.rank, device))
@@ -449,7 +449,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         summary["rank_checksums"] = sums
     if d.main:
         write_json(run / "summary.json", summary)
-        print(f"sogm train: {stopped} at epoch {epoch}, step {global_step} after {summary['minutes']:.1f} min; "
+        print(f"sogm train: {stopped} at epoch {epoch}, step {global_step} after {60 * summary['minutes']:.0f} s; "
               f"checkpoints in {run / 'checkpoints'}", file=sys.stderr)
     if d.enabled:
         dist.barrier()

@@ -13,6 +13,7 @@ import pytest
 from sogm.annotate import annotate_log, annotation_labels
 from sogm.annotate.output import read_report
 from sogm.datasets.log import Frame, Log
+from sogm.io import save_npy
 from sogm.labels import Label
 
 G, P, M, D = int(Label.GROUND), int(Label.PERMANENT), int(Label.MOVABLE), int(Label.DYNAMIC)
@@ -59,9 +60,6 @@ def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_f
             people = [("walker", D, _box(10.0 - 7.0 * u, 1.5, 0, 1.75, 0.22, 0.22)),  # present from frame 0
                       ("stander", D, _box(5.0 + 4.0 * stand, 5.0, 0, 1.7, 0.22, 0.22)),  # still, then walks
                       ("wall_hugger", D, _box(2.0 + 8.0 * u, 7.63, 0, 1.7, 0.22, 0.22))]  # 0.15 m off wall_n
-            if s == 1:
-                people = [(n, c_, _box(*((12.0 - b.get_min_bound()[0].item() - 0.22,) if False else ())))
-                          for n, c_, b in []] or people
             scene = o3d.t.geometry.RaycastingScene()
             all_objs = objs + people
             for _, _, mesh in all_objs:
@@ -80,8 +78,6 @@ def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_f
             sess.write_frame(f)
             cls = np.array([o[1] for o in all_objs], np.uint8)
             sess.write_gt_labels(t, cls[gid[ok]])
-            from sogm.io import save_npy
-
             save_npy(sess.root / "gt" / "instances" / f"{t:.6f}.npy", gid[ok].astype(np.int16))
             stamps.append(t)
             poses.append(pose)
@@ -125,9 +121,9 @@ def test_structure_and_ground(scene):
 
 def test_hard_dynamic_cases(scene):
     _, _, obj = scene
-    assert share(obj["walker"], D) > 0.8, obj["walker"]  # present from the first frame
-    assert share(obj["stander"], D) > 0.6, obj["stander"]  # still for half the session
-    assert share(obj["wall_hugger"], D) > 0.6, obj["wall_hugger"]  # 0.15 m from a wall
+    assert share(obj["walker"], D) > 0.85, obj["walker"]  # present from the first frame
+    assert share(obj["stander"], D) > 0.8, obj["stander"]  # still for half the session
+    assert share(obj["wall_hugger"], D) > 0.8, obj["wall_hugger"]  # 0.15 m from a wall
 
 
 def test_moved_object_is_movable(scene):
@@ -143,8 +139,8 @@ def test_static_lidar_without_optional_fields(tmp_path):
     assert any("never moves" in w for w in rep["warnings"])
     assert any("single-session" in w for w in rep["warnings"])
     obj = per_object(log)
-    assert share(obj["walker"], D) > 0.7, obj["walker"]
-    assert share(obj["wall_hugger"], D) > 0.5, obj["wall_hugger"]
+    assert share(obj["walker"], D) > 0.8, obj["walker"]
+    assert share(obj["wall_hugger"], D) > 0.8, obj["wall_hugger"]
     for w in ("wall_s", "wall_n", "wall_w", "wall_e"):
         assert share(obj[w], P) > 0.9, (w, obj[w])
     assert read_report(log, "s0")["counts"]["movable"] == 0  # needs other sessions: none claimed

@@ -110,3 +110,37 @@ def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
     assert (tmp_path / "out" / "costmap_000000.png").exists()
     np.savez(tmp_path / "bad.npz", other=np.zeros(3))
     assert main(["costmap", "--sogm", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2")]) == 2
+
+
+def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, monkeypatch):
+    import sogm.predict
+    from sogm.cli import main
+    from sogm.datasets.log import Frame, Log
+
+    log = Log(tmp_path / "log", create=True)
+    s = log.new_session("s1", {"role": "run"})
+    poses = np.repeat(np.eye(4)[None], 4, 0)
+    poses[:, 0, 3] = np.arange(4) * 0.1
+    for i in range(4):
+        s.write_frame(Frame(100.0 + 0.1 * i, np.random.default_rng(i).normal(size=(50, 3)).astype(np.float32)))
+    s.write_poses(100.0 + 0.1 * np.arange(4), poses)
+    seen = {}
+
+    class FakePredictor:  # stands in for a trained run: records what the CLI hands it
+        @classmethod
+        def from_run(cls, run):
+            seen["run"] = run
+            return cls()
+
+        def predict_frames(self, frames, poses):
+            seen["stamps"] = [f.stamp for f in frames]
+            seen["x"] = poses[:, 0, 3].tolist()
+            return _sogm()
+
+    monkeypatch.setattr(sogm.predict, "Predictor", FakePredictor)
+    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
+    assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
+    assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])
+    c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000000.npz")
+    assert c.stamp == pytest.approx(100.3) and np.allclose(c.robot_pose, [0.3, 0, 0])
+    assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2

@@ -57,3 +57,29 @@ def test_script_is_a_thin_wrapper(monkeypatch, capsys):
     assert exit_.value.code == 0
     out = capsys.readouterr().out
     assert "--json" in out and "--png" in out
+
+
+def test_eval_scores_a_run_beside_the_baselines(tmp_path):
+    """An (untrained) run of a small config on a small grid: the model goes through Predictor and the pyramid."""
+    import torch
+
+    from sogm.config import GridConfig
+    from sogm.io import write_json
+    from sogm.unet2d.config import preset
+    from sogm.unet2d.network import SOGMNet
+
+    grid = GridConfig(radius=3.0, n_future=4)
+    config = preset("small").replace(grid=grid)
+    run = tmp_path / "run"
+    write_json(run / "config.json", config.to_dict())
+    torch.manual_seed(0)
+    (run / "checkpoints").mkdir(parents=True)
+    torch.save({"model": SOGMNet(config).state_dict()}, run / "checkpoints" / "best.pt")
+    log = make_log(tmp_path / "log", sessions=1, frames=8, seed=5)
+    out = tmp_path / "m.json"
+    assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "2", "--batch-size", "2"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["methods"]) == {"model", "static", "constant_velocity"}
+    assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
+    model = res["methods"]["model"]["dynamic"]
+    assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)

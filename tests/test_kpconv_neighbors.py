@@ -8,6 +8,15 @@ import torch
 from sogm.errors import SogmError
 from sogm.kpconv import radius_neighbors
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: on a shared 2-core machine thread barriers cost more than a second thread gains."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 
 def brute_force(queries, supports, q_lengths, s_lengths, radius, limit):
     """Full distance matrix per batch element; same float arithmetic (per-axis fused multiply-adds)."""

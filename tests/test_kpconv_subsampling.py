@@ -11,6 +11,15 @@ from hypothesis import strategies as st
 from sogm.errors import SogmError
 from sogm.kpconv import grid_subsample
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: on a shared 2-core machine thread barriers cost more than a second thread gains."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 
 @st.composite
 def stacked_clouds(draw):
@@ -29,7 +38,7 @@ def reference(pts, sizes, dl, labels, feats):
     """Per batch element, np.unique over voxel coordinates from the element's minimum corner."""
     out = []
     start = 0
-    for n in sizes:
+    for b, n in enumerate(sizes):
         p, lab, f = pts[start:start + n], labels[start:start + n], feats[start:start + n]
         start += n
         if n == 0:
@@ -40,7 +49,7 @@ def reference(pts, sizes, dl, labels, feats):
         for v in range(inv.max() + 1):
             members = inv == v
             values, counts = np.unique(lab[members], return_counts=True)
-            out.append((p[members].mean(0), f[members].mean(0), values[np.argmax(counts)], n))
+            out.append((b, p[members].mean(0), f[members].mean(0), values[np.argmax(counts)]))
     return out
 
 
@@ -52,22 +61,15 @@ def test_barycentres_means_and_majority_labels_match_a_per_voxel_reference(cloud
                                                  torch.from_numpy(feats), torch.from_numpy(labels))
     want = reference(pts, sizes, dl, labels, feats)
     assert got_len.sum() == len(want) == len(got_p)
-    # Per batch element, the set of (barycentre, mean feature, label) rows is the same.
+    # Per batch element, the set of (barycentre, mean feature, label) rows is the same (argmax: smallest tie).
     start = 0
     for b, n_out in enumerate(got_len.tolist()):
-        rows = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for p, f, l, _ in want
-                      if _ is not None and b == _batch_of(want, p, sizes))
+        rows = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for e, p, f, l in want if e == b)
         mine = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for p, f, l in
                       zip(got_p[start:start + n_out].numpy(), got_f[start:start + n_out].numpy(),
                           got_l[start:start + n_out].numpy()))
         assert mine == rows
         start += n_out
-
-
-def _batch_of(want, p, sizes):
-    """Batch element of a barycentre: elements are 3 m apart and each spans under 2 m."""
-    del want
-    return int(np.floor((p[0] + 1.5) / 3.0))
 
 
 @settings(max_examples=30, deadline=None)
@@ -97,13 +99,20 @@ def test_translating_an_element_translates_its_voxels(cloud, tx, tz):
 
 @settings(max_examples=30, deadline=None)
 @given(stacked_clouds())
-def test_voxels_hold_their_points_and_are_at_least_dl_apart_in_cells(cloud):
+def test_one_barycentre_per_occupied_voxel_inside_the_element(cloud):
     pts, sizes, dl, _, _ = cloud
     out, lengths, _, _ = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl)
-    assert lengths.tolist() == [min(n, len(np.unique(np.floor((pts[s:s + n] - pts[s:s + n].min(0)) / np.float32(dl)),
-                                                       axis=0))) if n else 0
-                                for s, n in zip(np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes)]
-    assert bool((lengths <= torch.from_numpy(sizes)).all())
+    assert bool((lengths <= torch.from_numpy(sizes)).all()) and bool(((lengths > 0) == (torch.from_numpy(sizes) > 0)).all())
+    start = out_start = 0
+    for n, m in zip(sizes.tolist(), lengths.tolist()):
+        p, c = pts[start:start + n], out[out_start:out_start + m].numpy()
+        start, out_start = start + n, out_start + m
+        if n == 0:
+            continue
+        cells = np.floor((p - p.min(0)) / np.float32(dl))
+        assert len(np.unique(cells, axis=0)) == m  # one barycentre per occupied voxel
+        # Each barycentre lies in the box of the element's points (it is a convex combination of them).
+        assert bool((c >= p.min(0) - 1e-6).all() and (c <= p.max(0) + 1e-6).all())
 
 
 def test_bad_input_raises():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from sogm.config import GridConfig
 from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points, world_to_robot
@@ -54,7 +55,7 @@ def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     for k in range(6):  # a person walking along +x at 1 m/s, seen every 0.3 s
         xy = _blob([-2.0 + 0.3 * k, 1.0], seed=k)
         p.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.3)
-    obs = Observation(0.0, pose, [], [], 0.3)
+    obs = Observation(0.0, pose, [], 0.3)
     lin, no = LinSOGM(m).predict(obs, p), NoPreds(m).predict(obs, p)
     assert lin.shape == (41, 3, G.size, G.size)
     cols_now = np.nonzero(lin[0, 2].any(0))[0]
@@ -69,7 +70,7 @@ def test_gtsogm_rasterises_the_given_future():
 
     m = _empty_map()
     fut = lambda n, dt: (np.array([[[1.0 + k * dt, 0.0]] for k in range(n)]), np.array([0.25]))  # noqa: E731
-    s = GtSOGM(m, fut).predict(Observation(0.0, np.array([0.0, 0.0, np.pi / 2]), [], [], 0.1), None)
+    s = GtSOGM(m, fut).predict(Observation(0.0, np.array([0.0, 0.0, np.pi / 2]), [], 0.1), None)
     # robot yawed +90 deg: world +x is robot -y, so the person moves down the rows
     rows0, rows4 = np.nonzero(s[0, 2].any(1))[0], np.nonzero(s[40, 2].any(1))[0]
     assert abs((rows0.mean() - rows4.mean()) * G.dl - 4.0) < 0.15
@@ -96,9 +97,9 @@ def test_short_episode_and_its_replay(tmp_path):
 
     tr = EpisodeTrace()
     r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5), trace=tr)
-    assert r.replans == 5 and not r.success and r.time_to_finish == 1.5
+    assert r.replans == 3 and not r.success and r.time_to_finish == 1.5  # every 0.4 s
     assert 0 <= r.collision_ratio <= r.risk_ratio <= 100 and r.path_length > 0.1
-    assert len(tr.plan_xy) == 5 and tr.dynamic_cost[0].shape == (9, G.size, G.size)
+    assert len(tr.plan_xy) == 3 and tr.dynamic_cost[0].shape == (9, G.size, G.size)
     tr.save(tmp_path / "t.npz")
     out = write_recording(load_trace(tmp_path / "t.npz"), tmp_path / "ep.rrd")
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"RRF2"
@@ -111,9 +112,54 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
             "--out", str(tmp_path)]
     assert main(args) == 0
     ep = json.loads((tmp_path / "nopreds" / "0000_LOW.json").read_text())
-    assert ep["replans"] == 3 and ep["predictor"] == "nopreds"
+    assert ep["replans"] == 2 and ep["predictor"] == "nopreds"
     assert (tmp_path / "table.md").read_text().startswith("| predictor")
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
+
+
+def test_fit_grid_centres_other_grid_sizes():
+    from sogm.plan.predictors import fit_grid
+
+    small = np.zeros((21, 3, 51, 51), np.float32)
+    small[:, 2, 25, 25] = 1.0
+    big = fit_grid(small, G)
+    assert big.shape == (41, 3, G.size, G.size) and big[40, 2, 47, 47] == 1.0 and big.sum() == 41
+    assert fit_grid(np.ones((41, 3, 121, 121), np.float32), G).shape == (41, 3, G.size, G.size)
+
+
+def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
+    import torch
+
+    import sogm.predict
+    from sogm.datasets.log import Frame
+    from sogm.plan.predictors import DeepSOGM
+
+    seen = {}
+
+    class FakePredictor:
+        @classmethod
+        def from_run(cls, run):
+            return cls()
+
+        def predict_frames(self, frames, poses):
+            seen["stamps"], seen["poses"] = [f.stamp for f in frames], poses.shape
+            out = torch.zeros(41, 3, G.size, G.size)
+            out[:, 2, 10, 10] = 0.9
+            return out
+
+    monkeypatch.setattr(sogm.predict, "Predictor", FakePredictor)
+    occ = np.zeros((200, 200), bool)
+    occ[100, 100] = True  # an obstacle at world (0, 0)
+    m = StaticMap(occ, np.array([-12.0, -12.0]), 0.12)
+    net = DeepSOGM(m, "run")
+    frames = [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(4)]
+    pose = np.array([0.0, 0.0, 0.0])
+    obs = Observation(3.0, pose, [np.eye(4)] * 4, 0.1, frames)
+    s = net.predict(obs, Perceiver(m))
+    assert seen["stamps"] == [1.0, 2.0, 3.0] and seen["poses"] == (3, 4, 4)
+    assert s[5, 2, 10, 10] == pytest.approx(0.9) and s[0, 0, 47, 47] == 1.0  # network dynamic + map static
+    early = net.predict(Observation(0.0, pose, [np.eye(4)], 0.1, frames[:1]), Perceiver(m))
+    assert early[:, 2].sum() == 0  # before 3 sweeps exist it falls back to NoPreds (nothing perceived here)

@@ -18,11 +18,14 @@ from sogm.train import make_collate
 def trained(tmp_path_factory):
     """A tiny run trained for 2 steps through the command line."""
     tmp = tmp_path_factory.mktemp("predict")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     log = make_log(tmp / "log", sessions=2, frames=8)
     cfg = tmp / "tiny.json"
     cfg.write_text(__import__("json").dumps(tiny_config().to_dict()))
     rc = cli(["train", str(log.root), "--config", str(cfg), "--out", str(tmp / "run"), "--source", "gt",
               "--max-steps", "2", "--no-progress"])
+    torch.set_num_threads(threads)
     assert rc == 0
     return log, tmp / "run"
 

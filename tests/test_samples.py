@@ -148,3 +148,17 @@ def test_sessions_filter_and_errors(log, tmp_path):
                        full_future_only=True)
     assert [i for _, _, i in full.frame_ids()] == [2, 3, 4]  # frames 0, 1 lack inputs; 5.. lack a full future
     assert all(full[k]["future_valid"].all() and full[k]["sogm"].shape[0] == 6 for k in range(len(full)))
+
+
+def test_collate_builds_the_kpconv_pyramid_on_the_samples(dataset):
+    items = []
+    for k in (0, 20):  # cropped to 3 m: the pyramid is the KPConv module's business, its cost is not tested here
+        item = dict(dataset[k])
+        near = torch.hypot(item["points"][:, 0], item["points"][:, 1]) < 3.0
+        items.append({**item, **{key: item[key][near] for key in ("points", "features", "labels3d")}})
+    batch = collate_sogm(items, num_layers=3, first_dl=0.12, conv_radius=2.5, neighbor_limits=[20, 20, 20])
+    pyr = batch["pyramid"]
+    assert pyr.num_layers == 3
+    assert torch.equal(pyr.points[0], batch["points"]) and torch.equal(pyr.lengths[0], batch["lengths"])
+    assert pyr.neighbors[0].shape == (len(batch["points"]), 20)
+    assert pyr.points[1].shape[0] < pyr.points[0].shape[0]

@@ -65,7 +65,7 @@ def test_all_four_classes_in_run_sessions(tiny_log):
     assert tiny_log.session("s00_map").meta["people"] <= 2  # the mapping session is nearly empty
 
 
-@pytest.mark.parametrize("layout", ["office", "atrium", "hub"])
+@pytest.mark.parametrize("layout", ["office", "atrium", "hub", "warehouse"])
 def test_layout_families_give_all_classes(tmp_path, layout):
     log = simulate(tmp_path, sessions=2, frames=4, seed=7, layout=layout, progress=False)
     run = log.session("s01_run")
@@ -109,6 +109,10 @@ def test_people_heights_speeds_and_shapes(tiny_log):
 
 def test_robot_path_is_smooth_and_collision_free(tiny_log):
     for s in tiny_log.sessions():
+        a = np.load(s.root / "gt" / "agents.npz")
+        P = s.gt_poses()
+        gap = np.linalg.norm(a["xy"][: len(P)] - P[:, None, :2, 3], axis=-1) - a["radius"] - ROBOT_RADIUS
+        assert gap.min() > -0.02, "people walk around the robot, not through it"
         world = World.load(s.root / "gt" / "world.json")
         P = s.gt_poses()
         xy = P[:, :2, 3]
@@ -188,6 +192,14 @@ def test_interactive_stepping_and_people_react_to_robot():
         a = sim.agents()
         gaps.append(np.min(np.linalg.norm(a["xy"] - sim.robot_pose[:2, 3], axis=1) - a["radius"]) - ROBOT_RADIUS)
     assert min(gaps) > -0.05
+    # look-ahead of the true future leaves the simulation exactly where it was
+    here = sim.robot_pose[:2, 3]
+    future = sim.future_people(np.repeat(here[None], 5, 0))
+    before = sim.agents()["xy"]
+    for k in range(5):
+        sim.step((0.0, 0.0), render=False)
+        assert np.allclose(sim.agents()["xy"], future[k])
+    assert not np.allclose(before, future[-1])
     sim.reset()
     assert np.allclose(sim.robot_pose[:2, 3], x0)
     with pytest.raises(SogmError):

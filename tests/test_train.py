@@ -98,6 +98,7 @@ def test_resume_continues_exactly(log, tmp_path):
     # interrupted mid-epoch (step 3 of 4), then resumed
     b1 = train([log.root], tmp_path / "b", cfg, max_steps=3, **kw)
     assert b1["global_step"] == 3 and b1["stopped"] == "max_steps"
+    w3 = weights(tmp_path / "b")
     with pytest.raises(SogmError, match="resume"):
         train([log.root], tmp_path / "b", cfg, **kw)
     b2 = train([log.root], tmp_path / "b", resume=True, **kw)
@@ -105,11 +106,7 @@ def test_resume_continues_exactly(log, tmp_path):
     wa, wb = weights(tmp_path / "a"), weights(tmp_path / "b")
     assert wa.keys() == wb.keys()
     assert all(torch.equal(wa[k], wb[k]) for k in wa), "resumed weights differ from the uninterrupted run"
-    # a different seed gives different weights (the comparison above can fail)
-    c = train([log.root], tmp_path / "c", cfg, **{**kw, "seed": 6})
-    wc = weights(tmp_path / "c")
-    assert c["global_step"] == 4 and not all(torch.equal(wa[k], wc[k]) for k in wa)
-
+    assert not all(torch.equal(w3[k], wb[k]) for k in wa)  # the resumed step did train (the check above can fail)
     run = tmp_path / "b"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     train_steps = [x["step"] for x in lines if "train/total" in x]

@@ -1,9 +1,11 @@
 """Align a run session's odometry frame to the mapping session's world frame (Open3D ICP).
 
-ICP needs a start near the answer, so candidates come from a coarse search: yaw every 30 deg about
-the run's start, placed at the map trajectory's positions; each candidate is scored by the share of
-source points with a target point within 0.3 m, the best few are refined by point-to-plane ICP,
-coarse to fine, and the best fitness wins.
+ICP needs a start near the answer, so candidates come from a coarse search: yaw every 15 deg about
+the run's start, placed at the run's own start and at every metre of the map trajectory (a run is
+assumed to start where the mapping session went: a dock, a door); each is scored by the share of
+probe points with a map point nearby. Candidates are scored and refined on vertical structure only (floors and ceilings fit
+at any yaw and would swamp the score); the winner is finished by ICP on all points, which also
+settles height, roll and pitch.
 """
 
 from __future__ import annotations
@@ -21,6 +23,12 @@ def _pcd(points: np.ndarray, voxel: float):
     return pc
 
 
+def _vertical(pc):
+    """The points of a cloud on near-vertical surfaces (|n_z| < 0.5)."""
+    n = np.asarray(pc.normals)
+    return pc.select_by_index(np.flatnonzero(np.abs(n[:, 2]) < 0.5))
+
+
 def _rz(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     T = np.eye(4)
@@ -29,41 +37,51 @@ def _rz(yaw: float) -> np.ndarray:
 
 
 def align_to_map(source: np.ndarray, source_start: np.ndarray, target: np.ndarray, target_positions: np.ndarray,
-                 voxel: float = 0.15, yaw_step_deg: float = 30.0, n_refine: int = 6) -> tuple[np.ndarray, float]:
+                 voxel: float = 0.2, yaw_step_deg: float = 15.0, n_refine: int = 8,
+                 spacing: float = 1.0) -> tuple[np.ndarray, float]:
     """Transform T (4, 4) mapping source (odometry frame) points (N, 3) onto target (world) points (M, 3).
 
     `source_start` (3,) is the run's first sensor position, `target_positions` (K, 3) the map trajectory.
-    Returns (T, fitness): fitness is the share of source points within 2 voxels of the target after ICP."""
+    Returns (T, fitness): fitness is the share of the source's vertical-structure points within
+    1.5 voxels of the target's after alignment."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    src, tgt = _pcd(source, voxel), _pcd(target, voxel)
+    src_all, tgt_all = _pcd(source, voxel), _pcd(target, voxel)
+    src, tgt = _vertical(src_all), _vertical(tgt_all)
     s_pts, t_pts = np.asarray(src.points), np.asarray(tgt.points)
+    if len(s_pts) < 10 or len(t_pts) < 10:
+        return np.eye(4), 0.0
     tree = cKDTree(t_pts)
     rng = np.random.default_rng(0)
-    probe = s_pts[rng.choice(len(s_pts), min(len(s_pts), 1500), replace=False)]
-    # Candidate starts: identity first, then every yaw at every ~2 m of the map trajectory.
+    probe = s_pts[rng.choice(len(s_pts), min(len(s_pts), 400), replace=False)]
     pos = target_positions[:, :3]
-    keep = np.unique(np.floor(pos / 2.0).astype(np.int64), axis=0, return_index=True)[1]
+    keep = np.unique(np.floor(pos / spacing).astype(np.int64), axis=0, return_index=True)[1]
     places = np.vstack([source_start[None], pos[np.sort(keep)]])
-    cands = [np.eye(4)]
-    for p in places:
-        for yaw in np.radians(np.arange(0, 360, yaw_step_deg)):
-            T = _rz(yaw)
-            T[:3, 3] = p - T[:3, :3] @ source_start
-            cands.append(T)
-    cands = np.array(cands)
-    moved = np.einsum("cij,nj->cni", cands[:, :3, :3], probe) + cands[:, None, :3, 3]
-    d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=0.3)
-    score = (d.reshape(len(cands), -1) < 0.3).mean(1)
+    yaws = np.radians(np.arange(0, 360, yaw_step_deg))
+    cands = np.tile(np.eye(4), (1 + len(places) * len(yaws), 1, 1))
+    for k, yaw in enumerate(yaws):
+        R = _rz(yaw)[:3, :3]
+        sl = slice(1 + k * len(places), 1 + (k + 1) * len(places))
+        cands[sl, :3, :3] = R
+        cands[sl, :3, 3] = places - R @ source_start
+    score = np.zeros(len(cands))
+    for c0 in range(0, len(cands), 256):  # chunks bound the memory
+        cc = cands[c0:c0 + 256]
+        moved = np.einsum("cij,nj->cni", cc[:, :3, :3], probe) + cc[:, None, :3, 3]
+        d, _ = tree.query(moved.reshape(-1, 3), distance_upper_bound=2 * voxel)
+        score[c0:c0 + 256] = (d.reshape(len(cc), -1) < 2 * voxel).mean(1)
     score[0] += 1e-3  # prefer no change on ties (already aligned logs, static lidars)
+    order = list(np.argsort(-score, kind="stable")[:n_refine])
     best_T, best_fit, best_rmse = np.eye(4), -1.0, np.inf
-    for c in np.argsort(-score, kind="stable")[:n_refine]:
+    for c in order:
         T = cands[c]
-        for dist in (8 * voxel, 4 * voxel, 2 * voxel):
+        for dist in (6 * voxel, 3 * voxel, 1.5 * voxel):
             T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
                                      reg.ICPConvergenceCriteria(max_iteration=30)).transformation
-        ev = reg.evaluate_registration(src, tgt, 2 * voxel, T)
+        ev = reg.evaluate_registration(src, tgt, 1.5 * voxel, T)
         if ev.fitness > best_fit + 1e-6 or (abs(ev.fitness - best_fit) <= 1e-6 and ev.inlier_rmse < best_rmse):
             best_T, best_fit, best_rmse = np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse)
-    return best_T, best_fit
+    best_T = reg.registration_icp(src_all, tgt_all, 1.5 * voxel, best_T, reg.TransformationEstimationPointToPlane(),
+                                  reg.ICPConvergenceCriteria(max_iteration=30)).transformation
+    return np.asarray(best_T).copy(), best_fit

@@ -39,12 +39,8 @@ def seen_free_elsewhere(free: np.ndarray, occ: np.ndarray, cfg: AnnotateConfig) 
     return (free >= cfg.min_free) & (free >= cfg.permanent_free_ratio * np.maximum(free + occ, 1))
 
 
-def free_standing_objects(keys: np.ndarray, points: np.ndarray, ground_height: np.ndarray,
-                          max_height: float, max_extent: float) -> np.ndarray:
-    """(V,) bool: voxels of connected components (26-neighbourhood) that stand free of the building:
-    their top is lower than `max_height` above the ground and their horizontal extent (bounding-box
-    diagonal) below `max_extent`. Walls, pillars and ceilings reach higher or run longer; furniture
-    does not. Inputs: sorted keys (V,), centroids (V, 3), ground height under each (V,)."""
+def components(keys: np.ndarray) -> np.ndarray:
+    """(V,) component id of each voxel (sorted keys (V,)), 26-neighbourhood connectivity."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -52,28 +48,55 @@ def free_standing_objects(keys: np.ndarray, points: np.ndarray, ground_height: n
 
     n = len(keys)
     if n == 0:
-        return np.zeros(0, bool)
+        return np.zeros(0, np.int64)
     ijk = key_to_ijk(keys)
     offs = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                      if (a, b, c) > (0, 0, 0)])  # 13 forward neighbours: each edge once
     rows, cols = [], []
     for o in offs:
         j = lookup(keys, ijk_to_key(ijk + o))
-        ok = j >= 0
-        rows.append(np.flatnonzero(ok))
-        cols.append(j[ok])
+        rows.append(np.flatnonzero(j >= 0))
+        cols.append(j[j >= 0])
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
-    _, comp = connected_components(g, directed=False)
+    return connected_components(g, directed=False)[1].astype(np.int64)
+
+
+def low_small_objects(comp: np.ndarray, points: np.ndarray, ground_height: np.ndarray, max_height: float,
+                      max_extent: float, probes_per_object: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Components (voxel component ids (V,), centroids (V, 3), ground height under each (V,)) whose top is
+    lower than `max_height` above the ground and whose bounding-box diagonal is below `max_extent`:
+    furniture-like, if their top is real. A wall seen only from close by also looks low (the beams
+    did not reach its top), so each such object gets probe points 0.25 m above its top voxels; the
+    object is free-standing only if other frames saw those probes free.
+
+    Returns (flag per voxel (V,) bool, probe points (Q, 3), component id per probe (Q,))."""
+    if len(comp) == 0:
+        return np.zeros(0, bool), np.zeros((0, 3)), np.zeros(0, np.int64)
     order = np.argsort(comp, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(comp[order]) != 0])
+
     def red(f, a):
         return f.reduceat(a[order], starts)
-    top = red(np.maximum, points[:, 2] - ground_height)
+
+    h = points[:, 2] - ground_height
+    top = red(np.maximum, h)
     dx = red(np.maximum, points[:, 0]) - red(np.minimum, points[:, 0])
     dy = red(np.maximum, points[:, 1]) - red(np.minimum, points[:, 1])
-    small = (top < max_height) & (np.hypot(dx, dy) < max_extent)
     ids = comp[order][starts]
-    flag = np.zeros(comp.max() + 1, bool)
-    flag[ids[small]] = True
-    return flag[comp]
+    small = np.zeros(comp.max() + 1, bool)
+    small[ids[(top < max_height) & (np.hypot(dx, dy) < max_extent)]] = True
+    top_of = np.zeros(comp.max() + 1)
+    top_of[ids] = top
+    # Probe the voxels near each small object's top (at most probes_per_object, spread evenly).
+    near_top = small[comp] & (h >= top_of[comp] - 0.15)
+    idx = np.flatnonzero(near_top)
+    idx = idx[np.argsort(comp[idx], kind="stable")]
+    c = comp[idx]
+    first = np.searchsorted(c, c)
+    rank = np.arange(len(c)) - first
+    count = np.bincount(c, minlength=comp.max() + 1)[c]
+    step = np.maximum(count // probes_per_object, 1)
+    pick = idx[(rank % step == 0) & (rank // step < probes_per_object)]
+    probes = points[pick] + np.array([0.0, 0.0, 0.25])
+    return small[comp], probes, comp[pick]

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.annotate import output as out
-from sogm.annotate.classify import (DYNAMIC, STATIC, free_standing_objects, permanent_candidates,
+from sogm.annotate.classify import (DYNAMIC, STATIC, components, low_small_objects, permanent_candidates,
                                     seen_free_elsewhere, voxel_state)
 from sogm.annotate.config import AnnotateConfig
 from sogm.annotate.morphology import vote
@@ -142,27 +142,31 @@ def _trace_job(root: str, sid: str, cfg: AnnotateConfig, progress: bool) -> None
 
 
 def _cross_job(root: str, sid: str, cfg: AnnotateConfig, cand: dict, progress: bool) -> None:
-    """How session `sid` saw every permanent candidate of the log: own statistics where it hit the voxel
-    itself, else ray traced against its frames. -> annotation/<sid>/cross.npz (free, occ) per candidate."""
+    """How session `sid` saw every permanent candidate of the log (own statistics where it hit the voxel
+    itself, else ray traced against its frames) and every probe point above low objects.
+    -> annotation/<sid>/cross.npz: free, occ per candidate; probe_free, probe_occ per probe."""
     log = Log(root)
     path = out.session_dir(log, sid) / "cross.npz"
     if path.exists():
         with np.load(path) as d:
-            if np.array_equal(d["keys"], cand["keys"]):
+            if np.array_equal(d["keys"], cand["keys"]) and np.array_equal(d["probes"], cand["probes"]):
                 return
     tr = _load_trace(log, sid)
     own = lookup(tr.keys, cand["keys"])
     free = np.where(own >= 0, tr.free[np.maximum(own, 0)], 0).astype(np.int32)
     occ = np.where(own >= 0, tr.occ[np.maximum(own, 0)], 0).astype(np.int32)
-    # Voxels this session hit but did not trace (its ground) say nothing about the candidate.
     novel = np.flatnonzero(own < 0)
     t0 = time.perf_counter()
-    if len(novel):
+    probes = cand["probes"]
+    pts = np.vstack([cand["points"][novel], probes])
+    nrm = np.vstack([cand["normals"][novel], np.full((len(probes), 3), np.nan)])  # probes: empty space
+    f, o = np.zeros(0, np.int32), np.zeros(0, np.int32)
+    if len(pts):
         src = FrameSource(log.session(sid), out.annotation_poses(log, sid))
-        f, o = observe(src, tr.sensor, cand["points"][novel], cand["normals"][novel], cfg,
-                       _margin(cfg, _poses_info(log, sid)), progress, "map check")
-        free[novel], occ[novel] = f, o
-    save_npz(path, keys=cand["keys"], free=free, occ=occ, seconds=np.array(time.perf_counter() - t0))
+        f, o = observe(src, tr.sensor, pts, nrm, cfg, _margin(cfg, _poses_info(log, sid)), progress, "map check")
+    free[novel], occ[novel] = f[:len(novel)], o[:len(novel)]
+    save_npz(path, keys=cand["keys"], free=free, occ=occ, probes=probes, probe_free=f[len(novel):],
+             probe_occ=o[len(novel):], seconds=np.array(time.perf_counter() - t0))
 
 
 def _map_meta(log: Log, cfg: AnnotateConfig) -> dict:
@@ -192,30 +196,38 @@ def ensure_map(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> N
         origin.append(np.full(int(c.sum()), k))
     keys, pts, nrm, origin = map(np.concatenate, (keys, pts, nrm, origin))
     keys, first = np.unique(keys, return_index=True)  # first nomination wins: the mapping session's
-    cand = {"keys": keys, "points": pts[first], "normals": nrm[first]}
+    points, normals = pts[first], nrm[first]
+    mtr = _load_trace(log, map_sid)
+    comp = components(keys)
+    low = np.zeros(len(keys), bool)
+    probes, probe_comp = np.zeros((0, 3)), np.zeros(0, np.int64)
+    if cfg.furniture_prior and len(sids) > 1:
+        low, probes, probe_comp = low_small_objects(comp, points, mtr.ground_model.height_at(points[:, :2]),
+                                                    cfg.furniture_height, cfg.furniture_extent)
+    cand = {"keys": keys, "points": points, "normals": normals, "probes": probes}
     _pmap(_cross_job, [(str(log.root), s, cfg, cand, progress) for s in sids], workers)
     removed = np.zeros(len(keys), bool)
     removed_by = {}
+    pf, po = np.zeros(len(probes), np.int64), np.zeros(len(probes), np.int64)
     for s in sids:
         with np.load(out.session_dir(log, s) / "cross.npz") as d:
             gone = seen_free_elsewhere(d["free"], d["occ"], cfg)
+            pf += d["probe_free"]
+            po += d["probe_occ"]
         removed_by[s] = int(gone.sum())
         removed |= gone
-    keep = ~removed
-    mtr = _load_trace(log, map_sid)
-    furniture = np.zeros(len(keys), bool)
-    if cfg.furniture_prior and len(log.session_ids()) > 1:
-        k = np.flatnonzero(keep)
-        gh = mtr.ground_model.height_at(cand["points"][k, :2])
-        furniture[k] = free_standing_objects(keys[k], cand["points"][k], gh, cfg.furniture_height,
-                                             cfg.furniture_extent)
-        keep &= ~furniture
+    # A low object is free-standing furniture when the space above its top was seen empty.
+    above_free = seen_free_elsewhere(pf, po, cfg)
+    n_comp = int(comp.max()) + 1 if len(comp) else 0
+    share_free = np.bincount(probe_comp, above_free, n_comp) / np.maximum(np.bincount(probe_comp, minlength=n_comp), 1)
+    furniture = low & (share_free[comp] >= 0.3) & ~removed if len(comp) else low
+    keep = ~removed & ~furniture
     meta = dict(want, candidates=int(len(keys)), permanent=int(keep.sum()), removed_by_session=removed_by,
                 removed_by_furniture_prior=int(furniture.sum()),
                 nominated_by_session={s: int((origin[first] == k).sum()) for k, s in enumerate(sids)})
     write_json(mdir / "meta.json", meta)
-    save_npz(mdir / "map.npz", permanent_keys=keys[keep], permanent_points=cand["points"][keep],
-             permanent_normals=cand["normals"][keep], **mtr.ground_model.to_arrays())  # last: marks it done
+    save_npz(mdir / "map.npz", permanent_keys=keys[keep], permanent_points=points[keep],
+             permanent_normals=normals[keep], **mtr.ground_model.to_arrays())  # last: marks it done
 
 
 def load_map(log: Log) -> dict:
@@ -293,7 +305,7 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
     if single:
         warnings.append("single-session log: movable (3) needs other sessions to tell it from permanent; "
                         "static points of this session are labelled permanent")
-    if info.get("alignment_fitness", 1.0) < 0.5:
+    if info.get("alignment_fitness", 1.0) < 0.3:
         warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
     if travel < 0.1:

@@ -171,8 +171,10 @@ def trace(sensor: SensorModel, image: np.ndarray, queries: np.ndarray, normals: 
     big = image.reshape(-1)[level * plane + np.where(inside, b, 0)]
     known = inside & np.isfinite(big)
     big = np.where(known, big, 0.0)
-    if normals is not None:
-        cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", normals, queries)) / np.maximum(r, 1e-6), 1e-3, 1.0)
+    if normals is not None:  # rows of nan: a point in empty space (no surface, no grazing)
+        has = np.isfinite(normals[:, 0])
+        cos_inc = np.abs(np.einsum("ij,ij->i", np.where(has[:, None], normals, 0.0), queries))
+        cos_inc = np.where(has, np.clip(cos_inc / np.maximum(r, 1e-6), 1e-3, 1.0), 1.0)
         tan_inc = np.sqrt(1.0 - cos_inc ** 2) / cos_inc
         margin = margin_abs + lateral * np.maximum(tan_inc, 1.0)
         clear_ok = cos_inc >= grazing_cos

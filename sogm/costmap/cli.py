@@ -24,10 +24,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("frames", nargs="?", help="a log session directory (sessions/<id>) with frames/ and poses.txt")
     p.add_argument("--sogm", type=Path, help="npz with precomputed SOGMs instead of RUN FRAMES")
     p.add_argument("--index", type=int, nargs="*", help="frame indices to predict at (default: the last frame)")
+    p.add_argument("--poses", choices=("log", "annotation", "gt"), default=None,
+                   help="poses that merge the frames (default: the session's poses.txt, else the annotation's)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-png", action="store_true", help="write only the npz files")
     for name, default in RiskConfig().__dict__.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
+
+
+def to_numpy(x) -> np.ndarray:
+    """A torch tensor (any device) or array -> float32 numpy."""
+    if hasattr(x, "detach"):
+        x = x.detach().float().cpu().numpy()
+    return np.asarray(x, np.float32)
 
 
 def _yaw_pose(T: np.ndarray) -> np.ndarray:
@@ -59,14 +68,21 @@ def _load_sogms(path: Path):
         yield sogm[i], float(stamps[i]), poses[i]
 
 
-def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None):
+def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
     from sogm.datasets.log import Session
     from sogm.predict import Predictor
 
     session = Session(Path(frames_dir))
-    poses = session.poses()
-    if poses is None:
-        raise SogmError("session has no poses.txt (run `sogm annotate` or give poses)", session.root)
+    which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
+    if which == "log":
+        poses = session.poses()
+        if poses is None:
+            raise SogmError("session has no poses.txt (run `sogm annotate` or pass --poses)", session.root)
+    else:  # a session directory sits at <log>/sessions/<id>
+        from sogm.datasets.log import Log
+        from sogm.datasets.sogm_labels import source_poses
+
+        poses = source_poses(Log(session.root.parent.parent), session.id, which)
     k = GridConfig().n_input_frames
     indices = [len(session) - 1] if not indices else indices
     for i in indices:
@@ -76,7 +92,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None):
     for i in indices:
         window = list(range(i - k + 1, i + 1))
         sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
-        yield np.asarray(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+        yield to_numpy(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -85,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
             raise SogmError("give either RUN FRAMES or --sogm, not both")
         source, what = _load_sogms(args.sogm), str(args.sogm)
     elif args.run and args.frames:
-        source, what = _predict_sogms(args.run, args.frames, args.index), f"{args.run} on {args.frames}"
+        source, what = _predict_sogms(args.run, args.frames, args.index, args.poses), f"{args.run} on {args.frames}"
     else:
         raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
     cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})

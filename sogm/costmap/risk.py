@@ -122,18 +122,18 @@ def temporal_kernel(radius: float, dt: float, power: float = 3.0) -> np.ndarray:
 def _diffuse_space(x: np.ndarray, kernel: np.ndarray, exact: bool = False) -> np.ndarray:
     """Zero-padded 'same' convolution over the last two axes; x (..., H, W).
 
-    Identical layers (common: NoPreds repeats one layer, binary maps make the low and high inputs equal)
-    are convolved once. exact=True runs the FFT in float64 (for the static layer, whose ^ (1/3) magnifies
-    round-off); otherwise float32, with round-off below 1e-5 of the kernel sum cut to zero.
+    Runs of identical consecutive layers (NoPreds repeats one layer; standing people) and all-zero layers
+    are convolved once / not at all. exact=True runs the FFT in float64 (for the static layer, whose ^ (1/3)
+    magnifies round-off); otherwise float32, with round-off below 1e-5 of the kernel sum cut to zero.
     """
     shape = x.shape
-    flat = np.ascontiguousarray(x.reshape(-1, *shape[-2:]))
-    keys = [layer.tobytes() for layer in flat]
-    first: dict[bytes, int] = {}
-    which = np.array([first.setdefault(k, len(first)) for k in keys])
-    unique = flat[[keys.index(k) for k in first]]
+    flat = x.reshape(-1, *shape[-2:])
+    new = np.ones(len(flat), bool)
+    new[1:] = ~(flat[1:] == flat[:-1]).all(axis=(1, 2))
+    which = np.cumsum(new) - 1
+    unique = flat[new]
     out = np.zeros(unique.shape, np.float32)
-    busy = unique.reshape(len(unique), -1).any(1)  # all-zero layers stay zero
+    busy = unique.any(axis=(1, 2))
     if busy.any():
         dtype = np.float64 if exact else np.float32
         conv = fftconvolve(unique[busy].astype(dtype), kernel[None].astype(dtype), mode="same", axes=(-2, -1))
@@ -195,8 +195,10 @@ def compute_risk(sogm: np.ndarray, config: RiskConfig | None = None, grid: GridC
     kd = radial_kernel(cfg.dynamic_radius, grid.dl, cfg.kernel_power)
     kt = temporal_kernel(cfg.temporal_radius, grid.dt, cfg.kernel_power)
     person = _disc_response(kd, grid.dl, cfg.person_radius)
-    spread = _diffuse_space(np.concatenate([dynamic_occ, dynamic_occ * (p_dyn > cfg.high_threshold)]), kd)
-    low_spread, high_spread = spread[: len(p_dyn)], spread[len(p_dyn):]
+    high_in = dynamic_occ * (p_dyn > cfg.high_threshold)
+    low_spread = _diffuse_space(dynamic_occ, kd)
+    # binary maps (perception, ground truth) make both inputs equal: diffuse once
+    high_spread = low_spread if np.array_equal(high_in, dynamic_occ) else _diffuse_space(high_in, kd)
     low = cfg.low_max * np.clip(low_spread / person, 0.0, 1.0)
     # Time: 'nearest' padding, i.e. beyond the horizon the last layer persists (and before t = 0 the first).
     high_st = convolve1d(high_spread, kt, axis=0, mode="nearest")

@@ -115,7 +115,7 @@ def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: i
 # ---- per-frame point sets ----------------------------------------------------------------------------------
 def _frame_points_world(points: np.ndarray, labels: np.ndarray, pose: np.ndarray, grid: GridConfig,
                         params: LabelParams, where: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Labelled points of one frame -> subsampled world points (M, 3) float64 and channel index (M,) int8.
+    """Labelled points of one frame -> subsampled world points (M, 3) float32 and channel index (M,) int8.
 
     Channel 0 permanent, 1 movable, 2 dynamic. Ground and uncertain points are not part of the SOGM.
     """
@@ -141,7 +141,7 @@ def _frame_points_world(points: np.ndarray, labels: np.ndarray, pose: np.ndarray
         drop = np.zeros(len(pts), bool)
         drop[np.flatnonzero(dyn)[np.isfinite(d)]] = True
         pts, channel = pts[~drop], channel[~drop]
-    return pts, channel
+    return pts.astype(np.float32), channel
 
 
 def pack_keys(keys: np.ndarray) -> np.ndarray:
@@ -176,7 +176,7 @@ def future_frame_indices(stamps: np.ndarray, i: int, grid: GridConfig, tolerance
 
 def render_counts(points: np.ndarray, channel: np.ndarray, step: np.ndarray, n_steps: int,
                   grid: GridConfig) -> np.ndarray:
-    """Points in the sensor frame (M, 3), channel (M,), step (M,) -> counts (n_steps, 3, H, W) int64."""
+    """Points in the sensor frame (M, >= 2: x, y first), channel (M,), step (M,) -> counts (n_steps, 3, H, W)."""
     h = grid.size
     half = h // 2
     c = np.round(points[:, 0] / grid.dl).astype(np.int64) + half
@@ -202,9 +202,10 @@ def frame_sogm(world_pts: list[np.ndarray], world_ch: list[np.ndarray], poses: n
     steps = np.flatnonzero(valid)
     pts = np.concatenate([world_pts[idx[k]] for k in steps])
     ch = np.concatenate([world_ch[idx[k]] for k in steps])
-    step = np.concatenate([np.full(len(world_pts[idx[k]]), k, np.int64) for k in steps])
+    step = np.repeat(steps, [len(world_pts[idx[k]]) for k in steps])
     inv = np.linalg.inv(poses[i])
-    local = pts @ inv[:3, :3].T + inv[:3, 3]
+    # only x, y are needed; float32 keeps the per-frame copies small (mm precision within km of the origin)
+    local = pts @ inv[:2, :3].T.astype(np.float32) + inv[:2, 3].astype(np.float32)
     counts = np.minimum(render_counts(local, ch, step, grid.n_steps, grid), COUNT_CLIP).astype(np.uint8)
     static = counts[valid, :2].mean(axis=0, dtype=np.float32) / COUNT_CLIP
     dynamic = counts[:, 2]
@@ -257,7 +258,7 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     for i in todo:
         idx, valid = future_frame_indices(stamps, i, grid, params.stamp_tolerance)
         need[idx[valid]] = True
-    world_pts: list[np.ndarray] = [np.zeros((0, 3))] * n
+    world_pts: list[np.ndarray] = [np.zeros((0, 3), np.float32)] * n
     world_ch: list[np.ndarray] = [np.zeros(0, np.int8)] * n
     bar = tqdm(np.flatnonzero(need), desc=f"sogm-labels {session_id} ({source}): reading", unit="frame",
                disable=not progress, leave=False)

@@ -1,6 +1,6 @@
 """Closed-loop navigation among simulated crowds: `sogm nav --episodes N --predictor P --out DIR`.
 
-Each episode: a seeded simulated session (sogm.datasets.simulator), a goal ~11 m away across the building.
+Each episode: a seeded simulated session (sogm.datasets.simulator), a goal ~9 m of path away.
 Every `replan_period` s the robot takes a lidar sweep, fills an SOGM with one predictor
 (sogm.plan.predictors), turns it into risk maps (sogm.costmap) and plans through them (sogm.plan.
 spatiotemporal); between replans it follows the plan. People react to the robot (it is an ORCA agent).
@@ -41,9 +41,10 @@ CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
 
 @dataclass(frozen=True)
 class NavConfig:
-    replan_period: float = 0.3  # s between replans (a multiple of the 0.1 s sim step)
-    time_limit: float = 40.0  # s
-    goal_distance: float = 11.0  # m of path from start to goal
+    replan_period: float = 0.4  # s between replans (a multiple of the 0.1 s sim step)
+    time_limit: float = 35.0  # s
+    goal_distance: float = 9.0  # m of path from start to goal
+    oracle_stride: int = 2  # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps
     goal_tolerance: float = 0.5  # m
     lookahead: float = 0.6  # s along the plan for the velocity command
     accel_max: float = 2.0  # m/s^2
@@ -151,7 +152,7 @@ class Navigator:
             robot_xy = robot_to_world(local, self.path_pose)
         else:
             robot_xy = np.repeat(env.xy[None], n_steps, 0)
-        return env.true_future(n_steps, robot_xy)
+        return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
 
     def observe(self, frame, dt: float) -> None:
         T = self.env.T_world_sensor
@@ -162,7 +163,7 @@ class Navigator:
     def replan(self) -> None:
         env = self.env
         pose = env.pose
-        obs = Observation(env.time, pose, [], self.sensor_poses, env.dt, self.raw_frames)
+        obs = Observation(env.time, pose, self.sensor_poses, env.dt, self.raw_frames)
         sogm = self.builder.predict(obs, self.perceiver)
         maps = compute_risk(sogm, self.cfg.risk, self.grid, stamp=env.time, pose=pose)
         centres = cell_centres_world(pose, self.grid)

@@ -26,15 +26,14 @@ PREDICTORS = ("nopreds", "linsogm", "deepsogm", "gtsogm")
 
 @dataclass
 class Observation:
-    """What the robot has at a replan. frames: sensor-frame points (N, 3) of the last few sweeps, oldest first,
-    each with its T_world_sensor (4, 4); pose: (x, y, yaw) of the robot now; dt: s between the sweeps."""
+    """What the robot has at a replan: its pose (x, y, yaw) now, and the last few sweeps (sogm Frames in the
+    sensor frame, oldest first) with their T_world_sensor (4, 4), `dt` s apart (for the network)."""
 
     stamp: float
     pose: np.ndarray
-    frames: list
     sensor_poses: list
     dt: float
-    raw_frames: list | None = None  # sogm.datasets.log.Frame objects, for the network
+    raw_frames: list | None = None
 
 
 class Perceiver:
@@ -149,6 +148,32 @@ class GtSOGM(SogmBuilder):
         return s
 
 
+def to_numpy(x) -> np.ndarray:
+    """A torch tensor (any device) or array -> float32 numpy."""
+    if hasattr(x, "detach"):
+        x = x.detach().float().cpu().numpy()
+    return np.asarray(x, np.float32)
+
+
+def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
+    """(T, 3, h, w) -> (grid.n_steps, 3, H, H): centre-crop or zero-pad in space (same cell size assumed),
+    repeat the last step or cut in time, so a network trained on another grid size still plugs in."""
+    if sogm.ndim != 4 or sogm.shape[1] != 3:
+        raise SogmError(f"predictor returned shape {sogm.shape}, expected (T, 3, H, W)")
+    t = np.minimum(np.arange(grid.n_steps), len(sogm) - 1)
+    sogm = sogm[t]
+    h = grid.size
+    out = np.zeros((grid.n_steps, 3, h, h), np.float32)
+    sh, sw = sogm.shape[2:]
+    # centre cell sh // 2 of the source lands on centre cell h // 2 of the target
+    r0, c0 = h // 2 - sh // 2, h // 2 - sw // 2
+    rs, cs = max(0, -r0), max(0, -c0)
+    rd, cd = max(0, r0), max(0, c0)
+    nr, nc = min(sh - rs, h - rd), min(sw - cs, h - cd)
+    out[:, :, rd:rd + nr, cd:cd + nc] = sogm[:, :, rs:rs + nr, cs:cs + nc]
+    return out
+
+
 class DeepSOGM(SogmBuilder):
     """The trained network on the last `n_input_frames` sweeps; static channels max'd with the map."""
 
@@ -168,9 +193,7 @@ class DeepSOGM(SogmBuilder):
             return NoPreds.predict(self, obs, perceiver)  # the first replans, before 3 sweeps exist
         frames = obs.raw_frames[-g.n_input_frames:]
         poses = np.stack(obs.sensor_poses[-g.n_input_frames:])
-        sogm = np.asarray(self.predictor.predict_frames(frames, poses), np.float32)
-        if sogm.shape != (g.n_steps, 3, g.size, g.size):
-            raise SogmError(f"predictor returned {sogm.shape}, expected {(g.n_steps, 3, g.size, g.size)}")
+        sogm = fit_grid(to_numpy(self.predictor.predict_frames(frames, poses)), g)
         s = self.empty(obs.pose)
         s[:, 1] = np.maximum(sogm[:, 0], sogm[:, 1])  # the network's static view, beside the map
         s[:, 2] = sogm[:, 2]

@@ -21,21 +21,20 @@ class StreamingSOGMMetrics:
     probs, target: (B, T, 3, H, W); valid: (B, T) bool. Horizons are in seconds (multiples of grid.dt).
     """
 
-    def __init__(self, grid: GridConfig, horizons: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0), bins: int = 100):
+    def __init__(self, grid: GridConfig, horizons: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0), bins: int = 100,
+                 device: torch.device | str = "cpu"):
         self.steps = [round(h / grid.dt) for h in horizons if round(h / grid.dt) <= grid.n_future]
         self.names = [f"{grid.dt * s:g}s" for s in self.steps]
         self.bins = bins
-        self.hist = None  # (n_steps, 2, bins): negatives, positives
-        self.iou = None  # (n_steps, 3): sum(p*y), sum(p), sum(y)
+        # allocated up front: under DDP a rank without validation batches still joins the all_reduce
+        self.hist = torch.zeros(len(self.steps), 2, bins, dtype=torch.float64, device=device)  # negatives, positives
+        self.iou = torch.zeros(len(self.steps), 3, dtype=torch.float64, device=device)  # sum(p*y), sum(p), sum(y)
 
     def update(self, probs: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> None:
         steps = torch.tensor(self.steps, device=probs.device)
         p = probs[:, steps, -1].float()  # (B, S, H, W) dynamic channel
         y = target[:, steps, -1].float().to(probs.device)
         v = valid[:, steps].to(probs.device)[..., None, None].expand_as(p)
-        if self.hist is None:
-            self.hist = torch.zeros(len(self.steps), 2, self.bins, dtype=torch.float64, device=probs.device)
-            self.iou = torch.zeros(len(self.steps), 3, dtype=torch.float64, device=probs.device)
         b = (p * self.bins).long().clamp_(0, self.bins - 1)
         pos = (y > POSITIVE).long()
         s = torch.arange(len(self.steps), device=probs.device)[None, :, None, None].expand_as(p)
@@ -45,8 +44,6 @@ class StreamingSOGMMetrics:
         self.iou += torch.stack([(pv * yv).sum((0, 2, 3)), pv.sum((0, 2, 3)), yv.sum((0, 2, 3))], 1).double()
 
     def compute(self, d=None) -> dict[str, float]:
-        if self.hist is None:
-            return {}
         hist, iou = self.hist, self.iou
         if d is not None and d.enabled:
             import torch.distributed as dist

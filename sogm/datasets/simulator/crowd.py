@@ -218,6 +218,25 @@ class Crowd:
         self.state = CrowdState(xy, vel, heading, phase, swing)
         return self.state
 
+    def snapshot(self) -> dict:
+        """Everything a step changes (states, goals, waits, RNG, ORCA agents incl. the robot's)."""
+        ids = range(self.sim.get_num_agents())
+        orca = [((p.x, p.y), (v.x, v.y)) for p, v in
+                ((self.sim.get_agent_position(a), self.sim.get_agent_velocity(a)) for a in ids)]
+        return {"state": self.state, "prev": getattr(self, "prev", None), "wait_left": self.wait_left.copy(),
+                "goal": self.goal.copy(), "rng": self.rng.bit_generator.state, "orca": orca, "dt": self.dt}
+
+    def restore(self, snap: dict) -> None:
+        """Return exactly to a snapshot: stepping on from here repeats what followed it."""
+        self.state, self.prev = snap["state"], snap["prev"]
+        self.wait_left, self.goal = snap["wait_left"].copy(), snap["goal"].copy()
+        self.rng.bit_generator.state = snap["rng"]
+        self.dt = snap["dt"]
+        self.sim.set_time_step(self.dt)
+        for a, (p, v) in enumerate(snap["orca"]):
+            self.sim.set_agent_position(a, p)
+            self.sim.set_agent_velocity(a, v)
+
     def interpolate(self, alpha: np.ndarray) -> CrowdState:
         """States at fractions alpha (S,) in [0, 1] of the last step: fields (S, A, ...); linear, heading on the circle."""
         a, b = self.prev, self.state

@@ -148,7 +148,7 @@ class Lidar:
         rays = np.empty((C, R, 6), np.float32)
         rays[..., :3] = poses[:, None, :3, 3]
         rot = poses[:, :3, :3]
-        if np.allclose(rot[:, 2, 2], 1.0):  # planar motion: rotate the column azimuths only
+        if np.all(rot[:, 2, :2] == 0.0) and np.all(rot[:, :2, 2] == 0.0):  # yaw only: rotate the azimuths
             world_az = self.azimuth + np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
             rays[..., 3] = np.cos(world_az)[:, None] * self.cos_el[None]
             rays[..., 4] = np.sin(world_az)[:, None] * self.cos_el[None]

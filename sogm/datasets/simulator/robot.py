@@ -12,15 +12,43 @@ ROBOT_RADIUS = 0.3  # m, footprint used for collisions
 MIN_SPEED, MAX_SPEED = 0.5, 1.2
 
 
-def poses_from_xy_yaw(xy: np.ndarray, yaw: np.ndarray, z: float) -> np.ndarray:
-    """(N, 2) positions and (N,) yaw -> (N, 4, 4) T_world_sensor at height z."""
+def poses_from_xy_yaw(xy: np.ndarray, yaw: np.ndarray, z: float, roll: np.ndarray | None = None,
+                      pitch: np.ndarray | None = None) -> np.ndarray:
+    """(N, 2) positions, (N,) yaw (and optional small roll, pitch) -> (N, 4, 4) T_world_sensor at height z.
+
+    Rotation = Rz(yaw) @ Ry(pitch) @ Rx(roll).
+    """
     n = len(xy)
     T = np.zeros((n, 4, 4))
     c, s = np.cos(yaw), np.sin(yaw)
-    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
-    T[:, 2, 2] = T[:, 3, 3] = 1.0
+    if roll is None and pitch is None:
+        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+        T[:, 2, 2] = 1.0
+    else:
+        cr, sr = np.cos(roll), np.sin(roll)
+        cp, sp = np.cos(pitch), np.sin(pitch)
+        T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = c * cp, c * sp * sr - s * cr, c * sp * cr + s * sr
+        T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = s * cp, s * sp * sr + c * cr, s * sp * cr - c * sr
+        T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = -sp, cp * sr, cp * cr
+    T[:, 3, 3] = 1.0
     T[:, 0, 3], T[:, 1, 3], T[:, 2, 3] = xy[:, 0], xy[:, 1], z
     return T
+
+
+class Vibration:
+    """Small roll and pitch of the sensor mast (floor unevenness, wheel bumps): a few sines per axis,
+    seeded, a pure function of time so that every pose query agrees. rms ~ `rms_deg` per axis."""
+
+    def __init__(self, rng: np.random.Generator, rms_deg: float = 0.15):
+        self.freq = rng.uniform(0.7, 6.0, (2, 3))
+        self.phase = rng.uniform(0, 2 * np.pi, (2, 3))
+        self.amp = np.deg2rad(rms_deg) * np.sqrt(2.0 / 3.0) * rng.uniform(0.7, 1.3, (2, 3))
+
+    def __call__(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Roll and pitch (rad) at session times t (N,)."""
+        w = np.sin(2 * np.pi * self.freq[:, :, None] * np.asarray(t, float)[None, None] + self.phase[:, :, None])
+        ang = (self.amp[:, :, None] * w).sum(1)
+        return ang[0], ang[1]
 
 
 class Trajectory:

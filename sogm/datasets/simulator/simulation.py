@@ -18,7 +18,8 @@ from sogm.datasets.log import Frame
 from sogm.datasets.simulator.crowd import Crowd, crowd_density
 from sogm.datasets.simulator.body import people_mesh
 from sogm.datasets.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
-from sogm.datasets.simulator.robot import ROBOT_RADIUS, Trajectory, integrate_twist, plan_tour, poses_from_xy_yaw
+from sogm.datasets.simulator.robot import (ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour,
+                                          poses_from_xy_yaw)
 from sogm.datasets.simulator.world import World, permanent_world, session_world
 from sogm.errors import SogmError
 
@@ -40,7 +41,7 @@ class Simulation:
 
     def __init__(self, seed: int = 0, preset: str = "vlp32", crowd: str = "MEDIUM", session_index: int = 1,
                  drive: str = "twist", autopilot: bool = False, duration: float = 60.0,
-                 n_people: int | None = None, layout: str | None = None):
+                 n_people: int | None = None, layout: str | None = None, vibration_deg: float = 0.15):
         if drive not in ("twist", "xy"):
             raise SogmError(f"drive must be 'twist' or 'xy', got {drive!r}")
         if session_index < 0:
@@ -54,6 +55,7 @@ class Simulation:
         self.lidar = Lidar(self.preset, self.world)
         self.dt = self.preset.period
         self.autopilot, self.duration = autopilot, float(duration)
+        self.vibration_deg = float(vibration_deg)
         free_area = float(self.world.free_component(0.45)[0].sum()) * 0.01
         if n_people is None:
             rng = np.random.default_rng([self.seed, 0xBEE, self.session_index])
@@ -69,6 +71,9 @@ class Simulation:
         """Back to the session's start: same robot start, goal and crowd (seeded)."""
         base = [self.seed, self.session_index]
         self._rng_lidar = np.random.default_rng(base + [1])
+        self._vibration = Vibration(np.random.default_rng(base + [4]), self.vibration_deg)
+        r, p = self._vibration(np.array([0.0]))
+        self._tilt = (float(r[0]), float(p[0]))  # roll, pitch now
         rng_robot = np.random.default_rng(base + [2])
         rng_crowd = np.random.default_rng(base + [3])
         self.trajectory: Trajectory | None = None
@@ -89,6 +94,7 @@ class Simulation:
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
         self.track_t, self.track_xy, self.track_vel = [self.stamp0], [self.crowd.state.xy.copy()], [self.crowd.state.vel.copy()]
+        self.track_heading = [self.crowd.state.heading.copy()]
 
     @property
     def time(self) -> float:
@@ -102,7 +108,8 @@ class Simulation:
     @property
     def robot_pose(self) -> np.ndarray:
         """(4, 4) T_world_sensor now."""
-        return poses_from_xy_yaw(self._xy[None], np.array([self._yaw]), self.preset.height)[0]
+        return poses_from_xy_yaw(self._xy[None], np.array([self._yaw]), self.preset.height,
+                                 np.array([self._tilt[0]]), np.array([self._tilt[1]]))[0]
 
     @property
     def robot_velocity(self) -> np.ndarray:
@@ -175,15 +182,19 @@ class Simulation:
         self.crowd.step(xy[0], vel)
         frame = None
         if render:
-            poses = poses_from_xy_yaw(xy[:-1], yaw[:-1], self.preset.height)
+            roll, pitch = self._vibration(self.time + self.lidar.col_time)
+            poses = poses_from_xy_yaw(xy[:-1], yaw[:-1], self.preset.height, roll, pitch)
             sw = self.lidar.sweep(poses, self._people_batch(xy, yaw), self._rng_lidar)
             self.last_sweep = sw
             frame = Frame(stamp, sw.points, sw.time, sw.ring, sw.intensity)
         self._xy, self._yaw, self._vel = xy[-1].copy(), float(yaw[-1]), vel
+        r, p = self._vibration(np.array([self.time + self.dt]))
+        self._tilt = (float(r[0]), float(p[0]))
         self.k += 1
         self.track_t.append(self.stamp)
         self.track_xy.append(self.crowd.state.xy.copy())
         self.track_vel.append(self.crowd.state.vel.copy())
+        self.track_heading.append(self.crowd.state.heading.copy())
         return frame
 
     def _people_batch(self, xy: np.ndarray, yaw: np.ndarray) -> PeopleBatch | None:
@@ -216,15 +227,46 @@ class Simulation:
         v[:, 2] += (BAND * np.repeat(k, verts_per)).astype(np.float32)
         return PeopleBatch(v, f, who[owner], self.crowd.reflectivity, np.sort(cols[hit.any(1)]))
 
+    def snapshot(self) -> dict:
+        """The session's full mutable state; restore(snapshot) returns to it exactly (e.g. after a look-ahead)."""
+        return {"k": self.k, "xy": self._xy.copy(), "yaw": self._yaw, "vel": self._vel.copy(), "tilt": self._tilt,
+                "lidar_rng": self._rng_lidar.bit_generator.state, "crowd": self.crowd.snapshot(),
+                "tracks": len(self.track_t), "last_sweep": self.last_sweep}
+
+    def restore(self, snap: dict) -> None:
+        self.k, self._xy, self._yaw, self._vel, self._tilt = snap["k"], snap["xy"].copy(), snap["yaw"], snap["vel"].copy(), snap["tilt"]
+        self._rng_lidar.bit_generator.state = snap["lidar_rng"]
+        self.crowd.restore(snap["crowd"])
+        n = snap["tracks"]
+        del self.track_t[n:], self.track_xy[n:], self.track_vel[n:], self.track_heading[n:]
+        self.last_sweep = snap["last_sweep"]
+
+    def future_people(self, robot_xy: np.ndarray) -> np.ndarray:
+        """True future of the crowd: people xy (n, A, 2) at the next n steps if the robot moves through
+        robot_xy (n, 2) (one position per step end). The simulation is left exactly as it was."""
+        robot_xy = np.asarray(robot_xy, float).reshape(-1, 2)
+        snap = self.snapshot()
+        out = np.zeros((len(robot_xy), self.n_people, 2))
+        try:
+            prev = self._xy
+            for i, p in enumerate(robot_xy):
+                out[i] = self.crowd.step(prev, (p - prev) / self.dt).xy
+                prev = p
+        finally:
+            self.restore(snap)
+        return out
+
     @property
     def done(self) -> bool:
         """True when the robot is within 0.5 m of the goal."""
         return bool(np.hypot(*(self._xy - self.goal)) < 0.5)
 
     def tracks(self) -> dict[str, np.ndarray]:
-        """Pedestrian tracks so far, in the layout of gt/agents.npz."""
+        """Pedestrian tracks so far, in the layout of gt/agents.npz: t (T,) stamps, xy (T, A, 2), vel (T, A, 2),
+        present (T, A), heading (T, A) rad, radius (A,) collision radius, height (A,)."""
         n = self.n_people
         T = len(self.track_t)
         return {"t": np.array(self.track_t, np.float64), "xy": np.array(self.track_xy).reshape(T, n, 2),
                 "vel": np.array(self.track_vel).reshape(T, n, 2), "present": np.ones((T, n), bool),
+                "heading": np.array(self.track_heading).reshape(T, n),
                 "radius": self.crowd.radius.copy(), "height": self.crowd.height.copy()}

@@ -22,7 +22,7 @@ from sogm.errors import SogmError
 from sogm.io import write_json
 from sogm.labels import Label
 
-LAYOUTS = ("office", "atrium", "hub")
+LAYOUTS = ("office", "atrium", "hub", "warehouse")
 BLOCK_HEIGHT = 1.9  # parts whose bottom is below this block navigation (people and robot)
 RASTER = 0.1  # m, resolution of the free-space raster used to build walls
 
@@ -147,20 +147,34 @@ class World:
         if "keep_clear" in self._cache:
             w._cache["keep_clear"] = self._cache["keep_clear"]
         if ("occ", RASTER) in self._cache and thing.footprint is not None:
+            fp = [np.array(thing.footprint[1:], float)]
             occ, origin = self._cache[("occ", RASTER)]
             occ = occ.copy()
-            _rasterize(occ, origin, RASTER, [np.array(thing.footprint[1:], float)])
+            _rasterize(occ, origin, RASTER, fp)
             w._cache[("occ", RASTER)] = (occ, origin)
+            for key, mask in self._cache.items():  # inflated masks too, so connectivity checks stay cheap
+                if isinstance(key, tuple) and key[0] == "blocked":
+                    mask = mask.copy()
+                    _rasterize(mask, origin, RASTER, fp, pad=key[1])
+                    w._cache[key] = mask
         return w
+
+    def blocked(self, inflate: float) -> np.ndarray:
+        """Cells (on the 0.1 m raster) whose centre is closer than `inflate` to an obstacle, (H, W) bool."""
+        key = ("blocked", inflate)
+        if key not in self._cache:
+            occ, _ = self.occupancy(RASTER)
+            self._cache[key] = ndimage.distance_transform_edt(~occ) * RASTER - RASTER / 2 < inflate
+        return self._cache[key]
 
     def free_component(self, inflate: float, resolution: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
         """Cells whose centre is >= `inflate` from every obstacle and connected to the largest such region."""
-        key = ("comp", inflate, resolution)
+        if resolution != RASTER:
+            raise SogmError(f"free_component works on the {RASTER} m raster, got resolution {resolution}")
+        key = ("comp", inflate)
         if key not in self._cache:
-            occ, origin = self.occupancy(resolution)
-            dist = ndimage.distance_transform_edt(~occ) * resolution - resolution / 2
-            free = dist >= inflate
-            lab, n = ndimage.label(free)
+            _, origin = self.occupancy(RASTER)
+            lab, n = ndimage.label(~self.blocked(inflate))
             if n == 0:
                 raise SogmError(f"world has no free space for a body of radius {inflate} m")
             sizes = np.bincount(lab.ravel())[1:]
@@ -219,11 +233,14 @@ class World:
             raise SogmError(f"corrupt world file: {e}", path) from None
 
 
-def _rasterize(occ: np.ndarray, origin: np.ndarray, res: float, footprints: list[np.ndarray]) -> None:
-    """Mark cells whose centre lies within half a cell of a footprint ([x, y, hx, hy, yaw] or [x, y, r])."""
+def _rasterize(occ: np.ndarray, origin: np.ndarray, res: float, footprints: list[np.ndarray],
+               pad: float | None = None) -> None:
+    """Mark cells whose centre lies within `pad` (default half a cell) of a footprint
+    ([x, y, hx, hy, yaw] or [x, y, r])."""
+    pad = res / 2 if pad is None else pad
     h, w = occ.shape
     for fp in footprints:
-        r = np.hypot(fp[2], fp[3]) if len(fp) == 5 else fp[2]
+        r = (np.hypot(fp[2], fp[3]) if len(fp) == 5 else fp[2]) + pad
         i0 = max(int((fp[0] - r - origin[0]) / res), 0)
         i1 = min(int((fp[0] + r - origin[0]) / res) + 2, w)
         j0 = max(int((fp[1] - r - origin[1]) / res), 0)
@@ -233,10 +250,11 @@ def _rasterize(occ: np.ndarray, origin: np.ndarray, res: float, footprints: list
         gx, gy = np.meshgrid(origin[0] + res * np.arange(i0, i1), origin[1] + res * np.arange(j0, j1))
         if len(fp) == 5:
             c, s = np.cos(fp[4]), np.sin(fp[4])
-            lx, ly = c * (gx - fp[0]) + s * (gy - fp[1]), -s * (gx - fp[0]) + c * (gy - fp[1])
-            inside = (np.abs(lx) <= fp[2] + res / 2) & (np.abs(ly) <= fp[3] + res / 2)
+            lx = np.abs(c * (gx - fp[0]) + s * (gy - fp[1])) - fp[2]
+            ly = np.abs(-s * (gx - fp[0]) + c * (gy - fp[1])) - fp[3]
+            inside = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0)) <= pad
         else:
-            inside = np.hypot(gx - fp[0], gy - fp[1]) <= fp[2] + res / 2
+            inside = np.hypot(gx - fp[0], gy - fp[1]) <= fp[2] + pad
         occ[j0:j1, i0:i1] |= inside
 
 
@@ -413,15 +431,56 @@ def _hub(rng: np.random.Generator, plan: _Plan, t: float) -> None:
             plan.keep_clear.append((min(p, r_), min(q, u), max(p, r_), max(q, u)))
 
 
+def _warehouse(rng: np.random.Generator, plan: _Plan, t: float) -> None:
+    """A hall with rows of tall shelving, cross aisles, and an office room in a corner."""
+    w, h = rng.uniform(20, 32), rng.uniform(16, 26)
+    plan.room(0, 0, w, h)
+    depth, aisle = rng.uniform(0.8, 1.2), rng.uniform(2.0, 3.0)
+    margin, cross = rng.uniform(2.5, 3.5), rng.uniform(2.5, 3.5)
+    y = margin
+    while y + depth < h - margin:
+        x0, x1 = margin, w - margin
+        mid = rng.uniform(x0 + 4, x1 - 4) if x1 - x0 > 10 else None
+        spans = [(x0, mid - cross / 2), (mid + cross / 2, x1)] if mid is not None else [(x0, x1)]
+        hz = float(rng.uniform(2.0, 3.2))
+        for a, b in spans:
+            if b - a < 1.5:
+                continue
+            cx, cy, hx, hy = (a + b) / 2, y + depth / 2, (b - a) / 2, depth / 2
+            # a shelf: uprights and boards seen as one block with a ragged front (goods of varying depth)
+            parts = [Part(cx, cy, 0.0, hz, hx, hy * 0.7)]
+            nb = max(int((b - a) / 1.2), 1)
+            for k in range(nb):
+                gx = a + (k + 0.5) * (b - a) / nb
+                for lvl in range(int(hz / 0.7)):
+                    gd = float(rng.uniform(0.5, 1.0)) * hy
+                    parts.append(Part(float(gx), cy, 0.05 + 0.7 * lvl, 0.05 + 0.7 * lvl + float(rng.uniform(0.3, 0.6)),
+                                      0.45 * (b - a) / nb, gd))
+            plan.things.append(Thing("shelf", int(Label.PERMANENT), float(rng.uniform(0.2, 0.7)), parts,
+                                     ("box", cx, cy, hx, hy, 0.0)))
+        if mid is not None:
+            plan.keep_clear.append((mid - cross / 2, y - 0.3, mid + cross / 2, y + depth + 0.3))
+        y += depth + aisle
+    plan.keep_clear.append((0, 0, w, margin - 0.4))
+    plan.keep_clear.append((0, h - margin + 0.4, w, h))
+    rw, rd = rng.uniform(4, 6), rng.uniform(3.5, 5)  # an office in a corner, door onto the hall
+    plan.room(w + t, 0, w + t + rd, rw)
+    dy = rng.uniform(0.4, rw - 1.5)
+    plan.door(w, dy, w + t, dy + 1.0)
+
+
 def permanent_world(seed: int, layout: str | None = None) -> World:
     """The permanent structure of world `seed` (shared by all sessions); layout family chosen by seed."""
     rng = np.random.default_rng([seed, 0x5106])
-    layout = layout or LAYOUTS[int(rng.integers(len(LAYOUTS)))]
+    pick = LAYOUTS[int(rng.integers(3))]
+    if np.random.default_rng([seed, 0x3A7]).random() < 0.25:  # own stream: other seeds keep their worlds
+        pick = "warehouse"
+    layout = layout or pick
     if layout not in LAYOUTS:
         raise SogmError(f"unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
     t = float(_snap(rng.uniform(0.15, 0.3)))
     plan = _Plan()
-    {"office": _office, "atrium": _atrium, "hub": _hub}[layout](rng, plan, t)
+    {"office": _office, "atrium": _atrium, "hub": _hub, "warehouse": _warehouse}[layout](rng, plan, t)
     ceiling = None if layout == "atrium" and rng.random() < 0.5 else float(rng.uniform(2.6, 3.4) if layout != "atrium" else rng.uniform(5, 9))
     height = ceiling if ceiling is not None else float(rng.uniform(2.5, 4.0))
     walls, bounds = _walls(plan, t, height, rng)
@@ -578,7 +637,7 @@ def session_world(base: World, seed: int, session: int, density: float = 1.0) ->
     if session == 0:
         for t in base_things:
             world = world.with_thing(t)
-        return world
+        return _fresh(world)
     rng = np.random.default_rng([seed, 0x30B, session])
     fate = rng.random(len(base_things))
     moved = []
@@ -606,4 +665,11 @@ def session_world(base: World, seed: int, session: int, density: float = 1.0) ->
         nt = _try_place(world, rng, str(rng.choice(MOVABLE_KINDS)), 10000 * session + k, keep_clear)
         nw = _add(world, nt, floor) if nt is not None else None
         world = nw or world
+    return _fresh(world)
+
+
+def _fresh(world: World) -> World:
+    """Drop incrementally updated inflation masks: later queries recompute them exactly the same way
+    whatever was asked before, so results never depend on call history (determinism)."""
+    world._cache = {k: v for k, v in world._cache.items() if k == "keep_clear" or (isinstance(k, tuple) and k[0] == "occ")}
     return world

@@ -1,0 +1,172 @@
+"""Benchmark sogm.kpconv: neighbour search vs scipy cKDTree, subsampling vs Open3D, pyramid build, and the
+default 5-level KP-FCNN forward / forward+backward on a synthetic indoor lidar scan (~40k points at layer 0).
+
+    .venv/bin/python benchmarks/kpconv.py [--threads 2] [--device cpu|cuda] [--repeats 5]
+
+Every figure is the best of --repeats runs (the machine may be shared); ratios compare runs of the same call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from sogm.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data, radius_neighbors
+
+FIRST_DL, CONV_RADIUS, NUM_LAYERS = 0.12, 2.5, 5
+
+
+def indoor_scan(seed: int = 0, frames: int = 3, rings: int = 64, azimuths: int = 2048, max_range: float = 16.0):
+    """Merged frames of a rotating lidar (rings over +-22.5 deg, 0.6 m high, moving 0.1 m per frame) in a
+    40 x 28 x 4 m hall with 80 boxes (furniture, pillars); 1 cm range noise. Returns (N, 3) float32."""
+    rng = np.random.default_rng(seed)
+    room_lo, room_hi = np.array([-20.0, -14.0, 0.0]), np.array([20.0, 14.0, 4.0])
+    n_box = 80
+    centre = rng.uniform(room_lo[:2] + 1, room_hi[:2] - 1, (n_box, 2))
+    size = np.c_[rng.uniform(0.3, 1.5, (n_box, 2)), rng.uniform(0.4, 2.0, n_box)]
+    lo = np.c_[centre - size[:, :2] / 2, np.zeros(n_box)]
+    hi = np.c_[centre + size[:, :2] / 2, size[:, 2]]
+    clouds = []
+    for f in range(frames):
+        origin = np.array([0.1 * f, 0.0, 0.6])
+        el = np.deg2rad(np.linspace(-22.5, 22.5, rings))
+        az = np.linspace(-np.pi, np.pi, azimuths, endpoint=False) + 0.001 * f
+        e, a = np.meshgrid(el, az, indexing="ij")
+        d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+        inv = 1.0 / np.where(np.abs(d) < 1e-9, 1e-9, d)
+        t_room = np.min(np.maximum((room_lo - origin) * inv, (room_hi - origin) * inv), axis=1)
+        t1, t2 = (lo[None] - origin) * inv[:, None], (hi[None] - origin) * inv[:, None]
+        t_near, t_far = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
+        t_box = np.where((t_far >= t_near) & (t_near > 0), t_near, np.inf).min(1)
+        t = np.minimum(t_room, t_box) + rng.normal(0, 0.01, len(d))
+        clouds.append((origin + d * t[:, None])[t < max_range])
+    return np.concatenate(clouds).astype(np.float32)
+
+
+def best_of(fn, repeats):
+    fn()  # warm-up (allocator, first-touch)
+    times = []
+    for _ in range(repeats):
+        sync()
+        t = time.perf_counter()
+        out = fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    return min(times), out
+
+
+def sync():
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
+def ckdtree_neighbors(queries: np.ndarray, supports: np.ndarray, radius: float, limit: int, workers: int):
+    tree = cKDTree(supports)
+    _, idx = tree.query(queries, k=limit, distance_upper_bound=radius, workers=workers)
+    return idx.reshape(len(queries), limit)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--skip-network", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    print(f"device={device} threads={args.threads} torch={torch.__version__}")
+
+    raw = indoor_scan()
+    raw_t = torch.from_numpy(raw)
+    raw_len = torch.tensor([len(raw)])
+
+    # Subsampling: ours vs Open3D voxel_down_sample (both one barycentre per voxel), raw scan at first_dl.
+    t_sub, (pts, lengths, _, _) = best_of(lambda: grid_subsample(raw_t.to(device), raw_len.to(device), FIRST_DL),
+                                          args.repeats)
+    line = f"grid_subsample {len(raw)} -> {len(pts)} points at {FIRST_DL} m: {t_sub * 1e3:.1f} ms"
+    try:
+        import open3d as o3d
+
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw.astype(np.float64)))
+        t_o3d, down = best_of(lambda: cloud.voxel_down_sample(FIRST_DL), args.repeats)
+        line += f" | open3d voxel_down_sample {t_o3d * 1e3:.1f} ms ({len(down.points)} points) | ratio {t_sub / t_o3d:.2f}"
+    except ImportError:
+        pass
+    print(line)
+
+    # Neighbour limits from this scan (90th percentile), then every neighbour search of the pyramid vs cKDTree.
+    limits = neighbor_limits_from_data([(pts, lengths)], NUM_LAYERS, FIRST_DL, CONV_RADIUS)
+    pyr = build_pyramid(pts, lengths, NUM_LAYERS, FIRST_DL, CONV_RADIUS, limits)
+    print(f"layer points {[len(p) for p in pyr.points]}, neighbour limits {limits}")
+    calls = []  # (name, queries, supports, radius, limit)
+    for layer in range(NUM_LAYERS):
+        radius = CONV_RADIUS * FIRST_DL * 2**layer
+        p = pyr.points[layer]
+        calls.append((f"conv L{layer}", p, p, radius, limits[layer]))
+        if layer < NUM_LAYERS - 1:
+            q = pyr.points[layer + 1]
+            calls.append((f"pool L{layer}", q, p, radius, limits[layer]))
+            calls.append((f"up L{layer}", p, q, 2 * radius, 1))
+    total_ours = total_tree = 0.0
+    for name, q, s, radius, limit in calls:
+        qd, sd = q.to(device), s.to(device)
+        ql, sl = torch.tensor([len(q)], device=device), torch.tensor([len(s)], device=device)
+        t_ours, nb = best_of(lambda: radius_neighbors(qd, sd, ql, sl, radius, limit), args.repeats)
+        qn, sn = q.numpy(), s.numpy()
+        t_tree, idx = best_of(lambda: ckdtree_neighbors(qn, sn, radius, limit, args.threads), args.repeats)
+        same = float((nb.cpu().numpy() == idx).all(1).mean())
+        total_ours, total_tree = total_ours + t_ours, total_tree + t_tree
+        if name.startswith("conv L0") or name.startswith("pool L0"):
+            print(f"radius_neighbors {name}: {len(q)} x {len(s)}, r={radius:.2f}, limit={limit}: ours "
+                  f"{t_ours * 1e3:.1f} ms | cKDTree(workers={args.threads}) {t_tree * 1e3:.1f} ms | "
+                  f"ratio {t_ours / t_tree:.2f} | identical rows {same:.4f}")
+    print(f"radius_neighbors all {len(calls)} pyramid searches: ours {total_ours * 1e3:.1f} ms | cKDTree "
+          f"{total_tree * 1e3:.1f} ms | ratio {total_ours / total_tree:.2f}")
+    t_pyr, _ = best_of(lambda: build_pyramid(pts.to(device), lengths.to(device), NUM_LAYERS, FIRST_DL, CONV_RADIUS,
+                                             limits), args.repeats)
+    print(f"build_pyramid (5 layers, {len(pts)} points): {t_pyr * 1e3:.1f} ms")
+    if args.skip_network:
+        return
+
+    # Default KP-FCNN (3 one-hot frame features, 3 classes): forward and forward+backward, training mode.
+    torch.manual_seed(0)
+    net = KPFCNN(3, 3).to(device)
+    pyr_d = pyr.to(device)
+    feats = torch.nn.functional.one_hot(torch.arange(len(pts), device=device) % 3, 3).float()
+    labels = torch.randint(0, 3, (len(pts),), device=device)
+    params = sum(p.numel() for p in net.parameters())
+
+    def forward():
+        with torch.no_grad():
+            return net(feats, pyr_d)[1]
+
+    def forward_backward():
+        net.zero_grad(set_to_none=True)
+        loss = torch.nn.functional.cross_entropy(net(feats, pyr_d)[1], labels)
+        loss.backward()
+        return loss
+
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    rss0 = peak_rss_mb()
+    t_f, _ = best_of(forward, args.repeats)
+    t_fb, _ = best_of(forward_backward, args.repeats)
+    mem = (f"peak CUDA memory {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB" if device.type == "cuda"
+           else f"peak RSS {peak_rss_mb():.0f} MiB (+{peak_rss_mb() - rss0:.0f} MiB in the network runs)")
+    print(f"KPFCNN default ({params / 1e6:.1f} M parameters), {len(pts)} layer-0 points: forward {t_f * 1e3:.0f} ms "
+          f"= {len(pts) / t_f / 1e3:.1f} k points/s | forward+backward {t_fb * 1e3:.0f} ms = "
+          f"{len(pts) / t_fb / 1e3:.1f} k points/s | {mem}")
+
+
+if __name__ == "__main__":
+    main()

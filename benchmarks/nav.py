@@ -1,0 +1,60 @@
+"""Closed-loop navigation benchmark: every predictor on the same episodes (seeds x crowd levels).
+
+    .venv/bin/python benchmarks/nav.py --out runs/bench_nav [--episodes 51] [--predictors nopreds linsogm gtsogm]
+                                       [--run RUN for deepsogm] [--quick]
+
+Episodes are resumable (one json each under OUT/<predictor>/), so predictors can run in separate processes
+into one OUT and a last call with all of them prints the table. Prints the table, the ratios the issue's
+target asks for (DeepSOGM vs NoPreds and GtSOGM, else LinSOGM in its place), and writes table.md,
+summary.json and metrics.png into OUT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, default=Path("runs/bench_nav"))
+    ap.add_argument("--episodes", type=int, default=51, help="per predictor; crowd levels LOW/MEDIUM/HIGH cycle")
+    ap.add_argument("--predictors", nargs="+", default=["nopreds", "linsogm", "gtsogm"])
+    ap.add_argument("--run", help="trained run directory, needed for deepsogm")
+    ap.add_argument("--seed", type=int, default=100, help="first seed (tests use low seeds)")
+    ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
+    args = ap.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", "2")
+    from sogm.plan.nav import NavConfig, episode_plan, plot, run_many, summarise, table
+    from sogm.io import write_json, write_text
+
+    cfg = NavConfig(time_limit=4.0) if args.quick else NavConfig()
+    n = 3 if args.quick else args.episodes
+    out = args.out / ("quick" if args.quick else "")
+    plan = episode_plan(n, args.seed)
+    results = {p: run_many(p, plan, cfg, out, args.run) for p in args.predictors}
+    summaries = {p: summarise(r) for p, r in results.items()}
+    text = table(summaries)
+    write_text(out / "table.md", text + "\n")
+    write_json(out / "summary.json", summaries)
+    plot(results, out / "metrics.png")
+    print(f"{n} episodes per predictor, seeds {args.seed}..{args.seed + n - 1}, crowds LOW/MEDIUM/HIGH; "
+          f"replan every {cfg.replan_period} s; load {os.getloadavg()[0]:.1f}")
+    print(text)
+    cand = "deepsogm" if "deepsogm" in summaries else "linsogm" if "linsogm" in summaries else None
+    if cand and "nopreds" in summaries:
+        c, no = summaries[cand], summaries["nopreds"]
+        ratio = lambda a, b: a / b if b > 0 else float("nan")  # noqa: E731
+        print(f"{cand} / nopreds: collision {ratio(c['collision_ratio'], no['collision_ratio']):.2f} (target <= 0.5), "
+              f"risk {ratio(c['risk_ratio'], no['risk_ratio']):.2f}, "
+              f"time to finish {ratio(c['time_to_finish'], no['time_to_finish']):.2f} (target <= 1.10)")
+        if "gtsogm" in summaries:
+            gt = summaries["gtsogm"]
+            print(f"{cand} / gtsogm: collision {ratio(c['collision_ratio'], gt['collision_ratio']):.2f} "
+                  f"(target <= 1.25), risk {ratio(c['risk_ratio'], gt['risk_ratio']):.2f}")
+    print(f"wrote {out / 'table.md'}, summary.json, metrics.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,170 @@
+"""`sogm annotate` on tiny simulated logs: per-class accuracy against gt, resume after a kill,
+estimated poses, a single-session log, bad input, the CLI."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from sogm.annotate import annotate_log, annotation_labels, annotation_poses, is_annotated
+from sogm.annotate.metrics import Confusion, ate
+from sogm.datasets.log import Log
+from sogm.errors import SogmError
+
+
+def _copy(log: Log, dst, with_poses: bool) -> Log:
+    shutil.copytree(log.root / "sessions", dst / "sessions")
+    out = Log(dst)
+    for s in out.sessions():
+        if with_poses:  # the "poses given" case: a copy of the true poses (tests may read gt/)
+            shutil.copy(s.root / "gt" / "poses.txt", s.root / "poses.txt")
+        elif (s.root / "poses.txt").exists():
+            (s.root / "poses.txt").unlink()
+    return out
+
+
+def _confusion(log: Log) -> Confusion:
+    c = Confusion()
+    for s in log.sessions():
+        for i in range(len(s)):
+            c.add(s.gt_labels(i), annotation_labels(log, s.id, i))
+    return c
+
+
+def _labels(log: Log) -> dict:
+    return {(s.id, i): annotation_labels(log, s.id, i) for s in log.sessions() for i in range(len(s))}
+
+
+@pytest.fixture(scope="module")
+def given(tiny_log, tmp_path_factory):
+    log = _copy(tiny_log, tmp_path_factory.mktemp("given"), with_poses=True)
+    reports = annotate_log(log, progress=False)
+    return log, reports
+
+
+def test_accuracy_with_given_poses(given):
+    log, reports = given
+    m = _confusion(log).summary()
+    assert m["ground"]["iou"] > 0.9, m
+    assert m["permanent"]["iou"] > 0.9, m
+    assert m["movable"]["iou"] > 0.5, m
+    assert m["dynamic"]["recall"] > 0.6 and m["dynamic"]["precision"] > 0.6, m
+    assert m["SA"] > 99.0 and m["uncertain_share"] < 0.05, m
+    for s in log.sessions():
+        r = reports[s.id]
+        assert is_annotated(log, s.id) and r["frames"] == len(s)
+        assert sum(r["counts"].values()) == sum(len(s.read_frame(i)) for i in range(len(s)))
+        assert np.allclose(annotation_poses(log, s.id), s.gt_poses(), atol=1e-6)
+        assert annotation_labels(log, s.id, 0).dtype == np.uint8
+
+
+def test_resume_after_kill_gives_same_labels(given, tiny_log, tmp_path, monkeypatch):
+    ref_log, _ = given
+    log = _copy(tiny_log, tmp_path, with_poses=True)
+    import sogm.annotate.pipeline as pipeline
+
+    calls = {"n": 0}
+    real = pipeline.save_npy
+
+    def dying_save(path, array):
+        calls["n"] += 1
+        if calls["n"] == 27:  # midway through the second session's labels
+            raise KeyboardInterrupt
+        real(path, array)
+
+    monkeypatch.setattr(pipeline, "save_npy", dying_save)
+    with pytest.raises(KeyboardInterrupt):
+        annotate_log(log, progress=False)
+    assert is_annotated(log, log.session_ids()[0]) and not is_annotated(log, log.session_ids()[1])
+    monkeypatch.setattr(pipeline, "save_npy", real)
+    annotate_log(log, progress=False)
+    ref, got = _labels(ref_log), _labels(log)
+    assert ref.keys() == got.keys()
+    assert all(np.array_equal(ref[k], got[k]) for k in ref)
+    # A finished log is skipped: nothing is rewritten.
+    stamp = (log.annotation_dir / log.session_ids()[0] / "report.json").stat().st_mtime_ns
+    annotate_log(log, progress=False)
+    assert (log.annotation_dir / log.session_ids()[0] / "report.json").stat().st_mtime_ns == stamp
+
+
+def test_estimated_poses(tiny_log, tmp_path):
+    log = _copy(tiny_log, tmp_path, with_poses=False)
+    reports = annotate_log(log, progress=False, workers=2)
+    assert all(r["poses"]["source"] == "kiss-icp" for r in reports.values())
+    err = ate([annotation_poses(log, s.id) for s in log.sessions()], [s.gt_poses() for s in log.sessions()])
+    assert err["ate_rmse"] < 0.15, err
+    m = _confusion(log).summary()
+    assert m["ground"]["iou"] > 0.85 and m["permanent"]["iou"] > 0.85, m
+    assert m["SA"] > 98.0, m
+
+
+def test_single_session_log(tiny_log, tmp_path):
+    run = tiny_log.session_ids()[-1]
+    shutil.copytree(tiny_log.root / "sessions" / run, tmp_path / "sessions" / run)
+    shutil.copy(tmp_path / "sessions" / run / "gt" / "poses.txt", tmp_path / "sessions" / run / "poses.txt")
+    log = Log(tmp_path)
+    r = annotate_log(log, progress=False)[run]
+    assert any("single-session" in w for w in r["warnings"]) and r["counts"]["movable"] == 0
+    m = _confusion(log).summary()
+    assert m["dynamic"]["recall"] > 0.5 and m["SA"] > 99.0, m
+    assert m["ground"]["iou"] > 0.9, m
+
+
+@pytest.fixture
+def small(tiny_log, tmp_path):
+    """A copy of the first session only with given poses: bad-input cases edit it."""
+    sid = tiny_log.session_ids()[0]
+    shutil.copytree(tiny_log.root / "sessions" / sid, tmp_path / "sessions" / sid)
+    s = Log(tmp_path).session(sid)
+    shutil.copy(s.root / "gt" / "poses.txt", s.root / "poses.txt")
+    return Log(tmp_path), s
+
+
+def test_bad_pose_rows(small):
+    log, s = small
+    lines = (s.root / "poses.txt").read_text().splitlines()
+    lines[3] = " ".join(lines[3].split()[:7])
+    (s.root / "poses.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(SogmError, match="poses.txt.*line 4"):
+        annotate_log(log, progress=False)
+
+
+def test_pose_stamps_matching_no_frame(small):
+    log, s = small
+    rows = [ln.split() for ln in (s.root / "poses.txt").read_text().splitlines() if not ln.startswith("#")]
+    shifted = [" ".join([f"{float(r[0]) + 0.05:.6f}"] + r[1:]) for r in rows]
+    (s.root / "poses.txt").write_text("\n".join(shifted) + "\n")
+    with pytest.raises(SogmError, match="poses.txt.*no pose for frame"):
+        annotate_log(log, progress=False)
+
+
+def test_missing_and_broken_frames(small, tmp_path):
+    log, s = small
+    s.frame_path(5).write_bytes(s.frame_path(5).read_bytes()[:500])  # truncated frame
+    with pytest.raises(SogmError, match=r"\.ply.*truncated"):
+        annotate_log(log, progress=False)
+    for p in (s.root / "frames").glob("*.ply"):
+        p.unlink()
+    with pytest.raises(SogmError, match="no frames"):
+        annotate_log(Log(log.root), progress=False)
+    with pytest.raises(SogmError, match="no session"):
+        annotate_log(log, session="nope", progress=False)
+
+
+def test_cli_session_and_force(given, tmp_path, capsys):
+    from sogm.cli import main
+
+    ref_log, _ = given
+    shutil.copytree(ref_log.root, tmp_path / "log")
+    log = Log(tmp_path / "log")
+    sid = log.session_ids()[1]
+    (log.annotation_dir / sid / "report.json").unlink()
+    assert main(["annotate", str(log.root), "--session", sid, "--quiet"]) == 0
+    assert sid in capsys.readouterr().out and is_annotated(log, sid)
+    assert main(["annotate", str(tmp_path / "nowhere")]) == 2
+    assert "not a sogm log" in capsys.readouterr().err
+    report = json.loads((log.annotation_dir / sid / "report.json").read_text())
+    assert set(report["counts"]) == {"uncertain", "ground", "permanent", "movable", "dynamic"}
