@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/inference.py [--threads 2] [--repeat 10] [--presets small,paper]
 
 Input: 3 consecutive simulated VLP-32 sweeps (sogm.datasets.simulator), merged as at inference time.
-Weights are random (latency does not depend on them); BatchNorm is folded as in sogm.predict.Predictor.
+Weights are random (latency does not depend on them); BatchNorm is folded as in sogm.predict.Predictor;
+neighbour limits are calibrated (90th percentile) on a few windows of the same session, as training does.
 Runs on the CPU, and on CUDA too when a GPU is present. Targets (issue 5): small <= 100 ms on 2 CPU cores,
 paper <= 30 ms on one GPU.
 """
@@ -19,27 +20,43 @@ import numpy as np
 import torch
 
 from sogm.datasets.simulator import simulate
+from sogm.kpconv import neighbor_limits_from_data
 from sogm.predict import STAGES, Predictor, merge_frames
-from sogm.unet2d import SOGMNet, preset
+from sogm.unet2d import SOGMConfig, SOGMNet, preset
 
 TARGETS_MS = {("small", "cpu"): 100.0, ("paper", "cuda"): 30.0}
 
 
-def load_frames(tmp: str):
-    log = simulate(tmp, sessions=1, frames=3, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
+def load_windows(tmp: str, n_frames: int = 12):
+    """Windows of 3 consecutive sweeps and their poses from one simulated session; the last is benchmarked,
+    all of them calibrate the neighbour limits (as training does on its samples)."""
+    log = simulate(tmp, sessions=1, frames=n_frames, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
     session = log.sessions()[0]
-    return [session.read_frame(i) for i in range(3)], session.gt_poses()
+    frames, poses = [session.read_frame(i) for i in range(n_frames)], session.gt_poses()
+    return [(frames[i - 2:i + 1], poses[i - 2:i + 1]) for i in range(2, n_frames, 3)]
 
 
-def bench(name: str, device: str, frames, poses, repeat: int) -> dict:
+def calibrated(cfg: SOGMConfig, windows) -> SOGMConfig:
+    b = cfg.backbone
+    samples = []
+    for frames, poses in windows:
+        pts = torch.from_numpy(merge_frames(frames, poses, cfg.grid.radius, b.first_dl)[0])
+        samples.append((pts, torch.tensor([len(pts)])))
+    limits = neighbor_limits_from_data(samples, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_percentile)
+    return cfg.replace(backbone={"neighbor_limits": tuple(limits)})
+
+
+def bench(cfg, device: str, frames, poses, repeat: int) -> dict:
     torch.manual_seed(0)
-    predictor = Predictor(SOGMNet(preset(name)), device)
+    predictor = Predictor(SOGMNet(cfg), device)
     for _ in range(2):  # warm-up: allocator, kernel selection
         predictor.predict_frames(frames, poses)
     runs = []
     for _ in range(repeat):
+        c0 = time.process_time()
         predictor.predict_frames(frames, poses)
-        runs.append(predictor.last_latency)
+        # CPU time of the process (all threads): steadier than wall time on a shared machine
+        runs.append({**predictor.last_latency, "cpu": 1000 * (time.process_time() - c0)})
     return {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
 
 
@@ -51,7 +68,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        frames, poses = load_frames(tmp)
+        windows = load_windows(tmp)
+    frames, poses = windows[-1]
+    configs = {name: calibrated(preset(name), windows) for name in args.presets.split(",")}
     n_raw = sum(len(f) for f in frames)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -59,20 +78,21 @@ def main() -> None:
           f"{args.threads} CPU thread(s), load average {load:.2f}"
           + (f", GPU {torch.cuda.get_device_name()}" if "cuda" in devices else ""))
     print(f"{'preset':<7}{'device':<7}{'points':>8}" + "".join(f"{s:>13}" for s in (*STAGES, "total"))
-          + f"{'target':>9}{'ratio':>7}")
+          + f"{'cpu':>11}{'target':>9}{'ratio':>7}")
     results = {}
     for device in devices:
         for name in args.presets.split(","):
-            cfg = preset(name)
+            cfg = configs[name]
+            print(f"# {name}: neighbour limits {list(cfg.backbone.neighbor_limits)}")
             n_pts = len(merge_frames(frames, poses, cfg.grid.radius, cfg.backbone.first_dl)[0])
             repeat = args.repeat if (name == "small" or device == "cuda") else max(1, args.repeat // 5)
             t0 = time.perf_counter()
-            ms = bench(name, device, frames, poses, repeat)
+            ms = bench(cfg, device, frames, poses, repeat)
             results[(name, device)] = ms
             target = TARGETS_MS.get((name, device))
             tail = f"{target:>7.0f}ms{ms['total'] / target:>7.2f}" if target else f"{'-':>9}{'-':>7}"
             print(f"{name:<7}{device:<7}{n_pts:>8}" + "".join(f"{ms[s]:>10.1f} ms" for s in (*STAGES, "total"))
-                  + tail + f"   ({repeat} runs, {time.perf_counter() - t0:.0f} s)")
+                  + f"{ms['cpu']:>8.1f} ms" + tail + f"   ({repeat} runs, {time.perf_counter() - t0:.0f} s)")
     for device in devices:
         if ("small", device) in results and ("paper", device) in results:
             r = results[("paper", device)]["total"] / results[("small", device)]["total"]

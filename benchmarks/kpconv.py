@@ -21,7 +21,7 @@ from sogm.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_f
 FIRST_DL, CONV_RADIUS, NUM_LAYERS = 0.12, 2.5, 5
 
 
-def indoor_scan(seed: int = 0, frames: int = 3, rings: int = 64, azimuths: int = 2048, max_range: float = 16.0):
+def indoor_scan(seed: int = 0, frames: int = 3, rings: int = 80, azimuths: int = 2048, max_range: float = 16.0):
     """Merged frames of a rotating lidar (rings over +-22.5 deg, 0.6 m high, moving 0.1 m per frame) in a
     40 x 28 x 4 m hall with 80 boxes (furniture, pillars); 1 cm range noise. Returns (N, 3) float32."""
     rng = np.random.default_rng(seed)
@@ -48,16 +48,21 @@ def indoor_scan(seed: int = 0, frames: int = 3, rings: int = 64, azimuths: int =
     return np.concatenate(clouds).astype(np.float32)
 
 
-def best_of(fn, repeats):
+def best_of(fn, repeats, cpu_times: list | None = None):
+    """Best wall time of `repeats` runs after a warm-up; appends the matching process CPU time to cpu_times."""
     fn()  # warm-up (allocator, first-touch)
-    times = []
+    best, best_cpu = float("inf"), 0.0
     for _ in range(repeats):
         sync()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         sync()
-        times.append(time.perf_counter() - t)
-    return min(times), out
+        t, c = time.perf_counter() - t, time.process_time() - c
+        if t < best:
+            best, best_cpu = t, c
+    if cpu_times is not None:
+        cpu_times.append(best_cpu)
+    return best, out
 
 
 def sync():
@@ -81,6 +86,7 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--skip-network", action="store_true")
+    parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -138,7 +144,17 @@ def main() -> None:
     if args.skip_network:
         return
 
-    # Default KP-FCNN (3 one-hot frame features, 3 classes): forward and forward+backward, training mode.
+    for precision in args.precision:
+        network_benchmark(pts, pyr, device, precision, args.repeats)
+
+
+def network_benchmark(pts, pyr, device, precision: str, repeats: int) -> None:
+    """Default KP-FCNN (3 one-hot frame features, 3 classes): forward and forward+backward, training mode.
+    precision 'bf16' runs the network under torch.autocast (bfloat16 matmuls, float32 weights and loss)."""
+    import contextlib
+
+    autocast = (lambda: torch.autocast(device.type, dtype=torch.bfloat16)) if precision == "bf16" \
+        else contextlib.nullcontext
     torch.manual_seed(0)
     net = KPFCNN(3, 3).to(device)
     pyr_d = pyr.to(device)
@@ -147,25 +163,28 @@ def main() -> None:
     params = sum(p.numel() for p in net.parameters())
 
     def forward():
-        with torch.no_grad():
+        with torch.no_grad(), autocast():
             return net(feats, pyr_d)[1]
 
     def forward_backward():
         net.zero_grad(set_to_none=True)
-        loss = torch.nn.functional.cross_entropy(net(feats, pyr_d)[1], labels)
+        with autocast():
+            logits = net(feats, pyr_d)[1]
+        loss = torch.nn.functional.cross_entropy(logits.float(), labels)
         loss.backward()
         return loss
 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
     rss0 = peak_rss_mb()
-    t_f, _ = best_of(forward, args.repeats)
-    t_fb, _ = best_of(forward_backward, args.repeats)
+    cpu = []
+    t_f, _ = best_of(forward, repeats, cpu)
+    t_fb, _ = best_of(forward_backward, repeats, cpu)
     mem = (f"peak CUDA memory {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB" if device.type == "cuda"
            else f"peak RSS {peak_rss_mb():.0f} MiB (+{peak_rss_mb() - rss0:.0f} MiB in the network runs)")
-    print(f"KPFCNN default ({params / 1e6:.1f} M parameters), {len(pts)} layer-0 points: forward {t_f * 1e3:.0f} ms "
-          f"= {len(pts) / t_f / 1e3:.1f} k points/s | forward+backward {t_fb * 1e3:.0f} ms = "
-          f"{len(pts) / t_fb / 1e3:.1f} k points/s | {mem}")
+    print(f"KPFCNN default {precision} ({params / 1e6:.1f} M parameters), {len(pts)} layer-0 points: forward "
+          f"{t_f * 1e3:.0f} ms = {len(pts) / t_f / 1e3:.1f} k points/s (process CPU {cpu[0]:.2f} s) | forward+backward "
+          f"{t_fb * 1e3:.0f} ms = {len(pts) / t_fb / 1e3:.1f} k points/s (process CPU {cpu[1]:.2f} s) | {mem}")
 
 
 if __name__ == "__main__":

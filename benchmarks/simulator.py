@@ -47,6 +47,30 @@ def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
             "step_s": dt_step, "cpu_s": cpu_step, "cast_s": dt_cast, "crowd_s": dt_crowd}
 
 
+def quality(s) -> None:
+    """Figures that say whether a run session looks like a real one."""
+    from sogm.datasets.simulator import ROBOT_RADIUS, World
+
+    n = len(s)
+    labels = [s.gt_labels(i) for i in range(n)]
+    counts = np.bincount(np.concatenate(labels), minlength=5)
+    rays = s.meta["sensor"]["rings"] * s.meta["sensor"]["columns"]
+    a = np.load(s.root / "gt" / "agents.npz")
+    P = s.gt_poses()
+    speed = np.linalg.norm(a["vel"], axis=-1)
+    gap = np.linalg.norm(a["xy"][:n] - P[:, None, :2, 3], axis=-1) - a["radius"] - ROBOT_RADIUS
+    v_robot = np.linalg.norm(np.diff(P[:, :2, 3], axis=0), axis=1) / 0.1
+    world = World.load(s.root / "gt" / "world.json")
+    share = " ".join(f"{k} {100 * counts[i] / counts.sum():.1f}%" for i, k in
+                     enumerate(["uncertain", "ground", "permanent", "movable", "dynamic"]) if i)
+    print(f"run session ({s.meta['layout']}, {s.meta['people']} people, {n} frames): returns "
+          f"{np.mean([len(x) for x in labels]) / rays * 100:.1f}% of rays; {share}; frames with people "
+          f"{np.mean([np.any(x == 4) for x in labels]) * 100:.0f}%")
+    print(f"  people walking speed median {np.median(speed[speed > 0.3]):.2f} m/s (max {speed.max():.2f}), "
+          f"standing {np.mean(speed < 0.1) * 100:.0f}% of samples, min gap to robot {gap.min():.2f} m; robot "
+          f"{v_robot.min():.2f}-{v_robot.max():.2f} m/s, min clearance {world.clearance(P[:, :2, 3]).min() - ROBOT_RADIUS:.2f} m")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
@@ -66,6 +90,8 @@ def main() -> None:
         t, c = time.perf_counter(), time.process_time()
         simulate(d, sessions=1, frames=args.frames, seed=args.seed, preset="vlp32", crowd=args.crowd, progress=False)
         total, cpu = time.perf_counter() - t, time.process_time() - c
+        log = simulate(d + "/q", sessions=2, frames=args.frames, seed=args.seed, crowd=args.crowd, progress=False)
+        quality(log.session("s01_run"))
         t = time.perf_counter()
         simulate(d + "/b", sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
         tiny = time.perf_counter() - t

@@ -9,7 +9,10 @@ labels3d = the input frames' labels: annotation labels on real logs).
 - ConstantVelocity: dynamic points of each input frame clustered by DBSCAN, the clusters tracked across the 3
   frames by a constant-velocity Kalman filter (Hungarian association with a gate), each cluster of the current
   frame shifted by its velocity times t and rendered with a Gaussian blur whose width follows the filter's
-  predicted position covariance. Static channels as StaticWorld. (The T-RO paper's LinSOGM.)
+  predicted position covariance. Tracks whose speed is within 2 posterior standard deviations of 0 are taken
+  as standing (velocity 0, small velocity uncertainty), speeds are capped at 2.5 m/s (merged or split clusters).
+  Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
+  on simulated session s01_run (seed 0), the figures in benchmarks/RESULTS.md are on other sessions.
 - FutureSOGM: the annotation-derived future SOGM of the frame (sogm.datasets.sogm_labels), i.e. the ceiling
   of a network trained on our labels. It reads the label cache, not the inputs.
 """
@@ -106,7 +109,8 @@ class KalmanConfig:
     base_sigma: float = 0.5  # cells, blur at t = 0
     max_speed: float = 2.5  # m/s; faster estimates (merged or split clusters) are scaled down to this
     blur: str = "mass"  # see _blur
-    still_sigmas: float = 0.0  # speeds below this many posterior standard deviations are set to 0 (0: off)
+    still_sigmas: float = 2.0  # speeds below this many posterior standard deviations are set to 0 (0: off)
+    still_speed_std: float = 0.1  # m/s, velocity uncertainty of a track judged still
 
 
 def _kf_matrices(dt: float, cfg: KalmanConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -181,17 +185,22 @@ class ConstantVelocity:
         f, q = _kf_matrices(g.dt, cfg)
         out = np.zeros((g.n_steps, 3, g.size, g.size), np.float32)
         out[:, :2] = static_channels(pts, lab, g)[None]
-        tracks = self.tracks(pts, frame, lab)
+        tracks = []
+        for state, cov, pts_k in self.tracks(pts, frame, lab):
+            state, cov = state.copy(), cov.copy()
+            speed = np.hypot(*state[2:])
+            if speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3])):
+                # no significant motion: a standing person, whose velocity is known to be ~0
+                state[2:] = 0.0
+                cov[:2, 2:] = cov[2:, :2] = 0.0
+                cov[2:, 2:] = np.eye(2) * cfg.still_speed_std ** 2
+            elif speed > cfg.max_speed:
+                state[2:] *= cfg.max_speed / speed
+            tracks.append((state, cov, pts_k))
         # tracks with the same update history share a covariance: blur them together, one blur per group and step
         groups: dict[bytes, list[int]] = {}
         for k, (_, cov, _) in enumerate(tracks):
             groups.setdefault(np.round(cov, 9).tobytes(), []).append(k)
-        for k, (state, cov, pts_k) in enumerate(tracks):
-            speed = np.hypot(*state[2:])
-            if speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3])):
-                tracks[k] = (np.concatenate([state[:2], [0.0, 0.0]]), cov, pts_k)
-            elif speed > cfg.max_speed:
-                tracks[k] = (np.concatenate([state[:2], state[2:] * cfg.max_speed / speed]), cov, pts_k)
         for ks in groups.values():
             cov = tracks[ks[0]][1].copy()
             for step in range(g.n_steps):

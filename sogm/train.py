@@ -175,6 +175,23 @@ def make_collate(config: SOGMConfig):
                    neighbor_limits=b.neighbor_limits)
 
 
+def calibrate_neighbor_limits(config: SOGMConfig, dataset, n_samples: int = 8) -> SOGMConfig:
+    """Fill config.backbone.neighbor_limits from a few evenly spaced samples (uncapped matrices cost memory and
+    time: the widest row sets the width of the whole matrix). A no-op when set already or disabled."""
+    from sogm.kpconv import neighbor_limits_from_data
+
+    b = config.backbone
+    if b.neighbor_limits is not None or b.neighbor_percentile is None:
+        return config
+    picks = np.linspace(0, len(dataset) - 1, min(n_samples, len(dataset))).round().astype(int)
+    samples = []
+    for k in picks:
+        pts = dataset[int(k)]["points"]
+        samples.append((pts, torch.tensor([len(pts)])))
+    limits = neighbor_limits_from_data(samples, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_percentile)
+    return config.replace(backbone={"neighbor_limits": tuple(int(x) for x in limits)})
+
+
 def to_device(batch: dict, device: torch.device) -> dict:
     out = dict(batch)
     for k in ("features", "labels3d", "sogm", "future_valid", "points", "lengths"):
@@ -312,11 +329,6 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     t = config.train
     log_objs = [Log(p) for p in logs]
     train_ids, val_ids = split_sessions(log_objs, val_sessions)
-    if d.main and not resume:
-        write_json(config_path, config.to_dict())
-        write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
-                                      "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
-                                      "world_size": d.world_size})
 
     # the model's initial weights depend on the seed only (DDP also broadcasts rank 0's)
     torch.manual_seed(seed)
@@ -330,6 +342,13 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     val_ds = SOGMDataset(logs, augment=False, sessions=val_ids, **data_kw) if val_ids else None
     if d.enabled and d.main:
         dist.barrier()
+    config = calibrate_neighbor_limits(config, train_ds)  # the same on every rank (same samples)
+
+    if d.main and not resume:
+        write_json(config_path, config.to_dict())
+        write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
+                                      "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
+                                      "world_size": d.world_size})
     collate = make_collate(config)
     sampler = WeightedEpochSampler(sample_weights(train_ds, t.dynamic_weight), t.steps_per_epoch * t.batch_size,
                                    seed, d.rank, d.world_size)

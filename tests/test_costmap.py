@@ -113,7 +113,9 @@ def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
 
 
 def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, monkeypatch):
-    import sogm.predict
+    import sys
+    import types
+
     from sogm.cli import main
     from sogm.datasets.log import Frame, Log
 
@@ -137,7 +139,8 @@ def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, mon
             seen["x"] = poses[:, 0, 3].tolist()
             return _sogm()
 
-    monkeypatch.setattr(sogm.predict, "Predictor", FakePredictor)
+    # a stand-in module, so the test needs neither a trained run nor torch
+    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
     assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])

@@ -14,7 +14,7 @@ from sogm.datasets.samples import SOGMDataset
 from sogm.datasets.sogm_labels import build_sogm_labels, load_sogm
 from sogm.evaluate import evaluate
 
-GRID = GridConfig()
+GRID = GridConfig(radius=16.0)  # 189 x 189 cells (22.7 m): the tiny log's people walk 6-10 m from the robot
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def sim(tiny_log, tmp_path_factory):
     shutil.copytree(tiny_log.root, root)  # tiny_log is shared and read-only
     log = Log(root)
     run = [s for s in log.session_ids() if log.session(s).role == "run"][0]
-    build_sogm_labels(log, run, source="gt", progress=False)
+    build_sogm_labels(log, run, source="gt", grid=GRID, progress=False)
     return log, run
 
 
@@ -33,7 +33,7 @@ def test_dynamic_cells_lie_on_the_simulated_people(sim):
     agents = np.load(session.root / "gt" / "agents.npz")
     poses, stamps = session.gt_poses(), session.stamps
     checked = 0
-    for i in (0, 5, 10):
+    for i in range(0, 20, 3):
         sogm, valid = load_sogm(log, run, i, "gt", GRID, return_valid=True)
         inv = np.linalg.inv(poses[i])
         for k in np.flatnonzero(valid):
@@ -44,7 +44,9 @@ def test_dynamic_cells_lie_on_the_simulated_people(sim):
             cells = np.column_stack([(c - GRID.size // 2) * GRID.dl, (r - GRID.size // 2) * GRID.dl])
             if len(cells) and len(local):
                 d = np.linalg.norm(cells[:, None] - local[None], axis=2).min(1)
-                assert (d < agents["radius"].max() + 2 * GRID.dl).all(), (i, k, d.max())
+                # slack: the body's swinging limbs, the motion during a 0.1 s sweep, the cell size
+                assert (d < agents["radius"].max() + 0.4).all(), (i, k, d.max())
+                assert np.median(d) < agents["radius"].max() + GRID.dl
                 checked += len(cells)
             assert len(cells) == 0 or len(local) > 0
     assert checked > 0
@@ -52,7 +54,7 @@ def test_dynamic_cells_lie_on_the_simulated_people(sim):
 
 def test_baselines_see_the_present_on_the_simulator(sim):
     log, run = sim
-    ds = SOGMDataset([log], source="gt", sessions=[run])
+    ds = SOGMDataset([log], source="gt", sessions=[run], grid=GRID)
     res = evaluate({"static": StaticWorld(GRID), "cv": ConstantVelocity(GRID)}, ds, progress=False,
                    indices=range(0, len(ds), 4))
     for m in ("static", "cv"):

@@ -59,11 +59,14 @@ def test_matches_brute_force_on_batched_random_clouds(seed, radius, limit):
     assert (got < len(supports)).any() and (got == len(supports)).any()  # both real and shadow entries
 
 
-def test_self_neighbours_put_each_point_first_and_respect_batches():
+@pytest.mark.parametrize("limit", [30, None])
+def test_self_neighbours_match_brute_force_put_each_point_first_and_respect_batches(limit):
     gen = torch.Generator().manual_seed(4)
     pts = torch.rand(500, 3, generator=gen)
     lengths = torch.tensor([260, 240])
-    nb = radius_neighbors(pts, pts, lengths, lengths, 0.2, 30)
+    nb = radius_neighbors(pts, pts, lengths, lengths, 0.2, limit)
+    assert torch.equal(nb, brute_force(pts, pts, lengths, lengths, 0.2, limit))
+    assert torch.equal(radius_neighbors(pts, pts.clone(), lengths, lengths, 0.2, limit), nb)
     assert torch.equal(nb[:, 0], torch.arange(500))
     real = nb < 500
     first = (nb < 260) & real

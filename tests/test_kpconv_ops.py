@@ -121,3 +121,24 @@ def test_kernel_points_are_deterministic_shipped_and_spread(tmp_cache):
     assert gaps.min() > 0.5  # repulsion spread them (0.66-shell, 14 points)
     kp2 = kernel_points(6, dimension=2)
     assert kp2.shape == (6, 2) and torch.equal(kp2, kernel_points(6, dimension=2))
+
+
+def test_upsample_unary_block_equals_upsample_concat_unary():
+    from sogm.kpconv import Pyramid, UnaryBlock, UpsampleUnaryBlock
+
+    gen = torch.Generator().manual_seed(6)
+    coarse, skip = torch.randn(7, 4, generator=gen), torch.randn(20, 3, generator=gen)
+    up = torch.randint(0, 8, (20, 1), generator=gen)  # index 7 is the shadow
+    pyr = Pyramid(upsamples=[up])
+    block = UpsampleUnaryBlock(4, 3, 5, layer=0)
+    unary = UnaryBlock(7, 5)
+    unary.linear.weight.data.copy_(torch.cat([block.coarse.weight, block.skip.weight], 1))
+    want = unary(torch.cat([nearest_upsample(coarse, up), skip], 1))
+    torch.testing.assert_close(block(coarse, skip, pyr), want)
+
+
+def test_max_pool_gradcheck_float64():
+    gen = torch.Generator().manual_seed(7)
+    x = torch.randn(9, 4, generator=gen, dtype=torch.float64, requires_grad=True)
+    nb = torch.randint(0, 10, (6, 5), generator=gen)  # 9 is the shadow
+    assert torch.autograd.gradcheck(lambda f: max_pool(f, nb), (x,))

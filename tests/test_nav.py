@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sogm.config import GridConfig
-from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points, world_to_robot
+from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points
 from sogm.plan.predictors import LinSOGM, NoPreds, Observation, Perceiver
 
 G = GridConfig()
@@ -131,9 +131,9 @@ def test_fit_grid_centres_other_grid_sizes():
 
 
 def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
-    import torch
+    import sys
+    import types
 
-    import sogm.predict
     from sogm.datasets.log import Frame
     from sogm.plan.predictors import DeepSOGM
 
@@ -146,11 +146,11 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
 
         def predict_frames(self, frames, poses):
             seen["stamps"], seen["poses"] = [f.stamp for f in frames], poses.shape
-            out = torch.zeros(41, 3, G.size, G.size)
+            out = np.zeros((41, 3, G.size, G.size), np.float32)
             out[:, 2, 10, 10] = 0.9
             return out
 
-    monkeypatch.setattr(sogm.predict, "Predictor", FakePredictor)
+    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
     occ = np.zeros((200, 200), bool)
     occ[100, 100] = True  # an obstacle at world (0, 0)
     m = StaticMap(occ, np.array([-12.0, -12.0]), 0.12)

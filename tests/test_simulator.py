@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import filecmp
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,6 +104,14 @@ def test_people_heights_speeds_and_shapes(tiny_log):
         z.append((f.points[lab == Label.DYNAMIC] @ P[i, :3, :3].T + P[i, :3, 3])[:, 2])
     z = np.concatenate(z)
     assert z.min() > -0.1 and z.max() < 1.95 and np.ptp(z) > 0.8
+    # each dynamic point names its person; it lies on that person's track (within a body's reach)
+    for i in range(0, len(s), 5):
+        f, lab = s.read_frame(i), s.gt_labels(i)
+        who = np.load(s.root / "gt" / "instances" / f"{s.stamps[i]:.6f}.npy")
+        assert who.shape == lab.shape and np.all((who >= 0) == (lab == Label.DYNAMIC))
+        w = (f.points[who >= 0] @ P[i, :3, :3].T + P[i, :3, 3])[:, :2]
+        d = np.linalg.norm(w - a["xy"][i, who[who >= 0]], axis=1)
+        assert len(d) == 0 or d.max() < 0.6
 
 
 def test_robot_path_is_smooth_and_collision_free(tiny_log):
@@ -168,6 +175,10 @@ def test_presets():
         r = np.linalg.norm(f.points, axis=1)
         assert r.min() >= sim.preset.min_range - 0.05 and r.max() <= sim.preset.max_range + 0.1
         assert len(sim.last_labels) == len(f)
+        # each point lies on its ring's cone (the meta's elevation table is the truth)
+        el = np.rad2deg(np.arctan2(f.points[:, 2], np.linalg.norm(f.points[:, :2], axis=1)))
+        table = np.array(sim.preset.meta()["elevations_deg"])
+        assert np.abs(el - table[f.ring]).max() < 1e-3
     with pytest.raises(SogmError):
         Simulation(preset="hdl64")
 

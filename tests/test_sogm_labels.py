@@ -102,6 +102,16 @@ def test_cache_is_resumable_and_rebuilds_on_new_settings(log, tmp_path):
     assert np.array_equal(load_sogm(log, "s00", 7, "gt", GRID), before)
     assert all(f.stat().st_mtime_ns == mtimes[f.name] for f in files if f.name != "frame_000007.npz")
     assert not list(d.glob(".*tmp*"))  # no temporary files left behind
+    # new source labels (here: new true poses) invalidate the cache
+    other = make_log(tmp_path / "moved", sessions=1, frames=6)
+    build_sogm_labels(other, "s00", source="gt", progress=False)
+    session = other.session("s00")
+    poses = session.gt_poses()
+    first = load_sogm(other, "s00", 0, "gt", GRID)
+    poses[1:, 0, 3] += 1.0  # the later frames 1 m further along x: the futures of frame 0 move
+    session.write_poses(session.stamps, poses, gt=True)
+    build_sogm_labels(other, "s00", source="gt", progress=False)
+    assert not np.array_equal(load_sogm(other, "s00", 0, "gt", GRID), first)
     # another grid on a copy: the cache is rebuilt, and loading with the old grid says so
     other = make_log(tmp_path / "log", sessions=1, frames=12)
     build_sogm_labels(other, "s00", source="gt", progress=False)

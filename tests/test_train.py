@@ -114,7 +114,10 @@ def test_resume_continues_exactly(log, tmp_path):
     val = [x for x in lines if "val/total" in x]
     assert len(val) == 2 and all(np.isfinite(x["val/total"]) for x in val)
     assert any(p.name.startswith("events.out.tfevents") for p in (run / "tb").iterdir())
-    assert SOGMConfig.from_dict(json.loads((run / "config.json").read_text())) == cfg
+    saved = SOGMConfig.from_dict(json.loads((run / "config.json").read_text()))
+    limits = saved.backbone.neighbor_limits  # calibrated on the training samples, for training and inference
+    assert len(limits) == cfg.backbone.num_layers and all(n >= 1 for n in limits)
+    assert saved == cfg.replace(backbone={"neighbor_limits": limits})
     assert (run / "checkpoints" / "best.pt").exists()
 
 

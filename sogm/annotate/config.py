@@ -15,6 +15,7 @@ class AnnotateConfig:
     margin_bins: float = 2.0  # angular margin in azimuth bins (beam width, bin quantisation), times the range
     grazing_deg: float = 75.0  # surfaces seen at a larger incidence angle are never cleared
     min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored
+    trace_stride: int = 2  # ray trace every k-th frame (10 Hz frames are redundant); all frames below 20 k
     # --- ground ----------------------------------------------------------------------------------
     ground_cell: float = 0.5  # m, cell of the ground height grid
     ground_band: float = 0.12  # m, points of near-horizontal surfaces this close above the ground are ground
@@ -23,8 +24,8 @@ class AnnotateConfig:
     ground_normal_deg: float = 20.0  # ground candidates have normals this close to vertical
     # --- classification ------------------------------------------------------------------------
     min_observations: int = 3  # free + occupied observations needed to decide a voxel
-    dynamic_free_ratio: float = 0.2  # seen free in at least this share of its observations -> dynamic
-    static_free_ratio: float = 0.05  # seen free in at most this share -> static (between: undecided)
+    dynamic_free_ratio: float = 0.05  # seen free in at least this share of its observations -> dynamic
+    static_free_ratio: float = 0.02  # seen free in at most this share -> static (between: undecided)
     min_free: int = 2  # and at least this many free observations
     permanent_free_ratio: float = 0.5  # a map voxel seen free this often in another session is not permanent
     # Prior: building structure (walls, pillars, ceilings) is tall or long; a free-standing object lower

@@ -120,16 +120,19 @@ def observe(src: FrameSource, sensor: SensorModel, points: np.ndarray, normals: 
     if len(points) == 0:
         return free, occ
     gcos = np.cos(np.radians(cfg.grazing_deg))
-    for i in tqdm(range(len(src)), desc=f"{what} {src.session.id}", disable=not progress, leave=False):
+    stride = cfg.trace_stride if len(src) >= 20 * cfg.trace_stride else 1
+    pts32, nrm32 = points.astype(np.float32), normals.astype(np.float32)
+    for i in tqdm(range(0, len(src), stride), desc=f"{what} {src.session.id}", disable=not progress, leave=False):
         f, pw = src.get(i)
         pose = src.poses[i]
         img = range_image(sensor, to_sensor(pw, pose), cfg.min_range)
         reach = float(np.max(img[np.isfinite(img)], initial=0.0))
-        d2 = np.sum((points - pose[:3, 3]) ** 2, axis=1)
-        sel = np.flatnonzero(d2 < reach * reach)
+        rot, org = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
+        rel = pts32 - org
+        sel = np.flatnonzero(np.einsum("ij,ij->i", rel, rel) < reach * reach)
         if len(sel) == 0:
             continue
-        fr, oc = trace(sensor, img, to_sensor(points[sel], pose), normals[sel] @ pose[:3, :3],
+        fr, oc = trace(sensor, img, rel[sel] @ rot, nrm32[sel] @ rot,
                        margin_abs, cfg.margin_bins, gcos, 0.5 * cfg.voxel)
         free[sel[fr]] += 1
         occ[sel[oc]] += 1

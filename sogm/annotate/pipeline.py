@@ -216,18 +216,23 @@ def ensure_map(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> N
             po += d["probe_occ"]
         removed_by[s] = int(gone.sum())
         removed |= gone
-    # A low object is free-standing furniture when the space above its top was seen empty.
+    # A low object is free-standing furniture when the space above its top was seen empty (more of its
+    # probes seen free than seen occupied; beams often pass no probe at all, between widely spaced rings).
     above_free = seen_free_elsewhere(pf, po, cfg)
+    above_occ = (po >= cfg.min_free) & (po > pf)
     n_comp = int(comp.max()) + 1 if len(comp) else 0
-    share_free = np.bincount(probe_comp, above_free, n_comp) / np.maximum(np.bincount(probe_comp, minlength=n_comp), 1)
-    furniture = low & (share_free[comp] >= 0.3) & ~removed if len(comp) else low
+    n_free = np.bincount(probe_comp, above_free, n_comp)
+    n_occ = np.bincount(probe_comp, above_occ, n_comp)
+    confirmed = (n_free >= 1) & (n_free > n_occ)
+    furniture = low & confirmed[comp] & ~removed if len(comp) else low
     keep = ~removed & ~furniture
     meta = dict(want, candidates=int(len(keys)), permanent=int(keep.sum()), removed_by_session=removed_by,
                 removed_by_furniture_prior=int(furniture.sum()),
                 nominated_by_session={s: int((origin[first] == k).sum()) for k, s in enumerate(sids)})
     write_json(mdir / "meta.json", meta)
     save_npz(mdir / "map.npz", permanent_keys=keys[keep], permanent_points=points[keep],
-             permanent_normals=normals[keep], **mtr.ground_model.to_arrays())  # last: marks it done
+             permanent_normals=normals[keep], probes=probes, probe_free=pf, probe_occ=po,
+             probe_object=probe_comp, **mtr.ground_model.to_arrays())  # last: marks it done
 
 
 def load_map(log: Log) -> dict:

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from sogm.config import GridConfig
 from sogm.datasets.log import Log
-from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, pack_keys, source_available,
+from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, pack_keys, read_cached, source_available,
                                        source_labels, source_poses)
 from sogm.errors import SogmError
 
@@ -196,8 +196,8 @@ class SOGMDataset(torch.utils.data.Dataset):
         out = np.zeros(len(self), bool)
         for k, (slot, i, _) in enumerate(self._index):
             log, sid, _ = self._sessions[slot]
-            sogm, valid = load_sogm(log, sid, i, self.target_source, self.grid, return_valid=True)
-            out[k] = sogm[valid, 2].max() > 0
+            d = read_cached(log, sid, i, self.target_source, self.grid)  # the raw counts: no float expansion
+            out[k] = d["dynamic"][d["valid"].astype(bool)].max() > 0
         return out
 
 

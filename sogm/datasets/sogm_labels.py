@@ -17,12 +17,14 @@ Step 0 is always valid.
 
 Cache: <log>/sogm/<session-id>/<source>/frame_<i:06d>.npz (static float16 (2, H, W), dynamic counts uint8
 (41, H, W), valid bool (41,)), and params.json (the settings the cache was built with). Every file is written
-atomically; a rerun skips the frames already there; different settings rebuild the session.
+atomically; a rerun skips the frames already there; different settings, or changed source labels (a new
+annotation: see source_fingerprint), rebuild the session.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 from dataclasses import asdict, dataclass
@@ -106,10 +108,23 @@ def source_labels(log: Log, session_id: str, i: int, source: str) -> np.ndarray:
     return np.asarray(annotation_labels(log, session_id, i))
 
 
-def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: int) -> dict:
+def source_fingerprint(log: Log, session_id: str, source: str) -> str:
+    """A hash of the files that say which labels and poses a source holds (annotation report + poses, or the
+    simulator's true poses), so that re-annotating a session invalidates its cached SOGMs."""
+    if source == "gt":
+        files = [log.session(session_id).root / "gt" / "poses.txt"]
+    else:
+        files = [log.annotation_dir / session_id / "report.json", log.annotation_dir / session_id / "poses.txt"]
+    h = hashlib.sha1()
+    for f in files:
+        h.update(f.read_bytes() if f.exists() else b"-")
+    return h.hexdigest()
+
+
+def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: int, fingerprint: str) -> dict:
     # through JSON so that it compares equal to what params.json reads back (tuples become lists)
     return json.loads(json.dumps({"version": CACHE_VERSION, "grid": asdict(grid), "params": asdict(params),
-                                  "source": source, "n_frames": n_frames}))
+                                  "source": source, "n_frames": n_frames, "source_fingerprint": fingerprint}))
 
 
 # ---- per-frame point sets ----------------------------------------------------------------------------------
@@ -235,7 +250,7 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     stamps = session.stamps
     n = len(stamps)
     out = cache_dir(log, session_id, source)
-    want = _params_dict(grid, params, source, n)
+    want = _params_dict(grid, params, source, n, source_fingerprint(log, session_id, source))
     params_file = out / "params.json"
     if params_file.exists():
         try:
@@ -273,7 +288,8 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     return out
 
 
-def _read_cached(log: Log, session_id: str, i: int, source: str, grid: GridConfig) -> dict:
+def read_cached(log: Log, session_id: str, i: int, source: str, grid: GridConfig) -> dict:
+    """The raw cache entry of frame i: static (2, H, W) float16, dynamic counts (41, H, W) uint8, valid (41,)."""
     path = _frame_file(log, session_id, source, i)
     if not path.exists():
         raise SogmError(f"no cached SOGM labels for frame {i} (run `sogm sogm-labels {log.root} --source {source}`)",
@@ -302,7 +318,7 @@ def load_sogm(log: Log | str | Path, session_id: str, i: int, source: str = "ann
     return_valid). Axes [t, channel, row = y, col = x] in the sensor frame at frame i's stamp."""
     log = log if isinstance(log, Log) else Log(log)
     _check_source(source)
-    d = _read_cached(log, session_id, i, source, grid)
+    d = read_cached(log, session_id, i, source, grid)
     h = grid.size
     sogm = np.empty((grid.n_steps, 3, h, h), np.float32)
     sogm[:, :2] = d["static"].astype(np.float32)[None]
@@ -314,7 +330,7 @@ def load_future_valid(log: Log | str | Path, session_id: str, i: int, source: st
                       grid: GridConfig = GridConfig()) -> np.ndarray:
     """(41,) bool: which steps of frame i's SOGM have a future frame."""
     log = log if isinstance(log, Log) else Log(log)
-    return _read_cached(log, session_id, i, source, grid)["valid"].astype(bool)
+    return read_cached(log, session_id, i, source, grid)["valid"].astype(bool)
 
 
 # ---- command line ----------------------------------------------------------------------------------------------

@@ -2,7 +2,8 @@
 and blocks, the multi-scale Pyramid and the KP-FCNN encoder-decoder. Batches are stacked: points (N, 3),
 features (N, C), lengths (B,); neighbour matrices are padded with the shadow index N."""
 
-from sogm.kpconv.blocks import NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock
+from sogm.kpconv.blocks import (NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock,
+                                UpsampleUnaryBlock)
 from sogm.kpconv.kernel_dispositions import kernel_points
 from sogm.kpconv.neighbors import batch_index, radius_neighbors
 from sogm.kpconv.network import KPFCNN
@@ -12,6 +13,6 @@ from sogm.kpconv.subsampling import grid_subsample
 
 __all__ = [
     "KPFCNN", "KPConv", "DeformableKPConv", "UnaryBlock", "SimpleBlock", "ResnetBottleneckBlock",
-    "NearestUpsampleBlock", "Pyramid", "build_pyramid", "neighbor_limits_from_data", "grid_subsample",
+    "NearestUpsampleBlock", "UpsampleUnaryBlock", "Pyramid", "build_pyramid", "neighbor_limits_from_data", "grid_subsample",
     "radius_neighbors", "batch_index", "kernel_points", "max_pool", "nearest_upsample",
 ]

@@ -109,3 +109,23 @@ class NearestUpsampleBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, pyramid: Pyramid) -> torch.Tensor:
         return nearest_upsample(x, pyramid.upsamples[self.layer])
+
+
+class UpsampleUnaryBlock(nn.Module):
+    """Decoder step: unary(concat(nearest_upsample(x), skip)) from layer `layer` + 1 to layer `layer`.
+
+    The linear map is split over the concatenation and the coarse half is applied before upsampling, on the
+    ~3x fewer coarse points: the same function as upsample -> concat -> unary, at about half the cost."""
+
+    def __init__(self, coarse_channels: int, skip_channels: int, out_channels: int, layer: int,
+                 use_bn: bool = True, bn_momentum: float = 0.02):
+        super().__init__()
+        self.layer = layer
+        self.coarse = nn.Linear(coarse_channels, out_channels, bias=False)
+        self.skip = nn.Linear(skip_channels, out_channels, bias=False)
+        self.norm = Norm(out_channels, use_bn, bn_momentum)
+        self.act = nn.LeakyReLU(LEAKY_SLOPE)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor, pyramid: Pyramid) -> torch.Tensor:
+        y = nearest_upsample(self.coarse(x), pyramid.upsamples[self.layer]) + self.skip(skip)
+        return self.act(self.norm(y))

@@ -3,7 +3,8 @@
 Why cell lists and not a tree: everything stays vectorised tensor ops (sort, searchsorted, gathers), so the
 same code runs on any device without a compiled extension. Supports are bucketed by a sort on their cell key
 (cell edge = radius, batch index in the key so batch elements never mix); each occupied query cell looks up its
-27 neighbouring cells once, and every query of that cell tests the same candidate list. The in-radius pairs are
+27 neighbouring cells once, and every query of that cell tests the same candidate list. When queries are the
+supports, only 14 of the 27 cell offsets are tested and the hits mirrored. The in-radius pairs are
 then ordered by one sort on an exact integer key (query rank, float bits of the squared distance).
 """
 
@@ -89,6 +90,9 @@ def radius_neighbors(
     if m == 0 or n == 0:
         return torch.full((m, limit or 0), n, dtype=torch.long, device=device)
     supports = supports.to(queries.dtype)
+    # Queries = supports (conv neighbours): test each pair of distinct cells once and mirror the hits.
+    symmetric = queries is supports or (m == n and torch.equal(q_lengths.cpu(), s_lengths.cpu())
+                                        and torch.equal(queries, supports))
     q_batch = batch_index(q_lengths, device)
     s_batch = batch_index(s_lengths, device)
 
@@ -113,7 +117,9 @@ def radius_neighbors(
     qcell_key, qcell_inverse, qcell_count = torch.unique_consecutive(q_key, return_inverse=True, return_counts=True)
     d = torch.arange(-1, 2, device=device)
     offsets = ((d[:, None, None] * int(dims[1]) + d[None, :, None]) * int(dims[2]) + d[None, None, :]).reshape(-1)
-    nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27), ascending along dim 1
+    if symmetric:
+        offsets = offsets[offsets >= 0]  # own cell + the 13 "forward" neighbours
+    nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27 or 14), ascending along dim 1
     pos = torch.searchsorted(cell_key, nb_key).clamp_(max=len(cell_key) - 1)
     found = cell_key[pos] == nb_key
     nb_start = cell_start[pos]
@@ -130,15 +136,19 @@ def radius_neighbors(
         counts = per_query[q0:q1]
         pair_q = torch.repeat_interleave(counts, output_size=int(counts.sum())).add_(q0)
         pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts))
-        d2 = torch.zeros(len(pair_q), dtype=queries.dtype, device=device)
+        d2 = None
         for axis in range(3):  # per-axis 1-D gathers: a (T, 3) gather and a sum over dim 1 are several times slower
             diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis].index_select(0, pair_q))
-            d2.addcmul_(diff, diff)
+            d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
         inside = torch.nonzero(d2 < r2).squeeze(1)
         keep_q.append(pair_q.index_select(0, inside))
         keep_s.append(pair_s.index_select(0, inside))
         keep_d.append(d2.index_select(0, inside))
     pair_q, pair_s, d2 = torch.cat(keep_q), torch.cat(keep_s), torch.cat(keep_d)
+    if symmetric:  # sorted positions of queries and supports coincide; (a - b)^2 == (b - a)^2 exactly
+        cross = torch.nonzero(s_key.index_select(0, pair_s) != q_key.index_select(0, pair_q)).squeeze(1)
+        pair_q, pair_s = torch.cat([pair_q, pair_s.index_select(0, cross)]), torch.cat([pair_s, pair_q.index_select(0, cross)])
+        d2 = torch.cat([d2, d2.index_select(0, cross)])
 
     # Sort pairs by (query rank, distance) with one exact integer key: non-negative float32 bits are monotone.
     dist_bits = d2.float().view(torch.int32).long()

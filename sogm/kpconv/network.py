@@ -2,7 +2,8 @@
 
 Encoder: simple block on layer 0, then (resnetb_strided + resnetb) per extra layer; widths follow the original
 (the simple block gives first_features / 2, every strided step doubles). Decoder: per layer, nearest upsample,
-concatenation with the encoder's skip features, unary. Head: unary (bias, no BN) -> linear to the classes.
+concatenation with the encoder's skip features, unary
+(computed as one UpsampleUnaryBlock). Head: unary (bias, no BN) -> linear to the classes.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import torch
 from torch import nn
 
 from sogm.errors import SogmError
-from sogm.kpconv.blocks import NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock
+from sogm.kpconv.blocks import ResnetBottleneckBlock, SimpleBlock, UnaryBlock, UpsampleUnaryBlock
 from sogm.kpconv.pyramid import Pyramid
 
 
@@ -48,12 +49,11 @@ class KPFCNN(nn.Module):
             width *= 2
             self.encoder.append(ResnetBottleneckBlock(width // 2, width, layer + 1, **geometry(layer + 1), **common))
             channels = width
-        self.upsample = nn.ModuleList()
         self.decoder = nn.ModuleList()
         for layer in reversed(range(num_layers - 1)):
             width //= 2
-            self.upsample.append(NearestUpsampleBlock(layer))
-            self.decoder.append(UnaryBlock(channels + skip_channels[layer], width, bn_momentum=bn_momentum))
+            self.decoder.append(UpsampleUnaryBlock(channels, skip_channels[layer], width, layer,
+                                                   bn_momentum=bn_momentum))
             channels = width
         self.out_channels = channels
         self.head = nn.Sequential(UnaryBlock(channels, first_features, use_bn=False),
@@ -69,6 +69,6 @@ class KPFCNN(nn.Module):
         for i in range(1, len(self.encoder), 2):
             skips.append(x)
             x = self.encoder[i + 1](self.encoder[i](x, pyramid), pyramid)
-        for up, unary in zip(self.upsample, self.decoder):
-            x = unary(torch.cat([up(x, pyramid), skips.pop()], dim=1))
+        for block in self.decoder:
+            x = block(x, skips.pop(), pyramid)
         return x, self.head(x)

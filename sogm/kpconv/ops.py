@@ -64,18 +64,19 @@ class _SparseAggregate(torch.autograd.Function):
         ctx.save_for_backward(col, val, crow)
         ctx.num_rows = num_rows
         ctx.num_cols = x.shape[0]
-        return torch.sparse.mm(s, x) if x.is_cuda else s @ x
+        with torch.autocast(x.device.type, enabled=False):  # sparse kernels have no bf16/fp16 versions
+            return s @ x
 
     @staticmethod
     def backward(ctx, grad):
         col, val, crow = ctx.saved_tensors
         row = torch.repeat_interleave(crow.diff(), output_size=len(col))
         order = torch.argsort(col, stable=True)
-        t_crow = torch.zeros(ctx.num_cols + 1, dtype=crow.dtype, device=crow.device)
-        torch.cumsum(torch.bincount(col, minlength=ctx.num_cols), 0, out=t_crow[1:])
+        t_crow = _crow_from_sorted_rows(col, ctx.num_cols)
         s_t = torch.sparse_csr_tensor(t_crow, row.index_select(0, order), val.index_select(0, order),
                                       (ctx.num_cols, ctx.num_rows), check_invariants=False)
-        return None, None, None, None, s_t @ grad.contiguous()
+        with torch.autocast(grad.device.type, enabled=False):
+            return None, None, None, None, s_t @ grad.to(val.dtype).contiguous()
 
 
 @torch.no_grad()
@@ -88,8 +89,14 @@ def sparse_linear_influence(q_pts, s_pts, neighbors, kpoints, kp_extent):
     val = 1.0 - sq.view(-1).index_select(0, flat).sqrt_().div_(kp_extent)
     row = flat // h  # m * K + k, already sorted
     col = neighbors.reshape(-1).index_select(0, (row // k) * h + (flat - row * h))
-    crow = torch.searchsorted(row, torch.arange(m * k + 1, device=row.device))
-    return crow, col, val
+    return _crow_from_sorted_rows(row, m * k), col, val
+
+
+def _crow_from_sorted_rows(row: torch.Tensor, num_rows: int) -> torch.Tensor:
+    """CSR row pointers (num_rows + 1,) from the row index of every entry (a bincount, not a search)."""
+    crow = torch.zeros(num_rows + 1, dtype=torch.long, device=row.device)
+    torch.cumsum(torch.bincount(row, minlength=num_rows), 0, out=crow[1:])
+    return crow
 
 
 class KPConv(nn.Module):
@@ -131,7 +138,9 @@ class KPConv(nn.Module):
         kp = self.kernel_points.to(q_pts.dtype)
         if self.sparse:
             crow, col, val = sparse_linear_influence(q_pts, s_pts, neighbors, kp, self.kp_extent)
-            return _SparseAggregate.apply(crow, col, val.to(x.dtype), m * k, x).view(m, k, -1)
+            # Sparse kernels want matching float32/float64 operands (also under bf16 autocast).
+            dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
+            return _SparseAggregate.apply(crow, col, val.to(dtype), m * k, x.to(dtype)).view(m, k, -1)
         with torch.no_grad():
             w = influence(squared_distances(relative_positions(q_pts, s_pts, neighbors), kp),
                           self.kp_extent, self.influence)
@@ -178,12 +187,39 @@ class DeformableKPConv(KPConv):
         return dense_aggregate(w.to(x.dtype), neighbors, x)
 
 
+class _MaxPool(torch.autograd.Function):
+    """Max over neighbour rows. amax finds the values; the winner (first maximal column) is found with another
+    amax over a reversed column rank, because max/argmax along the middle dimension are ~10x slower on CPU.
+    The backward scatters only the (M, C) winners instead of the (M, H, C) gathered block."""
+
+    @staticmethod
+    def forward(ctx, x, neighbors):
+        m, h = neighbors.shape
+        padded = torch.cat([x, torch.full_like(x[:1], float("-inf"))])
+        gathered = padded.index_select(0, neighbors.reshape(-1)).view(m, h, -1)
+        pooled = gathered.amax(1)
+        if ctx.needs_input_grad[0]:
+            rank = torch.arange(h, 0, -1, dtype=torch.uint8 if h < 256 else torch.int32, device=x.device)
+            first = (gathered == pooled[:, None, :]).to(rank.dtype).mul_(rank[None, :, None]).amax(1)  # h - column of winner
+            winner = neighbors.gather(1, (h - first.long()).clamp_(0, h - 1))  # (M, C) rows of x
+            ctx.save_for_backward(winner)
+            ctx.num_rows = x.shape[0]
+        return pooled
+
+    @staticmethod
+    def backward(ctx, grad):
+        (winner,) = ctx.saved_tensors
+        c = grad.shape[1]
+        flat = winner * c + torch.arange(c, device=grad.device)[None, :]
+        grad_x = grad.new_zeros((ctx.num_rows + 1) * c)
+        grad_x.index_add_(0, flat.reshape(-1), grad.reshape(-1))
+        return grad_x.view(ctx.num_rows + 1, c)[:-1], None
+
+
 def max_pool(x: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
     """(M, C): max of x (N, C) over each row of neighbors (M, H); shadow entries are -inf, so they never win
     (a row with no real neighbour at all gives 0)."""
-    m, h = neighbors.shape
-    padded = torch.cat([x, torch.full_like(x[:1], float("-inf"))])
-    pooled = padded.index_select(0, neighbors.reshape(-1)).view(m, h, -1).max(1).values
+    pooled = _MaxPool.apply(x, neighbors)
     return torch.where(torch.isneginf(pooled), torch.zeros_like(pooled), pooled)
 
 

@@ -40,7 +40,9 @@ def _check(risk: np.ndarray, cell, name: str) -> tuple[int, int]:
 
 def astar_2d(risk: np.ndarray, start, goal, blocked: np.ndarray | None = None, dl: float = 0.12,
              weight: float = 10.0) -> GridPath:
-    """Shortest 8-connected path from start to goal (row, col) on risk (H, W) in [0, 1]; octile heuristic (admissible)."""
+    """Shortest 8-connected path from start to goal (row, col) on risk (H, W) in [0, 1].
+
+    Heap A* with the octile distance as its (admissible) heuristic."""
     risk = np.asarray(risk, dtype=np.float64)
     h, w = risk.shape
     (sr, sc), (gr, gc) = _check(risk, start, "start"), _check(risk, goal, "goal")

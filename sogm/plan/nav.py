@@ -31,7 +31,7 @@ from sogm.costmap.risk import RiskConfig, compute_risk, static_risk
 from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
-from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world, yaw_rotation
+from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
 from sogm.plan.predictors import (PREDICTORS, DeepSOGM, GtSOGM, LinSOGM, NoPreds, Observation, Perceiver,
                                   SogmBuilder)
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
@@ -139,8 +139,8 @@ class Navigator:
         self.path = None  # last TimedPath (robot frame at plan time)
         self.path_pose = None
         self.path_time = 0.0
-        self.frames, self.raw_frames, self.sensor_poses = [], [], []
-        self.last_costmap: Nav2Costmap | None = None
+        self.raw_frames, self.sensor_poses = [], []
+        self.last_maps = None
 
     # The GtSOGM oracle: the true future, with the robot moving on its current plan.
     def future_for_oracle(self, n_steps: int, dt: float):
@@ -289,7 +289,8 @@ def summarise(results: list[EpisodeResult]) -> dict:
 
 
 def table(summaries: dict[str, dict]) -> str:
-    head = "| predictor | episodes | success % | collision ratio % | risk ratio % | time to finish s | time stopped % | wall contact % | replan ms |"
+    head = ("| predictor | episodes | success % | collision ratio % | risk ratio % | time to finish s | time stopped % "
+            "| wall contact % | replan ms |")
     lines = [head, "|" + "---|" * 9]
     for name, s in summaries.items():
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "

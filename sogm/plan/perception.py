@@ -62,7 +62,9 @@ def cell_centres_world(pose: np.ndarray, grid: GridConfig) -> np.ndarray:
 
 @dataclass
 class StaticMap:
-    """A world raster of static obstacles (row = y), e.g. the permanent map; origin = world xy of cell (0, 0)'s centre."""
+    """A world raster of static obstacles (row = y), e.g. the robot's map of the session.
+
+    origin: world xy of cell (0, 0)'s centre; resolution: m per cell."""
 
     occupied: np.ndarray
     origin: np.ndarray

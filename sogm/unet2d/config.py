@@ -25,7 +25,10 @@ class BackboneConfig:
     num_kernel_points: int = 15
     influence: str = "linear"
     bn_momentum: float = 0.02
-    neighbor_limits: tuple[int, ...] | None = None  # per layer; None: the pyramid's own default
+    neighbor_limits: tuple[int, ...] | None = None  # per layer; None: uncapped, or calibrated (below) by training
+    # training calibrates neighbor_limits to this percentile of the neighbour counts of a few training samples
+    # (the original's 90%) and stores them in the run's config.json; None keeps every neighbour
+    neighbor_percentile: float | None = 90.0
     num_classes: int = 4  # ground, permanent, movable, dynamic (labels 1..4; 0 is ignored)
 
 
@@ -132,7 +135,9 @@ def small_config() -> SOGMConfig:
     """
     return SOGMConfig(
         preset="small",
-        backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.24),
+        # 0.3 m points and a 0.6 m conv radius (the paper's 2.5 x 0.24 m at layer 1): ~3x fewer points and ~2x fewer
+        # neighbours than 0.24 m / 2.5, which is most of the 3D time on a CPU; the U-Net fills the 0.12 m grid.
+        backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=8, prop_blocks=1, shared_propagation=True),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (~1-2k steps), not 250 x 500 steps, and
         # per-parameter step sizes make progress from the first steps without an lr search, where heavy momentum

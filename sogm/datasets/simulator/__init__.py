@@ -10,9 +10,11 @@ What a simulated session holds (beyond the log contract):
                         azimuth_step_deg, range_sigma); "simulator" (the arguments), layout, people
     frames/<stamp>.ply  x y z in the sensor frame *at each point's own time* (not deskewed), time in
                         [0, 0.1) s after the stamp (the sweep starts at the stamp, behind the sensor,
-                        spinning clockwise), ring (0 = lowest), intensity 0..255
+                        spinning clockwise), ring (vlp32: 0 = lowest; os0-64: 0 = top, as Ouster numbers
+                        them; meta sensor.elevations_deg[ring] gives the angle), intensity 0..255
     gt/poses.txt        true T_world_sensor at each stamp (sweep start); small roll/pitch vibration
     gt/labels/*.npy     uint8 Label per point, index-aligned
+    gt/instances/*.npy  int16 per point: the person (column of agents.npz) of a dynamic point, else -1
     gt/agents.npz       t (T,) stamps at 10 Hz running 4 s past the last frame, xy (T, A, 2), vel (T, A, 2),
                         present (T, A), heading (T, A), radius (A,) collision radius, height (A,)
     gt/world.json       static geometry of this session (World.load): things (walls, pillars, shelves,
@@ -27,7 +29,8 @@ from sogm.datasets.simulator.lidar import PRESETS, LidarPreset
 from sogm.datasets.simulator.robot import ROBOT_RADIUS
 from sogm.datasets.simulator.simulate import session_id, simulate
 from sogm.datasets.simulator.simulation import Simulation
-from sogm.datasets.simulator.world import LAYOUTS, World
+from sogm.datasets.simulator.layouts import LAYOUTS
+from sogm.datasets.simulator.world import World
 
 __all__ = ["simulate", "Simulation", "World", "PRESETS", "LidarPreset", "CROWDS", "LAYOUTS", "ROBOT_RADIUS",
            "session_id"]

@@ -6,7 +6,7 @@ import argparse
 
 from sogm.datasets.simulator.crowd import CROWDS
 from sogm.datasets.simulator.lidar import PRESETS
-from sogm.datasets.simulator.world import LAYOUTS
+from sogm.datasets.simulator.layouts import LAYOUTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -17,7 +17,7 @@ import open3d as o3d
 from sogm.errors import SogmError
 from sogm.labels import Label
 
-# VLP-32C laser elevations (deg), denser near the horizon; ring 0 is the lowest.
+# VLP-32C laser elevations (deg), denser near the horizon; ring 0 is the lowest (as the Velodyne driver numbers them).
 _VLP32C_ELEVATIONS = [-25.0, -15.64, -11.31, -8.84, -7.25, -6.15, -5.33, -4.67, -4.0, -3.67, -3.33, -3.0,
                       -2.67, -2.33, -2.0, -1.67, -1.33, -1.0, -0.67, -0.33, 0.0, 0.33, 0.67, 1.0, 1.33, 1.67,
                       2.33, 3.33, 4.67, 7.0, 10.33, 15.0]
@@ -57,7 +57,8 @@ class LidarPreset:
 
 PRESETS = {
     "vlp32": LidarPreset("vlp32", tuple(_VLP32C_ELEVATIONS), 1800, 10.0, 0.1, 30.0, 0.6, 0.015, 0.005, 10),
-    "os0-64": LidarPreset("os0-64", tuple(np.round(np.linspace(-45.0, 45.0, 64), 4).tolist()), 1024, 10.0, 0.3, 50.0,
+    # Ouster numbers its beams from the top: ring 0 is +45 deg
+    "os0-64": LidarPreset("os0-64", tuple(np.round(np.linspace(45.0, -45.0, 64), 4).tolist()), 1024, 10.0, 0.3, 50.0,
                           0.6, 0.02, 0.005, 8),
 }
 

@@ -104,6 +104,7 @@ def plan_tour(world, rng: np.random.Generator, length: float, start: np.ndarray 
     cells = np.flatnonzero(nav.free.ravel())
     if start is None:
         start = nav.xy(np.array([int(rng.integers(len(cells)))]))[0]
+    start = nav.xy(nav.nearest_node(np.atleast_2d(start)))[0]  # on the planning grid's free space
     pts = [np.atleast_2d(start)]
     total, heading = 0.0, None
     for _ in range(40):

@@ -8,15 +8,18 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sogm.datasets.log import Log, Session
+from sogm.datasets.log import Log, Session, stamp_name
 from sogm.datasets.simulator.crowd import crowd_density
 from sogm.datasets.simulator.lidar import get_preset
-from sogm.datasets.simulator.robot import ROBOT_RADIUS, poses_from_xy_yaw
+from sogm.datasets.simulator.robot import ROBOT_RADIUS
 from sogm.datasets.simulator.simulation import Simulation
 from sogm.errors import SogmError
-from sogm.io import save_npz
+from sogm.io import save_npy, save_npz
+from sogm.labels import Label
 
 FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for SOGM futures)
+# Bumped whenever the same arguments would give different files: an older session is then re-simulated.
+SIM_VERSION = 2
 
 
 def session_id(index: int) -> str:
@@ -45,12 +48,14 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
         root = log.root / "sessions" / sid
         if (root / "meta.json").exists():
             old = Session(root).meta
-            if old.get("simulator") == params:
+            if old.get("simulator") == params and old.get("simulator_version") == SIM_VERSION:
                 bar.update(frames)
                 continue
-            raise SogmError(f"session {sid} was simulated with other arguments {old.get('simulator')}; "
-                            "choose another --out or delete it", root)
-        if root.exists():  # an interrupted earlier run of ours: start the session again
+            if old.get("simulator") != params:
+                bar.close()
+                raise SogmError(f"session {sid} was simulated with other arguments {old.get('simulator')}; "
+                                "choose another --out or delete it", root)
+        if root.exists():  # ours, interrupted or from an older simulator version: simulate it again
             shutil.rmtree(root)
         _simulate_session(Session(root), params, lidar, bar)
     bar.close()
@@ -68,6 +73,9 @@ def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
         frame = sim.step()
         session.write_frame(frame)
         session.write_gt_labels(frame.stamp, sim.last_labels)
+        sw = sim.last_sweep  # which person each dynamic point belongs to (column of agents.npz), else -1
+        person = np.where(sw.labels == Label.DYNAMIC, sw.instance, -1).astype(np.int16)
+        save_npy(session.root / "gt" / "instances" / f"{stamp_name(frame.stamp)}.npy", person)
         bar.update(1)
     for _ in range(int(round(FUTURE_HORIZON / lidar.period))):  # people keep walking past the last frame
         sim.step(render=False)
@@ -78,6 +86,6 @@ def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
     save_npz(session.root / "gt" / "agents.npz", **sim.tracks())
     sim.world.save(session.root / "gt" / "world.json")
     meta = {"role": "map" if s == 0 else "run", "source": "simulator", "sensor": lidar.meta(),
-            "simulator": params, "layout": sim.world.layout, "robot_radius": ROBOT_RADIUS,
+            "simulator": params, "simulator_version": SIM_VERSION, "layout": sim.world.layout, "robot_radius": ROBOT_RADIUS,
             "people": sim.n_people, "frames": frames}
     session.write_meta(meta)

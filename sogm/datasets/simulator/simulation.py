@@ -20,7 +20,9 @@ from sogm.datasets.simulator.body import people_mesh
 from sogm.datasets.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
 from sogm.datasets.simulator.robot import (ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour,
                                           poses_from_xy_yaw)
-from sogm.datasets.simulator.world import World, permanent_world, session_world
+from sogm.datasets.simulator.furniture import session_world
+from sogm.datasets.simulator.layouts import permanent_world
+from sogm.datasets.simulator.world import World
 from sogm.errors import SogmError
 
 EPOCH = 1_750_000_000.0  # stamps look like a real recording's (float64 seconds)
@@ -78,7 +80,12 @@ class Simulation:
         rng_crowd = np.random.default_rng(base + [3])
         self.trajectory: Trajectory | None = None
         if self.autopilot:
-            self.trajectory = plan_tour(self.world, rng_robot, length=self.duration * 1.2 + 5.0)
+            # every session leaves from the robot's home (a dock), as a deployed robot does: sessions
+            # overlap where they start, which is what aligning them to the map needs
+            start = self.home + rng_robot.normal(0, 0.3, 2)
+            if self.world.clearance(start[None])[0] < ROBOT_RADIUS + 0.3:
+                start = self.home
+            self.trajectory = plan_tour(self.world, rng_robot, length=self.duration * 1.2 + 5.0, start=start)
             xy, yaw = self.trajectory.at(np.array([0.0]))
             self._xy, self._yaw = xy[0], float(yaw[0])
         else:
@@ -95,6 +102,17 @@ class Simulation:
         self.last_sweep: Sweep | None = None
         self.track_t, self.track_xy, self.track_vel = [self.stamp0], [self.crowd.state.xy.copy()], [self.crowd.state.vel.copy()]
         self.track_heading = [self.crowd.state.heading.copy()]
+
+    @property
+    def home(self) -> np.ndarray:
+        """The robot's home in this world (same in every session): where autopilot tours start."""
+        if not hasattr(self, "_home"):
+            rng = np.random.default_rng([self.seed, 0x40E])
+            # home is in the permanent world's free space, away from walls, so movables rarely block it
+            base = self.base_world.sample_free(rng, 8, inflate=ROBOT_RADIUS + 0.8)
+            ok = self.world.clearance(base) > ROBOT_RADIUS + 0.5
+            self._home = base[int(np.argmax(ok))] if ok.any() else self.world.sample_free(rng, 1, ROBOT_RADIUS + 0.5)[0]
+        return self._home
 
     @property
     def time(self) -> float:
