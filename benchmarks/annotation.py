@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import subprocess
 import time
@@ -29,6 +30,12 @@ from sogm.datasets.simulator import simulate
 from sogm.labels import Label
 
 DUFOMAP_SETTINGS = ((0.1, 0.2, 1), (0.1, 0.1, 0))  # (resolution, d_s, d_p)
+
+
+def cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children (worker processes)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
 def scene_log(cache: Path, seed: int, preset: str, crowd: str, sessions: int, frames: int) -> Log:
@@ -59,32 +66,35 @@ def run_dufomap(log: Log, setting, threads: int) -> dict:
     from dufomap import dufomap
 
     counts = np.zeros(4, np.int64)
-    seconds, frames = 0.0, 0
+    seconds, cpu, frames = 0.0, 0.0, 0
     for s in log.sessions():
         poses = s.poses()
         traj = Trajectory(s.stamps, poses)
         clouds = [world_points(s.read_frame(i), poses[i], traj) for i in range(len(s))]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_seconds()
         m = dufomap(*setting, num_threads=threads)
         for i, pw in enumerate(clouds):
             m.run(pw, poses[i], False)
         m.oncePropagateCluster(if_propagate=True, if_cluster=False)
         preds = [np.asarray(m.segment(pw, poses[i], False)) for i, pw in enumerate(clouds)]
         seconds += time.perf_counter() - t0
+        cpu += cpu_seconds() - c0
         frames += len(s)
         for i, p in enumerate(preds):
             counts += binary_confusion(s.gt_labels(i) == Label.DYNAMIC, p == 1)
     out = sa_da(*counts)
-    out.update(setting=list(setting), ms_per_frame=1e3 * seconds / frames)
+    out.update(setting=list(setting), ms_per_frame=1e3 * seconds / frames, cpu_ms_per_frame=1e3 * cpu / frames)
     return out
 
 
 def bench_scene(log: Log, args, estimated: bool) -> dict:
     frames = sum(len(s) for s in log.sessions())
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_seconds()
     annotate_log(log, workers=args.workers, progress=False, force=True)
-    wall = time.perf_counter() - t0
-    row = {"frames": frames, "seconds": wall, "frames_per_s": frames / wall, "ours": score_ours(log)}
+    wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
+    # frames/s on 2 idle cores, from the CPU time actually spent (the shared machine is loaded).
+    row = {"frames": frames, "seconds": wall, "frames_per_s": frames / wall, "cpu_ms_per_frame": 1e3 * cpu / frames,
+           "frames_per_s_2_idle_cores": 2 * frames / cpu, "ours": score_ours(log)}
     if estimated:
         row["ate"] = ate([annotation_poses(log, s.id) for s in log.sessions()], [s.gt_poses() for s in log.sessions()])
     return row
@@ -97,12 +107,21 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default="benchmarks/annotation_results.json")
     ap.add_argument("--no-estimated", action="store_true", help="skip the kiss-icp runs")
+    ap.add_argument("--seeds", type=int, nargs="+")
+    ap.add_argument("--crowds", nargs="+")
+    ap.add_argument("--presets", nargs="+", default=["vlp32", "os0-64"])
+    ap.add_argument("--sessions", type=int)
+    ap.add_argument("--frames", type=int)
+    ap.add_argument("--estimated-crowds", nargs="+", default=["MEDIUM"],
+                    help="crowds whose scenes are also annotated with estimated poses (seed of the first only)")
     args = ap.parse_args()
     if args.quick:
         seeds, crowds, sessions, frames = [0], ["MEDIUM"], 2, 40
     else:
         seeds, crowds, sessions, frames = [0, 1, 2], ["LOW", "MEDIUM", "HIGH"], 3, 100
-    presets = ["vlp32", "os0-64"]
+    seeds, crowds = args.seeds or seeds, args.crowds or crowds
+    sessions, frames = args.sessions or sessions, args.frames or frames
+    presets = args.presets
     cache = Path(args.cache)
     load = subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
     print(f"# annotation benchmark ({'quick' if args.quick else 'full'}), {sessions} sessions x {frames} frames, "
@@ -116,7 +135,7 @@ def main() -> None:
                 best = max((run_dufomap(log, st, args.workers) for st in DUFOMAP_SETTINGS), key=lambda d: d["AA"])
                 row["dufomap"] = best
                 # Estimated poses on a subset in the full run (kiss-icp costs ~10x the annotation itself).
-                if not args.no_estimated and (args.quick or crowd == "MEDIUM"):
+                if not args.no_estimated and crowd in args.estimated_crowds and seed == seeds[0]:
                     est = without_poses(log, cache / "estimated" / log.root.name)
                     row["estimated"] = bench_scene(est, args, True)
                 rows.append(row)
@@ -133,12 +152,14 @@ def print_row(r: dict) -> None:
     g, d = r["given"], r["dufomap"]
     o = g["ours"]
     print(f"{r['preset']} {r['crowd']} seed {r['seed']}: mIoU {o['miou']:.3f} AA {o['AA']:.1f} "
-          f"(DUFOMap {d['AA']:.1f}) unc {100 * o['uncertain_share']:.2f}% {g['frames_per_s']:.1f} frames/s", flush=True)
+          f"(DUFOMap {d['AA']:.1f}) unc {100 * o['uncertain_share']:.2f}% {g['frames_per_s']:.1f} frames/s "
+          f"({g['frames_per_s_2_idle_cores']:.1f} on 2 idle cores)", flush=True)
 
 
 def print_table(rows: list[dict]) -> None:
     print("\n| preset | crowd | seed | ground IoU | perm. IoU | movable IoU | dynamic P / R / IoU | mIoU | uncertain % "
-          "| SA / DA / AA / HA (ours) | SA / DA / AA / HA (DUFOMap, setting) | AA ratio | frames/s ours | ms/frame DUFOMap "
+          "| SA / DA / AA / HA (ours) | SA / DA / AA / HA (DUFOMap, setting) | AA ratio "
+          "| ours: frames/s wall / CPU ms per frame / frames/s on 2 idle cores | DUFOMap: ms/frame wall / CPU "
           "| est. poses: mIoU / AA / ATE m |")
     print("|" + "---|" * 16)
     for r in rows:
@@ -153,7 +174,9 @@ def print_table(rows: list[dict]) -> None:
               f"| {o['miou']:.3f} | {100 * o['uncertain_share']:.2f} "
               f"| {_f(o['SA'])} / {_f(o['DA'])} / {_f(o['AA'])} / {_f(o['HA'])} "
               f"| {_f(d['SA'])} / {_f(d['DA'])} / {_f(d['AA'])} / {_f(d['HA'])} ({', '.join(map(str, d['setting']))}) "
-              f"| {o['AA'] / max(d['AA'], 1e-9):.2f} | {g['frames_per_s']:.1f} | {d['ms_per_frame']:.0f} | {est_s} |")
+              f"| {o['AA'] / max(d['AA'], 1e-9):.2f} "
+              f"| {g['frames_per_s']:.1f} / {g['cpu_ms_per_frame']:.0f} / {g['frames_per_s_2_idle_cores']:.1f} "
+              f"| {d['ms_per_frame']:.0f} / {d['cpu_ms_per_frame']:.0f} | {est_s} |")
 
 
 if __name__ == "__main__":

@@ -123,21 +123,24 @@ def main() -> None:
             q = pyr.points[layer + 1]
             calls.append((f"pool L{layer}", q, p, radius, limits[layer]))
             calls.append((f"up L{layer}", p, q, 2 * radius, 1))
-    total_ours = total_tree = 0.0
+    total_ours = total_tree = cpu_ours = cpu_tree = 0.0
     for name, q, s, radius, limit in calls:
         qd, sd = q.to(device), s.to(device)
         ql, sl = torch.tensor([len(q)], device=device), torch.tensor([len(s)], device=device)
-        t_ours, nb = best_of(lambda: radius_neighbors(qd, sd, ql, sl, radius, limit), args.repeats)
+        cpu = []
+        t_ours, nb = best_of(lambda: radius_neighbors(qd, sd, ql, sl, radius, limit), args.repeats, cpu)
         qn, sn = q.numpy(), s.numpy()
-        t_tree, idx = best_of(lambda: ckdtree_neighbors(qn, sn, radius, limit, args.threads), args.repeats)
+        t_tree, idx = best_of(lambda: ckdtree_neighbors(qn, sn, radius, limit, args.threads), args.repeats, cpu)
         same = float((nb.cpu().numpy() == idx).all(1).mean())
         total_ours, total_tree = total_ours + t_ours, total_tree + t_tree
-        if name.startswith("conv L0") or name.startswith("pool L0"):
-            print(f"radius_neighbors {name}: {len(q)} x {len(s)}, r={radius:.2f}, limit={limit}: ours "
-                  f"{t_ours * 1e3:.1f} ms | cKDTree(workers={args.threads}) {t_tree * 1e3:.1f} ms | "
-                  f"ratio {t_ours / t_tree:.2f} | identical rows {same:.4f}")
+        cpu_ours, cpu_tree = cpu_ours + cpu[0], cpu_tree + cpu[1]
+        print(f"radius_neighbors {name}: {len(q)} x {len(s)}, r={radius:.2f}, limit={limit}: ours "
+              f"{t_ours * 1e3:.1f} ms (CPU {cpu[0] * 1e3:.0f}) | cKDTree(workers={args.threads}) "
+              f"{t_tree * 1e3:.1f} ms (CPU {cpu[1] * 1e3:.0f}) | ratio {t_ours / t_tree:.2f} "
+              f"(CPU {cpu[0] / max(cpu[1], 1e-9):.2f}) | identical rows {same:.4f}")
     print(f"radius_neighbors all {len(calls)} pyramid searches: ours {total_ours * 1e3:.1f} ms | cKDTree "
-          f"{total_tree * 1e3:.1f} ms | ratio {total_ours / total_tree:.2f}")
+          f"{total_tree * 1e3:.1f} ms | ratio {total_ours / total_tree:.2f} (CPU time ratio "
+          f"{cpu_ours / cpu_tree:.2f})")
     t_pyr, _ = best_of(lambda: build_pyramid(pts.to(device), lengths.to(device), NUM_LAYERS, FIRST_DL, CONV_RADIUS,
                                              limits), args.repeats)
     print(f"build_pyramid (5 layers, {len(pts)} points): {t_pyr * 1e3:.1f} ms")

@@ -39,11 +39,15 @@ def synthetic_sogm(seed: int = 0, people: int = 12) -> np.ndarray:
     return s
 
 
-def timed(fn, repeats: int) -> tuple[float, object]:
+CPU: dict[str, float] = {}  # CPU seconds per call (all threads): steadier than wall time on a shared machine
+
+
+def timed(fn, repeats: int, name: str = "") -> tuple[float, object]:
     fn()  # warm up
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         out = fn()
+    CPU[name] = (time.process_time() - c0) / repeats
     return (time.perf_counter() - t0) / repeats, out
 
 
@@ -68,28 +72,32 @@ def main() -> None:
     goal = (h // 2 + 10, h - 1)
     cfg = PlannerConfig()
     planner = SpatiotemporalPlanner(cfg)
-    t_risk, maps = timed(lambda: compute_risk(sogm), args.repeats)
+    t_risk, maps = timed(lambda: compute_risk(sogm), args.repeats, "risk")
     blocked = binary_dilation(maps.static_occ >= 0.5, structure=disc_footprint(0.3, 0.12))
-    t_ctg, terminal = timed(lambda: cost_to_go(maps.static, goal, blocked, weight=cfg.w_static), args.repeats)
-    t_plan, path = timed(lambda: planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked), args.repeats)
-    t_astar, p2 = timed(lambda: astar_2d(maps.static, (h // 2, h // 2), goal, blocked), args.repeats)
-    t0 = time.perf_counter()
+    t_ctg, terminal = timed(lambda: cost_to_go(maps.static, goal, blocked, weight=cfg.w_static), args.repeats, "ctg")
+    t_plan, path = timed(lambda: planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked), args.repeats, "plan")
+    t_astar, p2 = timed(lambda: astar_2d(maps.static, (h // 2, h // 2), goal, blocked), args.repeats, "astar")
+    t0, c0 = time.perf_counter(), time.process_time()
     ref = heap_dijkstra(planner, maps.dynamic, terminal, maps.static, blocked=blocked)
     t_heap = time.perf_counter() - t0
+    CPU["heap"] = time.process_time() - c0
     full = t_risk + t_ctg + t_plan
 
     print(f"grid {h}x{h}x{sogm.shape[0]} (dl 0.12 m, dt 0.1 s); lattice {cfg.n_steps} steps "
           f"of {cfg.dt} s x {len(planner.moves)} moves (v_max {cfg.v_max} m/s); threads {args.threads}; "
           f"load {os.getloadavg()[0]:.2f}")
-    print(f"risk maps              {t_risk * 1e3:7.1f} ms")
-    print(f"cost-to-go (scipy)     {t_ctg * 1e3:7.1f} ms")
-    print(f"sweep planner          {t_plan * 1e3:7.1f} ms   {1 / t_plan:6.1f} Hz   cost {path.cost:.4f}")
-    print(f"heap Dijkstra (peer)   {t_heap * 1e3:7.1f} ms   {1 / t_heap:6.1f} Hz   cost {ref:.4f}   "
-          f"sweep is {t_heap / t_plan:.0f}x faster, same optimum: {abs(ref - path.cost) < 1e-3 * max(1, ref)}")
-    print(f"static 2D A* (peer)    {t_astar * 1e3:7.1f} ms   {1 / t_astar:6.1f} Hz   ({p2.expanded} expansions)")
-    print(f"full replan (risk + cost-to-go + sweep) {full * 1e3:.1f} ms = {1 / full:.1f} Hz "
-          f"(target >= 5 Hz: {'met' if 1 / full >= 5 else 'NOT met'})")
-
+    cpu_full = CPU["risk"] + CPU["ctg"] + CPU["plan"]
+    rows = [("risk maps", t_risk, CPU["risk"], ""), ("cost-to-go (scipy)", t_ctg, CPU["ctg"], ""),
+            ("sweep planner", t_plan, CPU["plan"], f"cost {path.cost:.4f}"),
+            ("heap Dijkstra (peer)", t_heap, CPU["heap"],
+             f"cost {ref:.4f}; sweep {t_heap / t_plan:.0f}x faster, same optimum: {abs(ref - path.cost) < 1e-3 * max(1, ref)}"),
+            ("static 2D A* (peer)", t_astar, CPU["astar"], f"{p2.expanded} expansions"),
+            ("full replan (risk + cost-to-go + sweep)", full, cpu_full, "")]
+    print(f"{'stage':<42}{'wall ms':>9}{'Hz':>8}{'CPU ms':>9}{'CPU Hz':>8}")
+    for name, wall, cpu, note in rows:
+        print(f"{name:<42}{wall * 1e3:9.1f}{1 / wall:8.1f}{cpu * 1e3:9.1f}{1 / cpu:8.1f}  {note}")
+    print(f"target >= 5 Hz full replanning: wall {'met' if 1 / full >= 5 else 'NOT met'} at load "
+          f"{os.getloadavg()[0]:.1f}; CPU-time rate {1 / cpu_full:.1f} Hz ({'met' if 1 / cpu_full >= 5 else 'NOT met'})")
 
 if __name__ == "__main__":
     main()

@@ -29,6 +29,8 @@ def main() -> int:
     ap.add_argument("--n-sessions", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=1, help="score every n-th frame")
+    ap.add_argument("--inputs", choices=("auto", "annotation", "gt"), default="auto",
+                    help="labels/poses of the inputs (auto: the annotation where the log has one)")
     args = ap.parse_args()
 
     from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
@@ -46,7 +48,7 @@ def main() -> int:
         log = Log(args.log)
     sids = args.sessions or log.session_ids()[-1:]
     annotated = all(source_available(log, s, "annotation") for s in sids)
-    source = "annotation" if annotated else "gt"
+    source = ("annotation" if annotated else "gt") if args.inputs == "auto" else args.inputs
     print(f"machine: {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; log {log.root}; sessions {sids}; "
           f"inputs from {source}, target gt")
 
@@ -63,7 +65,7 @@ def main() -> int:
         ds[k]
     item_ms = 1000 * (time.perf_counter() - t0) / len(range(0, len(ds), max(1, len(ds) // 20)))
     methods = {"static": StaticWorld(), "constant_velocity": ConstantVelocity()}
-    if annotated:
+    if annotated:  # the ceiling reads the annotation's own SOGMs, whatever the inputs
         methods["annotation_ceiling"] = FutureSOGM(source="annotation")
     res = evaluate(methods, ds, progress=False, indices=range(0, len(ds), args.every))
     print(f"labels (gt): {label_ms:.0f} ms/frame; sample: {item_ms:.0f} ms/frame; "

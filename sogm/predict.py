@@ -160,7 +160,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", help="a run folder written by `sogm train`")
     p.add_argument("log", help="the log holding the frames")
     p.add_argument("--session", required=True, help="session id")
-    p.add_argument("--frame", type=int, required=True, help="index of the current frame (the two before it are used too)")
+    p.add_argument("--frame", type=int, required=True,
+                   help="index of the current frame (the two before it are used too)")
     p.add_argument("--out", help="write probabilities (41, 3, H, W) float16 and the latency to this .npz")
     p.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
     p.add_argument("--checkpoint", default="best", choices=("best", "last"))

@@ -17,7 +17,9 @@ import json
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -202,6 +204,29 @@ def to_device(batch: dict, device: torch.device) -> dict:
 
 
 # ---- the loop ------------------------------------------------------------------------------------------------
+class StopFlag:
+    """SIGINT / SIGTERM set a flag instead of raising, so training stops between steps with a consistent
+    checkpoint (weights, optimiser and step counter of the same step) that --resume continues exactly."""
+
+    def __init__(self):
+        self.set = False
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.set:  # a second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.set = True
+        print("\nsogm train: stopping after this step (again to abort)", file=sys.stderr)
+
+    def restore(self) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        self._old = {}
+
+
 def amp_settings(device: torch.device, enabled: bool) -> tuple[bool, torch.dtype]:
     """(use autocast, dtype) - bf16 where the GPU has it (no loss scaling needed), else fp16 with a scaler."""
     if device.type != "cuda" or not enabled:
@@ -382,6 +407,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     metrics_log = MetricsLog(run, d.main, global_step if resume else None)
     deadline = time.monotonic() + 60 * max_minutes if max_minutes else None
     stopped = "finished"
+    interrupt = StopFlag()
 
     def checkpoint(name: str = "last.pt") -> None:
         rngs = [None] * d.world_size
@@ -404,59 +430,70 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     t0 = time.monotonic()
     if max_steps is not None and global_step >= max_steps:
         stopped = "max_steps"
-    while epoch < t.epochs and stopped == "finished":
-        sampler.set_epoch(epoch, step_in_epoch * t.batch_size)
-        train_ds.set_epoch(epoch)  # augmentations are drawn from (seed, epoch, index)
-        loader = DataLoader(train_ds, batch_size=t.batch_size, sampler=sampler, collate_fn=collate,
-                            num_workers=workers, drop_last=True,
-                            generator=torch.Generator().manual_seed(seed * 7919 + epoch))
-        bar = tqdm(loader, total=t.steps_per_epoch, initial=step_in_epoch, desc=f"epoch {epoch + 1}/{t.epochs}",
-                   disable=not (progress and d.main), leave=False, dynamic_ncols=True)
-        for batch in bar:
-            batch = to_device(batch, dev)
-            terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, global_step, d.rank, dev))
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(terms["total"]).backward()
-            scaler.unscale_(optimizer)
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
-            scaler.step(optimizer)
-            scaler.update()
-            global_step += 1
-            step_in_epoch += 1
-            if not torch.isfinite(terms["total"]):
-                raise SogmError(f"loss is not finite at step {global_step}; lower the learning rate", run)
-            bar.set_postfix(loss=f"{terms['total'].item():.3f}")
-            if global_step % t.log_every == 0 or step_in_epoch == t.steps_per_epoch:
-                metrics_log.log(global_step, epoch, {**{f"train/{k}": terms[k].item() for k in LOSS_KEYS},
-                                                     "train/grad_norm": float(grad_norm),
-                                                     "train/lr": optimizer.param_groups[0]["lr"],
-                                                     "time_s": elapsed_before + time.monotonic() - t0})
-            out_of_time = deadline is not None and time.monotonic() > deadline
-            if d.enabled:  # every rank must stop at the same step
-                out_of_time = bool(all_reduce_sum(torch.tensor([float(out_of_time)], device=dev), d).item())
-            if (max_steps is not None and global_step >= max_steps) or out_of_time:
-                stopped = "max_steps" if not out_of_time else "max_minutes"
+    try:
+        while epoch < t.epochs and stopped == "finished":
+            sampler.set_epoch(epoch, step_in_epoch * t.batch_size)
+            train_ds.set_epoch(epoch)  # augmentations are drawn from (seed, epoch, index)
+            loader = DataLoader(train_ds, batch_size=t.batch_size, sampler=sampler, collate_fn=collate,
+                                num_workers=workers, drop_last=True,
+                                generator=torch.Generator().manual_seed(seed * 7919 + epoch))
+            bar = tqdm(loader, total=t.steps_per_epoch, initial=step_in_epoch,
+                       desc=f"epoch {epoch + 1}/{t.epochs}", disable=not (progress and d.main), leave=False,
+                       dynamic_ncols=True)
+            for batch in bar:
+                batch = to_device(batch, dev)
+                terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, global_step, d.rank, dev))
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(terms["total"]).backward()
+                scaler.unscale_(optimizer)
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
+                scaler.step(optimizer)
+                scaler.update()
+                global_step += 1
+                step_in_epoch += 1
+                if not torch.isfinite(terms["total"]):
+                    raise SogmError(f"loss is not finite at step {global_step}; lower the learning rate", run)
+                bar.set_postfix(loss=f"{terms['total'].item():.3f}")
+                if global_step % t.log_every == 0 or step_in_epoch == t.steps_per_epoch:
+                    metrics_log.log(global_step, epoch, {**{f"train/{k}": terms[k].item() for k in LOSS_KEYS},
+                                                         "train/grad_norm": float(grad_norm),
+                                                         "train/lr": optimizer.param_groups[0]["lr"],
+                                                         "time_s": elapsed_before + time.monotonic() - t0})
+                # 1: out of time, 2: interrupted (Ctrl-C / SIGTERM), summed over ranks so that all stop at this step
+                late = deadline is not None and time.monotonic() > deadline
+                flags = torch.tensor([float(late), float(interrupt.set)])
+                if d.enabled:
+                    flags = all_reduce_sum(flags.to(dev), d).cpu()
+                if flags[1] > 0:
+                    stopped = "interrupted"
+                elif flags[0] > 0:
+                    stopped = "max_minutes"
+                elif max_steps is not None and global_step >= max_steps:
+                    stopped = "max_steps"
+                if stopped != "finished":
+                    break
+            bar.close()
+            if stopped != "finished" and step_in_epoch < t.steps_per_epoch:
+                checkpoint()  # mid-epoch: resume picks up at step_in_epoch
                 break
-        bar.close()
-        if stopped != "finished" and step_in_epoch < t.steps_per_epoch:
-            checkpoint()  # mid-epoch: resume picks up at step_in_epoch
-            break
-        values = {"time_s": elapsed_before + time.monotonic() - t0}
-        if val_ds is not None:
-            values.update(validate(model, loss_fn, val_ds, collate, config, d, dev, amp, seed))
-        scheduler.step()
-        epoch, step_in_epoch = epoch + 1, 0
-        metrics_log.log(global_step, epoch, values)
-        score = values.get("val/total", math.inf)
-        if score < best:
-            best = score
-            checkpoint("best.pt")
-        checkpoint()
-        if d.main:
-            shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items() if k.startswith("val/") and
-                              ("total" in k or "ap" in k))
-            print(f"epoch {epoch}/{t.epochs} step {global_step}: {shown or 'no validation sessions'}",
-                  file=sys.stderr)
+            values = {"time_s": elapsed_before + time.monotonic() - t0}
+            if val_ds is not None:
+                values.update(validate(model, loss_fn, val_ds, collate, config, d, dev, amp, seed))
+            scheduler.step()
+            epoch, step_in_epoch = epoch + 1, 0
+            metrics_log.log(global_step, epoch, values)
+            score = values.get("val/total", math.inf)
+            if score < best:
+                best = score
+                checkpoint("best.pt")
+            checkpoint()
+            if d.main:
+                shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items() if k.startswith("val/") and
+                                  ("total" in k or "ap" in k))
+                print(f"epoch {epoch}/{t.epochs} step {global_step}: {shown or 'no validation sessions'}",
+                      file=sys.stderr)
+    finally:
+        interrupt.restore()
     metrics_log.close()
     summary = {"run": str(run), "stopped": stopped, "epoch": epoch, "global_step": global_step,
                "best_val_total": best, "minutes": (elapsed_before + time.monotonic() - t0) / 60,

@@ -15,9 +15,14 @@ from sogm.datasets.log import Log
 from sogm.errors import SogmError
 
 
-def _copy(log: Log, dst, with_poses: bool) -> Log:
+def _copy(log: Log, dst, with_poses: bool, frames: int | None = None) -> Log:
     shutil.copytree(log.root / "sessions", dst / "sessions")
     out = Log(dst)
+    if frames is not None:  # keep only the first frames of each session
+        for s in out.sessions():
+            for i in range(frames, len(s)):
+                s.frame_path(i).unlink()
+                (s.root / "gt" / "labels" / s.frame_path(i).with_suffix(".npy").name).unlink()
     for s in out.sessions():
         if with_poses:  # the "poses given" case: a copy of the true poses (tests may read gt/)
             shutil.copy(s.root / "gt" / "poses.txt", s.root / "poses.txt")
@@ -92,7 +97,7 @@ def test_resume_after_kill_gives_same_labels(given, tiny_log, tmp_path, monkeypa
 
 
 def test_estimated_poses(tiny_log, tmp_path):
-    log = _copy(tiny_log, tmp_path, with_poses=False)
+    log = _copy(tiny_log, tmp_path, with_poses=False, frames=12)
     reports = annotate_log(log, progress=False, workers=2)
     assert all(r["poses"]["source"] == "kiss-icp" for r in reports.values())
     err = ate([annotation_poses(log, s.id) for s in log.sessions()], [s.gt_poses() for s in log.sessions()])

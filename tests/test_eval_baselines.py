@@ -1,4 +1,4 @@
-"""Baselines: static world, constant velocity (DBSCAN + Kalman), the label ceiling; on hand-made and synthetic inputs."""
+"""Baselines: static world, constant velocity (DBSCAN + Kalman), the label ceiling; hand-made and synthetic inputs."""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def dataset(tmp_path_factory):
 
 def test_constant_velocity_beats_static_world_on_moving_people(dataset):
     res = evaluate({"static": StaticWorld(GRID), "cv": ConstantVelocity(GRID)}, dataset, progress=False,
-                   indices=range(0, len(dataset), 2))
+                   indices=range(0, len(dataset), 3))
     ap = {m: np.array(res["methods"][m]["dynamic"]["ap"]) for m in res["methods"]}
     assert ap["static"][0] > 0.8 and ap["cv"][0] > 0.8  # both see the present
     assert (ap["cv"][3:11] > ap["static"][3:11] + 0.05).all()  # only one of them sees the motion

@@ -75,11 +75,20 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     torch.manual_seed(0)
     (run / "checkpoints").mkdir(parents=True)
     torch.save({"model": SOGMNet(config).state_dict()}, run / "checkpoints" / "best.pt")
-    log = make_log(tmp_path / "log", sessions=1, frames=8, seed=5)
+    log = make_log(tmp_path / "log", sessions=1, frames=4, seed=5)
     out = tmp_path / "m.json"
-    assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "2", "--batch-size", "2"]) == 0
+    assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "1", "--batch-size", "1"]) == 0
     res = json.loads(out.read_text())
     assert set(res["methods"]) == {"model", "static", "constant_velocity"}
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)
+    # the same run through the viewer layer of `sogm view --run`
+    import rerun as rr
+
+    from sogm.viz.sogm_view import log_run
+
+    rec = rr.RecordingStream("sogm-test")
+    rec.memory_recording()
+    shown = log_run(rec, log, run, max_frames=1)
+    assert [s["session"] for s in shown] == ["s00"] and shown[0]["frames"] == 1

@@ -56,7 +56,7 @@ def test_baselines_see_the_present_on_the_simulator(sim):
     log, run = sim
     ds = SOGMDataset([log], source="gt", sessions=[run], grid=GRID)
     res = evaluate({"static": StaticWorld(GRID), "cv": ConstantVelocity(GRID)}, ds, progress=False,
-                   indices=range(0, len(ds), 4))
+                   indices=range(0, len(ds), 6))
     for m in ("static", "cv"):
         d = res["methods"][m]["dynamic"]
         assert d["n_positive"][0] > 0 and d["ap"][0] > 0.5

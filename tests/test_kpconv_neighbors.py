@@ -101,3 +101,27 @@ def test_bad_input_raises(kwargs):
     args.update(kwargs)
     with pytest.raises(SogmError):
         radius_neighbors(**args)
+
+
+def test_nearest_only_matches_brute_force():
+    gen = torch.Generator().manual_seed(8)
+    supports = torch.rand(300, 3, generator=gen)
+    queries = torch.rand(400, 3, generator=gen) * 1.3
+    q_lengths, s_lengths = torch.tensor([150, 250]), torch.tensor([120, 180])
+    got = radius_neighbors(queries, supports, q_lengths, s_lengths, 0.1, 1)
+    assert torch.equal(got, brute_force(queries, supports, q_lengths, s_lengths, 0.1, 1))
+    assert (got == 300).any() and (got < 300).any()
+
+
+@pytest.mark.parametrize("limit", [4, 1])
+def test_exact_ties_are_ordered_by_index_like_a_stable_brute_force(limit):
+    # Lattice supports and queries at cell centres / edge midpoints: many exactly equal distances.
+    axis = torch.arange(6, dtype=torch.float32) * 0.25
+    supports = torch.cartesian_prod(axis, axis, axis)
+    supports = supports[torch.randperm(len(supports), generator=torch.Generator().manual_seed(9))]
+    queries = torch.cartesian_prod(axis[:-1] + 0.125, axis[:-1] + 0.125, axis[:-1])
+    q_lengths, s_lengths = torch.tensor([len(queries)]), torch.tensor([len(supports)])
+    got = radius_neighbors(queries, supports, q_lengths, s_lengths, 0.3, limit)
+    assert torch.equal(got, brute_force(queries, supports, q_lengths, s_lengths, 0.3, limit))
+    sym = radius_neighbors(supports, supports, s_lengths, s_lengths, 0.3, 7)
+    assert torch.equal(sym, brute_force(supports, supports, s_lengths, s_lengths, 0.3, 7))

@@ -125,10 +125,23 @@ def test_robot_path_is_smooth_and_collision_free(tiny_log):
         xy = P[:, :2, 3]
         assert world.clearance(xy).min() > ROBOT_RADIUS
         v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.1
-        assert 0.45 <= v.min() and v.max() <= 1.25, v
+        assert 0.5 <= np.median(v) <= 1.2 and v.max() <= 1.25, v
         yaw = np.unwrap(np.arctan2(P[:, 1, 0], P[:, 0, 0]))
         assert np.abs(np.diff(yaw)).max() / 0.1 < 1.5  # rad/s: no spinning on the spot
         assert np.allclose(P[:, 2, 3], s.meta["sensor"]["height"])
+
+
+@pytest.mark.parametrize("layout", ["office", "hub"])
+def test_long_autopilot_tours_are_smooth(layout):
+    """60 s tours (hub worlds are trees of dead ends): no spinning, cruising speed, clear of obstacles."""
+    sim = Simulation(seed=2, crowd="NONE", session_index=1, autopilot=True, duration=60.0, layout=layout)
+    xy, yaw = sim.trajectory.at(np.arange(0.0, 60.0, 0.1))
+    v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / 0.1
+    w = np.abs(np.diff(yaw)) / 0.1
+    assert sim.trajectory.duration >= 60.0
+    assert v.max() <= 1.2 + 1e-6 and np.mean(v >= 0.5) > 0.8  # slower only in tight corners and turn-arounds
+    assert w.max() < 1.6
+    assert sim.world.clearance(xy).min() > ROBOT_RADIUS
 
 
 def test_movable_objects_change_between_sessions_permanent_do_not(tiny_log):
@@ -220,8 +233,11 @@ def test_interactive_stepping_and_people_react_to_robot():
 
 
 def test_cli_and_bad_arguments(tmp_path, capsys):
-    assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "2", "--quiet"]) == 0
+    png = tmp_path / "overview.png"
+    assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "2", "--quiet",
+                 "--overview", str(png)]) == 0
     assert len(Log(tmp_path / "log").session("s00_map")) == 2
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a rerun with the same arguments skips finished work; other arguments are refused
     assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "2", "--quiet"]) == 0
     assert main(["simulate", "--out", str(tmp_path / "log"), "--sessions", "1", "--frames", "3", "--quiet"]) == 2

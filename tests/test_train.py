@@ -12,7 +12,7 @@ from synthetic_sogm_log import make_log
 
 from sogm.config import GridConfig
 from sogm.errors import SogmError
-from sogm.train import WeightedEpochSampler, train
+from sogm.train import StopFlag, WeightedEpochSampler, train
 from sogm.unet2d.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
 from sogm.unet2d.validation import StreamingSOGMMetrics
 
@@ -126,3 +126,17 @@ def test_train_rejects_bad_input(log, tmp_path):
         train([log.root], tmp_path / "x", tiny_config(), source="gt", val_sessions=["nosuch"], progress=False)
     with pytest.raises(SogmError, match="config.json"):
         train([log.root], tmp_path / "y", source="gt", resume=True, progress=False)
+
+
+def test_stop_flag_turns_ctrl_c_into_a_clean_stop():
+    import os
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    flag = StopFlag()
+    os.kill(os.getpid(), signal.SIGINT)  # first Ctrl-C: finish the step, checkpoint, stop
+    assert flag.set
+    with pytest.raises(KeyboardInterrupt):  # second: abort now
+        os.kill(os.getpid(), signal.SIGINT)
+    flag.restore()
+    assert signal.getsignal(signal.SIGINT) is before

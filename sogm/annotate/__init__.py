@@ -1,7 +1,25 @@
-"""Self-supervised annotation of lidar logs by ray tracing free space (FACTS.md section 1).
+"""Self-supervised annotation of lidar logs by ray tracing free space (FACTS.md section 1, improved).
 
     annotate_log(log_or_path, workers=1, session=None, progress=True) -> {session id: report}
-    sogm.annotate.output: annotation_labels, annotation_poses, is_annotated
+    sogm.annotate.output: annotation_labels, annotation_poses, is_annotated, read_report
+
+Labels (sogm.labels.Label): 0 uncertain, 1 ground, 2 permanent, 3 movable, 4 dynamic.
+
+Stages (sogm.annotate.pipeline), each reading back what the previous one wrote, so reruns resume:
+1. poses: poses.txt as given, else kiss-icp per session (odometry.py) and a coarse yaw search + ICP
+   that aligns each run to the mapping session (align.py);
+2. per session, every frame deskewed into the world and accumulated into 0.1 m voxels; a ground height
+   grid (ground.py); every non-ground voxel observed in (every other) frame's polar range image
+   (raytrace.py): free / occupied counts (occupancy.py);
+3. the permanent map: every session's static voxels minus those any session saw free; low, small,
+   free-standing objects whose top was seen (space above them seen free) are furniture (classify.py);
+4. labels per point: ground by height, permanent near the map, dynamic where the session saw the voxel
+   free in >= 5 % of its observations, movable where static, then a neighbourhood vote (morphology.py).
+
+Differences from the original, on purpose: the margin grows with incidence angle (no hard grazing cut
+alone), queries off every ring's beam cone are not observed (floors and ceilings between widely spaced
+rings), the permanent map takes static structure from every session (not only the mapping session, whose
+coverage may be partial), and a furniture prior (config.furniture_prior) labels unmoved furniture movable.
 """
 
 from sogm.annotate.output import annotation_labels, annotation_poses, is_annotated

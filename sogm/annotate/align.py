@@ -37,7 +37,7 @@ def _rz(yaw: float) -> np.ndarray:
 
 
 def align_to_map(source: np.ndarray, source_start: np.ndarray, target: np.ndarray, target_positions: np.ndarray,
-                 voxel: float = 0.2, yaw_step_deg: float = 15.0, n_refine: int = 8,
+                 voxel: float = 0.2, yaw_step_deg: float = 15.0, n_refine: int = 4,
                  spacing: float = 1.0) -> tuple[np.ndarray, float]:
     """Transform T (4, 4) mapping source (odometry frame) points (N, 3) onto target (world) points (M, 3).
 

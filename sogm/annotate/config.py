@@ -11,7 +11,7 @@ class AnnotateConfig:
     voxel: float = 0.1  # m, cell of the session occupancy statistics
     # --- ray tracing (per frame, polar range image) --------------------------------------------
     margin_abs: float = 0.12  # m, range noise + voxel centroid spread, cleared space stops this short of a hit
-    margin_est_poses: float = 0.08  # m, added to margin_abs when the poses were estimated (alignment error)
+    margin_est_poses: float = 0.12  # m, added to margin_abs when the poses were estimated (odometry error)
     margin_bins: float = 2.0  # angular margin in azimuth bins (beam width, bin quantisation), times the range
     grazing_deg: float = 75.0  # surfaces seen at a larger incidence angle are never cleared
     min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from dataclasses import replace
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
@@ -32,12 +33,36 @@ MAP_VERSION = 1
 
 
 # ---- helpers -------------------------------------------------------------------------------------
-def _pmap(fn, jobs: list[tuple], workers: int) -> list:
-    """fn(*job) for every job, in `workers` processes when > 1 (spawned: safe with open3d/torch)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(*j) for j in jobs]
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn")) as ex:
-        return list(ex.map(fn, *zip(*jobs)))
+class _Workers:
+    """One pool of spawned processes (safe with open3d/torch) shared by every stage of a run: each
+    process pays its imports once. workers <= 1 runs everything in this process."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self._pool = None
+
+    def map(self, fn, jobs: list[tuple]) -> list:
+        if self.n <= 1 or len(jobs) <= 1:
+            return [fn(*j) for j in jobs]
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(self.n, mp_context=get_context("spawn"))
+        return list(self._pool.map(fn, *zip(*jobs)))
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None
+
+
+def _pmap(fn, jobs: list[tuple], workers) -> list:
+    """fn(*job) for every job, on a _Workers pool (or an int: that many processes, for one stage)."""
+    if isinstance(workers, _Workers):
+        return workers.map(fn, jobs)
+    w = _Workers(workers)
+    try:
+        return w.map(fn, jobs)
+    finally:
+        w.close()
 
 
 def _poses_info(log: Log, sid: str) -> dict:
@@ -45,8 +70,11 @@ def _poses_info(log: Log, sid: str) -> dict:
     return json.loads(p.read_text()) if p.exists() else {}
 
 
-def _margin(cfg: AnnotateConfig, info: dict) -> float:
-    return cfg.margin_abs + (cfg.margin_est_poses if info.get("source") != "given" else 0.0)
+def _session_cfg(cfg: AnnotateConfig, info: dict) -> AnnotateConfig:
+    """Estimated poses carry centimetres of error: wider ray-tracing margins."""
+    if info.get("source") == "given":
+        return cfg
+    return replace(cfg, margin_abs=cfg.margin_abs + cfg.margin_est_poses)
 
 
 def save_npz(path, **arrays) -> None:
@@ -87,7 +115,7 @@ def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tupl
     return poses, time.perf_counter() - t0
 
 
-def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 60) -> np.ndarray:
+def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 30) -> np.ndarray:
     from sogm.annotate.frames import world_points
 
     s = log.session(sid)
@@ -95,7 +123,7 @@ def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 60) 
     return np.vstack([world_points(s.read_frame(i), poses[i], None) for i in idx])
 
 
-def ensure_poses(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> None:
+def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None:
     """annotation/<sid>/poses.txt for every session: given poses as they are, else kiss-icp + alignment."""
     sids = log.session_ids()
     map_sid = log.map_session().id
@@ -138,7 +166,8 @@ def _trace_job(root: str, sid: str, cfg: AnnotateConfig, progress: bool) -> None
     if _load_trace(log, sid) is not None:
         return
     src = FrameSource(log.session(sid), out.annotation_poses(log, sid))
-    _save_trace(log, sid, trace_session(src, cfg, _margin(cfg, _poses_info(log, sid)), progress))
+    scfg = _session_cfg(cfg, _poses_info(log, sid))
+    _save_trace(log, sid, trace_session(src, scfg, scfg.margin_abs, progress))
 
 
 def _cross_job(root: str, sid: str, cfg: AnnotateConfig, cand: dict, progress: bool) -> None:
@@ -163,7 +192,8 @@ def _cross_job(root: str, sid: str, cfg: AnnotateConfig, cand: dict, progress: b
     f, o = np.zeros(0, np.int32), np.zeros(0, np.int32)
     if len(pts):
         src = FrameSource(log.session(sid), out.annotation_poses(log, sid))
-        f, o = observe(src, tr.sensor, pts, nrm, cfg, _margin(cfg, _poses_info(log, sid)), progress, "map check")
+        scfg = _session_cfg(cfg, _poses_info(log, sid))
+        f, o = observe(src, tr.sensor, pts, nrm, scfg, scfg.margin_abs, progress, "map check")
     free[novel], occ[novel] = f[:len(novel)], o[:len(novel)]
     save_npz(path, keys=cand["keys"], free=free, occ=occ, probes=probes, probe_free=f[len(novel):],
              probe_occ=o[len(novel):], seconds=np.array(time.perf_counter() - t0))
@@ -174,7 +204,7 @@ def _map_meta(log: Log, cfg: AnnotateConfig) -> dict:
             "config": cfg.to_dict()}
 
 
-def ensure_map(log: Log, cfg: AnnotateConfig, workers: int, progress: bool) -> None:
+def ensure_map(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None:
     """The permanent map: every session's static voxels (the mapping session's first), minus every
     voxel that any session saw free. Objects moved between sessions leave it; structure stays."""
     mdir = out.map_dir(log)
@@ -289,11 +319,12 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
     single = len(log.session_ids()) == 1
     vlab, vscore = _voxel_labels(tr, m["permanent_keys"], cfg, single)
     static_label = Label.PERMANENT if single else Label.MOVABLE
+    scfg = _session_cfg(cfg, info)
     src = FrameSource(session, poses, budget_mb=0)
     counts = np.zeros(len(Label), np.int64)
     for i in tqdm(range(len(session)), desc=f"labels {sid}", disable=not progress, leave=False):
         f, pw = src.get(i)
-        lab = label_frame(f, pw, tr, vlab, vscore, cfg, static_label)
+        lab = label_frame(f, pw, tr, vlab, vscore, scfg, static_label)
         counts += np.bincount(lab, minlength=len(Label))
         save_npy(out.labels_path(log, sid, f.stamp), lab)
     t_lab = time.perf_counter() - t0
@@ -351,9 +382,13 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
     todo = [s for s in targets if not out.is_annotated(log, s)]
     if todo:
         t0 = time.perf_counter()
-        ensure_poses(log, cfg, workers, progress)
-        ensure_map(log, cfg, workers, progress)
-        _pmap(label_session, [(str(log.root), s, cfg, progress) for s in todo], workers)
+        pool = _Workers(workers)
+        try:
+            ensure_poses(log, cfg, pool, progress)
+            ensure_map(log, cfg, pool, progress)
+            pool.map(label_session, [(str(log.root), s, cfg, progress) for s in todo])
+        finally:
+            pool.close()
         if progress:
             print(f"annotated {len(todo)} session(s) of {log.root} in {time.perf_counter() - t0:.1f} s "
                   f"-> {log.annotation_dir}")

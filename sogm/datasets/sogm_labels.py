@@ -252,16 +252,16 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     out = cache_dir(log, session_id, source)
     want = _params_dict(grid, params, source, n, source_fingerprint(log, session_id, source))
     params_file = out / "params.json"
+    have = None
     if params_file.exists():
         try:
             have = json.loads(params_file.read_text())
         except json.JSONDecodeError:
-            have = None
-        if force or have != want:
+            pass
+    if force or have != want:
+        if out.exists():
             shutil.rmtree(out)
-    elif out.exists() and force:
-        shutil.rmtree(out)
-    write_json(params_file, want)
+        write_json(params_file, want)  # written once: concurrent readers of a finished cache never see a rewrite
     todo = [i for i in range(n) if not _frame_file(log, session_id, source, i).exists()]
     if not todo:
         return out

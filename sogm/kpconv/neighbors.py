@@ -10,6 +10,7 @@ then ordered by one sort on an exact integer key (query rank, float bits of the 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from sogm.errors import SogmError
@@ -25,6 +26,15 @@ def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> No
         raise SogmError(f"{name} lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
     if int(lengths.sum()) != points.shape[0]:
         raise SogmError(f"{name} lengths sum to {int(lengths.sum())} but there are {points.shape[0]} points")
+
+
+def argsort_keys(keys: torch.Tensor, stable: bool = False) -> torch.Tensor:
+    """argsort of a 1-D integer tensor. On the CPU through numpy, whose int64 sort is ~4x faster than
+    torch's (measured on 0.5 M pair keys); on other devices torch.argsort."""
+    if keys.device.type == "cpu":
+        order = np.argsort(keys.numpy(), kind="stable" if stable else "quicksort")
+        return torch.from_numpy(order.astype(np.int64, copy=False))
+    return torch.argsort(keys, stable=stable)
 
 
 def batch_index(lengths: torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
@@ -61,6 +71,27 @@ def _chunks(per_item: torch.Tensor, budget: int) -> list[tuple[int, int]]:
     return spans
 
 
+def _break_ties_by_index(key: torch.Tensor, value: torch.Tensor, n: int) -> torch.Tensor:
+    """Within runs of equal sorted keys (exactly equal distances, e.g. a barycentre between two points),
+    order the values (support indices) increasingly, as a stable brute-force sort would. Ties are rare,
+    so only the tied entries are re-sorted."""
+    same = key[1:] == key[:-1]
+    if not bool(same.any()):
+        return value
+    tied = torch.zeros(len(key), dtype=torch.bool, device=key.device)
+    tied[1:] |= same
+    tied[:-1] |= same
+    pos = torch.nonzero(tied).squeeze(1)
+    run_start = tied.clone()
+    run_start[1:] &= ~same
+    run = torch.cumsum(run_start.long(), 0).index_select(0, pos)  # run id of every tied entry
+    tied_values = value.index_select(0, pos)
+    order = argsort_keys(run * (n + 1) + tied_values)  # runs are contiguous, so entries stay in their run
+    value = value.clone()
+    value[pos] = tied_values.index_select(0, order)
+    return value
+
+
 @torch.no_grad()
 def radius_neighbors(
     queries: torch.Tensor,
@@ -73,8 +104,8 @@ def radius_neighbors(
     """Neighbours of each query among the supports of the same batch element, nearer than `radius` (strict).
 
     queries (M, 3), supports (N, 3) float; q_lengths, s_lengths (B,) long.
-    Returns (M, limit) long: support indices sorted by increasing distance (equal distances: by cell, then
-    index), the nearest `limit` kept, the rest padded with the shadow index N. limit=None keeps all
+    Returns (M, limit) long: support indices sorted by increasing distance (equal distances: smaller index
+    first), the nearest `limit` kept, the rest padded with the shadow index N. limit=None keeps all
     (the width is then the largest count).
     """
     _check_stacked(queries, q_lengths, "queries")
@@ -85,11 +116,39 @@ def radius_neighbors(
         raise SogmError(f"radius must be positive, got {radius}")
     if limit is not None and limit < 1:
         raise SogmError(f"limit must be >= 1 or None, got {limit}")
+    if queries.shape[0] == 0 or supports.shape[0] == 0:
+        return torch.full((queries.shape[0], limit or 0), supports.shape[0], dtype=torch.long, device=queries.device)
+    supports = supports.to(queries.dtype)
+    if limit == 1:
+        return _nearest(queries, supports, q_lengths, s_lengths, radius)
+    return _search(queries, supports, q_lengths, s_lengths, radius, limit)
+
+
+# Nearest-only searches try these fractions of the radius in turn: a hit within a smaller radius is already the
+# nearest, and a small radius means small cells and few candidates (most queries stop at the first step).
+_NEAREST_STEPS = (0.25, 0.5, 1.0)
+
+
+def _nearest(queries, supports, q_lengths, s_lengths, radius) -> torch.Tensor:
+    n = supports.shape[0]
+    out = torch.full((queries.shape[0], 1), n, dtype=torch.long, device=queries.device)
+    todo = torch.arange(queries.shape[0], device=queries.device)
+    q_batch = batch_index(q_lengths, queries.device)
+    for fraction in _NEAREST_STEPS:
+        sub_lengths = torch.bincount(q_batch.index_select(0, todo), minlength=len(q_lengths))
+        found = _search(queries.index_select(0, todo), supports, sub_lengths, s_lengths, radius * fraction, 1)[:, 0]
+        hit = found < n
+        out[todo[hit], 0] = found[hit]
+        todo = todo[~hit]
+        if len(todo) == 0:
+            break
+    return out
+
+
+def _search(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Tensor:
+    """radius_neighbors on validated, non-empty input."""
     device = queries.device
     m, n = queries.shape[0], supports.shape[0]
-    if m == 0 or n == 0:
-        return torch.full((m, limit or 0), n, dtype=torch.long, device=device)
-    supports = supports.to(queries.dtype)
     # Queries = supports (conv neighbours): test each pair of distinct cells once and mirror the hits.
     symmetric = queries is supports or (m == n and torch.equal(q_lengths.cpu(), s_lengths.cpu())
                                         and torch.equal(queries, supports))
@@ -106,13 +165,15 @@ def radius_neighbors(
     q_key = _cell_keys(queries, q_batch, lo, radius, dims)
 
     # Bucket supports by cell: sorted copy of their coordinates, one (start, count) per occupied cell.
-    s_key, s_order = torch.sort(s_key, stable=True)
+    s_order = argsort_keys(s_key, stable=True)
+    s_key = s_key.index_select(0, s_order)
     s_xyz = supports[s_order].T.contiguous()  # (3, N) so each coordinate gathers as a fast 1-D index_select
     cell_key, cell_count = torch.unique_consecutive(s_key, return_counts=True)
     cell_start = torch.cumsum(cell_count, 0) - cell_count
 
     # Group queries by cell; each occupied query cell gathers its 27 neighbouring cells once.
-    q_key, q_order = torch.sort(q_key, stable=True)
+    q_order = argsort_keys(q_key, stable=True)
+    q_key = q_key.index_select(0, q_order)
     q_xyz = queries[q_order].T.contiguous()
     qcell_key, qcell_inverse, qcell_count = torch.unique_consecutive(q_key, return_inverse=True, return_counts=True)
     d = torch.arange(-1, 2, device=device)
@@ -150,18 +211,30 @@ def radius_neighbors(
         pair_q, pair_s = torch.cat([pair_q, pair_s.index_select(0, cross)]), torch.cat([pair_s, pair_q.index_select(0, cross)])
         d2 = torch.cat([d2, d2.index_select(0, cross)])
 
-    # Sort pairs by (query rank, distance) with one exact integer key: non-negative float32 bits are monotone.
-    dist_bits = d2.float().view(torch.int32).long()
-    order = torch.argsort((pair_q << 31) | dist_bits)
-    pair_q, pair_s = pair_q.index_select(0, order), pair_s.index_select(0, order)
+    dist_bits = d2.float().view(torch.int32).long()  # non-negative float32 bits are monotone in the value
+    if limit == 1:  # nearest only (upsampling): a segmented min of (distance, support) keys, no sort
+        best = torch.full((m,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
+        best.scatter_reduce_(0, pair_q, (dist_bits << 32) | s_order.index_select(0, pair_s), reduce="amin")
+        found = best != torch.iinfo(torch.long).max
+        out_sorted = torch.where(found, best & 0xFFFFFFFF, torch.full_like(best, n))
+        out = torch.empty((m, 1), dtype=torch.long, device=device)
+        out[q_order, 0] = out_sorted
+        return out
+
+    # Sort pairs by (query rank, distance) with one exact integer key.
+    key = (pair_q << 31) | dist_bits
+    order = argsort_keys(key)
+    key, pair_q = key.index_select(0, order), pair_q.index_select(0, order)
+    pair_s = s_order.index_select(0, pair_s.index_select(0, order))  # now original support indices
+    pair_s = _break_ties_by_index(key, pair_s, n)
     count = torch.bincount(pair_q, minlength=m)
     width = int(count.max()) if limit is None else limit
-    rank = torch.arange(len(pair_q), device=device) - (torch.cumsum(count, 0) - count)[pair_q]
+    rank = torch.arange(len(pair_q), device=device) - (torch.cumsum(count, 0) - count).index_select(0, pair_q)
     kept = rank < width
     kept = torch.nonzero(kept).squeeze(1)
     flat = pair_q.index_select(0, kept).mul_(width).add_(rank.index_select(0, kept))
     out_sorted = torch.full((m * width,), n, dtype=torch.long, device=device)
-    out_sorted.scatter_(0, flat, s_order.index_select(0, pair_s.index_select(0, kept)))
+    out_sorted.scatter_(0, flat, pair_s.index_select(0, kept))
     out = torch.empty((m, width), dtype=torch.long, device=device)
     out[q_order] = out_sorted.view(m, width)  # rows back to the callers' query order
     return out

@@ -18,6 +18,7 @@ from torch import nn
 
 from sogm.errors import SogmError
 from sogm.kpconv.kernel_dispositions import kernel_points
+from sogm.kpconv.neighbors import argsort_keys
 
 INFLUENCES = ("linear", "gaussian")
 _FAR = 1e6  # where the shadow support sits: outside every kernel point's reach
@@ -71,7 +72,7 @@ class _SparseAggregate(torch.autograd.Function):
     def backward(ctx, grad):
         col, val, crow = ctx.saved_tensors
         row = torch.repeat_interleave(crow.diff(), output_size=len(col))
-        order = torch.argsort(col, stable=True)
+        order = argsort_keys(col, stable=True)
         t_crow = _crow_from_sorted_rows(col, ctx.num_cols)
         s_t = torch.sparse_csr_tensor(t_crow, row.index_select(0, order), val.index_select(0, order),
                                       (ctx.num_cols, ctx.num_rows), check_invariants=False)

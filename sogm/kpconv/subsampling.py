@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from sogm.errors import SogmError
-from sogm.kpconv.neighbors import batch_index
+from sogm.kpconv.neighbors import argsort_keys, batch_index
 
 
 @torch.no_grad()
@@ -50,7 +50,10 @@ def grid_subsample(
     ijk = torch.floor(local / dl).long()
     dims = ijk.max(0).values + 1
     key = ((batch * dims[0] + ijk[:, 0]) * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    _, voxel, voxel_count = torch.unique(key, sorted=True, return_inverse=True, return_counts=True)
+    order = argsort_keys(key)
+    _, sorted_voxel, voxel_count = torch.unique_consecutive(key.index_select(0, order), return_inverse=True,
+                                                            return_counts=True)
+    voxel = torch.empty_like(sorted_voxel).scatter_(0, order, sorted_voxel)  # voxel id of every input point
     num_voxels = len(voxel_count)
     inv_count = 1.0 / voxel_count.to(points.dtype)
 

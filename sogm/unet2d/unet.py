@@ -7,7 +7,9 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def conv_bn(c_in: int, c_out: int, k: int = 1, stride: int = 1, bn_momentum: float = 0.02, act: bool = True) -> nn.Sequential:
+def conv_bn(c_in: int, c_out: int, k: int = 1, stride: int = 1, bn_momentum: float = 0.02,
+            act: bool = True) -> nn.Sequential:
+    """Conv2d (no bias) -> BatchNorm2d -> LeakyReLU(0.1) (without the activation if act=False)."""
     layers = [nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=False),
               nn.BatchNorm2d(c_out, momentum=bn_momentum)]
     if act:
@@ -35,7 +37,8 @@ class ResNetBlock2D(nn.Module):
         return self.act(self.expand(self.conv(self.reduce(x))) + self.shortcut(x))
 
 
-def resnet_stack(c_in: int, c_out: int, n: int, stride: int = 1, ratio: int = 4, bn_momentum: float = 0.02) -> nn.Sequential:
+def resnet_stack(c_in: int, c_out: int, n: int, stride: int = 1, ratio: int = 4,
+                 bn_momentum: float = 0.02) -> nn.Sequential:
     """n ResNet blocks; the first changes width (and resolution, with stride 2)."""
     blocks = [ResNetBlock2D(c_in, c_out, stride, ratio, bn_momentum)]
     blocks += [ResNetBlock2D(c_out, c_out, 1, ratio, bn_momentum) for _ in range(n - 1)]

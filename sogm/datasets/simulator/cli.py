@@ -20,6 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layout", choices=LAYOUTS, default=None, help="layout family (default: chosen by seed)")
     parser.add_argument("--with-poses", action="store_true",
                         help="also write poses.txt (true poses) for pipelines that are given poses")
+    parser.add_argument("--overview", type=str, default=None, metavar="PNG",
+                        help="also draw a top-down overview of every session (world, paths, labelled sweeps)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -32,4 +34,8 @@ def run(args: argparse.Namespace) -> int:
         m = s.meta
         print(f"{s.id}: {len(s)} frames, {m.get('people', '?')} people, layout {m.get('layout', '?')}")
     print(f"wrote {log.root}")
+    if args.overview:
+        from sogm.datasets.simulator.overview import overview_png
+
+        print(f"wrote {overview_png(log, args.overview)}")
     return 0

@@ -96,6 +96,7 @@ class Crowd:
         # some people stand still for a while from the start (chatting, waiting), long or short
         self.wait_left = np.where(rng.random(n) < 0.25, rng.exponential(20.0, n), 0.0)
         self.wait_left[~self.leader] = self.wait_left[self.group[~self.leader]]
+        self.best_remaining, self.stall = np.full(n, np.inf), np.zeros(n)  # headway towards the goal
         self.state = CrowdState(xy, np.zeros((n, 2)), heading, rng.uniform(0, 2 * np.pi, n), np.zeros(n))
         self._init_orca(robot_xy, robot_radius)
 
@@ -171,20 +172,29 @@ class Crowd:
         st, n, dt, rng = self.state, self.n, self.dt, self.rng
         direction, remaining = self._wayfinding(st.xy)
         lead = self.leader
-        arrived = lead & (remaining < 0.6) & (self.wait_left <= 0)
-        for a in np.flatnonzero(arrived):  # pause at the goal (sometimes long), then pick a new one
-            self.wait_left[a] = rng.exponential(8.0) if rng.random() < 0.45 else 0.0
+        walking = self.wait_left <= 0
+        arrived = lead & (remaining < 0.6) & walking
+        # people who make no headway for 4 s (a jam in a doorway) give up and head somewhere else
+        better = remaining < self.best_remaining - 0.3
+        self.best_remaining = np.where(better, remaining, self.best_remaining)
+        self.stall = np.where(better | ~walking, 0.0, self.stall + dt)
+        gave_up = lead & walking & ~arrived & (self.stall > 4.0)
+        for a in np.flatnonzero(arrived | gave_up):  # pause at the goal (sometimes long), then pick a new one
+            if arrived[a]:
+                self.wait_left[a] = rng.exponential(8.0) if rng.random() < 0.45 else 0.0
             choices = np.flatnonzero(np.hypot(*(self.poi - self.poi[self.goal[a]]).T) > 4.0)
             self.goal[a] = int(rng.choice(choices)) if len(choices) else int(rng.integers(len(self.poi)))
+            self.best_remaining[a], self.stall[a] = np.inf, 0.0
         members = ~lead
         self.goal[members] = self.goal[self.group[members]]
         self.wait_left[members] = self.wait_left[self.group[members]]
         waiting = self.wait_left > 0
         pref = direction * self.pref_speed[:, None]
         f = np.flatnonzero(members)
-        if len(f):  # followers: walk with the group, pulled towards their slot beside or behind the leader
+        if len(f):  # followers: walk to the group's goal, pulled towards their slot beside or behind the leader
             d = self._slots(f, st.xy, st.heading) - st.xy[f]
-            pf = pref[self.group[f]] + 0.8 * d
+            near = np.hypot(d[:, 0], d[:, 1]) < 1.5  # farther (e.g. round a corner): just catch up on the route
+            pf = pref[f] * np.where(near, 1.0, 1.15)[:, None] + 0.8 * d * near[:, None]
             sp = np.hypot(pf[:, 0], pf[:, 1])
             cap = self.pref_speed[f] * 1.15
             pref[f] = pf * np.minimum(1.0, cap / np.maximum(sp, 1e-9))[:, None]
@@ -224,12 +234,14 @@ class Crowd:
         orca = [((p.x, p.y), (v.x, v.y)) for p, v in
                 ((self.sim.get_agent_position(a), self.sim.get_agent_velocity(a)) for a in ids)]
         return {"state": self.state, "prev": getattr(self, "prev", None), "wait_left": self.wait_left.copy(),
-                "goal": self.goal.copy(), "rng": self.rng.bit_generator.state, "orca": orca, "dt": self.dt}
+                "goal": self.goal.copy(), "rng": self.rng.bit_generator.state, "orca": orca, "dt": self.dt,
+                "best_remaining": self.best_remaining.copy(), "stall": self.stall.copy()}
 
     def restore(self, snap: dict) -> None:
         """Return exactly to a snapshot: stepping on from here repeats what followed it."""
         self.state, self.prev = snap["state"], snap["prev"]
         self.wait_left, self.goal = snap["wait_left"].copy(), snap["goal"].copy()
+        self.best_remaining, self.stall = snap["best_remaining"].copy(), snap["stall"].copy()
         self.rng.bit_generator.state = snap["rng"]
         self.dt = snap["dt"]
         self.sim.set_time_step(self.dt)

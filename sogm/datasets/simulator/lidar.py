@@ -81,6 +81,7 @@ class PeopleBatch:
     owner: np.ndarray  # (F,) person index of each triangle
     reflectivity: np.ndarray  # (P,) per person
     columns: np.ndarray  # (M,) columns where a ray may hit someone (others are not cast)
+    min_dist: np.ndarray | None = None  # (M,) horizontal distance to the nearest body centre in that column
 
 
 @dataclass
@@ -155,50 +156,49 @@ class Lidar:
             rays[..., 4] = np.sin(world_az)[:, None] * self.cos_el[None]
             rays[..., 5] = self.sin_el[None]
         else:
+            rot32 = rot.astype(np.float32)
             for i in range(3):
-                rays[..., 3 + i] = sum(self.dirs[..., j] * rot[:, None, i, j] for j in range(3))
+                out = rays[..., 3 + i]
+                np.multiply(self.dirs[..., 0], rot32[:, None, i, 0], out=out)
+                out += self.dirs[..., 1] * rot32[:, None, i, 1]
+                out += self.dirs[..., 2] * rot32[:, None, i, 2]
         rays = rays.reshape(-1, 6)
         hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t_hit = hit["t_hit"].numpy()
-        valid = np.flatnonzero(t_hit <= p.max_range)  # inf (no hit) fails too
-        r = t_hit[valid]
-        gid = hit["geometry_ids"].numpy()[valid].astype(np.int64)
-        prim = hit["primitive_ids"].numpy()[valid].astype(np.int64)
-        normal = hit["primitive_normals"].numpy()[valid]
-        labels = self._label_lut[gid]
-        thing = self._owners[self._owner_offset[gid] + prim]
-        refl = self.thing_refl[thing]  # thing -1 (ground) -> the floor's reflectivity
+        # per-ray results over all C * R rays; no-hits (inf) and hits beyond max_range are dropped at the end
+        r_all = hit["t_hit"].numpy().copy()
+        hit_any = r_all <= p.max_range
+        gid = np.where(hit_any, hit["geometry_ids"].numpy(), 0).astype(np.int64)
+        prim = np.where(hit_any, hit["primitive_ids"].numpy(), 0).astype(np.int64)
+        normal_all = hit["primitive_normals"].numpy()
+        labels_all = self._label_lut[gid]
+        thing_all = self._owners[self._owner_offset[gid] + prim]
+        refl_all = self.thing_refl[thing_all]  # thing -1 (ground) -> the floor's reflectivity
         if people is not None and len(people.columns):
             # one scene holds every slice's bodies, slice k lifted by k * BAND; each ray is lifted with its
             # slice, so it can only meet the bodies of its own time within the sensor's range
             ids = (people.columns[:, None] * R + np.arange(R)[None]).ravel()
+            lift = BAND * self.column_slice[people.columns].repeat(R)
+            if people.min_dist is not None:  # a ray stopped by a wall or the floor well before anyone: skip
+                reach = np.repeat(people.min_dist - 0.6, R)
+                near = ~hit_any[ids] | (r_all[ids] >= reach)
+                ids, lift = ids[near], lift[near]
             sub = rays[ids].copy()
-            sub[:, 2] += BAND * self.column_slice[people.columns].repeat(R)
+            sub[:, 2] += lift
             sc = o3d.t.geometry.RaycastingScene()
             sc.add_triangles(o3d.core.Tensor.from_numpy(people.vertices), o3d.core.Tensor.from_numpy(people.triangles))
             ph = sc.cast_rays(o3d.core.Tensor.from_numpy(sub))
             pt = ph["t_hit"].numpy()
-            full = np.where(t_hit <= p.max_range, t_hit, np.inf)
-            closer = np.flatnonzero(pt < np.minimum(full[ids], p.max_range))
+            closer = np.flatnonzero(pt < np.where(hit_any[ids], r_all[ids], p.max_range))
             if len(closer):
-                ids, pt = ids[closer], pt[closer]
-                pn = ph["primitive_normals"].numpy()[closer]
+                ids = ids[closer]
                 pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
-                pr = people.reflectivity[pid]
-                pos = np.minimum(np.searchsorted(valid, ids), max(len(valid) - 1, 0))
-                replace = valid[pos] == ids if len(valid) else np.zeros(len(ids), bool)
-                rp = pos[replace]
-                r[rp], normal[rp], refl[rp], thing[rp] = pt[replace], pn[replace], pr[replace], pid[replace]
-                labels[rp] = int(Label.DYNAMIC)
-                new = ~replace
-                if new.any():
-                    order = np.argsort(np.concatenate([valid, ids[new]]), kind="stable")
-                    valid = np.concatenate([valid, ids[new]])[order]
-                    r = np.concatenate([r, pt[new]])[order]
-                    normal = np.concatenate([normal, pn[new]])[order]
-                    labels = np.concatenate([labels, np.full(int(new.sum()), int(Label.DYNAMIC), np.uint8)])[order]
-                    refl = np.concatenate([refl, pr[new]])[order]
-                    thing = np.concatenate([thing, pid[new]])[order]
+                normal_all = normal_all.copy()
+                r_all[ids], normal_all[ids] = pt[closer], ph["primitive_normals"].numpy()[closer]
+                labels_all[ids], refl_all[ids], thing_all[ids] = int(Label.DYNAMIC), people.reflectivity[pid], pid
+                hit_any[ids] = True
+        valid = np.flatnonzero(hit_any)
+        r, normal, labels = r_all[valid], normal_all[valid], labels_all[valid]
+        refl, thing = refl_all[valid], thing_all[valid]
         # sensor effects
         n = len(valid)
         u = rng.random(n, dtype=np.float32)
@@ -211,7 +211,7 @@ class Lidar:
         keep = (r >= p.min_range) & (u < p_return)
         rn = r[keep] + noise[keep]
         idx = valid[keep]
-        pts = self.dirs.reshape(-1, 3)[idx].astype(np.float32) * rn[:, None]
+        pts = self.dirs.reshape(-1, 3)[idx] * rn[:, None]
         inten = 255.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) + 2.0 * rng.standard_normal(len(idx), dtype=np.float32)
         inten = np.clip(inten, 0, 255)
         col, ring = np.divmod(idx, R)

@@ -19,7 +19,7 @@ from sogm.labels import Label
 
 FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for SOGM futures)
 # Bumped whenever the same arguments would give different files: an older session is then re-simulated.
-SIM_VERSION = 2
+SIM_VERSION = 4
 
 
 def session_id(index: int) -> str:

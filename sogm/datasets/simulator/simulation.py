@@ -39,7 +39,20 @@ def session_stamp0(session_index: int) -> float:
 
 
 class Simulation:
-    """A session's world, crowd, robot and lidar, advanced one sweep (1 / rate_hz seconds) per step."""
+    """A session's world, crowd, robot and lidar, advanced one sweep (1 / rate_hz seconds) per step.
+
+    seed picks the world (layout, permanent structure, movables of session 0); session_index picks the
+    session's movables, crowd and robot start (0 is the nearly empty mapping session). crowd: NONE, LOW,
+    MEDIUM, HIGH (people per free floor area) or n_people. drive: "twist" steps take (v, omega),
+    "xy" steps take a world velocity (vx, vy) and the heading follows the motion. autopilot=True plans a
+    smooth tour of `duration` s from the robot's home and step() takes no command.
+
+    State: robot_pose (4, 4) T_world_sensor, robot_velocity, time, stamp, goal (2,), done, agents(),
+    min_clearance(), collides(), occupancy_grid(), world (static geometry: World.clearance etc.),
+    last_sweep / last_labels, tracks(). snapshot()/restore() and future_people() for look-ahead.
+    The robot is not stopped by walls or people: check collides() / min_clearance() after each step.
+    People treat the robot as one more ORCA agent (radius ROBOT_RADIUS + 0.15 m).
+    """
 
     def __init__(self, seed: int = 0, preset: str = "vlp32", crowd: str = "MEDIUM", session_index: int = 1,
                  drive: str = "twist", autopilot: bool = False, duration: float = 60.0,
@@ -243,7 +256,10 @@ class Simulation:
                                   self.crowd.height[who], self.crowd.width[who])
         verts_per = len(v) // len(k)
         v[:, 2] += (BAND * np.repeat(k, verts_per)).astype(np.float32)
-        return PeopleBatch(v, f, who[owner], self.crowd.reflectivity, np.sort(cols[hit.any(1)]))
+        col_hit = hit.any(1)  # (S, W)
+        dmin = np.where(hit, dist[..., None], np.inf).min(1)  # (S, W) nearest body in each column
+        order = np.argsort(cols[col_hit])
+        return PeopleBatch(v, f, who[owner], self.crowd.reflectivity, cols[col_hit][order], dmin[col_hit][order])
 
     def snapshot(self) -> dict:
         """The session's full mutable state; restore(snapshot) returns to it exactly (e.g. after a look-ahead)."""
