@@ -40,9 +40,12 @@ def indoor_scan(seed: int = 0, frames: int = 3, rings: int = 80, azimuths: int =
         d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
         inv = 1.0 / np.where(np.abs(d) < 1e-9, 1e-9, d)
         t_room = np.min(np.maximum((room_lo - origin) * inv, (room_hi - origin) * inv), axis=1)
-        t1, t2 = (lo[None] - origin) * inv[:, None], (hi[None] - origin) * inv[:, None]
-        t_near, t_far = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
-        t_box = np.where((t_far >= t_near) & (t_near > 0), t_near, np.inf).min(1)
+        t_box = np.empty(len(d))
+        for i in range(0, len(d), 8192):  # slab test against all boxes, in chunks of rays to bound memory
+            part = inv[i:i + 8192, None]
+            t1, t2 = (lo[None] - origin) * part, (hi[None] - origin) * part
+            t_near, t_far = np.max(np.minimum(t1, t2), -1), np.min(np.maximum(t1, t2), -1)
+            t_box[i:i + 8192] = np.where((t_far >= t_near) & (t_near > 0), t_near, np.inf).min(1)
         t = np.minimum(t_room, t_box) + rng.normal(0, 0.01, len(d))
         clouds.append((origin + d * t[:, None])[t < max_range])
     return np.concatenate(clouds).astype(np.float32)
@@ -131,13 +134,15 @@ def main() -> None:
         t_ours, nb = best_of(lambda: radius_neighbors(qd, sd, ql, sl, radius, limit), args.repeats, cpu)
         qn, sn = q.numpy(), s.numpy()
         t_tree, idx = best_of(lambda: ckdtree_neighbors(qn, sn, radius, limit, args.threads), args.repeats, cpu)
-        same = float((nb.cpu().numpy() == idx).all(1).mean())
+        ours_np = nb.cpu().numpy()
+        same = float((ours_np == idx).all(1).mean())
+        same_set = float((np.sort(ours_np, 1) == np.sort(idx, 1)).all(1).mean())  # cKDTree orders ties its own way
         total_ours, total_tree = total_ours + t_ours, total_tree + t_tree
         cpu_ours, cpu_tree = cpu_ours + cpu[0], cpu_tree + cpu[1]
         print(f"radius_neighbors {name}: {len(q)} x {len(s)}, r={radius:.2f}, limit={limit}: ours "
               f"{t_ours * 1e3:.1f} ms (CPU {cpu[0] * 1e3:.0f}) | cKDTree(workers={args.threads}) "
               f"{t_tree * 1e3:.1f} ms (CPU {cpu[1] * 1e3:.0f}) | ratio {t_ours / t_tree:.2f} "
-              f"(CPU {cpu[0] / max(cpu[1], 1e-9):.2f}) | identical rows {same:.4f}")
+              f"(CPU {cpu[0] / max(cpu[1], 1e-9):.2f}) | rows identical {same:.4f}, same set {same_set:.4f}")
     print(f"radius_neighbors all {len(calls)} pyramid searches: ours {total_ours * 1e3:.1f} ms | cKDTree "
           f"{total_tree * 1e3:.1f} ms | ratio {total_ours / total_tree:.2f} (CPU time ratio "
           f"{cpu_ours / cpu_tree:.2f})")
@@ -147,8 +152,47 @@ def main() -> None:
     if args.skip_network:
         return
 
+    layer_benchmark(pts, lengths, device, args.repeats)
     for precision in args.precision:
         network_benchmark(pts, pyr, device, precision, args.repeats)
+
+
+def original_style_kpconv(q_pts, s_pts, neighbors, x, kpoints, weight, extent):
+    """The original's formulation: the (M, H, K, 3) differences, dense influences, gather, two matmuls."""
+    s_pad = torch.cat([s_pts, torch.full_like(s_pts[:1], 1e6)])
+    x_pad = torch.cat([x, torch.zeros_like(x[:1])])
+    rel = s_pad[neighbors] - q_pts[:, None, :]
+    diff = rel[:, :, None, :] - kpoints[None, None]
+    w = torch.clamp(1 - torch.sqrt(torch.sum(diff**2, dim=3)) / extent, min=0.0)  # (M, H, K)
+    weighted = torch.matmul(w.transpose(1, 2), x_pad[neighbors])  # (M, K, C)
+    return torch.sum(torch.matmul(weighted.permute(1, 0, 2), weight), dim=0)
+
+
+def layer_benchmark(pts, lengths, device, repeats: int, width: int = 64, limit: int = 42) -> None:
+    """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42 as in FACTS.md section 6), ours vs the
+    original-style formulation, forward and forward+backward."""
+    from sogm.kpconv import KPConv
+
+    pts_d = pts.to(device)
+    nb = radius_neighbors(pts_d, pts_d, lengths.to(device), lengths.to(device), CONV_RADIUS * FIRST_DL, limit)
+    torch.manual_seed(0)
+    conv = KPConv(width, width, CONV_RADIUS * FIRST_DL, 1.2 * FIRST_DL).to(device)
+    x = torch.randn(len(pts), width, device=device, requires_grad=True)
+    ours = lambda: conv(pts_d, pts_d, nb, x)  # noqa: E731
+    peer = lambda: original_style_kpconv(pts_d, pts_d, nb, x, conv.kernel_points, conv.weight, conv.kp_extent)  # noqa: E731
+    with torch.no_grad():
+        torch.testing.assert_close(ours(), peer(), rtol=1e-3, atol=1e-3)  # same operator
+    results = []
+    for fn in (ours, peer):
+        cpu = []
+        t_f, _ = best_of(lambda: fn().detach(), repeats, cpu)
+        t_fb, _ = best_of(lambda: fn().square().sum().backward(), repeats, cpu)
+        results.append((t_f, t_fb, cpu))
+    (of, ofb, oc), (pf, pfb, pc) = results
+    print(f"KPConv {width}->{width}, {len(pts)} points, H={nb.shape[1]}, K=15: ours forward {of * 1e3:.0f} ms "
+          f"(CPU {oc[0]:.2f} s), forward+backward {ofb * 1e3:.0f} ms (CPU {oc[1]:.2f} s) | original-style "
+          f"{pf * 1e3:.0f} / {pfb * 1e3:.0f} ms (CPU {pc[0]:.2f} / {pc[1]:.2f} s) | speed-up {pf / of:.1f}x / "
+          f"{pfb / ofb:.1f}x (CPU {pc[0] / oc[0]:.1f}x / {pc[1] / oc[1]:.1f}x)")
 
 
 def network_benchmark(pts, pyr, device, precision: str, repeats: int) -> None:
@@ -179,7 +223,7 @@ def network_benchmark(pts, pyr, device, precision: str, repeats: int) -> None:
 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    rss0 = peak_rss_mb()
+    rss0 = peak_rss_mb()  # the process's peak so far (scan, pyramid, neighbour benchmarks)
     cpu = []
     t_f, _ = best_of(forward, repeats, cpu)
     t_fb, _ = best_of(forward_backward, repeats, cpu)

@@ -10,7 +10,8 @@ labels3d = the input frames' labels: annotation labels on real logs).
   frames by a constant-velocity Kalman filter (Hungarian association with a gate), each cluster of the current
   frame shifted by its velocity times t and rendered with a Gaussian blur whose width follows the filter's
   predicted position covariance. Tracks whose speed is within 2 posterior standard deviations of 0 are taken
-  as standing (velocity 0, small velocity uncertainty), speeds are capped at 2.5 m/s (merged or split clusters).
+  as standing (velocity 0, velocity and acceleration noise scaled down by 0.1 m/s / 2 m/s, so they stay sharp),
+  speeds are capped at 2.5 m/s (merged or split clusters).
   Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
   on simulated session s01_run (seed 0), the figures in benchmarks/RESULTS.md are on other sessions.
 - FutureSOGM: the annotation-derived future SOGM of the frame (sogm.datasets.sogm_labels), i.e. the ceiling
@@ -110,7 +111,7 @@ class KalmanConfig:
     max_speed: float = 2.5  # m/s; faster estimates (merged or split clusters) are scaled down to this
     blur: str = "mass"  # see _blur
     still_sigmas: float = 2.0  # speeds below this many posterior standard deviations are set to 0 (0: off)
-    still_speed_std: float = 0.1  # m/s, velocity uncertainty of a track judged still
+    still_speed_std: float = 0.1  # m/s, velocity uncertainty of a track judged still (its process noise scales too)
 
 
 def _kf_matrices(dt: float, cfg: KalmanConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -185,31 +186,34 @@ class ConstantVelocity:
         f, q = _kf_matrices(g.dt, cfg)
         out = np.zeros((g.n_steps, 3, g.size, g.size), np.float32)
         out[:, :2] = static_channels(pts, lab, g)[None]
-        tracks = []
+        tracks = []  # (state, covariance, current points, still?)
         for state, cov, pts_k in self.tracks(pts, frame, lab):
             state, cov = state.copy(), cov.copy()
             speed = np.hypot(*state[2:])
-            if speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3])):
-                # no significant motion: a standing person, whose velocity is known to be ~0
+            still = speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3]))
+            if still:  # no significant motion: a standing person, whose velocity is known to be ~0
                 state[2:] = 0.0
                 cov[:2, 2:] = cov[2:, :2] = 0.0
                 cov[2:, 2:] = np.eye(2) * cfg.still_speed_std ** 2
             elif speed > cfg.max_speed:
                 state[2:] *= cfg.max_speed / speed
-            tracks.append((state, cov, pts_k))
-        # tracks with the same update history share a covariance: blur them together, one blur per group and step
-        groups: dict[bytes, list[int]] = {}
-        for k, (_, cov, _) in enumerate(tracks):
-            groups.setdefault(np.round(cov, 9).tobytes(), []).append(k)
-        for ks in groups.values():
+            tracks.append((state, cov, pts_k, still))
+        # tracks with the same covariance (same update history, same motion model) are blurred together:
+        # one blur per group and step
+        groups: dict[tuple, list[int]] = {}
+        for k, (_, cov, _, still) in enumerate(tracks):
+            groups.setdefault((np.round(cov, 9).tobytes(), still), []).append(k)
+        for (_, still), ks in groups.items():
             cov = tracks[ks[0]][1].copy()
+            # a standing person keeps standing: its acceleration noise is scaled like its velocity uncertainty
+            q_k = q * (cfg.still_speed_std / cfg.init_speed_std) ** 2 if still else q
             for step in range(g.n_steps):
                 shifted = np.concatenate([tracks[k][2] + tracks[k][0][2:] * step * g.dt for k in ks])
                 pos_var = 0.5 * (cov[0, 0] + cov[1, 1])  # m^2
                 sigma = np.hypot(cfg.base_sigma, np.sqrt(pos_var) / g.dl)
                 img = _blur(occupancy(shifted, g), sigma, cfg.blur)
                 out[step, 2] = np.maximum(out[step, 2], img)
-                cov = f @ cov @ f.T + q
+                cov = f @ cov @ f.T + q_k
         return out
 
     def __call__(self, samples: list[dict]) -> torch.Tensor:

@@ -11,6 +11,8 @@ import json
 import time
 from pathlib import Path
 
+from sogm.datasets.log import Log
+from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 
 
@@ -55,69 +57,55 @@ def run(args) -> int:
     stages = Stages(out)
     summary: dict = {"args": {k: str(v) for k, v in vars(args).items()}}
 
+    def sogm(*argv) -> None:
+        from sogm.cli import main as cli_main
+
+        rc = cli_main([str(a) for a in argv])
+        if rc != 0:
+            raise SogmError(f"stage 'sogm {argv[0]}' failed with exit code {rc}", out)
+
     def simulate():
-        from sogm.datasets.simulator import simulate as sim
-
-        # the last session is held out for evaluation; a different seed would be a different world
-        sim(log_dir, sessions=args.sessions, frames=args.frames, seed=args.seed, crowd=args.crowd)
-
-    def annotate():
-        from sogm.annotate import annotate_log
-
-        annotate_log(log_dir, workers=2)
+        sogm("simulate", "--out", log_dir, "--sessions", args.sessions, "--frames", args.frames,
+             "--seed", args.seed, "--crowd", args.crowd)
 
     def sogm_labels():
-        from sogm.datasets.log import Log
-        from sogm.datasets.sogm_labels import build_sogm_labels
+        # annotation SOGMs are what the network learns; gt SOGMs (simulator only) are the evaluation target
+        sogm("sogm-labels", log_dir, "--source", "annotation")
+        if any(s.has_gt() for s in Log(log_dir).sessions()):
+            sogm("sogm-labels", log_dir, "--source", "gt")
 
-        log = Log(log_dir)
-        for sid in log.session_ids():
-            build_sogm_labels(log, sid, source="annotation")
-            build_sogm_labels(log, sid, source="gt")
+    def held_out() -> str:
+        # the last run session is never trained on: it is the evaluation session
+        return Log(log_dir).session_ids()[-1]
 
     def train():
-        from sogm.train import main as train_main
-
-        from sogm.datasets.log import Log
-
-        sessions = Log(log_dir).session_ids()
-        train_main([str(log_dir), "--preset", "small", "--out", str(run_dir), "--max-minutes",
-                    str(args.train_minutes), "--val-sessions", sessions[-1], "--seed", str(args.seed),
-                    "--resume"])
+        resume = ["--resume"] if (run_dir / "config.json").exists() else []
+        sogm("train", log_dir, "--preset", "small", "--out", run_dir, "--max-minutes", args.train_minutes,
+             "--val-sessions", held_out(), "--seed", args.seed, *resume)
 
     def evaluate():
-        from sogm.evaluate import main as eval_main
-        from sogm.datasets.log import Log
-
-        held_out = Log(log_dir).session_ids()[-1]
-        eval_main([str(run_dir), str(log_dir), "--sessions", held_out, "--json", str(report / "metrics.json"),
-                   "--png", str(report / "ap_vs_horizon.png")])
+        sogm("eval", run_dir, log_dir, "--sessions", held_out(), "--json", report / "metrics.json",
+             "--png", report / "ap_vs_horizon.png", *(["--max-frames", 12] if args.fast else []))
 
     def costmaps():
-        from sogm.costmap.cli import main as costmap_main
-        from sogm.datasets.log import Log
-
-        held_out = Log(log_dir).session_ids()[-1]
-        costmap_main([str(run_dir), str(log_dir), "--session", held_out, "--out", str(report / "costmaps")])
+        sid = held_out()
+        n = len(Log(log_dir).session(sid))
+        sogm("costmap", run_dir, log_dir / "sessions" / sid, "--poses", "annotation",
+             "--index", n // 3, n // 2, "--out", report / "costmaps")
 
     def navigate():
-        from sogm.plan.nav import main as nav_main
-
-        nav_main(["--episodes", str(args.nav_episodes), "--predictor", "all", "--run", str(run_dir),
-                  "--out", str(report / "nav"), "--seed", str(args.seed)])
+        sogm("nav", "--episodes", args.nav_episodes, "--predictor", "nopreds", "linsogm", "deepsogm", "gtsogm",
+             "--run", run_dir, "--out", report / "nav", "--seed", 1000 + args.seed)
 
     def render():
-        from sogm.datasets.log import Log
-        from sogm.viz import overview_png
-        from sogm.viz.cli import main as view_main
+        sogm("view", log_dir, "--out", report / "demo.rrd", "--run", run_dir, "--max-frames", 40,
+             "--png", report / "overview.png")
 
-        log = Log(log_dir)
-        overview_png(log, report / "overview.png")
-        view_main([str(log_dir), "--out", str(report / "demo.rrd"), "--run", str(run_dir)])
-
-    for name, fn in [("simulate", simulate), ("annotate", annotate), ("sogm_labels", sogm_labels),
-                     ("train", train), ("evaluate", evaluate), ("costmaps", costmaps),
-                     ("navigate", navigate), ("render", render)]:
+    stage_list = [("simulate", simulate), ("annotate", lambda: sogm("annotate", log_dir, "--workers", 2)),
+                  ("sogm_labels", sogm_labels),
+                  ("train", train), ("evaluate", evaluate), ("costmaps", costmaps),
+                  ("navigate", navigate), ("render", render)]
+    for name, fn in stage_list:
         stages.run(name, fn)
         summary.setdefault("stages", {})[name] = (stages.dir / name).read_text().strip()
 

@@ -170,6 +170,9 @@ def test_cli_session_and_force(given, tmp_path, capsys):
     (log.annotation_dir / sid / "report.json").unlink()
     assert main(["annotate", str(log.root), "--session", sid, "--quiet"]) == 0
     assert sid in capsys.readouterr().out and is_annotated(log, sid)
+    ref = annotation_labels(log, sid, 3)
+    assert main(["annotate", str(log.root), "--session", sid, "--force", "--quiet"]) == 0
+    assert np.array_equal(annotation_labels(log, sid, 3), ref) and (log.annotation_dir / "map" / "map.npz").exists()
     assert main(["annotate", str(tmp_path / "nowhere")]) == 2
     assert "not a sogm log" in capsys.readouterr().err
     report = json.loads((log.annotation_dir / sid / "report.json").read_text())

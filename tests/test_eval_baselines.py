@@ -77,6 +77,11 @@ def test_constant_velocity_tracks_and_extrapolates():
         assert abs(rr - 12) <= 2 and abs(cc - 12) <= 2, (step, rr, cc)
         assert dyn[cell(1.0, 2.0)] < win.max() / 3  # it left where it was
     assert out[30, 2][cell(-3.0, -1.0)] > out[30, 2][cell(-3.0 + 1.5, -1.0)]  # the standing one stays
+    # ... and stays sharp (the "still" model), where the walker's uncertain future spreads out
+    r, c = cell(-3.0, -1.0)
+    standing_peak = out[30, 2, r - 5:r + 6, c - 5:c + 6].max()
+    r, c = cell(1.0 + 1.5 * 3.0, 2.0)
+    assert standing_peak > 3 * out[30, 2, r - 12:r + 13, c - 12:c + 13].max()
     assert np.array_equal(out[:, 0], np.broadcast_to(out[:1, 0], out[:, 0].shape))
 
 

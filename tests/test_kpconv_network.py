@@ -107,11 +107,11 @@ def test_network_is_invariant_to_point_order_and_translation():
 
 
 def test_kpfcnn_learns_a_toy_segmentation():
-    net = small_net()
+    net = small_net(bn_momentum=0.1)  # running statistics settle within the short run (eval uses them)
     opt = torch.optim.Adam(net.parameters(), lr=0.02)
     train = [batch([10 + 2 * i, 11 + 2 * i]) for i in range(4)]
     pyramids = [build_pyramid(p, n, 3, FIRST_DL, 2.5, [24, 24, 24]) for p, n, _ in train]
-    for step in range(60):
+    for step in range(40):
         (pts, _, labels), pyr = train[step % 4], pyramids[step % 4]
         _, logits = net(features(pts), pyr)
         loss = torch.nn.functional.cross_entropy(logits, labels)

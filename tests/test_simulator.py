@@ -196,6 +196,26 @@ def test_presets():
         Simulation(preset="hdl64")
 
 
+def test_glass_lets_most_rays_through_and_windows_none():
+    from sogm.datasets.simulator.lidar import Lidar, get_preset
+    from sogm.datasets.simulator.robot import poses_from_xy_yaw
+    from sogm.datasets.simulator.world import Part, Thing
+
+    glass = Thing("glass", int(Label.PERMANENT), 0.05, [Part(3.0, 0.0, 0.0, 3.0, 0.1, 3.0)], ("box", 3.0, 0.0, 0.1, 3.0, 0.0),
+                  transmit=0.8)
+    wall = Thing("wall", int(Label.PERMANENT), 0.6, [Part(6.0, 0.0, 0.0, 3.0, 0.1, 3.0)], ("box", 6.0, 0.0, 0.1, 3.0, 0.0))
+    world = World("test", (-1.0, -4.0, 7.0, 4.0), [glass, wall], None, 0.3)
+    lidar = Lidar(get_preset("vlp32"), world)
+    C = lidar.preset.columns
+    poses = poses_from_xy_yaw(np.zeros((C, 2)), np.zeros(C), 0.6)
+    sw = lidar.sweep(poses, None, np.random.default_rng(0))
+    ahead = (np.abs(np.arctan2(sw.points[:, 1], sw.points[:, 0])) < 0.3) & (sw.points[:, 2] > -0.3)
+    on_glass = np.abs(sw.points[ahead, 0] - 2.9) < 0.1
+    behind = np.abs(sw.points[ahead, 0] - 5.9) < 0.1
+    assert behind.sum() > 2.5 * on_glass.sum() > 0  # most pass (80 %); the pane returns some, head-on
+    assert np.all(sw.labels[ahead][behind] == Label.PERMANENT)
+
+
 def test_interactive_stepping_and_people_react_to_robot():
     sim = Simulation(seed=2, crowd="HIGH", session_index=1)
     x0 = sim.robot_pose[:2, 3].copy()
@@ -245,6 +265,8 @@ def test_cli_and_bad_arguments(tmp_path, capsys):
     assert main(["simulate", "--out", str(tmp_path / "x"), "--frames", "0", "--quiet"]) == 2
     with pytest.raises(SystemExit):
         main(["simulate", "--out", str(tmp_path / "x"), "--preset", "nope"])
+    (tmp_path / "afile").write_text("x")
+    assert main(["simulate", "--out", str(tmp_path / "afile"), "--frames", "1", "--quiet"]) == 2
     bad = tmp_path / "world.json"
     bad.write_text("{not json")
     with pytest.raises(SogmError, match="world.json"):

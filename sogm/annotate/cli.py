@@ -9,7 +9,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="log root (the folder holding sessions/)")
     parser.add_argument("--workers", type=int, default=1, help="sessions annotated in parallel processes")
     parser.add_argument("--session", default=None, help="annotate only this session (builds the map if needed)")
-    parser.add_argument("--force", action="store_true", help="delete annotation/ and rebuild everything")
+    parser.add_argument("--force", action="store_true",
+                        help="delete annotation/ and rebuild everything (with --session: that session's labels)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

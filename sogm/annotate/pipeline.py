@@ -364,7 +364,8 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
                  force: bool = False, config: AnnotateConfig | None = None) -> dict:
     """Annotate every session of a log (or only `session`); returns {session id: report dict}.
 
-    Finished sessions (report.json present) are skipped; `force` rebuilds everything from scratch."""
+    Finished sessions (report.json present) are skipped; `force` rebuilds everything from scratch (with
+    `session`: only that session's labels, keeping the shared poses and map other jobs may be using)."""
     log = out.as_log(log_or_path)
     cfg = config or AnnotateConfig()
     sids = log.session_ids()
@@ -372,7 +373,11 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
         raise SogmError("log has no sessions", log.root / "sessions")
     if session is not None:
         log.session(session)  # raises naming the missing session
-    if force and log.annotation_dir.exists():
+    if force and session is not None:  # one session again (its labels and report); map and poses stay
+        for name in ("labels", "report.json"):
+            p = out.session_dir(log, session) / name
+            shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+    elif force and log.annotation_dir.exists():
         shutil.rmtree(log.annotation_dir)
     for s in sids:  # fail early on broken sessions, before any work
         sess = log.session(s)

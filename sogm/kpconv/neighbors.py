@@ -5,7 +5,9 @@ same code runs on any device without a compiled extension. Supports are bucketed
 (cell edge = radius, batch index in the key so batch elements never mix); each occupied query cell looks up its
 27 neighbouring cells once, and every query of that cell tests the same candidate list. When queries are the
 supports, only 14 of the 27 cell offsets are tested and the hits mirrored. The in-radius pairs are
-then ordered by one sort on an exact integer key (query rank, float bits of the squared distance).
+then ordered by one sort on an exact integer key (query rank, float bits of the squared distance); exactly
+equal distances are ordered by support index. On the CPU the 1-D key sorts go through numpy (no compiled code
+of ours, and ~4x faster than torch's CPU sort); nearest-only searches (limit 1) use a segmented min instead.
 """
 
 from __future__ import annotations

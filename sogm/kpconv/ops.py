@@ -12,6 +12,7 @@ instead of a scatter-add. Gaussian influences and the deformable variant use the
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -22,6 +23,8 @@ from sogm.kpconv.neighbors import argsort_keys
 
 INFLUENCES = ("linear", "gaussian")
 _FAR = 1e6  # where the shadow support sits: outside every kernel point's reach
+# CSR tensors are used only inside _SparseAggregate, through stable entry points (construction, CSR @ dense).
+warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
 
 
 def relative_positions(q_pts: torch.Tensor, s_pts: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:

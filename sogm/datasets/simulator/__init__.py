@@ -18,7 +18,8 @@ What a simulated session holds (beyond the log contract):
     gt/agents.npz       t (T,) stamps at 10 Hz running 4 s past the last frame, xy (T, A, 2), vel (T, A, 2),
                         present (T, A), heading (T, A), radius (A,) collision radius, height (A,)
     gt/world.json       static geometry of this session (World.load): things (walls, pillars, shelves,
-                        ceiling, tables, chairs, boxes, carts, cabinets) with label, parts and 2D footprint,
+                        ceiling, glass panes with "transmit", tables, chairs, boxes, carts, cabinets) with
+                        label, reflectivity, parts (prisms) and 2D footprint,
                         free-floor rooms, bounds; World.clearance / occupancy for collision checks
     poses.txt           only with with_poses=True (a copy of gt/poses.txt)
 Stamps start at 1.75e9 s + one day per session index (they look like a real recording's).

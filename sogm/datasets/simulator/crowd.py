@@ -52,7 +52,9 @@ class Crowd:
         n_near = n_poi // 2
         self.poi = np.concatenate([world.sample_free(rng, n_poi - n_near, inflate=0.5, min_sep=2.0),
                                    world.sample_free(rng, n_near, inflate=0.5, min_sep=2.0, near=focus, near_dist=4.0)])
-        self._fields: dict[int, np.ndarray] = {}
+        # geodesic distance to each POI, (K, H, W) on the 0.2 m grid, filled the first time a goal is used
+        self._field_stack = np.zeros((len(self.poi), *self.nav.shape), np.float32)
+        self._have = np.zeros(len(self.poi), bool)
         # persons
         self.height = rng.uniform(1.5, 1.9, n)
         self.width = np.clip(0.25 * self.height + rng.normal(0, 0.02, n), 0.36, 0.52)
@@ -123,9 +125,6 @@ class Crowd:
 
     def _fields_for(self, goals: np.ndarray) -> np.ndarray:
         """Geodesic distance fields (K, H, W) of all POIs; those of `goals` are computed on first use."""
-        if not hasattr(self, "_field_stack"):
-            self._field_stack = np.zeros((len(self.poi), *self.nav.shape), np.float32)
-            self._have = np.zeros(len(self.poi), bool)
         need = np.unique(goals[~self._have[goals]])
         if len(need):
             self._field_stack[need] = self.nav.distance_fields(self.poi[need])

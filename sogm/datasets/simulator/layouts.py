@@ -76,9 +76,13 @@ def _walls(plan: _Plan, thickness: float, height: float, rng: np.random.Generato
         r = refl if rng.random() > 0.08 else rng.uniform(0.03, 0.08)
         parts = [Part(cx, cy, 0.0, height, hx, hy)]
         outer = exterior[max(j - 1, 0):j1 + 1, max(i - 1, 0):i1 + 1].any()
+        transmit = 0.0
         if rng_windows is not None and outer and max(hx, hy) > 1.5 and rng_windows.random() < 0.5:
             parts = _windowed(cx, cy, hx, hy, height, rng_windows)
-        things.append(Thing("wall", int(Label.PERMANENT), float(r), parts, ("box", cx, cy, hx, hy, 0.0)))
+        elif rng_windows is not None and not outer and max(hx, hy) > 1.0 and rng_windows.random() < 0.25:
+            transmit, r = float(rng_windows.uniform(0.6, 0.9)), float(rng_windows.uniform(0.03, 0.1))  # glass
+        things.append(Thing("glass" if transmit else "wall", int(Label.PERMANENT), float(r), parts,
+                            ("box", cx, cy, hx, hy, 0.0), transmit=transmit))
     return things, (x0, y0, x1, y1)
 
 

@@ -116,6 +116,7 @@ class Lidar:
         self.gid_label = {}
         self.tri_thing: dict[int, np.ndarray] = {}
         self.thing_refl = np.array([t.reflectivity for t in world.things] + [world.floor_reflectivity], np.float32)
+        self.thing_transmit = np.array([t.transmit for t in world.things] + [0.0], np.float32)
         for label, (v, f, owner) in world.meshes_by_label().items():
             if len(f) == 0:
                 continue
@@ -169,10 +170,34 @@ class Lidar:
         hit_any = r_all <= p.max_range
         gid = np.where(hit_any, hit["geometry_ids"].numpy(), 0).astype(np.int64)
         prim = np.where(hit_any, hit["primitive_ids"].numpy(), 0).astype(np.int64)
-        normal_all = hit["primitive_normals"].numpy()
+        normal_all = hit["primitive_normals"].numpy().copy()
         labels_all = self._label_lut[gid]
         thing_all = self._owners[self._owner_offset[gid] + prim]
         refl_all = self.thing_refl[thing_all]  # thing -1 (ground) -> the floor's reflectivity
+        # glass: most rays pass through and return from what lies behind; the rest return from the pane
+        # (and only near normal incidence, see below)
+        glass = np.flatnonzero(hit_any & (self.thing_transmit[thing_all] > 0))
+        if len(glass):
+            through = glass[rng.random(len(glass), dtype=np.float32) < self.thing_transmit[thing_all[glass]]]
+            for _ in range(4):  # in, out of the pane, and maybe a second pane
+                if len(through) == 0:
+                    break
+                start = r_all[through] + 1e-3
+                re = rays[through].copy()
+                re[:, :3] += re[:, 3:] * start[:, None]
+                h2 = self.scene.cast_rays(o3d.core.Tensor.from_numpy(re))
+                t2 = h2["t_hit"].numpy() + start
+                ok = t2 <= p.max_range
+                g2 = np.where(ok, h2["geometry_ids"].numpy(), 0).astype(np.int64)
+                p2 = np.where(ok, h2["primitive_ids"].numpy(), 0).astype(np.int64)
+                th2 = self._owners[self._owner_offset[g2] + p2]
+                pane = thing_all[through]
+                r_all[through] = np.where(ok, t2, np.inf)
+                hit_any[through] = ok
+                normal_all[through] = h2["primitive_normals"].numpy()
+                labels_all[through], thing_all[through] = self._label_lut[g2], th2
+                refl_all[through] = self.thing_refl[th2]
+                through = through[ok & (th2 == pane)]  # at the far side of the same pane: go on through
         if people is not None and len(people.columns):
             # one scene holds every slice's bodies, slice k lifted by k * BAND; each ray is lifted with its
             # slice, so it can only meet the bodies of its own time within the sensor's range
@@ -192,7 +217,6 @@ class Lidar:
             if len(closer):
                 ids = ids[closer]
                 pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
-                normal_all = normal_all.copy()
                 r_all[ids], normal_all[ids] = pt[closer], ph["primitive_normals"].numpy()[closer]
                 labels_all[ids], refl_all[ids], thing_all[ids] = int(Label.DYNAMIC), people.reflectivity[pid], pid
                 hit_any[ids] = True
@@ -208,6 +232,8 @@ class Lidar:
         # received power ~ reflectivity * cos(incidence) / range^2 against a detection floor
         power = refl * cos_inc / np.maximum(r / 10.0, 0.3) ** 2
         p_return = np.clip(power / 0.012, 0.0, 1.0) * (1.0 - p.dropout)
+        specular = (labels != Label.DYNAMIC) & (self.thing_transmit[thing] > 0)  # glass returns only head-on
+        p_return[specular] *= cos_inc[specular] ** 8
         keep = (r >= p.min_range) & (u < p_return)
         rn = r[keep] + noise[keep]
         idx = valid[keep]

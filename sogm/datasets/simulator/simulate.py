@@ -19,7 +19,7 @@ from sogm.labels import Label
 
 FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for SOGM futures)
 # Bumped whenever the same arguments would give different files: an older session is then re-simulated.
-SIM_VERSION = 4
+SIM_VERSION = 5
 
 
 def session_id(index: int) -> str:
@@ -39,6 +39,8 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
         raise SogmError(f"need sessions >= 1 and frames >= 1, got sessions={sessions}, frames={frames}")
     lidar = get_preset(preset)
     crowd_density(crowd)
+    if Path(out).exists() and not Path(out).is_dir():
+        raise SogmError("output exists and is not a directory", out)
     log = Log(out, create=True)
     bar = tqdm(total=sessions * frames, desc="simulate", unit="frame", disable=not progress)
     for s in range(sessions):

@@ -48,6 +48,7 @@ class Thing:
     # footprint: ("box", x, y, hx, hy, yaw) or ("circle", x, y, r) or None (does not block)
     footprint: tuple | None = None
     uid: int = -1  # stable identity of a movable thing across sessions (-1 for permanent)
+    transmit: float = 0.0  # glass: the chance that a ray passes through (it returns only near normal incidence)
 
 
 @dataclass
@@ -221,7 +222,8 @@ class World:
         try:
             d = json.loads(path.read_text())
             things = [Thing(t["name"], t["label"], t["reflectivity"], [Part(**p) for p in t["parts"]],
-                            tuple(t["footprint"]) if t["footprint"] else None, t.get("uid", -1))
+                            tuple(t["footprint"]) if t["footprint"] else None, t.get("uid", -1),
+                            t.get("transmit", 0.0))
                       for t in d["things"]]
             return cls(d["layout"], tuple(d["bounds"]), things, d["ceiling"], d["floor_reflectivity"], d.get("seed", 0),
                        [tuple(r) for r in d.get("rooms", [])])
