@@ -105,7 +105,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--cache", default="/tmp/sogm_bench_annotation", help="simulated logs are kept here")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--json", default="benchmarks/annotation_results.json")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--no-estimated", action="store_true", help="skip the kiss-icp runs")
     ap.add_argument("--seeds", type=int, nargs="+")
     ap.add_argument("--crowds", nargs="+")
@@ -140,7 +140,8 @@ def main() -> None:
                     row["estimated"] = bench_scene(est, args, True)
                 rows.append(row)
                 print_row(row)
-                Path(args.json).write_text(json.dumps(rows, indent=1))
+                if args.json:
+                    Path(args.json).write_text(json.dumps(rows, indent=1))
     print_table(rows)
 
 

@@ -125,8 +125,8 @@ def _summary_markdown(report: Path) -> str:
         for method, chans in m.get("methods", {}).items():
             s = chans.get("dynamic", {}).get("summary", {}).get("ap", {})
             if s:
-                lines.append(f"| {method} | " + " | ".join(f"{s.get(k, float('nan')):.3f}"
-                                                          for k in ("1s", "2s", "3s", "4s", "mean")) + " |")
+                cells = [s.get(k) for k in ("1s", "2s", "3s", "4s", "mean")]
+                lines.append(f"| {method} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in cells) + " |")
         lines.append("")
     nav = report / "nav" / "table.md"
     if nav.exists():

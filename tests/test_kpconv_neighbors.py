@@ -93,7 +93,8 @@ def test_far_clouds_and_empty_inputs():
     assert empty.shape == (0, 3)
 
 
-@pytest.mark.parametrize("kwargs", [dict(radius=0.0), dict(limit=0), dict(q_lengths=torch.tensor([1]))])
+@pytest.mark.parametrize("kwargs", [dict(radius=0.0), dict(limit=0), dict(q_lengths=torch.tensor([1])),
+                                    dict(queries=torch.tensor([[0.0, float("nan"), 0.0]] * 4))])
 def test_bad_input_raises(kwargs):
     pts = torch.rand(4, 3)
     args = dict(queries=pts, supports=pts, q_lengths=torch.tensor([4]), s_lengths=torch.tensor([4]),

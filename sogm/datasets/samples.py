@@ -100,6 +100,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         self.augment_config = augment_config
         self.epoch = 0
         self._sessions: list[tuple[Log, str, np.ndarray]] = []  # (log, sid, poses)
+        self._session_objs = []  # Session per slot: it caches its frame list (no directory scan per item)
         index: list[tuple[int, int, np.ndarray]] = []  # (session slot, frame i, input frame indices)
         for log in self.logs:
             if sessions is None:
@@ -110,10 +111,12 @@ class SOGMDataset(torch.utils.data.Dataset):
             for sid in sids:
                 for src in {self.source, self.target_source}:
                     build_sogm_labels(log, sid, source=src, grid=grid, progress=progress)
-                stamps = log.session(sid).stamps
+                session = log.session(sid)
+                stamps = session.stamps
                 poses = source_poses(log, sid, self.source)
                 slot = len(self._sessions)
                 self._sessions.append((log, sid, poses))
+                self._session_objs.append(session)
                 offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
                 for i in range(len(stamps)):
                     j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
@@ -151,7 +154,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         """The merged input of sample k, unaugmented: points (N, 3) float32, frame index (N,) int64, labels (N,)."""
         slot, i, frames = self._index[k]
         log, sid, poses = self._sessions[slot]
-        session = log.session(sid)
+        session = self._session_objs[slot]
         inv = np.linalg.inv(poses[i])
         pts, idx, labs = [], [], []
         for f, j in enumerate(frames):
@@ -189,7 +192,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         return {"points": torch.from_numpy(np.ascontiguousarray(points)), "features": torch.from_numpy(features),
                 "labels3d": torch.from_numpy(labels), "sogm": sogm, "future_valid": torch.from_numpy(valid),
                 "meta": {"log": str(log.root), "session": sid, "frame": int(i),
-                         "stamp": float(log.session(sid).stamps[i])}}
+                         "stamp": float(self._session_objs[slot].stamps[i])}}
 
     def has_dynamic(self) -> np.ndarray:
         """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""

@@ -12,6 +12,8 @@ of ours, and ~4x faster than torch's CPU sort); nearest-only searches (limit 1) 
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import torch
 
@@ -28,6 +30,26 @@ def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> No
         raise SogmError(f"{name} lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
     if int(lengths.sum()) != points.shape[0]:
         raise SogmError(f"{name} lengths sum to {int(lengths.sum())} but there are {points.shape[0]} points")
+    if not bool(torch.isfinite(points).all()):
+        raise SogmError(f"{name} contain NaN or infinite coordinates")
+
+
+@contextmanager
+def cpu_single_thread(device: torch.device):
+    """Run the enclosed CPU tensor code on one intra-op thread (restored afterwards).
+
+    Why: the geometry code is a chain of short memory-bound ops. On the shared 2-core machine (load 6-15)
+    each two-thread parallel region waits for a descheduled thread, and a conv-layer search took 0.79 s of
+    CPU instead of 0.10 s. In DataLoader workers torch already runs one thread, so this changes nothing there."""
+    if device.type != "cpu" or torch.get_num_threads() == 1:
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def argsort_keys(keys: torch.Tensor, stable: bool = False) -> torch.Tensor:
@@ -121,9 +143,10 @@ def radius_neighbors(
     if queries.shape[0] == 0 or supports.shape[0] == 0:
         return torch.full((queries.shape[0], limit or 0), supports.shape[0], dtype=torch.long, device=queries.device)
     supports = supports.to(queries.dtype)
-    if limit == 1:
-        return _nearest(queries, supports, q_lengths, s_lengths, radius)
-    return _search(queries, supports, q_lengths, s_lengths, radius, limit)
+    with cpu_single_thread(queries.device):
+        if limit == 1:
+            return _nearest(queries, supports, q_lengths, s_lengths, radius)
+        return _search(queries, supports, q_lengths, s_lengths, radius, limit)
 
 
 # Nearest-only searches try these fractions of the radius in turn: a hit within a smaller radius is already the

@@ -23,8 +23,13 @@ from sogm.kpconv.neighbors import argsort_keys
 
 INFLUENCES = ("linear", "gaussian")
 _FAR = 1e6  # where the shadow support sits: outside every kernel point's reach
-# CSR tensors are used only inside _SparseAggregate, through stable entry points (construction, CSR @ dense).
-warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
+
+
+def _csr(crow, col, val, shape):
+    """CSR tensor without torch's "beta" warning: only construction and CSR @ dense are used, both stable."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, val, shape, check_invariants=False)
 
 
 def relative_positions(q_pts: torch.Tensor, s_pts: torch.Tensor, neighbors: torch.Tensor) -> torch.Tensor:
@@ -64,7 +69,7 @@ class _SparseAggregate(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, crow, col, val, num_rows, x):
-        s = torch.sparse_csr_tensor(crow, col, val, (num_rows, x.shape[0]), check_invariants=False)
+        s = _csr(crow, col, val, (num_rows, x.shape[0]))
         ctx.save_for_backward(col, val, crow)
         ctx.num_rows = num_rows
         ctx.num_cols = x.shape[0]
@@ -77,8 +82,7 @@ class _SparseAggregate(torch.autograd.Function):
         row = torch.repeat_interleave(crow.diff(), output_size=len(col))
         order = argsort_keys(col, stable=True)
         t_crow = _crow_from_sorted_rows(col, ctx.num_cols)
-        s_t = torch.sparse_csr_tensor(t_crow, row.index_select(0, order), val.index_select(0, order),
-                                      (ctx.num_cols, ctx.num_rows), check_invariants=False)
+        s_t = _csr(t_crow, row.index_select(0, order), val.index_select(0, order), (ctx.num_cols, ctx.num_rows))
         with torch.autocast(grad.device.type, enabled=False):
             return None, None, None, None, s_t @ grad.to(val.dtype).contiguous()
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from sogm.errors import SogmError
-from sogm.kpconv.neighbors import argsort_keys, batch_index
+from sogm.kpconv.neighbors import argsort_keys, batch_index, cpu_single_thread
 
 
 @torch.no_grad()
@@ -24,12 +24,21 @@ def grid_subsample(
     result does not depend on the input order. The grid is anchored at each batch element's minimum corner,
     so translating one element translates its output.
     """
+    if not isinstance(points, torch.Tensor) or not isinstance(lengths, torch.Tensor):
+        raise SogmError(f"points and lengths must be tensors, got {type(points).__name__}, {type(lengths).__name__}")
+    with cpu_single_thread(points.device):
+        return _grid_subsample(points, lengths, dl, features, labels)
+
+
+def _grid_subsample(points, lengths, dl, features, labels):
     if points.dim() != 2 or points.shape[1] != 3 or not points.is_floating_point():
         raise SogmError(f"points must be a float (N, 3) tensor, got {points.dtype} {tuple(points.shape)}")
     if lengths.dim() != 1 or int(lengths.sum()) != points.shape[0]:
         raise SogmError(f"lengths {tuple(lengths.shape)} must be 1-D and sum to the {points.shape[0]} points")
     if not dl > 0:
         raise SogmError(f"grid size dl must be positive, got {dl}")
+    if not bool(torch.isfinite(points).all()):
+        raise SogmError("points contain NaN or infinite coordinates")
     if features is not None and features.shape[0] != points.shape[0]:
         raise SogmError(f"features have {features.shape[0]} rows for {points.shape[0]} points")
     if labels is not None and labels.shape != points.shape[:1]:
