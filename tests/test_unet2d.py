@@ -87,18 +87,26 @@ def test_unet_keeps_odd_sizes_and_folds_batchnorm():
         assert ref.shape == (1, 8, 11, 11) and torch.allclose(folded(x), ref, atol=1e-5)
 
 
-@pytest.mark.parametrize("shared", [False, True])
-def test_sogmnet_shapes_and_gradients(shared):
+@pytest.mark.parametrize("shared,per_step_norm", [(False, False), (True, False), (True, True)])
+def test_sogmnet_shapes_and_gradients(shared, per_step_norm):
     torch.manual_seed(0)
-    net = SOGMNet(tiny_config(shared_propagation=shared), backbone=PointMLP())
+    net = SOGMNet(tiny_config(shared_propagation=shared, per_step_norm=per_step_norm), backbone=PointMLP())
     feats, pyr = random_batch()
     out = net(feats, pyr)
     h = GRID.size
     assert out.sogm.shape == (2, GRID.n_steps, 3, h, h)
     assert out.merged.shape == (2, 3, h, h)
     assert out.logits3d.shape == (len(feats), 4)
-    assert len(net.propagation.blocks) == (1 if shared else GRID.n_future)
+    blocks = net.propagation.blocks
+    assert len(blocks) == (1 if shared and not per_step_norm else GRID.n_future)
     assert len(net.propagation.heads) == GRID.n_future
+    if per_step_norm:  # convs shared (one Parameter), BatchNorms per step
+        assert blocks[0][0].conv[0].weight is blocks[-1][0].conv[0].weight
+        assert blocks[0][0].conv[1] is not blocks[-1][0].conv[1]
+        n_conv = sum(p.numel() for p in blocks[0].parameters() if p.dim() == 4)
+        n_all = sum(p.numel() for p in net.propagation.blocks.parameters())  # deduplicated by torch
+        n_bn = sum(p.numel() for p in blocks[0].parameters() if p.dim() == 1)
+        assert n_all == n_conv + GRID.n_future * n_bn
     out.sogm[:, -1].sum().backward()
     assert net.backbone.mlp[0].weight.grad.abs().sum() > 0  # the last horizon reaches the 3D backbone
 

@@ -43,14 +43,19 @@ def relative_positions(q_pts: torch.Tensor, s_pts: torch.Tensor, neighbors: torc
 def squared_distances(rel: torch.Tensor, kpoints: torch.Tensor) -> torch.Tensor:
     """(M, K, H) squared distances between kernel points and relative neighbour positions.
 
-    rel (M, H, 3); kpoints (K, 3) shared, or (M, K, 3) per query (deformable). Gradients flow to both inputs."""
-    rel_sq = rel.square().sum(-1)[:, None, :]  # (M, 1, H)
+    rel (M, H, 3); kpoints (K, 3) shared, or (M, K, 3) per query (deformable). Gradients flow to both inputs.
+    Shared kernel points: one (M*H, 5) x (5, K) product of augmented vectors [r, |r|^2, 1] . [-2k, 1, |k|^2]
+    gives the whole expansion at once (no separate passes for the squares and the sums)."""
     if kpoints.dim() == 2:
-        cross = torch.matmul(kpoints, rel.transpose(1, 2))  # (M, K, H)
-        kp_sq = kpoints.square().sum(-1)[None, :, None]
-    else:
-        cross = torch.bmm(kpoints, rel.transpose(1, 2))
-        kp_sq = kpoints.square().sum(-1)[:, :, None]
+        m, h, _ = rel.shape
+        ones = torch.ones_like(rel[..., :1])
+        rel_aug = torch.cat([rel, rel.square().sum(-1, keepdim=True), ones], -1).view(m * h, 5)
+        kp_aug = torch.cat([-2.0 * kpoints, torch.ones_like(kpoints[:, :1]), kpoints.square().sum(-1, keepdim=True)], 1)
+        sq = (rel_aug @ kp_aug.T).view(m, h, -1).transpose(1, 2).contiguous()  # (M, K, H)
+        return sq.clamp_min(0.0)
+    rel_sq = rel.square().sum(-1)[:, None, :]  # (M, 1, H)
+    cross = torch.bmm(kpoints, rel.transpose(1, 2))
+    kp_sq = kpoints.square().sum(-1)[:, :, None]
     return (rel_sq + kp_sq - 2.0 * cross).clamp_min(0.0)
 
 

@@ -4,8 +4,8 @@ All share the static channels: the robot's static map of the session cropped to 
 channel). They differ in the dynamic channel, built from what the robot perceives (points not in the map):
     NoPreds   current frame only: today's occupancy repeated at every future step
     LinSOGM   clusters of new points tracked over frames; moving ones shifted at constant velocity
-    DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames; its static channels are
-              max'd with the map so that static risk is the same for every predictor
+    DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames; only its dynamic channel
+              is used, so that static risk is the same for every predictor
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
 """
 
@@ -175,7 +175,7 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
 
 
 class DeepSOGM(SogmBuilder):
-    """The trained network on the last `n_input_frames` sweeps; static channels max'd with the map."""
+    """The trained network on the last `n_input_frames` sweeps; its dynamic channel beside the map's static one."""
 
     name = "deepsogm"
 
@@ -195,6 +195,7 @@ class DeepSOGM(SogmBuilder):
         poses = np.stack(obs.sensor_poses[-g.n_input_frames:])
         sogm = fit_grid(to_numpy(self.predictor.predict_frames(frames, poses)), g)
         s = self.empty(obs.pose)
-        s[:, 1] = np.maximum(sogm[:, 0], sogm[:, 1])  # the network's static view, beside the map
+        # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
+        # locally and in the global cost-to-go alike) is the same for every predictor
         s[:, 2] = sogm[:, 2]
         return s

@@ -41,7 +41,8 @@ class Net2DConfig:
     bottleneck_ratio: int = 4  # ResNet bottleneck: inner width = channels // ratio
     prop_channels: int = 128  # width of the propagated state
     prop_blocks: int = 2  # ResNet blocks per propagation step
-    shared_propagation: bool = False  # True: one block applied 40 times (per-step heads still unshared)
+    shared_propagation: bool = False  # True: one block's convs applied 40 times (per-step heads still unshared)
+    per_step_norm: bool = False  # with shared_propagation: BatchNorm per step over the shared convs
     bn_momentum: float = 0.02
 
 
@@ -131,14 +132,16 @@ def small_config() -> SOGMConfig:
     """The same architecture family, sized to train on a 2-core CPU and predict in <= 100 ms there.
 
     Narrower and shallower everywhere, a coarser first subsampling (fewer 3D points), and one shared
-    propagation block (the 40 per-step heads stay separate, so each horizon keeps its own read-out).
+    propagation block's convs (with per-step BatchNorm and heads, so each horizon keeps its own statistics
+    and read-out).
     """
     return SOGMConfig(
         preset="small",
         # 0.3 m points and a 0.6 m conv radius (the paper's 2.5 x 0.24 m at layer 1): ~3x fewer points and ~2x fewer
         # neighbours than 0.24 m / 2.5, which is most of the 3D time on a CPU; the U-Net fills the 0.12 m grid.
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
-        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=8, prop_blocks=1, shared_propagation=True),
+        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=8, prop_blocks=1, shared_propagation=True,
+                          per_step_norm=True),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (~1-2k steps), not 250 x 500 steps, and
         # per-parameter step sizes make progress from the first steps without an lr search, where heavy momentum
         # needs hundreds of steps to build up. The lr decays per (short) epoch: 0.97^30 ~ 0.4 over a run.

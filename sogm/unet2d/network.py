@@ -53,7 +53,7 @@ class SOGMNet(nn.Module):
         self.merged_head = nn.Conv2d(c0, n_ch, 1)
         self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum)
         self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
-                                       n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum)
+                                       n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm)
 
     # The three stages are separate so that inference can time them one by one.
     def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:
