@@ -83,17 +83,11 @@ class NavSim:
 
         stride > 1 rolls the crowd with `stride` sim steps per ORCA step (the same model at a coarser step,
         linearly interpolated back to the sim step) to cut the oracle's cost; stride 1 is exact.
-        Written against the simulator's Crowd internals (dt, state, prev, wait_left, goal, rng and the ORCA
-        agents); a snapshot/restore API in the simulator would replace this."""
+        The crowd is restored with its own snapshot()/restore(), so the live episode is untouched."""
         crowd = self.sim.crowd
         if crowd.n == 0:
             return np.zeros((n_steps, 0, 2)), np.zeros(0)
-        orca = crowd.sim
-        ids = range(orca.get_num_agents())
-        saved_orca = [((p.x, p.y), (v.x, v.y)) for p, v in
-                      ((orca.get_agent_position(a), orca.get_agent_velocity(a)) for a in ids)]
-        saved = (crowd.state, getattr(crowd, "prev", None), crowd.wait_left.copy(), crowd.goal.copy(),
-                 crowd.rng.bit_generator.state)
+        snap = crowd.snapshot()
         knots = list(range(0, n_steps, stride))
         if knots[-1] != n_steps - 1:
             knots.append(n_steps - 1)
@@ -102,17 +96,11 @@ class NavSim:
         try:
             for a, b in zip(knots[:-1], knots[1:]):
                 crowd.dt = (b - a) * dt0
-                orca.set_time_step(crowd.dt)
+                crowd.sim.set_time_step(crowd.dt)
                 vel = (robot_xy[b] - robot_xy[a]) / crowd.dt
                 out.append(crowd.step(robot_xy[a], vel).xy.copy())
         finally:
-            crowd.dt = dt0
-            orca.set_time_step(dt0)
-            crowd.state, crowd.prev, crowd.wait_left, crowd.goal = saved[:4]
-            crowd.rng.bit_generator.state = saved[4]
-            for a, (p, v) in zip(ids, saved_orca):
-                orca.set_agent_position(a, p)
-                orca.set_agent_velocity(a, v)
+            crowd.restore(snap)  # also resets dt and the ORCA time step
         at_knots = np.stack(out)  # (len(knots), A, 2)
         knots = np.array(knots)
         seg = np.clip(np.searchsorted(knots, np.arange(n_steps), side="right") - 1, 0, len(knots) - 2)
