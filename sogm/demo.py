@@ -95,10 +95,11 @@ def run(args) -> int:
 
     def navigate():
         sogm("nav", "--episodes", args.nav_episodes, "--predictor", "nopreds", "linsogm", "deepsogm", "gtsogm",
-             "--run", run_dir, "--out", report / "nav", "--seed", 1000 + args.seed)
+             "--run", run_dir, "--out", report / "nav", "--seed", 1000 + args.seed,
+             *(["--time-limit", 12, "--crowd", "LOW"] if args.fast else []))
 
     def render():
-        sogm("view", log_dir, "--out", report / "demo.rrd", "--run", run_dir, "--max-frames", 40,
+        sogm("view", log_dir, "--out", report / "demo.rrd", "--run", run_dir, "--max-frames", 8 if args.fast else 40,
              "--png", report / "overview.png")
 
     stage_list = [("simulate", simulate), ("annotate", lambda: sogm("annotate", log_dir, "--workers", 2)),
