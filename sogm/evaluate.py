@@ -199,11 +199,6 @@ def run(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point for scripts/eval.py and the main job (same options as `sogm eval`)."""
-    parser = argparse.ArgumentParser(prog="sogm eval", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except SogmError as e:
-        print(f"sogm eval: error: {e}", file=sys.stderr)
-        return 2
+    from sogm.cli import main as cli_main
+
+    return cli_main(["eval", *(sys.argv[1:] if argv is None else argv)])

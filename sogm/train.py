@@ -559,14 +559,9 @@ def run(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point for `python -m sogm.train` and scripts/train.py (e.g. under torchrun)."""
-    parser = argparse.ArgumentParser(prog="sogm train", description="train a SOGM network")
-    add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except SogmError as e:
-        print(f"sogm train: error: {e}", file=sys.stderr)
-        return 2
+    from sogm.cli import main as cli_main
+
+    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

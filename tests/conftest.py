@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 
 @pytest.fixture(scope="session")
@@ -13,3 +14,12 @@ def tiny_log(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("tiny_log")
     return simulate(out, sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM")
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Tiny tensors run faster on one thread than on two contended cores (and sums stay bitwise stable)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

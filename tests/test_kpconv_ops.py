@@ -10,13 +10,7 @@ from torch.func import functional_call
 from sogm.kpconv import DeformableKPConv, KPConv, kernel_points, max_pool, nearest_upsample, radius_neighbors
 from sogm.kpconv.kernel_dispositions import SHIPPED_DIR, optimise_kernel_points
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: on a shared 2-core machine thread barriers cost more than a second thread gains."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 

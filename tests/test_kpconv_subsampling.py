@@ -11,13 +11,7 @@ from hypothesis import strategies as st
 from sogm.errors import SogmError
 from sogm.kpconv import grid_subsample
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: on a shared 2-core machine thread barriers cost more than a second thread gains."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 

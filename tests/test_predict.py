@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import torch
 from synthetic_sogm_log import make_log
-from test_train import GRID, one_thread, tiny_config  # noqa: F401  (one_thread is an autouse fixture)
+from test_train import GRID, tiny_config
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 from sogm.cli import main as cli
 from sogm.datasets.samples import SOGMDataset

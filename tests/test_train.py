@@ -19,13 +19,7 @@ from sogm.unet2d.validation import StreamingSOGMMetrics
 GRID = GridConfig(radius=2.0, n_future=10)  # 23 x 23 cells, 11 steps
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors run faster on one thread than on two contended ones (and the sums stay bitwise stable)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_config(**train) -> SOGMConfig:

@@ -20,13 +20,7 @@ from sogm.unet2d.unet import fold_batchnorm
 GRID = GridConfig(radius=1.0, n_future=4)  # 11 x 11 cells, 5 steps
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors run faster on one thread than on two contended ones."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class PointMLP(nn.Module):
