@@ -34,10 +34,10 @@ class ModelMethod:
 
     name = "model"
 
-    def __init__(self, run_dir: str | Path, device: str | None = None):
+    def __init__(self, run_dir: str | Path, device: str | None = None, checkpoint: str = "best"):
         from sogm.predict import Predictor
 
-        self.predictor = Predictor.from_run(run_dir, device=device)
+        self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint)
         self.grid: GridConfig = self.predictor.config.grid
 
     def __call__(self, samples: list) -> torch.Tensor:
@@ -140,6 +140,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
     parser.add_argument("--device", default=None)
+    parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
+                        help="which checkpoint of the run (best = lowest validation loss)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -150,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     from sogm.datasets.samples import SOGMDataset
     from sogm.datasets.sogm_labels import source_available
 
-    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device)
+    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device, checkpoint=args.checkpoint)
     grid = model.grid if model is not None else GridConfig()
     input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
     datasets, sources, annotated = [], {}, True
