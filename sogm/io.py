@@ -11,6 +11,8 @@ from typing import Iterator
 
 import numpy as np
 
+from sogm.errors import SogmError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -58,3 +60,17 @@ def save_npz(path: str | Path, **arrays) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez_compressed(f, **arrays)
+
+
+def read_input_bytes(path: str | Path) -> bytes:
+    """The bytes of an input file; a missing, unreadable or empty file raises SogmError naming it."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SogmError("file not found", path) from None
+    except OSError as e:
+        raise SogmError(f"cannot read: {e.strerror}", path) from None
+    if not data:
+        raise SogmError("empty file", path)
+    return data

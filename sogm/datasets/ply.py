@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from sogm.errors import SogmError
-from sogm.io import atomic_path
+from sogm.io import atomic_path, read_input_bytes
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
@@ -41,14 +41,7 @@ def _header_lines(data: bytes, path: Path) -> tuple[list[str], int]:
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
     """Return {property name: (N,) array} for the vertex element of a PLY file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise SogmError("file not found", path) from None
-    except OSError as e:
-        raise SogmError(f"cannot read: {e.strerror}", path) from None
-    if not data:
-        raise SogmError("empty file", path)
+    data = read_input_bytes(path)
     if not data.startswith(b"ply"):
         raise SogmError("not a PLY file (missing 'ply' magic)", path)
     header, body_start = _header_lines(data, path)

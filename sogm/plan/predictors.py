@@ -11,6 +11,7 @@ channel). They differ in the dynamic channel, built from what the robot perceive
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,7 +81,7 @@ def _rasterise(xy_robot: np.ndarray, layer_of_point: np.ndarray, n_layers: int, 
     return out
 
 
-class SogmBuilder:
+class SogmBuilder(ABC):
     """Common frame of every predictor: the static channel and the layer/time bookkeeping."""
 
     name = "base"
@@ -96,8 +97,9 @@ class SogmBuilder:
         s[:, 0] = self.map.local(pose, g)[None]
         return s
 
+    @abstractmethod
     def predict(self, obs: Observation, perceiver: Perceiver) -> np.ndarray:
-        raise NotImplementedError
+        """The (41, 3, H, W) SOGM this predictor believes, in the robot frame of `obs`."""
 
 
 class NoPreds(SogmBuilder):

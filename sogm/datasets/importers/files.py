@@ -16,6 +16,7 @@ import numpy as np
 from sogm.datasets.importers.pcd import read_pcd
 from sogm.datasets.ply import read_ply
 from sogm.errors import SogmError
+from sogm.io import read_input_bytes
 
 FRAME_SUFFIXES = (".ply", ".pcd", ".bin")
 
@@ -45,12 +46,7 @@ class SessionSource:
 def read_kitti_bin(path: str | Path) -> dict[str, np.ndarray]:
     """KITTI velodyne .bin: float32 x, y, z, intensity per point."""
     path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise SogmError(f"cannot read: {e.strerror}", path) from None
-    if not raw:
-        raise SogmError("empty file", path)
+    raw = read_input_bytes(path)
     if len(raw) % 16:
         raise SogmError(f"size {len(raw)} bytes is not a multiple of 16 (float32 x, y, z, intensity); "
                         "truncated or not a KITTI .bin", path)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from sogm.errors import SogmError
-from sogm.io import atomic_path
+from sogm.io import atomic_path, read_input_bytes
 
 _TYPES = {("F", 4): "f4", ("F", 8): "f8", ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8",
           ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8"}
@@ -85,10 +85,7 @@ def _parse_header(data: bytes, path: Path) -> tuple[dict[str, list[str]], int]:
 def read_pcd(path: str | Path) -> dict[str, np.ndarray]:
     """Return {field name: (N,) array} from a PCD file (organised clouds are flattened row-major)."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise SogmError(f"cannot read: {e.strerror}", path) from None
+    data = read_input_bytes(path)
     if not data.strip():
         raise SogmError("empty file", path)
     header, body_start = _parse_header(data, path)
