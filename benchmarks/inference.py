@@ -40,7 +40,7 @@ def calibrated(cfg: SOGMConfig, windows) -> SOGMConfig:
     b = cfg.backbone
     samples = []
     for frames, poses in windows:
-        pts = torch.from_numpy(merge_frames(frames, poses, cfg.grid.radius, b.first_dl)[0])
+        pts = torch.from_numpy(merge_frames(frames, poses, cfg.grid, b.first_dl)[0])
         samples.append((pts, torch.tensor([len(pts)])))
     limits = neighbor_limits_from_data(samples, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_percentile)
     return cfg.replace(backbone={"neighbor_limits": tuple(limits)})
@@ -84,7 +84,7 @@ def main() -> None:
         for name in args.presets.split(","):
             cfg = configs[name]
             print(f"# {name}: neighbour limits {list(cfg.backbone.neighbor_limits)}")
-            n_pts = len(merge_frames(frames, poses, cfg.grid.radius, cfg.backbone.first_dl)[0])
+            n_pts = len(merge_frames(frames, poses, cfg.grid, cfg.backbone.first_dl)[0])
             repeat = args.repeat if (name == "small" or device == "cuda") else max(1, args.repeat // 5)
             t0 = time.perf_counter()
             ms = bench(cfg, device, frames, poses, repeat)

@@ -43,29 +43,22 @@ class _Clock:
         self.t = now
 
 
-def merge_frames(frames, poses: np.ndarray, radius: float, dl: float | None, n_input: int = 3):
-    """3 frames (oldest first) -> points (N, 3) float32 in the last frame's sensor frame within `radius`
-    (horizontal), each frame grid-subsampled at `dl`, and one-hot frame features (N, n_input) float32."""
-    from sogm.datasets.samples import grid_subsample_indices
+def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None):
+    """3 frames (oldest first) and their T_world_sensor -> the network input in the last frame's sensor frame:
+    points (N, 3) float32, one-hot frame features (N, 3) float32, occupancy (3, H, W) float32
+    (sogm.datasets.samples.merge_window, as in training)."""
+    from sogm.datasets.samples import merge_window
 
     poses = np.asarray(poses, np.float64)
+    n_input = grid.n_input_frames
     if len(frames) != n_input or poses.shape != (n_input, 4, 4):
         raise SogmError(f"need {n_input} frames and ({n_input}, 4, 4) poses, got {len(frames)} frames and poses "
                         f"of shape {poses.shape}")
-    inv = np.linalg.inv(poses[-1])
-    pts, idx = [], []
-    for f, (frame, pose) in enumerate(zip(frames, poses)):
-        rel = inv @ pose
-        p = frame.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
-        p = p[np.hypot(p[:, 0], p[:, 1]) < radius]
-        if dl:
-            p = p[grid_subsample_indices(p, dl)]
-        pts.append(p)
-        idx.append(np.full(len(p), f))
-    idx = np.concatenate(idx)
+    points, idx, _, occupancy = merge_window([f.points for f in frames], np.linalg.inv(poses[-1]) @ poses, grid,
+                                             input_dl)
     if len(idx) == 0:
-        raise SogmError(f"no points within {radius} m of the sensor in the {n_input} frames")
-    return np.concatenate(pts).astype(np.float32), np.eye(n_input, dtype=np.float32)[idx]
+        raise SogmError(f"no points within {grid.radius} m of the sensor in the {n_input} frames")
+    return points, np.eye(n_input, dtype=np.float32)[idx], occupancy
 
 
 def find_checkpoint(run: Path, which: str = "best") -> Path:
@@ -103,11 +96,11 @@ class Predictor:
         return cls(model, device)
 
     @torch.inference_mode()
-    def _run(self, features: torch.Tensor, pyramid, clock: _Clock) -> torch.Tensor:
+    def _run(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor, clock: _Clock) -> torch.Tensor:
         features = features.to(self.device)
         point_features, _ = self.model.encode3d(features, pyramid)
         clock.lap("3d")
-        state, init_logits, _ = self.model.decode2d(point_features, pyramid)
+        state, init_logits, _ = self.model.decode2d(point_features, pyramid, occupancy.to(self.device))
         clock.lap("2d")
         probs = torch.sigmoid(self.model.propagate(state, init_logits))
         clock.lap("propagation")
@@ -118,12 +111,14 @@ class Predictor:
         clock = _Clock(self.device)
         pyramid = batch["pyramid"].to(self.device)
         clock.lap("pyramid")
-        probs = self._run(batch["features"], pyramid, clock)
+        probs = self._run(batch["features"], pyramid, batch["occupancy"], clock)
         self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
         return probs
 
-    def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) -> (41, 3, H, W)."""
+    def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor,
+                       occupancy: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + occupancy (3, H, W)
+        (merge_frames) -> (41, 3, H, W)."""
         from sogm.kpconv import build_pyramid
 
         b = self.config.backbone
@@ -133,7 +128,8 @@ class Predictor:
         with torch.inference_mode():
             pyramid = build_pyramid(points, lengths, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_limits)
         clock.lap("pyramid")
-        probs = self._run(torch.as_tensor(features, dtype=torch.float32), pyramid, clock)
+        probs = self._run(torch.as_tensor(features, dtype=torch.float32), pyramid,
+                          torch.as_tensor(occupancy, dtype=torch.float32)[None], clock)
         self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
         return probs[0]
 
@@ -142,10 +138,9 @@ class Predictor:
 
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
-        points, features = merge_frames(frames, poses, self.config.grid.radius, self.config.backbone.first_dl,
-                                        self.config.grid.n_input_frames)
+        points, features, occupancy = merge_frames(frames, poses, self.config.grid, self.config.backbone.first_dl)
         merge_ms = 1000 * (time.perf_counter() - t0)
-        probs = self.predict_points(points, features)
+        probs = self.predict_points(points, features, occupancy)
         self.last_latency["pyramid"] += merge_ms
         self.last_latency["total"] += merge_ms
         return probs

@@ -196,7 +196,7 @@ def calibrate_neighbor_limits(config: SOGMConfig, dataset, n_samples: int = 8) -
 
 def to_device(batch: dict, device: torch.device) -> dict:
     out = dict(batch)
-    for k in ("features", "labels3d", "sogm", "future_valid", "points", "lengths"):
+    for k in ("features", "labels3d", "occupancy", "sogm", "future_valid", "points", "lengths"):
         if k in out:
             out[k] = out[k].to(device, non_blocking=True)
     out["pyramid"] = batch["pyramid"].to(device)
@@ -251,13 +251,22 @@ def loss_generator(seed: int, step: int, rank: int, device: torch.device) -> tor
 def forward_loss(model, loss_fn, batch, amp: tuple[bool, torch.dtype], generator) -> dict:
     device = batch["features"].device
     with torch.autocast(device.type, dtype=amp[1], enabled=amp[0]):
-        out = model(batch["features"], batch["pyramid"])
+        out = model(batch["features"], batch["pyramid"], batch["occupancy"])
     terms = loss_fn(out, batch["labels3d"], batch["sogm"], batch["future_valid"], generator)
     terms["logits"] = out.sogm.detach()  # for validation metrics; not a loss term
     return terms
 
 
 LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop")
+
+
+def checkpoint_score(values: dict) -> float:
+    """Lower is better: minus the mean validation dynamic AP at 1-4 s (what the model is for; the masked loss
+    with its random negatives is a noisy guide), or the validation loss where no AP could be computed."""
+    aps = [v for k, v in values.items() if k.startswith("val/dyn_ap_")]
+    if aps:
+        return -float(np.mean(aps))
+    return values.get("val/total", math.inf)
 
 
 @torch.no_grad()
@@ -482,7 +491,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
             scheduler.step()
             epoch, step_in_epoch = epoch + 1, 0
             metrics_log.log(global_step, epoch, values)
-            score = values.get("val/total", math.inf)
+            score = checkpoint_score(values)
             if score < best:
                 best = score
                 checkpoint("best.pt")
@@ -496,7 +505,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         interrupt.restore()
     metrics_log.close()
     summary = {"run": str(run), "stopped": stopped, "epoch": epoch, "global_step": global_step,
-               "best_val_total": best, "minutes": (elapsed_before + time.monotonic() - t0) / 60,
+               "best_score": best, "minutes": (elapsed_before + time.monotonic() - t0) / 60,
                "world_size": d.world_size}
     if d.enabled:  # DDP keeps replicas identical; record the evidence
         checksum = sum(p.detach().double().sum().item() for p in model.parameters())

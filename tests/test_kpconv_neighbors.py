@@ -78,6 +78,22 @@ def test_small_chunks_give_the_same_result(monkeypatch):
     assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.2, 25), whole)
 
 
+@pytest.mark.parametrize("limit", [1, 30])
+def test_two_threads_give_the_same_result(limit, monkeypatch):
+    import sogm.kpconv.neighbors as module
+
+    gen = torch.Generator().manual_seed(6)
+    pts = torch.rand(6000, 3, generator=gen)
+    lengths = torch.tensor([3500, 2500])
+    monkeypatch.setattr(module, "_PARALLEL_SORT_MIN", 0)  # the threaded sort runs too
+    one = radius_neighbors(pts, pts, lengths, lengths, 0.1, limit)
+    torch.set_num_threads(2)  # the fixture restores the count
+    assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.1, limit), one)
+    if limit > 1:
+        assert torch.equal(one, brute_force(pts, pts, lengths, lengths, 0.1, limit))
+    assert torch.get_num_threads() == 2
+
+
 def test_far_clouds_and_empty_inputs():
     pts = torch.tensor([[0.0, 0, 0], [1000.0, 1000, 1000]])
     lengths = torch.tensor([2])

@@ -9,7 +9,7 @@ from synthetic_sogm_log import make_log, people_positions, robot_pose
 
 from sogm.config import GridConfig
 from sogm.datasets.samples import (AugmentConfig, SOGMDataset, collate_sogm, dynamic_weighted_sampler,
-                                   transform_grids)
+                                   merge_window, transform_grids)
 from sogm.errors import SogmError
 from sogm.labels import Label
 
@@ -40,6 +40,7 @@ def test_item_fields(dataset):
     assert item["labels3d"].shape == (n,) and item["labels3d"].dtype == torch.int64
     assert set(item["labels3d"].unique().tolist()) <= {int(lab) for lab in Label}
     assert item["sogm"].shape == (41, 3, 95, 95) and item["future_valid"].shape == (41,)
+    assert item["occupancy"].shape == (3, 95, 95) and item["occupancy"].min() >= 0
     assert item["future_valid"].dtype == torch.bool
     assert torch.hypot(item["points"][:, 0], item["points"][:, 1]).max() < GRID.radius
     assert item["meta"] == {"log": str(dataset.logs[0].root), "session": "s00", "frame": 2,
@@ -100,6 +101,34 @@ def test_identity_augmentation_changes_nothing(log, dataset):
     a, b = aug[5], dataset[5]
     assert torch.equal(a["points"], b["points"])
     assert torch.allclose(a["sogm"], b["sogm"], atol=2e-5)  # float32 resampling
+
+
+def test_occupancy_counts_each_frames_voxels_per_cell():
+    grid = GridConfig(radius=1.0)
+    column = np.stack([np.full(10, 0.24), np.zeros(10), np.arange(10) * grid.dl + 0.01], 1)  # 10 voxels high
+    twice = np.concatenate([column, column + 0.001])  # duplicates fall in the same voxels
+    far = np.array([[5.0, 0.0, 0.0]])  # outside the radius
+    moved = np.eye(4)
+    moved[0, 3] = -grid.dl  # the second frame's sensor sits one cell further in x
+    points, frame, source, occ = merge_window([np.concatenate([twice, far]), column], np.stack([np.eye(4), moved]),
+                                              grid, input_dl=None)
+    h = grid.size // 2
+    assert occ.shape == (2, grid.size, grid.size)
+    assert np.expm1(occ[0, h, h + 2]) == pytest.approx(10) and np.expm1(occ[1, h, h + 1]) == pytest.approx(10)
+    assert np.count_nonzero(occ) == 2
+    assert len(points) == 20 and source.max() < 31 and 20 not in source  # the far point never enters
+    # coarser network points are chosen among the counted ones, labels follow through `source`
+    coarse, _, src, occ2 = merge_window([twice], np.eye(4)[None], grid, input_dl=0.3)
+    assert len(coarse) == 4 and np.allclose(coarse, twice[src]) and np.array_equal(occ2[0], occ[0])
+
+
+def test_augmentation_moves_occupancy_with_the_target(log):
+    aug = SOGMDataset([log], source="gt", grid=GRID, augment=True, seed=5)
+    for k in (4, 9):
+        item = aug[k]
+        occupied = item["occupancy"][2] > np.log1p(3)  # columns of 4+ voxels in the current frame
+        assert occupied.sum() > 10
+        assert (item["sogm"][0].amax(0)[occupied] > 0).float().mean() > 0.8
 
 
 def test_transform_grids_rotates_a_quarter_turn_exactly():

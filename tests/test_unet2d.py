@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from types import SimpleNamespace
 
 import pytest
@@ -103,6 +104,52 @@ def test_sogmnet_shapes_and_gradients(shared, per_step_norm):
         assert n_all == n_conv + GRID.n_future * n_bn
     out.sogm[:, -1].sum().backward()
     assert net.backbone.mlp[0].weight.grad.abs().sum() > 0  # the last horizon reaches the 3D backbone
+
+
+@pytest.mark.parametrize("norm", ["group", "none"])
+def test_norms_without_running_statistics_agree_in_train_and_eval(norm):
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(norm=norm, shared_propagation=True, per_step_norm=True), backbone=PointMLP())
+    assert not any(isinstance(m, nn.BatchNorm2d) for m in net.modules())
+    feats, pyr = random_batch()
+    train_out = net(feats, pyr).sogm
+    with torch.no_grad():
+        assert torch.allclose(net.eval()(feats, pyr).sogm, train_out, atol=1e-5)
+    assert len(net.propagation.blocks) == 1  # nothing per step to keep apart: one shared block
+    with pytest.raises(ValueError, match="unknown norm"):
+        tiny_config(norm="layer") and SOGMNet(tiny_config(norm="layer"), backbone=PointMLP())
+
+
+def test_advection_carries_content_along_its_flow():
+    from sogm.unet2d.propagation import MAX_FLOW, advect, identity_grid
+
+    x = torch.zeros(1, 3, 9, 11)
+    x[0, 2, 4, 3] = 1.0
+    x[0, 0] = math.atanh(2.0 / MAX_FLOW)  # 2 cells per step towards +x (columns), 0 in y
+    for step in range(1, 3):
+        x = advect(x, identity_grid(x))
+        assert (x[0, 2] > 0.99).nonzero().tolist() == [[4, 3 + 2 * step]]  # the flow travels with the content
+    assert torch.allclose(x[0, 2].sum(), torch.tensor(1.0))
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
+    feats, pyr = random_batch()
+    net(feats, pyr).sogm[:, -1].sum().backward()
+    assert net.to_state[0].weight.grad.abs().sum() > 0
+
+
+def test_occupancy_input_reaches_the_grid():
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()
+    feats, pyr = random_batch()
+    h = GRID.size
+    occ = torch.zeros(2, 3, h, h)
+    with pytest.raises(ValueError, match="occupancy"):
+        net(feats, pyr)
+    with torch.no_grad():
+        base = net(feats, pyr, occ).sogm
+        occ[1, 2, 5, 5] = 2.0
+        moved = net(feats, pyr, occ).sogm
+    assert torch.equal(moved[0], base[0]) and not torch.allclose(moved[1], base[1])
 
 
 def test_merged_target_and_mask():

@@ -6,6 +6,7 @@ A sample at frame i (stamp s_i):
                                at `input_dl` (the KP-FCNN's first cell; one point per voxel and frame)
     features  (N, 3) float32   one-hot frame index, column 0 = oldest frame, last column = current frame
     labels3d  (N,)   int64     sogm.labels.Label of each point (0 uncertain is ignored by the losses)
+    occupancy (3, H, W) float32 per frame, log1p of its grid.dl voxels in each cell (merge_window)
     sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
     future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
     meta      dict             log root, session id, frame index, stamp
@@ -13,7 +14,7 @@ Only frames whose input frames exist (within half a dt of their stamps) are samp
 future are kept (mask the loss with future_valid) unless full_future_only.
 
 Augmentation (train only): one random z-rotation, x-flip, scale and point noise per sample, applied to the
-points and to every grid of the target through the same 2 x 2 map (grids resampled bilinearly; cells that the
+points (before subsampling and counting) and to every grid of the target through the same 2 x 2 map (grids resampled bilinearly; cells that the
 rotation brings in from outside the original square are 0).
 """
 
@@ -77,6 +78,43 @@ def _nearest_frames(stamps: np.ndarray, want: np.ndarray, tolerance: float) -> t
     prev = np.clip(j - 1, 0, len(stamps) - 1)
     j = np.where(np.abs(stamps[prev] - want) < np.abs(stamps[j] - want), prev, j)
     return j, np.abs(stamps[j] - want) <= tolerance
+
+
+def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: GridConfig, input_dl: float | None,
+                 xy_map: np.ndarray | None = None, z_scale: float = 1.0):
+    """The network input of one window of frames (oldest first), in the current sensor frame.
+
+    clouds: per frame (n_f, 3) points in its own sensor frame; to_current: (F, 4, 4) frame -> current sensor.
+    xy_map, z_scale: an augmentation (augmentation_matrix) applied before anything is counted or subsampled.
+    Each frame is cropped to grid.radius (horizontal) and grid-subsampled at grid.dl; those points, counted per
+    grid cell, are the occupancy input (a column's count is its height in grid.dl voxels). The network's points are
+    then one of those per input_dl voxel (None: all of them).
+    -> points (N, 3) float32, frame index (N,) int64, source (N,) index of each point in the concatenated clouds
+    (to pick its label), occupancy (F, H, W) float32 log1p(count).
+    """
+    h = grid.size
+    pts, idx, src = [], [], []
+    occupancy = np.zeros((len(clouds), h * h), np.float32)
+    start = 0
+    for f, (cloud, rel) in enumerate(zip(clouds, to_current)):
+        p = np.asarray(cloud, np.float64) @ rel[:3, :3].T + rel[:3, 3]
+        if xy_map is not None:
+            p[:, :2] = p[:, :2] @ np.asarray(xy_map).T
+            p[:, 2] *= z_scale
+        keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < grid.radius)
+        keep = keep[grid_subsample_indices(p[keep], grid.dl)]
+        cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2  # the cells of sogm.unet2d.grid_cells
+        rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+        occupancy[f] = np.bincount(rows[inside] * h + cols[inside], minlength=h * h)
+        if input_dl and input_dl != grid.dl:
+            keep = keep[grid_subsample_indices(p[keep], input_dl)]
+        pts.append(p[keep])
+        idx.append(np.full(len(keep), f, np.int64))
+        src.append(start + keep)
+        start += len(cloud)
+    return (np.concatenate(pts).astype(np.float32), np.concatenate(idx), np.concatenate(src),
+            np.log1p(occupancy).reshape(len(clouds), h, h))
 
 
 class SOGMDataset(torch.utils.data.Dataset):
@@ -150,49 +188,37 @@ class SOGMDataset(torch.utils.data.Dataset):
         """(log root, session id, frame index) of every sample, in order."""
         return [(str(self._sessions[s][0].root), self._sessions[s][1], i) for s, i, _ in self._index]
 
-    def input_points(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The merged input of sample k, unaugmented: points (N, 3) float32, frame index (N,) int64, labels (N,)."""
+    def __getitem__(self, k: int) -> dict:
         slot, i, frames = self._index[k]
         log, sid, poses = self._sessions[slot]
         session = self._session_objs[slot]
-        inv = np.linalg.inv(poses[i])
-        pts, idx, labs = [], [], []
-        for f, j in enumerate(frames):
+        clouds, labels = [], []
+        for j in frames:
             frame = session.read_frame(int(j))
-            labels = source_labels(log, sid, int(j), self.source)
-            if len(labels) != len(frame):
-                raise SogmError(f"{len(labels)} labels for {len(frame)} points", session.frame_path(int(j)))
-            rel = inv @ poses[j]
-            p = frame.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
-            keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < self.grid.radius)
-            if self.input_dl:
-                keep = keep[grid_subsample_indices(p[keep], self.input_dl)]
-            pts.append(p[keep])
-            idx.append(np.full(len(keep), f, np.int64))
-            labs.append(labels[keep].astype(np.int64))
-        return np.concatenate(pts).astype(np.float32), np.concatenate(idx), np.concatenate(labs)
-
-    def __getitem__(self, k: int) -> dict:
-        slot, i, _ = self._index[k]
-        log, sid, _ = self._sessions[slot]
-        points, frame_idx, labels = self.input_points(k)
+            lab = source_labels(log, sid, int(j), self.source)
+            if len(lab) != len(frame):
+                raise SogmError(f"{len(lab)} labels for {len(frame)} points", session.frame_path(int(j)))
+            clouds.append(frame.points)
+            labels.append(lab)
+        to_current = np.linalg.inv(poses[i]) @ poses[frames]
         sogm, valid = load_sogm(log, sid, i, self.target_source, self.grid, return_valid=True)
         sogm = torch.from_numpy(sogm)
+        xy_map, scale, rng = None, 1.0, None
         if self.augment:
             rng = np.random.default_rng([self.seed, self.epoch, k])
-            a, scale = augmentation_matrix(rng, self.augment_config)
-            points = points.copy()
-            points[:, :2] = points[:, :2] @ a.T.astype(np.float32)
-            points[:, 2] *= scale
+            xy_map, scale = augmentation_matrix(rng, self.augment_config)
+            sogm = transform_grids(sogm, xy_map, self.grid)
+        points, frame_idx, source, occupancy = merge_window(clouds, to_current, self.grid, self.input_dl,
+                                                            xy_map, scale)
+        if rng is not None:
             points += rng.normal(0, self.augment_config.noise_std, points.shape).astype(np.float32)
-            keep = np.hypot(points[:, 0], points[:, 1]) < self.grid.radius
-            points, frame_idx, labels = points[keep], frame_idx[keep], labels[keep]
-            sogm = transform_grids(sogm, a, self.grid)
+        labels = np.concatenate(labels)[source].astype(np.int64)
         features = np.eye(self.grid.n_input_frames, dtype=np.float32)[frame_idx]
         return {"points": torch.from_numpy(np.ascontiguousarray(points)), "features": torch.from_numpy(features),
-                "labels3d": torch.from_numpy(labels), "sogm": sogm, "future_valid": torch.from_numpy(valid),
+                "labels3d": torch.from_numpy(labels), "occupancy": torch.from_numpy(occupancy), "sogm": sogm,
+                "future_valid": torch.from_numpy(valid),
                 "meta": {"log": str(log.root), "session": sid, "frame": int(i),
-                         "stamp": float(self._session_objs[slot].stamps[i])}}
+                         "stamp": float(session.stamps[i])}}
 
     def has_dynamic(self) -> np.ndarray:
         """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""
@@ -207,11 +233,12 @@ class SOGMDataset(torch.utils.data.Dataset):
 def collate_sogm(samples: list[dict], num_layers: int = 5, first_dl: float = 0.12, conv_radius: float = 2.5,
                  neighbor_limits: Sequence[int] | None = None, pyramid: bool = True) -> dict:
     """Stack samples into one batch: points (N, 3), features (N, C), labels3d (N,), lengths (B,) int64,
-    sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of the points
+    occupancy (B, 3, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of the points
     (sogm.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
     batch = {"points": torch.cat([s["points"] for s in samples]),
              "features": torch.cat([s["features"] for s in samples]),
              "labels3d": torch.cat([s["labels3d"] for s in samples]),
+             "occupancy": torch.stack([s["occupancy"] for s in samples]),
              "lengths": torch.tensor([len(s["points"]) for s in samples], dtype=torch.int64),
              "sogm": torch.stack([s["sogm"] for s in samples]),
              "future_valid": torch.stack([s["future_valid"] for s in samples]),

@@ -12,6 +12,7 @@ of ours, and ~4x faster than torch's CPU sort); nearest-only searches (limit 1) 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 
 import numpy as np
@@ -21,6 +22,8 @@ from sogm.errors import SogmError
 
 # Pairs (query, candidate) processed at once; bounds the peak memory of one search (~40 bytes per pair).
 _PAIRS_PER_CHUNK = 1 << 22
+# Fewer in-radius pairs than this are sorted on one thread (splitting costs more than it saves).
+_PARALLEL_SORT_MIN = 1 << 18
 
 
 def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> None:
@@ -116,6 +119,19 @@ def _break_ties_by_index(key: torch.Tensor, value: torch.Tensor, n: int) -> torc
     return value
 
 
+def _parallel_argsort(key: torch.Tensor, pair_q: torch.Tensor, m: int, threads: int) -> torch.Tensor:
+    """argsort of the pair keys, whose high bits are the query rank: split by query rank, sort the parts on
+    separate threads, concatenate (the parts are already in order of each other)."""
+    if threads <= 1 or len(key) < _PARALLEL_SORT_MIN:
+        return argsort_keys(key)
+    bounds = [m * t // threads for t in range(threads + 1)]
+    part = torch.bucketize(pair_q, torch.tensor(bounds[1:-1], device=pair_q.device), right=True)
+    members = [torch.nonzero(part == t).squeeze(1) for t in range(threads)]
+    orders = _parallel(lambda idx: idx.index_select(0, argsort_keys(key.index_select(0, idx))),
+                       [(idx,) for idx in members], threads)
+    return torch.cat(orders)
+
+
 @torch.no_grad()
 def radius_neighbors(
     queries: torch.Tensor,
@@ -143,10 +159,21 @@ def radius_neighbors(
     if queries.shape[0] == 0 or supports.shape[0] == 0:
         return torch.full((queries.shape[0], limit or 0), supports.shape[0], dtype=torch.long, device=queries.device)
     supports = supports.to(queries.dtype)
+    threads = torch.get_num_threads() if queries.device.type == "cpu" else 1
     with cpu_single_thread(queries.device):
         if limit == 1:
-            return _nearest(queries, supports, q_lengths, s_lengths, radius)
-        return _search(queries, supports, q_lengths, s_lengths, radius, limit)
+            return _nearest(queries, supports, q_lengths, s_lengths, radius, threads)
+        return _search(queries, supports, q_lengths, s_lengths, radius, limit, threads)
+
+
+def _parallel(fn, args: list, threads: int) -> list:
+    """[fn(*a) for a in args], on up to `threads` Python threads. Why threads over big slices and not torch's
+    intra-op pool: torch (and numpy's sort) release the GIL inside each op, so slices run on separate cores
+    with one join at the end, instead of a barrier in every one of the many short ops (see cpu_single_thread)."""
+    if threads <= 1 or len(args) <= 1:
+        return [fn(*a) for a in args]
+    with ThreadPoolExecutor(min(threads, len(args))) as pool:
+        return list(pool.map(lambda a: fn(*a), args))
 
 
 # Nearest-only searches try these fractions of the radius in turn: a hit within a smaller radius is already the
@@ -154,14 +181,15 @@ def radius_neighbors(
 _NEAREST_STEPS = (0.25, 0.5, 1.0)
 
 
-def _nearest(queries, supports, q_lengths, s_lengths, radius) -> torch.Tensor:
+def _nearest(queries, supports, q_lengths, s_lengths, radius, threads: int = 1) -> torch.Tensor:
     n = supports.shape[0]
     out = torch.full((queries.shape[0], 1), n, dtype=torch.long, device=queries.device)
     todo = torch.arange(queries.shape[0], device=queries.device)
     q_batch = batch_index(q_lengths, queries.device)
     for fraction in _NEAREST_STEPS:
         sub_lengths = torch.bincount(q_batch.index_select(0, todo), minlength=len(q_lengths))
-        found = _search(queries.index_select(0, todo), supports, sub_lengths, s_lengths, radius * fraction, 1)[:, 0]
+        found = _search(queries.index_select(0, todo), supports, sub_lengths, s_lengths, radius * fraction, 1,
+                        threads)[:, 0]
         hit = found < n
         out[todo[hit], 0] = found[hit]
         todo = todo[~hit]
@@ -170,7 +198,7 @@ def _nearest(queries, supports, q_lengths, s_lengths, radius) -> torch.Tensor:
     return out
 
 
-def _search(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Tensor:
+def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int = 1) -> torch.Tensor:
     """radius_neighbors on validated, non-empty input."""
     device = queries.device
     m, n = queries.shape[0], supports.shape[0]
@@ -214,11 +242,11 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Ten
     cand_len = nb_count.sum(1)  # (Uq,)
     cand_off = torch.cumsum(cand_len, 0) - cand_len
 
-    # Every query tests its cell's candidates; in chunks of queries to bound memory.
+    # Every query tests its cell's candidates; in chunks of queries to bound memory (and one per thread).
     per_query = cand_len[qcell_inverse]  # (M,)
     r2 = radius * radius
-    keep_q, keep_s, keep_d = [], [], []
-    for q0, q1 in _chunks(per_query, _PAIRS_PER_CHUNK):
+
+    def test_pairs(q0: int, q1: int):
         counts = per_query[q0:q1]
         pair_q = torch.repeat_interleave(counts, output_size=int(counts.sum())).add_(q0)
         pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts))
@@ -227,10 +255,11 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Ten
             diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis].index_select(0, pair_q))
             d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
         inside = torch.nonzero(d2 < r2).squeeze(1)
-        keep_q.append(pair_q.index_select(0, inside))
-        keep_s.append(pair_s.index_select(0, inside))
-        keep_d.append(d2.index_select(0, inside))
-    pair_q, pair_s, d2 = torch.cat(keep_q), torch.cat(keep_s), torch.cat(keep_d)
+        return pair_q.index_select(0, inside), pair_s.index_select(0, inside), d2.index_select(0, inside)
+
+    budget = min(_PAIRS_PER_CHUNK, -(-int(per_query.sum()) // max(threads, 1)) + 1)
+    kept = _parallel(test_pairs, _chunks(per_query, budget), threads)
+    pair_q, pair_s, d2 = (torch.cat([k[j] for k in kept]) for j in range(3))
     if symmetric:  # sorted positions of queries and supports coincide; (a - b)^2 == (b - a)^2 exactly
         cross = torch.nonzero(s_key.index_select(0, pair_s) != q_key.index_select(0, pair_q)).squeeze(1)
         pair_q, pair_s = torch.cat([pair_q, pair_s.index_select(0, cross)]), torch.cat([pair_s, pair_q.index_select(0, cross)])
@@ -248,7 +277,7 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Ten
 
     # Sort pairs by (query rank, distance) with one exact integer key.
     key = (pair_q << 31) | dist_bits
-    order = argsort_keys(key)
+    order = _parallel_argsort(key, pair_q, m, threads)
     key, pair_q = key.index_select(0, order), pair_q.index_select(0, order)
     pair_s = s_order.index_select(0, pair_s.index_select(0, order))  # now original support indices
     pair_s = _break_ties_by_index(key, pair_s, n)

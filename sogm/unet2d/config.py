@@ -42,8 +42,13 @@ class Net2DConfig:
     prop_channels: int = 128  # width of the propagated state
     prop_blocks: int = 2  # ResNet blocks per propagation step
     shared_propagation: bool = False  # True: one block's convs applied 40 times (per-step heads still unshared)
-    per_step_norm: bool = False  # with shared_propagation: BatchNorm per step over the shared convs
+    per_step_norm: bool = False  # with shared_propagation and norm "batch": BatchNorm per step over the shared convs
     bn_momentum: float = 0.02
+    norm: str = "batch"  # "batch" (the original) | "group" | "none", in the U-Net, heads' state and propagation
+    advect: bool = False  # propagation moves its state along a flow it carries (sogm.unet2d.propagation)
+    # also feed the U-Net each input frame's point count per cell (log1p): motion at the grid's resolution even
+    # when the 3D points are subsampled coarser than the grid
+    occupancy_input: bool = False
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,9 @@ class LossConfig:
     w_merged: float = 1.0  # BCE of the merged head (static + max over future dynamic)
     w_prop: float = 50.0  # masked BCE of the 40 propagation steps (50 in the original code)
     class_weights: tuple[float, float, float] = (1.0, 1.0, 2.0)  # permanent, movable, dynamic
+    # BCE weight of positive pixels per channel in the t = 0 and merged heads (1: the original's plain BCE).
+    # People cover ~0.2 % of the grid: unweighted, the heads learn "no one anywhere" long before they learn where.
+    pos_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     step_weight_first: float = 1.0  # per-step weight, linear from step 1 ...
     step_weight_last: float = 2.0  # ... to step 40
     pred_positive: float = 0.03  # pixels with sigmoid above this enter the propagation mask
@@ -129,24 +137,30 @@ def paper_config() -> SOGMConfig:
 
 
 def small_config() -> SOGMConfig:
-    """The same architecture family, sized to train on a 2-core CPU and predict in <= 100 ms there.
+    """The same architecture family, sized to train on a 2-core CPU.
 
     Narrower and shallower everywhere, a coarser first subsampling (fewer 3D points), and one shared
-    propagation block's convs (with per-step BatchNorm and heads, so each horizon keeps its own statistics
-    and read-out).
+    propagation block. Three additions make the most of a CPU budget of a few thousand steps (the original
+    trains 125k steps on a GPU); with none of them a `small` model stayed at chance on dynamic AP:
+    - occupancy_input: the per-frame occupancy at the grid's 0.12 m shows motion that 0.3 m points blur;
+    - advect: the propagated state moves along a flow it carries, so motion is extrapolated, not re-learnt per step;
+    - pos_weights / class_weights / w_prop: people cover ~0.2 % of the grid; without weighting their channel the
+      heads first learn "nobody anywhere", and the static channels' soft targets dominate the propagation loss.
+    No normalisation in the 2D part: BatchNorm over batches of 2 drifted between train and eval mode.
     """
     return SOGMConfig(
         preset="small",
         # 0.3 m points and a 0.6 m conv radius (the paper's 2.5 x 0.24 m at layer 1): ~3x fewer points and ~2x fewer
         # neighbours than 0.24 m / 2.5, which is most of the 3D time on a CPU; the U-Net fills the 0.12 m grid.
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
-        net2d=Net2DConfig(channels=(16, 32, 64), prop_channels=8, prop_blocks=1, shared_propagation=True,
-                          per_step_norm=True),
-        # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (~1-2k steps), not 250 x 500 steps, and
-        # per-parameter step sizes make progress from the first steps without an lr search, where heavy momentum
-        # needs hundreds of steps to build up. The lr decays per (short) epoch: 0.97^30 ~ 0.4 over a run.
-        train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.97, grad_clip=10.0,
-                          epochs=30, steps_per_epoch=50, batch_size=2, val_batches=10),
+        net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
+                          shared_propagation=True, norm="none", occupancy_input=True, advect=True),
+        loss=LossConfig(w_prop=10.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0)),
+        # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
+        # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
+        # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^80 ~ 0.2.
+        train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.98, grad_clip=10.0,
+                          epochs=100, steps_per_epoch=50, batch_size=2, val_batches=15),
     )
 
 

@@ -57,6 +57,7 @@ class SOGMLoss(torch.nn.Module):
         logits = out.sogm.float()
         sogm = sogm.to(logits.dtype)
         class_w = torch.tensor(cfg.class_weights, device=logits.device)[:, None, None]  # (3, 1, 1)
+        pos_w = torch.tensor(cfg.pos_weights, device=logits.device)[:, None, None]
 
         target3d = labels3d.to(out.logits3d.device).long() - 1  # uncertain -> -1, ignored
         if (target3d >= 0).any():
@@ -64,10 +65,11 @@ class SOGMLoss(torch.nn.Module):
         else:
             ce3d = out.logits3d.sum() * 0.0
 
-        bce_init = (F.binary_cross_entropy_with_logits(logits[:, 0], sogm[:, 0], reduction="none") * class_w).mean()
+        bce_init = (F.binary_cross_entropy_with_logits(logits[:, 0], sogm[:, 0], reduction="none", pos_weight=pos_w)
+                    * class_w).mean()
         merged = merged_target(sogm, future_valid)
-        bce_merged = (F.binary_cross_entropy_with_logits(out.merged.float(), merged, reduction="none")
-                      * class_w).mean()
+        bce_merged = (F.binary_cross_entropy_with_logits(out.merged.float(), merged, reduction="none",
+                                                         pos_weight=pos_w) * class_w).mean()
 
         prop_logits, prop_target = logits[:, 1:], sogm[:, 1:]
         mask = propagation_mask(prop_logits, prop_target, cfg, generator)

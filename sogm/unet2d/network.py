@@ -35,9 +35,9 @@ def build_backbone(config: SOGMConfig) -> nn.Module:
 class SOGMNet(nn.Module):
     """The full SOGM network.
 
-    forward(features (N0, 3) one-hot frame index, pyramid) -> SOGMOutput, where the pyramid's level 0
+    forward(features (N0, 3) one-hot frame index, pyramid, occupancy) -> SOGMOutput, where the pyramid's level 0
     (`pyramid.points[0]` (N0, 3) in the current sensor frame, `pyramid.lengths[0]` (B,)) holds the points
-    the features belong to. `backbone` defaults to the config's KP-FCNN; any module with the same
+    the features belong to, and occupancy (B, 3, H, W) is the batch's per-frame occupancy (collate_sogm). `backbone` defaults to the config's KP-FCNN; any module with the same
     forward(features, pyramid) -> (point_features (N0, out_channels), logits3d) and `.out_channels` fits.
     """
 
@@ -46,23 +46,31 @@ class SOGMNet(nn.Module):
         self.config = config
         n2 = config.net2d
         self.backbone = build_backbone(config) if backbone is None else backbone
-        self.unet = UNet2D(self.backbone.out_channels, n2.channels, n2.blocks_per_level, n2.bottleneck_ratio,
-                           n2.bn_momentum)
+        c_in = self.backbone.out_channels + (config.grid.n_input_frames if n2.occupancy_input else 0)
+        self.unet = UNet2D(c_in, n2.channels, n2.blocks_per_level, n2.bottleneck_ratio, n2.bn_momentum, n2.norm)
         c0, n_ch = self.unet.out_channels, len(config.grid.channels)
         self.init_head = nn.Conv2d(c0, n_ch, 1)
         self.merged_head = nn.Conv2d(c0, n_ch, 1)
-        self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum)
+        self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum, norm=n2.norm)
         self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
-                                       n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm)
+                                       n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm,
+                                       n2.norm, n2.advect)
 
     # The three stages are separate so that inference can time them one by one.
     def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:
         """(N0, C_in) -> point features (N0, C), 3D logits (N0, num_classes)."""
         return self.backbone(features, pyramid)
 
-    def decode2d(self, point_features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Projection + U-Net + heads -> state (B, C_prop, H, W), initial logits (B, 3, H, W), merged (B, 3, H, W)."""
+    def decode2d(self, point_features: torch.Tensor, pyramid,
+                 occupancy: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Projection + U-Net + heads -> state (B, C_prop, H, W), initial logits (B, 3, H, W), merged (B, 3, H, W).
+
+        occupancy (B, n_input_frames, H, W): the samples' per-frame occupancy grids (needed with occupancy_input)."""
         grid2d = project_max(point_features, pyramid.points[0], pyramid.lengths[0], self.config.grid)
+        if self.config.net2d.occupancy_input:
+            if occupancy is None:
+                raise ValueError("this network reads occupancy grids (net2d.occupancy_input); pass the batch's")
+            grid2d = torch.cat([grid2d, occupancy.to(grid2d)], dim=1)
         x = self.unet(grid2d)
         return self.to_state(x), self.init_head(x), self.merged_head(x)
 
@@ -70,7 +78,7 @@ class SOGMNet(nn.Module):
         """-> (B, 41, 3, H, W): the initial logits followed by the 40 propagated steps."""
         return torch.cat([init_logits[:, None], self.propagation(state)], dim=1)
 
-    def forward(self, features: torch.Tensor, pyramid) -> SOGMOutput:
+    def forward(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> SOGMOutput:
         point_features, logits3d = self.encode3d(features, pyramid)
-        state, init_logits, merged = self.decode2d(point_features, pyramid)
+        state, init_logits, merged = self.decode2d(point_features, pyramid, occupancy)
         return SOGMOutput(logits3d, self.propagate(state, init_logits), merged)

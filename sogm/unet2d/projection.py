@@ -37,3 +37,4 @@ def project_max(features: torch.Tensor, points: torch.Tensor, lengths: torch.Ten
     # include_self=False: a cell's max is over its points only, so negative features survive; empty cells stay 0.
     out = out.scatter_reduce(0, flat[:, None].expand(-1, c), feats, reduce="amax", include_self=False)
     return out.view(len(lengths), h, h, c).permute(0, 3, 1, 2).contiguous()
+
