@@ -141,7 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
     parser.add_argument("--device", default=None)
     parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
-                        help="which checkpoint of the run (best = lowest validation loss)")
+                        help="which checkpoint of the run (best = highest validation dynamic AP)")
 
 
 def run(args: argparse.Namespace) -> int:

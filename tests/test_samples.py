@@ -105,7 +105,7 @@ def test_identity_augmentation_changes_nothing(log, dataset):
 
 def test_occupancy_counts_each_frames_voxels_per_cell():
     grid = GridConfig(radius=1.0)
-    column = np.stack([np.full(10, 0.24), np.zeros(10), np.arange(10) * grid.dl + 0.01], 1)  # 10 voxels high
+    column = np.stack([np.full(10, 0.25), np.zeros(10), np.arange(10) * grid.dl + 0.01], 1)  # 10 voxels high
     twice = np.concatenate([column, column + 0.001])  # duplicates fall in the same voxels
     far = np.array([[5.0, 0.0, 0.0]])  # outside the radius
     moved = np.eye(4)
@@ -116,8 +116,8 @@ def test_occupancy_counts_each_frames_voxels_per_cell():
     assert occ.shape == (2, grid.size, grid.size)
     assert np.expm1(occ[0, h, h + 2]) == pytest.approx(10) and np.expm1(occ[1, h, h + 1]) == pytest.approx(10)
     assert np.count_nonzero(occ) == 2
-    assert len(points) == 20 and source.max() < 31 and 20 not in source  # the far point never enters
-    # coarser network points are chosen among the counted ones, labels follow through `source`
+    assert len(points) == 30 and source.max() < 31 and 20 not in source  # every point but the far one
+    # the network's points: one per input_dl voxel, labels follow through `source`; the occupancy is the same
     coarse, _, src, occ2 = merge_window([twice], np.eye(4)[None], grid, input_dl=0.3)
     assert len(coarse) == 4 and np.allclose(coarse, twice[src]) and np.array_equal(occ2[0], occ[0])
 

@@ -12,7 +12,7 @@ from synthetic_sogm_log import make_log
 
 from sogm.config import GridConfig
 from sogm.errors import SogmError
-from sogm.train import StopFlag, WeightedEpochSampler, train
+from sogm.train import StopFlag, WeightedEpochSampler, checkpoint_score, train
 from sogm.unet2d.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
 from sogm.unet2d.validation import StreamingSOGMMetrics
 
@@ -82,6 +82,14 @@ def test_streaming_ap_matches_sklearn():
 
 def weights(run) -> dict:
     return torch.load(run / "checkpoints" / "last.pt", weights_only=False)["model"]
+
+
+def test_best_checkpoint_is_chosen_by_validation_dynamic_ap():
+    better = {"val/total": 9.0, "val/dyn_ap_1s": 0.3, "val/dyn_ap_4s": 0.1}
+    worse = {"val/total": 1.0, "val/dyn_ap_1s": 0.1, "val/dyn_ap_4s": 0.1}
+    assert checkpoint_score(better) < checkpoint_score(worse)  # despite the higher loss
+    assert checkpoint_score({"val/total": 2.0}) == 2.0  # no positives in validation: the loss decides
+    assert checkpoint_score({}) == float("inf")
 
 
 def test_resume_continues_exactly(log, tmp_path):

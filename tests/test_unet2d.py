@@ -130,11 +130,15 @@ def test_advection_carries_content_along_its_flow():
         x = advect(x, identity_grid(x))
         assert (x[0, 2] > 0.99).nonzero().tolist() == [[4, 3 + 2 * step]]  # the flow travels with the content
     assert torch.allclose(x[0, 2].sum(), torch.tensor(1.0))
+    x[0, 0] = -math.atanh(2.0 / MAX_FLOW)  # the same speed the other way round moves as far
+    for step in range(1, 3):
+        x = advect(x, identity_grid(x))
+        assert (x[0, 2] > 0.99).nonzero().tolist() == [[4, 7 - 2 * step]]
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()
     net(feats, pyr).sogm[:, -1].sum().backward()
-    assert net.to_state[0].weight.grad.abs().sum() > 0
+    assert net.to_state[0].weight.grad.abs().sum() > 0 and net.flow_head.weight.grad.abs().sum() > 0
 
 
 def test_occupancy_input_reaches_the_grid():

@@ -2,11 +2,12 @@
 
 A sample at frame i (stamp s_i):
     points    (N, 3) float32   frames at s_i - 0.2, s_i - 0.1, s_i moved into the sensor frame at s_i with the
-                               poses of `source`, kept within grid.radius (horizontal), each frame grid-subsampled
-                               at `input_dl` (the KP-FCNN's first cell; one point per voxel and frame)
+                               poses of `source`, kept within grid.radius (horizontal; before the augmentation's
+                               noise), each frame grid-subsampled at `input_dl` (the KP-FCNN's first cell; one
+                               point per voxel and frame)
     features  (N, 3) float32   one-hot frame index, column 0 = oldest frame, last column = current frame
     labels3d  (N,)   int64     sogm.labels.Label of each point (0 uncertain is ignored by the losses)
-    occupancy (3, H, W) float32 per frame, log1p of its grid.dl voxels in each cell (merge_window)
+    occupancy (3, H, W) float32 per frame, log1p of its occupied grid.dl voxels in each cell (merge_window)
     sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
     future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
     meta      dict             log root, session id, frame index, stamp
@@ -86,9 +87,9 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
 
     clouds: per frame (n_f, 3) points in its own sensor frame; to_current: (F, 4, 4) frame -> current sensor.
     xy_map, z_scale: an augmentation (augmentation_matrix) applied before anything is counted or subsampled.
-    Each frame is cropped to grid.radius (horizontal) and grid-subsampled at grid.dl; those points, counted per
-    grid cell, are the occupancy input (a column's count is its height in grid.dl voxels). The network's points are
-    then one of those per input_dl voxel (None: all of them).
+    Each frame is cropped to grid.radius (horizontal). Its occupancy is, per grid cell, the number of grid.dl
+    voxels of the cell's column that hold a point (a column's height in voxels). The network's points are the
+    first point of each input_dl voxel (None: every point).
     -> points (N, 3) float32, frame index (N,) int64, source (N,) index of each point in the concatenated clouds
     (to pick its label), occupancy (F, H, W) float32 log1p(count).
     """
@@ -102,12 +103,14 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
             p[:, :2] = p[:, :2] @ np.asarray(xy_map).T
             p[:, 2] *= z_scale
         keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < grid.radius)
-        keep = keep[grid_subsample_indices(p[keep], grid.dl)]
-        cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2  # the cells of sogm.unet2d.grid_cells
-        rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
+        # voxels whose (x, y) extent is exactly a grid cell (cells are centred on multiples of dl)
+        cell_xy = np.round(p[keep, :2] / grid.dl).astype(np.int64)
+        voxel = np.column_stack([cell_xy, np.floor(p[keep, 2] / grid.dl).astype(np.int64)])
+        _, first = np.unique(pack_keys(voxel), return_index=True) if len(keep) else (None, np.zeros(0, np.int64))
+        rows, cols = cell_xy[first, 1] + h // 2, cell_xy[first, 0] + h // 2
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
         occupancy[f] = np.bincount(rows[inside] * h + cols[inside], minlength=h * h)
-        if input_dl and input_dl != grid.dl:
+        if input_dl:
             keep = keep[grid_subsample_indices(p[keep], input_dl)]
         pts.append(p[keep])
         idx.append(np.full(len(keep), f, np.int64))

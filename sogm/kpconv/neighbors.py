@@ -257,7 +257,8 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
         inside = torch.nonzero(d2 < r2).squeeze(1)
         return pair_q.index_select(0, inside), pair_s.index_select(0, inside), d2.index_select(0, inside)
 
-    budget = min(_PAIRS_PER_CHUNK, -(-int(per_query.sum()) // max(threads, 1)) + 1)
+    # threads chunks are in flight at once: together they stay within _PAIRS_PER_CHUNK
+    budget = max(1, min(_PAIRS_PER_CHUNK, int(per_query.sum())) // max(threads, 1) + 1)
     kept = _parallel(test_pairs, _chunks(per_query, budget), threads)
     pair_q, pair_s, d2 = (torch.cat([k[j] for k in kept]) for j in range(3))
     if symmetric:  # sorted positions of queries and supports coincide; (a - b)^2 == (b - a)^2 exactly

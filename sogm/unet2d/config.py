@@ -158,7 +158,7 @@ def small_config() -> SOGMConfig:
         loss=LossConfig(w_prop=10.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0)),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
-        # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^80 ~ 0.2.
+        # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.
         train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.98, grad_clip=10.0,
                           epochs=100, steps_per_epoch=50, batch_size=2, val_batches=15),
     )

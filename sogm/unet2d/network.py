@@ -52,6 +52,11 @@ class SOGMNet(nn.Module):
         self.init_head = nn.Conv2d(c0, n_ch, 1)
         self.merged_head = nn.Conv2d(c0, n_ch, 1)
         self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum, norm=n2.norm)
+        # the motion field the propagation transports its state along (advect): no activation, starts at rest
+        self.flow_head = nn.Conv2d(c0, 2, 1) if n2.advect else None
+        if self.flow_head is not None:
+            nn.init.zeros_(self.flow_head.weight)
+            nn.init.zeros_(self.flow_head.bias)
         self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
                                        n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm,
                                        n2.norm, n2.advect)
@@ -63,7 +68,8 @@ class SOGMNet(nn.Module):
 
     def decode2d(self, point_features: torch.Tensor, pyramid,
                  occupancy: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Projection + U-Net + heads -> state (B, C_prop, H, W), initial logits (B, 3, H, W), merged (B, 3, H, W).
+        """Projection + U-Net + heads -> state (B, C_prop (+2 flow channels first with advect), H, W), initial logits
+        (B, 3, H, W), merged (B, 3, H, W).
 
         occupancy (B, n_input_frames, H, W): the samples' per-frame occupancy grids (needed with occupancy_input)."""
         grid2d = project_max(point_features, pyramid.points[0], pyramid.lengths[0], self.config.grid)
@@ -72,7 +78,10 @@ class SOGMNet(nn.Module):
                 raise ValueError("this network reads occupancy grids (net2d.occupancy_input); pass the batch's")
             grid2d = torch.cat([grid2d, occupancy.to(grid2d)], dim=1)
         x = self.unet(grid2d)
-        return self.to_state(x), self.init_head(x), self.merged_head(x)
+        state = self.to_state(x)
+        if self.flow_head is not None:
+            state = torch.cat([self.flow_head(x), state], dim=1)
+        return state, self.init_head(x), self.merged_head(x)
 
     def propagate(self, state: torch.Tensor, init_logits: torch.Tensor) -> torch.Tensor:
         """-> (B, 41, 3, H, W): the initial logits followed by the 40 propagated steps."""

@@ -19,20 +19,19 @@ class Propagation(nn.Module):
     convs: the state's statistics change along the horizon, and one shared BatchNorm would average them into
     running statistics that fit no step, so eval-mode outputs drift from train-mode ones.
 
-    `advect=True` moves the state along a flow it carries before each step's blocks: channels 0, 1 are a motion
-    field (x, y; MAX_FLOW * tanh, in cells per step) and the whole state, the field included, is resampled at
-    p - flow(p) (semi-Lagrangian constant-velocity transport). A 3 x 3 conv alone can move content at most one
-    cell per block and step, slower than a brisk walk on the 0.12 m / 0.1 s grid, and has to learn transport
-    from scratch; the flow makes extrapolating a person's motion one quantity to predict at t = 0.
-    x0: (B, C, H, W) state at t = 0 -> logits (B, steps, n_channels, H, W) for t = 1 .. steps.
+    `advect=True` moves the state along a flow before each step's blocks: x0 then has 2 more channels in front,
+    a motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation
+    (so both directions are alike), and state and field are resampled at p - flow(p) (semi-Lagrangian
+    constant-velocity transport; the blocks see and change the state only). A 3 x 3 conv alone moves content at
+    most one cell per block and step, slower than a brisk walk on the 0.12 m / 0.1 s grid, and has to learn
+    transport from scratch; the flow makes a person's motion one quantity to predict at t = 0.
+    x0: (B, C (+2), H, W) state at t = 0 -> logits (B, steps, n_channels, H, W) for t = 1 .. steps.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
                  advect: bool = False):
         super().__init__()
-        if advect and channels < 3:
-            raise ValueError("an advected state needs at least 3 channels (2 of them are the flow)")
         self.steps, self.advect = steps, advect
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
@@ -45,31 +44,39 @@ class Propagation(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = []
-        base = identity_grid(x) if self.advect else None
+        if self.advect:
+            base = identity_grid(x)
+            flow, x = x[:, :2], x[:, 2:]
         for t in range(self.steps):
             if self.advect:
-                x = advect(x, base)
+                moved = advect(torch.cat([flow, x], 1), base)  # the field travels with what it moves
+                flow, x = moved[:, :2], moved[:, 2:]
             x = self.blocks[0 if self.shared else t](x)
             out.append(self.heads[t](x))
         return torch.stack(out, dim=1)
 
 
 def identity_grid(x: torch.Tensor) -> torch.Tensor:
-    """(1, H, W, 2) grid_sample coordinates (align_corners=True) of every cell of x (B, C, H, W) itself."""
+    """(1, H, W, 2) float32 grid_sample coordinates (align_corners=True) of every cell of x (B, C, H, W) itself."""
     h, w = x.shape[-2:]
-    ys = torch.linspace(-1, 1, h, device=x.device, dtype=x.dtype)
-    xs = torch.linspace(-1, 1, w, device=x.device, dtype=x.dtype)
+    ys = torch.linspace(-1, 1, h, device=x.device)
+    xs = torch.linspace(-1, 1, w, device=x.device)
     gy, gx = torch.meshgrid(ys, xs, indexing="ij")
     return torch.stack([gx, gy], -1)[None]
 
 
 def advect(x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
-    """x (B, C, H, W) resampled at p - flow(p), flow = MAX_FLOW * tanh(x[:, :2]) cells (x then y)."""
+    """x (B, C, H, W) resampled at p - flow(p), flow = MAX_FLOW * tanh(x[:, :2]) cells (x then y).
+
+    In float32 whatever the autocast: bf16 coordinates near +-1 are ~0.2 cells apart, an error the 40 steps add up."""
     h, w = x.shape[-2:]
-    flow = MAX_FLOW * torch.tanh(x[:, :2])
-    scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=x.device, dtype=x.dtype)
-    where = base - flow.permute(0, 2, 3, 1) * scale
-    return F.grid_sample(x, where, mode="bilinear", padding_mode="zeros", align_corners=True)
+    with torch.autocast(x.device.type, enabled=False):
+        x32 = x.float()
+        flow = MAX_FLOW * torch.tanh(x32[:, :2])
+        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=x.device)
+        where = base.float() - flow.permute(0, 2, 3, 1) * scale
+        out = F.grid_sample(x32, where, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.to(x.dtype)
 
 
 def tie_convs(blocks: nn.ModuleList) -> None:
