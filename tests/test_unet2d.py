@@ -137,8 +137,12 @@ def test_advection_carries_content_along_its_flow():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()
-    net(feats, pyr).sogm[:, -1].sum().backward()
-    assert net.to_state[0].weight.grad.abs().sum() > 0 and net.flow_head.weight.grad.abs().sum() > 0
+    sogm = net(feats, pyr).sogm
+    # untrained (flow and corrections at zero) it repeats the t = 0 prediction: the static-world baseline
+    assert torch.allclose(sogm, sogm[:, :1].expand_as(sogm), atol=1e-5)
+    sogm[:, -1].sum().backward()
+    assert net.flow_head.weight.grad.abs().sum() > 0 and net.propagation.heads[-1].weight.grad.abs().sum() > 0
+    assert net.init_head.weight.grad.abs().sum() > 0  # the future is learnt from the present, through it
 
 
 def test_occupancy_input_reaches_the_grid():

@@ -85,7 +85,7 @@ class SOGMNet(nn.Module):
 
     def propagate(self, state: torch.Tensor, init_logits: torch.Tensor) -> torch.Tensor:
         """-> (B, 41, 3, H, W): the initial logits followed by the 40 propagated steps."""
-        return torch.cat([init_logits[:, None], self.propagation(state)], dim=1)
+        return torch.cat([init_logits[:, None], self.propagation(state, init_logits)], dim=1)
 
     def forward(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> SOGMOutput:
         point_features, logits3d = self.encode3d(features, pyramid)

@@ -19,13 +19,16 @@ class Propagation(nn.Module):
     convs: the state's statistics change along the horizon, and one shared BatchNorm would average them into
     running statistics that fit no step, so eval-mode outputs drift from train-mode ones.
 
-    `advect=True` moves the state along a flow before each step's blocks: x0 then has 2 more channels in front,
-    a motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation
-    (so both directions are alike), and state and field are resampled at p - flow(p) (semi-Lagrangian
-    constant-velocity transport; the blocks see and change the state only). A 3 x 3 conv alone moves content at
-    most one cell per block and step, slower than a brisk walk on the 0.12 m / 0.1 s grid, and has to learn
-    transport from scratch; the flow makes a person's motion one quantity to predict at t = 0.
-    x0: (B, C (+2), H, W) state at t = 0 -> logits (B, steps, n_channels, H, W) for t = 1 .. steps.
+    `advect=True` predicts each step from the previous one instead of from the state alone. x0 then has 2 more
+    channels in front, a motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without
+    an activation (so both directions are alike), and the initial logits enter too. Before each step the field,
+    the state and the dynamic logit are resampled at p - flow(p) (semi-Lagrangian constant-velocity transport);
+    the static logits stay where they are (the grid is fixed to the sensor at t = 0); then the step's block
+    updates the state and the step's head adds a correction to the carried logits. The heads start at zero, so
+    an untrained propagation repeats the t = 0 prediction (the static-world baseline) and training only has to
+    learn how people move and how uncertain that gets. Without this, a 3 x 3 conv moves content at most one
+    cell per block and step, slower than a brisk walk on the 0.12 m / 0.1 s grid, and 40 heads each learn the
+    whole map from scratch: on a CPU budget the future steps stayed at chance while t = 0 was learnt.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
@@ -41,18 +44,30 @@ class Propagation(nn.Module):
         if shared and per_step_norm:
             tie_convs(self.blocks)
         self.heads = nn.ModuleList(nn.Conv2d(channels, n_channels, 1) for _ in range(steps))
+        if advect:  # corrections of the carried prediction, none at the start
+            for head in self.heads:
+                nn.init.zeros_(head.weight)
+                nn.init.zeros_(head.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, init_logits: torch.Tensor | None = None) -> torch.Tensor:
         out = []
         if self.advect:
+            if init_logits is None:
+                raise ValueError("an advecting propagation carries the initial logits: pass them")
             base = identity_grid(x)
-            flow, x = x[:, :2], x[:, 2:]
+            flow, x, logits = x[:, :2], x[:, 2:], init_logits
+            n = x.shape[1]
         for t in range(self.steps):
             if self.advect:
-                moved = advect(torch.cat([flow, x], 1), base)  # the field travels with what it moves
-                flow, x = moved[:, :2], moved[:, 2:]
-            x = self.blocks[0 if self.shared else t](x)
-            out.append(self.heads[t](x))
+                # the field travels with what it moves; static channels stay
+                moved = advect(torch.cat([flow, x, logits[:, -1:]], 1), base)
+                flow, x = moved[:, :2], moved[:, 2:2 + n]
+                x = self.blocks[0 if self.shared else t](x)
+                logits = torch.cat([logits[:, :-1], moved[:, 2 + n:]], 1) + self.heads[t](x)
+                out.append(logits)
+            else:
+                x = self.blocks[0 if self.shared else t](x)
+                out.append(self.heads[t](x))
         return torch.stack(out, dim=1)
 
 
