@@ -91,6 +91,26 @@ def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
     assert np.allclose(future[10], a.people()[0], atol=1e-9)
 
 
+def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside():
+    from sogm.plan.simenv import NavSim
+
+    overlaps = {}
+    for frac in (0.0, 1.0):
+        env = NavSim(3, "HIGH", inattentive=frac)
+        clearances = []
+        for _ in range(300):
+            env.step(np.zeros(2), render=False)
+            clearances.append(env.person_clearance())
+        overlaps[frac] = int((np.array(clearances) < 0).sum())
+    assert overlaps[0.0] == 0 and overlaps[1.0] > 5
+    # the rollout the GtSOGM oracle uses still leaves no trace with inattentive people
+    env = NavSim(2, "HIGH", inattentive=0.5)
+    future, _ = env.true_future(6, np.repeat(env.xy[None], 6, 0))
+    for _ in range(5):
+        env.step(np.zeros(2), render=False)
+    assert np.allclose(future[5], env.people()[0], atol=1e-9)
+
+
 def test_short_episode_and_its_replay(tmp_path):
     from sogm.plan.nav import EpisodeTrace, NavConfig, run_episode
     from sogm.viz.nav_view import load_trace, write_recording
@@ -116,6 +136,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert (tmp_path / "table.md").read_text().startswith("| predictor")
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
+    assert main(args + ["--inattentive", "0.5"]) == 2  # other settings would mix two experiments in one table
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
 

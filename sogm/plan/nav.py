@@ -49,6 +49,9 @@ class NavConfig:
     lookahead: float = 0.6  # s along the plan for the velocity command
     accel_max: float = 2.0  # m/s^2
     risk_margin: float = 0.3  # m, person closer than this to the robot disc counts as risky
+    # fraction of people who do not avoid the robot (sogm.datasets.simulator.crowd): with every person
+    # yielding as ORCA does, no predictor ever collides and the collision ratio compares nothing
+    inattentive: float = 0.25
     preset: str = "vlp32"
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     risk: RiskConfig = field(default_factory=RiskConfig)
@@ -207,7 +210,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     from sogm.plan.simenv import NavSim
 
     cfg = cfg or NavConfig()
-    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance)
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
     nav = Navigator(env, predictor, cfg, run)
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
@@ -333,8 +336,17 @@ def plot(results: dict[str, list[EpisodeResult]], path: Path) -> None:
 
 def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
              traces: bool = False) -> list[EpisodeResult]:
-    """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused."""
+    """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused.
+    out/<predictor>/config.json records the settings; resuming with other settings is refused."""
     results = []
+    if out is not None:
+        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if run and predictor == "deepsogm" else None}
+        settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
+        recorded = out / predictor / "config.json"
+        if recorded.exists() and json.loads(recorded.read_text()) != settings:
+            raise SogmError("these episodes were run with other settings; choose a new --out or delete this file",
+                            recorded)
+        write_json(recorded, settings)
     for seed, crowd in tqdm(plan, desc=f"nav {predictor}", unit="ep"):
         path = None if out is None else out / predictor / f"{seed:04d}_{crowd}.json"
         if path is not None and path.exists():
@@ -359,6 +371,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crowd", nargs="+", default=list(CROWD_LEVELS), help="crowd levels to cycle through")
     p.add_argument("--time-limit", type=float, default=NavConfig.time_limit)
     p.add_argument("--replan-period", type=float, default=NavConfig.replan_period)
+    p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
+                   help="fraction of people who do not avoid the robot")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
 
 
@@ -367,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if "deepsogm" in args.predictor and not args.run:
         raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
-    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period)
+    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace) for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}

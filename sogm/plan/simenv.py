@@ -16,11 +16,13 @@ from sogm.plan.perception import StaticMap
 
 class NavSim:
     """One episode's world. goal_distance: the goal is the free point whose path distance from the start is
-    nearest to this (m); the robot starts where the simulator puts it."""
+    nearest to this (m); the robot starts where the simulator puts it. inattentive: the fraction of people
+    who do not avoid the robot."""
 
     def __init__(self, seed: int, crowd: str = "MEDIUM", preset: str = "vlp32", session_index: int = 1,
-                 goal_distance: float = 11.0, map_resolution: float = 0.12):
-        self.sim = Simulation(seed=seed, preset=preset, crowd=crowd, session_index=session_index, drive="xy")
+                 goal_distance: float = 11.0, map_resolution: float = 0.12, inattentive: float = 0.0):
+        self.sim = Simulation(seed=seed, preset=preset, crowd=crowd, session_index=session_index, drive="xy",
+                              inattentive=inattentive)
         self.seed, self.crowd_level = seed, str(crowd).upper()
         occ, origin = self.sim.occupancy_grid(map_resolution)
         self.static_map = StaticMap(occ, origin, map_resolution)

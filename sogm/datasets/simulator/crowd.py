@@ -2,7 +2,9 @@
 
 People walk between points of interest at their own preferred speed (0.5-1.6 m/s), some in groups
 that walk side by side, and some stand still for a while (at a goal, or chatting for long periods).
-The robot is one more ORCA agent, so people react to it as to anyone else.
+The robot is one more ORCA agent, so people react to it as to anyone else, except the inattentive ones
+(looking at a phone, talking): they avoid other people and walls but not the robot, which must keep clear of
+them itself. Without them a robot that drives straight at people is never hit, since ORCA people step aside.
 """
 
 from __future__ import annotations
@@ -20,6 +22,10 @@ CROWDS = {"NONE": 0.0, "LOW": 2.0, "MEDIUM": 5.0, "HIGH": 10.0}  # people per 10
 MAX_SPEED = 1.6
 _DIRS = np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
                   np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))], -1)
+
+
+def _xy(v) -> tuple[float, float]:
+    return (v.x, v.y)
 
 
 def crowd_density(name: str) -> float:
@@ -44,8 +50,11 @@ class Crowd:
     """A seeded crowd in one session's world. `step(dt, robot_xy, robot_vel)` advances it."""
 
     def __init__(self, world, n: int, rng: np.random.Generator, dt: float, robot_xy: np.ndarray,
-                 robot_radius: float, n_poi: int = 24, focus: np.ndarray | None = None):
-        """focus (M, 2): where the robot will be (its route); part of the crowd starts and walks near it."""
+                 robot_radius: float, n_poi: int = 24, focus: np.ndarray | None = None, inattentive: float = 0.0):
+        """focus (M, 2): where the robot will be (its route); part of the crowd starts and walks near it.
+        inattentive: the fraction of people who do not avoid the robot."""
+        if not 0.0 <= inattentive <= 1.0:
+            raise SogmError(f"inattentive must be a fraction in [0, 1], got {inattentive}")
         self.world, self.rng, self.dt, self.n = world, rng, dt, n
         self.nav = NavGrid(world, inflate=0.3, resolution=0.2)
         focus = np.atleast_2d(robot_xy) if focus is None else focus
@@ -98,6 +107,8 @@ class Crowd:
         # some people stand still for a while from the start (chatting, waiting), long or short
         self.wait_left = np.where(rng.random(n) < 0.25, rng.exponential(20.0, n), 0.0)
         self.wait_left[~self.leader] = self.wait_left[self.group[~self.leader]]
+        # drawn only when asked for, so that crowds without inattentive people are what they always were
+        self.inattentive = rng.random(n) < inattentive if inattentive > 0 else np.zeros(n, bool)
         self.best_remaining, self.stall = np.full(n, np.inf), np.zeros(n)  # headway towards the goal
         self.state = CrowdState(xy, np.zeros((n, 2)), heading, rng.uniform(0, 2 * np.pi, n), np.zeros(n))
         self._init_orca(robot_xy, robot_radius)
@@ -112,16 +123,35 @@ class Crowd:
         self.robot_id = self.sim.add_agent((float(robot_xy[0]), float(robot_xy[1])))
         self.sim.set_agent_radius(self.robot_id, float(robot_radius + 0.15))
         self.sim.set_agent_max_speed(self.robot_id, 3.0)
+        obstacles = self._obstacle_polygons()
+        for poly in obstacles:
+            self.sim.add_obstacle(poly)
+        self.sim.process_obstacles()
+        # the inattentive people's view: everyone but the robot, re-synced from self.sim before every step
+        self.sim_blind = None
+        if self.inattentive.any():
+            self.sim_blind = pyrvo.RVOSimulator(self.dt, 3.0, 10, 2.0, 0.4, 0.3, MAX_SPEED)
+            for a in range(self.n):
+                self.sim_blind.add_agent((float(self.state.xy[a, 0]), float(self.state.xy[a, 1])))
+                self.sim_blind.set_agent_radius(a, float(self.radius[a]))
+                self.sim_blind.set_agent_max_speed(a, float(min(MAX_SPEED, 1.2 * self.pref_speed[a])))
+            for poly in obstacles:
+                self.sim_blind.add_obstacle(poly)
+            self.sim_blind.process_obstacles()
+
+    def _obstacle_polygons(self) -> list[list[tuple[float, float]]]:
+        """The world's footprints as counter-clockwise ORCA polygons (boxes; circles as octagons around them)."""
         boxes, circles = self.world.footprints()
+        polys = []
         for x, y, hx, hy, yaw in boxes:
             c, s = np.cos(yaw), np.sin(yaw)
-            corners = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]  # counter-clockwise
-            self.sim.add_obstacle([(float(x + c * a - s * b), float(y + s * a + c * b)) for a, b in corners])
+            corners = [(-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)]
+            polys.append([(float(x + c * a - s * b), float(y + s * a + c * b)) for a, b in corners])
         for x, y, r in circles:
             a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
             rr = r / np.cos(np.pi / 8)
-            self.sim.add_obstacle([(float(x + rr * np.cos(t)), float(y + rr * np.sin(t))) for t in a])
-        self.sim.process_obstacles()
+            polys.append([(float(x + rr * np.cos(t)), float(y + rr * np.sin(t))) for t in a])
+        return polys
 
     def _fields_for(self, goals: np.ndarray) -> np.ndarray:
         """Geodesic distance fields (K, H, W) of all POIs; those of `goals` are computed on first use."""
@@ -203,7 +233,17 @@ class Crowd:
         self.sim.set_agent_position(self.robot_id, (float(robot_xy[0]), float(robot_xy[1])))
         self.sim.set_agent_velocity(self.robot_id, (float(robot_vel[0]), float(robot_vel[1])))
         self.sim.set_agent_pref_velocity(self.robot_id, (float(robot_vel[0]), float(robot_vel[1])))
+        if self.sim_blind is not None:  # the inattentive move as if the robot were not there
+            for a in range(n):
+                self.sim_blind.set_agent_position(a, _xy(self.sim.get_agent_position(a)))
+                self.sim_blind.set_agent_velocity(a, _xy(self.sim.get_agent_velocity(a)))
+                self.sim_blind.set_agent_pref_velocity(a, (float(pref[a, 0]), float(pref[a, 1])))
+            self.sim_blind.do_step()
         self.sim.do_step()
+        if self.sim_blind is not None:
+            for a in np.flatnonzero(self.inattentive):
+                self.sim.set_agent_position(a, _xy(self.sim_blind.get_agent_position(a)))
+                self.sim.set_agent_velocity(a, _xy(self.sim_blind.get_agent_velocity(a)))
         xy = np.array([[p.x, p.y] for p in (self.sim.get_agent_position(a) for a in range(n))]).reshape(n, 2)
         vel = (xy - st.xy) / dt
         # never inside an obstacle: ORCA can be pushed through thin walls by a dense crowd

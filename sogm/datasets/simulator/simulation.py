@@ -51,12 +51,14 @@ class Simulation:
     min_clearance(), collides(), occupancy_grid(), world (static geometry: World.clearance etc.),
     last_sweep / last_labels, tracks(). snapshot()/restore() and future_people() for look-ahead.
     The robot is not stopped by walls or people: check collides() / min_clearance() after each step.
-    People treat the robot as one more ORCA agent (radius ROBOT_RADIUS + 0.15 m).
+    People treat the robot as one more ORCA agent (radius ROBOT_RADIUS + 0.15 m), except a fraction
+    `inattentive` of them, who ignore it (sogm.datasets.simulator.crowd).
     """
 
     def __init__(self, seed: int = 0, preset: str = "vlp32", crowd: str = "MEDIUM", session_index: int = 1,
                  drive: str = "twist", autopilot: bool = False, duration: float = 60.0,
-                 n_people: int | None = None, layout: str | None = None, vibration_deg: float = 0.15):
+                 n_people: int | None = None, layout: str | None = None, vibration_deg: float = 0.15,
+                 inattentive: float = 0.0):
         if drive not in ("twist", "xy"):
             raise SogmError(f"drive must be 'twist' or 'xy', got {drive!r}")
         if session_index < 0:
@@ -71,6 +73,7 @@ class Simulation:
         self.dt = self.preset.period
         self.autopilot, self.duration = autopilot, float(duration)
         self.vibration_deg = float(vibration_deg)
+        self.inattentive = float(inattentive)
         free_area = float(self.world.free_component(0.45)[0].sum()) * 0.01
         if n_people is None:
             rng = np.random.default_rng([self.seed, 0xBEE, self.session_index])
@@ -109,7 +112,8 @@ class Simulation:
         self._vel = np.zeros(2)
         # part of the crowd starts and walks near where the robot will drive (its first 15 s)
         focus = self._xy[None] if self.trajectory is None else self.trajectory.at(np.arange(0.0, 15.0, 1.0))[0]
-        self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS, focus=focus)
+        self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS, focus=focus,
+                           inattentive=self.inattentive)
         self.stamp0 = session_stamp0(self.session_index)
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
