@@ -204,6 +204,14 @@ def test_loss_terms_weights_and_ignore():
     # invalid future steps leave the propagation loss out
     none_valid = SOGMLoss(LossConfig())(out, labels, sogm, torch.zeros_like(valid), g())
     assert none_valid["bce_prop"] == 0
+    # without the mask every valid pixel counts, positives weighted by pos_weights, as at t = 0
+    cfg = LossConfig(prop_mask=False, pos_weights=(1.0, 1.0, 20.0), class_weights=(1.0, 1.0, 1.0),
+                     step_weight_last=1.0)
+    full = SOGMLoss(cfg)(out, labels, sogm, valid)
+    logits = out.sogm[:, 1:].float()
+    pw = torch.tensor(cfg.pos_weights)[:, None, None]
+    expected = nn.functional.binary_cross_entropy_with_logits(logits, sogm[:, 1:], pos_weight=pw)
+    assert torch.isclose(full["bce_prop"], expected)
 
 
 def test_tiny_net_fits_one_sample():

@@ -65,6 +65,10 @@ class LossConfig:
     pos_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
     step_weight_first: float = 1.0  # per-step weight, linear from step 1 ...
     step_weight_last: float = 2.0  # ... to step 40
+    # True: the original's propagation mask (below); False: every valid pixel, with pos_weights as at t = 0. The
+    # mask leaves most of the map unscored, so on a short budget the future steps learn a floor of ~pred_positive
+    # everywhere, which ranks people no higher than empty floor (dynamic AP at chance while t = 0 was good).
+    prop_mask: bool = True
     pred_positive: float = 0.03  # pixels with sigmoid above this enter the propagation mask
     gt_positive: float = 0.0  # pixels with target above this enter the mask
     neg_ratio: float = 0.5  # random negatives per positive pixel
@@ -140,12 +144,15 @@ def small_config() -> SOGMConfig:
     """The same architecture family, sized to train on a 2-core CPU.
 
     Narrower and shallower everywhere, a coarser first subsampling (fewer 3D points), and one shared
-    propagation block. Three additions make the most of a CPU budget of a few thousand steps (the original
-    trains 125k steps on a GPU); with none of them a `small` model stayed at chance on dynamic AP:
+    propagation block. Four changes make the most of a CPU budget of a few thousand steps (the original
+    trains 125k steps on a GPU); without them a `small` model stayed at chance on future dynamic AP:
     - occupancy_input: the per-frame occupancy at the grid's 0.12 m shows motion that 0.3 m points blur;
-    - advect: the propagated state moves along a flow it carries, so motion is extrapolated, not re-learnt per step;
-    - pos_weights / class_weights / w_prop: people cover ~0.2 % of the grid; without weighting their channel the
-      heads first learn "nobody anywhere", and the static channels' soft targets dominate the propagation loss.
+    - advect: each step transports the previous step's prediction along a flow and corrects it, so an untrained
+      propagation repeats t = 0 and motion is extrapolated, not re-learnt per step;
+    - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
+      that ranked people no higher than empty floor);
+    - pos_weights / class_weights: people cover ~0.2 % of the grid; without weighting their channel the heads
+      first learn "nobody anywhere".
     No normalisation in the 2D part: BatchNorm over batches of 2 drifted between train and eval mode.
     """
     return SOGMConfig(
@@ -155,7 +162,9 @@ def small_config() -> SOGMConfig:
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
                           shared_propagation=True, norm="none", occupancy_input=True, advect=True),
-        loss=LossConfig(w_prop=10.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0)),
+        # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
+        # steps from drowning the present, which they are built on
+        loss=LossConfig(w_prop=1.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0), prop_mask=False),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
         # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.

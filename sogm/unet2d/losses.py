@@ -72,10 +72,14 @@ class SOGMLoss(torch.nn.Module):
                                                          pos_weight=pos_w) * class_w).mean()
 
         prop_logits, prop_target = logits[:, 1:], sogm[:, 1:]
-        mask = propagation_mask(prop_logits, prop_target, cfg, generator)
-        mask &= future_valid[:, 1:, None, None, None].to(mask.device)
+        valid = future_valid[:, 1:, None, None, None].to(logits.device)
+        if cfg.prop_mask:
+            mask = propagation_mask(prop_logits, prop_target, cfg, generator) & valid
+            bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none")
+        else:
+            mask = valid.expand_as(prop_logits)
+            bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none", pos_weight=pos_w)
         w = (step_weights(prop_logits.shape[1], cfg, logits.device)[:, None, None, None] * class_w) * mask
-        bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none")
         bce_prop = (bce * w).sum() / mask.sum().clamp(min=1)
 
         total = cfg.w_3d * ce3d + cfg.w_init * bce_init + cfg.w_merged * bce_merged + cfg.w_prop * bce_prop
