@@ -121,7 +121,7 @@ def test_norms_without_running_statistics_agree_in_train_and_eval(norm):
 
 
 def test_advection_carries_content_along_its_flow():
-    from sogm.unet2d.propagation import MAX_FLOW, advect, identity_grid
+    from sogm.unet2d.propagation import MAX_FLOW, Propagation, advect, identity_grid
 
     x = torch.zeros(1, 3, 9, 11)
     x[0, 2, 4, 3] = 1.0
@@ -134,12 +134,24 @@ def test_advection_carries_content_along_its_flow():
     for step in range(1, 3):
         x = advect(x, identity_grid(x))
         assert (x[0, 2] > 0.99).nonzero().tolist() == [[4, 7 - 2 * step]]
+    # the propagation moves the dynamic probability along the field: a person 2 cells per step to the right
+    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none")
+    x0 = torch.zeros(1, 6, 9, 11)
+    x0[0, 0] = math.atanh(2.0 / MAX_FLOW)
+    init = torch.full((1, 3, 9, 11), -8.0)
+    init[0, 0, 1, 1] = 3.0  # a wall cell
+    init[0, 2, 4, 3] = 4.0  # a person
+    with torch.no_grad():
+        out = prop(x0, init)
+    for step in range(1, 4):
+        dyn = torch.sigmoid(out[0, step - 1, 2])
+        assert (dyn == dyn.max()).nonzero().tolist() == [[4, 3 + 2 * step]]
+        assert dyn.max() <= torch.sigmoid(torch.tensor(4.0))  # probability is moved and spread, never created
+    assert torch.equal(out[0, :, :2], init[0, :2].expand(3, -1, -1, -1))  # static channels repeat t = 0
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()
     sogm = net(feats, pyr).sogm
-    # untrained (flow and corrections at zero) it repeats the t = 0 prediction: the static-world baseline
-    assert torch.allclose(sogm, sogm[:, :1].expand_as(sogm), atol=1e-5)
     sogm[:, -1].sum().backward()
     assert net.flow_head.weight.grad.abs().sum() > 0 and net.propagation.heads[-1].weight.grad.abs().sum() > 0
     assert net.init_head.weight.grad.abs().sum() > 0  # the future is learnt from the present, through it

@@ -45,7 +45,7 @@ class Net2DConfig:
     per_step_norm: bool = False  # with shared_propagation and norm "batch": BatchNorm per step over the shared convs
     bn_momentum: float = 0.02
     norm: str = "batch"  # "batch" (the original) | "group" | "none", in the U-Net, heads' state and propagation
-    advect: bool = False  # propagation moves its state along a flow it carries (sogm.unet2d.propagation)
+    advect: bool = False  # propagation moves and spreads the t = 0 prediction along a learnt flow (.propagation)
     # also feed the U-Net each input frame's point count per cell (log1p): motion at the grid's resolution even
     # when the 3D points are subsampled coarser than the grid
     occupancy_input: bool = False
@@ -147,8 +147,8 @@ def small_config() -> SOGMConfig:
     propagation block. Four changes make the most of a CPU budget of a few thousand steps (the original
     trains 125k steps on a GPU); without them a `small` model stayed at chance on future dynamic AP:
     - occupancy_input: the per-frame occupancy at the grid's 0.12 m shows motion that 0.3 m points blur;
-    - advect: each step transports the previous step's prediction along a flow and corrects it, so an untrained
-      propagation repeats t = 0 and motion is extrapolated, not re-learnt per step;
+    - advect: each step transports and spreads the previous step's dynamic probability along a learnt flow
+      (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
     - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
       that ranked people no higher than empty floor);
     - pos_weights / class_weights: people cover ~0.2 % of the grid; without weighting their channel the heads

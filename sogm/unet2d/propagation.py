@@ -9,6 +9,8 @@ from torch import nn
 from sogm.unet2d.unet import resnet_stack
 
 MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s = 3.6 m/s)
+SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
+PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
 
 class Propagation(nn.Module):
@@ -19,16 +21,21 @@ class Propagation(nn.Module):
     convs: the state's statistics change along the horizon, and one shared BatchNorm would average them into
     running statistics that fit no step, so eval-mode outputs drift from train-mode ones.
 
-    `advect=True` predicts each step from the previous one instead of from the state alone. x0 then has 2 more
-    channels in front, a motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without
-    an activation (so both directions are alike), and the initial logits enter too. Before each step the field,
-    the state and the dynamic logit are resampled at p - flow(p) (semi-Lagrangian constant-velocity transport);
-    the static logits stay where they are (the grid is fixed to the sensor at t = 0); then the step's block
-    updates the state and the step's head adds a correction to the carried logits. The heads start at zero, so
-    an untrained propagation repeats the t = 0 prediction (the static-world baseline) and training only has to
-    learn how people move and how uncertain that gets. Without this, a 3 x 3 conv moves content at most one
-    cell per block and step, slower than a brisk walk on the 0.12 m / 0.1 s grid, and 40 heads each learn the
-    whole map from scratch: on a CPU budget the future steps stayed at chance while t = 0 was learnt.
+    `advect=True` moves the prediction instead of re-predicting it. x0 then has 2 more channels in front, a
+    motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation (so
+    both directions are alike), and the initial logits enter too. At each step the field, the state and the
+    dynamic occupancy probability are resampled at p - flow(p) (semi-Lagrangian transport), the step's block
+    updates the state, and the step's head (zero at the start) reads it into a change of the field (people
+    turn) and a spread rate: the probability is mixed with its 3 x 3 mean by that rate (uncertainty grows with
+    the horizon). Probability is only moved and spread, never created, so a future cell can be likely only
+    if something likely at t = 0 gets there: what is learnt is motion and its uncertainty, which carry over to
+    unseen places, where free-form per-step logits learnt where people tend to be in the training worlds and
+    scattered false positives over new ones. The static channels repeat t = 0 (the grid is fixed to the
+    sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
+    slightly blurred. (A 3 x 3 conv alone moves content at most one cell per block and step, slower than a
+    brisk walk on the 0.12 m / 0.1 s grid.)
+    forward(x0 (B, C (+2), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
+    (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
@@ -43,31 +50,41 @@ class Propagation(nn.Module):
         self.blocks = nn.ModuleList(make() for _ in range(1 if self.shared else steps))
         if shared and per_step_norm:
             tie_convs(self.blocks)
-        self.heads = nn.ModuleList(nn.Conv2d(channels, n_channels, 1) for _ in range(steps))
-        if advect:  # corrections of the carried prediction, none at the start
+        # per step: logits; with advect a change of the field (2) and a spread rate (1), zero at the start
+        self.heads = nn.ModuleList(nn.Conv2d(channels, 3 if advect else n_channels, 1) for _ in range(steps))
+        if advect:
             for head in self.heads:
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
 
     def forward(self, x: torch.Tensor, init_logits: torch.Tensor | None = None) -> torch.Tensor:
-        out = []
         if self.advect:
-            if init_logits is None:
-                raise ValueError("an advecting propagation carries the initial logits: pass them")
-            base = identity_grid(x)
-            flow, x, logits = x[:, :2], x[:, 2:], init_logits
-            n = x.shape[1]
+            return self._transport(x, init_logits)
+        out = []
         for t in range(self.steps):
-            if self.advect:
-                # the field travels with what it moves; static channels stay
-                moved = advect(torch.cat([flow, x, logits[:, -1:]], 1), base)
-                flow, x = moved[:, :2], moved[:, 2:2 + n]
-                x = self.blocks[0 if self.shared else t](x)
-                logits = torch.cat([logits[:, :-1], moved[:, 2 + n:]], 1) + self.heads[t](x)
-                out.append(logits)
-            else:
-                x = self.blocks[0 if self.shared else t](x)
-                out.append(self.heads[t](x))
+            x = self.blocks[0 if self.shared else t](x)
+            out.append(self.heads[t](x))
+        return torch.stack(out, dim=1)
+
+    def _transport(self, x: torch.Tensor, init_logits: torch.Tensor | None) -> torch.Tensor:
+        if init_logits is None:
+            raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
+        base = identity_grid(x)
+        flow, x = x[:, :2], x[:, 2:]
+        n = x.shape[1]
+        static = init_logits[:, :-1]
+        prob = torch.sigmoid(init_logits[:, -1:].float())
+        out = []
+        for t in range(self.steps):
+            moved = advect(torch.cat([flow, x, prob.to(x.dtype)], 1), base)  # the field travels with what it moves
+            flow, x, prob = moved[:, :2], moved[:, 2:2 + n], moved[:, 2 + n:].float()
+            x = self.blocks[0 if self.shared else t](x)
+            change = self.heads[t](x)
+            flow = flow + change[:, :2]
+            rate = torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS)
+            prob = (1 - rate) * prob + rate * F.avg_pool2d(prob, 3, stride=1, padding=1)
+            dynamic = torch.logit(prob.clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
+            out.append(torch.cat([static, dynamic], 1))
         return torch.stack(out, dim=1)
 
 
