@@ -154,7 +154,8 @@ def test_advection_carries_content_along_its_flow():
     sogm = net(feats, pyr).sogm
     sogm[:, -1].sum().backward()
     assert net.flow_head.weight.grad.abs().sum() > 0 and net.propagation.heads[-1].weight.grad.abs().sum() > 0
-    assert net.init_head.weight.grad.abs().sum() > 0  # the future is learnt from the present, through it
+    # the future's dynamic loss leaves the present's dynamic head alone (the static channels repeat it, and train it)
+    assert net.init_head.weight.grad[-1].abs().sum() == 0 and net.init_head.weight.grad[0].abs().sum() > 0
 
 
 def test_occupancy_input_reaches_the_grid():

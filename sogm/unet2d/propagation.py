@@ -73,7 +73,9 @@ class Propagation(nn.Module):
         flow, x = x[:, :2], x[:, 2:]
         n = x.shape[1]
         static = init_logits[:, :-1]
-        prob = torch.sigmoid(init_logits[:, -1:].float())
+        # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
+        # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
+        prob = torch.sigmoid(init_logits[:, -1:].detach().float())
         out = []
         for t in range(self.steps):
             moved = advect(torch.cat([flow, x, prob.to(x.dtype)], 1), base)  # the field travels with what it moves
