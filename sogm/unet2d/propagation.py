@@ -24,7 +24,8 @@ class Propagation(nn.Module):
     `advect=True` moves the prediction instead of re-predicting it. x0 then has 2 more channels in front, a
     motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation (so
     both directions are alike), and the initial logits enter too. At each step the field, the state and the
-    dynamic occupancy probability are resampled at p - flow(p) (semi-Lagrangian transport), the step's block
+    dynamic occupancy probability move along it (the probability by mass-conserving splatting, the field and
+    state by semi-Lagrangian resampling at p - flow(p)), the step's block
     updates the state, and the step's head (zero at the start) reads it into a change of the field (people
     turn) and a spread rate: the probability is mixed with its 3 x 3 mean by that rate (uncertainty grows with
     the horizon). Probability is only moved and spread, never created, so a future cell can be likely only
@@ -71,15 +72,15 @@ class Propagation(nn.Module):
             raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
         base = identity_grid(x)
         flow, x = x[:, :2], x[:, 2:]
-        n = x.shape[1]
         static = init_logits[:, :-1]
         # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
         # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
         prob = torch.sigmoid(init_logits[:, -1:].detach().float())
         out = []
         for t in range(self.steps):
-            moved = advect(torch.cat([flow, x, prob.to(x.dtype)], 1), base)  # the field travels with what it moves
-            flow, x, prob = moved[:, :2], moved[:, 2:2 + n], moved[:, 2 + n:].float()
+            prob = splat(prob, flow)  # before the field moves: each cell's mass goes where its own field says
+            moved = advect(torch.cat([flow, x], 1), base)  # the field and the state travel with the content
+            flow, x = moved[:, :2], moved[:, 2:]
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
             flow = flow + change[:, :2]
@@ -111,6 +112,30 @@ def advect(x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         where = base.float() - flow.permute(0, 2, 3, 1) * scale
         out = F.grid_sample(x32, where, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.to(x.dtype)
+
+
+def splat(prob: torch.Tensor, flow_raw: torch.Tensor) -> torch.Tensor:
+    """Forward transport that conserves mass: each cell's probability (B, 1, H, W) moves by its flow
+    (MAX_FLOW * tanh(flow_raw), cells, x then y) and is shared bilinearly among the 4 cells around where it lands;
+    mass that leaves the grid is gone. Resampling (advect) would copy a cell's mass into every cell whose backward
+    flow points at it, and a loss that rewards probability near people learns to exploit that to create mass
+    everywhere. Overlapping arrivals add up (clamped at 1 by the caller's logit)."""
+    b, _, h, w = prob.shape
+    with torch.autocast(prob.device.type, enabled=False):
+        flow = MAX_FLOW * torch.tanh(flow_raw.float())
+        ys, xs = torch.meshgrid(torch.arange(h, device=prob.device, dtype=torch.float32),
+                                torch.arange(w, device=prob.device, dtype=torch.float32), indexing="ij")
+        tx, ty = xs + flow[:, 0], ys + flow[:, 1]  # (B, H, W) landing points
+        x0, y0 = torch.floor(tx), torch.floor(ty)
+        fx, fy = tx - x0, ty - y0
+        mass = prob.float()[:, 0]
+        out = torch.zeros(b, h * w + 1, device=prob.device)  # the last slot collects what leaves the grid
+        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+            cx, cy = (x0 + dx).long(), (y0 + dy).long()
+            inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+            idx = torch.where(inside, cy * w + cx, h * w)
+            out = out.scatter_add(1, idx.flatten(1), (mass * wgt).flatten(1))
+        return out[:, :h * w].view(b, 1, h, w)
 
 
 def tie_convs(blocks: nn.ModuleList) -> None:
