@@ -216,6 +216,14 @@ def test_glass_lets_most_rays_through_and_windows_none():
     assert np.all(sw.labels[ahead][behind] == Label.PERMANENT)
 
 
+def test_more_people_than_world_things_are_rendered():
+    # a person's hit carries its person index; crowds larger than the world's thing list once crashed the sweep
+    n_things = len(Simulation(seed=2, crowd="NONE", session_index=1).world.things)
+    sim = Simulation(seed=2, n_people=n_things + 8, session_index=1)
+    frame = sim.step((0.0, 0.0))
+    assert (sim.last_labels == Label.DYNAMIC).sum() > 0 and len(frame.points) == len(sim.last_labels)
+
+
 def test_interactive_stepping_and_people_react_to_robot():
     sim = Simulation(seed=2, crowd="HIGH", session_index=1)
     x0 = sim.robot_pose[:2, 3].copy()

@@ -232,7 +232,9 @@ class Lidar:
         # received power ~ reflectivity * cos(incidence) / range^2 against a detection floor
         power = refl * cos_inc / np.maximum(r / 10.0, 0.3) ** 2
         p_return = np.clip(power / 0.012, 0.0, 1.0) * (1.0 - p.dropout)
-        specular = (labels != Label.DYNAMIC) & (self.thing_transmit[thing] > 0)  # glass returns only head-on
+        # glass returns only head-on (a person's `thing` is its person index, not a world thing)
+        specular = labels != Label.DYNAMIC
+        specular[specular] = self.thing_transmit[thing[specular]] > 0
         p_return[specular] *= cos_inc[specular] ** 8
         keep = (r >= p.min_range) & (u < p_return)
         rn = r[keep] + noise[keep]
