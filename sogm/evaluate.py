@@ -3,7 +3,8 @@
 Target: the SOGM built from simulator truth where the log has gt/ (so annotation errors count against every
 method), else the annotation-derived SOGM. Inputs (points, poses, the input-frame labels the baselines use):
 the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
-Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), static world,
+Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), the model's own
+present repeated over the horizon (model_present: what its forecast adds to its perception), static world,
 constant velocity, and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
@@ -47,6 +48,19 @@ class ModelMethod:
         batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
                              neighbor_limits=b.neighbor_limits)
         return self.predictor.predict_batch(batch).float().cpu()
+
+
+class PresentRepeated:
+    """A method's own t = 0 dynamic map repeated over the horizon (static channels as predicted): what its
+    forecast adds over its perception of the present (model vs model_present in the table)."""
+
+    def __init__(self, method: Method):
+        self.method = method
+
+    def __call__(self, samples: list) -> torch.Tensor:
+        pred = self.method(samples).clone()
+        pred[:, 1:, -1] = pred[:, :1, -1]
+        return pred
 
 
 def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
@@ -134,7 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
     parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
     parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model static constant_velocity annotation_ceiling")
+                        help="subset of: model model_present static constant_velocity annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--batch-size", type=int, default=4)
@@ -174,6 +188,7 @@ def run(args: argparse.Namespace) -> int:
     methods: dict[str, Method] = {}
     if model is not None:
         methods["model"] = model
+        methods["model_present"] = PresentRepeated(model)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
     if annotated:

@@ -105,3 +105,13 @@ def test_label_ceiling_is_perfect_against_its_own_labels(dataset):
     dyn = res["methods"]["ceiling"]["dynamic"]
     assert all(v == pytest.approx(1.0) for v, n in zip(dyn["ap"], dyn["n_positive"]) if n > 0)
     assert all(v == pytest.approx(0.0, abs=1e-12) for v in dyn["mse"] if v == v)
+
+
+def test_present_repeated_keeps_the_static_channels_and_repeats_the_dynamic_one():
+    from sogm.evaluate import PresentRepeated
+
+    pred = torch.rand(2, 5, 3, 4, 4)
+    before = pred.clone()
+    out = PresentRepeated(lambda samples: pred)([{}, {}])
+    assert torch.equal(out[:, :, :2], pred[:, :, :2]) and torch.equal(out[:, :, 2], pred[:, :1, 2].expand(-1, 5, -1, -1))
+    assert torch.equal(pred, before)  # the wrapped method's own output is left as it was

@@ -79,7 +79,7 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     out = tmp_path / "m.json"
     assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "1", "--batch-size", "1"]) == 0
     res = json.loads(out.read_text())
-    assert set(res["methods"]) == {"model", "static", "constant_velocity"}
+    assert set(res["methods"]) == {"model", "model_present", "static", "constant_velocity"}
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)
