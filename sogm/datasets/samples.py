@@ -15,8 +15,8 @@ Only frames whose input frames exist (within half a dt of their stamps) are samp
 future are kept (mask the loss with future_valid) unless full_future_only.
 
 Augmentation (train only): one random z-rotation, x-flip, scale and point noise per sample, applied to the
-points (before subsampling and counting) and to every grid of the target through the same 2 x 2 map (grids resampled bilinearly; cells that the
-rotation brings in from outside the original square are 0).
+points (before subsampling and counting) and to every grid of the target through the same 2 x 2 map (grids
+resampled bilinearly; cells that the rotation brings in from outside the original square are 0).
 """
 
 from __future__ import annotations
@@ -236,8 +236,8 @@ class SOGMDataset(torch.utils.data.Dataset):
 def collate_sogm(samples: list[dict], num_layers: int = 5, first_dl: float = 0.12, conv_radius: float = 2.5,
                  neighbor_limits: Sequence[int] | None = None, pyramid: bool = True) -> dict:
     """Stack samples into one batch: points (N, 3), features (N, C), labels3d (N,), lengths (B,) int64,
-    occupancy (B, 3, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of the points
-    (sogm.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
+    occupancy (B, 3, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of
+    the points (sogm.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
     batch = {"points": torch.cat([s["points"] for s in samples]),
              "features": torch.cat([s["features"] for s in samples]),
              "labels3d": torch.cat([s["labels3d"] for s in samples]),
