@@ -136,8 +136,9 @@ def test_advection_carries_content_along_its_flow():
         assert (x[0, 2] > 0.99).nonzero().tolist() == [[4, 7 - 2 * step]]
     # the propagation moves the dynamic probability along the field: a person 2 cells per step to the right
     prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none")
-    x0 = torch.zeros(1, 6, 9, 11)
+    x0 = torch.zeros(1, 7, 9, 11)
     x0[0, 0] = math.atanh(2.0 / MAX_FLOW)
+    x0[0, 2] = 30.0  # all of it moves
     init = torch.full((1, 3, 9, 11), -8.0)
     init[0, 0, 1, 1] = 3.0  # a wall cell
     init[0, 2, 4, 3] = 4.0  # a person
@@ -148,6 +149,10 @@ def test_advection_carries_content_along_its_flow():
         assert (dyn == dyn.max()).nonzero().tolist() == [[4, 3 + 2 * step]]
         assert dyn.max() <= torch.sigmoid(torch.tensor(4.0))  # probability is moved and spread, never created
     assert torch.equal(out[0, :, :2], init[0, :2].expand(3, -1, -1, -1))  # static channels repeat t = 0
+    x0[0, 2] = -30.0  # none of it moves: the present stays where it is
+    with torch.no_grad():
+        out = prop(x0, init)
+    assert (out[0, -1, 2] == out[0, -1, 2].max()).nonzero().tolist() == [[4, 3]]
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()

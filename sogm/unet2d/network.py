@@ -52,8 +52,9 @@ class SOGMNet(nn.Module):
         self.init_head = nn.Conv2d(c0, n_ch, 1)
         self.merged_head = nn.Conv2d(c0, n_ch, 1)
         self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum, norm=n2.norm)
-        # the motion field the propagation transports its state along (advect): no activation, starts at rest
-        self.flow_head = nn.Conv2d(c0, 2, 1) if n2.advect else None
+        # what the propagation moves by (advect): a motion field (2, no activation, starts at rest) and the share
+        # of each cell's probability that moves (1; starts at sigmoid(MOVE_BIAS), most of it stays)
+        self.flow_head = nn.Conv2d(c0, 3, 1) if n2.advect else None
         if self.flow_head is not None:
             nn.init.zeros_(self.flow_head.weight)
             nn.init.zeros_(self.flow_head.bias)

@@ -9,6 +9,7 @@ from torch import nn
 from sogm.unet2d.unet import resnet_stack
 
 MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s = 3.6 m/s)
+MOVE_BIAS = -2.0  # an untrained share of probability that moves: sigmoid(-2) ~ 12 %
 SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
 PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
@@ -21,9 +22,10 @@ class Propagation(nn.Module):
     convs: the state's statistics change along the horizon, and one shared BatchNorm would average them into
     running statistics that fit no step, so eval-mode outputs drift from train-mode ones.
 
-    `advect=True` moves the prediction instead of re-predicting it. x0 then has 2 more channels in front, a
+    `advect=True` moves the prediction instead of re-predicting it. x0 then has 3 more channels in front, a
     motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation (so
-    both directions are alike), and the initial logits enter too. At each step the field, the state and the
+    both directions are alike) and the share of each cell's probability that moves (the rest stays and only
+    spreads), and the initial logits enter too. At each step the field, the state and the
     dynamic occupancy probability move along it (the probability by mass-conserving splatting, the field and
     state by semi-Lagrangian resampling at p - flow(p)), the step's block
     updates the state, and the step's head (zero at the start) reads it into a change of the field (people
@@ -71,22 +73,25 @@ class Propagation(nn.Module):
         if init_logits is None:
             raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
         base = identity_grid(x)
-        flow, x = x[:, :2], x[:, 2:]
+        flow, share, x = x[:, :2], torch.sigmoid(x[:, 2:3].float() + MOVE_BIAS), x[:, 3:]
         static = init_logits[:, :-1]
         # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
         # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
         prob = torch.sigmoid(init_logits[:, -1:].detach().float())
+        # part of each cell's probability stays (and spreads), the rest moves: a learnt field that is wrong
+        # somewhere can only cost the share that trusted it, so the present is the default
+        moving, staying = share * prob, (1 - share) * prob
         out = []
         for t in range(self.steps):
-            prob = splat(prob, flow)  # before the field moves: each cell's mass goes where its own field says
+            moving = splat(moving, flow)  # before the field moves: each cell's mass goes where its own field says
             moved = advect(torch.cat([flow, x], 1), base)  # the field and the state travel with the content
             flow, x = moved[:, :2], moved[:, 2:]
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
             flow = flow + change[:, :2]
             rate = torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS)
-            prob = (1 - rate) * prob + rate * F.avg_pool2d(prob, 3, stride=1, padding=1)
-            dynamic = torch.logit(prob.clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
+            moving, staying = (spread(m, rate) for m in (moving, staying))
+            dynamic = torch.logit((moving + staying).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
             out.append(torch.cat([static, dynamic], 1))
         return torch.stack(out, dim=1)
 
@@ -112,6 +117,11 @@ def advect(x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         where = base.float() - flow.permute(0, 2, 3, 1) * scale
         out = F.grid_sample(x32, where, mode="bilinear", padding_mode="zeros", align_corners=True)
     return out.to(x.dtype)
+
+
+def spread(prob: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:
+    """Mix each cell's probability with its 3 x 3 mean by `rate` (mass-conserving away from the border)."""
+    return (1 - rate) * prob + rate * F.avg_pool2d(prob, 3, stride=1, padding=1)
 
 
 def splat(prob: torch.Tensor, flow_raw: torch.Tensor) -> torch.Tensor:
