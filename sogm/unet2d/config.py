@@ -147,8 +147,8 @@ def small_config() -> SOGMConfig:
     propagation block. Four changes make the most of a CPU budget of a few thousand steps (the original
     trains 125k steps on a GPU); without them a `small` model stayed at chance on future dynamic AP:
     - occupancy_input: the per-frame occupancy at the grid's 0.12 m shows motion that 0.3 m points blur;
-    - advect: each step transports and spreads the previous step's dynamic probability along a learnt flow
-      (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
+    - advect: a learnt share of the t = 0 dynamic probability is moved along a learnt flow, the rest stays, both
+      spread (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
     - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
       that ranked people no higher than empty floor);
     - pos_weights / class_weights: people cover ~0.2 % of the grid; without weighting their channel the heads
