@@ -40,14 +40,19 @@ class ModelMethod:
 
         self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint)
         self.grid: GridConfig = self.predictor.config.grid
+        self.last: tuple[list, torch.Tensor] | None = None  # the last batch and its prediction
 
     def __call__(self, samples: list) -> torch.Tensor:
         from sogm.datasets.samples import collate_sogm
 
+        if self.last is not None and self.last[0] is samples:  # asked again for the same batch (model_present)
+            return self.last[1]
         b = self.predictor.config.backbone
         batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
                              neighbor_limits=b.neighbor_limits)
-        return self.predictor.predict_batch(batch).float().cpu()
+        pred = self.predictor.predict_batch(batch).float().cpu()
+        self.last = (samples, pred)
+        return pred
 
 
 class PresentRepeated:

@@ -25,11 +25,10 @@ class Propagation(nn.Module):
     `advect=True` moves the prediction instead of re-predicting it. x0 then has 3 more channels in front, a
     motion field (x, y; MAX_FLOW * tanh of them, in cells per step) predicted at t = 0 without an activation (so
     both directions are alike) and the share of each cell's probability that moves (the rest stays and only
-    spreads), and the initial logits enter too. At each step the field, the state and the
-    dynamic occupancy probability move along it (the probability by mass-conserving splatting, the field and
-    state by semi-Lagrangian resampling at p - flow(p)), the step's block
-    updates the state, and the step's head (zero at the start) reads it into a change of the field (people
-    turn) and a spread rate: the probability is mixed with its 3 x 3 mean by that rate (uncertainty grows with
+    spreads), and the initial logits enter too. At each step the moving probability, the field and the state
+    move along the field (the probability by mass-conserving splatting, field and state by semi-Lagrangian
+    resampling at p - flow(p)), the step's block updates the state, and the step's head (zero at the start)
+    reads it into a change of the field (people turn) and a spread rate: the probability is mixed with its 3 x 3 mean by that rate (uncertainty grows with
     the horizon). Probability is only moved and spread, never created, so a future cell can be likely only
     if something likely at t = 0 gets there: what is learnt is motion and its uncertainty, which carry over to
     unseen places, where free-form per-step logits learnt where people tend to be in the training worlds and
@@ -37,7 +36,7 @@ class Propagation(nn.Module):
     sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
     slightly blurred. (A 3 x 3 conv alone moves content at most one cell per block and step, slower than a
     brisk walk on the 0.12 m / 0.1 s grid.)
-    forward(x0 (B, C (+2), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
+    forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 

@@ -115,29 +115,27 @@ class Crowd:
 
     # ---- set-up ---------------------------------------------------------------------------
     def _init_orca(self, robot_xy, robot_radius):
-        self.sim = pyrvo.RVOSimulator(self.dt, 3.0, 10, 2.0, 0.4, 0.3, MAX_SPEED)
-        for a in range(self.n):
-            self.sim.add_agent((float(self.state.xy[a, 0]), float(self.state.xy[a, 1])))
-            self.sim.set_agent_radius(a, float(self.radius[a]))
-            self.sim.set_agent_max_speed(a, float(min(MAX_SPEED, 1.2 * self.pref_speed[a])))
+        obstacles = self._obstacle_polygons()
+        self.sim = self._people_sim()
         self.robot_id = self.sim.add_agent((float(robot_xy[0]), float(robot_xy[1])))
         self.sim.set_agent_radius(self.robot_id, float(robot_radius + 0.15))
         self.sim.set_agent_max_speed(self.robot_id, 3.0)
-        obstacles = self._obstacle_polygons()
-        for poly in obstacles:
-            self.sim.add_obstacle(poly)
-        self.sim.process_obstacles()
         # the inattentive people's view: everyone but the robot, re-synced from self.sim before every step
-        self.sim_blind = None
-        if self.inattentive.any():
-            self.sim_blind = pyrvo.RVOSimulator(self.dt, 3.0, 10, 2.0, 0.4, 0.3, MAX_SPEED)
-            for a in range(self.n):
-                self.sim_blind.add_agent((float(self.state.xy[a, 0]), float(self.state.xy[a, 1])))
-                self.sim_blind.set_agent_radius(a, float(self.radius[a]))
-                self.sim_blind.set_agent_max_speed(a, float(min(MAX_SPEED, 1.2 * self.pref_speed[a])))
-            for poly in obstacles:
-                self.sim_blind.add_obstacle(poly)
-            self.sim_blind.process_obstacles()
+        self.sim_blind = self._people_sim() if self.inattentive.any() else None
+        for sim in (self.sim, self.sim_blind):
+            if sim is not None:
+                for poly in obstacles:
+                    sim.add_obstacle(poly)
+                sim.process_obstacles()
+
+    def _people_sim(self):
+        """An ORCA simulator holding the people (agent ids 0 .. n-1), without obstacles yet."""
+        sim = pyrvo.RVOSimulator(self.dt, 3.0, 10, 2.0, 0.4, 0.3, MAX_SPEED)
+        for a in range(self.n):
+            sim.add_agent((float(self.state.xy[a, 0]), float(self.state.xy[a, 1])))
+            sim.set_agent_radius(a, float(self.radius[a]))
+            sim.set_agent_max_speed(a, float(min(MAX_SPEED, 1.2 * self.pref_speed[a])))
+        return sim
 
     def _obstacle_polygons(self) -> list[list[tuple[float, float]]]:
         """The world's footprints as counter-clockwise ORCA polygons (boxes; circles as octagons around them)."""
