@@ -232,6 +232,38 @@ def test_loss_terms_weights_and_ignore():
     assert torch.isclose(full["bce_prop"], expected)
 
 
+def test_flow_target_reads_each_persons_motion_off_the_future():
+    from sogm.unet2d.losses import flow_target
+
+    dyn = torch.zeros(1, 9, 30, 40)
+    for t in range(9):
+        dyn[0, t, 5:7, 4 + t:6 + t] = 1.0  # 2 x 2 person, 1 cell per step along +x (columns)
+        dyn[0, t, 20 + t // 2, 30] = 0.5  # another, half a cell per step along +y (rows), far from the first
+    valid = torch.ones(1, 9, dtype=torch.bool)
+    flow, mask = flow_target(dyn, valid, steps=4, window=6)
+    assert mask.sum() == 5 and mask[0, 5:7, 4:6].all() and mask[0, 20, 30]  # where people are at t = 0
+    assert torch.allclose(flow[0, :, 5:7, 4:6], torch.tensor([1.0, 0.0])[:, None, None].expand(2, 2, 2))
+    assert torch.allclose(flow[0, :, 20, 30], torch.tensor([0.0, 0.5]))
+    valid[0, 4] = False  # no target where the future frame is missing
+    assert flow_target(dyn, valid, 4, 6)[1].sum() == 0
+    # the loss term trains the t = 0 field towards it, and only with advect
+    torch.manual_seed(0)
+    net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
+    feats, pyr = random_batch()
+    out = net(feats, pyr)
+    h = GRID.size
+    sogm = torch.zeros(2, GRID.n_steps, 3, h, h)
+    for t in range(GRID.n_steps):
+        sogm[:, t, 2, 5, 2 + t] = 1.0
+    labels = torch.randint(1, 5, (len(feats),))
+    valid = torch.ones(2, GRID.n_steps, dtype=torch.bool)
+    terms = SOGMLoss(LossConfig(w_flow=1.0, flow_steps=2, flow_window=3))(out, labels, sogm, valid)
+    assert terms["flow"] > 0  # the untrained field is at rest, the person walks at 1 cell per step
+    terms["total"].backward()
+    assert net.flow_head.weight.grad[:2].abs().sum() > 0
+    assert "flow" not in SOGMLoss(LossConfig())(out, labels, sogm, valid)
+
+
 def test_tiny_net_fits_one_sample():
     """The whole stack learns: a moving blob's future is fitted on one sample."""
     torch.manual_seed(0)

@@ -72,6 +72,11 @@ class LossConfig:
     pred_positive: float = 0.03  # pixels with sigmoid above this enter the propagation mask
     gt_positive: float = 0.0  # pixels with target above this enter the mask
     neg_ratio: float = 0.5  # random negatives per positive pixel
+    # with net2d.advect: Huber loss of the t = 0 motion field against the target's own motion (losses.flow_target)
+    # where people are, its centroid shift over flow_steps steps within flow_window cells; 0 turns it off
+    w_flow: float = 0.0
+    flow_steps: int = 4
+    flow_window: int = 8
 
 
 @dataclass(frozen=True)
@@ -164,7 +169,9 @@ def small_config() -> SOGMConfig:
                           shared_propagation=True, norm="none", occupancy_input=True, advect=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
-        loss=LossConfig(w_prop=1.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0), prop_mask=False),
+        # the flow loss: through the splatting the BCE only corrects a field that is already within a cell
+        loss=LossConfig(w_prop=1.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0), prop_mask=False,
+                        w_flow=1.0),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
         # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.

@@ -35,6 +35,34 @@ def propagation_mask(logits: torch.Tensor, target: torch.Tensor, cfg: LossConfig
     return pos | predicted | (rest & (draw < p))
 
 
+def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int,
+                window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the dynamic mass around each cell goes: a motion field read off the future target itself.
+
+    dynamic (B, T, H, W) target, future_valid (B, T) -> flow (B, 2, H, W) in cells per step (x = column, then
+    y = row, as Propagation's field) and mask (B, H, W) of the cells it holds for: dynamic at t = 0, step `steps`
+    valid, and some dynamic mass within `window` cells at both times. The field is the shift of the mass's
+    centroid in the (2 window + 1)^2 box around the cell between t = 0 and t = steps, divided by steps: exact
+    for one person alone in the box who moves less than window - their radius; people closer than the window
+    blend into one group motion. It gives the flow a loss of its own, where the splatted BCE only has gradient
+    for errors under one cell.
+    """
+    b, _, h, w = dynamic.shape
+    d0, dk = dynamic[:, 0].float(), dynamic[:, steps].float()
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=d0.device),
+                            torch.arange(w, dtype=torch.float32, device=d0.device), indexing="ij")
+
+    def centroid(d):
+        planes = torch.stack([d, d * xs, d * ys], 1)  # (B, 3, H, W)
+        box = F.avg_pool2d(planes, 2 * window + 1, stride=1, padding=window, count_include_pad=True)
+        mass = box[:, 0]
+        return box[:, 1:] / mass.clamp(min=1e-6)[:, None], mass
+
+    (c0, m0), (ck, mk) = centroid(d0), centroid(dk)
+    mask = (d0 > 0) & (mk > 0) & (m0 > 0) & future_valid[:, steps, None, None].to(d0.device)
+    return (ck - c0) / steps, mask
+
+
 def step_weights(n_steps: int, cfg: LossConfig, device=None) -> torch.Tensor:
     """(n_steps,) linear from step_weight_first to step_weight_last."""
     return torch.linspace(cfg.step_weight_first, cfg.step_weight_last, n_steps, device=device)
@@ -83,5 +111,12 @@ class SOGMLoss(torch.nn.Module):
         bce_prop = (bce * w).sum() / mask.sum().clamp(min=1)
 
         total = cfg.w_3d * ce3d + cfg.w_init * bce_init + cfg.w_merged * bce_merged + cfg.w_prop * bce_prop
-        return {"total": total, "ce3d": ce3d.detach(), "bce_init": bce_init.detach(),
-                "bce_merged": bce_merged.detach(), "bce_prop": bce_prop.detach()}
+        terms = {"ce3d": ce3d.detach(), "bce_init": bce_init.detach(), "bce_merged": bce_merged.detach(),
+                 "bce_prop": bce_prop.detach()}
+        if cfg.w_flow > 0 and out.flow is not None:
+            target, mask = flow_target(sogm[:, :, -1], future_valid, cfg.flow_steps, cfg.flow_window)
+            err = F.smooth_l1_loss(out.flow.float(), target, reduction="none", beta=0.5).sum(1)
+            flow = (err * mask).sum() / mask.sum().clamp(min=1)
+            total = total + cfg.w_flow * flow
+            terms["flow"] = flow.detach()
+        return {"total": total, **terms}

@@ -9,7 +9,7 @@ from torch import nn
 
 from sogm.unet2d.config import SOGMConfig
 from sogm.unet2d.projection import project_max
-from sogm.unet2d.propagation import Propagation
+from sogm.unet2d.propagation import MAX_FLOW, Propagation
 from sogm.unet2d.unet import UNet2D, conv_bn
 
 
@@ -20,6 +20,7 @@ class SOGMOutput:
     logits3d: torch.Tensor  # (N0, num_classes): classes ground, permanent, movable, dynamic (labels 1..4)
     sogm: torch.Tensor  # (B, 41, 3, H, W): step 0 from the initial head, 1..40 from propagation
     merged: torch.Tensor  # (B, 3, H, W): static channels + max over the future of the dynamic one
+    flow: torch.Tensor | None = None  # (B, 2, H, W) with advect: the t = 0 motion field, cells per step (x, y)
 
 
 def build_backbone(config: SOGMConfig) -> nn.Module:
@@ -91,4 +92,5 @@ class SOGMNet(nn.Module):
     def forward(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> SOGMOutput:
         point_features, logits3d = self.encode3d(features, pyramid)
         state, init_logits, merged = self.decode2d(point_features, pyramid, occupancy)
-        return SOGMOutput(logits3d, self.propagate(state, init_logits), merged)
+        flow = MAX_FLOW * torch.tanh(state[:, :2].float()) if self.flow_head is not None else None
+        return SOGMOutput(logits3d, self.propagate(state, init_logits), merged, flow)
