@@ -257,7 +257,7 @@ def forward_loss(model, loss_fn, batch, amp: tuple[bool, torch.dtype], generator
     return terms
 
 
-LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop")
+LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop", "flow")
 
 
 def checkpoint_score(values: dict) -> float:

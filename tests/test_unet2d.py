@@ -261,7 +261,7 @@ def test_flow_target_reads_each_persons_motion_off_the_future():
     assert terms["flow"] > 0  # the untrained field is at rest, the person walks at 1 cell per step
     terms["total"].backward()
     assert net.flow_head.weight.grad[:2].abs().sum() > 0
-    assert "flow" not in SOGMLoss(LossConfig())(out, labels, sogm, valid)
+    assert SOGMLoss(LossConfig())(out, labels, sogm, valid)["flow"] == 0  # off by default
 
 
 def test_tiny_net_fits_one_sample():

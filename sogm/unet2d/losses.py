@@ -113,10 +113,10 @@ class SOGMLoss(torch.nn.Module):
         total = cfg.w_3d * ce3d + cfg.w_init * bce_init + cfg.w_merged * bce_merged + cfg.w_prop * bce_prop
         terms = {"ce3d": ce3d.detach(), "bce_init": bce_init.detach(), "bce_merged": bce_merged.detach(),
                  "bce_prop": bce_prop.detach()}
+        flow = logits.new_zeros(())  # always a term: training logs and all-reduces a fixed set
         if cfg.w_flow > 0 and out.flow is not None:
             target, mask = flow_target(sogm[:, :, -1], future_valid, cfg.flow_steps, cfg.flow_window)
             err = F.smooth_l1_loss(out.flow.float(), target, reduction="none", beta=0.5).sum(1)
             flow = (err * mask).sum() / mask.sum().clamp(min=1)
             total = total + cfg.w_flow * flow
-            terms["flow"] = flow.detach()
-        return {"total": total, **terms}
+        return {"total": total, **terms, "flow": flow.detach()}

@@ -71,7 +71,7 @@ class Propagation(nn.Module):
     def _transport(self, x: torch.Tensor, init_logits: torch.Tensor | None) -> torch.Tensor:
         if init_logits is None:
             raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
-        base = identity_grid(x)
+        base, cells = identity_grid(x), cell_coordinates(x)
         flow, share, x = x[:, :2], torch.sigmoid(x[:, 2:3].float() + MOVE_BIAS), x[:, 3:]
         static = init_logits[:, :-1]
         # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
@@ -79,20 +79,21 @@ class Propagation(nn.Module):
         prob = torch.sigmoid(init_logits[:, -1:].detach().float())
         # part of each cell's probability stays (and spreads), the rest moves: a learnt field that is wrong
         # somewhere can only cost the share that trusted it, so the present is the default
-        moving, staying = share * prob, (1 - share) * prob
-        out = []
+        mass = torch.cat([share * prob, (1 - share) * prob], 1)  # (B, 2 (moving, staying), H, W)
+        dynamic = []
         for t in range(self.steps):
-            moving = splat(moving, flow)  # before the field moves: each cell's mass goes where its own field says
-            moved = advect(torch.cat([flow, x], 1), base)  # the field and the state travel with the content
+            cells_per_step = flow_cells(flow)
+            # before the field moves: each cell's mass goes where its own field says
+            mass = torch.cat([splat(mass[:, :1], cells_per_step, cells), mass[:, 1:]], 1)
+            moved = advect(torch.cat([flow, x], 1), base, cells_per_step)  # field and state travel with the content
             flow, x = moved[:, :2], moved[:, 2:]
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
             flow = flow + change[:, :2]
-            rate = torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS)
-            moving, staying = (spread(m, rate) for m in (moving, staying))
-            dynamic = torch.logit((moving + staying).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
-            out.append(torch.cat([static, dynamic], 1))
-        return torch.stack(out, dim=1)
+            mass = spread(mass, torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS))
+            dynamic.append(mass.sum(1, keepdim=True))
+        dynamic = torch.logit(torch.stack(dynamic, 1).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
+        return torch.cat([static[:, None].expand(-1, self.steps, -1, -1, -1), dynamic], 2)
 
 
 def identity_grid(x: torch.Tensor) -> torch.Tensor:
@@ -104,14 +105,29 @@ def identity_grid(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([gx, gy], -1)[None]
 
 
-def advect(x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
-    """x (B, C, H, W) resampled at p - flow(p), flow = MAX_FLOW * tanh(x[:, :2]) cells (x then y).
+def cell_coordinates(x: torch.Tensor) -> torch.Tensor:
+    """(2, H, W) float32 column and row index of every cell of x (B, C, H, W)."""
+    h, w = x.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(h, device=x.device, dtype=torch.float32),
+                            torch.arange(w, device=x.device, dtype=torch.float32), indexing="ij")
+    return torch.stack([xs, ys])
+
+
+def flow_cells(flow_raw: torch.Tensor) -> torch.Tensor:
+    """The motion field in cells per step (x, y) from its raw channels: MAX_FLOW * tanh, in float32."""
+    with torch.autocast(flow_raw.device.type, enabled=False):
+        return MAX_FLOW * torch.tanh(flow_raw.float())
+
+
+def advect(x: torch.Tensor, base: torch.Tensor, flow: torch.Tensor | None = None) -> torch.Tensor:
+    """x (B, C, H, W) resampled at p - flow(p), flow = MAX_FLOW * tanh(x[:, :2]) cells (x then y); pass `flow`
+    when it is already at hand (flow_cells of the same channels).
 
     In float32 whatever the autocast: bf16 coordinates near +-1 are ~0.2 cells apart, an error the 40 steps add up."""
     h, w = x.shape[-2:]
     with torch.autocast(x.device.type, enabled=False):
         x32 = x.float()
-        flow = MAX_FLOW * torch.tanh(x32[:, :2])
+        flow = flow_cells(x32[:, :2]) if flow is None else flow
         scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=x.device)
         where = base.float() - flow.permute(0, 2, 3, 1) * scale
         out = F.grid_sample(x32, where, mode="bilinear", padding_mode="zeros", align_corners=True)
@@ -123,27 +139,27 @@ def spread(prob: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:
     return (1 - rate) * prob + rate * F.avg_pool2d(prob, 3, stride=1, padding=1)
 
 
-def splat(prob: torch.Tensor, flow_raw: torch.Tensor) -> torch.Tensor:
-    """Forward transport that conserves mass: each cell's probability (B, 1, H, W) moves by its flow
-    (MAX_FLOW * tanh(flow_raw), cells, x then y) and is shared bilinearly among the 4 cells around where it lands;
-    mass that leaves the grid is gone. Resampling (advect) would copy a cell's mass into every cell whose backward
-    flow points at it, and a loss that rewards probability near people learns to exploit that to create mass
-    everywhere. Overlapping arrivals add up (clamped at 1 by the caller's logit)."""
+def splat(prob: torch.Tensor, flow: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+    """Forward transport that conserves mass: each cell's probability (B, 1, H, W) moves by its flow (B, 2, H, W,
+    cells per step, x then y: flow_cells) and is shared bilinearly among the 4 cells around where it lands; mass
+    that leaves the grid is gone. `cells`: cell_coordinates(prob), when at hand.
+    Resampling (advect) would copy a cell's mass into every cell whose backward flow points at it, and a loss
+    that rewards probability near people learns to exploit that to create mass everywhere. Overlapping arrivals
+    add up (clamped at 1 by the caller's logit)."""
     b, _, h, w = prob.shape
     with torch.autocast(prob.device.type, enabled=False):
-        flow = MAX_FLOW * torch.tanh(flow_raw.float())
-        ys, xs = torch.meshgrid(torch.arange(h, device=prob.device, dtype=torch.float32),
-                                torch.arange(w, device=prob.device, dtype=torch.float32), indexing="ij")
-        tx, ty = xs + flow[:, 0], ys + flow[:, 1]  # (B, H, W) landing points
-        x0, y0 = torch.floor(tx), torch.floor(ty)
-        fx, fy = tx - x0, ty - y0
+        land = (cell_coordinates(prob) if cells is None else cells) + flow.float()  # (B, 2, H, W)
+        corner = torch.floor(land)
+        frac = land - corner
+        x0, y0, fx, fy = corner[:, 0].long(), corner[:, 1].long(), frac[:, 0], frac[:, 1]
         mass = prob.float()[:, 0]
-        out = torch.zeros(b, h * w + 1, device=prob.device)  # the last slot collects what leaves the grid
-        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            cx, cy = (x0 + dx).long(), (y0 + dy).long()
-            inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
-            idx = torch.where(inside, cy * w + cx, h * w)
-            out = out.scatter_add(1, idx.flatten(1), (mass * wgt).flatten(1))
+        cx = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)  # (B, 4, H, W): the 4 corners at once, one scatter
+        cy = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
+        gx, gy = 1 - fx, 1 - fy
+        wgt = torch.stack([gx * gy, fx * gy, gx * fy, fx * fy], 1) * mass[:, None]
+        inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        idx = torch.where(inside, cy * w + cx, h * w)  # the last slot collects what leaves the grid
+        out = torch.zeros(b, h * w + 1, device=prob.device).scatter_add_(1, idx.flatten(1), wgt.flatten(1))
         return out[:, :h * w].view(b, 1, h, w)
 
 
