@@ -337,8 +337,11 @@ class MetricsLog:
 def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = None, *, val_sessions=None,
           source: str = "annotation", seed: int = 0, resume: bool = False, device: str | None = None,
           max_minutes: float | None = None, max_steps: int | None = None, workers: int = 0,
-          progress: bool = True, epochs: int | None = None) -> dict:
-    """Train (or resume) a run in `out`; returns a summary dict. See the module docstring."""
+          progress: bool = True, epochs: int | None = None, val_target: str = "auto") -> dict:
+    """Train (or resume) a run in `out`; returns a summary dict. See the module docstring.
+
+    val_target: labels of the validation SOGMs, which pick best.pt: "auto" takes simulator truth where every
+    validation session has it (as `sogm eval` does), else `source`."""
     from sogm.datasets.samples import SOGMDataset
 
     run = Path(out)
@@ -352,6 +355,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         if info_path.exists():  # continue with the run's own seed, labels and split, whatever the command line says
             info = json.loads(info_path.read_text())
             seed, source, val_sessions = info["seed"], info["source"], info["val_sessions"]
+            val_target = info.get("val_target", source)  # runs from before the option validated on their source
     elif config is None:
         config = preset("small")
     if epochs is not None and epochs != config.train.epochs:  # extending a run does not change its past
@@ -363,6 +367,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     t = config.train
     log_objs = [Log(p) for p in logs]
     train_ids, val_ids = split_sessions(log_objs, val_sessions)
+    val_target = validation_target(log_objs, val_ids, source, val_target)
 
     # the model's initial weights depend on the seed only (DDP also broadcasts rank 0's)
     torch.manual_seed(seed)
@@ -373,7 +378,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     if d.enabled and not d.main:
         dist.barrier()  # rank 0 builds the SOGM label caches first, so processes never race on them
     train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
-    val_ds = SOGMDataset(logs, augment=False, sessions=val_ids, **data_kw) if val_ids else None
+    val_ds = (SOGMDataset(logs, augment=False, sessions=val_ids, target_source=val_target, **data_kw)
+              if val_ids else None)
     if d.enabled and d.main:
         dist.barrier()
     config = calibrate_neighbor_limits(config, train_ds)  # the same on every rank (same samples)
@@ -382,6 +388,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         write_json(config_path, config.to_dict())
         write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
                                       "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
+                                      "val_target": val_target,
                                       "world_size": d.world_size})
     collate = make_collate(config)
     sampler = WeightedEpochSampler(sample_weights(train_ds, t.dynamic_weight), t.steps_per_epoch * t.batch_size,
@@ -522,6 +529,16 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     return summary
 
 
+def validation_target(logs: list[Log], val_ids: list[str], source: str, choice: str) -> str:
+    """The label source of the validation targets ("auto": gt where every validation session has it)."""
+    from sogm.datasets.sogm_labels import source_available
+
+    if choice != "auto":
+        return choice
+    sessions = [(log, s) for log in logs for s in val_ids if s in log.session_ids()]
+    return "gt" if sessions and all(source_available(log, s, "gt") for log, s in sessions) else source
+
+
 # ---- command line ------------------------------------------------------------------------------------------------
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", nargs="+", help="log folders (with annotation/ or gt/)")
@@ -537,6 +554,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-sessions", help="comma-separated session ids held out for validation "
                                           "(default: the last session of the last log)")
     p.add_argument("--source", default="annotation", choices=("annotation", "gt"), help="which labels to learn")
+    p.add_argument("--val-target", default="auto", choices=("auto", "annotation", "gt"),
+                   help="labels of the validation SOGMs that choose best.pt (auto: simulator truth where the "
+                        "validation sessions have it, as sogm eval; else --source)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
@@ -562,7 +582,7 @@ def run(args) -> int:
     val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
     train(args.logs, args.out, config, val_sessions=val, source=args.source, seed=args.seed, resume=args.resume,
           device=args.device, max_minutes=args.max_minutes, max_steps=args.max_steps, workers=args.workers,
-          progress=not args.no_progress, epochs=args.epochs)
+          progress=not args.no_progress, epochs=args.epochs, val_target=args.val_target)
     return 0
 
 

@@ -121,6 +121,18 @@ def test_resume_continues_exactly(log, tmp_path):
     assert len(limits) == cfg.backbone.num_layers and all(n >= 1 for n in limits)
     assert saved == cfg.replace(backbone={"neighbor_limits": limits})
     assert (run / "checkpoints" / "best.pt").exists()
+    assert json.loads((run / "run.json").read_text())["val_target"] == "gt"
+
+
+def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
+    from types import SimpleNamespace
+
+    from sogm.train import validation_target
+
+    assert validation_target([log], ["s01"], "annotation", "auto") == "gt"
+    assert validation_target([log], ["s01"], "annotation", "annotation") == "annotation"
+    real = SimpleNamespace(session_ids=lambda: ["r0"], session=lambda s: SimpleNamespace(has_gt=lambda: False))
+    assert validation_target([log, real], ["s01", "r0"], "annotation", "auto") == "annotation"
 
 
 def test_train_rejects_bad_input(log, tmp_path):
