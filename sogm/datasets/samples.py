@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from sogm.config import GridConfig
 from sogm.datasets.log import Log
-from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, pack_keys, read_cached, source_available,
+from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, read_cached, source_available,
                                        source_labels, source_poses)
 from sogm.errors import SogmError
 
@@ -46,8 +46,30 @@ class AugmentConfig:
 
 def grid_subsample_indices(points: np.ndarray, dl: float) -> np.ndarray:
     """Index of one point per voxel of size dl (the first in the input order), sorted. points: (N, 3)."""
-    _, first = np.unique(pack_keys(np.floor(points / dl).astype(np.int64)), return_index=True)
-    return np.sort(first)
+    ijk = [np.floor(points[:, c] / dl).astype(np.int64) for c in range(3)]
+    return first_of_each(*dense_keys(ijk))
+
+
+def dense_keys(ijk: list[np.ndarray]) -> tuple[np.ndarray, int]:
+    """Integer coordinates (one (N,) array per axis) -> one key per row in [0, span) and the span (the product of
+    the axes' ranges), equal exactly when the rows are equal."""
+    key, span = np.zeros(len(ijk[0]), np.int64), 1
+    for c in ijk:
+        lo, hi = (int(c.min()), int(c.max())) if len(c) else (0, 0)
+        key = key * (hi - lo + 1) + (c - lo)
+        span *= hi - lo + 1
+    return key, span
+
+
+def first_of_each(keys: np.ndarray, span: int) -> np.ndarray:
+    """Sorted index of the first occurrence of every distinct key in [0, span). Through a dense table of the
+    span where it is small (a bounded crop: ~4x faster than np.unique's sort), else np.unique."""
+    n = len(keys)
+    if span > max(8 * n, 1 << 16):
+        return np.sort(np.unique(keys, return_index=True)[1])
+    first = np.full(span, n, np.int64)
+    np.minimum.at(first, keys, np.arange(n))
+    return np.sort(first[first < n])
 
 
 def augmentation_matrix(rng: np.random.Generator, cfg: AugmentConfig) -> tuple[np.ndarray, float]:
@@ -104,12 +126,13 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
             p[:, 2] *= z_scale
         keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < grid.radius)
         # voxels whose (x, y) extent is exactly a grid cell (cells are centred on multiples of dl)
-        cell_xy = np.round(p[keep, :2] / grid.dl).astype(np.int64)
-        voxel = np.column_stack([cell_xy, np.floor(p[keep, 2] / grid.dl).astype(np.int64)])
-        _, first = np.unique(pack_keys(voxel), return_index=True) if len(keep) else (None, np.zeros(0, np.int64))
-        rows, cols = cell_xy[first, 1] + h // 2, cell_xy[first, 0] + h // 2
+        cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2
+        rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
         inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
-        occupancy[f] = np.bincount(rows[inside] * h + cols[inside], minlength=h * h)
+        z = np.floor(p[keep[inside], 2] / grid.dl).astype(np.int64)
+        voxel, span = dense_keys([rows[inside] * h + cols[inside], z])
+        first = first_of_each(voxel, span)
+        occupancy[f] = np.bincount((rows[inside] * h + cols[inside])[first], minlength=h * h)
         if input_dl:
             keep = keep[grid_subsample_indices(p[keep], input_dl)]
         pts.append(p[keep])
