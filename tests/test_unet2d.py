@@ -153,6 +153,15 @@ def test_advection_carries_content_along_its_flow():
     with torch.no_grad():
         out = prop(x0, init)
     assert (out[0, -1, 2] == out[0, -1, 2].max()).nonzero().tolist() == [[4, 3]]
+    # a state on a coarser grid (latency) steers the same full-resolution transport
+    coarse = Propagation(4, steps=3, blocks=1, advect=True, norm="none", state_stride=2)
+    x0[0, 2] = 30.0
+    with torch.no_grad():
+        out = coarse(x0, init)
+    assert [(out[0, s - 1, 2] == out[0, s - 1, 2].max()).nonzero().tolist() for s in (1, 2, 3)] == [
+        [[4, 5]], [[4, 7]], [[4, 9]]]
+    with pytest.raises(ValueError, match="advect"):
+        Propagation(4, steps=3, state_stride=2)
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()
@@ -161,6 +170,9 @@ def test_advection_carries_content_along_its_flow():
     assert net.flow_head.weight.grad.abs().sum() > 0 and net.propagation.heads[-1].weight.grad.abs().sum() > 0
     # the future's dynamic loss leaves the present's dynamic head alone (the static channels repeat it, and train it)
     assert net.init_head.weight.grad[-1].abs().sum() == 0 and net.init_head.weight.grad[0].abs().sum() > 0
+    coarse = SOGMNet(tiny_config(advect=True, prop_stride=2), backbone=PointMLP())  # 11 x 11 grid, 6 x 6 state
+    coarse(feats, pyr).sogm[:, -1].sum().backward()
+    assert coarse.propagation.heads[-1].weight.grad.abs().sum() > 0
 
 
 def test_occupancy_input_reaches_the_grid():

@@ -34,7 +34,8 @@ class Propagation(nn.Module):
     unseen places, where free-form per-step logits learnt where people tend to be in the training worlds and
     scattered false positives over new ones. The static channels repeat t = 0 (the grid is fixed to the
     sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
-    slightly blurred. (A 3 x 3 conv alone moves content at most one cell per block and step, slower than a
+    slightly blurred. `state_stride` > 1 (advect only) updates the state on a grid that many times coarser, whose
+    changes are upsampled bilinearly; the probability and its field stay at full resolution. (A 3 x 3 conv alone moves content at most one cell per block and step, slower than a
     brisk walk on the 0.12 m / 0.1 s grid.)
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
@@ -42,9 +43,11 @@ class Propagation(nn.Module):
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False):
+                 advect: bool = False, state_stride: int = 1):
         super().__init__()
-        self.steps, self.advect = steps, advect
+        if state_stride < 1 or (state_stride > 1 and not advect):
+            raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
+        self.steps, self.advect, self.state_stride = steps, advect, state_stride
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
         make = lambda: resnet_stack(channels, channels, blocks, ratio=ratio, bn_momentum=bn_momentum,  # noqa: E731
@@ -80,15 +83,25 @@ class Propagation(nn.Module):
         # part of each cell's probability stays (and spreads), the rest moves: a learnt field that is wrong
         # somewhere can only cost the share that trusted it, so the present is the default
         mass = torch.cat([share * prob, (1 - share) * prob], 1)  # (B, 2 (moving, staying), H, W)
+        stride, size = self.state_stride, x.shape[-2:]
+        if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
+            x = F.avg_pool2d(x, stride, ceil_mode=True)
+            coarse_base = identity_grid(x)
         dynamic = []
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
             # before the field moves: each cell's mass goes where its own field says
             mass = torch.cat([splat(mass[:, :1], cells_per_step, cells), mass[:, 1:]], 1)
-            moved = advect(torch.cat([flow, x], 1), base, cells_per_step)  # field and state travel with the content
-            flow, x = moved[:, :2], moved[:, 2:]
+            if stride == 1:
+                moved = advect(torch.cat([flow, x], 1), base, cells_per_step)  # field and state travel with content
+                flow, x = moved[:, :2], moved[:, 2:]
+            else:
+                flow = advect(flow, base, cells_per_step)
+                x = advect(x, coarse_base, F.avg_pool2d(cells_per_step, stride, ceil_mode=True) / stride)
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
+            if stride > 1:
+                change = F.interpolate(change, size=size, mode="bilinear", align_corners=True)
             flow = flow + change[:, :2]
             mass = spread(mass, torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS))
             dynamic.append(mass.sum(1, keepdim=True))
