@@ -15,6 +15,9 @@ class AnnotateConfig:
     margin_bins: float = 2.0  # angular margin in azimuth bins (beam width, bin quantisation), times the range
     grazing_deg: float = 75.0  # surfaces seen at a larger incidence angle are never cleared
     min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored
+    # estimated poses: roll, pitch and height from the floor each sweep sees (sogm.annotate.level); for robots
+    # that drive on one floor. False keeps the odometry's (ramps, several floors). Given poses are never changed.
+    level_floor: bool = True
     trace_stride: int = 2  # ray trace every k-th frame (10 Hz frames are redundant); all frames below 20 k
     # --- ground ----------------------------------------------------------------------------------
     ground_cell: float = 0.5  # m, cell of the ground height grid

@@ -123,6 +123,12 @@ def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 30) 
     return np.vstack([world_points(s.read_frame(i), poses[i], None) for i in idx])
 
 
+def _level(log: Log, sid: str, poses: np.ndarray, floor_height: float | None):
+    from sogm.annotate.level import level_poses, session_floor_planes
+
+    return level_poses(poses, session_floor_planes(log.session(sid)), floor_height)
+
+
 def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None:
     """annotation/<sid>/poses.txt for every session: given poses as they are, else kiss-icp + alignment."""
     sids = log.session_ids()
@@ -135,9 +141,17 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
     est = [s for s in todo if given[s] is None]
     results = dict(zip(est, _pmap(_odometry_job, [(str(log.root), s, cfg.min_range, progress) for s in est],
                                   workers)))
+    levelled = {}  # sid -> (poses, floor height, frames that saw the floor)
+    floor_height = None
+    if cfg.level_floor and given[map_sid] is None:
+        if map_sid in results:
+            levelled[map_sid] = _level(log, map_sid, results[map_sid][0], None)
+            floor_height = levelled[map_sid][1]
+        else:  # the map's levelled poses were written by an earlier run
+            floor_height = _poses_info(log, map_sid).get("floor_height")
     map_poses = given[map_sid] if given[map_sid] is not None else None
     if map_sid in results:
-        map_poses = results[map_sid][0]
+        map_poses = levelled[map_sid][0] if map_sid in levelled else results[map_sid][0]
     elif map_poses is None:  # the map's estimated poses were written by an earlier run
         map_poses = out.annotation_poses(log, map_sid)
     target = None
@@ -156,6 +170,11 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
             T, fit = align_to_map(_session_cloud(log, sid, poses), poses[0, :3, 3], target, map_poses[:, :3, 3])
             poses = T @ poses
             info.update(aligned_to=map_sid, alignment_fitness=fit, alignment_s=time.perf_counter() - t0)
+        if sid in results and cfg.level_floor:
+            if sid not in levelled:  # a run: levelled after its alignment, onto the map's floor height
+                levelled[sid] = _level(log, sid, poses, floor_height)
+            poses, h, n_floor = levelled[sid]
+            info.update(floor_height=h, frames_with_floor=n_floor)
         write_json(out.session_dir(log, sid) / "poses.json", info)
         write_tum(out.poses_path(log, sid), s.stamps, poses)  # written last: marks the poses done
 

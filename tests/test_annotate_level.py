@@ -1,0 +1,65 @@
+"""Levelling estimated poses on the floor each sweep sees (sogm.annotate.level)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sogm.annotate.level import floor_plane, level_poses
+
+
+def scene(rng) -> tuple[np.ndarray, np.ndarray]:
+    """World points: a floor at z = 0 (8 cm grid), two walls, a box; 12 x 12 m. And the floor alone."""
+    g = np.arange(-6, 6, 0.08)
+    fx, fy = np.meshgrid(g, g)
+    floor = np.column_stack([fx.ravel(), fy.ravel(), np.zeros(fx.size)])
+    h = np.arange(0, 2.5, 0.08)
+    wy, wz = np.meshgrid(g, h)
+    walls = [np.column_stack([np.full(wy.size, x0), wy.ravel(), wz.ravel()]) for x0 in (-6.0, 6.0)]
+    box = rng.uniform([1, 1, 0], [2, 2, 0.8], (2000, 3))
+    return np.vstack([floor, *walls, box]), floor
+
+
+def pose(x, y, yaw, roll=0.0, pitch=0.0, z=0.7) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [yaw, pitch, roll]).as_matrix()
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def test_levelling_puts_every_sweeps_floor_flat_at_one_height_and_keeps_x_y_yaw():
+    rng = np.random.default_rng(0)
+    world, floor = scene(rng)
+    n = 8
+    true = np.stack([pose(0.3 * i, 0.1 * i, 0.2 * i, roll=np.radians(2.0)) for i in range(n)])  # a tilted mount
+    frames = [(world - T[:3, 3]) @ T[:3, :3] for T in true]  # each sweep in its sensor frame
+    frames = [f[np.linalg.norm(f, axis=1) < 8] for f in frames]
+    # odometry with a degree of roll / pitch error and centimetres of height error per frame
+    err = [pose(0, 0, 0, *np.radians(rng.uniform(-1.5, 1.5, 2)), z=rng.uniform(-0.05, 0.05)) for _ in range(n)]
+    est = np.stack([e @ T for e, T in zip(err, true)])
+    planes = [floor_plane(f) for f in frames]
+    planes[3] = None  # a sweep that saw no floor takes its neighbour's correction
+    out, h, n_floor = level_poses(est, planes, floor_height=0.0)
+    assert h == 0.0 and n_floor == n - 1
+    for i in range(n):
+        seen = (floor - true[i, :3, 3]) @ true[i, :3, :3]  # the floor in sweep i's sensor frame
+        w = seen[np.linalg.norm(seen, axis=1) < 8] @ out[i, :3, :3].T + out[i, :3, 3]
+        if i != 3:
+            assert np.abs(w[:, 2]).max() < 0.005  # flat at the floor height, 8 m away too
+        up_error = np.degrees(np.arccos(np.clip(out[i, 2, :3] @ true[i, 2, :3], -1, 1)))
+        assert up_error < (0.05 if i != 3 else 3.5)  # the true roll and pitch, mount tilt included
+        np.testing.assert_allclose(out[i, :2, 3], est[i, :2, 3])  # x, y untouched
+        yaw = lambda T: np.arctan2(T[1, 0], T[0, 0])  # noqa: E731
+        assert abs(yaw(out[i]) - yaw(est[i])) < np.radians(0.1)
+    # without a given height the floor stays about where the odometry put it
+    assert abs(level_poses(est, planes)[1] - 0.0) < 0.06
+    # no floor anywhere: the poses are left as they were
+    same, _, none = level_poses(est, [None] * n)
+    assert none == 0 and np.array_equal(same, est)
+
+
+def test_floor_plane_refuses_clouds_without_a_floor():
+    rng = np.random.default_rng(1)
+    assert floor_plane(rng.uniform(-5, 5, (100, 3))) is None  # too few points
+    wall = np.column_stack([np.full(5000, 3.0), rng.uniform(-3, 3, 5000), rng.uniform(-1, 2, 5000)])
+    assert floor_plane(wall) is None  # a vertical plane is no floor
