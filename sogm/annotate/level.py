@@ -2,8 +2,8 @@
 
 Lidar odometry leaves roll and pitch errors of about a degree that vary along a session; 6 m away that moves
 the floor by 10 cm, enough for other frames' rays to "see through" it, so ray tracing labels floor and
-walls dynamic (on our simulated logs 87 % of the annotation's dynamic SOGM cells of a session were such
-artefacts, none with the true poses). For a robot that drives on one floor, the floor plane fitted in each
+walls dynamic (in one simulated session 87 % of the annotation's dynamic SOGM cells were such artefacts,
+none with the true poses given). For a robot that drives on one floor, the floor plane fitted in each
 sweep fixes each pose's roll, pitch and height exactly: the pose is rotated about the sensor so that the
 floor's normal is vertical and the floor lies at one height for the whole log. x, y and yaw are kept.
 Frames without a clear floor take the correction of the nearest frame that has one. Logs with ramps or
