@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 from types import SimpleNamespace
@@ -242,6 +243,9 @@ def test_loss_terms_weights_and_ignore():
     pw = torch.tensor(cfg.pos_weights)[:, None, None]
     expected = nn.functional.binary_cross_entropy_with_logits(logits, sogm[:, 1:], pos_weight=pw)
     assert torch.isclose(full["bce_prop"], expected)
+    plain = SOGMLoss(dataclasses.replace(cfg, prop_pos_weights=(1.0, 1.0, 1.0)))(out, labels, sogm, valid)
+    assert torch.isclose(plain["bce_prop"], nn.functional.binary_cross_entropy_with_logits(logits, sogm[:, 1:]))
+    assert torch.isclose(plain["bce_init"], full["bce_init"])  # the present keeps its weights
 
 
 def test_flow_target_reads_each_persons_motion_off_the_future():

@@ -70,6 +70,8 @@ class LossConfig:
     # mask leaves most of the map unscored, so on a short budget the future steps learn a floor of ~pred_positive
     # everywhere, which ranks people no higher than empty floor (dynamic AP at chance while t = 0 was good).
     prop_mask: bool = True
+    # positive weights of the unmasked future steps (None: pos_weights, as at t = 0)
+    prop_pos_weights: tuple[float, float, float] | None = None
     pred_positive: float = 0.03  # pixels with sigmoid above this enter the propagation mask
     gt_positive: float = 0.0  # pixels with target above this enter the mask
     neg_ratio: float = 0.5  # random negatives per positive pixel

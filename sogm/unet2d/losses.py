@@ -106,7 +106,9 @@ class SOGMLoss(torch.nn.Module):
             bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none")
         else:
             mask = valid.expand_as(prop_logits)
-            bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none", pos_weight=pos_w)
+            future_w = pos_w if cfg.prop_pos_weights is None else torch.tensor(
+                cfg.prop_pos_weights, device=logits.device)[:, None, None]
+            bce = F.binary_cross_entropy_with_logits(prop_logits, prop_target, reduction="none", pos_weight=future_w)
         w = (step_weights(prop_logits.shape[1], cfg, logits.device)[:, None, None, None] * class_w) * mask
         bce_prop = (bce * w).sum() / mask.sum().clamp(min=1)
 
