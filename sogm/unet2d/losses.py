@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from sogm.unet2d.config import LossConfig
+from sogm.unet2d.propagation import cell_coordinates
 
 
 def merged_target(sogm: torch.Tensor, future_valid: torch.Tensor) -> torch.Tensor:
@@ -47,10 +48,8 @@ def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int,
     blend into one group motion. It gives the flow a loss of its own, where the splatted BCE only has gradient
     for errors under one cell.
     """
-    b, _, h, w = dynamic.shape
     d0, dk = dynamic[:, 0].float(), dynamic[:, steps].float()
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32, device=d0.device),
-                            torch.arange(w, dtype=torch.float32, device=d0.device), indexing="ij")
+    xs, ys = cell_coordinates(d0)
 
     def centroid(d):
         planes = torch.stack([d, d * xs, d * ys], 1)  # (B, 3, H, W)
