@@ -57,8 +57,8 @@ def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int,
         mass = box[:, 0]
         return box[:, 1:] / mass.clamp(min=1e-6)[:, None], mass
 
-    (c0, m0), (ck, mk) = centroid(d0), centroid(dk)
-    mask = (d0 > 0) & (mk > 0) & (m0 > 0) & future_valid[:, steps, None, None].to(d0.device)
+    (c0, _), (ck, mk) = centroid(d0), centroid(dk)  # mass at t = 0 is there wherever d0 > 0
+    mask = (d0 > 0) & (mk > 0) & future_valid[:, steps, None, None].to(d0.device)
     return (ck - c0) / steps, mask
 
 

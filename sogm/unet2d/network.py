@@ -9,7 +9,7 @@ from torch import nn
 
 from sogm.unet2d.config import SOGMConfig
 from sogm.unet2d.projection import project_max
-from sogm.unet2d.propagation import MAX_FLOW, Propagation
+from sogm.unet2d.propagation import Propagation, flow_cells
 from sogm.unet2d.unet import UNet2D, conv_bn
 
 
@@ -38,7 +38,8 @@ class SOGMNet(nn.Module):
 
     forward(features (N0, 3) one-hot frame index, pyramid, occupancy) -> SOGMOutput, where the pyramid's level 0
     (`pyramid.points[0]` (N0, 3) in the current sensor frame, `pyramid.lengths[0]` (B,)) holds the points
-    the features belong to, and occupancy (B, 3, H, W) is the batch's per-frame occupancy (collate_sogm). `backbone` defaults to the config's KP-FCNN; any module with the same
+    the features belong to, and occupancy (B, 3, H, W) is the batch's per-frame occupancy (collate_sogm).
+    `backbone` defaults to the config's KP-FCNN; any module with the same
     forward(features, pyramid) -> (point_features (N0, out_channels), logits3d) and `.out_channels` fits.
     """
 
@@ -92,5 +93,5 @@ class SOGMNet(nn.Module):
     def forward(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> SOGMOutput:
         point_features, logits3d = self.encode3d(features, pyramid)
         state, init_logits, merged = self.decode2d(point_features, pyramid, occupancy)
-        flow = MAX_FLOW * torch.tanh(state[:, :2].float()) if self.flow_head is not None else None
+        flow = flow_cells(state[:, :2]) if self.flow_head is not None else None
         return SOGMOutput(logits3d, self.propagate(state, init_logits), merged, flow)

@@ -28,15 +28,15 @@ class Propagation(nn.Module):
     spreads), and the initial logits enter too. At each step the moving probability, the field and the state
     move along the field (the probability by mass-conserving splatting, field and state by semi-Lagrangian
     resampling at p - flow(p)), the step's block updates the state, and the step's head (zero at the start)
-    reads it into a change of the field (people turn) and a spread rate: the probability is mixed with its 3 x 3 mean by that rate (uncertainty grows with
-    the horizon). Probability is only moved and spread, never created, so a future cell can be likely only
-    if something likely at t = 0 gets there: what is learnt is motion and its uncertainty, which carry over to
-    unseen places, where free-form per-step logits learnt where people tend to be in the training worlds and
-    scattered false positives over new ones. The static channels repeat t = 0 (the grid is fixed to the
+    reads it into a change of the field (people turn) and a spread rate: the probability is mixed with its
+    3 x 3 mean by that rate (uncertainty grows with the horizon). Probability is only moved and spread, never
+    created, so a future cell can be likely only if something likely at t = 0 gets there: what is learnt is
+    motion and its uncertainty, which carry over to unseen places, where free-form per-step logits learnt
+    where people tend to be in the training worlds and scattered false positives over new ones. The static channels repeat t = 0 (the grid is fixed to the
     sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
-    slightly blurred. `state_stride` > 1 (advect only) updates the state on a grid that many times coarser, whose
-    changes are upsampled bilinearly; the probability and its field stay at full resolution. (A 3 x 3 conv alone moves content at most one cell per block and step, slower than a
-    brisk walk on the 0.12 m / 0.1 s grid.)
+    slightly blurred. `state_stride` > 1 (advect only) updates the state on a grid that many times coarser,
+    whose changes are upsampled bilinearly; the probability and its field stay at full resolution. (A 3 x 3
+    conv alone moves content at most one cell per block and step, slower than a brisk walk on the grid.)
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
