@@ -32,8 +32,8 @@ class Propagation(nn.Module):
     3 x 3 mean by that rate (uncertainty grows with the horizon). Probability is only moved and spread, never
     created, so a future cell can be likely only if something likely at t = 0 gets there: what is learnt is
     motion and its uncertainty, which carry over to unseen places, where free-form per-step logits learnt
-    where people tend to be in the training worlds and scattered false positives over new ones. The static channels repeat t = 0 (the grid is fixed to the
-    sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
+    where people tend to be in the training worlds and scattered false positives over new ones. The static
+    channels repeat t = 0 (the grid is fixed to the sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
     slightly blurred. `state_stride` > 1 (advect only) updates the state on a grid that many times coarser,
     whose changes are upsampled bilinearly; the probability and its field stay at full resolution. (A 3 x 3
     conv alone moves content at most one cell per block and step, slower than a brisk walk on the grid.)
