@@ -33,10 +33,11 @@ class Propagation(nn.Module):
     created, so a future cell can be likely only if something likely at t = 0 gets there: what is learnt is
     motion and its uncertainty, which carry over to unseen places, where free-form per-step logits learnt
     where people tend to be in the training worlds and scattered false positives over new ones. The static
-    channels repeat t = 0 (the grid is fixed to the sensor at t = 0). An untrained propagation is thus the static-world baseline of its own t = 0 prediction,
-    slightly blurred. `state_stride` > 1 (advect only) updates the state on a grid that many times coarser,
-    whose changes are upsampled bilinearly; the probability and its field stay at full resolution. (A 3 x 3
-    conv alone moves content at most one cell per block and step, slower than a brisk walk on the grid.)
+    channels repeat t = 0 (the grid is fixed to the sensor at t = 0). An untrained propagation is thus the
+    static-world baseline of its own t = 0 prediction, slightly blurred. `state_stride` > 1 (advect only)
+    updates the state on a grid that many times coarser, whose changes are upsampled bilinearly; the
+    probability and its field stay at full resolution. (A 3 x 3 conv alone moves content at most one cell per
+    block and step, slower than a brisk walk on the grid.)
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
