@@ -85,13 +85,38 @@ def test_two_threads_give_the_same_result(limit, monkeypatch):
     gen = torch.Generator().manual_seed(6)
     pts = torch.rand(6000, 3, generator=gen)
     lengths = torch.tensor([3500, 2500])
-    monkeypatch.setattr(module, "_PARALLEL_SORT_MIN", 0)  # the threaded sort runs too
+    monkeypatch.setattr(module, "_PAIRS_PER_CHUNK", 1 << 14)  # many chunks, on both threads
     one = radius_neighbors(pts, pts, lengths, lengths, 0.1, limit)
     torch.set_num_threads(2)  # the fixture restores the count
     assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.1, limit), one)
     if limit > 1:
         assert torch.equal(one, brute_force(pts, pts, lengths, lengths, 0.1, limit))
     assert torch.get_num_threads() == 2
+
+
+@pytest.mark.parametrize("path", ["table", "binary search", "one sort"])
+def test_every_lookup_and_ordering_path_matches_brute_force(path, monkeypatch):
+    import sogm.kpconv.neighbors as module
+
+    gen = torch.Generator().manual_seed(7)
+    # a crowded clump among scattered points: rows of very different lengths
+    pts = torch.cat([torch.rand(1500, 3, generator=gen), 0.5 + 0.01 * torch.rand(500, 3, generator=gen)])
+    lengths = torch.tensor([1200, 800])
+    if path == "binary search":
+        monkeypatch.setattr(module, "_DENSE_CELLS", 0)
+        monkeypatch.setattr(module, "_DENSE_CELLS_PER_POINT", 0)
+    if path == "table":
+        monkeypatch.setattr(module, "_TABLE_SLACK", 10**9)
+    if path == "one sort":
+        monkeypatch.setattr(module, "_TABLE_SLACK", 0)
+        monkeypatch.setattr(module, "_TABLE_MIN", 0)
+    q = pts[::3].contiguous()
+    q_lengths = torch.tensor([400, 267])
+    for limit in (None, 5):
+        assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.08, limit),
+                           brute_force(pts, pts, lengths, lengths, 0.08, limit))
+        assert torch.equal(radius_neighbors(q, pts, q_lengths, lengths, 0.08, limit),
+                           brute_force(q, pts, q_lengths, lengths, 0.08, limit))
 
 
 def test_far_clouds_and_empty_inputs():

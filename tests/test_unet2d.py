@@ -163,6 +163,8 @@ def test_advection_carries_content_along_its_flow():
         [[4, 5]], [[4, 7]], [[4, 9]]]
     with pytest.raises(ValueError, match="advect"):
         Propagation(4, steps=3, state_stride=2)
+    with pytest.raises(ValueError, match="advect"):
+        Propagation(4, steps=3, keep_present=True)
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(advect=True), backbone=PointMLP())
     feats, pyr = random_batch()
@@ -174,6 +176,32 @@ def test_advection_carries_content_along_its_flow():
     coarse = SOGMNet(tiny_config(advect=True, prop_stride=2), backbone=PointMLP())  # 11 x 11 grid, 6 x 6 state
     coarse(feats, pyr).sogm[:, -1].sum().backward()
     assert coarse.propagation.heads[-1].weight.grad.abs().sum() > 0
+
+
+def test_keep_present_adds_what_moves_to_the_present():
+    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, Propagation
+
+    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True)
+    x0 = torch.zeros(1, 7, 9, 11)
+    x0[0, 0] = math.atanh(2.0 / MAX_FLOW)  # 2 cells per step to the right
+    x0[0, 2] = 30.0  # all of the moving share moves
+    init = torch.full((1, 3, 9, 11), -8.0)
+    init[0, 2, 4, 3] = 4.0  # a person, p0 = sigmoid(4)
+    p0, keep = torch.sigmoid(torch.tensor(4.0)), torch.sigmoid(torch.tensor(KEEP_BIAS))
+    with torch.no_grad():
+        dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
+    for step in range(1, 4):
+        # the present stays whole (times the keep rate), although everything that moves has left it
+        assert torch.isclose(dyn[step - 1, 4, 3], p0 * keep, atol=1e-4)
+        assert dyn[step - 1, 4, 3 + 2 * step] > 0.5 * p0  # and the moving share arrives where the field says
+        assert dyn[step - 1].max() <= p0 + 1e-6  # nothing is likelier than the present it came from
+    # the keep rate is learnt per cell and step: a head that drops it empties the present cell
+    with torch.no_grad():
+        for head in prop.heads:
+            head.bias[3] = -30.0
+        x0[0, 2] = -30.0  # and nothing moves
+        dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
+    assert dyn[:, 4, 3].max() < 1e-3
 
 
 def test_occupancy_input_reaches_the_grid():

@@ -1,13 +1,14 @@
 """Batch-aware radius neighbour search in pure torch (CPU and CUDA), by cell lists.
 
-Why cell lists and not a tree: everything stays vectorised tensor ops (sort, searchsorted, gathers), so the
-same code runs on any device without a compiled extension. Supports are bucketed by a sort on their cell key
-(cell edge = radius, batch index in the key so batch elements never mix); each occupied query cell looks up its
-27 neighbouring cells once, and every query of that cell tests the same candidate list. When queries are the
-supports, only 14 of the 27 cell offsets are tested and the hits mirrored. The in-radius pairs are
-then ordered by one sort on an exact integer key (query rank, float bits of the squared distance); exactly
-equal distances are ordered by support index. On the CPU the 1-D key sorts go through numpy (no compiled code
-of ours, and ~4x faster than torch's CPU sort); nearest-only searches (limit 1) use a segmented min instead.
+Why cell lists and not a tree: everything stays vectorised tensor ops (sort, gathers), so the same code runs on
+any device without a compiled extension. Supports are bucketed by a sort on their cell key (cell edge = radius,
+batch index in the key so batch elements never mix); each occupied query cell looks up its 27 neighbouring cells
+once (in a table of all cells of the bounding grid, or by binary search when that grid is huge and sparse),
+drops the candidates too far from the box around its own queries, and every query of the cell tests what is
+left. Each hit becomes one exact integer key (float bits of the squared distance, support index), so exactly
+equal distances are ordered by support index. The keys of each chunk of queries are ordered in a padded
+(queries, longest row) table sorted along its rows (numpy's vectorised row sort on the CPU); nearest-only
+searches (limit 1) take a segmented min instead. Chunks run on Python threads (see _parallel).
 """
 
 from __future__ import annotations
@@ -22,8 +23,14 @@ from sogm.errors import SogmError
 
 # Pairs (query, candidate) processed at once; bounds the peak memory of one search (~40 bytes per pair).
 _PAIRS_PER_CHUNK = 1 << 22
-# Fewer in-radius pairs than this are sorted on one thread (splitting costs more than it saves).
-_PARALLEL_SORT_MIN = 1 << 18
+# Cell lookups go through a table of every cell of the bounding grid up to this many cells (8 bytes each), or
+# this many per point, whichever is more; beyond, a binary search among the occupied cells.
+_DENSE_CELLS, _DENSE_CELLS_PER_POINT = 1 << 22, 16
+# Hits are ordered in a padded (rows, longest row) table unless it would hold more than this many slots per hit
+# (and more than _TABLE_MIN slots); then by one sort of all hits.
+_TABLE_SLACK, _TABLE_MIN = 4, 1 << 16
+# Candidates are pruned against each query cell's bounding box when cells hold at least this many queries on average.
+_SHARED_CELL = 2
 
 
 def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> None:
@@ -70,12 +77,14 @@ def batch_index(lengths: torch.Tensor, device: torch.device | None = None) -> to
     return torch.repeat_interleave(torch.arange(len(lengths), device=lengths.device), lengths)
 
 
-def ragged_arange(starts: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
-    """Concatenation of arange(starts[i], starts[i] + counts[i]) for all i, without a Python loop."""
-    total = int(counts.sum())
+def ragged_arange(starts: torch.Tensor, counts: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """Concatenation of arange(starts[i], starts[i] + counts[i]) for all i, without a Python loop.
+    rows: repeat_interleave(counts), when the caller has it already."""
+    total = int(counts.sum()) if rows is None else len(rows)
     offsets = torch.cumsum(counts, 0) - counts  # exclusive cumsum
     # repeat_interleave(counts) (row ids) has a much faster kernel than repeat_interleave(values, counts).
-    rows = torch.repeat_interleave(counts, output_size=total)
+    if rows is None:
+        rows = torch.repeat_interleave(counts, output_size=total)
     return (starts - offsets).index_select(0, rows).add_(torch.arange(total, device=starts.device))
 
 
@@ -96,40 +105,6 @@ def _chunks(per_item: torch.Tensor, budget: int) -> list[tuple[int, int]]:
             spans.append((q0, q1))
             q0 = q1
     return spans
-
-
-def _break_ties_by_index(key: torch.Tensor, value: torch.Tensor, n: int) -> torch.Tensor:
-    """Within runs of equal sorted keys (exactly equal distances, e.g. a barycentre between two points),
-    order the values (support indices) increasingly, as a stable brute-force sort would. Ties are rare,
-    so only the tied entries are re-sorted."""
-    same = key[1:] == key[:-1]
-    if not bool(same.any()):
-        return value
-    tied = torch.zeros(len(key), dtype=torch.bool, device=key.device)
-    tied[1:] |= same
-    tied[:-1] |= same
-    pos = torch.nonzero(tied).squeeze(1)
-    run_start = tied.clone()
-    run_start[1:] &= ~same
-    run = torch.cumsum(run_start.long(), 0).index_select(0, pos)  # run id of every tied entry
-    tied_values = value.index_select(0, pos)
-    order = argsort_keys(run * (n + 1) + tied_values)  # runs are contiguous, so entries stay in their run
-    value = value.clone()
-    value[pos] = tied_values.index_select(0, order)
-    return value
-
-
-def _parallel_argsort(key: torch.Tensor, pair_q: torch.Tensor, m: int, threads: int) -> torch.Tensor:
-    """argsort of the pair keys, whose high bits are the query rank: split by query rank, sort the parts on
-    separate threads, concatenate (the parts are already in order of each other)."""
-    if threads <= 1 or len(key) < _PARALLEL_SORT_MIN:
-        return argsort_keys(key)
-    bounds = [m * t // threads for t in range(threads + 1)]
-    part = torch.bucketize(pair_q, torch.tensor(bounds[1:-1], device=pair_q.device), right=True)
-    members = [torch.nonzero(part == t).squeeze(1) for t in range(threads)]
-    orders = _parallel(lambda idx: idx.index_select(0, argsort_keys(key.index_select(0, idx))),
-                       [(idx,) for idx in members], threads)
-    return torch.cat(orders)
 
 
 @torch.no_grad()
@@ -156,6 +131,8 @@ def radius_neighbors(
         raise SogmError(f"radius must be positive, got {radius}")
     if limit is not None and limit < 1:
         raise SogmError(f"limit must be >= 1 or None, got {limit}")
+    if supports.shape[0] >= 2**32:  # support indices share an int64 key with the distance bits
+        raise SogmError(f"at most 2**32 - 1 supports per search, got {supports.shape[0]}")
     if queries.shape[0] == 0 or supports.shape[0] == 0:
         return torch.full((queries.shape[0], limit or 0), supports.shape[0], dtype=torch.long, device=queries.device)
     supports = supports.to(queries.dtype)
@@ -178,7 +155,7 @@ def _parallel(fn, args: list, threads: int) -> list:
 
 # Nearest-only searches try these fractions of the radius in turn: a hit within a smaller radius is already the
 # nearest, and a small radius means small cells and few candidates (most queries stop at the first step).
-_NEAREST_STEPS = (0.25, 0.5, 1.0)
+_NEAREST_STEPS = (0.4, 1.0)
 
 
 def _nearest(queries, supports, q_lengths, s_lengths, radius, threads: int = 1) -> torch.Tensor:
@@ -202,9 +179,6 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     """radius_neighbors on validated, non-empty input."""
     device = queries.device
     m, n = queries.shape[0], supports.shape[0]
-    # Queries = supports (conv neighbours): test each pair of distinct cells once and mirror the hits.
-    symmetric = queries is supports or (m == n and torch.equal(q_lengths.cpu(), s_lengths.cpu())
-                                        and torch.equal(queries, supports))
     q_batch = batch_index(q_lengths, device)
     s_batch = batch_index(s_lengths, device)
 
@@ -217,10 +191,10 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     s_key = _cell_keys(supports, s_batch, lo, radius, dims)
     q_key = _cell_keys(queries, q_batch, lo, radius, dims)
 
-    # Bucket supports by cell: sorted copy of their coordinates, one (start, count) per occupied cell.
+    # Bucket supports by cell: their indices in cell order, one (start, count) per occupied cell.
     s_order = argsort_keys(s_key, stable=True)
     s_key = s_key.index_select(0, s_order)
-    s_xyz = supports[s_order].T.contiguous()  # (3, N) so each coordinate gathers as a fast 1-D index_select
+    s_xyz = supports.T.contiguous()  # (3, N) so each coordinate gathers as a fast 1-D index_select
     cell_key, cell_count = torch.unique_consecutive(s_key, return_counts=True)
     cell_start = torch.cumsum(cell_count, 0) - cell_count
 
@@ -228,68 +202,122 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     q_order = argsort_keys(q_key, stable=True)
     q_key = q_key.index_select(0, q_order)
     q_xyz = queries[q_order].T.contiguous()
-    qcell_key, qcell_inverse, qcell_count = torch.unique_consecutive(q_key, return_inverse=True, return_counts=True)
+    qcell_key, qcell_inverse = torch.unique_consecutive(q_key, return_inverse=True)
     d = torch.arange(-1, 2, device=device)
     offsets = ((d[:, None, None] * int(dims[1]) + d[None, :, None]) * int(dims[2]) + d[None, None, :]).reshape(-1)
-    if symmetric:
-        offsets = offsets[offsets >= 0]  # own cell + the 13 "forward" neighbours
-    nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27 or 14), ascending along dim 1
-    pos = torch.searchsorted(cell_key, nb_key).clamp_(max=len(cell_key) - 1)
-    found = cell_key[pos] == nb_key
+    nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27), ascending along dim 1
+    n_keys = int(dims.prod()) * len(q_lengths)
+    if n_keys <= max(_DENSE_CELLS, _DENSE_CELLS_PER_POINT * (m + n)):  # a table of every cell: one gather per lookup
+        slot = torch.full((n_keys,), len(cell_key), dtype=torch.long, device=device)
+        slot[cell_key] = torch.arange(len(cell_key), device=device)
+        pos = slot.index_select(0, nb_key.reshape(-1)).view(nb_key.shape)
+        found = pos < len(cell_key)
+        pos.clamp_(max=len(cell_key) - 1)
+    else:  # a sparse cloud over a big volume: binary search among the occupied cells
+        pos = torch.searchsorted(cell_key, nb_key).clamp_(max=len(cell_key) - 1)
+        found = cell_key[pos] == nb_key
     nb_start = cell_start[pos]
     nb_count = torch.where(found, cell_count[pos], torch.zeros_like(pos))
-    cand = ragged_arange(nb_start.reshape(-1), nb_count.reshape(-1))  # positions in s_sorted, per query cell
+    cand = s_order.index_select(0, ragged_arange(nb_start.reshape(-1), nb_count.reshape(-1)))  # per query cell
     cand_len = nb_count.sum(1)  # (Uq,)
+    if m >= _SHARED_CELL * len(qcell_key):  # cells whose candidate list serves several queries
+        cand, cand_len = _near_query_boxes(cand, cand_len, s_xyz, q_xyz, qcell_inverse, radius)
     cand_off = torch.cumsum(cand_len, 0) - cand_len
-
-    # Every query tests its cell's candidates; in chunks of queries to bound memory (and one per thread).
     per_query = cand_len[qcell_inverse]  # (M,)
     r2 = radius * radius
 
-    def test_pairs(q0: int, q1: int):
+    def rows(q0: int, q1: int) -> torch.Tensor:
+        """The finished rows of sorted queries q0..q1: test their candidates, order the hits."""
         counts = per_query[q0:q1]
-        pair_q = torch.repeat_interleave(counts, output_size=int(counts.sum())).add_(q0)
-        pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts))
+        row = torch.repeat_interleave(counts, output_size=int(counts.sum()))  # rows stay grouped and ascending
+        pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts, row))
         d2 = None
         for axis in range(3):  # per-axis 1-D gathers: a (T, 3) gather and a sum over dim 1 are several times slower
-            diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis].index_select(0, pair_q))
+            diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis, q0:q1].index_select(0, row))
             d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
         inside = torch.nonzero(d2 < r2).squeeze(1)
-        return pair_q.index_select(0, inside), pair_s.index_select(0, inside), d2.index_select(0, inside)
+        # one exact integer key per hit: (float bits of the squared distance, original support index); non-negative
+        # float32 bits are monotone in the value, so sorting keys sorts by distance, then by index on exact ties
+        key = (d2.index_select(0, inside).float().view(torch.int32).long() << 32) | pair_s.index_select(0, inside)
+        return _ordered_rows(row.index_select(0, inside), key, q1 - q0, limit, n)
 
-    # threads chunks are in flight at once: together they stay within _PAIRS_PER_CHUNK
+    # chunks of queries bound the memory; `threads` chunks are in flight at once, together within _PAIRS_PER_CHUNK
     budget = max(1, min(_PAIRS_PER_CHUNK, int(per_query.sum())) // max(threads, 1) + 1)
-    kept = _parallel(test_pairs, _chunks(per_query, budget), threads)
-    pair_q, pair_s, d2 = (torch.cat([k[j] for k in kept]) for j in range(3))
-    if symmetric:  # sorted positions of queries and supports coincide; (a - b)^2 == (b - a)^2 exactly
-        cross = torch.nonzero(s_key.index_select(0, pair_s) != q_key.index_select(0, pair_q)).squeeze(1)
-        pair_q, pair_s = torch.cat([pair_q, pair_s.index_select(0, cross)]), torch.cat([pair_s, pair_q.index_select(0, cross)])
-        d2 = torch.cat([d2, d2.index_select(0, cross)])
+    parts = _parallel(rows, _chunks(per_query, budget), threads)
+    width = limit if limit is not None else max(part.shape[1] for part in parts)
+    out_sorted = torch.cat([_pad_columns(part, width, n) for part in parts]) if len(parts) > 1 else \
+        _pad_columns(parts[0], width, n)
+    back = torch.empty_like(q_order)
+    back[q_order] = torch.arange(m, device=device)
+    return out_sorted.index_select(0, back)  # rows back to the callers' query order
 
-    dist_bits = d2.float().view(torch.int32).long()  # non-negative float32 bits are monotone in the value
-    if limit == 1:  # nearest only (upsampling): a segmented min of (distance, support) keys, no sort
-        best = torch.full((m,), torch.iinfo(torch.long).max, dtype=torch.long, device=device)
-        best.scatter_reduce_(0, pair_q, (dist_bits << 32) | s_order.index_select(0, pair_s), reduce="amin")
-        found = best != torch.iinfo(torch.long).max
-        out_sorted = torch.where(found, best & 0xFFFFFFFF, torch.full_like(best, n))
-        out = torch.empty((m, 1), dtype=torch.long, device=device)
-        out[q_order, 0] = out_sorted
-        return out
 
-    # Sort pairs by (query rank, distance) with one exact integer key.
-    key = (pair_q << 31) | dist_bits
-    order = _parallel_argsort(key, pair_q, m, threads)
-    key, pair_q = key.index_select(0, order), pair_q.index_select(0, order)
-    pair_s = s_order.index_select(0, pair_s.index_select(0, order))  # now original support indices
-    pair_s = _break_ties_by_index(key, pair_s, n)
-    count = torch.bincount(pair_q, minlength=m)
-    width = int(count.max()) if limit is None else limit
-    rank = torch.arange(len(pair_q), device=device) - (torch.cumsum(count, 0) - count).index_select(0, pair_q)
-    kept = rank < width
-    kept = torch.nonzero(kept).squeeze(1)
-    flat = pair_q.index_select(0, kept).mul_(width).add_(rank.index_select(0, kept))
-    out_sorted = torch.full((m * width,), n, dtype=torch.long, device=device)
-    out_sorted.scatter_(0, flat, pair_s.index_select(0, kept))
-    out = torch.empty((m, width), dtype=torch.long, device=device)
-    out[q_order] = out_sorted.view(m, width)  # rows back to the callers' query order
-    return out
+def _near_query_boxes(cand, cand_len, s_xyz, q_xyz, qcell_inverse, radius: float):
+    """The candidates nearer than the radius to the bounding box of their cell's queries (and the new lengths): on
+    lidar surfaces the queries of a cell fill a thin slab of it, and ~30 % of the per-query tests go."""
+    n_cells, device = len(cand_len), cand.device
+    cand_cell = torch.repeat_interleave(torch.arange(n_cells, device=device), cand_len, output_size=len(cand))
+    gap2 = None
+    for axis in range(3):
+        coord = q_xyz[axis]
+        box_lo = torch.full((n_cells,), float("inf"), device=device, dtype=coord.dtype)
+        box_lo.scatter_reduce_(0, qcell_inverse, coord, reduce="amin")
+        box_hi = torch.full((n_cells,), float("-inf"), device=device, dtype=coord.dtype)
+        box_hi.scatter_reduce_(0, qcell_inverse, coord, reduce="amax")
+        x = s_xyz[axis].index_select(0, cand)
+        gap = torch.maximum(box_lo.index_select(0, cand_cell) - x, x - box_hi.index_select(0, cand_cell)).clamp_(min=0)
+        gap2 = gap.square_() if gap2 is None else gap2.addcmul_(gap, gap)
+    near = gap2 < radius * radius
+    return cand[near], torch.bincount(cand_cell[near], minlength=n_cells)
+
+
+def _no_hit(n: int) -> int:
+    """The key of an empty slot: above every hit's key (its distance bits are a NaN's, above any finite float's),
+    and its low 32 bits are the shadow index n, so `key & 0xFFFFFFFF` turns keys into indices and padding alike."""
+    return (0x7FFFFFFF << 32) | n
+
+
+def _pad_columns(table: torch.Tensor, width: int, value: int) -> torch.Tensor:
+    """(R, w) -> (R, width >= w), new columns filled with the integer `value` (exact; F.pad goes through a float)."""
+    if table.shape[1] >= width:
+        return table
+    fill = torch.full((table.shape[0], width - table.shape[1]), value, dtype=table.dtype, device=table.device)
+    return torch.cat([table, fill], 1)
+
+
+def _ordered_rows(row: torch.Tensor, key: torch.Tensor, n_rows: int, limit: int | None, n: int) -> torch.Tensor:
+    """(n_rows, width) support indices from hits grouped by ascending row: each row's keys in increasing order
+    (distance, then index), the first `limit` kept (all with None), padded with the shadow index n."""
+    if limit == 1:  # nearest only (upsampling): a segmented min, no sort
+        best = torch.full((n_rows,), _no_hit(n), dtype=torch.long, device=key.device)
+        best.scatter_reduce_(0, row, key, reduce="amin")
+        return best.bitwise_and_(0xFFFFFFFF)[:, None]
+    count = torch.bincount(row, minlength=n_rows)
+    most = int(count.max()) if len(row) else 0
+    width = most if limit is None else limit
+    if n_rows * most > max(_TABLE_SLACK * len(row), _TABLE_MIN):  # a few crowded rows: the table would be padding
+        return _ordered_rows_by_one_sort(row, key, count, width, n)
+    # a padded (rows, most) table of keys, sorted along its rows (numpy's row sort is vectorised and fast)
+    rank = torch.arange(len(row), device=key.device) - (torch.cumsum(count, 0) - count).index_select(0, row)
+    table = torch.full((n_rows * most,), _no_hit(n), dtype=torch.long, device=key.device)
+    table.index_copy_(0, row * most + rank, key)
+    table = table.view(n_rows, most)
+    if table.device.type == "cpu":
+        table.numpy().sort(axis=1)
+    else:
+        table = torch.sort(table, dim=1).values
+    return _pad_columns(table[:, :width] & 0xFFFFFFFF, width, n)
+
+
+def _ordered_rows_by_one_sort(row, key, count, width: int, n: int) -> torch.Tensor:
+    """_ordered_rows for rows of very different lengths: one sort of all hits on (row, key) instead of a table.
+    Two stable argsorts (by key, then by row) order by row first and key within a row."""
+    order = argsort_keys(key, stable=True)
+    order = order.index_select(0, argsort_keys(row.index_select(0, order), stable=True))
+    row, key = row.index_select(0, order), key.index_select(0, order)
+    rank = torch.arange(len(row), device=key.device) - (torch.cumsum(count, 0) - count).index_select(0, row)
+    kept = torch.nonzero(rank < width).squeeze(1)
+    out = torch.full((len(count) * width,), n, dtype=torch.long, device=key.device)
+    out.index_copy_(0, row.index_select(0, kept) * width + rank.index_select(0, kept),
+                    key.index_select(0, kept) & 0xFFFFFFFF)
+    return out.view(len(count), width)

@@ -11,6 +11,7 @@ from sogm.unet2d.unet import resnet_stack
 MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s = 3.6 m/s)
 MOVE_BIAS = -2.0  # an untrained share of probability that moves: sigmoid(-2) ~ 12 %
 SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
+KEEP_BIAS = 3.0  # with keep_present, an untrained share of the present kept per step: sigmoid(3) ~ 95 %
 PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
 
@@ -38,17 +39,25 @@ class Propagation(nn.Module):
     updates the state on a grid that many times coarser, whose changes are upsampled bilinearly; the
     probability and its field stay at full resolution. (A 3 x 3 conv alone moves content at most one cell per
     block and step, slower than a brisk walk on the grid.)
+    `keep_present=True` (advect only) changes how the two parts combine: the present is kept whole and sharp,
+    times a learnt keep rate per cell and step (the step's head has a 4th channel), and the moving share only
+    adds probability where it lands (noisy-or), instead of being taken from the present. Mass conservation made
+    every departure from the present cost the present: with a motion field read from 0.2 s of lidar, the loss
+    traded sharp present cells for diluted, misplaced ones, and the forecast ranked people below its own
+    present repeated.
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False, state_stride: int = 1):
+                 advect: bool = False, state_stride: int = 1, keep_present: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
-        self.steps, self.advect, self.state_stride = steps, advect, state_stride
+        if keep_present and not advect:
+            raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
+        self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
         make = lambda: resnet_stack(channels, channels, blocks, ratio=ratio, bn_momentum=bn_momentum,  # noqa: E731
@@ -56,8 +65,10 @@ class Propagation(nn.Module):
         self.blocks = nn.ModuleList(make() for _ in range(1 if self.shared else steps))
         if shared and per_step_norm:
             tie_convs(self.blocks)
-        # per step: logits; with advect a change of the field (2) and a spread rate (1), zero at the start
-        self.heads = nn.ModuleList(nn.Conv2d(channels, 3 if advect else n_channels, 1) for _ in range(steps))
+        # per step: logits; with advect a change of the field (2), a spread rate (1) and with keep_present a keep
+        # rate (1), zero at the start
+        head_out = (4 if keep_present else 3) if advect else n_channels
+        self.heads = nn.ModuleList(nn.Conv2d(channels, head_out, 1) for _ in range(steps))
         if advect:
             for head in self.heads:
                 nn.init.zeros_(head.weight)
@@ -82,8 +93,9 @@ class Propagation(nn.Module):
         # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
         prob = torch.sigmoid(init_logits[:, -1:].detach().float())
         # part of each cell's probability stays (and spreads), the rest moves: a learnt field that is wrong
-        # somewhere can only cost the share that trusted it, so the present is the default
-        mass = torch.cat([share * prob, (1 - share) * prob], 1)  # (B, 2 (moving, staying), H, W)
+        # somewhere can only cost the share that trusted it, so the present is the default. With keep_present
+        # only the moving share is mass; the present stays whole beside it.
+        mass = share * prob if self.keep_present else torch.cat([share * prob, (1 - share) * prob], 1)
         stride, size = self.state_stride, x.shape[-2:]
         if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
             x = F.avg_pool2d(x, stride, ceil_mode=True)
@@ -104,8 +116,12 @@ class Propagation(nn.Module):
             if stride > 1:
                 change = F.interpolate(change, size=size, mode="bilinear", align_corners=True)
             flow = flow + change[:, :2]
-            mass = spread(mass, torch.sigmoid(change[:, 2:].float() + SPREAD_BIAS))
-            dynamic.append(mass.sum(1, keepdim=True))
+            mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
+            if self.keep_present:
+                kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
+                dynamic.append(1 - (1 - kept) * (1 - mass.clamp(max=1)))
+            else:
+                dynamic.append(mass.sum(1, keepdim=True))
         dynamic = torch.logit(torch.stack(dynamic, 1).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
         return torch.cat([static[:, None].expand(-1, self.steps, -1, -1, -1), dynamic], 2)
 
