@@ -86,6 +86,7 @@ def test_two_threads_give_the_same_result(limit, monkeypatch):
     pts = torch.rand(6000, 3, generator=gen)
     lengths = torch.tensor([3500, 2500])
     monkeypatch.setattr(module, "_PAIRS_PER_CHUNK", 1 << 14)  # many chunks, on both threads
+    monkeypatch.setattr(module, "_PARALLEL_MIN_PAIRS", 0)
     one = radius_neighbors(pts, pts, lengths, lengths, 0.1, limit)
     torch.set_num_threads(2)  # the fixture restores the count
     assert torch.equal(radius_neighbors(pts, pts, lengths, lengths, 0.1, limit), one)

@@ -23,6 +23,8 @@ from sogm.errors import SogmError
 
 # Pairs (query, candidate) processed at once; bounds the peak memory of one search (~40 bytes per pair).
 _PAIRS_PER_CHUNK = 1 << 22
+# Searches with fewer candidate pairs than this run on the calling thread alone.
+_PARALLEL_MIN_PAIRS = 1 << 18
 # Cell lookups go through a table of every cell of the bounding grid up to this many cells (8 bytes each), or
 # this many per point, whichever is more; beyond, a binary search among the occupied cells.
 _DENSE_CELLS, _DENSE_CELLS_PER_POINT = 1 << 22, 16
@@ -242,7 +244,9 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
         return _ordered_rows(row.index_select(0, inside), key, q1 - q0, limit, n)
 
     # chunks of queries bound the memory; `threads` chunks are in flight at once, together within _PAIRS_PER_CHUNK
-    budget = max(1, min(_PAIRS_PER_CHUNK, int(per_query.sum())) // max(threads, 1) + 1)
+    total = int(per_query.sum())
+    threads = threads if total >= _PARALLEL_MIN_PAIRS else 1  # a thread pool costs more than a small search
+    budget = max(1, min(_PAIRS_PER_CHUNK, total) // max(threads, 1) + 1)
     parts = _parallel(rows, _chunks(per_query, budget), threads)
     width = limit if limit is not None else max(part.shape[1] for part in parts)
     out_sorted = torch.cat([_pad_columns(part, width, n) for part in parts]) if len(parts) > 1 else \

@@ -156,8 +156,10 @@ def small_config() -> SOGMConfig:
     propagation block. Four changes make the most of a CPU budget of a few thousand steps (the original
     trains 125k steps on a GPU); without them a `small` model stayed at chance on future dynamic AP:
     - occupancy_input: the per-frame occupancy at the grid's 0.12 m shows motion that 0.3 m points blur;
-    - advect: a learnt share of the t = 0 dynamic probability is moved along a learnt flow, the rest stays, both
-      spread (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
+    - advect: a learnt share of the t = 0 dynamic probability is moved along a learnt flow and spreads
+      (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
+    - keep_present: the present is kept (a learnt rate) and what moves adds to it, so a poor motion field read
+      from 0.2 s of lidar cannot trade sharp present cells for diluted, misplaced ones (mass conservation did);
     - prop_stride 2: the propagated state (what steers turns and spread) on a 2x coarser grid, for latency;
     - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
       that ranked people no higher than empty floor);
@@ -171,7 +173,8 @@ def small_config() -> SOGMConfig:
         # neighbours than 0.24 m / 2.5, which is most of the 3D time on a CPU; the U-Net fills the 0.12 m grid.
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
-                          shared_propagation=True, norm="none", occupancy_input=True, advect=True, prop_stride=2),
+                          shared_propagation=True, norm="none", occupancy_input=True, advect=True, prop_stride=2,
+                          keep_present=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
         # the flow loss: through the splatting the BCE only corrects a field that is already within a cell
