@@ -181,7 +181,6 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     """radius_neighbors on validated, non-empty input."""
     device = queries.device
     m, n = queries.shape[0], supports.shape[0]
-    q_batch = batch_index(q_lengths, device)
     s_batch = batch_index(s_lengths, device)
 
     # One grid for the whole batch; the batch index is the most significant part of the key.
@@ -191,20 +190,22 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     if float(dims.double().prod()) * len(q_lengths) > 2**62:
         raise SogmError(f"radius {radius} is too small for a cloud spanning {(hi - lo).tolist()} m")
     s_key = _cell_keys(supports, s_batch, lo, radius, dims)
-    q_key = _cell_keys(queries, q_batch, lo, radius, dims)
 
     # Bucket supports by cell: their indices in cell order, one (start, count) per occupied cell.
     s_order = argsort_keys(s_key, stable=True)
     s_key = s_key.index_select(0, s_order)
     s_xyz = supports.T.contiguous()  # (3, N) so each coordinate gathers as a fast 1-D index_select
-    cell_key, cell_count = torch.unique_consecutive(s_key, return_counts=True)
+    cell_key, cell_inverse, cell_count = torch.unique_consecutive(s_key, return_inverse=True, return_counts=True)
     cell_start = torch.cumsum(cell_count, 0) - cell_count
 
     # Group queries by cell; each occupied query cell gathers its 27 neighbouring cells once.
-    q_order = argsort_keys(q_key, stable=True)
-    q_key = q_key.index_select(0, q_order)
+    if queries is supports:  # conv neighbours: the queries' cells are the supports'
+        q_order, qcell_key, qcell_inverse = s_order, cell_key, cell_inverse
+    else:
+        q_key = _cell_keys(queries, batch_index(q_lengths, device), lo, radius, dims)
+        q_order = argsort_keys(q_key, stable=True)
+        qcell_key, qcell_inverse = torch.unique_consecutive(q_key.index_select(0, q_order), return_inverse=True)
     q_xyz = queries[q_order].T.contiguous()
-    qcell_key, qcell_inverse = torch.unique_consecutive(q_key, return_inverse=True)
     d = torch.arange(-1, 2, device=device)
     offsets = ((d[:, None, None] * int(dims[1]) + d[None, :, None]) * int(dims[2]) + d[None, None, :]).reshape(-1)
     nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27), ascending along dim 1
