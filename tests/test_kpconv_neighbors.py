@@ -162,3 +162,15 @@ def test_exact_ties_are_ordered_by_index_like_a_stable_brute_force(limit):
     assert torch.equal(got, brute_force(queries, supports, q_lengths, s_lengths, 0.3, limit))
     sym = radius_neighbors(supports, supports, s_lengths, s_lengths, 0.3, 7)
     assert torch.equal(sym, brute_force(supports, supports, s_lengths, s_lengths, 0.3, 7))
+
+
+def test_argsort_keys_is_a_stable_argsort_for_every_key_range():
+    from sogm.kpconv.neighbors import argsort_keys
+
+    gen = torch.Generator().manual_seed(8)
+    small = torch.randint(0, 50, (5000,), generator=gen)  # many ties: packed path
+    big = torch.randint(0, 2**40, (5000,), generator=gen)  # beyond 31 bits: numpy's argsort
+    negative = torch.randint(-100, 100, (5000,), generator=gen)
+    for keys in (small, big, negative):
+        assert torch.equal(argsort_keys(keys, stable=True), torch.sort(keys, stable=True).indices)
+    assert len(argsort_keys(torch.zeros(0, dtype=torch.long))) == 0

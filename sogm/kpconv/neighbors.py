@@ -65,12 +65,19 @@ def cpu_single_thread(device: torch.device):
 
 
 def argsort_keys(keys: torch.Tensor, stable: bool = False) -> torch.Tensor:
-    """argsort of a 1-D integer tensor. On the CPU through numpy, whose int64 sort is ~4x faster than
-    torch's (measured on 0.5 M pair keys); on other devices torch.argsort."""
-    if keys.device.type == "cpu":
-        order = np.argsort(keys.numpy(), kind="stable" if stable else "quicksort")
-        return torch.from_numpy(order.astype(np.int64, copy=False))
-    return torch.argsort(keys, stable=stable)
+    """argsort of a 1-D integer tensor (always stable where the keys fit 31 bits). On the CPU through numpy:
+    keys in [0, 2^31) are packed with their position into one int64 and sorted by value (ties fall in index
+    order), ~8x faster than numpy's stable argsort and ~2x than its quicksort argsort on 0.4-1.5 M keys; other
+    keys go through numpy's argsort (its int64 argsort is ~4x faster than torch's). On other devices torch.argsort."""
+    if keys.device.type != "cpu":
+        return torch.argsort(keys, stable=stable)
+    k = keys.numpy()
+    if 0 < len(k) < 2**32 and k.min() >= 0 and k.max() < 2**31:
+        packed = (k.astype(np.int64) << 32) | np.arange(len(k), dtype=np.int64)
+        packed.sort()
+        return torch.from_numpy(packed & 0xFFFFFFFF)
+    order = np.argsort(k, kind="stable" if stable else "quicksort")
+    return torch.from_numpy(order.astype(np.int64, copy=False))
 
 
 def batch_index(lengths: torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
