@@ -21,6 +21,7 @@ COMMANDS = {
     "train": ("sogm.train", "train a SOGM network"),
     "eval": ("sogm.evaluate", "evaluate a trained run against baselines"),
     "predict": ("sogm.predict", "predict SOGMs for a frame window, with latency breakdown"),
+    "calibrate": ("sogm.calibration", "fit a run's forecast to the risk maps' scale on its validation sessions"),
     "costmap": ("sogm.costmap.cli", "turn SOGMs into static and dynamic risk costmaps"),
     "nav": ("sogm.plan.nav", "closed-loop navigation among simulated crowds"),
     "demo": ("sogm.demo", "the main job: simulate, annotate, train, evaluate, report"),

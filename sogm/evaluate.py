@@ -68,12 +68,11 @@ class PresentRepeated:
         return pred
 
 
-def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
-             indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None) -> dict:
-    """Score every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
+def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
+               indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None):
+    """Run every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
 
-    -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}.
-    """
+    -> ({name: SOGMMetrics}, {name: seconds spent}, number of frames)."""
     from tqdm import tqdm
 
     grid = grid or getattr(dataset, "grid", None) or GridConfig()
@@ -93,9 +92,20 @@ def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress:
             if tuple(pred.shape) != tuple(target.shape):
                 raise SogmError(f"method {name!r} returned shape {tuple(pred.shape)}, expected {tuple(target.shape)}")
             acc[name].update(pred.detach().float().cpu(), target, valid)
+    return acc, spent, len(idx)
+
+
+def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
+             indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None) -> dict:
+    """Score every method on the same samples of `dataset` (see `accumulate`).
+
+    -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}.
+    """
+    grid = grid or getattr(dataset, "grid", None) or GridConfig()
+    acc, spent, n = accumulate(methods, dataset, batch_size, progress, indices, n_bins, grid)
     return {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in acc.items()},
-            "horizons_s": [round(k * grid.dt, 6) for k in range(grid.n_steps)], "n_frames": len(idx),
-            "ms_per_frame": {name: 1000 * s / len(idx) for name, s in spent.items()}}
+            "horizons_s": [round(k * grid.dt, 6) for k in range(grid.n_steps)], "n_frames": n,
+            "ms_per_frame": {name: 1000 * s / n for name, s in spent.items()}}
 
 
 def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
@@ -146,6 +156,35 @@ def _choose_sources(log, sids: list[str], input_source: str, target_source: str)
     return input_source, target_source
 
 
+def held_out_dataset(logs, sessions: list[str] | None, grid: GridConfig, input_dl: float,
+                     input_source: str = "auto", target_source: str = "auto"):
+    """The frames of `sessions` (default: all) in `logs`, as `sogm eval` scores them.
+
+    -> (dataset, {log: {"input", "target", "sessions"}}, whether every chosen session is annotated)."""
+    from torch.utils.data import ConcatDataset
+
+    from sogm.datasets.log import Log
+    from sogm.datasets.samples import SOGMDataset
+    from sogm.datasets.sogm_labels import source_available
+
+    datasets, sources, annotated = [], {}, True
+    for root in logs:
+        log = Log(root)
+        sids = [s for s in (sessions or log.session_ids()) if s in log.session_ids()]
+        if not sids:
+            continue
+        inputs, target = _choose_sources(log, sids, input_source, target_source)
+        annotated &= all(source_available(log, s, "annotation") for s in sids)
+        datasets.append(SOGMDataset([log], source=inputs, target_source=target, grid=grid, sessions=sids,
+                                    input_dl=input_dl, progress=True))
+        sources[str(log.root)] = {"input": inputs, "target": target, "sessions": sids}
+        print(f"eval: {log.root}: sessions {', '.join(sids)}; inputs from {inputs}, target from {target}; "
+              f"{len(datasets[-1])} frames")
+    if not datasets:
+        raise SogmError(f"none of the sessions {sessions} is in {', '.join(map(str, logs))}")
+    return ConcatDataset(datasets), sources, annotated
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", help='a training run folder, or "none" for the baselines only')
     parser.add_argument("logs", nargs="+", type=Path, metavar="LOG")
@@ -164,32 +203,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from torch.utils.data import ConcatDataset
-
     from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
-    from sogm.datasets.log import Log
-    from sogm.datasets.samples import SOGMDataset
-    from sogm.datasets.sogm_labels import source_available
 
     model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device, checkpoint=args.checkpoint)
     grid = model.grid if model is not None else GridConfig()
     input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
-    datasets, sources, annotated = [], {}, True
-    for root in args.logs:
-        log = Log(root)
-        sids = [s for s in (args.sessions or log.session_ids()) if s in log.session_ids()]
-        if not sids:
-            continue
-        input_source, target_source = _choose_sources(log, sids, args.input_source, args.target_source)
-        annotated &= all(source_available(log, s, "annotation") for s in sids)
-        datasets.append(SOGMDataset([log], source=input_source, target_source=target_source, grid=grid,
-                                    sessions=sids, input_dl=input_dl, progress=True))
-        sources[str(log.root)] = {"input": input_source, "target": target_source, "sessions": sids}
-        print(f"eval: {log.root}: sessions {', '.join(sids)}; inputs from {input_source}, target from "
-              f"{target_source}; {len(datasets[-1])} frames")
-    if not datasets:
-        raise SogmError(f"none of the sessions {args.sessions} is in {', '.join(map(str, args.logs))}")
-    dataset = ConcatDataset(datasets)
+    dataset, sources, annotated = held_out_dataset(args.logs, args.sessions, grid, input_dl, args.input_source,
+                                                   args.target_source)
     methods: dict[str, Method] = {}
     if model is not None:
         methods["model"] = model

@@ -4,7 +4,8 @@
 - AP is scikit-learn's definition, sum_k (R_k - R_{k-1}) P_k over the distinct score thresholds, pooled over every
   pixel of every frame. Scores are accumulated in `n_bins` equal histogram bins (streaming, bounded memory), so
   the AP is exactly sklearn's AP of the scores quantised to those bins (tests check this against sklearn).
-- best F1: the maximum of 2PR / (P + R) over the same thresholds.
+- best F1: the maximum of 2PR / (P + R) over the same thresholds; best_f1_threshold is the score at which it is
+  reached (the lower edge of its bin: pixels at or above it are called positive). sogm.calibration uses it.
 - soft-IoU (Waymo occupancy-flow): sum(p y) / (sum(p) + sum(y) - sum(p y)) per frame with y the positive mask,
   averaged over the frames whose target has positives at that step (empty targets are skipped).
 - MSE: mean of (p - target)^2 over the valid pixels (target values, not the positive mask).
@@ -68,25 +69,44 @@ class SOGMMetrics:
         np.add.at(self.iou_frames, step, has.astype(np.float64))
         self.n_frames += b
 
-    def compute(self) -> dict:
-        """-> {channel: {metric: [value per step] (NaN where undefined), "n_positive": [...]}}."""
+    def _curves(self):
+        """Per (step, channel), highest score first over the bins: tp, precision, recall, n_pos."""
         t, c = self.n_steps, len(self.channels)
         hist = self.hist.reshape(t, c, 2, self.n_bins).astype(np.float64)
-        neg, pos = hist[:, :, 0, ::-1], hist[:, :, 1, ::-1]  # highest score first
+        neg, pos = hist[:, :, 0, ::-1], hist[:, :, 1, ::-1]
         tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
         n_pos = tp[..., -1]
         with np.errstate(invalid="ignore", divide="ignore"):
             precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
             recall = tp / n_pos[..., None]
+        return tp, precision, recall, n_pos
+
+    def best_fbeta(self, beta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """(T, C) best F-beta and the score at which it is reached (the lower edge of its bin: pixels at or above
+        it are called positive); NaN where a step has no positives. beta > 1 weighs recall up."""
+        _, precision, recall, n_pos = self._curves()
+        b2 = beta * beta
+        with np.errstate(invalid="ignore", divide="ignore"):
+            f = np.where(precision + recall > 0, (1 + b2) * precision * recall / (b2 * precision + recall), 0.0)
+        best = np.where(n_pos > 0, f.max(-1), np.nan)
+        # bin i of the highest-first order starts at score (n_bins - 1 - i) / n_bins
+        threshold = np.where(n_pos > 0, (self.n_bins - 1 - f.argmax(-1)) / self.n_bins, np.nan)
+        return best, threshold
+
+    def compute(self) -> dict:
+        """-> {channel: {metric: [value per step] (NaN where undefined), "n_positive": [...]}}."""
+        tp, precision, _, n_pos = self._curves()
+        t, c = self.n_steps, len(self.channels)
+        with np.errstate(invalid="ignore", divide="ignore"):
             ap = (np.diff(np.concatenate([np.zeros((t, c, 1)), tp], -1), axis=-1) * precision).sum(-1) / n_pos
-            f1 = np.where(precision + recall > 0, 2 * precision * recall / (precision + recall), 0.0).max(-1)
-            f1 = np.where(n_pos > 0, f1, np.nan)
             mse = self.sq_err / self.n_pixels[:, None]
             iou = self.iou_sum / self.iou_frames
+        f1, f1_threshold = self.best_fbeta(1.0)
         out = {}
         for k, name in enumerate(self.channels):
             out[name] = {"ap": ap[:, k].tolist(), "soft_iou": iou[:, k].tolist(), "best_f1": f1[:, k].tolist(),
-                         "mse": mse[:, k].tolist(), "n_positive": n_pos[:, k].astype(int).tolist()}
+                         "best_f1_threshold": f1_threshold[:, k].tolist(), "mse": mse[:, k].tolist(),
+                         "n_positive": n_pos[:, k].astype(int).tolist()}
         return out
 
 

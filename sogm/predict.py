@@ -72,10 +72,13 @@ def find_checkpoint(run: Path, which: str = "best") -> Path:
 class Predictor:
     """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms)."""
 
-    def __init__(self, model: SOGMNet, device: torch.device | str | None = None):
+    def __init__(self, model: SOGMNet, device: torch.device | str | None = None, calibration=None,
+                 checkpoint_step: int | None = None):
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = fold_batchnorm(model.to(self.device).eval())
         self.config: SOGMConfig = model.config
+        self.calibration = calibration  # sogm.calibration.Calibration for the risk maps, or None
+        self.checkpoint_step = checkpoint_step
         self.last_latency: dict[str, float] = {}
 
     @classmethod
@@ -87,13 +90,24 @@ class Predictor:
             raise SogmError("not a run folder (no config.json)", run)
         config = SOGMConfig.from_dict(json.loads(cfg_path.read_text()), cfg_path)
         path = find_checkpoint(run, checkpoint)
+        from sogm.calibration import load_calibration
+
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)["model"]
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+            state, step = ck["model"], ck.get("global_step")
         except Exception as e:
             raise SogmError(f"cannot read checkpoint: {e}", path) from None
         model = SOGMNet(config)
         model.load_state_dict(state)
-        return cls(model, device)
+        return cls(model, device, load_calibration(run, step), step)
+
+    def for_risk(self, probs) -> np.ndarray:
+        """Probabilities (41, 3, H, W) (tensor or array) -> float32 numpy on the risk maps' scale: calibrated
+        where the run has a calibration for this checkpoint (`sogm calibrate`), else as predicted."""
+        if hasattr(probs, "detach"):
+            probs = probs.detach().float().cpu().numpy()
+        probs = np.asarray(probs, np.float32)
+        return probs if self.calibration is None else self.calibration.apply(probs)
 
     @torch.inference_mode()
     def _run(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor, clock: _Clock) -> torch.Tensor:

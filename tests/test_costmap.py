@@ -139,6 +139,9 @@ def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, mon
             seen["x"] = poses[:, 0, 3].tolist()
             return _sogm()
 
+        def for_risk(self, probs):
+            return probs
+
     # a stand-in module, so the test needs neither a trained run nor torch
     monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0

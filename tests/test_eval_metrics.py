@@ -43,6 +43,10 @@ def test_ap_and_best_f1_equal_sklearn_on_binned_scores():
             prec, rec, _ = precision_recall_curve(truth, scores)
             f1 = np.max(np.where(prec + rec > 0, 2 * prec * rec / np.maximum(prec + rec, 1e-12), 0))
             assert out[name]["best_f1"][t] == pytest.approx(f1, abs=1e-9)
+            # calling the pixels at or above the threshold positive reaches that F1
+            called = scores >= out[name]["best_f1_threshold"][t] - 1e-9
+            tp = (called & truth).sum()
+            assert 2 * tp / (called.sum() + truth.sum()) == pytest.approx(f1, abs=1e-9)
             assert out[name]["n_positive"][t] == truth.sum()
 
 

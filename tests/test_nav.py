@@ -171,6 +171,10 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
             out[:, 2, 10, 10] = 0.9
             return out
 
+        def for_risk(self, probs):  # the risk maps' scale (a calibration) is the predictor's to apply
+            seen["for_risk"] = True
+            return probs * 0.5
+
     monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
     occ = np.zeros((200, 200), bool)
     occ[100, 100] = True  # an obstacle at world (0, 0)
@@ -181,6 +185,7 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     obs = Observation(3.0, pose, [np.eye(4)] * 4, 0.1, frames)
     s = net.predict(obs, Perceiver(m))
     assert seen["stamps"] == [1.0, 2.0, 3.0] and seen["poses"] == (3, 4, 4)
-    assert s[5, 2, 10, 10] == pytest.approx(0.9) and s[0, 0, 47, 47] == 1.0  # network dynamic + map static
+    assert s[5, 2, 10, 10] == pytest.approx(0.45) and s[0, 0, 47, 47] == 1.0  # network dynamic (on the risk
+    assert seen["for_risk"]  # scale) + map static
     early = net.predict(Observation(0.0, pose, [np.eye(4)], 0.1, frames[:1]), Perceiver(m))
     assert early[:, 2].sum() == 0  # before 3 sweeps exist it falls back to NoPreds (nothing perceived here)

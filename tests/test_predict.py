@@ -68,3 +68,26 @@ def test_predict_cli(trained, tmp_path, capsys):
     assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "1"]) == 2
     assert "--frame must be" in capsys.readouterr().err
     assert cli(["predict", str(tmp_path), str(log.root), "--session", "s01", "--frame", "5"]) == 2
+
+
+def test_calibrate_fits_on_the_validation_sessions_and_the_predictor_applies_it(trained, capsys):
+    import json
+
+    log, run = trained
+    assert cli(["calibrate", str(run)]) == 0  # defaults: the run's logs and validation sessions (s01)
+    assert "frames of s01" in capsys.readouterr().out
+    saved = json.loads((run / "calibration.json").read_text())
+    assert saved["fitted_on"]["sessions"] == ["s01"] and len(saved["thresholds"]) == GRID.n_steps
+    p = Predictor.from_run(run, device="cpu")
+    assert p.calibration is not None and p.calibration.checkpoint_step == p.checkpoint_step
+    session = log.session("s01")
+    probs = p.predict_frames([session.read_frame(i) for i in (3, 4, 5)], session.gt_poses()[3:6])
+    risk_scale = p.for_risk(probs)
+    assert risk_scale.shape == tuple(probs.shape) and np.allclose(risk_scale, p.calibration.apply(probs.numpy()))
+    # what the predictor ranked higher stays higher on the risk maps' scale, step by step
+    raw, cal = probs[5, 2].numpy().ravel(), risk_scale[5, 2].ravel()
+    order = np.argsort(raw, kind="stable")
+    assert (np.diff(cal[order]) >= -1e-7).all()
+    (run / "calibration.json").unlink()
+    assert Predictor.from_run(run, device="cpu").calibration is None
+    assert cli(["calibrate", str(run), str(log.root), "--sessions", "nope"]) == 2

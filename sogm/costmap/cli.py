@@ -32,13 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
 
 
-def to_numpy(x) -> np.ndarray:
-    """A torch tensor (any device) or array -> float32 numpy."""
-    if hasattr(x, "detach"):
-        x = x.detach().float().cpu().numpy()
-    return np.asarray(x, np.float32)
-
-
 def _yaw_pose(T: np.ndarray) -> np.ndarray:
     return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
 
@@ -92,7 +85,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
     for i in indices:
         window = list(range(i - k + 1, i + 1))
         sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
-        yield to_numpy(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+        yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
 
 
 def run(args: argparse.Namespace) -> int:

@@ -334,13 +334,23 @@ def plot(results: dict[str, list[EpisodeResult]], path: Path) -> None:
     plt.close(fig)
 
 
+def _calibration_record(run: str) -> dict | None:
+    """The run's calibration file as recorded with the episodes: a changed calibration is other settings."""
+    from sogm.calibration import CALIBRATION_FILE
+
+    path = Path(run) / CALIBRATION_FILE
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
              traces: bool = False) -> list[EpisodeResult]:
     """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused.
     out/<predictor>/config.json records the settings; resuming with other settings is refused."""
     results = []
     if out is not None:
-        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if run and predictor == "deepsogm" else None}
+        deep = bool(run) and predictor == "deepsogm"
+        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None,
+                    "calibration": _calibration_record(run) if deep else None}
         settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
         recorded = out / predictor / "config.json"
         if recorded.exists() and json.loads(recorded.read_text()) != settings:

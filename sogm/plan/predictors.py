@@ -150,13 +150,6 @@ class GtSOGM(SogmBuilder):
         return s
 
 
-def to_numpy(x) -> np.ndarray:
-    """A torch tensor (any device) or array -> float32 numpy."""
-    if hasattr(x, "detach"):
-        x = x.detach().float().cpu().numpy()
-    return np.asarray(x, np.float32)
-
-
 def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
     """(T, 3, h, w) -> (grid.n_steps, 3, H, H): centre-crop or zero-pad in space (same cell size assumed),
     repeat the last step or cut in time, so a network trained on another grid size still plugs in."""
@@ -195,7 +188,7 @@ class DeepSOGM(SogmBuilder):
             return NoPreds.predict(self, obs, perceiver)  # the first replans, before 3 sweeps exist
         frames = obs.raw_frames[-g.n_input_frames:]
         poses = np.stack(obs.sensor_poses[-g.n_input_frames:])
-        sogm = fit_grid(to_numpy(self.predictor.predict_frames(frames, poses)), g)
+        sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses)), g)
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
         # locally and in the global cost-to-go alike) is the same for every predictor

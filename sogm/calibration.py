@@ -1,0 +1,153 @@
+"""`sogm calibrate RUN [LOG...]`: fit the run's forecast to the risk maps' probability scale, on validation data.
+
+The risk maps (sogm.costmap.risk) read an SOGM through fixed probabilities taken from the original system:
+hysteresis at 0.15-0.2, the high dynamic term above 0.4, lethal cells at 0.5. They suit a sharp forecast. Ours
+spreads its mass as it grows uncertain, so half a second ahead the cells a person will occupy often stay under
+0.4 and cost the planner little. A calibration maps each horizon step and channel monotonically so that the
+score that best separates occupied from free cells on the run's validation sessions (the best F-beta threshold
+tau) lands on `anchor` (0.5, the lethal probability):
+
+    p' = p * anchor / tau                                  for p < tau
+    p' = anchor + (p - tau) * (1 - anchor) / (1 - tau)     for p >= tau
+
+It is fitted on the run's own validation sessions (run.json), never on the frames or episodes it is judged on.
+Being monotone per step, it leaves AP and best F1 unchanged; `sogm eval` scores the raw forecast.
+Thresholds of the future steps are smoothed by a running median over `smooth_steps` (noisy where F is low).
+The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sogm.errors import SogmError
+from sogm.io import write_json
+
+CALIBRATION_FILE = "calibration.json"
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """thresholds (T, C): the score mapped to `anchor` per step and channel (NaN: that step is left as is)."""
+
+    thresholds: np.ndarray
+    anchor: float = 0.5
+    beta: float = 1.0
+    checkpoint_step: int | None = None
+
+    def apply(self, sogm: np.ndarray) -> np.ndarray:
+        """(T, C, H, W) or (B, T, C, H, W) probabilities -> calibrated probabilities, same shape, float32."""
+        p = np.asarray(sogm, np.float32)
+        t, c = self.thresholds.shape
+        if p.shape[-4:-2] != (t, c):
+            raise SogmError(f"calibration is for {t} steps x {c} channels; the SOGM has shape {p.shape}")
+        tau = np.nan_to_num(self.thresholds, nan=self.anchor).clip(1e-3, 1 - 1e-3).astype(np.float32)[..., None, None]
+        a = np.float32(self.anchor)
+        below = p * (a / tau)
+        above = a + (p - tau) * ((1 - a) / (1 - tau))
+        return np.where(p < tau, below, above).clip(0.0, 1.0).astype(np.float32)
+
+    def to_dict(self) -> dict:
+        return {"thresholds": [[None if v != v else float(v) for v in row] for row in self.thresholds],
+                "anchor": self.anchor, "beta": self.beta, "checkpoint_step": self.checkpoint_step}
+
+    @classmethod
+    def from_dict(cls, d: dict, where=None) -> "Calibration":
+        try:
+            th = np.array([[np.nan if v is None else float(v) for v in row] for row in d["thresholds"]], float)
+            anchor = float(d.get("anchor", 0.5))
+        except (KeyError, TypeError, ValueError) as e:
+            raise SogmError(f"not a calibration file ({e})", where) from None
+        if th.ndim != 2 or not 0 < anchor < 1 or (np.isfinite(th) & ((th <= 0) | (th >= 1))).any():
+            raise SogmError("calibration needs (steps, channels) thresholds in (0, 1) and 0 < anchor < 1", where)
+        step = d.get("checkpoint_step")
+        return cls(th, anchor, float(d.get("beta", 1.0)), None if step is None else int(step))
+
+
+def smooth_thresholds(thresholds: np.ndarray, window: int) -> np.ndarray:
+    """Running median over the future steps (1 ..) of (T, C) thresholds, NaNs ignored; step 0 is kept."""
+    out = thresholds.copy()
+    if window <= 1 or len(thresholds) < 3:
+        return out
+    future = thresholds[1:]
+    h = window // 2
+    with warnings.catch_warnings():  # an all-NaN window (no positives nearby) stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for k in range(len(future)):
+            out[1 + k] = np.nanmedian(future[max(0, k - h):k + h + 1], 0)
+    return out
+
+
+def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Calibration | None:
+    """RUN/calibration.json, or None where there is none or it was fitted for another checkpoint step."""
+    path = Path(run) / CALIBRATION_FILE
+    if not path.exists():
+        return None
+    try:
+        cal = Calibration.from_dict(json.loads(path.read_text()), path)
+    except json.JSONDecodeError as e:
+        raise SogmError(f"cannot parse calibration: {e}", path) from None
+    if checkpoint_step is not None and cal.checkpoint_step is not None and cal.checkpoint_step != checkpoint_step:
+        print(f"calibration: {path} was fitted for step {cal.checkpoint_step}, the checkpoint is at step "
+              f"{checkpoint_step}; ignored (rerun `sogm calibrate`)")
+        return None
+    return cal
+
+
+def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
+                    anchor: float = 0.5, smooth_steps: int = 5, device: str | None = None,
+                    batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
+    """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
+
+    -> (the calibration, a summary {"sessions", "n_frames", "best_f", "thresholds_raw"})."""
+    from sogm.evaluate import ModelMethod, accumulate, held_out_dataset
+
+    run = Path(run)
+    if beta <= 0 or not 0 < anchor < 1:
+        raise SogmError(f"need beta > 0 and 0 < anchor < 1, got {beta}, {anchor}")
+    if logs is None or sessions is None:
+        info_path = run / "run.json"
+        if not info_path.exists():
+            raise SogmError("run has no run.json; pass LOG... and --sessions", run)
+        info = json.loads(info_path.read_text())
+        logs = logs or info["logs"]
+        sessions = sessions or info["val_sessions"]
+        if not sessions:
+            raise SogmError("the run has no validation sessions; pass --sessions", run)
+    model = ModelMethod(run, device=device, checkpoint=checkpoint)
+    grid = model.grid
+    dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl)
+    acc, _, n = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
+    best, raw = acc["model"].best_fbeta(beta)
+    cal = Calibration(smooth_thresholds(raw, smooth_steps), anchor, beta, model.predictor.checkpoint_step)
+    return cal, {"sessions": list(sessions), "n_frames": n, "best_f": best.tolist(), "thresholds_raw": raw.tolist()}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="a trained run folder")
+    p.add_argument("logs", nargs="*", type=Path, metavar="LOG", help="default: the run's training logs")
+    p.add_argument("--sessions", nargs="*", default=None, help="default: the run's validation sessions")
+    p.add_argument("--checkpoint", default="best", choices=("best", "last"))
+    p.add_argument("--beta", type=float, default=1.0, help="F-beta whose best threshold is anchored (>1: recall)")
+    p.add_argument("--anchor", type=float, default=0.5, help="calibrated probability of that threshold")
+    p.add_argument("--smooth-steps", type=int, default=5, help="running median window over horizon steps")
+    p.add_argument("--device", default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
+                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
+                                device=args.device)
+    path = Path(args.run) / CALIBRATION_FILE
+    write_json(path, {**cal.to_dict(), "fitted_on": info})
+    dyn = cal.thresholds[:, -1]
+    shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in (0, 5, 10, 20, 40) if k < len(dyn))
+    print(f"calibrate: {info['n_frames']} frames of {', '.join(info['sessions'])}; dynamic thresholds {shown} "
+          f"-> {cal.anchor}; written to {path}")
+    return 0

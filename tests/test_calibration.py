@@ -1,0 +1,72 @@
+"""Calibration of a forecast to the risk maps' scale: the map itself, its smoothing, and its file."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sogm.calibration import Calibration, load_calibration, smooth_thresholds
+from sogm.errors import SogmError
+from sogm.metrics import SOGMMetrics
+
+
+def test_the_validation_threshold_lands_on_the_anchor_and_order_is_kept():
+    th = np.array([[0.8, 0.5, 0.2], [np.nan, 0.5, 0.25]])  # (T = 2, C = 3); NaN: step left as is
+    cal = Calibration(th, anchor=0.5)
+    p = np.linspace(0, 1, 101, dtype=np.float32)
+    sogm = np.broadcast_to(p, (2, 3, 1, 101)).copy()
+    out = cal.apply(sogm)
+    assert out.shape == sogm.shape and out.dtype == np.float32
+    for t in range(2):
+        for c in range(3):
+            row = out[t, c, 0]
+            assert row[0] == 0 and row[-1] == pytest.approx(1)
+            assert (np.diff(row) > 0).all()  # strictly monotone: rankings (AP, best F1) are unchanged
+            tau = th[t, c] if np.isfinite(th[t, c]) else 0.5
+            assert np.interp(tau, p, row) == pytest.approx(0.5, abs=1e-5)
+    assert np.allclose(out[1, 0, 0], p)  # NaN threshold: identity
+    assert np.interp(0.2, p, out[0, 2, 0]) == pytest.approx(0.5)  # a timid forecast at 0.2 reads 0.5
+    assert out[0, 0, 0, 60] < 0.6  # an over-confident channel is turned down
+    batched = cal.apply(np.stack([sogm, sogm]))  # (B, T, C, H, W) too
+    assert np.allclose(batched[1], out)
+    with pytest.raises(SogmError, match="2 steps x 3 channels"):
+        cal.apply(np.zeros((3, 3, 4, 4)))
+
+
+def test_smoothing_is_a_running_median_over_future_steps_that_keeps_the_present():
+    th = np.array([[0.9], [0.3], [0.3], [0.8], [0.3], [np.nan], [np.nan], [np.nan]])
+    out = smooth_thresholds(th, 3)
+    assert out[0, 0] == 0.9  # the present is its own
+    assert out[3, 0] == pytest.approx(0.3)  # the outlier is voted down by its neighbours
+    assert out[5, 0] == pytest.approx(0.3) and np.isnan(out[6, 0])  # all-NaN windows stay NaN
+    assert np.array_equal(smooth_thresholds(th, 1), th, equal_nan=True)
+
+
+def test_fbeta_thresholds_follow_the_metrics_and_weigh_recall_with_beta():
+    rng = np.random.default_rng(0)
+    y = (rng.random((4, 1, 3, 16, 16)) < 0.2).astype(np.float32)
+    p = np.clip(0.35 * y + 0.6 * rng.random(y.shape), 0, 1).astype(np.float32)
+    m = SOGMMetrics(n_steps=1, n_bins=100)
+    m.update(p, y, np.ones((4, 1), bool))
+    f1, t1 = m.best_fbeta(1.0)
+    assert f1[0, 2] == pytest.approx(m.compute()["dynamic"]["best_f1"][0])
+    _, t3 = m.best_fbeta(3.0)
+    assert (t3 <= t1).all() and (t3 < t1).any()  # recall-weighted: calls more cells occupied
+
+
+def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, capsys):
+    cal = Calibration(np.array([[0.4, np.nan, 0.3]]), anchor=0.5, beta=2.0, checkpoint_step=7)
+    (tmp_path / "calibration.json").write_text(json.dumps(cal.to_dict()))
+    back = load_calibration(tmp_path, checkpoint_step=7)
+    assert back.beta == 2.0 and np.array_equal(back.thresholds, cal.thresholds, equal_nan=True)
+    assert load_calibration(tmp_path, checkpoint_step=9) is None
+    assert "fitted for step 7" in capsys.readouterr().out
+    assert load_calibration(tmp_path / "nothing") is None
+    (tmp_path / "calibration.json").write_text(json.dumps({"thresholds": [[1.5]]}))
+    with pytest.raises(SogmError, match="calibration.json"):
+        load_calibration(tmp_path)
+    (tmp_path / "calibration.json").write_text("{")
+    with pytest.raises(SogmError, match="cannot parse"):
+        load_calibration(tmp_path)
