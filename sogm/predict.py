@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,18 @@ from sogm.unet2d.network import SOGMNet
 from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
+ONEDNN_MIN_CHANNELS = 128  # 2D nets narrower than this run their convs without oneDNN
+
+
+@contextmanager
+def _onednn(enabled: bool):
+    """oneDNN convolutions on or off within (torch.backends.mkldnn.flags also resets TF32 and warns about it)."""
+    before = torch.backends.mkldnn.enabled
+    torch.backends.mkldnn.enabled = enabled
+    try:
+        yield
+    finally:
+        torch.backends.mkldnn.enabled = before
 
 
 class _Clock:
@@ -114,9 +127,11 @@ class Predictor:
         features = features.to(self.device)
         point_features, _ = self.model.encode3d(features, pyramid)
         clock.lap("3d")
-        state, init_logits, _ = self.model.decode2d(point_features, pyramid, occupancy.to(self.device))
-        clock.lap("2d")
-        probs = torch.sigmoid(self.model.propagate(state, init_logits))
+        # oneDNN's per-call setup outweighs the work of narrow 2D convs on the CPU (benchmarks/RESULTS.md)
+        with _onednn(max(self.config.net2d.channels) >= ONEDNN_MIN_CHANNELS):
+            state, init_logits, _ = self.model.decode2d(point_features, pyramid, occupancy.to(self.device))
+            clock.lap("2d")
+            probs = torch.sigmoid(self.model.propagate(state, init_logits))
         clock.lap("propagation")
         return probs
 

@@ -347,3 +347,28 @@ def test_config_presets_round_trip():
     with pytest.raises(SogmError, match="bogus"):
         SOGMConfig.from_dict({"train": {"bogus": 1}})
     assert preset("small").replace(train={"epochs": 3}).train.epochs == 3
+
+
+def test_splat_shares_each_cells_mass_bilinearly_where_it_lands_and_drops_what_leaves():
+    from sogm.unet2d.propagation import splat
+
+    g = torch.Generator().manual_seed(0)
+    b, h, w = 2, 5, 7
+    prob = torch.rand(b, 1, h, w, generator=g)
+    flow = (torch.rand(b, 2, h, w, generator=g) - 0.5) * 8  # up to 4 cells: many land outside
+    flow[0, :, 2, 3] = torch.tensor([1.0, -1.0])  # exactly on a cell centre
+    ref = torch.zeros(b, 1, h, w, dtype=torch.float64)
+    for i in range(b):
+        for r in range(h):
+            for c in range(w):
+                x, y = c + float(flow[i, 0, r, c]), r + float(flow[i, 1, r, c])
+                x0, y0 = math.floor(x), math.floor(y)
+                for cx, cy in ((x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)):
+                    if 0 <= cx < w and 0 <= cy < h:
+                        ref[i, 0, cy, cx] += float(prob[i, 0, r, c]) * (1 - abs(x - cx)) * (1 - abs(y - cy))
+    out = splat(prob, flow)
+    assert out.shape == prob.shape
+    assert torch.allclose(out.double(), ref, atol=1e-5)
+    assert out.sum() < prob.sum() - 1  # what left the grid is gone
+    still = splat(prob, torch.zeros(b, 2, h, w))
+    assert torch.allclose(still, prob)  # no flow: everything stays

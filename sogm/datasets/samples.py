@@ -120,11 +120,12 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
     occupancy = np.zeros((len(clouds), h * h), np.float32)
     start = 0
     for f, (cloud, rel) in enumerate(zip(clouds, to_current)):
-        p = np.asarray(cloud, np.float64) @ rel[:3, :3].T + rel[:3, 3]
+        # float32 (the network's precision; the frames are in a local sensor frame, so nothing is far from 0)
+        p = np.asarray(cloud, np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
         if xy_map is not None:
-            p[:, :2] = p[:, :2] @ np.asarray(xy_map).T
-            p[:, 2] *= z_scale
-        keep = np.flatnonzero(np.hypot(p[:, 0], p[:, 1]) < grid.radius)
+            p[:, :2] = p[:, :2] @ np.asarray(xy_map, np.float32).T
+            p[:, 2] *= np.float32(z_scale)
+        keep = np.flatnonzero(np.square(p[:, 0]) + np.square(p[:, 1]) < np.float32(grid.radius) ** 2)
         # voxels whose (x, y) extent is exactly a grid cell (cells are centred on multiples of dl)
         cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2
         rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
@@ -139,7 +140,7 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
         idx.append(np.full(len(keep), f, np.int64))
         src.append(start + keep)
         start += len(cloud)
-    return (np.concatenate(pts).astype(np.float32), np.concatenate(idx), np.concatenate(src),
+    return (np.concatenate(pts), np.concatenate(idx), np.concatenate(src),
             np.log1p(occupancy).reshape(len(clouds), h, h))
 
 

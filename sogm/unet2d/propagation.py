@@ -179,18 +179,21 @@ def splat(prob: torch.Tensor, flow: torch.Tensor, cells: torch.Tensor | None = N
     b, _, h, w = prob.shape
     with torch.autocast(prob.device.type, enabled=False):
         land = (cell_coordinates(prob) if cells is None else cells) + flow.float()  # (B, 2, H, W)
+        # into a frame of cells around the grid (1 before, 2 after), cut off at the end: what lands outside is
+        # clamped into the frame rather than masked (fewer small ops: this runs 40 times per prediction)
+        lo = torch.full((1, 2, 1, 1), -1.0, device=land.device)
+        hi = torch.tensor([w, h], dtype=land.dtype, device=land.device).view(1, 2, 1, 1)
+        land = torch.clamp(land, min=lo, max=hi)
         corner = torch.floor(land)
         frac = land - corner
-        x0, y0, fx, fy = corner[:, 0].long(), corner[:, 1].long(), frac[:, 0], frac[:, 1]
-        mass = prob.float()[:, 0]
-        cx = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)  # (B, 4, H, W): the 4 corners at once, one scatter
-        cy = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
-        gx, gy = 1 - fx, 1 - fy
-        wgt = torch.stack([gx * gy, fx * gy, gx * fy, fx * fy], 1) * mass[:, None]
-        inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
-        idx = torch.where(inside, cy * w + cx, h * w)  # the last slot collects what leaves the grid
-        out = torch.zeros(b, h * w + 1, device=prob.device).scatter_add_(1, idx.flatten(1), wgt.flatten(1))
-        return out[:, :h * w].view(b, 1, h, w)
+        fw = w + 3
+        first = ((corner[:, 1] + 1) * fw + corner[:, 0] + 1).long()  # (B, H, W) the corner up and left
+        idx = first[:, None] + torch.tensor([0, 1, fw, fw + 1], device=land.device).view(1, 4, 1, 1)
+        wx = torch.stack([1 - frac[:, 0], frac[:, 0]], 1)
+        wy = torch.stack([1 - frac[:, 1], frac[:, 1]], 1)
+        wgt = (wy[:, :, None] * wx[:, None]).flatten(1, 2) * prob.float()  # (B, 4, H, W), corners (dy, dx)
+        out = torch.zeros(b, (h + 3) * fw, device=prob.device).scatter_add_(1, idx.flatten(1), wgt.flatten(1))
+        return out.view(b, 1, h + 3, fw)[:, :, 1:h + 1, 1:w + 1]
 
 
 def tie_convs(blocks: nn.ModuleList) -> None:
