@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
-    from sogm.plan.nav import NavConfig, episode_plan, plot, run_many, summarise, table
+    from sogm.plan.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
     from sogm.io import write_json, write_text
 
     cfg = NavConfig(time_limit=4.0) if args.quick else NavConfig()
@@ -44,15 +44,15 @@ def main() -> None:
     print(text)
     cand = "deepsogm" if "deepsogm" in summaries else "linsogm" if "linsogm" in summaries else None
     if cand and "nopreds" in summaries:
+        # ratios over the same episodes, with paired bootstrap intervals (episodes resampled in pairs)
+        fmt = lambda r: f"{r[0]:.2f} (95 % interval {r[1]:.2f}-{r[2]:.2f})"  # noqa: E731
         c, no = summaries[cand], summaries["nopreds"]
-        ratio = lambda a, b: a / b if b > 0 else float("nan")  # noqa: E731
-        print(f"{cand} / nopreds: collision {ratio(c['collision_ratio'], no['collision_ratio']):.2f} (target <= 0.5), "
-              f"risk {ratio(c['risk_ratio'], no['risk_ratio']):.2f}, "
-              f"time to finish {ratio(c['time_to_finish'], no['time_to_finish']):.2f} (target <= 1.10)")
+        print(f"{cand} / nopreds: collision {fmt(paired_ratio(results[cand], results['nopreds'], 'collision_ratio'))} "
+              f"(target <= 0.5), risk {fmt(paired_ratio(results[cand], results['nopreds'], 'risk_ratio'))}, "
+              f"time to finish {c['time_to_finish'] / no['time_to_finish']:.2f} (target <= 1.10)")
         if "gtsogm" in summaries:
-            gt = summaries["gtsogm"]
-            print(f"{cand} / gtsogm: collision {ratio(c['collision_ratio'], gt['collision_ratio']):.2f} "
-                  f"(target <= 1.25), risk {ratio(c['risk_ratio'], gt['risk_ratio']):.2f}")
+            print(f"{cand} / gtsogm: collision {fmt(paired_ratio(results[cand], results['gtsogm'], 'collision_ratio'))}"
+                  f" (target <= 1.25), risk {fmt(paired_ratio(results[cand], results['gtsogm'], 'risk_ratio'))}")
     print(f"wrote {out / 'table.md'}, summary.json, metrics.png")
 
 

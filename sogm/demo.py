@@ -1,4 +1,5 @@
-"""The main job: simulate -> annotate -> SOGM labels -> train `small` -> evaluate -> costmaps -> report.
+"""The main job: simulate -> annotate -> SOGM labels -> train `small` -> evaluate -> calibrate -> costmaps ->
+navigation -> report.
 
 Every stage writes a marker under OUT/.stages/ when it finishes, so a rerun resumes at the first
 unfinished stage (stages that resume internally, like annotation and training, also pick up midway).
@@ -104,7 +105,9 @@ def run(args) -> int:
 
     stage_list = [("simulate", simulate), ("annotate", lambda: sogm("annotate", log_dir, "--workers", 2)),
                   ("sogm_labels", sogm_labels),
-                  ("train", train), ("evaluate", evaluate), ("costmaps", costmaps),
+                  ("train", train), ("evaluate", evaluate),
+                  ("calibrate", lambda: sogm("calibrate", run_dir)),  # on the run's validation session
+                  ("costmaps", costmaps),
                   ("navigate", navigate), ("render", render)]
     for name, fn in stage_list:
         stages.run(name, fn)

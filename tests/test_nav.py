@@ -189,3 +189,22 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     assert seen["for_risk"]  # scale) + map static
     early = net.predict(Observation(0.0, pose, [np.eye(4)], 0.1, frames[:1]), Perceiver(m))
     assert early[:, 2].sum() == 0  # before 3 sweeps exist it falls back to NoPreds (nothing perceived here)
+
+
+def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
+    from sogm.plan.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise
+
+    def ep(seed, collision, predictor="a"):
+        return EpisodeResult(seed, "HIGH", predictor, 5, True, 10.0, collision, collision, 0.0, 0.0, 9.0, 20, 1.0)
+
+    rare = [0.0] * 45 + [10.0] * 5  # collisions come in a few long contacts
+    lo, hi = bootstrap_mean_ci(rare)
+    assert lo < 1.0 < hi and hi - lo > 0.8  # the mean of 1 % is uncertain by a large factor
+    assert bootstrap_mean_ci([2.0] * 10) == (2.0, 2.0)
+    s = summarise([ep(i, v) for i, v in enumerate(rare)])
+    assert s["collision_ratio"] == pytest.approx(1.0) and s["collision_ratio_ci95"] == (lo, hi)
+    # half the collisions of b on every one of the same worlds: the ratio is 0.5, whatever the resampling
+    b = [ep(i, v, "b") for i, v in enumerate(rare)]
+    a = [ep(i, v / 2) for i, v in enumerate(rare)] + [ep(99, 50.0)]  # an episode b never ran does not count
+    assert paired_ratio(a, b, "collision_ratio") == pytest.approx((0.5, 0.5, 0.5))
+    assert np.isnan(paired_ratio(a, [ep(0, 0.0, "b")], "collision_ratio")[0])  # nothing to divide by

@@ -277,6 +277,33 @@ def episode_plan(episodes: int, seed0: int = 0, crowds=CROWD_LEVELS) -> list[tup
     return [(seed0 + i, crowds[i % len(crowds)]) for i in range(episodes)]
 
 
+def bootstrap_mean_ci(values, level: float = 0.95, n: int = 4000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean over episodes: collisions come in a few long contacts, so
+    their mean over ~50 episodes is uncertain by a large factor, and a table without the interval misleads."""
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return float("nan"), float("nan")
+    means = v[np.random.default_rng(seed).integers(0, len(v), (n, len(v)))].mean(1)
+    return float(np.quantile(means, (1 - level) / 2)), float(np.quantile(means, (1 + level) / 2))
+
+
+def paired_ratio(a: list[EpisodeResult], b: list[EpisodeResult], key: str, level: float = 0.95, n: int = 4000,
+                 seed: int = 0) -> tuple[float, float, float]:
+    """mean(a.key) / mean(b.key) over the episodes both ran (same seed and crowd) and its bootstrap interval,
+    resampling episodes in pairs (the same worlds for both predictors). NaN where b's mean is 0."""
+    bk = {(r.seed, r.crowd): getattr(r, key) for r in b}
+    pairs = np.array([(getattr(r, key), bk[(r.seed, r.crowd)]) for r in a if (r.seed, r.crowd) in bk], float)
+    if len(pairs) == 0 or pairs[:, 1].sum() == 0:
+        return float("nan"), float("nan"), float("nan")
+    pick = pairs[np.random.default_rng(seed).integers(0, len(pairs), (n, len(pairs)))]  # (n, E, 2)
+    num, den = pick[..., 0].sum(1), pick[..., 1].sum(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = np.where(den > 0, num / den, np.where(num > 0, np.inf, np.nan))  # inf: b never collided there
+    ratios = ratios[~np.isnan(ratios)]
+    lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2], method="nearest")
+    return float(pairs[:, 0].sum() / pairs[:, 1].sum()), float(lo), float(hi)
+
+
 def summarise(results: list[EpisodeResult]) -> dict:
     if not results:
         return {}
@@ -284,6 +311,7 @@ def summarise(results: list[EpisodeResult]) -> dict:
     mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
     return {"episodes": len(results), "success_rate": 100.0 * len(ok) / len(results),
             "collision_ratio": mean([r.collision_ratio for r in results]),
+            "collision_ratio_ci95": bootstrap_mean_ci([r.collision_ratio for r in results]),
             "risk_ratio": mean([r.risk_ratio for r in results]),
             "time_to_finish": mean([r.time_to_finish for r in ok]),
             "stopped_ratio": mean([r.stopped_ratio for r in results]),
@@ -292,13 +320,14 @@ def summarise(results: list[EpisodeResult]) -> dict:
 
 
 def table(summaries: dict[str, dict]) -> str:
-    head = ("| predictor | episodes | success % | collision ratio % | risk ratio % | time to finish s | time stopped % "
-            "| wall contact % | replan ms |")
+    head = ("| predictor | episodes | success % | collision ratio % (95 % interval) | risk ratio % | time to finish s "
+            "| time stopped % | wall contact % | replan ms |")
     lines = [head, "|" + "---|" * 9]
     for name, s in summaries.items():
-        lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "
-                     f"{s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | {s['stopped_ratio']:.1f} | "
-                     f"{s['static_contact_ratio']:.2f} | {s['plan_ms']:.0f} |")
+        lo, hi = s.get("collision_ratio_ci95", (float("nan"),) * 2)
+        lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} "
+                     f"({lo:.2f}-{hi:.2f}) | {s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | "
+                     f"{s['stopped_ratio']:.1f} | {s['static_contact_ratio']:.2f} | {s['plan_ms']:.0f} |")
     return "\n".join(lines)
 
 
