@@ -378,8 +378,9 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     results = []
     if out is not None:
         deep = bool(run) and predictor == "deepsogm"
-        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None,
-                    "calibration": _calibration_record(run) if deep else None}
+        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None}
+        if deep and (calibration := _calibration_record(run)) is not None:
+            settings["calibration"] = calibration
         settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
         recorded = out / predictor / "config.json"
         if recorded.exists() and json.loads(recorded.read_text()) != settings:
