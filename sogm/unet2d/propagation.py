@@ -119,7 +119,8 @@ class Propagation(nn.Module):
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
                 kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
-                dynamic.append(1 - (1 - kept) * (1 - mass.clamp(max=1)))
+                moving = mass.clamp(max=1)
+                dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
                 dynamic.append(mass.sum(1, keepdim=True))
         dynamic = torch.logit(torch.stack(dynamic, 1).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
@@ -166,7 +167,7 @@ def advect(x: torch.Tensor, base: torch.Tensor, flow: torch.Tensor | None = None
 
 def spread(prob: torch.Tensor, rate: torch.Tensor) -> torch.Tensor:
     """Mix each cell's probability with its 3 x 3 mean by `rate` (mass-conserving away from the border)."""
-    return (1 - rate) * prob + rate * F.avg_pool2d(prob, 3, stride=1, padding=1)
+    return torch.lerp(prob, F.avg_pool2d(prob, 3, stride=1, padding=1), rate)  # (1 - rate) prob + rate mean
 
 
 def splat(prob: torch.Tensor, flow: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
