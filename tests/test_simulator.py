@@ -281,3 +281,26 @@ def test_cli_and_bad_arguments(tmp_path, capsys):
         World.load(bad)
     with pytest.raises(SogmError):
         Simulation(crowd="PACKED")
+
+
+def test_each_slice_of_the_rolling_sweep_casts_whole_bodies_and_sees_the_people_near_it():
+    # people are posed per slice of the sweep; each slice's copies of the bodies sit in their own height band.
+    # The band once followed the vertex order, which is by body part, so most bodies were split across bands
+    # and people in all but the first slices went unseen (a robot drove through a person standing 1 m ahead)
+    from sogm.datasets.simulator.body import people_mesh
+    from sogm.datasets.simulator.lidar import BAND
+
+    sim = Simulation(seed=2, crowd="HIGH", session_index=1)
+    sim.step((0.0, 0.0), render=False)
+    xy, yaw = sim._motion((0.0, 0.0))
+    batch = sim._people_batch(xy, yaw)
+    band = np.floor(batch.vertices[batch.triangles.astype(np.int64), 2] / BAND).astype(int)  # (F, 3)
+    assert (band == band[:, :1]).all()
+    one_body = len(people_mesh(np.zeros((1, 2)), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1), np.ones(1))[1])
+    copies, triangles = np.unique(np.stack([band[:, 0], batch.owner], 1), axis=0, return_counts=True)
+    assert (triangles == one_body).all() and len(np.unique(copies[:, 0])) > 2  # whole bodies, several slices
+    sim.step((0.0, 0.0))
+    a = sim.agents()
+    near = np.flatnonzero(np.hypot(*(a["xy"] - sim.robot_pose[:2, 3]).T) < 5.0)
+    seen = set(np.unique(sim.last_sweep.instance[sim.last_labels == Label.DYNAMIC]).tolist())
+    assert len(near) >= 3 and len(seen & set(near.tolist())) >= 0.7 * len(near)

@@ -258,8 +258,11 @@ class Simulation:
         k, who = np.nonzero(used)
         v, f, owner = people_mesh(st.xy[k, who], st.heading[k, who], st.phase[k, who], st.swing[k, who],
                                   self.crowd.height[who], self.crowd.width[who])
-        verts_per = len(v) // len(k)
-        v[:, 2] += (BAND * np.repeat(k, verts_per)).astype(np.float32)
+        # lift each body to its slice's band. people_mesh groups vertices by part (every body's limbs, then every
+        # body's trunk), not by body: the band follows each vertex's triangles, not its position in the array
+        entry_of_vertex = np.zeros(len(v), np.int64)
+        entry_of_vertex[f.ravel()] = np.repeat(owner, 3)
+        v[:, 2] += (BAND * k[entry_of_vertex]).astype(np.float32)
         col_hit = hit.any(1)  # (S, W)
         dmin = np.where(hit, dist[..., None], np.inf).min(1)  # (S, W) nearest body in each column
         order = np.argsort(cols[col_hit])
