@@ -64,8 +64,9 @@ class Calibration:
             anchor = float(d.get("anchor", 0.5))
         except (KeyError, TypeError, ValueError) as e:
             raise SogmError(f"not a calibration file ({e})", where) from None
-        if th.ndim != 2 or not 0 < anchor < 1 or (np.isfinite(th) & ((th <= 0) | (th >= 1))).any():
-            raise SogmError("calibration needs (steps, channels) thresholds in (0, 1) and 0 < anchor < 1", where)
+        # a threshold of 0 is fine: at that step the best F called every cell occupied (apply clips it)
+        if th.ndim != 2 or not 0 < anchor < 1 or (np.isfinite(th) & ((th < 0) | (th > 1))).any():
+            raise SogmError("calibration needs (steps, channels) thresholds in [0, 1] and 0 < anchor < 1", where)
         step = d.get("checkpoint_step")
         return cls(th, anchor, float(d.get("beta", 1.0)), None if step is None else int(step))
 

@@ -57,10 +57,11 @@ def test_fbeta_thresholds_follow_the_metrics_and_weigh_recall_with_beta():
 
 
 def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, capsys):
-    cal = Calibration(np.array([[0.4, np.nan, 0.3]]), anchor=0.5, beta=2.0, checkpoint_step=7)
+    cal = Calibration(np.array([[0.4, np.nan, 0.0]]), anchor=0.5, beta=2.0, checkpoint_step=7)  # 0: all occupied
     (tmp_path / "calibration.json").write_text(json.dumps(cal.to_dict()))
     back = load_calibration(tmp_path, checkpoint_step=7)
     assert back.beta == 2.0 and np.array_equal(back.thresholds, cal.thresholds, equal_nan=True)
+    assert np.isfinite(back.apply(np.full((1, 3, 2, 2), 0.2))).all()
     assert load_calibration(tmp_path, checkpoint_step=9) is None
     assert "fitted for step 7" in capsys.readouterr().out
     assert load_calibration(tmp_path / "nothing") is None
