@@ -144,3 +144,32 @@ def test_cli_builds_every_session(tmp_path, capsys):
     assert len(list(cache_dir(log, "s01", "gt").glob("frame_*.npz"))) == 4
     assert "s01" in capsys.readouterr().out
     assert cli_main(["sogm-labels", str(log.root)]) == 2  # no annotation: a one-line error, exit 2
+
+
+def test_a_person_the_annotation_labelled_in_part_static_stays_dynamic():
+    from sogm.datasets.sogm_labels import _frame_points_world
+    from sogm.labels import Label
+
+    rng = np.random.default_rng(0)
+    # a standing person: a 0.25 m disc of returns, one in five labelled permanent or movable by the annotation
+    a = rng.uniform(0, 2 * np.pi, 400)
+    rad = 0.25 * np.sqrt(rng.uniform(0, 1, 400))
+    person = np.column_stack([2 + rad * np.cos(a), rad * np.sin(a), rng.uniform(0.1, 1.7, 400)])
+    person_lab = np.where(rng.uniform(size=400) < 0.2, rng.choice([Label.PERMANENT, Label.MOVABLE], 400),
+                          Label.DYNAMIC)
+    # a wall 1.5 m away, and a stray dynamic return 0.1 m in front of it (an annotation error at a wall)
+    wall = np.column_stack([np.linspace(-2, 2, 200), np.full(200, 1.5), np.full(200, 1.0)])
+    stray = np.array([[0.0, 1.4, 1.0]])
+    pts = np.concatenate([person, wall, stray]).astype(np.float32)
+    lab = np.concatenate([person_lab, np.full(200, Label.PERMANENT), [Label.DYNAMIC]]).astype(np.uint8)
+
+    def channels(relabel: bool):
+        world, ch = _frame_points_world(pts, lab, np.eye(4), GRID, LabelParams(), "frame", relabel_islands=relabel)
+        near_person = np.hypot(world[:, 0] - 2, world[:, 1]) < 0.3
+        return ch[near_person], ch[~near_person & (np.abs(world[:, 1] - 1.45) < 0.1)]
+
+    person_ch, wall_ch = channels(relabel=True)
+    assert len(person_ch) > 20 and (person_ch == 2).all()  # the whole person is dynamic
+    assert (wall_ch == 0).all() and len(wall_ch) > 50  # the wall stays, the stray return next to it is dropped
+    person_ch, _ = channels(relabel=False)  # the original rule: the static fifth erases the person
+    assert (person_ch == 2).mean() < 0.5

@@ -7,8 +7,9 @@ points of the frame whose stamp is nearest s_i + k dt, moved into frame i with t
     permanent / movable channels: the same per-step value averaged over the valid steps (they do not move).
 Before counting, each frame's points are grid-subsampled in world (x, y) at `sub_dl` (dl / 3 by default), so a
 count measures how much of a cell is covered, not the lidar density (which falls with range): a fully covered
-cell holds ~9 sub-cells -> 0.9. Dynamic points within `dynamic_clearance` (0.3 m) of static points of the same
-frame are dropped, and isolated dynamic cells (no dynamic neighbour in their 3 x 3 x 3 (t, y, x) block) are
+cell holds ~9 sub-cells -> 0.9. With annotation labels, static points outnumbered by dynamic ones within
+`dynamic_clearance` (0.3 m) are relabelled dynamic first (a person the annotation labelled in part static).
+Dynamic points within `dynamic_clearance` of static points of the same frame are dropped, and isolated dynamic cells (no dynamic neighbour in their 3 x 3 x 3 (t, y, x) block) are
 removed as pepper noise. Per-point sweep times are not used: a frame's points all belong to its stamp.
 
 Frames near the end of a session (or after a dropped frame) lack some future stamps: such steps are False in
@@ -51,6 +52,9 @@ class LabelParams:
 
     sub_dl_ratio: float = 1 / 3  # world (x, y) subsampling cell = dl * ratio, before counting
     dynamic_clearance: float = 0.3  # m; dynamic points this close to static ones are dropped
+    # annotation only (simulator truth has no mislabelled points): a static point with more dynamic than static
+    # points within dynamic_clearance is taken as part of the dynamic object around it, and relabelled so
+    relabel_static_islands: bool = True
     remove_pepper: bool = True  # drop dynamic cells without a dynamic neighbour in (t, y, x)
     z_min: float = -3.0  # m in the sensor frame; points outside [z_min, z_max] are ignored
     z_max: float = 2.5  # (ceilings, overhangs above the robot's reach)
@@ -129,10 +133,12 @@ def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: i
 
 # ---- per-frame point sets ----------------------------------------------------------------------------------
 def _frame_points_world(points: np.ndarray, labels: np.ndarray, pose: np.ndarray, grid: GridConfig,
-                        params: LabelParams, where: Path) -> tuple[np.ndarray, np.ndarray]:
+                        params: LabelParams, where: Path, relabel_islands: bool = False) -> tuple[np.ndarray,
+                                                                                                np.ndarray]:
     """Labelled points of one frame -> subsampled world points (M, 3) float32 and channel index (M,) int8.
 
     Channel 0 permanent, 1 movable, 2 dynamic. Ground and uncertain points are not part of the SOGM.
+    relabel_islands: apply params.relabel_static_islands (annotation labels only).
     """
     if len(labels) != len(points):
         raise SogmError(f"{len(labels)} labels for {len(points)} points", where)
@@ -151,6 +157,19 @@ def _frame_points_world(points: np.ndarray, labels: np.ndarray, pose: np.ndarray
     _, first = np.unique(pack_keys(key), return_index=True)
     pts, channel = pts[first], channel[first]
     dyn = channel == 2
+    if relabel_islands and params.dynamic_clearance > 0 and dyn.any() and (~dyn).any():
+        # The annotation often labels a few points of a person permanent or movable (a standing person's spot
+        # was seen occupied in part of the session). The clearance below would then drop the whole person;
+        # where the static points are outnumbered by dynamic ones around them they are that person instead.
+        r, sta = params.dynamic_clearance, np.flatnonzero(~dyn)
+        n_dyn = cKDTree(pts[dyn, :2]).query_ball_point(pts[sta, :2], r, return_length=True)
+        n_sta = cKDTree(pts[sta, :2]).query_ball_point(pts[sta, :2], r, return_length=True)
+        flip = sta[n_dyn > n_sta]
+        if len(flip):
+            channel[flip] = 2
+            _, first = np.unique(pack_keys(np.column_stack([key[first][:, :2], channel])), return_index=True)
+            pts, channel = pts[first], channel[first]
+            dyn = channel == 2
     if params.dynamic_clearance > 0 and dyn.any() and (~dyn).any():
         d, _ = cKDTree(pts[~dyn, :2]).query(pts[dyn, :2], distance_upper_bound=params.dynamic_clearance)
         drop = np.zeros(len(pts), bool)
@@ -280,7 +299,8 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     for j in bar:
         frame = session.read_frame(int(j))
         world_pts[j], world_ch[j] = _frame_points_world(frame.points, source_labels(log, session_id, int(j), source),
-                                                        poses[j], grid, params, session.frame_path(int(j)))
+                                                        poses[j], grid, params, session.frame_path(int(j)),
+                                                        params.relabel_static_islands and source == "annotation")
     for i in tqdm(todo, desc=f"sogm-labels {session_id} ({source})", unit="frame", disable=not progress):
         static, dynamic, valid = frame_sogm(world_pts, world_ch, poses, stamps, i, grid, params)
         save_npz(_frame_file(log, session_id, source, i), static=static.astype(np.float16), dynamic=dynamic,
