@@ -10,7 +10,8 @@ count measures how much of a cell is covered, not the lidar density (which falls
 cell holds ~9 sub-cells -> 0.9. With annotation labels, static points outnumbered by dynamic ones within
 `dynamic_clearance` (0.3 m) are relabelled dynamic first (a person the annotation labelled in part static).
 Dynamic points within `dynamic_clearance` of static points of the same frame are dropped, and isolated dynamic
-cells (no dynamic neighbour in their 3 x 3 x 3 (t, y, x) block) are removed as pepper noise. Per-point sweep times are not used: a frame's points all belong to its stamp.
+cells (no dynamic neighbour in their 3 x 3 x 3 (t, y, x) block) are removed as pepper noise. Per-point sweep
+times are not used: a frame's points all belong to its stamp.
 
 Frames near the end of a session (or after a dropped frame) lack some future stamps: such steps are False in
 the per-frame `valid` mask (their dynamic channel is 0); the static average uses the valid steps only.
