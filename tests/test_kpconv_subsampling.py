@@ -57,12 +57,16 @@ def test_barycentres_means_and_majority_labels_match_a_per_voxel_reference(cloud
     assert got_len.sum() == len(want) == len(got_p)
     # Per batch element, the set of (barycentre, mean feature, label) rows is the same (argmax: smallest tie).
     start = 0
+    # Rows are matched by their barycentre (one voxel each), not by rounded values: rounding can split two
+    # float32 values a ulp apart.
     for b, n_out in enumerate(got_len.tolist()):
-        rows = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for e, p, f, l in want if e == b)
-        mine = sorted((tuple(np.round(p, 5)), tuple(np.round(f, 4)), int(l)) for p, f, l in
-                      zip(got_p[start:start + n_out].numpy(), got_f[start:start + n_out].numpy(),
-                          got_l[start:start + n_out].numpy()))
-        assert mine == rows
+        rows = [(p, f, int(l)) for e, p, f, l in want if e == b]
+        mine_p = got_p[start:start + n_out].numpy()
+        assert len(rows) == n_out
+        for p, f, l in rows:
+            k = int(np.argmin(np.abs(mine_p - p).max(1)))
+            assert np.allclose(mine_p[k], p, atol=1e-5)
+            assert np.allclose(got_f[start + k].numpy(), f, atol=1e-4) and int(got_l[start + k]) == l
         start += n_out
 
 

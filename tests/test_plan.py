@@ -64,7 +64,7 @@ def test_sweep_is_exactly_the_time_expanded_dijkstra_optimum():
         path = planner.plan(dyn, terminal, static, blocked=blocked)
         assert path.cost == pytest.approx(heap_dijkstra(planner, dyn, terminal, static, blocked=blocked), rel=1e-5)
         # the returned cells realise that cost
-        cell, per_m = planner.cell_costs(dyn, static, blocked)
+        cell, per_m = planner.cell_costs(dyn, static, blocked, terminal)
         moves = np.diff(path.cells, axis=0)
         lengths = np.hypot(moves[:, 0], moves[:, 1]) * 0.12
         real = sum(cell[k, r, c] + lengths[k] * per_m[r, c] for k, (r, c) in enumerate(path.cells[1:]))
@@ -78,6 +78,18 @@ def test_static_risk_is_charged_per_metre_so_corridors_are_entered():
     terminal = cost_to_go(static, (h // 2, h - 1), weight=4.0)
     path = SpatiotemporalPlanner().plan(np.zeros((41, h, h)), terminal, static)
     assert path.cells[-1, 1] - path.cells[0, 1] >= 24  # ~2 cells per 0.3 s step towards the goal, no waiting
+
+
+def test_a_goal_within_reach_is_reached_at_once_not_at_the_horizon():
+    h = 41
+    terminal = cost_to_go(np.zeros((h, h)), (h // 2, h // 2 + 8))  # ~1 m ahead, nothing in the way
+    risk = np.zeros((41, h, h), np.float32)
+    risk[:, h // 2 - 3:h // 2 + 4, h // 2 + 6:h // 2 + 11] = 0.01  # a faint forecast around the goal
+    path = SpatiotemporalPlanner().plan(risk, terminal)
+    at_goal = np.flatnonzero((path.cells == [h // 2, h // 2 + 8]).all(1))
+    # there by ~1 s and stays: a plan that waits and arrives at the horizon would make a replanning robot wait
+    # forever (it executes only the first steps of each plan)
+    assert len(at_goal) and at_goal[0] * 0.3 <= 1.2 and (at_goal == np.arange(at_goal[0], len(path.cells))).all()
 
 
 def test_footprint_max_covers_the_robot_disc():

@@ -8,12 +8,16 @@ obstacle; pass a dilated mask) and through the dynamic risk, maximised over the 
 Objective, in seconds:
     sum over steps k of   w_risk * dt * dyn_k[cell_{k+1}]                      (time spent near people)
                         + |move| * (w_motion + w_static * static[cell_{k+1}] / v_max)   (metres near walls)
+                        + w_time * dt * [terminal(cell_{k+1}) > 0]                   (time not yet at the goal)
     + terminal(cell_K) / v_max
 where dyn_k is the dynamic risk averaged over the SOGM layers in (k dt, (k+1) dt], then maximised over the robot
 disc, and terminal is the remaining static path cost in metres, e.g. sogm.plan.astar.cost_to_go with
 weight = w_static (each metre costs 1 + w_static * static risk). The static part is charged per metre in both
 terms, so driving along a corridor is always rewarded by its progress and never outweighed by its walls.
-Time itself costs nothing per step (every path spans the horizon); the terminal term rewards progress.
+Time costs only until the goal is reached (terminal 0): far from the goal every path pays it at every step and
+the terminal term rewards progress; once the goal is within reach, arriving early is cheaper. Without it every
+path that reaches the goal within the horizon cost the same, ties went to waiting first, and a robot replanning
+near its goal waited there forever.
 
 Because time only moves forward, the time-expanded graph is a DAG: A* or Dijkstra on it reduces to one exact
 forward sweep per time layer, vectorised over all cells and moves (M x H x W per layer). The tests check the
@@ -41,6 +45,7 @@ class PlannerConfig:
     robot_radius: float = 0.3  # m: a cell's risk is the max over the robot disc centred there
     w_motion: float = 0.02  # s per m moved, prefers standing still among equal options
     w_static: float = 4.0  # extra cost per metre at static risk 1 (also the weight of the terminal cost_to_go)
+    w_time: float = 1.0  # s per s spent away from the goal
     map_dt: float = 0.1  # s between risk layers
 
     def __post_init__(self):
@@ -105,10 +110,13 @@ class SpatiotemporalPlanner:
         self.dl = dl
         self.moves = move_set(self.cfg.v_max, self.cfg.dt, dl)
 
-    def cell_costs(self, dynamic: np.ndarray, static: np.ndarray | None, blocked: np.ndarray | None):
+    def cell_costs(self, dynamic: np.ndarray, static: np.ndarray | None, blocked: np.ndarray | None,
+                   terminal: np.ndarray | None = None):
         """Per-step arrival cost (K, H, W) and per-metre static cost (H, W) of the objective."""
         cfg = self.cfg
         cell = cfg.w_risk * cfg.dt * footprint_max(step_risk(dynamic, cfg), cfg.robot_radius, self.dl)
+        if terminal is not None:
+            cell = cell + cfg.w_time * cfg.dt * (np.asarray(terminal) > 0).astype(np.float32)[None]
         if blocked is not None:
             cell = cell + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
         h, w = dynamic.shape[1:]
@@ -131,7 +139,7 @@ class SpatiotemporalPlanner:
             raise SogmError(f"static risk has shape {static.shape}, expected {terminal.shape}")
         _, h, w = dynamic.shape
         sr, sc = (h // 2, w // 2) if start is None else (int(start[0]), int(start[1]))
-        cell_cost, per_m = self.cell_costs(dynamic, static, blocked)
+        cell_cost, per_m = self.cell_costs(dynamic, static, blocked, terminal)
         lengths = np.hypot(self.moves[:, 0], self.moves[:, 1]) * self.dl
         n = int(np.abs(self.moves).max())
         inf = np.float32(np.inf)
@@ -172,7 +180,7 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal:
 
     cfg = planner.cfg
     _, h, w = dynamic.shape
-    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked)
+    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal)
     cell_cost, per_m = cell_cost.tolist(), per_m.tolist()
     terminal = (np.asarray(terminal, np.float64) / cfg.v_max).tolist()
     steps = [(int(dr), int(dc), float(np.hypot(dr, dc) * planner.dl)) for dr, dc in planner.moves]
