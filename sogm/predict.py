@@ -27,6 +27,27 @@ from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
 ONEDNN_MIN_CHANNELS = 128  # 2D nets narrower than this run their convs without oneDNN
+# glibc malloc: blocks up to this size come from the heap, and up to _TRIM_BYTES of freed heap stay mapped
+_MMAP_MAX_BYTES, _TRIM_BYTES = 32 << 20, 256 << 20
+
+
+def retain_freed_memory() -> bool:
+    """Let glibc keep freed memory mapped for reuse (process-wide; True where it took effect).
+
+    Why: a prediction allocates and frees tensors of a few MB (the (M, K, H) kernel distances, the grids). By
+    default glibc maps each such block fresh and unmaps it on free, so every prediction touched ~5.5k new pages
+    (each a page fault plus zeroing); with the heap kept it is ~100. Off glibc (macOS, Windows) nothing changes."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
+    return bool(mallopt(m_trim_threshold, _TRIM_BYTES)) and bool(mallopt(m_mmap_threshold, _MMAP_MAX_BYTES))
 
 
 @contextmanager
@@ -83,10 +104,14 @@ def find_checkpoint(run: Path, which: str = "best") -> Path:
 
 
 class Predictor:
-    """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms)."""
+    """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms).
+
+    retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions."""
 
     def __init__(self, model: SOGMNet, device: torch.device | str | None = None, calibration=None,
-                 checkpoint_step: int | None = None):
+                 checkpoint_step: int | None = None, retain_memory: bool = True):
+        if retain_memory:
+            retain_freed_memory()
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         self.model = fold_batchnorm(model.to(self.device).eval())
         self.config: SOGMConfig = model.config

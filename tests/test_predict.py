@@ -91,3 +91,32 @@ def test_calibrate_fits_on_the_validation_sessions_and_the_predictor_applies_it(
     (run / "calibration.json").unlink()
     assert Predictor.from_run(run, device="cpu").calibration is None
     assert cli(["calibrate", str(run), str(log.root), "--sessions", "nope"]) == 2
+
+
+def test_retained_memory_spares_repeated_predictions_their_page_faults():
+    import subprocess
+    import sys
+
+    # a `small` network (random weights) on a 4k-point window, in a fresh interpreter each: the setting is
+    # process-wide, and the first predictions touch their pages in any case
+    code = """
+import resource, sys, torch
+from sogm.predict import Predictor
+from sogm.unet2d import SOGMNet, preset
+torch.manual_seed(0)
+cfg = preset("small")
+p = Predictor(SOGMNet(cfg), "cpu", retain_memory=sys.argv[1] == "1")
+h = cfg.grid.size
+pts = (torch.rand(4000, 3) - 0.5) * torch.tensor([14.0, 14.0, 2.0])
+feats = torch.nn.functional.one_hot(torch.randint(0, 3, (4000,)), 3).float()
+occ = torch.rand(3, h, h)
+for _ in range(2):
+    p.predict_points(pts, feats, occ)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(3):
+    p.predict_points(pts, feats, occ)
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+    faults = [int(subprocess.run([sys.executable, "-c", code, flag], capture_output=True, text=True,
+                                 check=True).stdout.split()[-1]) for flag in ("0", "1")]
+    assert faults[1] < faults[0] / 2, faults

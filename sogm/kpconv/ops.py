@@ -51,8 +51,8 @@ def squared_distances(rel: torch.Tensor, kpoints: torch.Tensor) -> torch.Tensor:
         ones = torch.ones_like(rel[..., :1])
         rel_aug = torch.cat([rel, rel.square().sum(-1, keepdim=True), ones], -1).view(m * h, 5)
         kp_aug = torch.cat([-2.0 * kpoints, torch.ones_like(kpoints[:, :1]), kpoints.square().sum(-1, keepdim=True)], 1)
-        sq = (rel_aug @ kp_aug.T).view(m, h, -1).transpose(1, 2).contiguous()  # (M, K, H)
-        return sq.clamp_min(0.0)
+        sq = (rel_aug @ kp_aug.T).view(m, h, -1).transpose(1, 2).contiguous()  # (M, K, H), a fresh copy
+        return sq.clamp_min_(0.0)  # in place: one (M, K, H) allocation fewer
     rel_sq = rel.square().sum(-1)[:, None, :]  # (M, 1, H)
     cross = torch.bmm(kpoints, rel.transpose(1, 2))
     kp_sq = kpoints.square().sum(-1)[:, :, None]
