@@ -8,7 +8,7 @@ drops the candidates too far from the box around its own queries, and every quer
 left. Each hit becomes one exact integer key (float bits of the squared distance, support index), so exactly
 equal distances are ordered by support index. The keys of each chunk of queries are ordered in a padded
 (queries, longest row) table sorted along its rows (numpy's vectorised row sort on the CPU); nearest-only
-searches (limit 1) take a segmented min instead. Chunks run on Python threads (see _parallel).
+searches (limit 1) take a segmented min instead. Chunks run on Python threads (see run_parallel).
 """
 
 from __future__ import annotations
@@ -152,7 +152,7 @@ def radius_neighbors(
         return _search(queries, supports, q_lengths, s_lengths, radius, limit, threads)
 
 
-def _parallel(fn, args: list, threads: int) -> list:
+def run_parallel(fn, args: list, threads: int) -> list:
     """[fn(*a) for a in args], on up to `threads` Python threads. Why threads over big slices and not torch's
     intra-op pool: torch (and numpy's sort) release the GIL inside each op, so slices run on separate cores
     with one join at the end, instead of a barrier in every one of the many short ops (see cpu_single_thread)."""
@@ -255,7 +255,7 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     total = int(per_query.sum())
     threads = threads if total >= _PARALLEL_MIN_PAIRS else 1  # a thread pool costs more than a small search
     budget = max(1, min(_PAIRS_PER_CHUNK, total) // max(threads, 1) + 1)
-    parts = _parallel(rows, _chunks(per_query, budget), threads)
+    parts = run_parallel(rows, _chunks(per_query, budget), threads)
     width = limit if limit is not None else max(part.shape[1] for part in parts)
     out_sorted = torch.cat([_pad_columns(part, width, n) for part in parts]) if len(parts) > 1 else \
         _pad_columns(parts[0], width, n)

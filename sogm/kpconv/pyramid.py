@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from sogm.errors import SogmError
-from sogm.kpconv.neighbors import radius_neighbors
+from sogm.kpconv.neighbors import cpu_single_thread, radius_neighbors, run_parallel
 from sogm.kpconv.subsampling import grid_subsample
 
 
@@ -76,19 +76,35 @@ def build_pyramid(
     lengths = lengths.to(points.device, torch.long)
     pyr = Pyramid()
     dl = first_dl
+    for layer in range(num_layers):  # the subsampled layers first: every search needs only them
+        pyr.points.append(points)
+        pyr.lengths.append(lengths)
+        if layer < num_layers - 1:
+            dl *= 2.0
+            points, lengths, _, _ = grid_subsample(points, lengths, dl)
+    searches, slots = [], []  # radius_neighbors arguments, and where each result goes
+    dl = first_dl
     for layer in range(num_layers):
         radius = conv_radius * dl
         limit = None if neighbor_limits is None else int(neighbor_limits[layer])
-        pyr.points.append(points)
-        pyr.lengths.append(lengths)
-        pyr.neighbors.append(radius_neighbors(points, points, lengths, lengths, radius, limit))
-        if layer == num_layers - 1:
-            break
+        fine, fine_lengths = pyr.points[layer], pyr.lengths[layer]
+        searches.append((fine, fine, fine_lengths, fine_lengths, radius, limit))
+        slots.append(pyr.neighbors)
+        if layer < num_layers - 1:
+            coarse, coarse_lengths = pyr.points[layer + 1], pyr.lengths[layer + 1]
+            searches.append((coarse, fine, coarse_lengths, fine_lengths, radius, limit))
+            slots.append(pyr.pools)
+            searches.append((fine, coarse, fine_lengths, coarse_lengths, 2.0 * radius, 1))
+            slots.append(pyr.upsamples)
         dl *= 2.0
-        coarse, coarse_lengths, _, _ = grid_subsample(points, lengths, dl)
-        pyr.pools.append(radius_neighbors(coarse, points, coarse_lengths, lengths, radius, limit))
-        pyr.upsamples.append(radius_neighbors(points, coarse, lengths, coarse_lengths, 2.0 * radius, 1))
-        points, lengths = coarse, coarse_lengths
+    # The searches are independent: on the CPU they run side by side on Python threads, one torch thread each
+    # (torch releases the GIL inside ops), where one search at a time leaves the second core waiting on the
+    # many short ops of a small cloud. In DataLoader workers torch has one thread, and this runs them in turn.
+    threads = torch.get_num_threads() if points.device.type == "cpu" else 1
+    with cpu_single_thread(points.device):
+        results = run_parallel(radius_neighbors, searches, threads)
+    for slot, result in zip(slots, results):
+        slot.append(result)
     return pyr
 
 
