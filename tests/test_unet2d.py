@@ -204,30 +204,6 @@ def test_keep_present_adds_what_moves_to_the_present():
     assert dyn[:, 4, 3].max() < 1e-3
 
 
-def test_keep_speed_keeps_a_standing_person_and_lets_a_walker_go():
-    from sogm.unet2d.propagation import MAX_FLOW, Propagation
-
-    torch.manual_seed(0)
-    plain = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True)
-    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True, keep_speed=True)
-    prop.load_state_dict(plain.state_dict(), strict=False)
-    x0 = torch.zeros(1, 7, 9, 11)
-    x0[0, 0, :, 6:] = math.atanh(1.0 / MAX_FLOW)  # the right half walks 1 cell per step, the left half stands
-    x0[0, 2] = -30.0  # nothing of the moving share moves: only the kept present counts
-    init = torch.full((1, 3, 9, 11), -8.0)
-    init[0, 2, 4, 2] = init[0, 2, 4, 8] = 4.0  # a standing person and a walker
-    with torch.no_grad():
-        assert torch.equal(prop(x0, init), plain(x0, init))  # untrained, the speed changes nothing
-        prop.keep_by_speed[:, 1] = -20.0  # learnt: a moving cell does not keep its present
-        dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-    assert (dyn[:, 4, 2] > 0.9 * torch.sigmoid(torch.tensor(4.0))).all()  # the standing person stays
-    assert (dyn[:, 4, 8] < 1e-3).all()  # the walker's old cell empties
-    prop(x0, init)[:, :, 2].sum().backward()
-    assert prop.keep_by_speed.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="keep_present"):
-        Propagation(4, steps=3, advect=True, keep_speed=True)
-
-
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()

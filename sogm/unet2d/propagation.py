@@ -45,25 +45,18 @@ class Propagation(nn.Module):
     every departure from the present cost the present: with a motion field read from 0.2 s of lidar, the loss
     traded sharp present cells for diluted, misplaced ones, and the forecast ranked people below its own
     present repeated.
-    `keep_speed=True` (keep_present only) adds to each step's keep logit a learnt line in the speed of the t = 0
-    field at the cell (a, b per step, zero at the start; the speed detached, so the field stays a motion
-    estimate): the present of a standing person should stay and a walker's should go. A head reading the state
-    alone kept ~60 % of both at 2 s, though the field it sat beside already told them apart (median speed 0.1
-    against 0.4-0.7 cells per step on held-out worlds).
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False, state_stride: int = 1, keep_present: bool = False, keep_speed: bool = False):
+                 advect: bool = False, state_stride: int = 1, keep_present: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
         if keep_present and not advect:
             raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
-        if keep_speed and not keep_present:
-            raise ValueError("keep_speed shapes the keep rate of keep_present: needs keep_present")
         self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
@@ -80,8 +73,6 @@ class Propagation(nn.Module):
             for head in self.heads:
                 nn.init.zeros_(head.weight)
                 nn.init.zeros_(head.bias)
-        # per step: keep logit += a + b * speed (cells per step)
-        self.keep_by_speed = nn.Parameter(torch.zeros(steps, 2)) if keep_speed else None
 
     def forward(self, x: torch.Tensor, init_logits: torch.Tensor | None = None) -> torch.Tensor:
         if self.advect:
@@ -97,7 +88,6 @@ class Propagation(nn.Module):
             raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
         base, cells = identity_grid(x), cell_coordinates(x)
         flow, share, x = x[:, :2], torch.sigmoid(x[:, 2:3].float() + MOVE_BIAS), x[:, 3:]
-        speed = flow_cells(flow.detach()).norm(dim=1, keepdim=True) if self.keep_by_speed is not None else None
         static = init_logits[:, :-1]
         # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
         # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
@@ -136,11 +126,7 @@ class Propagation(nn.Module):
             keep_logit = torch.cat(keep, 1)
             if stride > 1:
                 keep_logit = F.interpolate(keep_logit, size=size, mode="bilinear", align_corners=True)
-            keep_logit = keep_logit.float() + KEEP_BIAS
-            if speed is not None:
-                a, b = self.keep_by_speed[:, 0, None, None], self.keep_by_speed[:, 1, None, None]
-                keep_logit = keep_logit + a + b * speed
-            kept = prob * torch.sigmoid(keep_logit)
+            kept = prob * torch.sigmoid(keep_logit.float() + KEEP_BIAS)
             dynamic = dynamic.clamp(max=1)
             dynamic = torch.addcmul(dynamic, kept, 1 - dynamic)  # noisy-or: 1 - (1 - kept)(1 - moving)
         dynamic = torch.logit(dynamic.clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)[:, :, None]
