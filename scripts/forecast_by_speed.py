@@ -4,8 +4,8 @@
 
 For every cell that is dynamic at t = 0 in the target (simulator truth where the log has it), the target's own
 motion over the next second (sogm.unet2d.losses.flow_target) sorts it into a speed class. Per class it prints
-the speed of the run's t = 0 motion field there, the forecast at that same cell at t = 0 and 2 s, and how often
-the target still holds someone there at 2 s. A forecast that tells standing people from walkers keeps the
+the speed of the run's t = 0 motion field there, the forecast at that same cell at t = 0 and `--horizon` (2 s), and how
+often the target still holds someone there then. A forecast that tells standing people from walkers keeps the
 first and lets the others go; one that keeps both alike ranks walkers' old cells as high as standing people,
 and its AP at long horizons cannot beat the present repeated where many people stand (sogm eval's
 model_present).
@@ -19,7 +19,6 @@ import numpy as np
 import torch
 
 SPEED_CLASSES = ((0.0, 0.05), (0.05, 0.3), (0.3, 0.7), (0.7, 3.0))  # cells per 0.1 s step (1 = 1.2 m/s)
-HORIZON = 20  # steps (2 s) at which the kept present is read
 
 
 def main() -> None:
@@ -29,7 +28,8 @@ def main() -> None:
     ap.add_argument("--sessions", nargs="*", default=None)
     ap.add_argument("--checkpoint", default="last", choices=("best", "last"))
     ap.add_argument("--frames", type=int, default=40, help="evenly spaced frames of the chosen sessions")
-    ap.add_argument("--flow-steps", type=int, default=10, help="steps over which the target's motion is read")
+    ap.add_argument("--horizon", type=float, default=2.0, help="s ahead at which the kept present is read")
+    ap.add_argument("--flow-horizon", type=float, default=1.0, help="s over which the target's motion is read")
     args = ap.parse_args()
 
     from sogm.datasets.samples import collate_sogm
@@ -43,6 +43,10 @@ def main() -> None:
     picks = np.unique(np.linspace(0, len(dataset) - 1, min(args.frames, len(dataset))).round().astype(int))
     if not predictor.config.net2d.advect:
         raise SystemExit("this run's propagation has no motion field (net2d.advect is off)")
+    grid = method.grid
+    step = min(grid.n_future, max(1, round(args.horizon / grid.dt)))
+    flow_steps = min(grid.n_future, max(1, round(args.flow_horizon / grid.dt)))
+    later = f"{step * grid.dt:g} s"
     rows = []
     for start in range(0, len(picks), 4):
         samples = [dataset[int(i)] for i in picks[start:start + 4]]
@@ -54,13 +58,16 @@ def main() -> None:
             speed = flow_cells(state[:, :2]).norm(dim=1)
             dynamic = torch.sigmoid(predictor.model.propagate(state, init))[:, :, -1]
         target = batch["sogm"][:, :, -1]
-        true_flow, mask = flow_target(target, batch["future_valid"], args.flow_steps, 8)
+        true_flow, mask = flow_target(target, batch["future_valid"], flow_steps, 8)
         rows.append(torch.stack([true_flow.norm(dim=1)[mask], speed[mask], dynamic[:, 0][mask],
-                                 dynamic[:, HORIZON][mask], target[:, HORIZON][mask].float()], 1))
+                                 dynamic[:, step][mask], target[:, step][mask].float()], 1))
     r = torch.cat(rows)
+    if len(r) == 0:
+        raise SystemExit(f"no cell is dynamic at t = 0 with a valid future {flow_steps * grid.dt:g} s later in "
+                         f"the {len(picks)} frames picked (short sessions? lower --flow-horizon)")
     print(f"{args.run} ({args.checkpoint}) on {args.log}: {len(picks)} frames, {len(r)} dynamic cells at t = 0")
-    print("| true speed (cells/step) | cells | field speed median | p at t = 0 | p at 2 s | kept (2 s / 0) "
-          "| target still there at 2 s |")
+    print(f"| true speed (cells/step) | cells | field speed median | p at t = 0 | p at {later} | kept ({later} / 0) "
+          f"| target still there at {later} |")
     print("|---|---|---|---|---|---|---|")
     for lo, hi in SPEED_CLASSES:
         s = (r[:, 0] >= lo) & (r[:, 0] < hi)

@@ -120,3 +120,30 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
     faults = [int(subprocess.run([sys.executable, "-c", code, flag], capture_output=True, text=True,
                                  check=True).stdout.split()[-1]) for flag in ("0", "1")]
     assert faults[1] < faults[0] / 2, faults
+
+
+def test_forecast_by_speed_tabulates_what_the_forecast_keeps_per_speed_class(trained, tmp_path, capsys, monkeypatch):
+    import dataclasses
+    import json
+    import runpy
+    import sys
+    from pathlib import Path
+
+    log, _ = trained
+    cfg = tiny_config()
+    cfg = dataclasses.replace(cfg, net2d=dataclasses.replace(cfg.net2d, advect=True, keep_present=True),
+                              grid=dataclasses.replace(cfg.grid, radius=5.0))  # the synthetic people within reach
+    (tmp_path / "advect.json").write_text(json.dumps(cfg.to_dict()))
+    assert cli(["train", str(log.root), "--config", str(tmp_path / "advect.json"), "--out", str(tmp_path / "run"),
+                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
+    script = Path(__file__).parents[1] / "scripts" / "forecast_by_speed.py"
+    monkeypatch.setattr(sys, "argv", [str(script), str(tmp_path / "run"), str(log.root), "--frames", "12",
+                                     "--horizon", "0.3", "--flow-horizon", "0.3"])  # 8-frame sessions
+    capsys.readouterr()
+    runpy.run_path(str(script), run_name="__main__")
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| 0") or line.startswith("| 0.")]
+    assert "dynamic cells at t = 0" in out and rows, out
+    for row in rows:  # cells, field speed, p at t = 0 and 2 s, kept ratio, target still there: all numbers
+        values = [float(v) for v in row.strip("|").split("|")[1:]]
+        assert values[0] >= 1 and 0 <= values[2] <= 1 and 0 <= values[3] <= 1 and 0 <= values[5] <= 1
