@@ -177,9 +177,11 @@ def small_config() -> SOGMConfig:
                           keep_present=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
-        # the flow loss: through the splatting the BCE only corrects a field that is already within a cell
+        # the flow loss: through the splatting the BCE only corrects a field that is already within a cell. Weight 3:
+        # the field starts at rest (zero head), so the U-Net learns motion features only as fast as this term pulls;
+        # at 1 the field stayed at rest for ~2000 steps (runH) or the whole 55 min (runK); at 3 it learnt by ~1600
         loss=LossConfig(w_prop=1.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0), prop_mask=False,
-                        w_flow=1.0),
+                        w_flow=3.0),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
         # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.
