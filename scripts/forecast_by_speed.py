@@ -39,10 +39,10 @@ def main() -> None:
 
     method = ModelMethod(args.run, checkpoint=args.checkpoint)
     predictor, b = method.predictor, method.predictor.config.backbone
-    dataset, _, _ = held_out_dataset([args.log], args.sessions, method.grid, b.first_dl)
-    picks = np.unique(np.linspace(0, len(dataset) - 1, min(args.frames, len(dataset))).round().astype(int))
     if not predictor.config.net2d.advect:
         raise SystemExit("this run's propagation has no motion field (net2d.advect is off)")
+    dataset, _, _ = held_out_dataset([args.log], args.sessions, method.grid, b.first_dl)
+    picks = np.unique(np.linspace(0, len(dataset) - 1, min(args.frames, len(dataset))).round().astype(int))
     grid = method.grid
     step = min(grid.n_future, max(1, round(args.horizon / grid.dt)))
     flow_steps = min(grid.n_future, max(1, round(args.flow_horizon / grid.dt)))

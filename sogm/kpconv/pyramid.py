@@ -100,8 +100,9 @@ def build_pyramid(
     # The searches are independent: on the CPU they run side by side on Python threads, one torch thread each
     # (torch releases the GIL inside ops), where one search at a time leaves the second core waiting on the
     # many short ops of a small cloud. In DataLoader workers torch has one thread, and this runs them in turn.
-    threads = torch.get_num_threads() if points.device.type == "cpu" else 1
-    with cpu_single_thread(points.device):
+    device = pyr.points[0].device
+    threads = torch.get_num_threads() if device.type == "cpu" else 1
+    with cpu_single_thread(device):
         results = run_parallel(radius_neighbors, searches, threads)
     for slot, result in zip(slots, results):
         slot.append(result)

@@ -100,7 +100,7 @@ class Propagation(nn.Module):
         if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
             x = F.avg_pool2d(x, stride, ceil_mode=True)
             coarse_base = identity_grid(x)
-        moving, keep = [], []  # per step: what moved (its mass), and with keep_present the keep logits
+        dynamic = []
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
             # before the field moves: each cell's mass goes where its own field says
@@ -113,23 +113,17 @@ class Propagation(nn.Module):
                 x = advect(x, coarse_base, F.avg_pool2d(cells_per_step, stride, ceil_mode=True) / stride)
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
-            if self.keep_present:  # the keep rate feeds nothing back: all steps' at once after the loop
-                keep.append(change[:, 3:4])
-                change = change[:, :3]
             if stride > 1:
                 change = F.interpolate(change, size=size, mode="bilinear", align_corners=True)
             flow = flow + change[:, :2]
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
-            moving.append(mass if self.keep_present else mass.sum(1, keepdim=True))
-        dynamic = torch.cat(moving, 1)  # (B, steps, H, W)
-        if self.keep_present:
-            keep_logit = torch.cat(keep, 1)
-            if stride > 1:
-                keep_logit = F.interpolate(keep_logit, size=size, mode="bilinear", align_corners=True)
-            kept = prob * torch.sigmoid(keep_logit.float() + KEEP_BIAS)
-            dynamic = dynamic.clamp(max=1)
-            dynamic = torch.addcmul(dynamic, kept, 1 - dynamic)  # noisy-or: 1 - (1 - kept)(1 - moving)
-        dynamic = torch.logit(dynamic.clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)[:, :, None]
+            if self.keep_present:
+                kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
+                moving = mass.clamp(max=1)
+                dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
+            else:
+                dynamic.append(mass.sum(1, keepdim=True))
+        dynamic = torch.logit(torch.stack(dynamic, 1).clamp(PROB_EPS, 1 - PROB_EPS)).to(static.dtype)
         return torch.cat([static[:, None].expand(-1, self.steps, -1, -1, -1), dynamic], 2)
 
 
