@@ -63,3 +63,33 @@ def test_floor_plane_refuses_clouds_without_a_floor():
     assert floor_plane(rng.uniform(-5, 5, (100, 3))) is None  # too few points
     wall = np.column_stack([np.full(5000, 3.0), rng.uniform(-3, 3, 5000), rng.uniform(-1, 2, 5000)])
     assert floor_plane(wall) is None  # a vertical plane is no floor
+
+
+def test_alignment_finds_a_run_that_starts_beside_the_map_path():
+    """A run that starts 2.5 m beside every place the mapping session went, turned, is still put where it
+    belongs: candidate places cover the neighbourhood of the path, not only the path itself (which failed here)."""
+    from sogm.annotate.align import align_to_map
+
+    rng = np.random.default_rng(1)
+    segments = [((0, 0), (30, 0)), ((30, 0), (30, 16)), ((30, 16), (0, 16)), ((0, 16), (0, 0))]  # a 30 x 16 m hall
+    for _ in range(14):  # with wall stubs and furniture scattered in it
+        c, a, length = rng.uniform([2, 2], [28, 14]), rng.uniform(0, np.pi), rng.uniform(0.5, 3)
+        segments.append((c, c + length * np.array([np.cos(a), np.sin(a)])))
+    walls = []
+    for p0, p1 in segments:
+        p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+        t = rng.uniform(0, 1, int(400 * np.linalg.norm(p1 - p0)))
+        walls.append(np.c_[p0 + t[:, None] * (p1 - p0), rng.uniform(0, 2, len(t))])
+    world = np.concatenate(walls)
+    world += rng.normal(0, 0.01, world.shape)
+    path = np.c_[np.linspace(5, 25, 40), np.full(40, 8.0), np.full(40, 0.6)]  # the map session's trajectory
+    start = np.array([rng.uniform(8, 22), 10.5, 0.6])
+    yaw = rng.uniform(0, 2 * np.pi)
+    T_true = np.eye(4)  # the run's odometry frame (its start at the origin) -> world
+    T_true[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T_true[:3, 3] = start
+    seen = world[np.linalg.norm(world[:, :2] - start[:2], axis=1) < 5]
+    source = (seen - T_true[:3, 3]) @ T_true[:3, :3]
+    T, fitness = align_to_map(source, np.zeros(3), world, path)
+    err = np.linalg.norm(source @ T[:3, :3].T + T[:3, 3] - seen, axis=1)
+    assert fitness > 0.9 and np.percentile(err, 95) < 0.05

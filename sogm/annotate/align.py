@@ -1,8 +1,10 @@
 """Align a run session's odometry frame to the mapping session's world frame (Open3D ICP).
 
 ICP needs a start near the answer, so candidates come from a coarse search: yaw every 15 deg about
-the run's start, placed at the run's own start and at every metre of the map trajectory (a run is
-assumed to start where the mapping session went: a dock, a door); each is scored by the share of
+the run's start, placed at the run's own start and on a 1 m grid within `reach` (3 m) of the map trajectory (a
+run is assumed to start near where the mapping session went: a dock, a door, a corridor it crossed; a run that
+started 2 m beside the map's path, with only the path's own points as places, found no candidate within ICP's
+reach and was labelled 45 % dynamic); each is scored by the share of
 probe points with a map point nearby. Candidates are scored and refined on vertical structure only (floors and ceilings fit
 at any yaw and would swamp the score); the winner is finished by ICP on all points, which also
 settles height, roll and pitch.
@@ -36,9 +38,22 @@ def _rz(yaw: float) -> np.ndarray:
     return T
 
 
+def _places_near(positions: np.ndarray, spacing: float, reach: float) -> np.ndarray:
+    """(P, 3) one place per `spacing` grid cell within `reach` of the positions (K, 3), at their height."""
+    r = int(np.ceil(reach / spacing))
+    g = np.arange(-r, r + 1) * spacing
+    disk = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    disk = disk[np.hypot(disk[:, 0], disk[:, 1]) <= reach + 1e-9]
+    around = positions[:, None, :].repeat(len(disk), 1)
+    around[..., :2] += disk[None]
+    around = around.reshape(-1, 3)
+    keep = np.unique(np.floor(around[:, :2] / spacing).astype(np.int64), axis=0, return_index=True)[1]
+    return around[np.sort(keep)]
+
+
 def align_to_map(source: np.ndarray, source_start: np.ndarray, target: np.ndarray, target_positions: np.ndarray,
                  voxel: float = 0.2, yaw_step_deg: float = 15.0, n_refine: int = 4,
-                 spacing: float = 1.0) -> tuple[np.ndarray, float]:
+                 spacing: float = 1.0, reach: float = 3.0) -> tuple[np.ndarray, float]:
     """Transform T (4, 4) mapping source (odometry frame) points (N, 3) onto target (world) points (M, 3).
 
     `source_start` (3,) is the run's first sensor position, `target_positions` (K, 3) the map trajectory.
@@ -55,9 +70,7 @@ def align_to_map(source: np.ndarray, source_start: np.ndarray, target: np.ndarra
     tree = cKDTree(t_pts)
     rng = np.random.default_rng(0)
     probe = s_pts[rng.choice(len(s_pts), min(len(s_pts), 400), replace=False)]
-    pos = target_positions[:, :3]
-    keep = np.unique(np.floor(pos / spacing).astype(np.int64), axis=0, return_index=True)[1]
-    places = np.vstack([source_start[None], pos[np.sort(keep)]])
+    places = np.vstack([source_start[None], _places_near(target_positions[:, :3], spacing, reach)])
     yaws = np.radians(np.arange(0, 360, yaw_step_deg))
     cands = np.tile(np.eye(4), (1 + len(places) * len(yaws), 1, 1))
     for k, yaw in enumerate(yaws):
