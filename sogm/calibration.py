@@ -117,7 +117,7 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
         if not info_path.exists():
             raise SogmError("run has no run.json; pass LOG... and --sessions", run)
         info = json.loads(info_path.read_text())
-        logs = logs or info["logs"]
+        logs = logs or info.get("val_logs") or info["logs"]
         sessions = sessions or info["val_sessions"]
         if not sessions:
             raise SogmError("the run has no validation sessions; pass --sessions", run)

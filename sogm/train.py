@@ -337,11 +337,15 @@ class MetricsLog:
 def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = None, *, val_sessions=None,
           source: str = "annotation", seed: int = 0, resume: bool = False, device: str | None = None,
           max_minutes: float | None = None, max_steps: int | None = None, workers: int = 0,
-          progress: bool = True, epochs: int | None = None, val_target: str = "auto") -> dict:
+          progress: bool = True, epochs: int | None = None, val_target: str = "auto",
+          val_logs: list[str | Path] | None = None) -> dict:
     """Train (or resume) a run in `out`; returns a summary dict. See the module docstring.
 
     val_target: labels of the validation SOGMs, which pick best.pt: "auto" takes simulator truth where every
-    validation session has it (as `sogm eval` does), else `source`."""
+    validation session has it (as `sogm eval` does), else `source`.
+    val_logs: validate on these logs (val_sessions of them, default all) and train on every session of `logs`.
+    A world never trained on picks a best.pt that generalises; a held-out session of a training world shares
+    its walls and furniture with the training sessions, and rewards fitting them."""
     from sogm.datasets.samples import SOGMDataset
 
     run = Path(out)
@@ -355,6 +359,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         if info_path.exists():  # continue with the run's own seed, labels and split, whatever the command line says
             info = json.loads(info_path.read_text())
             seed, source, val_sessions = info["seed"], info["source"], info["val_sessions"]
+            val_logs = info.get("val_logs")
             val_target = info.get("val_target", source)  # runs from before the option validated on their source
     elif config is None:
         config = preset("small")
@@ -366,8 +371,21 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         raise SogmError("run already has checkpoints; pass --resume to continue it or choose a new --out", run)
     t = config.train
     log_objs = [Log(p) for p in logs]
-    train_ids, val_ids = split_sessions(log_objs, val_sessions)
-    val_target = validation_target(log_objs, val_ids, source, val_target)
+    if val_logs:
+        val_objs = [Log(p) for p in val_logs]
+        shared = sorted({str(v.root.resolve()) for v in val_objs} & {str(v.root.resolve()) for v in log_objs})
+        if shared:
+            raise SogmError(f"validation log(s) {shared} are also training logs", run)
+        train_ids, _ = split_sessions(log_objs, [])
+        have = sorted({sid for v in val_objs for sid in v.session_ids()})
+        val_ids = list(val_sessions or have)
+        if not val_ids or set(val_ids) - set(have):
+            raise SogmError(f"validation sessions {val_ids} not all in the validation logs (have: {have})",
+                            val_objs[0].root)
+    else:
+        val_objs, val_logs = log_objs, logs
+        train_ids, val_ids = split_sessions(log_objs, val_sessions)
+    val_target = validation_target(val_objs, val_ids, source, val_target)
 
     # the model's initial weights depend on the seed only (DDP also broadcasts rank 0's)
     torch.manual_seed(seed)
@@ -378,7 +396,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     if d.enabled and not d.main:
         dist.barrier()  # rank 0 builds the SOGM label caches first, so processes never race on them
     train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
-    val_ds = (SOGMDataset(logs, augment=False, sessions=val_ids, target_source=val_target, **data_kw)
+    val_ds = (SOGMDataset(val_logs, augment=False, sessions=val_ids, target_source=val_target, **data_kw)
               if val_ids else None)
     if d.enabled and d.main:
         dist.barrier()
@@ -388,6 +406,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         write_json(config_path, config.to_dict())
         write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
                                       "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
+                                      "val_logs": ([str(Path(p).resolve()) for p in val_logs]
+                                                   if val_objs is not log_objs else None),
                                       "val_target": val_target,
                                       "world_size": d.world_size})
     collate = make_collate(config)
@@ -552,7 +572,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
     p.add_argument("--max-steps", type=int, help="stop (with a checkpoint) after this many steps in total")
     p.add_argument("--val-sessions", help="comma-separated session ids held out for validation "
-                                          "(default: the last session of the last log)")
+                                          "(default: the last session of the last log; with --val-logs, all)")
+    p.add_argument("--val-logs", nargs="+", metavar="LOG",
+                   help="validate on these logs (worlds never trained on) and train on every session of LOGS")
     p.add_argument("--source", default="annotation", choices=("annotation", "gt"), help="which labels to learn")
     p.add_argument("--val-target", default="auto", choices=("auto", "annotation", "gt"),
                    help="labels of the validation SOGMs that choose best.pt (auto: simulator truth where the "
@@ -580,8 +602,8 @@ def config_from_args(args) -> SOGMConfig:
 def run(args) -> int:
     config = None if args.resume else config_from_args(args)
     val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
-    train(args.logs, args.out, config, val_sessions=val, source=args.source, seed=args.seed, resume=args.resume,
-          device=args.device, max_minutes=args.max_minutes, max_steps=args.max_steps, workers=args.workers,
+    train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source, seed=args.seed,
+          resume=args.resume, device=args.device, max_minutes=args.max_minutes, max_steps=args.max_steps, workers=args.workers,
           progress=not args.no_progress, epochs=args.epochs, val_target=args.val_target)
     return 0
 

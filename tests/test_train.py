@@ -124,6 +124,22 @@ def test_resume_continues_exactly(log, tmp_path):
     assert json.loads((run / "run.json").read_text())["val_target"] == "gt"
 
 
+def test_a_validation_world_of_its_own_trains_on_every_session_of_the_training_logs(log, tmp_path):
+    """--val-logs: best.pt is picked on a world never trained on, and a resume keeps that split."""
+    other = make_log(tmp_path / "world2", sessions=2, frames=8, seed=1)
+    cfg = tiny_config(epochs=1)
+    with pytest.raises(SogmError, match="also training"):
+        train([log.root], tmp_path / "x", cfg, source="gt", val_logs=[log.root], progress=False)
+    train([log.root], tmp_path / "r", cfg, source="gt", seed=3, val_logs=[other.root], progress=False, max_steps=1)
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert info["train_sessions"] == sorted(log.session_ids())  # nothing of the training world held out
+    assert info["val_sessions"] == sorted(other.session_ids()) and info["val_logs"] == [str(other.root.resolve())]
+    summary = train([log.root], tmp_path / "r", source="gt", resume=True, progress=False)
+    assert summary["stopped"] == "finished"
+    val = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert any("val/total" in x for x in val)
+
+
 def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
     from types import SimpleNamespace
 
