@@ -1,9 +1,11 @@
 """Benchmark sogm.kpconv: neighbour search vs scipy cKDTree, subsampling vs Open3D, pyramid build, and the
 default 5-level KP-FCNN forward / forward+backward on a synthetic indoor lidar scan (~40k points at layer 0).
 
-    .venv/bin/python benchmarks/kpconv.py [--threads 2] [--device cpu|cuda] [--repeats 5]
+    .venv/bin/python benchmarks/kpconv.py [--threads 2] [--device cpu|cuda] [--repeats 5] [--default-malloc]
 
 Every figure is the best of --repeats runs (the machine may be shared); ratios compare runs of the same call.
+The process keeps freed memory mapped (sogm.allocator.retain_freed_memory), as `sogm train` and the Predictor
+do; --default-malloc measures under glibc's defaults instead (both sides of every ratio run under the same).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from sogm.allocator import retain_freed_memory
 from sogm.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data, radius_neighbors
 
 FIRST_DL, CONV_RADIUS, NUM_LAYERS = 0.12, 2.5, 5
@@ -90,10 +93,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--skip-network", action="store_true")
     parser.add_argument("--precision", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--default-malloc", action="store_true", help="glibc's default settings (no retain)")
     args = parser.parse_args()
+    retained = not args.default_malloc and retain_freed_memory()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"device={device} threads={args.threads} torch={torch.__version__}")
+    print(f"device={device} threads={args.threads} torch={torch.__version__} freed memory retained={retained}")
 
     raw = indoor_scan()
     raw_t = torch.from_numpy(raw)

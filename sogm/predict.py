@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sogm.allocator import retain_freed_memory
 from sogm.errors import SogmError
 from sogm.unet2d.config import SOGMConfig
 from sogm.unet2d.network import SOGMNet
@@ -27,29 +28,6 @@ from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
 ONEDNN_MIN_CHANNELS = 128  # 2D nets narrower than this run their convs without oneDNN
-# glibc malloc: blocks up to this size come from the heap, and up to _TRIM_BYTES of freed heap stay mapped
-_MMAP_MAX_BYTES, _TRIM_BYTES = 32 << 20, 256 << 20
-
-
-def retain_freed_memory() -> bool:
-    """Let glibc keep freed memory mapped for reuse (process-wide; True where it took effect).
-
-    Why: a prediction allocates and frees tensors of a few MB (the (M, K, H) kernel distances, the grids). By
-    default glibc maps each such block fresh and unmaps it on free, so every prediction touched ~5.5k new pages
-    (each a page fault plus zeroing); with the heap kept it is ~100. Off glibc (macOS, Windows) nothing changes."""
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's malloc.h
-    return bool(mallopt(m_trim_threshold, _TRIM_BYTES)) and bool(mallopt(m_mmap_threshold, _MMAP_MAX_BYTES))
-
-
 @contextmanager
 def _onednn(enabled: bool):
     """oneDNN convolutions on or off within (torch.backends.mkldnn.flags also resets TF32 and warns about it)."""

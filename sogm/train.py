@@ -31,6 +31,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 from tqdm import tqdm
 
+from sogm.allocator import retain_freed_memory
 from sogm.datasets.log import Log
 from sogm.errors import SogmError
 from sogm.io import atomic_path, write_json, write_text
@@ -350,6 +351,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
 
     run = Path(out)
     d, dev = setup_distributed(device)
+    retain_freed_memory()  # pyramids (in forked workers too) and steps reuse their memory instead of faulting it in
     config_path = run / "config.json"
     if resume:
         if not config_path.exists():

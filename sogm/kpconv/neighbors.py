@@ -80,6 +80,14 @@ def argsort_keys(keys: torch.Tensor, stable: bool = False) -> torch.Tensor:
     return torch.from_numpy(order.astype(np.int64, copy=False))
 
 
+def flat_nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Indices (long) of the True entries of a 1-D bool tensor. On the CPU through numpy's flatnonzero, ~5x faster
+    than torch.nonzero on millions of candidate pairs (and the pair tests' largest single cost after the gathers)."""
+    if mask.device.type != "cpu":
+        return torch.nonzero(mask).squeeze(1)
+    return torch.from_numpy(np.flatnonzero(mask.numpy()).astype(np.int64, copy=False))
+
+
 def batch_index(lengths: torch.Tensor, device: torch.device | None = None) -> torch.Tensor:
     """(N,) long: the batch element of every stacked point, from lengths (B,)."""
     lengths = lengths.to(device if device is not None else lengths.device, torch.long)
@@ -245,7 +253,7 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
         for axis in range(3):  # per-axis 1-D gathers: a (T, 3) gather and a sum over dim 1 are several times slower
             diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis, q0:q1].index_select(0, row))
             d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
-        inside = torch.nonzero(d2 < r2).squeeze(1)
+        inside = flat_nonzero(d2 < r2)
         # one exact integer key per hit: (float bits of the squared distance, original support index); non-negative
         # float32 bits are monotone in the value, so sorting keys sorts by distance, then by index on exact ties
         key = (d2.index_select(0, inside).float().view(torch.int32).long() << 32) | pair_s.index_select(0, inside)
@@ -279,8 +287,8 @@ def _near_query_boxes(cand, cand_len, s_xyz, q_xyz, qcell_inverse, radius: float
         x = s_xyz[axis].index_select(0, cand)
         gap = torch.maximum(box_lo.index_select(0, cand_cell) - x, x - box_hi.index_select(0, cand_cell)).clamp_(min=0)
         gap2 = gap.square_() if gap2 is None else gap2.addcmul_(gap, gap)
-    near = gap2 < radius * radius
-    return cand[near], torch.bincount(cand_cell[near], minlength=n_cells)
+    near = flat_nonzero(gap2 < radius * radius)
+    return cand.index_select(0, near), torch.bincount(cand_cell.index_select(0, near), minlength=n_cells)
 
 
 def _no_hit(n: int) -> int:
@@ -328,7 +336,7 @@ def _ordered_rows_by_one_sort(row, key, count, width: int, n: int) -> torch.Tens
     order = order.index_select(0, argsort_keys(row.index_select(0, order), stable=True))
     row, key = row.index_select(0, order), key.index_select(0, order)
     rank = torch.arange(len(row), device=key.device) - (torch.cumsum(count, 0) - count).index_select(0, row)
-    kept = torch.nonzero(rank < width).squeeze(1)
+    kept = flat_nonzero(rank < width)
     out = torch.full((len(count) * width,), n, dtype=torch.long, device=key.device)
     out.index_copy_(0, row.index_select(0, kept) * width + rank.index_select(0, kept),
                     key.index_select(0, kept) & 0xFFFFFFFF)

@@ -19,7 +19,7 @@ from torch import nn
 
 from sogm.errors import SogmError
 from sogm.kpconv.kernel_dispositions import kernel_points
-from sogm.kpconv.neighbors import argsort_keys
+from sogm.kpconv.neighbors import argsort_keys, flat_nonzero
 
 INFLUENCES = ("linear", "gaussian")
 _FAR = 1e6  # where the shadow support sits: outside every kernel point's reach
@@ -98,7 +98,7 @@ def sparse_linear_influence(q_pts, s_pts, neighbors, kpoints, kp_extent):
     m, h = neighbors.shape
     k = kpoints.shape[0]
     sq = squared_distances(relative_positions(q_pts, s_pts, neighbors), kpoints)  # (M, K, H)
-    flat = torch.nonzero(sq.view(-1) < kp_extent * kp_extent).squeeze(1)
+    flat = flat_nonzero(sq.view(-1) < kp_extent * kp_extent)
     val = 1.0 - sq.view(-1).index_select(0, flat).sqrt_().div_(kp_extent)
     row = flat // h  # m * K + k, already sorted
     col = neighbors.reshape(-1).index_select(0, (row // k) * h + (flat - row * h))
