@@ -204,28 +204,6 @@ def test_keep_present_adds_what_moves_to_the_present():
     assert dyn[:, 4, 3].max() < 1e-3
 
 
-def test_movers_leave_empties_the_present_of_what_moves():
-    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, Propagation
-
-    with pytest.raises(ValueError, match="keep_present"):
-        Propagation(4, steps=3, advect=True, movers_leave=True)
-    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True, movers_leave=True)
-    x0 = torch.zeros(1, 7, 9, 11)
-    x0[0, 0] = math.atanh(2.0 / MAX_FLOW)  # 2 cells per step to the right
-    init = torch.full((1, 3, 9, 11), -8.0)
-    init[0, 2, 4, 3] = 4.0  # a person, p0 = sigmoid(4)
-    p0, keep = torch.sigmoid(torch.tensor(4.0)), torch.sigmoid(torch.tensor(KEEP_BIAS))
-    for move_logit, still in ((30.0, 0.0), (-30.0, 1.0)):  # everything moves / nothing moves
-        x0[0, 2] = move_logit
-        with torch.no_grad():
-            dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-        assert torch.allclose(dyn[:, 4, 3], p0 * keep * still, atol=1e-3)  # the walker's old cell empties
-    x0[0, 2] = 30.0
-    with torch.no_grad():
-        dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-    assert dyn[0, 4, 5] > 0.5 * p0  # while what moved arrives where the field says
-
-
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()

@@ -45,26 +45,19 @@ class Propagation(nn.Module):
     every departure from the present cost the present: with a motion field read from 0.2 s of lidar, the loss
     traded sharp present cells for diluted, misplaced ones, and the forecast ranked people below its own
     present repeated.
-    `movers_leave=True` (keep_present only) keeps the present times (1 - share) as well: what moves leaves its
-    cell. Without it the keep rate reads only the coarse propagated state, which barely tells a standing person
-    from a walker, and the forecast kept ~60 % of every person's present cell at 2 s, walkers' old cells included;
-    the share is read at t = 0 from the same full-resolution features as the field.
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False, state_stride: int = 1, keep_present: bool = False, movers_leave: bool = False):
+                 advect: bool = False, state_stride: int = 1, keep_present: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
         if keep_present and not advect:
             raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
-        if movers_leave and not keep_present:
-            raise ValueError("movers_leave changes what keep_present keeps: needs keep_present")
         self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
-        self.movers_leave = movers_leave
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
         make = lambda: resnet_stack(channels, channels, blocks, ratio=ratio, bn_momentum=bn_momentum,  # noqa: E731
@@ -103,7 +96,6 @@ class Propagation(nn.Module):
         # somewhere can only cost the share that trusted it, so the present is the default. With keep_present
         # only the moving share is mass; the present stays whole beside it.
         mass = share * prob if self.keep_present else torch.cat([share * prob, (1 - share) * prob], 1)
-        present = prob * (1 - share) if self.movers_leave else prob
         stride, size = self.state_stride, x.shape[-2:]
         if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
             x = F.avg_pool2d(x, stride, ceil_mode=True)
@@ -126,7 +118,7 @@ class Propagation(nn.Module):
             flow = flow + change[:, :2]
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
-                kept = present * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
+                kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
                 moving = mass.clamp(max=1)
                 dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
