@@ -345,8 +345,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     val_target: labels of the validation SOGMs, which pick best.pt: "auto" takes simulator truth where every
     validation session has it (as `sogm eval` does), else `source`.
     val_logs: validate on these logs (val_sessions of them, default all) and train on every session of `logs`.
-    A world never trained on picks a best.pt that generalises; a held-out session of a training world shares
-    its walls and furniture with the training sessions, and rewards fitting them."""
+    A world never trained on judges checkpoints as other unseen worlds will; a held-out session of a training
+    world shares its walls and furniture with the training sessions, and rewards fitting them."""
     from sogm.datasets.samples import SOGMDataset
 
     run = Path(out)
