@@ -117,9 +117,11 @@ for _ in range(3):
     p.predict_points(pts, feats, occ)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
 """
-    faults = [int(subprocess.run([sys.executable, "-c", code, flag], capture_output=True, text=True,
-                                 check=True).stdout.split()[-1]) for flag in ("0", "1")]
-    assert faults[1] < faults[0] / 2, faults
+    faults = int(subprocess.run([sys.executable, "-c", code, "1"], capture_output=True, text=True,
+                                check=True).stdout.split()[-1])
+    # per prediction: 120-600 with the heap kept; ~5-8k with glibc's defaults (but as few as ~250 when its
+    # adaptive mmap threshold happens to settle high, so the two are not compared)
+    assert faults / 3 < 1500, faults
 
 
 def test_forecast_by_speed_tabulates_what_the_forecast_keeps_per_speed_class(trained, tmp_path, capsys, monkeypatch):
