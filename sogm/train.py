@@ -373,7 +373,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         raise SogmError("run already has checkpoints; pass --resume to continue it or choose a new --out", run)
     t = config.train
     log_objs = [Log(p) for p in logs]
-    if val_logs:
+    separate_val = bool(val_logs)  # a validation world of its own
+    if separate_val:
         val_objs = [Log(p) for p in val_logs]
         shared = sorted({str(v.root.resolve()) for v in val_objs} & {str(v.root.resolve()) for v in log_objs})
         if shared:
@@ -409,7 +410,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": source,
                                       "seed": seed, "train_sessions": train_ids, "val_sessions": val_ids,
                                       "val_logs": ([str(Path(p).resolve()) for p in val_logs]
-                                                   if val_objs is not log_objs else None),
+                                                   if separate_val else None),
                                       "val_target": val_target,
                                       "world_size": d.world_size})
     collate = make_collate(config)
@@ -604,9 +605,10 @@ def config_from_args(args) -> SOGMConfig:
 def run(args) -> int:
     config = None if args.resume else config_from_args(args)
     val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
-    train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source, seed=args.seed,
-          resume=args.resume, device=args.device, max_minutes=args.max_minutes, max_steps=args.max_steps, workers=args.workers,
-          progress=not args.no_progress, epochs=args.epochs, val_target=args.val_target)
+    train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source,
+          seed=args.seed, resume=args.resume, device=args.device, max_minutes=args.max_minutes,
+          max_steps=args.max_steps, workers=args.workers, progress=not args.no_progress, epochs=args.epochs,
+          val_target=args.val_target)
     return 0
 
 
