@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The simulated data behind the issue-5 and issue-6 figures in benchmarks/RESULTS.md (from the session of
-# 2026-12-17 on): 14 training worlds and 2 held-out ones. ~15 min on 2 cores.
-#     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D}
+# 2026-12-17 on): 14 training worlds and 4 held-out ones. ~20 min on 2 cores.
+#     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D,E,F}
 set -euo pipefail
 dir=${1:?usage: make_data.sh DIR}
 sogm=${SOGM:-$(dirname "$0")/../.venv/bin/sogm}
@@ -24,3 +24,6 @@ done
 # held out: worlds (seeds) never trained on; evaluated against simulator truth
 make_log "$dir/heldout/logC2" 12 2 100 MEDIUM gt
 make_log "$dir/heldout/logD" 13 3 100 HIGH gt
+# added in the session of 2026-12-17 (second): more held-out frames, at the two other crowd levels
+make_log "$dir/heldout/logE" 14 3 150 LOW gt
+make_log "$dir/heldout/logF" 15 3 150 MEDIUM gt

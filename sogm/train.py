@@ -1,7 +1,8 @@
 """`sogm train`: train a SOGM network on annotated (or simulator-truth) logs.
 
     sogm train LOG... --preset small --out RUN [--epochs E --steps-per-epoch S --max-minutes M ...]
-    torchrun --nproc_per_node 2 -m sogm.train LOG... --out RUN      (DistributedDataParallel, gloo on CPU)
+    sogm train LOG... --out RUN --processes 2                        (DistributedDataParallel on this machine)
+    torchrun --nproc_per_node 2 -m sogm.train LOG... --out RUN      (the same, or across nodes; gloo on CPU)
 
 A run directory holds config.json, checkpoints/{last,best}.pt, metrics.jsonl and tb/ (TensorBoard).
 Training is deterministic for a seed, and `--resume` continues exactly where the last checkpoint stopped:
@@ -585,7 +586,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
-    p.add_argument("--workers", type=int, default=0, help="data loader worker processes")
+    p.add_argument("--workers", type=int, default=0, help="data loader worker processes (per training process)")
+    p.add_argument("--processes", type=int, default=1,
+                   help="DistributedDataParallel processes on this machine, sharing its CPU threads (each with "
+                        "its own batch, so the effective batch grows); 2 on a 2-core CPU trains ~1.6x the "
+                        "samples per second of 1 (benchmarks/RESULTS.md)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -603,6 +608,8 @@ def config_from_args(args) -> SOGMConfig:
 
 
 def run(args) -> int:
+    if args.processes > 1 and "WORLD_SIZE" not in os.environ:
+        return run_local_processes(args)
     config = None if args.resume else config_from_args(args)
     val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
     train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source,
@@ -610,6 +617,39 @@ def run(args) -> int:
           max_steps=args.max_steps, workers=args.workers, progress=not args.no_progress, epochs=args.epochs,
           val_target=args.val_target)
     return 0
+
+
+def run_local_processes(args) -> int:
+    """`--processes N`: what torchrun --standalone --nproc_per_node N does, without torchrun. Each process gets
+    an equal share of the intra-op threads: the small network's ops are too small to keep several threads busy,
+    so on a CPU several one-thread processes beat one many-thread process."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    if args.processes < 1:
+        raise SogmError(f"--processes must be >= 1, got {args.processes}")
+    with socket.socket() as s:  # a free port for the process group's rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    threads = max(1, torch.get_num_threads() // args.processes)
+    try:
+        mp.start_processes(_local_process, args=(args, port, threads), nprocs=args.processes, start_method="spawn")
+    except mp.ProcessExitedException as e:
+        raise SogmError(f"training process {e.error_index} stopped with exit code {e.exit_code} (its message is "
+                        f"above)", Path(args.out)) from None
+    return 0
+
+
+def _local_process(rank: int, args, port: int, threads: int) -> None:
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(args.processes),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(threads)
+    try:
+        run(args)
+    except SogmError as e:
+        print(f"sogm train (process {rank}): {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 def main(argv: list[str] | None = None) -> int:
