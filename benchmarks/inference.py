@@ -12,7 +12,6 @@ paper <= 30 ms on one GPU.
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import tempfile
 import time
@@ -22,7 +21,7 @@ import torch
 
 from sogm.datasets.simulator import simulate
 from sogm.kpconv import neighbor_limits_from_data
-from sogm.predict import PROPAGATION_THREADS, STAGES, Predictor, merge_frames
+from sogm.predict import STAGES, Predictor, merge_frames
 from sogm.unet2d import SOGMConfig, SOGMNet, preset
 
 TARGETS_MS = {("small", "cpu"): 100.0, ("paper", "cuda"): 30.0}
@@ -47,23 +46,18 @@ def calibrated(cfg: SOGMConfig, windows) -> SOGMConfig:
     return cfg.replace(backbone={"neighbor_limits": tuple(limits)})
 
 
-def bench(cfg, device: str, frames, poses, repeat: int, variants: dict) -> dict:
-    """Median latency per variant (name -> Predictor propagation_threads), the variants' runs interleaved so
-    that a noisy machine slows them alike."""
+def bench(cfg, device: str, frames, poses, repeat: int) -> dict:
     torch.manual_seed(0)
-    net = SOGMNet(cfg)
-    predictors = {name: Predictor(copy.deepcopy(net), device, propagation_threads=n) for name, n in variants.items()}
-    for p in predictors.values():
-        for _ in range(2):  # warm-up: allocator, kernel selection
-            p.predict_frames(frames, poses)
-    runs = {name: [] for name in variants}
+    predictor = Predictor(SOGMNet(cfg), device)
+    for _ in range(2):  # warm-up: allocator, kernel selection
+        predictor.predict_frames(frames, poses)
+    runs = []
     for _ in range(repeat):
-        for name, p in predictors.items():
-            c0 = time.process_time()
-            p.predict_frames(frames, poses)
-            # CPU time of the process (all threads): steadier than wall time on a shared machine
-            runs[name].append({**p.last_latency, "cpu": 1000 * (time.process_time() - c0)})
-    return {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for name, rs in runs.items()}
+        c0 = time.process_time()
+        predictor.predict_frames(frames, poses)
+        # CPU time of the process (all threads): steadier than wall time on a shared machine
+        runs.append({**predictor.last_latency, "cpu": 1000 * (time.process_time() - c0)})
+    return {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
 
 
 def main() -> None:
@@ -93,16 +87,12 @@ def main() -> None:
             n_pts = len(merge_frames(frames, poses, cfg.grid, cfg.backbone.first_dl)[0])
             repeat = args.repeat if (name == "small" or device == "cuda") else max(1, args.repeat // 5)
             t0 = time.perf_counter()
-            # on the CPU, beside the Predictor's default (propagation on one thread): everything on all threads
-            variants = {"": PROPAGATION_THREADS, " (propagation on all threads)": None} if device == "cpu" \
-                else {"": None}
-            for label, ms in bench(cfg, device, frames, poses, repeat, variants).items():
-                if not label:
-                    results[(name, device)] = ms
-                target = TARGETS_MS.get((name, device))
-                tail = f"{target:>7.0f}ms{ms['total'] / target:>7.2f}" if target else f"{'-':>9}{'-':>7}"
-                print(f"{name:<7}{device:<7}{n_pts:>8}" + "".join(f"{ms[s]:>10.1f} ms" for s in (*STAGES, "total"))
-                      + f"{ms['cpu']:>8.1f} ms" + tail + f"   ({repeat} runs, {time.perf_counter() - t0:.0f} s){label}")
+            ms = bench(cfg, device, frames, poses, repeat)
+            results[(name, device)] = ms
+            target = TARGETS_MS.get((name, device))
+            tail = f"{target:>7.0f}ms{ms['total'] / target:>7.2f}" if target else f"{'-':>9}{'-':>7}"
+            print(f"{name:<7}{device:<7}{n_pts:>8}" + "".join(f"{ms[s]:>10.1f} ms" for s in (*STAGES, "total"))
+                  + f"{ms['cpu']:>8.1f} ms" + tail + f"   ({repeat} runs, {time.perf_counter() - t0:.0f} s)")
     for device in devices:
         if ("small", device) in results and ("paper", device) in results:
             r = results[("paper", device)]["total"] / results[("small", device)]["total"]

@@ -28,11 +28,6 @@ from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
 ONEDNN_MIN_CHANNELS = 128  # 2D nets narrower than this run their convs without oneDNN
-# The propagation is ~3000 ops on (1, <=19, 95, 95) tensors: too small to split, so more threads only add handoffs
-# (benchmarks/RESULTS.md: 1 thread was faster than 2 on the 2-core VM)
-PROPAGATION_THREADS = 1
-
-
 @contextmanager
 def _onednn(enabled: bool):
     """oneDNN convolutions on or off within (torch.backends.mkldnn.flags also resets TF32 and warns about it)."""
@@ -58,19 +53,6 @@ class _Clock:
         now = time.perf_counter()
         self.ms[name] = self.ms.get(name, 0.0) + 1000 * (now - self.t)
         self.t = now
-
-
-@contextmanager
-def _threads(n: int | None):
-    """At most n intra-op CPU threads within (None: unchanged)."""
-    before = torch.get_num_threads()
-    if n is not None and n < before:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        if torch.get_num_threads() != before:
-            torch.set_num_threads(before)
 
 
 def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None):
@@ -102,12 +84,10 @@ def find_checkpoint(run: Path, which: str = "best") -> Path:
 class Predictor:
     """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms).
 
-    retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions.
-    propagation_threads: CPU threads of the propagation stage (None: torch's setting, as the other stages)."""
+    retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions."""
 
     def __init__(self, model: SOGMNet, device: torch.device | str | None = None, calibration=None,
-                 checkpoint_step: int | None = None, retain_memory: bool = True,
-                 propagation_threads: int | None = PROPAGATION_THREADS):
+                 checkpoint_step: int | None = None, retain_memory: bool = True):
         if retain_memory:
             retain_freed_memory()
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
@@ -115,7 +95,6 @@ class Predictor:
         self.config: SOGMConfig = model.config
         self.calibration = calibration  # sogm.calibration.Calibration for the risk maps, or None
         self.checkpoint_step = checkpoint_step
-        self.propagation_threads = propagation_threads
         self.last_latency: dict[str, float] = {}
 
     @classmethod
@@ -155,8 +134,7 @@ class Predictor:
         with _onednn(max(self.config.net2d.channels) >= ONEDNN_MIN_CHANNELS):
             state, init_logits, _ = self.model.decode2d(point_features, pyramid, occupancy.to(self.device))
             clock.lap("2d")
-            with _threads(self.propagation_threads if self.device.type == "cpu" else None):
-                probs = torch.sigmoid(self.model.propagate(state, init_logits))
+            probs = torch.sigmoid(self.model.propagate(state, init_logits))
         clock.lap("propagation")
         return probs
 

@@ -608,6 +608,8 @@ def config_from_args(args) -> SOGMConfig:
 
 
 def run(args) -> int:
+    if args.processes < 1:
+        raise SogmError(f"--processes must be >= 1, got {args.processes}")
     if args.processes > 1 and "WORLD_SIZE" not in os.environ:
         return run_local_processes(args)
     config = None if args.resume else config_from_args(args)
@@ -627,8 +629,6 @@ def run_local_processes(args) -> int:
 
     import torch.multiprocessing as mp
 
-    if args.processes < 1:
-        raise SogmError(f"--processes must be >= 1, got {args.processes}")
     with socket.socket() as s:  # a free port for the process group's rendezvous
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

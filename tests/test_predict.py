@@ -55,23 +55,6 @@ def test_predict_frames_matches_batch_path(trained):
     assert torch.allclose(from_batch[0], probs, atol=1e-5)
 
 
-def test_single_thread_propagation_predicts_the_same_and_restores_the_thread_count(trained):
-    log, run = trained
-    session = log.session("s01")
-    frames, poses = [session.read_frame(i) for i in (3, 4, 5)], session.gt_poses()[3:6]
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        one = Predictor.from_run(run, device="cpu")
-        assert one.propagation_threads == 1  # the default: the stage is too fine-grained to split
-        every = Predictor.from_run(run, device="cpu")
-        every.propagation_threads = None
-        assert torch.allclose(one.predict_frames(frames, poses), every.predict_frames(frames, poses), atol=1e-6)
-        assert torch.get_num_threads() == 2  # the caller's setting is back for everything else
-    finally:
-        torch.set_num_threads(threads)
-
-
 def test_predict_cli(trained, tmp_path, capsys):
     log, run = trained
     out = tmp_path / "pred.npz"
