@@ -204,32 +204,6 @@ def test_keep_present_adds_what_moves_to_the_present():
     assert dyn[:, 4, 3].max() < 1e-3
 
 
-def test_keep_fade_lets_the_present_of_whoever_moves_fade_where_they_stand():
-    from sogm.unet2d.propagation import FADE_BIAS, KEEP_BIAS, Propagation
-
-    prop = Propagation(4, steps=20, blocks=1, advect=True, norm="none", keep_present=True, keep_fade=True)
-    x0 = torch.zeros(1, 8, 9, 11)
-    x0[0, 2] = -30.0  # nothing moves: what is left is the kept present alone
-    x0[0, 3, :, 6:] = 2.0 - FADE_BIAS  # the right half fades at softplus(2) per step, the left at softplus(-5)
-    init = torch.full((1, 3, 9, 11), -8.0)
-    init[0, 2, 4, 3] = init[0, 2, 4, 8] = 4.0  # two people, one in each half
-    p0, keep = torch.sigmoid(torch.tensor(4.0)), torch.sigmoid(torch.tensor(KEEP_BIAS))
-    with torch.no_grad():
-        dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-    slow = torch.exp(-torch.arange(1, 21) * torch.nn.functional.softplus(torch.tensor(FADE_BIAS)))
-    assert torch.allclose(dyn[:, 4, 3], p0 * keep * slow, atol=1e-4)  # an untrained fade keeps most of it
-    assert dyn[-1, 4, 3] > 0.8 * dyn[0, 4, 3]
-    assert dyn[0, 4, 8] < 0.15 * p0 and dyn[-1, 4, 8] < 1e-4  # a fast fade lets the present go within a step
-    with pytest.raises(ValueError, match="keep_present"):
-        Propagation(4, steps=3, advect=True, keep_fade=True)
-    # the rate is read at t = 0 by the flow head, and the future's loss reaches it
-    torch.manual_seed(0)
-    net = SOGMNet(tiny_config(advect=True, keep_present=True, keep_fade=True), backbone=PointMLP())
-    feats, pyr = random_batch()
-    net(feats, pyr).sogm[:, 1:, -1].sum().backward()
-    assert net.flow_head.weight.shape[0] == 4 and net.flow_head.weight.grad[3].abs().sum() > 0
-
-
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()

@@ -48,7 +48,6 @@ class Net2DConfig:
     advect: bool = False  # propagation moves and spreads the t = 0 prediction along a learnt flow (.propagation)
     prop_stride: int = 1  # with advect: the propagated state lives on a grid this many times coarser (latency)
     keep_present: bool = False  # with advect: the present is kept (learnt rate) and what moves adds to it (noisy-or)
-    keep_fade: bool = False  # with keep_present: the kept present fades at a rate read at t = 0 where it is
     # also feed the U-Net each input frame's point count per cell (log1p): motion at the grid's resolution even
     # when the 3D points are subsampled coarser than the grid
     occupancy_input: bool = False
@@ -161,9 +160,6 @@ def small_config() -> SOGMConfig:
       (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
     - keep_present: the present is kept (a learnt rate) and what moves adds to it, so a poor motion field read
       from 0.2 s of lidar cannot trade sharp present cells for diluted, misplaced ones (mass conservation did);
-    - keep_fade: the kept present fades at a rate read at t = 0 where it is, so walkers' old cells can go while
-      standing people's stay (a shared keep rate kept both alike; dropping it won where most people walk and
-      lost where many stand);
     - prop_stride 2: the propagated state (what steers turns and spread) on a 2x coarser grid, for latency;
     - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
       that ranked people no higher than empty floor);
@@ -178,7 +174,7 @@ def small_config() -> SOGMConfig:
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
                           shared_propagation=True, norm="none", occupancy_input=True, advect=True, prop_stride=2,
-                          keep_present=True, keep_fade=True),
+                          keep_present=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
         # the flow loss: through the splatting the BCE only corrects a field that is already within a cell. Weight 3:

@@ -56,15 +56,13 @@ class SOGMNet(nn.Module):
         self.to_state = conv_bn(c0, n2.prop_channels, 1, bn_momentum=n2.bn_momentum, norm=n2.norm)
         # what the propagation moves by (advect): a motion field (2, no activation, starts at rest) and the share
         # of each cell's probability that moves (1; starts at sigmoid(MOVE_BIAS), most of it stays)
-        # and with keep_fade the rate at which the kept present fades (1)
-        self.flow_head = nn.Conv2d(c0, 4 if n2.keep_fade else 3, 1) if n2.advect else None
+        self.flow_head = nn.Conv2d(c0, 3, 1) if n2.advect else None
         if self.flow_head is not None:
             nn.init.zeros_(self.flow_head.weight)
             nn.init.zeros_(self.flow_head.bias)
         self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
                                        n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm,
-                                       n2.norm, n2.advect, n2.prop_stride, n2.keep_present,
-                                       n2.keep_fade)
+                                       n2.norm, n2.advect, n2.prop_stride, n2.keep_present)
 
     # The three stages are separate so that inference can time them one by one.
     def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:

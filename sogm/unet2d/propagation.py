@@ -12,7 +12,6 @@ MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s 
 MOVE_BIAS = -2.0  # an untrained share of probability that moves: sigmoid(-2) ~ 12 %
 SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
 KEEP_BIAS = 3.0  # with keep_present, an untrained share of the present kept per step: sigmoid(3) ~ 95 %
-FADE_BIAS = -5.0  # with keep_fade, an untrained fade rate per step: softplus(-5) ~ 0.7 %, so 76 % is left at 4 s
 PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
 
@@ -46,29 +45,19 @@ class Propagation(nn.Module):
     every departure from the present cost the present: with a motion field read from 0.2 s of lidar, the loss
     traded sharp present cells for diluted, misplaced ones, and the forecast ranked people below its own
     present repeated.
-    `keep_fade=True` (keep_present only) adds a 4th channel in front of x0, read at t = 0: a per-cell rate at
-    which the kept present fades, kept_t *= exp(-t softplus(rate)). Whether someone stands or walks is read
-    where they are at t = 0; the per-step keep rate reads the advected state, which at a walker's old cells
-    has come from behind them, and it barely told the two apart (runO kept 55 % of walkers' present at 2 s and
-    75 % of standing people's, where the truth keeps 1-3 % and 31 %; dropping the present doubled its 1 s AP
-    where nearly everyone walks and cut it where many stand).
-    forward(x0 (B, C (+3, +4 with keep_fade), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
+    forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False, state_stride: int = 1, keep_present: bool = False,
-                 keep_fade: bool = False):
+                 advect: bool = False, state_stride: int = 1, keep_present: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
         if keep_present and not advect:
             raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
-        if keep_fade and not keep_present:
-            raise ValueError("keep_fade fades the kept present: needs keep_present")
         self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
-        self.keep_fade = keep_fade
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
         make = lambda: resnet_stack(channels, channels, blocks, ratio=ratio, bn_momentum=bn_momentum,  # noqa: E731
@@ -99,9 +88,6 @@ class Propagation(nn.Module):
             raise ValueError("an advecting propagation moves the initial prediction: pass init_logits")
         base, cells = identity_grid(x), cell_coordinates(x)
         flow, share, x = x[:, :2], torch.sigmoid(x[:, 2:3].float() + MOVE_BIAS), x[:, 3:]
-        fade = None
-        if self.keep_fade:
-            fade, x = F.softplus(x[:, :1].float() + FADE_BIAS), x[:, 1:]
         static = init_logits[:, :-1]
         # detached: the t = 0 head answers for the present alone. Else the future's loss, which can only raise a
         # future cell by raising what moves there, inflates the whole present map (median p 0.09 at t = 0)
@@ -133,8 +119,6 @@ class Propagation(nn.Module):
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
                 kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
-                if fade is not None:
-                    kept = kept * torch.exp(-(t + 1) * fade)
                 moving = mass.clamp(max=1)
                 dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
