@@ -48,6 +48,15 @@ class Stages:
         print(f"[demo] {name}: done in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
+def training_processes() -> int:
+    """2 on a CPU with 2 threads or more, else 1: the `small` network's ops are too small to keep two threads
+    busy, so two one-thread processes train 1.6x the samples per second of one two-thread process
+    (benchmarks/training.py); a GPU trains in one."""
+    import torch
+
+    return 2 if not torch.cuda.is_available() and torch.get_num_threads() >= 2 else 1
+
+
 def run(args) -> int:
     if args.fast:
         args.sessions, args.frames = min(args.sessions, 3), min(args.frames, 40)
@@ -82,7 +91,7 @@ def run(args) -> int:
     def train():
         resume = ["--resume"] if (run_dir / "config.json").exists() else []
         sogm("train", log_dir, "--preset", "small", "--out", run_dir, "--max-minutes", args.train_minutes,
-             "--val-sessions", held_out(), "--seed", args.seed, *resume)
+             "--val-sessions", held_out(), "--seed", args.seed, "--processes", training_processes(), *resume)
 
     def evaluate():
         sogm("eval", run_dir, log_dir, "--sessions", held_out(), "--json", report / "metrics.json",
