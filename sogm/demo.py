@@ -48,12 +48,16 @@ class Stages:
         print(f"[demo] {name}: done in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
-def training_processes() -> int:
+def training_processes(run_dir: Path) -> int:
     """2 on a CPU with 2 threads or more, else 1: the `small` network's ops are too small to keep two threads
     busy, so two one-thread processes train 1.6x the samples per second of one two-thread process
-    (benchmarks/training.py); a GPU trains in one."""
+    (benchmarks/training.py); a GPU trains in one. A run being resumed keeps the count it started with (an
+    exact resume needs it)."""
     import torch
 
+    started = run_dir / "run.json"
+    if started.exists():
+        return int(json.loads(started.read_text()).get("world_size", 1))
     return 2 if not torch.cuda.is_available() and torch.get_num_threads() >= 2 else 1
 
 
@@ -91,7 +95,7 @@ def run(args) -> int:
     def train():
         resume = ["--resume"] if (run_dir / "config.json").exists() else []
         sogm("train", log_dir, "--preset", "small", "--out", run_dir, "--max-minutes", args.train_minutes,
-             "--val-sessions", held_out(), "--seed", args.seed, "--processes", training_processes(), *resume)
+             "--val-sessions", held_out(), "--seed", args.seed, "--processes", training_processes(run_dir), *resume)
 
     def evaluate():
         sogm("eval", run_dir, log_dir, "--sessions", held_out(), "--json", report / "metrics.json",
