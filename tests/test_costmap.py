@@ -112,7 +112,7 @@ def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
     assert main(["costmap", "--sogm", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2")]) == 2
 
 
-def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, monkeypatch):
+def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, monkeypatch, capsys):
     import sys
     import types
 
@@ -149,4 +149,10 @@ def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, mon
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])
     c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000000.npz")
     assert c.stamp == pytest.approx(100.3) and np.allclose(c.robot_pose, [0.3, 0, 0])
+    seen.clear()
     assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2
+    assert "needs 2 earlier frames" in capsys.readouterr().err and not seen  # refused before the run is loaded
+    # the log instead of one of its sessions: the path is named, nothing is loaded or written
+    assert main(["costmap", "myrun", str(tmp_path / "log"), "--out", str(tmp_path / "o3")]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "log") in err and "no frames/" in err and not seen and not (tmp_path / "o3").exists()

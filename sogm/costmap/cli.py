@@ -57,14 +57,17 @@ def _load_sogms(path: Path):
     poses = np.zeros((n, 3)) if poses is None else np.asarray(poses, float).reshape(n, 3)
     if len(stamps) != n:
         raise SogmError(f"'stamps' has {len(stamps)} entries for {n} SOGMs", path)
-    for i in range(n):
-        yield sogm[i], float(stamps[i]), poses[i]
+    return ((sogm[i], float(stamps[i]), poses[i]) for i in range(n))
 
 
 def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
+    """Checks the run, the session and the indices first (a mistake fails before any work), then -> a generator
+    of (sogm, stamp, pose)."""
     from sogm.datasets.log import Session
     from sogm.predict import Predictor
 
+    if not (Path(frames_dir) / "frames").is_dir():
+        raise SogmError("not a session directory (no frames/; give <log>/sessions/<id>)", frames_dir)
     session = Session(Path(frames_dir))
     which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
     if which == "log":
@@ -82,10 +85,13 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
         if not k - 1 <= i < len(session):
             raise SogmError(f"index {i} needs {k - 1} earlier frames and must be < {len(session)}", session.root)
     predictor = Predictor.from_run(run)
-    for i in indices:
-        window = list(range(i - k + 1, i + 1))
-        sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
-        yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+
+    def predictions():
+        for i in indices:
+            window = list(range(i - k + 1, i + 1))
+            sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
+            yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+    return predictions()
 
 
 def run(args: argparse.Namespace) -> int:
