@@ -66,9 +66,8 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
     from sogm.datasets.log import Session
     from sogm.predict import Predictor
 
-    if not (Path(frames_dir) / "frames").is_dir():
-        raise SogmError("not a session directory (no frames/; give <log>/sessions/<id>)", frames_dir)
     session = Session(Path(frames_dir))
+    session.stamps  # noqa: B018  reads frames/: a path that is no session fails here, named
     which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
     if which == "log":
         poses = session.poses()
