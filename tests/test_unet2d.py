@@ -204,6 +204,30 @@ def test_keep_present_adds_what_moves_to_the_present():
     assert dyn[:, 4, 3].max() < 1e-3
 
 
+def test_keep_by_speed_fades_a_walkers_present_and_keeps_a_standing_one():
+    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, SPEED_FADE_INIT, Propagation
+
+    with pytest.raises(ValueError, match="keep_present"):
+        Propagation(4, steps=3, advect=True, keep_by_speed=True)
+    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True, keep_by_speed=True)
+    x0 = torch.zeros(1, 7, 9, 11)
+    x0[0, 0, :, :6] = math.atanh(2.0 / MAX_FLOW)  # the left half walks, 2 cells per step to the right
+    x0[0, 2] = -30.0  # nothing moves, so only the kept present is left
+    init = torch.full((1, 3, 9, 11), -8.0)
+    init[0, 2, 4, 2] = init[0, 2, 4, 8] = 4.0  # a walker and someone standing, p0 = sigmoid(4)
+    p0, keep = torch.sigmoid(torch.tensor(4.0)), torch.sigmoid(torch.tensor(KEEP_BIAS))
+    x0.requires_grad_(True)
+    dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
+    for step in range(1, 4):
+        assert torch.isclose(dyn[step - 1, 4, 8], p0 * keep, atol=1e-4)  # standing: kept as without the fade
+        walker = p0 * keep * math.exp(-SPEED_FADE_INIT * 2.0 * step)
+        assert torch.isclose(dyn[step - 1, 4, 2], walker, atol=1e-4)
+    # the rate is learnt: a loss that wants the walker's old cell empty raises it, and leaves the field alone
+    torch.nn.functional.binary_cross_entropy(dyn[:, 4, 2], torch.zeros(3)).backward()
+    assert prop.speed_fade.grad < 0
+    assert x0.grad[0, :2].abs().max() < 1e-9
+
+
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()

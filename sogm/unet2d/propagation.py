@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -12,6 +14,9 @@ MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s 
 MOVE_BIAS = -2.0  # an untrained share of probability that moves: sigmoid(-2) ~ 12 %
 SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
 KEEP_BIAS = 3.0  # with keep_present, an untrained share of the present kept per step: sigmoid(3) ~ 95 %
+# with keep_by_speed, the untrained fade per step and cell per step of speed: a walker at 0.5 cells per step
+# (0.6 m/s) keeps exp(-0.1 x 0.5 x 20) ~ 37 % more of its present at 2 s than someone standing
+SPEED_FADE_INIT = 0.1
 PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
 
@@ -45,19 +50,32 @@ class Propagation(nn.Module):
     every departure from the present cost the present: with a motion field read from 0.2 s of lidar, the loss
     traded sharp present cells for diluted, misplaced ones, and the forecast ranked people below its own
     present repeated.
+    `keep_by_speed=True` (keep_present only) fades the kept present with the speed the field reads at t = 0,
+    kept_t *= exp(-lambda t |v0|), with one learnt lambda > 0 and v0 detached (the fade must not bend the field).
+    The per-step keep rate reads the advected state, which at a walker's old cells has come from behind them,
+    and barely told walkers from standing people (runQ kept 48 % of walkers' present at 2 s and 62 % of
+    standing people's; the truth keeps 1 % and 31 %), while the field itself tells them apart (0.66 against
+    0.06 cells per step). A present that moves at v cells per step is gone from its cells after about its
+    width / v steps, whatever the world, so the fade is tied to the field instead of learnt per place.
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
 
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
-                 advect: bool = False, state_stride: int = 1, keep_present: bool = False):
+                 advect: bool = False, state_stride: int = 1, keep_present: bool = False,
+                 keep_by_speed: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
         if keep_present and not advect:
             raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
+        if keep_by_speed and not keep_present:
+            raise ValueError("keep_by_speed fades the kept present: needs keep_present")
         self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
+        # lambda = softplus(raw), so it stays > 0
+        self.speed_fade = (nn.Parameter(torch.tensor(math.log(math.expm1(SPEED_FADE_INIT)))) if keep_by_speed
+                           else None)
         per_step_norm = per_step_norm and norm == "batch"  # only BatchNorm keeps statistics worth separating
         self.shared = shared and not per_step_norm  # one module reused; else one module per step
         make = lambda: resnet_stack(channels, channels, blocks, ratio=ratio, bn_momentum=bn_momentum,  # noqa: E731
@@ -100,6 +118,9 @@ class Propagation(nn.Module):
         if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
             x = F.avg_pool2d(x, stride, ceil_mode=True)
             coarse_base = identity_grid(x)
+        fade = None
+        if self.speed_fade is not None:  # per step, from the speed at t = 0
+            fade = F.softplus(self.speed_fade) * flow_cells(flow.detach()).norm(dim=1, keepdim=True)
         dynamic = []
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
@@ -119,6 +140,8 @@ class Propagation(nn.Module):
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
                 kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
+                if fade is not None:
+                    kept = kept * torch.exp(-(t + 1) * fade)
                 moving = mass.clamp(max=1)
                 dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
