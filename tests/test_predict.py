@@ -146,6 +146,8 @@ def test_forecast_by_speed_tabulates_what_the_forecast_keeps_per_speed_class(tra
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| 0") or line.startswith("| 0.")]
     assert "dynamic cells at t = 0" in out and rows, out
-    for row in rows:  # cells, field speed, p at t = 0 and 2 s, kept ratio, target still there: all numbers
+    for row in rows:  # cells, true and field speed, p at t = 0 and 2 s, kept ratio, target still there: numbers
+        lo, hi = (float(v) for v in row.strip("|").split("|")[0].split("-"))
         values = [float(v) for v in row.strip("|").split("|")[1:]]
-        assert values[0] >= 1 and 0 <= values[2] <= 1 and 0 <= values[3] <= 1 and 0 <= values[5] <= 1
+        assert values[0] >= 1 and lo <= values[1] < hi  # the true median lies in its own class
+        assert 0 <= values[3] <= 1 and 0 <= values[4] <= 1 and 0 <= values[6] <= 1

@@ -161,6 +161,8 @@ def small_config() -> SOGMConfig:
       (sogm.unet2d.propagation), so an untrained propagation repeats t = 0 and what is learnt is motion;
     - keep_present: the present is kept (a learnt rate) and what moves adds to it, so a poor motion field read
       from 0.2 s of lidar cannot trade sharp present cells for diluted, misplaced ones (mass conservation did);
+    - keep_by_speed: the kept present fades with the speed the motion field reads at t = 0, so walkers' old
+      cells are let go and standing people kept (mean dynamic AP up on 7 of 8 held-out world x seed pairs);
     - prop_stride 2: the propagated state (what steers turns and spread) on a 2x coarser grid, for latency;
     - prop_mask off: every pixel of the future steps is scored (the original's mask left the future at a floor
       that ranked people no higher than empty floor);
@@ -175,7 +177,7 @@ def small_config() -> SOGMConfig:
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
                           shared_propagation=True, norm="none", occupancy_input=True, advect=True, prop_stride=2,
-                          keep_present=True),
+                          keep_present=True, keep_by_speed=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
         # the flow loss: through the splatting the BCE only corrects a field that is already within a cell. Weight 3:

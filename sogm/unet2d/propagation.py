@@ -118,9 +118,9 @@ class Propagation(nn.Module):
         if stride > 1:  # the state steers smooth quantities (turns, spread), so it may live on a coarser grid
             x = F.avg_pool2d(x, stride, ceil_mode=True)
             coarse_base = identity_grid(x)
-        fade = None
-        if self.speed_fade is not None:  # per step, from the speed at t = 0
-            fade = F.softplus(self.speed_fade) * flow_cells(flow.detach()).norm(dim=1, keepdim=True)
+        present = prob  # with keep_by_speed it fades by exp(-lambda |v0|) per step, from the speed at t = 0
+        if self.speed_fade is not None:
+            fade = torch.exp(-F.softplus(self.speed_fade) * flow_cells(flow.detach()).norm(dim=1, keepdim=True))
         dynamic = []
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
@@ -139,9 +139,9 @@ class Propagation(nn.Module):
             flow = flow + change[:, :2]
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
-                kept = prob * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
-                if fade is not None:
-                    kept = kept * torch.exp(-(t + 1) * fade)
+                if self.speed_fade is not None:
+                    present = present * fade
+                kept = present * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
                 moving = mass.clamp(max=1)
                 dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
