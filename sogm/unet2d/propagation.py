@@ -14,8 +14,8 @@ MAX_FLOW = 3.0  # cells per step an advected state may move (3 x 0.12 m / 0.1 s 
 MOVE_BIAS = -2.0  # an untrained share of probability that moves: sigmoid(-2) ~ 12 %
 SPREAD_BIAS = -3.0  # an untrained spread rate: sigmoid(-3) ~ 5 % of the 3 x 3 mean mixed in per step
 KEEP_BIAS = 3.0  # with keep_present, an untrained share of the present kept per step: sigmoid(3) ~ 95 %
-# with keep_by_speed, the untrained fade per step and cell per step of speed: a walker at 0.5 cells per step
-# (0.6 m/s) keeps exp(-0.1 x 0.5 x 20) ~ 37 % more of its present at 2 s than someone standing
+# with keep_by_speed, the untrained fade per step and cell per step of speed: at 2 s a walker at 0.5 cells per
+# step (0.6 m/s) keeps exp(-0.1 x 0.5 x 20) ~ 37 % as much of its present as someone standing (trained: ~0.07)
 SPEED_FADE_INIT = 0.1
 PROB_EPS = 1e-5  # probabilities are clamped to [eps, 1 - eps] to be returned as logits
 
