@@ -66,16 +66,16 @@ def main() -> None:
         raise SystemExit(f"no cell is dynamic at t = 0 with a valid future {flow_steps * grid.dt:g} s later in "
                          f"the {len(picks)} frames picked (short sessions? lower --flow-horizon)")
     print(f"{args.run} ({args.checkpoint}) on {args.log}: {len(picks)} frames, {len(r)} dynamic cells at t = 0")
-    print(f"| true speed (cells/step) | cells | true speed median | field speed median | p at t = 0 | p at {later} | kept ({later} / 0) "
-          f"| target still there at {later} |")
+    print(f"| true speed (cells/step) | cells | true speed median | field speed median | p at t = 0 | p at {later} "
+          f"| kept ({later} / 0) | target still there at {later} |")
     print("|---|---|---|---|---|---|---|---|")
     for lo, hi in SPEED_CLASSES:
         s = (r[:, 0] >= lo) & (r[:, 0] < hi)
         if not s.any():
             continue
         c = r[s]
-        print(f"| {lo}-{hi} | {len(c)} | {c[:, 0].median():.2f} | {c[:, 1].median():.2f} | {c[:, 2].mean():.3f} | {c[:, 3].mean():.3f} "
-              f"| {c[:, 3].mean() / c[:, 2].mean():.2f} | {c[:, 4].mean():.2f} |")
+        print(f"| {lo}-{hi} | {len(c)} | {c[:, 0].median():.2f} | {c[:, 1].median():.2f} | {c[:, 2].mean():.3f} "
+              f"| {c[:, 3].mean():.3f} | {c[:, 3].mean() / c[:, 2].mean():.2f} | {c[:, 4].mean():.2f} |")
 
 
 if __name__ == "__main__":
