@@ -3,7 +3,7 @@
     .venv/bin/python scripts/forecast_by_speed.py RUN LOG [--sessions ID ...] [--checkpoint last] [--frames 40]
 
 For every cell that is dynamic at t = 0 in the target (simulator truth where the log has it), the target's own
-motion over the next second (sogm.unet2d.losses.flow_target) sorts it into a speed class. Per class it prints
+motion over the next second (sogm.unet2d.losses.flow_target, refined) sorts it into a speed class. Per class it prints
 the speed of the run's t = 0 motion field there, the forecast at that same cell at t = 0 and `--horizon` (2 s), and how
 often the target still holds someone there then. A forecast that tells standing people from walkers keeps the
 first and lets the others go; one that keeps both alike ranks walkers' old cells as high as standing people,
@@ -58,7 +58,7 @@ def main() -> None:
             speed = flow_cells(state[:, :2]).norm(dim=1)
             dynamic = torch.sigmoid(predictor.model.propagate(state, init))[:, :, -1]
         target = batch["sogm"][:, :, -1]
-        true_flow, mask = flow_target(target, batch["future_valid"], flow_steps, 8)
+        true_flow, mask = flow_target(target, batch["future_valid"], flow_steps, 8, refine=3)
         rows.append(torch.stack([true_flow.norm(dim=1)[mask], speed[mask], dynamic[:, 0][mask],
                                  dynamic[:, step][mask], target[:, step][mask].float()], 1))
     r = torch.cat(rows)

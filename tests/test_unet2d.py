@@ -300,6 +300,24 @@ def test_loss_terms_weights_and_ignore():
     assert torch.isclose(plain["bce_init"], full["bce_init"])  # the present keeps its weights
 
 
+def test_flow_target_refined_reads_a_walker_beside_a_bystander_at_full_speed():
+    from sogm.unet2d.losses import flow_target
+
+    dyn = torch.zeros(1, 5, 40, 40)
+    for t in range(5):
+        dyn[0, t, 10:14, 8 + t:12 + t] = 1.0  # 4 x 4 walker, 1 cell per step along +x
+        dyn[0, t, 18:22, 10:14] = 1.0  # a bystander 0.5 m (4 rows) away, inside the wide box
+    valid = torch.ones(1, 5, dtype=torch.bool)
+    walker = (slice(10, 14), slice(8, 12))
+    wide, _ = flow_target(dyn, valid, steps=4, window=8)
+    assert wide[0, 0][walker].mean() < 0.7  # the bystander's mass drags the wide box's shift down
+    refined, mask = flow_target(dyn, valid, steps=4, window=8, refine=3, refine_window=3)
+    assert mask[0][walker].all()
+    assert refined[0, 0][walker].mean() > 0.95 and refined[0, 0][walker].min() > 0.9
+    assert refined[0, 1][walker].abs().max() < 0.05
+    assert refined[0, :, 18:22, 10:14].abs().max() < 0.1  # and the bystander (nearly) stands
+
+
 def test_flow_target_reads_each_persons_motion_off_the_future():
     from sogm.unet2d.losses import flow_target
 

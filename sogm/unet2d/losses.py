@@ -36,30 +36,43 @@ def propagation_mask(logits: torch.Tensor, target: torch.Tensor, cfg: LossConfig
     return pos | predicted | (rest & (draw < p))
 
 
-def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int,
-                window: int) -> tuple[torch.Tensor, torch.Tensor]:
+def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int, window: int,
+                refine: int = 0, refine_window: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
     """Where the dynamic mass around each cell goes: a motion field read off the future target itself.
 
     dynamic (B, T, H, W) target, future_valid (B, T) -> flow (B, 2, H, W) in cells per step (x = column, then
     y = row, as Propagation's field) and mask (B, H, W) of the cells it holds for: dynamic at t = 0, step `steps`
     valid, and some dynamic mass within `window` cells at both times. The field is the shift of the mass's
-    centroid in the (2 window + 1)^2 box around the cell between t = 0 and t = steps, divided by steps: exact
-    for one person alone in the box who moves less than window - their radius; people closer than the window
-    blend into one group motion. It gives the flow a loss of its own, where the splatted BCE only has gradient
-    for errors under one cell.
+    centroid in the (2 window + 1)^2 box around the cell between t = 0 and t = steps, divided by steps. That box
+    must hold where a walker goes, so it also holds bystanders, whose mass drags the shift towards zero (against
+    the simulator's tracks it read walkers ~20 % slow). `refine` mean-shift passes then re-read the shift with a
+    person-sized (2 refine_window + 1)^2 box at t = 0 and the same box where the last estimate says the mass
+    went, which leaves most bystanders out. It gives the flow a loss of its own, where the splatted BCE only has
+    gradient for errors under one cell.
     """
     d0, dk = dynamic[:, 0].float(), dynamic[:, steps].float()
-    xs, ys = cell_coordinates(d0)
+    xy = cell_coordinates(d0)
 
-    def centroid(d):
-        planes = torch.stack([d, d * xs, d * ys], 1)  # (B, 3, H, W)
-        box = F.avg_pool2d(planes, 2 * window + 1, stride=1, padding=window, count_include_pad=True)
-        mass = box[:, 0]
-        return box[:, 1:] / mass.clamp(min=1e-6)[:, None], mass
+    def box_sums(d, half):  # (B, 3, H, W): the mass and its first moments in the box around every cell
+        return F.avg_pool2d(torch.stack([d, d * xy[0], d * xy[1]], 1), 2 * half + 1, stride=1, padding=half,
+                            count_include_pad=True)
 
-    (c0, _), (ck, mk) = centroid(d0), centroid(dk)  # mass at t = 0 is there wherever d0 > 0
-    mask = (d0 > 0) & (mk > 0) & future_valid[:, steps, None, None].to(d0.device)
-    return (ck - c0) / steps, mask
+    def centroid(sums):
+        return sums[:, 1:] / sums[:, :1].clamp(min=1e-6)
+
+    wide_k = box_sums(dk, window)
+    flow = (centroid(wide_k) - centroid(box_sums(d0, window))) / steps
+    mask = (d0 > 0) & (wide_k[:, 0] > 0) & future_valid[:, steps, None, None].to(d0.device)
+    if refine > 0:
+        near_0, near_k = box_sums(d0, refine_window), box_sums(dk, refine_window)
+        c0 = centroid(near_0)
+        h, w = d0.shape[-2:]
+        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=d0.device)[None, :, None, None]
+        for _ in range(refine):
+            went = ((xy[None] + flow * steps) * scale - 1.0).permute(0, 2, 3, 1)  # grid_sample's [-1, 1] coordinates
+            there = F.grid_sample(near_k, went, mode="bilinear", padding_mode="zeros", align_corners=True)
+            flow = torch.where(there[:, :1] > 1e-3, (centroid(there) - c0) / steps, flow)
+    return flow, mask
 
 
 def step_weights(n_steps: int, cfg: LossConfig, device=None) -> torch.Tensor:
@@ -116,7 +129,8 @@ class SOGMLoss(torch.nn.Module):
                  "bce_prop": bce_prop.detach()}
         flow = logits.new_zeros(())  # always a term: training logs and all-reduces a fixed set
         if cfg.w_flow > 0 and out.flow is not None:
-            target, mask = flow_target(sogm[:, :, -1], future_valid, cfg.flow_steps, cfg.flow_window)
+            target, mask = flow_target(sogm[:, :, -1], future_valid, cfg.flow_steps, cfg.flow_window,
+                                       cfg.flow_refine, cfg.flow_refine_window)
             err = F.smooth_l1_loss(out.flow.float(), target, reduction="none", beta=0.5).sum(1)
             flow = (err * mask).sum() / mask.sum().clamp(min=1)
             total = total + cfg.w_flow * flow
