@@ -83,7 +83,8 @@ class LossConfig:
     flow_steps: int = 4
     flow_window: int = 8
     # mean-shift passes that re-read the target's shift with a (2 flow_refine_window + 1)^2 box, about a person's
-    # size at 0.12 m cells (0 keeps the wide box's estimate, which reads walkers ~20 % slow in crowds)
+    # size at 0.12 m cells. 0 keeps the wide box's estimate, which reads walkers ~20 % slow in crowds
+    # (benchmarks/flow_target.py); off in `small`: its two seeds with 3 passes split 4 / 4 against those without
     flow_refine: int = 0
     flow_refine_window: int = 3
 
@@ -188,7 +189,7 @@ def small_config() -> SOGMConfig:
         # the field starts at rest (zero head), so the U-Net learns motion features only as fast as this term pulls;
         # at 1 the field stayed at rest for ~2000 steps (runH) or the whole 55 min (runK); at 3 it learnt by ~1600
         loss=LossConfig(w_prop=1.0, class_weights=(1.0, 1.0, 10.0), pos_weights=(1.0, 1.0, 20.0), prop_mask=False,
-                        w_flow=3.0, flow_refine=3),
+                        w_flow=3.0),
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
         # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.
