@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from sogm.unet2d.config import LossConfig
-from sogm.unet2d.propagation import cell_coordinates
+from sogm.unet2d.propagation import advect, cell_coordinates, identity_grid
 
 
 def merged_target(sogm: torch.Tensor, future_valid: torch.Tensor) -> torch.Tensor:
@@ -65,12 +65,9 @@ def flow_target(dynamic: torch.Tensor, future_valid: torch.Tensor, steps: int, w
     mask = (d0 > 0) & (wide_k[:, 0] > 0) & future_valid[:, steps, None, None].to(d0.device)
     if refine > 0:
         near_0, near_k = box_sums(d0, refine_window), box_sums(dk, refine_window)
-        c0 = centroid(near_0)
-        h, w = d0.shape[-2:]
-        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=d0.device)[None, :, None, None]
+        c0, base = centroid(near_0), identity_grid(d0)
         for _ in range(refine):
-            went = ((xy[None] + flow * steps) * scale - 1.0).permute(0, 2, 3, 1)  # grid_sample's [-1, 1] coordinates
-            there = F.grid_sample(near_k, went, mode="bilinear", padding_mode="zeros", align_corners=True)
+            there = advect(near_k, base, -flow * steps)  # the box sums where the last estimate says the mass went
             flow = torch.where(there[:, :1] > 1e-3, (centroid(there) - c0) / steps, flow)
     return flow, mask
 
