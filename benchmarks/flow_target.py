@@ -37,8 +37,7 @@ def discs(xy: np.ndarray, radius: np.ndarray, cx: np.ndarray, cy: np.ndarray) ->
 
 def session_rows(agents, steps: int, every: int, refine: tuple[int, int]) -> np.ndarray:
     """(cells, 3): true speed, wide-box target speed, refined target speed (cells per step)."""
-    seen = agents.present.any(0)
-    if not seen.any() or len(agents.t) < 2:
+    if not agents.present.any() or len(agents.t) < 2:
         return np.zeros((0, 3))
     lo = agents.xy[agents.present].min(0) - 2.0
     hi = agents.xy[agents.present].max(0) + 2.0
