@@ -35,10 +35,11 @@ class ModelMethod:
 
     name = "model"
 
-    def __init__(self, run_dir: str | Path, device: str | None = None, checkpoint: str = "best"):
+    def __init__(self, run_dir: str | Path, device: str | None = None, checkpoint: str = "best",
+                 weights: str = "auto"):
         from sogm.predict import Predictor
 
-        self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint)
+        self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint, weights=weights)
         self.grid: GridConfig = self.predictor.config.grid
         self.last: tuple[list, torch.Tensor] | None = None  # the last batch and its prediction
 
@@ -200,12 +201,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None)
     parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
                         help="which checkpoint of the run (best = highest validation dynamic AP)")
+    parser.add_argument("--weights", default="auto", choices=("auto", "ema", "live"),
+                        help="the checkpoint's moving average of the weights (auto: where it has one) or the "
+                             "live weights")
 
 
 def run(args: argparse.Namespace) -> int:
     from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
 
-    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device, checkpoint=args.checkpoint)
+    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device,
+                                                                     checkpoint=args.checkpoint, weights=args.weights)
     grid = model.grid if model is not None else GridConfig()
     input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
     dataset, sources, annotated = held_out_dataset(args.logs, args.sessions, grid, input_dl, args.input_source,

@@ -14,6 +14,7 @@ negatives from (seed, step, rank), so an interrupted run and an uninterrupted on
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -152,6 +153,30 @@ def load_checkpoint(path: Path, device: torch.device) -> dict:
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:
     return model.module if hasattr(model, "module") else model
+
+
+class WeightAverage:
+    """An exponential moving average of a model's weights (train.ema_decay), kept beside the live model.
+
+    With batches of a few frames and a clipped gradient the live weights wander from step to step; their
+    average over the last few hundred steps is a steadier model. Buffers (BatchNorm statistics) are copied, not
+    averaged. The decay ramps up as (1 + step) / (10 + step), so the random initial weights fade out quickly."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0 < decay < 1:
+            raise SogmError(f"train.ema_decay must be in (0, 1) (0 turns it off), got {decay}")
+        self.decay = decay
+        self.model = copy.deepcopy(unwrap(model))
+        self.model.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        keep = min(self.decay, (1 + step) / (10 + step))
+        live = unwrap(model)
+        for avg, p in zip(self.model.parameters(), live.parameters()):
+            avg.lerp_(p.detach(), 1 - keep)
+        for avg, b in zip(self.model.buffers(), live.buffers()):
+            avg.copy_(b)
 
 
 # ---- data ----------------------------------------------------------------------------------------------------
@@ -426,11 +451,14 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     amp = amp_settings(dev, t.amp)
     scaler = torch.amp.GradScaler(dev.type, enabled=amp[0] and amp[1] == torch.float16)
     loss_fn = SOGMLoss(config.loss)
+    average = WeightAverage(model, t.ema_decay) if t.ema_decay > 0 else None
 
     epoch, step_in_epoch, global_step, best, elapsed_before = 0, 0, 0, math.inf, 0.0
     if resume:
         ck = load_checkpoint(run / "checkpoints" / "last.pt", dev)
         model.load_state_dict(ck["model"])
+        if average is not None:
+            average.model.load_state_dict(ck["ema"])
         optimizer.load_state_dict(ck["optimizer"])
         scheduler.load_state_dict(ck["scheduler"])
         scaler.load_state_dict(ck["scaler"])
@@ -457,6 +485,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
             rngs = [rng_states()]
         if d.main:
             save_checkpoint(run / "checkpoints" / name, model=unwrap(model).state_dict(),
+                            ema=None if average is None else average.model.state_dict(),
                             optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
                             scaler=scaler.state_dict(), epoch=epoch, step_in_epoch=step_in_epoch,
                             global_step=global_step, best=best, rng=rngs, world_size=d.world_size,
@@ -489,6 +518,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), t.grad_clip)
                 scaler.step(optimizer)
                 scaler.update()
+                if average is not None:
+                    average.update(model, global_step)
                 global_step += 1
                 step_in_epoch += 1
                 if not torch.isfinite(terms["total"]):
@@ -518,7 +549,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                 break
             values = {"time_s": elapsed_before + time.monotonic() - t0}
             if val_ds is not None:
-                values.update(validate(model, loss_fn, val_ds, collate, config, d, dev, amp, seed))
+                judged = model if average is None else average.model  # what best.pt and prediction will use
+                values.update(validate(judged, loss_fn, val_ds, collate, config, d, dev, amp, seed))
             scheduler.step()
             epoch, step_in_epoch = epoch + 1, 0
             metrics_log.log(global_step, epoch, values)

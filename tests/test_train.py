@@ -1,4 +1,5 @@
-"""Training: the resumable weighted sampler, streaming validation AP, and exact resume of a tiny run."""
+"""Training: the resumable weighted sampler, streaming validation AP, the weight average, and exact resume of a
+tiny run."""
 
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ from synthetic_sogm_log import make_log
 
 from sogm.config import GridConfig
 from sogm.errors import SogmError
-from sogm.train import StopFlag, WeightedEpochSampler, checkpoint_score, train
+from sogm.predict import Predictor
+from sogm.train import StopFlag, WeightAverage, WeightedEpochSampler, checkpoint_score, train
 from sogm.unet2d.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
+from sogm.unet2d.network import SOGMNet
 from sogm.unet2d.validation import StreamingSOGMMetrics
 
 GRID = GridConfig(radius=2.0, n_future=10)  # 23 x 23 cells, 11 steps
@@ -80,8 +83,24 @@ def test_streaming_ap_matches_sklearn():
         assert abs(out[f"dyn_siou_{name}"] - siou.item()) < 1e-6
 
 
-def weights(run) -> dict:
-    return torch.load(run / "checkpoints" / "last.pt", weights_only=False)["model"]
+def weights(run, which: str = "model") -> dict:
+    return torch.load(run / "checkpoints" / "last.pt", weights_only=False)[which]
+
+
+def test_weight_average_follows_the_live_weights_with_the_ramped_decay():
+    live = torch.nn.Linear(2, 1)
+    avg = WeightAverage(live, decay=0.5)
+    start = live.weight.detach().clone()
+    with torch.no_grad():
+        live.weight.fill_(1.0)
+    avg.update(live, step=0)  # ramp: keep min(0.5, 1/10) of the old average
+    assert torch.allclose(avg.model.weight, 0.1 * start + 0.9)
+    for step in range(1, 60):
+        avg.update(live, step)
+    assert torch.allclose(avg.model.weight, torch.ones(1, 2))  # converges to a constant live model
+    assert not avg.model.weight.requires_grad
+    with pytest.raises(SogmError, match="ema_decay"):
+        WeightAverage(live, decay=1.0)
 
 
 def test_best_checkpoint_is_chosen_by_validation_dynamic_ap():
@@ -93,7 +112,7 @@ def test_best_checkpoint_is_chosen_by_validation_dynamic_ap():
 
 
 def test_resume_continues_exactly(log, tmp_path):
-    cfg = tiny_config()
+    cfg = tiny_config(ema_decay=0.9)
     kw = dict(source="gt", seed=5, progress=False)
     a = train([log.root], tmp_path / "a", cfg, **kw)
     assert a["global_step"] == 4 and a["stopped"] == "finished"
@@ -109,6 +128,17 @@ def test_resume_continues_exactly(log, tmp_path):
     assert wa.keys() == wb.keys()
     assert all(torch.equal(wa[k], wb[k]) for k in wa), "resumed weights differ from the uninterrupted run"
     assert not all(torch.equal(w3[k], wb[k]) for k in wa)  # the resumed step did train (the check above can fail)
+    ea, eb = weights(tmp_path / "a", "ema"), weights(tmp_path / "b", "ema")
+    assert all(torch.equal(ea[k], eb[k]) for k in ea), "the resumed weight average differs"
+    assert not all(torch.equal(ea[k], wa[k]) for k in wa)
+    # prediction uses the average unless asked for the live weights
+    saved = SOGMConfig.from_dict(json.loads((tmp_path / "b" / "config.json").read_text()))
+    for which, expected in (("auto", ea), ("live", wa)):
+        net = SOGMNet(saved)
+        net.load_state_dict(expected)
+        want = Predictor(net, "cpu").model.state_dict()  # batchnorm folded, as from_run does
+        got = Predictor.from_run(tmp_path / "b", "cpu", checkpoint="last", weights=which).model.state_dict()
+        assert all(torch.equal(got[k], want[k]) for k in want), which
     run = tmp_path / "b"
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     train_steps = [x["step"] for x in lines if "train/total" in x]
