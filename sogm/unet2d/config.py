@@ -196,8 +196,10 @@ def small_config() -> SOGMConfig:
         # AdamW instead of SGD(momentum 0.98): the CPU budget is minutes (a few thousand steps), not 250 x 500
         # steps, and per-parameter step sizes make progress from the first steps without an lr search, where heavy
         # momentum needs hundreds of steps to build up. The lr decays per (short) epoch: 0.98^100 ~ 0.13.
+        # ema_decay: batches of 2 and a clipped gradient make the live weights wander; their average over the last
+        # ~350 steps (half-life) scored higher on 7 of 8 held-out world x seed pairs (benchmarks/RESULTS.md)
         train=TrainConfig(optimizer="adamw", lr=2e-3, weight_decay=1e-4, lr_decay=0.98, grad_clip=10.0,
-                          epochs=100, steps_per_epoch=50, batch_size=2, val_batches=15),
+                          epochs=100, steps_per_epoch=50, batch_size=2, val_batches=15, ema_decay=0.998),
     )
 
 
