@@ -101,6 +101,8 @@ class Predictor:
     def from_run(cls, run_dir: str | Path, device: torch.device | str | None = None,
                  checkpoint: str = "best", weights: str = "auto") -> "Predictor":
         """weights: "auto" (the moving average where the run kept one, train.ema_decay), "ema" or "live"."""
+        if weights not in ("auto", "ema", "live"):
+            raise SogmError(f"unknown weights {weights!r} (have: auto, ema, live)")
         run = Path(run_dir)
         cfg_path = run / "config.json"
         if not cfg_path.exists():
@@ -114,8 +116,6 @@ class Predictor:
             state, step, average = ck["model"], ck.get("global_step"), ck.get("ema")
         except Exception as e:
             raise SogmError(f"cannot read checkpoint: {e}", path) from None
-        if weights not in ("auto", "ema", "live"):
-            raise SogmError(f"unknown weights {weights!r} (have: auto, ema, live)")
         if weights == "ema" and average is None:
             raise SogmError("the checkpoint holds no moving average of the weights (train.ema_decay was 0)", path)
         if weights != "live" and average is not None:
