@@ -24,12 +24,15 @@ def main() -> None:
     ap.add_argument("--run", help="trained run directory, needed for deepsogm")
     ap.add_argument("--seed", type=int, default=100, help="first seed (tests use low seeds)")
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
+    ap.add_argument("--network-present-only", action="store_true",
+                    help="deepsogm: t = 0 from the network alone, without the perceived points")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     from sogm.plan.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
     from sogm.io import write_json, write_text
 
-    cfg = NavConfig(time_limit=4.0) if args.quick else NavConfig()
+    cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
+                    observed_present=not args.network_present_only)
     n = 3 if args.quick else args.episodes
     out = args.out / ("quick" if args.quick else "")
     plan = episode_plan(n, args.seed)

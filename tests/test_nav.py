@@ -190,6 +190,19 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     early = net.predict(Observation(0.0, pose, [np.eye(4)], 0.1, frames[:1]), Perceiver(m))
     assert early[:, 2].sum() == 0  # before 3 sweeps exist it falls back to NoPreds (nothing perceived here)
 
+    # a person the lidar sees 1 m ahead and the network misses: occupied at t = 0, the future is the network's
+    seen_by_lidar = Perceiver(m)
+    xy = _blob([1.0, 0.0])
+    T = np.eye(4)
+    T[2, 3] = 0.6
+    seen_by_lidar.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.1)
+    person = (G.size // 2, G.size // 2 + round(1.0 / G.dl))  # (row, col) of robot-frame (1, 0)
+    s = net.predict(obs, seen_by_lidar)
+    assert s[0, 2][person] == 1.0 and s[1:, 2][:, person[0], person[1]].max() == 0.0
+    assert s[5, 2, 10, 10] == pytest.approx(0.45)
+    s = DeepSOGM(m, "run", observed_present=False).predict(obs, seen_by_lidar)
+    assert s[0, 2][person] == 0.0
+
 
 def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
     from sogm.plan.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise

@@ -52,6 +52,8 @@ class NavConfig:
     # fraction of people who do not avoid the robot (sogm.datasets.simulator.crowd): with every person
     # yielding as ORCA does, no predictor ever collides and the collision ratio compares nothing
     inattentive: float = 0.25
+    # DeepSOGM: the last sweep's off-map points are occupied at t = 0 whatever the network says (predictors.py)
+    observed_present: bool = True
     preset: str = "vlp32"
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     risk: RiskConfig = field(default_factory=RiskConfig)
@@ -108,7 +110,7 @@ class EpisodeTrace:
                  map_resolution=np.float64(self.map_resolution), dt=np.float64(self.dt))
 
 
-def make_builder(name: str, static_map: StaticMap, env, run: str | None) -> SogmBuilder:
+def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: NavConfig | None = None) -> SogmBuilder:
     if name == "nopreds":
         return NoPreds(static_map)
     if name == "linsogm":
@@ -118,7 +120,7 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None) -> Sogm
     if name == "deepsogm":
         if run is None:
             raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
-        return DeepSOGM(static_map, run)
+        return DeepSOGM(static_map, run, observed_present=(cfg or NavConfig()).observed_present)
     raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")
 
 
@@ -131,7 +133,7 @@ class Navigator:
         if abs(m.resolution - self.grid.dl) > 1e-9:
             raise SogmError(f"static map resolution {m.resolution} must equal the SOGM cell {self.grid.dl}")
         self.map = m
-        self.builder = make_builder(predictor, m, self, run)
+        self.builder = make_builder(predictor, m, self, run, cfg)
         self.perceiver = Perceiver(m, cfg.perception)
         self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
         blocked = binary_dilation(m.occupied, structure=disc_footprint(env.robot_radius + 0.05, m.resolution))
@@ -413,6 +415,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--replan-period", type=float, default=NavConfig.replan_period)
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
+    p.add_argument("--network-present-only", action="store_true",
+                   help="deepsogm: t = 0 from the network alone, without the perceived points (NavConfig.observed_present)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
 
 
@@ -421,7 +425,8 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if "deepsogm" in args.predictor and not args.run:
         raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
-    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive)
+    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
+                    observed_present=not args.network_present_only)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace) for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}

@@ -5,7 +5,8 @@ channel). They differ in the dynamic channel, built from what the robot perceive
     NoPreds   current frame only: today's occupancy repeated at every future step
     LinSOGM   clusters of new points tracked over frames; moving ones shifted at constant velocity
     DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames; only its dynamic channel
-              is used, so that static risk is the same for every predictor
+              is used, so that static risk is the same for every predictor. At t = 0 the perceived points are
+              occupied whatever the network says (observed_present)
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
 """
 
@@ -97,6 +98,11 @@ class SogmBuilder(ABC):
         s[:, 0] = self.map.local(pose, g)[None]
         return s
 
+    def perceived_now(self, obs: Observation, perceiver: Perceiver) -> np.ndarray:
+        """(H, W): 1 where the last sweep has points that are not in the map (dilated by the body)."""
+        xy = world_to_robot(perceiver.last_new, obs.pose)
+        return _rasterise(xy, np.zeros(len(xy), int), 1, self.grid, self.body_dilation)[0]
+
     @abstractmethod
     def predict(self, obs: Observation, perceiver: Perceiver) -> np.ndarray:
         """The (41, 3, H, W) SOGM this predictor believes, in the robot frame of `obs`."""
@@ -107,9 +113,7 @@ class NoPreds(SogmBuilder):
 
     def predict(self, obs, perceiver):
         s = self.empty(obs.pose)
-        xy = world_to_robot(perceiver.last_new, obs.pose)
-        now = _rasterise(xy, np.zeros(len(xy), int), 1, self.grid, self.body_dilation)
-        s[:, 2] = now[0][None]
+        s[:, 2] = self.perceived_now(obs, perceiver)[None]
         return s
 
 
@@ -170,12 +174,19 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
 
 
 class DeepSOGM(SogmBuilder):
-    """The trained network on the last `n_input_frames` sweeps; its dynamic channel beside the map's static one."""
+    """The trained network on the last `n_input_frames` sweeps; its dynamic channel beside the map's static one.
+
+    observed_present: the t = 0 layer is also 1 wherever the last sweep has points off the map, as for NoPreds.
+    The present is measured, not predicted: where the network's segmentation misses a person next to the robot
+    (its t = 0 AP is ~0.8), the risk maps, which diffuse t = 0 over the first second, would otherwise let the
+    planner drive into someone the lidar sees."""
 
     name = "deepsogm"
 
-    def __init__(self, static_map, run, grid=None, body_dilation: int = 1, device: str | None = None):
+    def __init__(self, static_map, run, grid=None, body_dilation: int = 1, device: str | None = None,
+                 observed_present: bool = True):
         super().__init__(static_map, grid, body_dilation)
+        self.observed_present = observed_present
         try:
             from sogm.predict import Predictor
         except ImportError as e:
@@ -193,4 +204,6 @@ class DeepSOGM(SogmBuilder):
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
         # locally and in the global cost-to-go alike) is the same for every predictor
         s[:, 2] = sogm[:, 2]
+        if self.observed_present:
+            s[0, 2] = np.maximum(s[0, 2], self.perceived_now(obs, perceiver))
         return s
