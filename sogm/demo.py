@@ -145,6 +145,9 @@ def _summary_markdown(report: Path) -> str:
                 cells = [s.get(k) for k in ("1s", "2s", "3s", "4s", "mean")]
                 lines.append(f"| {method} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in cells) + " |")
         lines.append("")
+        if check := m.get("model_vs_baselines"):
+            lines += [f"The model is ahead of {' and '.join(check['baselines'])} at {check['ahead']} of the "
+                      f"{check['steps']} steps from 1 to 4 s.", ""]
     nav = report / "nav" / "table.md"
     if nav.exists():
         lines += ["## Navigation", "", nav.read_text(), ""]

@@ -8,7 +8,10 @@ present repeated over the horizon (model_present: what its forecast adds to its 
 constant velocity, and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
-"n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...], ...}.
+"n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...],
+"model_vs_baselines": {"ahead", "steps", "behind_s", ...} (steps_ahead: the model's dynamic AP against every
+baseline's at each step from 1 to 4 s), ...}. `--baselines EARLIER.json` reuses the baselines of an earlier
+evaluation of the same frames (they do not depend on the run, and constant velocity is slow).
 """
 
 from __future__ import annotations
@@ -137,13 +140,91 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
+BASELINES = ("static", "constant_velocity")
+
+
+def _number(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def steps_ahead(results: dict, method: str = "model", baselines: Sequence[str] = BASELINES,
+                channel: str = "dynamic", metric: str = "ap", span_s: tuple[float, float] = (1.0, 4.0)) -> dict | None:
+    """At which horizon steps within span_s the method scores above every baseline present (issue 5's target:
+    the model ahead of static world and constant velocity at every step from 1 to 4 s). A baseline's undefined
+    value (no positives) is left out of the comparison; the method's counts as behind. None without the method
+    or any baseline, or when the horizon ends before span_s."""
+    found = [b for b in baselines if b in results["methods"]]
+    if method not in results["methods"] or not found:
+        return None
+    horizons = results["horizons_s"]
+    steps = [k for k, t in enumerate(horizons) if span_s[0] - 1e-9 <= t <= span_s[1] + 1e-9]
+    if not steps:
+        return None
+    behind = []
+    for k in steps:
+        mine = _number(results["methods"][method][channel][metric][k])
+        best = np.nanmax([_number(results["methods"][b][channel][metric][k]) for b in found] + [-np.inf])
+        if not mine > best:
+            behind.append(horizons[k])
+    return {"method": method, "baselines": found, "channel": channel, "metric": metric, "span_s": list(span_s),
+            "steps": len(steps), "ahead": len(steps) - len(behind), "behind_s": behind}
+
+
 def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") -> str:
     rows = [f"{channel} {metric}: method | 1 s | 2 s | 3 s | 4 s | mean 0.1-4 s"]
     for name, per in results["methods"].items():
         s = per[channel]["summary"][metric]
         rows.append(f"  {name:<20} " + " ".join("  n/a " if s[k] is None or s[k] != s[k] else f"{s[k]:.3f}"
                                                  for k in ("1s", "2s", "3s", "4s", "mean")))
+    check = steps_ahead(results, channel=channel, metric=metric)
+    if check is not None:
+        behind = check["behind_s"]
+        rows.append(f"  model ahead of {' and '.join(check['baselines'])} at {check['ahead']} / {check['steps']} steps "
+                    f"from {check['span_s'][0]:g} to {check['span_s'][1]:g} s"
+                    + (f" (behind at {_spans(behind)} s)" if behind else ""))
     return "\n".join(rows)
+
+
+def _spans(times: list[float], dt: float = 0.1) -> str:
+    """[1.0, 1.1, 1.2, 2.6] -> "1.0-1.2, 2.6": consecutive steps as ranges."""
+    out, start = [], None
+    for i, t in enumerate(times):
+        if start is None:
+            start = t
+        if i + 1 == len(times) or times[i + 1] - t > 1.5 * dt:
+            out.append(f"{start:.1f}" if t == start else f"{start:.1f}-{t:.1f}")
+            start = None
+    return ", ".join(out)
+
+
+def merge_baselines(results: dict, path: Path) -> dict:
+    """Add the methods of an earlier evaluation (`path`, its JSON) that `results` lacks, after checking that it
+    scored the same frames (logs, sessions, sources, grid, frame count). The run's own methods are not taken."""
+    import json
+
+    try:
+        earlier = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise SogmError("no such evaluation JSON", path) from None
+    except (OSError, ValueError) as e:
+        raise SogmError(f"not a readable evaluation JSON ({e})", path) from None
+    if not isinstance(earlier, dict) or not isinstance(earlier.get("methods"), dict):
+        raise SogmError("not an evaluation JSON of `sogm eval` (no methods)", path)
+    def same_frames(r: dict) -> dict:  # JSON types, log paths resolved; input_dl only where recorded
+        r = json.loads(json.dumps({k: r.get(k) for k in ("logs", "n_frames", "grid", "horizons_s", "input_dl")}))
+        r["logs"] = {str(Path(k).resolve()): v for k, v in (r["logs"] or {}).items()}
+        return r
+
+    mine, theirs = same_frames(results), same_frames(earlier)
+    if theirs["input_dl"] is None:  # written before the input subsampling was recorded
+        mine["input_dl"] = None
+    for key, value in mine.items():
+        if theirs[key] != value:
+            raise SogmError(f"scored other frames than this evaluation ({key}: {theirs[key]!r} there, "
+                            f"{value!r} here)", path)
+    taken = {k: v for k, v in earlier["methods"].items()
+             if k not in results["methods"] and k not in ("model", "model_present")}
+    return {**results, "methods": {**results["methods"], **taken}, "baselines_from": str(path)}
 
 
 # ---- command line ----------------------------------------------------------------------------------------------
@@ -196,6 +277,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="subset of: model model_present static constant_velocity annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
+    parser.add_argument("--baselines", type=Path, default=None, metavar="EARLIER.json",
+                        help="take the methods this evaluation lacks (static, constant_velocity, ...) from an "
+                             "earlier evaluation JSON of the same frames, e.g. with --methods model")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
     parser.add_argument("--device", default=None)
@@ -233,8 +317,14 @@ def run(args: argparse.Namespace) -> int:
     if args.max_frames and args.max_frames < n:
         indices = np.unique(np.linspace(0, n - 1, args.max_frames).round().astype(int)).tolist()
     results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid)
-    results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt}})
+    results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt},
+                    "input_dl": input_dl})
     results = to_json_safe(results)
+    if args.baselines:
+        results = merge_baselines(results, args.baselines)
+    check = steps_ahead(results)
+    if check is not None:
+        results["model_vs_baselines"] = check
     write_json(args.json, results)
     print(format_table(results))
     print(f"eval: {results['n_frames']} frames, metrics -> {args.json}")

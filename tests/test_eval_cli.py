@@ -11,7 +11,9 @@ import pytest
 from synthetic_sogm_log import make_log
 
 from sogm.cli import main as cli_main
+from sogm.errors import SogmError
 from sogm.evaluate import main as eval_main
+from sogm.evaluate import format_table, merge_baselines, steps_ahead
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,6 +85,21 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)
+
+    # the model alone, with the baselines of the evaluation above (same frames): nothing of the run is taken
+    again = tmp_path / "again.json"
+    assert eval_main([str(run), str(log.root), "--json", str(again), "--max-frames", "1", "--batch-size", "1",
+                      "--methods", "model", "--baselines", str(out)]) == 0
+    res2 = json.loads(again.read_text())
+    assert set(res2["methods"]) == {"model", "static", "constant_velocity"} and res2["baselines_from"] == str(out)
+    assert res2["methods"]["static"] == res["methods"]["static"]
+    # baselines of other frames (no run: the inputs are subsampled at the grid cell, not the run's first_dl)
+    other = tmp_path / "none.json"
+    assert eval_main(["none", str(log.root), "--json", str(other), "--max-frames", "1"]) == 0
+    refused = tmp_path / "refused.json"
+    assert eval_main([str(run), str(log.root), "--json", str(refused), "--max-frames", "1", "--batch-size", "1",
+                      "--methods", "model", "--baselines", str(other)]) == 2
+    assert not refused.exists()
     # the same run through the viewer layer of `sogm view --run`
     import rerun as rr
 
@@ -92,3 +109,41 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     rec.memory_recording()
     shown = log_run(rec, log, run, max_frames=1)
     assert [s["session"] for s in shown] == ["s00"] and shown[0]["frames"] == 1
+
+
+def _results(model_ap, static_ap, cv_ap):
+    per = lambda ap: {"dynamic": {"ap": ap}}  # noqa: E731
+    return {"horizons_s": [round(0.1 * k, 6) for k in range(41)],
+            "methods": {"model": per(model_ap), "static": per(static_ap), "constant_velocity": per(cv_ap)}}
+
+
+def test_steps_ahead_counts_the_steps_from_1_to_4_s_where_the_model_beats_every_baseline():
+    model = [0.5] * 41
+    model[11] = model[12] = 0.25  # behind constant velocity only
+    model[40] = None  # undefined for the model: behind
+    cv = [0.3] * 41
+    cv[30] = None  # undefined for one baseline: compared with the other
+    res = _results(model, [0.2] * 41, cv)
+    check = steps_ahead(res)
+    assert (check["ahead"], check["steps"], check["behind_s"]) == (28, 31, [1.1, 1.2, 4.0])
+    assert check["baselines"] == ["static", "constant_velocity"]
+    assert steps_ahead(res, baselines=("static",))["behind_s"] == [4.0]
+    assert steps_ahead({**res, "methods": {"model": res["methods"]["model"]}}) is None  # no baseline to beat
+    res["methods"]["model"]["dynamic"]["summary"] = {"ap": dict.fromkeys(("1s", "2s", "3s", "4s", "mean"), 0.5)}
+    for name in ("static", "constant_velocity"):
+        res["methods"][name]["dynamic"]["summary"] = res["methods"]["model"]["dynamic"]["summary"]
+    assert "at 28 / 31 steps from 1 to 4 s (behind at 1.1-1.2, 4.0 s)" in format_table(res)
+
+
+def test_merge_baselines_refuses_a_file_that_is_not_an_evaluation(tmp_path):
+    res = {**_results([0.5] * 41, [0.2] * 41, [0.3] * 41), "logs": {}, "n_frames": 3, "grid": {}}
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    for path, words in ((tmp_path / "missing.json", "no such"), (bad, "not a readable")):
+        with pytest.raises(SogmError, match=words) as err:
+            merge_baselines(res, path)
+        assert str(path) in str(err.value)
+    fewer = tmp_path / "fewer.json"
+    fewer.write_text(json.dumps({**res, "n_frames": 2}))
+    with pytest.raises(SogmError, match="n_frames"):
+        merge_baselines(res, fewer)
