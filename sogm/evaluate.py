@@ -210,6 +210,7 @@ def merge_baselines(results: dict, path: Path) -> dict:
         raise SogmError(f"not a readable evaluation JSON ({e})", path) from None
     if not isinstance(earlier, dict) or not isinstance(earlier.get("methods"), dict):
         raise SogmError("not an evaluation JSON of `sogm eval` (no methods)", path)
+
     def same_frames(r: dict) -> dict:  # JSON types, log paths resolved; input_dl only where recorded
         r = json.loads(json.dumps({k: r.get(k) for k in ("logs", "n_frames", "grid", "horizons_s", "input_dl")}))
         r["logs"] = {str(Path(k).resolve()): v for k, v in (r["logs"] or {}).items()}
