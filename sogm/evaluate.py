@@ -151,23 +151,27 @@ def steps_ahead(results: dict, method: str = "model", baselines: Sequence[str] =
                 channel: str = "dynamic", metric: str = "ap", span_s: tuple[float, float] = (1.0, 4.0)) -> dict | None:
     """At which horizon steps within span_s the method scores above every baseline present (issue 5's target:
     the model ahead of static world and constant velocity at every step from 1 to 4 s). A baseline's undefined
-    value (no positives) is left out of the comparison; the method's counts as behind. None without the method
-    or any baseline, or when the horizon ends before span_s."""
+    value (no positives) is left out of the comparison; the method's counts as behind; a step where every value
+    is undefined (no valid future there) is not counted. None without the method or any baseline, or when no
+    step of span_s can be scored."""
     found = [b for b in baselines if b in results["methods"]]
     if method not in results["methods"] or not found:
         return None
     horizons = results["horizons_s"]
     steps = [k for k, t in enumerate(horizons) if span_s[0] - 1e-9 <= t <= span_s[1] + 1e-9]
-    if not steps:
-        return None
-    behind = []
+    behind, scored = [], 0
     for k in steps:
         mine = _number(results["methods"][method][channel][metric][k])
-        best = np.nanmax([_number(results["methods"][b][channel][metric][k]) for b in found] + [-np.inf])
-        if not mine > best:
+        theirs = [_number(results["methods"][b][channel][metric][k]) for b in found]
+        if np.isnan(mine) and np.isnan(theirs).all():
+            continue
+        scored += 1
+        if not mine > np.nanmax(theirs + [-np.inf]):
             behind.append(horizons[k])
+    if not scored:
+        return None
     return {"method": method, "baselines": found, "channel": channel, "metric": metric, "span_s": list(span_s),
-            "steps": len(steps), "ahead": len(steps) - len(behind), "behind_s": behind}
+            "steps": scored, "ahead": scored - len(behind), "behind_s": behind}
 
 
 def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") -> str:

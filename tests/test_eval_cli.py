@@ -128,11 +128,14 @@ def test_steps_ahead_counts_the_steps_from_1_to_4_s_where_the_model_beats_every_
     assert (check["ahead"], check["steps"], check["behind_s"]) == (28, 31, [1.1, 1.2, 4.0])
     assert check["baselines"] == ["static", "constant_velocity"]
     assert steps_ahead(res, baselines=("static",))["behind_s"] == [4.0]
+    for name in res["methods"]:  # no valid future at 3.9 s: that step is not scored
+        res["methods"][name]["dynamic"]["ap"][39] = None
+    assert (steps_ahead(res)["ahead"], steps_ahead(res)["steps"]) == (27, 30)
     assert steps_ahead({**res, "methods": {"model": res["methods"]["model"]}}) is None  # no baseline to beat
     res["methods"]["model"]["dynamic"]["summary"] = {"ap": dict.fromkeys(("1s", "2s", "3s", "4s", "mean"), 0.5)}
     for name in ("static", "constant_velocity"):
         res["methods"][name]["dynamic"]["summary"] = res["methods"]["model"]["dynamic"]["summary"]
-    assert "at 28 / 31 steps from 1 to 4 s (behind at 1.1-1.2, 4.0 s)" in format_table(res)
+    assert "at 27 / 30 steps from 1 to 4 s (behind at 1.1-1.2, 4.0 s)" in format_table(res)
 
 
 def test_merge_baselines_refuses_a_file_that_is_not_an_evaluation(tmp_path):
