@@ -17,6 +17,7 @@ evaluation of the same frames (they do not depend on the run, and constant veloc
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -204,8 +205,6 @@ def _spans(times: list[float], dt: float = 0.1) -> str:
 def merge_baselines(results: dict, path: Path) -> dict:
     """Add the methods of an earlier evaluation (`path`, its JSON) that `results` lacks, after checking that it
     scored the same frames (logs, sessions, sources, grid, frame count). The run's own methods are not taken."""
-    import json
-
     try:
         earlier = json.loads(Path(path).read_text())
     except FileNotFoundError:
