@@ -304,3 +304,12 @@ def test_each_slice_of_the_rolling_sweep_casts_whole_bodies_and_sees_the_people_
     near = np.flatnonzero(np.hypot(*(a["xy"] - sim.robot_pose[:2, 3]).T) < 5.0)
     seen = set(np.unique(sim.last_sweep.instance[sim.last_labels == Label.DYNAMIC]).tolist())
     assert len(near) >= 3 and len(seen & set(near.tolist())) >= 0.7 * len(near)
+
+
+def test_nobody_starts_on_the_robot():
+    # seed 168 once put a follower whose slot fell in a wall back on top of the robot: a collision at t = 0
+    # that every navigation predictor inherited
+    sim = Simulation(seed=168, crowd="HIGH", session_index=1, drive="xy", inattentive=0.25)
+    a = sim.agents()
+    gaps = np.linalg.norm(a["xy"] - sim.robot_pose[:2, 3], axis=1) - a["radius"] - ROBOT_RADIUS
+    assert gaps.min() > 1.0

@@ -100,8 +100,9 @@ class Crowd:
         heading[~self.leader] = heading[self.group[~self.leader]]
         f = np.flatnonzero(~self.leader)
         xy[f] = self._slots(f, xy, heading)
-        bad = world.clearance(xy) < self.radius + 0.05
-        xy[bad] = world.sample_free(rng, int(bad.sum()), inflate=0.45, min_sep=0.0).reshape(-1, 2)[: int(bad.sum())]
+        bad = world.clearance(xy) < self.radius + 0.05  # a follower's slot in a wall: anywhere free, off the robot
+        xy[bad] = world.sample_free(rng, int(bad.sum()), inflate=0.45, min_sep=0.0, avoid=np.atleast_2d(robot_xy),
+                                    avoid_dist=2.5).reshape(-1, 2)[: int(bad.sum())]
         self.goal = rng.integers(0, len(self.poi), n)
         self.goal[~self.leader] = self.goal[self.group[~self.leader]]
         # some people stand still for a while from the start (chatting, waiting), long or short
