@@ -132,7 +132,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
             "--out", str(tmp_path)]
     assert main(args) == 0
     ep = json.loads((tmp_path / "nopreds" / "0000_LOW.json").read_text())
-    assert ep["replans"] == 2 and ep["predictor"] == "nopreds"
+    assert ep["replans"] == 2 and ep["predictor"] == "nopreds" and ep["contacts"] == []
     assert (tmp_path / "table.md").read_text().startswith("| predictor")
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
@@ -202,6 +202,34 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     assert s[5, 2, 10, 10] == pytest.approx(0.45)
     s = DeepSOGM(m, "run", observed_present=False).predict(obs, seen_by_lidar)
     assert s[0, 2][person] == 0.0
+
+
+def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
+    from sogm.plan.nav import ContactLog, EpisodeResult, contact_summary
+
+    log, dt = ContactLog(0.1), 0.1
+    radius = np.array([0.25, 0.25])
+    for k in range(40):  # robot at 0.5 m/s along +x; person 0 overtakes it from behind at 1.5 m/s, looking ahead
+        t = k * dt
+        robot = np.array([0.5 * t, 0.0])
+        people = np.array([[-1.5 + 1.5 * t, 0.0], [0.5 * t + 0.1, 5.0]])  # person 1 walks beside, never touches
+        gaps = np.hypot(*(people - robot).T) - radius - 0.3
+        log.update(t, gaps, robot, 0.0, 0.5, people, np.array([[1.5, 0.0], [0.5, 0.0]]), np.zeros(2),
+                   np.array([True, False]))
+    assert len(log.events) == 1 and not log.touching
+    e = log.events[0]
+    # gap < 0 while the person is within 0.55 m of the robot: 1.1 m of relative travel at 1 m/s
+    assert e["approach_deg"] == pytest.approx(180.0) and e["in_view_deg"] == pytest.approx(0.0)
+    assert e["inattentive"] and e["person_speed"] == pytest.approx(1.5)
+    assert e["duration"] == pytest.approx(1.1, abs=0.11)
+    # a standing person the robot drives into from their side: ahead of the robot, beside the person's gaze
+    log2 = ContactLog(0.1)
+    log2.update(0.0, np.array([-0.1]), np.zeros(2), 0.0, 0.8, np.array([[0.45, 0.0]]), np.zeros((1, 2)),
+                np.array([np.pi / 2]), np.array([False]))
+    assert log2.events[0]["approach_deg"] == pytest.approx(0.0) and log2.events[0]["in_view_deg"] == pytest.approx(90.0)
+    eps = [EpisodeResult(0, "HIGH", "a", 2, True, 9.0, 1.0, 1.0, 0.0, 0.0, 9.0, 20, 1.0, log.events + log2.events)]
+    s = contact_summary(eps)
+    assert s["contacts"] == 2 and s["contacts_from_behind"] == pytest.approx(50.0)
 
 
 def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():

@@ -11,6 +11,7 @@ Metrics (per episode; the table averages them):
     risk ratio       % of steps with a person closer than risk_margin to the robot disc
     time to finish   s, successful episodes only
     time stopped     % of steps with speed < 0.05 m/s
+    contacts         each contact's start, length, speeds and geometry (ContactLog): who walked into whom
 """
 
 from __future__ import annotations
@@ -75,6 +76,50 @@ class EpisodeResult:
     path_length: float  # m
     replans: int
     plan_ms: float  # mean wall time of predictor + risk + plan per replan
+    contacts: list = field(default_factory=list)  # ContactLog.events
+
+
+class ContactLog:
+    """The contacts of one episode, one event per person and touch: where collisions come from.
+
+    Each event: t (s, start), duration (s), person_speed and robot_speed (m/s, at the start), approach_deg (where
+    the person is seen from the robot: 0 straight ahead of its heading, 180 behind it), in_view_deg (where the
+    robot is seen from the person: 0 straight ahead of their heading) and inattentive (the person ignores the
+    robot). A person who walks into the robot's back with the robot in front of them reads approach ~180,
+    in_view ~0; a robot that cuts across someone's path from their side reads approach ~0-90, in_view ~90."""
+
+    def __init__(self, dt: float):
+        self.dt, self.events, self._open = dt, [], {}
+
+    @property
+    def touching(self) -> bool:
+        return bool(self._open)
+
+    def update(self, t: float, gaps: np.ndarray, robot_xy: np.ndarray, robot_yaw: float, robot_speed: float,
+               people_xy: np.ndarray, people_vel: np.ndarray, people_heading: np.ndarray,
+               inattentive: np.ndarray) -> None:
+        touching = set(np.flatnonzero(np.asarray(gaps) < 0).tolist())
+        for a in list(self._open):
+            if a not in touching:
+                del self._open[a]
+        for a in touching:
+            if a in self._open:
+                self._open[a]["duration"] = round(self._open[a]["duration"] + self.dt, 6)
+                continue
+            to_person = people_xy[a] - robot_xy
+            bearing = np.arctan2(to_person[1], to_person[0])
+            event = {"t": round(float(t), 6), "duration": round(self.dt, 6),
+                     "person_speed": float(np.hypot(*people_vel[a])), "robot_speed": float(robot_speed),
+                     "approach_deg": _angle_deg(bearing - robot_yaw),
+                     "in_view_deg": _angle_deg(bearing + np.pi - people_heading[a]),
+                     "inattentive": bool(inattentive[a])}
+            self.events.append(event)
+            self._open[a] = event
+
+
+def _angle_deg(a: float) -> float:
+    """|a| wrapped to [0, 180] degrees."""
+    return float(abs(np.degrees((a + np.pi) % (2 * np.pi) - np.pi)))
 
 
 @dataclass
@@ -221,6 +266,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
     collisions = risky = stopped = contact = 0
+    contacts = ContactLog(env.dt)
     length, plan_s, replans, steps = 0.0, 0.0, 0, 0
     success = False
     if trace is not None:
@@ -234,8 +280,13 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         steps += 1
         length += float(np.hypot(*(env.xy - prev)))
         speed = float(np.hypot(*vel))
-        pc = env.person_clearance()
+        gaps = env.person_gaps()
+        pc = float(gaps.min()) if len(gaps) else float("inf")
         collisions += pc < 0
+        if pc < 0 or contacts.touching:
+            people = env.sim.agents()
+            contacts.update(env.time, gaps, env.xy, env.pose[2], speed, people["xy"], people["vel"],
+                            people["heading"], env.sim.crowd.inattentive)
         risky += pc < cfg.risk_margin
         stopped += speed < 0.05
         contact += env.static_clearance() < 0
@@ -260,7 +311,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     return EpisodeResult(seed, env.crowd_level, predictor, int(env.sim.n_people), success,
                          env.time if success else cfg.time_limit, 100.0 * collisions / n, 100.0 * risky / n,
                          100.0 * stopped / n, 100.0 * contact / n, length, replans,
-                         1e3 * plan_s / max(replans, 1))
+                         1e3 * plan_s / max(replans, 1), contacts.events)
 
 
 def _record(trace: EpisodeTrace, nav: Navigator) -> None:
@@ -318,18 +369,30 @@ def summarise(results: list[EpisodeResult]) -> dict:
             "time_to_finish": mean([r.time_to_finish for r in ok]),
             "stopped_ratio": mean([r.stopped_ratio for r in results]),
             "static_contact_ratio": mean([r.static_contact_ratio for r in results]),
-            "plan_ms": mean([r.plan_ms for r in results])}
+            "plan_ms": mean([r.plan_ms for r in results]), **contact_summary(results)}
+
+
+def contact_summary(results: list[EpisodeResult]) -> dict:
+    """How many contacts, the % that came from behind the robot (approach > 90 deg) and the mean speed of the
+    people who made them."""
+    events = [e for r in results for e in r.contacts]
+    if not events:
+        return {"contacts": 0, "contacts_from_behind": float("nan"), "contact_person_speed": float("nan")}
+    behind = [e["approach_deg"] > 90 for e in events]
+    return {"contacts": len(events), "contacts_from_behind": 100.0 * float(np.mean(behind)),
+            "contact_person_speed": float(np.mean([e["person_speed"] for e in events]))}
 
 
 def table(summaries: dict[str, dict]) -> str:
     head = ("| predictor | episodes | success % | collision ratio % (95 % interval) | risk ratio % | time to finish s "
-            "| time stopped % | wall contact % | replan ms |")
-    lines = [head, "|" + "---|" * 9]
+            "| time stopped % | wall contact % | contacts (% from behind) | replan ms |")
+    lines = [head, "|" + "---|" * 10]
     for name, s in summaries.items():
         lo, hi = s.get("collision_ratio_ci95", (float("nan"),) * 2)
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} "
                      f"({lo:.2f}-{hi:.2f}) | {s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | "
-                     f"{s['stopped_ratio']:.1f} | {s['static_contact_ratio']:.2f} | {s['plan_ms']:.0f} |")
+                     f"{s['stopped_ratio']:.1f} | {s['static_contact_ratio']:.2f} | {s.get('contacts', 0)} "
+                     f"({s.get('contacts_from_behind', float('nan')):.0f}) | {s['plan_ms']:.0f} |")
     return "\n".join(lines)
 
 

@@ -65,12 +65,15 @@ class NavSim:
         a = self.sim.agents()
         return a["xy"], a["radius"]
 
+    def person_gaps(self) -> np.ndarray:
+        """(A,) gap (m) between the robot disc and each person; negative in contact."""
+        xy, r = self.people()
+        return np.hypot(*(xy - self.xy).T) - r - self.robot_radius
+
     def person_clearance(self) -> float:
         """Gap (m) between the robot disc and the nearest person (inf without people)."""
-        xy, r = self.people()
-        if len(xy) == 0:
-            return float("inf")
-        return float(np.min(np.hypot(*(xy - self.xy).T) - r)) - self.robot_radius
+        gaps = self.person_gaps()
+        return float(gaps.min()) if len(gaps) else float("inf")
 
     def static_clearance(self) -> float:
         return float(self.sim.world.clearance(self.xy[None])[0]) - self.robot_radius
