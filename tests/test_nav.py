@@ -232,6 +232,15 @@ def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
     assert s["contacts"] == 2 and s["contacts_from_behind"] == pytest.approx(50.0)
 
 
+def test_a_seed_range_split_across_processes_runs_the_same_episodes():
+    from sogm.plan.nav import episode_plan
+
+    whole = episode_plan(51, 151)
+    assert episode_plan(26, 151) + episode_plan(25, 177) == whole
+    assert [c for _, c in whole[:3]] == ["LOW", "MEDIUM", "HIGH"]  # the crowd levels still cycle
+    assert episode_plan(4, 7, ("LOW",)) == [(s, "LOW") for s in range(7, 11)]
+
+
 def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
     from sogm.plan.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise
 

@@ -326,8 +326,12 @@ def _record(trace: EpisodeTrace, nav: Navigator) -> None:
 
 # ---- many episodes ------------------------------------------------------------------------
 def episode_plan(episodes: int, seed0: int = 0, crowds=CROWD_LEVELS) -> list[tuple[int, str]]:
-    """(seed, crowd) for each episode: crowd levels cycle, seeds count up."""
-    return [(seed0 + i, crowds[i % len(crowds)]) for i in range(episodes)]
+    """(seed, crowd) for each episode: seeds count up, crowd levels cycle with the seed.
+
+    The crowd is a function of the seed alone, so a range split across processes runs the same episodes as
+    one process (it used to cycle from the first seed). LOW falls on seeds = 1 (mod 3), which keeps the
+    episodes of benchmarks/RESULTS.md (ranges from seeds 100 and 151)."""
+    return [(s, crowds[(s - 1) % len(crowds)]) for s in range(seed0, seed0 + episodes)]
 
 
 def bootstrap_mean_ci(values, level: float = 0.95, n: int = 4000, seed: int = 0) -> tuple[float, float]:
