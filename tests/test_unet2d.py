@@ -228,30 +228,6 @@ def test_keep_by_speed_fades_a_walkers_present_and_keeps_a_standing_one():
     assert x0.grad[0, :2].abs().max() < 1e-9
 
 
-def test_fade_moving_share_fades_only_what_moves():
-    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, MOVE_BIAS, SPEED_FADE_INIT, Propagation
-
-    with pytest.raises(ValueError, match="keep_by_speed"):
-        Propagation(4, steps=3, advect=True, keep_present=True, fade_moving_share=True)
-    prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True, keep_by_speed=True,
-                       fade_moving_share=True)
-    x0 = torch.zeros(1, 7, 9, 11)
-    x0[0, 0] = math.atanh(2.0 / MAX_FLOW)  # the field reads 2 cells per step everywhere (a noisy standing person)
-    x0[0, 2] = -30.0  # nothing moves: the whole present is the standing share, kept unfaded
-    init = torch.full((1, 3, 9, 11), -8.0)
-    init[0, 2, 4, 2] = 4.0
-    p0, keep = torch.sigmoid(torch.tensor(4.0)), torch.sigmoid(torch.tensor(KEEP_BIAS))
-    dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-    assert torch.allclose(dyn[:, 4, 2], p0 * keep.expand(3), atol=1e-4)
-    # a share s moves: (1 - s) stays whole, s fades with the field's speed (the moving mass leaves the cell)
-    x0[0, 2] = 1.0 - MOVE_BIAS  # share sigmoid(1) ~ 0.73
-    s = torch.sigmoid(torch.tensor(1.0))
-    dyn = torch.sigmoid(prop(x0, init)[0, :, 2])
-    for step in range(1, 4):
-        kept = p0 * keep * ((1 - s) + s * math.exp(-SPEED_FADE_INIT * 2.0 * step))
-        assert torch.isclose(dyn[step - 1, 4, 2], kept, atol=1e-4)
-
-
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()

@@ -49,7 +49,6 @@ class Net2DConfig:
     prop_stride: int = 1  # with advect: the propagated state lives on a grid this many times coarser (latency)
     keep_present: bool = False  # with advect: the present is kept (learnt rate) and what moves adds to it (noisy-or)
     keep_by_speed: bool = False  # with keep_present: the kept present fades with the field's speed at t = 0
-    fade_moving_share: bool = False  # with keep_by_speed: only the share that moves fades (a standing/walking mixture)
     # also feed the U-Net each input frame's point count per cell (log1p): motion at the grid's resolution even
     # when the 3D points are subsampled coarser than the grid
     occupancy_input: bool = False

@@ -63,7 +63,7 @@ class SOGMNet(nn.Module):
         self.propagation = Propagation(n2.prop_channels, config.grid.n_future, n2.prop_blocks, n_ch,
                                        n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm,
                                        n2.norm, n2.advect, n2.prop_stride, n2.keep_present,
-                                       n2.keep_by_speed, n2.fade_moving_share)
+                                       n2.keep_by_speed)
 
     # The three stages are separate so that inference can time them one by one.
     def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:

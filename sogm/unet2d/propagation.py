@@ -57,11 +57,6 @@ class Propagation(nn.Module):
     standing people's; the truth keeps 1 % and 31 %), while the field itself tells them apart (0.66 against
     0.06 cells per step). A present that moves at v cells per step is gone from its cells after about its
     width / v steps, whatever the world, so the fade is tied to the field instead of learnt per place.
-    `fade_moving_share=True` (keep_by_speed only) fades only the share of the present that moves:
-    kept_t = p0 ((1 - share) + share exp(-lambda t |v0|)), a mixture of "this person stands" (kept) and "walks
-    on" (gone after a while). A field read from 0.2 s of lidar gives standing people a noisy speed, and the
-    fade alone let them go with the walkers (it had to trade the worlds where people stand against those where
-    they walk: benchmarks/RESULTS.md, "How much of the present to keep").
     forward(x0 (B, C (+3), H, W), init_logits (B, n_channels, H, W), needed with advect) -> logits
     (B, steps, n_channels, H, W) for t = 1 .. steps; the last channel is the dynamic one.
     """
@@ -69,7 +64,7 @@ class Propagation(nn.Module):
     def __init__(self, channels: int, steps: int = 40, blocks: int = 2, n_channels: int = 3, shared: bool = False,
                  ratio: int = 4, bn_momentum: float = 0.02, per_step_norm: bool = False, norm: str = "batch",
                  advect: bool = False, state_stride: int = 1, keep_present: bool = False,
-                 keep_by_speed: bool = False, fade_moving_share: bool = False):
+                 keep_by_speed: bool = False):
         super().__init__()
         if state_stride < 1 or (state_stride > 1 and not advect):
             raise ValueError(f"state_stride {state_stride}: must be >= 1, and > 1 only with advect")
@@ -77,9 +72,6 @@ class Propagation(nn.Module):
             raise ValueError("keep_present combines the parts of an advecting propagation: needs advect")
         if keep_by_speed and not keep_present:
             raise ValueError("keep_by_speed fades the kept present: needs keep_present")
-        if fade_moving_share and not keep_by_speed:
-            raise ValueError("fade_moving_share splits keep_by_speed's fade: needs keep_by_speed")
-        self.fade_moving_share = fade_moving_share
         self.steps, self.advect, self.state_stride, self.keep_present = steps, advect, state_stride, keep_present
         # lambda = softplus(raw), so it stays > 0
         self.speed_fade = (nn.Parameter(torch.tensor(math.log(math.expm1(SPEED_FADE_INIT)))) if keep_by_speed
@@ -129,8 +121,6 @@ class Propagation(nn.Module):
         present = prob  # with keep_by_speed it fades by exp(-lambda |v0|) per step, from the speed at t = 0
         if self.speed_fade is not None:
             fade = torch.exp(-F.softplus(self.speed_fade) * flow_cells(flow.detach()).norm(dim=1, keepdim=True))
-            walking = prob * share if self.fade_moving_share else prob  # the part that fades; the rest stays
-            present = prob - walking
         dynamic = []
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
@@ -150,9 +140,8 @@ class Propagation(nn.Module):
             mass = spread(mass, torch.sigmoid(change[:, 2:3].float() + SPREAD_BIAS))
             if self.keep_present:
                 if self.speed_fade is not None:
-                    walking = walking * fade
-                kept = (present if self.speed_fade is None else present + walking) * torch.sigmoid(
-                    change[:, 3:4].float() + KEEP_BIAS)
+                    present = present * fade
+                kept = present * torch.sigmoid(change[:, 3:4].float() + KEEP_BIAS)
                 moving = mass.clamp(max=1)
                 dynamic.append(torch.addcmul(moving, kept, 1 - moving))  # noisy-or: 1 - (1 - kept)(1 - moving)
             else:
