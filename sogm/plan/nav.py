@@ -281,7 +281,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         length += float(np.hypot(*(env.xy - prev)))
         speed = float(np.hypot(*vel))
         gaps = env.person_gaps()
-        pc = float(gaps.min()) if len(gaps) else float("inf")
+        pc = float(gaps.min(initial=np.inf))
         collisions += pc < 0
         if pc < 0 or contacts.touching:
             people = env.sim.agents()

@@ -72,8 +72,7 @@ class NavSim:
 
     def person_clearance(self) -> float:
         """Gap (m) between the robot disc and the nearest person (inf without people)."""
-        gaps = self.person_gaps()
-        return float(gaps.min()) if len(gaps) else float("inf")
+        return float(self.person_gaps().min(initial=np.inf))
 
     def static_clearance(self) -> float:
         return float(self.sim.world.clearance(self.xy[None])[0]) - self.robot_radius
