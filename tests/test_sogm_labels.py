@@ -122,6 +122,16 @@ def test_cache_is_resumable_and_rebuilds_on_new_settings(log, tmp_path):
         load_sogm(other, "s00", 0, "gt", GRID)
 
 
+def test_a_longer_input_window_reuses_the_cache(log):
+    """The labels are the future around each frame: a network reading 5 input frames trains on the same cache."""
+    d = cache_dir(log, "s00", "gt")
+    mtimes = {f.name: f.stat().st_mtime_ns for f in d.iterdir()}
+    five = GridConfig(n_input_frames=5)
+    build_sogm_labels(log, "s00", source="gt", grid=five, progress=False)
+    assert {f.name: f.stat().st_mtime_ns for f in d.iterdir()} == mtimes
+    assert np.array_equal(load_sogm(log, "s00", 7, "gt", five), load_sogm(log, "s00", 7, "gt", GRID))
+
+
 def test_errors_name_the_problem(log, tmp_path):
     with pytest.raises(SogmError, match="source"):
         build_sogm_labels(log, "s00", source="lidar")

@@ -126,9 +126,16 @@ def source_fingerprint(log: Log, session_id: str, source: str) -> str:
     return h.hexdigest()
 
 
+def label_grid(grid: GridConfig | dict) -> dict:
+    """The grid settings the labels depend on, as params.json holds them: all but the network's input window
+    (n_input_frames), so runs with other windows share one cache (older caches recorded it; it is dropped)."""
+    d = asdict(grid) if isinstance(grid, GridConfig) else dict(grid)
+    d.pop("n_input_frames", None)
+    return json.loads(json.dumps(d))  # through JSON, as params.json reads back (tuples become lists)
+
+
 def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: int, fingerprint: str) -> dict:
-    # through JSON so that it compares equal to what params.json reads back (tuples become lists)
-    return json.loads(json.dumps({"version": CACHE_VERSION, "grid": asdict(grid), "params": asdict(params),
+    return json.loads(json.dumps({"version": CACHE_VERSION, "grid": label_grid(grid), "params": asdict(params),
                                   "source": source, "n_frames": n_frames, "source_fingerprint": fingerprint}))
 
 
@@ -276,8 +283,9 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     if params_file.exists():
         try:
             have = json.loads(params_file.read_text())
-        except json.JSONDecodeError:
-            pass
+            have["grid"] = label_grid(have["grid"])
+        except (json.JSONDecodeError, KeyError, TypeError):
+            have = None
     if force or have != want:
         if out.exists():
             shutil.rmtree(out)
@@ -320,8 +328,9 @@ def read_cached(log: Log, session_id: str, i: int, source: str, grid: GridConfig
         built = json.loads(params_file.read_text())["grid"]
     except (OSError, json.JSONDecodeError, KeyError):
         raise SogmError("missing or corrupt params.json of the SOGM cache; rebuild it", params_file) from None
-    if built != json.loads(json.dumps(asdict(grid))):
-        raise SogmError(f"SOGM cache built with grid {built}, requested {asdict(grid)}; rebuild it", params_file)
+    if label_grid(built) != label_grid(grid):
+        raise SogmError(f"SOGM cache built with grid {label_grid(built)}, requested {label_grid(grid)}; rebuild it",
+                        params_file)
     try:
         with np.load(path) as z:
             data = {k: z[k] for k in ("static", "dynamic", "valid")}
