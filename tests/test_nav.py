@@ -258,3 +258,33 @@ def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
     a = [ep(i, v / 2) for i, v in enumerate(rare)] + [ep(99, 50.0)]  # an episode b never ran does not count
     assert paired_ratio(a, b, "collision_ratio") == pytest.approx((0.5, 0.5, 0.5))
     assert np.isnan(paired_ratio(a, [ep(0, 0.0, "b")], "collision_ratio")[0])  # nothing to divide by
+
+
+def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
+    from dataclasses import asdict
+
+    from sogm.errors import SogmError
+    from sogm.plan.nav import EpisodeResult, compare_table, read_episodes
+
+    def write(folder, seeds, collision):
+        folder.mkdir(parents=True)
+        (folder / "config.json").write_text("{}")  # run_many's settings record is not an episode
+        for s in seeds:
+            r = EpisodeResult(s, "LOW", folder.name, 5, True, 10.0, collision, collision, 0.0, 0.0, 9.0, 20, 1.0)
+            (folder / f"{s:04d}_LOW.json").write_text(json.dumps(asdict(r)))
+        return folder
+
+    # one run split into two seed ranges, the other in one process with an extra episode
+    a = read_episodes(write(tmp_path / "a1" / "nopreds", [1, 2], 2.0)) + read_episodes(
+        write(tmp_path / "a2" / "nopreds", [3], 2.0))
+    b = read_episodes(write(tmp_path / "b" / "deepsogm", [1, 2, 3, 4], 1.0))
+    text = compare_table({"a": a, "b": b}, ["a"])
+    assert "3 common episodes" in text
+    assert "| b | 100.0 | 1.00 | 3 | 0.50x (0.50-0.50) |" in text  # episode 4 does not count
+    with pytest.raises(SogmError, match="share no episode"):
+        compare_table({"a": a, "c": read_episodes(write(tmp_path / "c" / "x", [7], 1.0))}, ["a"])
+    with pytest.raises(SogmError, match="no episodes"):
+        read_episodes(tmp_path / "empty")
+    (tmp_path / "b" / "deepsogm" / "0005_LOW.json").write_text('{"seed": 5')  # cut short
+    with pytest.raises(SogmError, match="0005_LOW.json"):
+        read_episodes(tmp_path / "b" / "deepsogm")

@@ -459,7 +459,7 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     for seed, crowd in tqdm(plan, desc=f"nav {predictor}", unit="ep"):
         path = None if out is None else out / predictor / f"{seed:04d}_{crowd}.json"
         if path is not None and path.exists():
-            results.append(EpisodeResult(**json.loads(path.read_text())))
+            results.append(read_episode(path))
             continue
         tr = EpisodeTrace() if traces else None
         r = run_episode(seed, crowd, predictor, cfg, run, tr)
@@ -469,6 +469,44 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
                 tr.save(path.with_suffix(".trace.npz"))
             write_json(path, asdict(r))
     return results
+
+
+def read_episode(path: Path) -> EpisodeResult:
+    """One episode's json (run_many writes them) -> EpisodeResult; a clear error for a corrupt or foreign file."""
+    try:
+        return EpisodeResult(**json.loads(Path(path).read_text()))
+    except (OSError, json.JSONDecodeError, TypeError) as e:
+        raise SogmError(f"not a navigation episode ({e})", path) from None
+
+
+def read_episodes(folder: Path) -> list[EpisodeResult]:
+    """Every episode of a predictor folder (OUT/<predictor>/<seed>_<crowd>.json), in seed order."""
+    folder = Path(folder)
+    files = sorted(f for f in folder.glob("*.json") if f.name != "config.json")
+    if not files:
+        raise SogmError("no episodes here (a predictor folder of benchmarks/nav.py or sogm nav)", folder)
+    return sorted((read_episode(f) for f in files), key=lambda r: (r.seed, r.crowd))
+
+
+def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> str:
+    """A markdown table of the episodes every row ran, with collisions paired against each row in `against`."""
+    common = set.intersection(*({(r.seed, r.crowd) for r in rs} for rs in rows.values()))
+    if not common:
+        raise SogmError("the rows share no episode (same seed and crowd)")
+    rows = {k: [r for r in rs if (r.seed, r.crowd) in common] for k, rs in rows.items()}
+    head = (f"| {len(common)} common episodes | success % | collision ratio % | episodes with a contact | "
+            + " | ".join(f"collisions / {a}" for a in against)
+            + " | time to finish s | risk ratio % | contacts (% from behind) |")
+    lines = [head, "|" + "---|" * (7 + len(against))]
+    for name, rs in rows.items():
+        s = summarise(rs)
+        ratios = [("" if a == name else "%.2fx (%.2f-%.2f)" % paired_ratio(rs, rows[a], "collision_ratio"))
+                  for a in against]
+        lines.append(f"| {name} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "
+                     f"{sum(r.collision_ratio > 0 for r in rs)} | " + " | ".join(ratios)
+                     + f" | {s['time_to_finish']:.2f} | {s['risk_ratio']:.2f} | {s['contacts']} "
+                     f"({s['contacts_from_behind']:.0f}) |")
+    return "\n".join(lines)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,48 @@
+"""Paired navigation table over episode folders of separate runs (other networks, seed ranges, machines).
+
+    .venv/bin/python benchmarks/nav_compare.py NAME=DIR[,DIR...] ... [--against NAME ...] [--out table.md]
+
+Each DIR is a predictor folder written by benchmarks/nav.py or `sogm nav` (OUT/<predictor>/, one json per
+episode); several DIRs under one NAME are pooled (e.g. the ranges from seeds 100 and 151). Only the episodes
+that every NAME ran (same seed and crowd) enter the table, so its rows compare like with like. Per row:
+success, collision ratio, the paired ratio of collisions against each `--against` name (default: the first
+NAME) with its bootstrap 95 % interval, time to finish, risk ratio and the contacts (% from behind the robot).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("rows", nargs="+", metavar="NAME=DIR[,DIR...]")
+    ap.add_argument("--against", nargs="*", default=None, help="names to pair every row against")
+    ap.add_argument("--out", type=Path, help="also write the table (markdown) here")
+    args = ap.parse_args()
+    from sogm.errors import SogmError
+    from sogm.io import write_text
+    from sogm.plan.nav import compare_table, read_episodes
+
+    rows = {}
+    for spec in args.rows:
+        name, sep, dirs = spec.partition("=")
+        if not sep or not name or not dirs:
+            raise SystemExit(f"nav_compare: {spec!r} is not NAME=DIR[,DIR...]")
+        try:
+            rows[name] = [r for d in dirs.split(",") for r in read_episodes(Path(d))]
+        except SogmError as e:
+            raise SystemExit(f"nav_compare: {e}") from None
+    against = args.against if args.against is not None else [next(iter(rows))]
+    unknown = [a for a in against if a not in rows]
+    if unknown:
+        raise SystemExit(f"nav_compare: --against {', '.join(unknown)}: not a row (have {', '.join(rows)})")
+    text = compare_table(rows, against)
+    print(text)
+    if args.out:
+        write_text(args.out, text + "\n")
+
+
+if __name__ == "__main__":
+    main()
