@@ -151,7 +151,7 @@ def test_fit_grid_centres_other_grid_sizes():
     assert fit_grid(np.ones((41, 3, 121, 121), np.float32), G).shape == (41, 3, G.size, G.size)
 
 
-def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
+def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monkeypatch):
     import sys
     import types
 
@@ -161,9 +161,15 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     seen = {}
 
     class FakePredictor:
+        window = 3  # the run's grid.n_input_frames
+
         @classmethod
         def from_run(cls, run):
             return cls()
+
+        @property
+        def config(self):
+            return types.SimpleNamespace(grid=GridConfig(n_input_frames=self.window))
 
         def predict_frames(self, frames, poses):
             seen["stamps"], seen["poses"] = [f.stamp for f in frames], poses.shape
@@ -202,6 +208,14 @@ def test_deepsogm_feeds_the_last_three_sweeps_and_keeps_the_map(monkeypatch):
     assert s[5, 2, 10, 10] == pytest.approx(0.45)
     s = DeepSOGM(m, "run", observed_present=False).predict(obs, seen_by_lidar)
     assert s[0, 2][person] == 0.0
+
+    # a run trained on 0.4 s of lidar asks the navigator for 5 sweeps and gets the last 5
+    FakePredictor.window = 5
+    five = DeepSOGM(m, "run")
+    assert five.frames_needed == 5 and NoPreds(m).frames_needed == 1
+    frames = [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(6)]
+    five.predict(Observation(5.0, pose, [np.eye(4)] * 6, 0.1, frames), Perceiver(m))
+    assert seen["stamps"] == [1.0, 2.0, 3.0, 4.0, 5.0] and seen["poses"] == (5, 4, 4)
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():

@@ -207,8 +207,9 @@ class Navigator:
     def observe(self, frame, dt: float) -> None:
         T = self.env.T_world_sensor
         self.perceiver.update(frame.points, T, dt)
-        self.raw_frames = (self.raw_frames + [frame])[-self.grid.n_input_frames:]
-        self.sensor_poses = (self.sensor_poses + [T])[-self.grid.n_input_frames:]
+        keep = self.builder.frames_needed
+        self.raw_frames = (self.raw_frames + [frame])[-keep:]
+        self.sensor_poses = (self.sensor_poses + [T])[-keep:]
 
     def replan(self) -> None:
         env = self.env
@@ -262,7 +263,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
         raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
-    frames_needed = nav.grid.n_input_frames if predictor == "deepsogm" else 1
+    frames_needed = nav.builder.frames_needed
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
     collisions = risky = stopped = contact = 0

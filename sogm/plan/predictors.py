@@ -86,6 +86,7 @@ class SogmBuilder(ABC):
     """Common frame of every predictor: the static channel and the layer/time bookkeeping."""
 
     name = "base"
+    frames_needed = 1  # consecutive sweeps each replan reads (the navigator renders and keeps that many)
 
     def __init__(self, static_map: StaticMap, grid: GridConfig | None = None, body_dilation: int = 1):
         self.map = static_map
@@ -174,7 +175,8 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
 
 
 class DeepSOGM(SogmBuilder):
-    """The trained network on the last `n_input_frames` sweeps; its dynamic channel beside the map's static one.
+    """The trained network on the last sweeps (as many as it was trained on: its grid's n_input_frames); its
+    dynamic channel beside the map's static one.
 
     observed_present: the t = 0 layer is also 1 wherever the last sweep has points off the map, as for NoPreds.
     The present is measured, not predicted: where the network's segmentation misses a person next to the robot
@@ -192,13 +194,15 @@ class DeepSOGM(SogmBuilder):
         except ImportError as e:
             raise SogmError(f"DeepSOGM needs sogm.predict.Predictor ({e})") from None
         self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
+        self.frames_needed = self.predictor.config.grid.n_input_frames  # the run's window, not the navigator's
 
     def predict(self, obs, perceiver):
         g = self.grid
-        if obs.raw_frames is None or len(obs.raw_frames) < g.n_input_frames:
-            return NoPreds.predict(self, obs, perceiver)  # the first replans, before 3 sweeps exist
-        frames = obs.raw_frames[-g.n_input_frames:]
-        poses = np.stack(obs.sensor_poses[-g.n_input_frames:])
+        n = self.frames_needed
+        if obs.raw_frames is None or len(obs.raw_frames) < n:
+            return NoPreds.predict(self, obs, perceiver)  # the first replans, before the network's sweeps exist
+        frames = obs.raw_frames[-n:]
+        poses = np.stack(obs.sensor_poses[-n:])
         sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses)), g)
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
