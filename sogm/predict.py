@@ -4,7 +4,8 @@
 
 Python:
     p = Predictor.from_run("runs/small")
-    probs = p.predict_frames(frames, poses)     # 3 Frames (oldest first) + (3, 4, 4) T_world_sensor -> (41, 3, H, W)
+    probs = p.predict_frames(frames, poses)     # K Frames (oldest first) + (K, 4, 4) T_world_sensor -> (41, 3, H, W)
+    Predictor.input_frames("runs/small")        # K: the run's grid.n_input_frames (3 = 0.2 s by default)
     p.last_latency                              # ms: pyramid, 3d, 2d, propagation, total
 """
 
@@ -97,6 +98,22 @@ class Predictor:
         self.checkpoint_step = checkpoint_step
         self.last_latency: dict[str, float] = {}
 
+    @staticmethod
+    def run_config(run_dir: str | Path) -> SOGMConfig:
+        """The run's config.json, without loading its weights (e.g. to check a frame window first)."""
+        cfg_path = Path(run_dir) / "config.json"
+        if not cfg_path.exists():
+            raise SogmError("not a run folder (no config.json)", run_dir)
+        try:
+            return SOGMConfig.from_dict(json.loads(cfg_path.read_text()), cfg_path)
+        except json.JSONDecodeError as e:
+            raise SogmError(f"cannot parse the run's config: {e}", cfg_path) from None
+
+    @classmethod
+    def input_frames(cls, run_dir: str | Path) -> int:
+        """How many consecutive sweeps the run reads per prediction (its grid's n_input_frames)."""
+        return cls.run_config(run_dir).grid.n_input_frames
+
     @classmethod
     def from_run(cls, run_dir: str | Path, device: torch.device | str | None = None,
                  checkpoint: str = "best", weights: str = "auto") -> "Predictor":
@@ -104,10 +121,7 @@ class Predictor:
         if weights not in ("auto", "ema", "live"):
             raise SogmError(f"unknown weights {weights!r} (have: auto, ema, live)")
         run = Path(run_dir)
-        cfg_path = run / "config.json"
-        if not cfg_path.exists():
-            raise SogmError("not a run folder (no config.json)", run)
-        config = SOGMConfig.from_dict(json.loads(cfg_path.read_text()), cfg_path)
+        config = cls.run_config(run)
         path = find_checkpoint(run, checkpoint)
         from sogm.calibration import load_calibration
 
@@ -173,7 +187,8 @@ class Predictor:
         return probs[0]
 
     def predict_frames(self, frames, poses: np.ndarray) -> torch.Tensor:
-        """3 Frames (oldest first) and their (3, 4, 4) T_world_sensor -> probabilities (41, 3, H, W).
+        """The run's K = n_input_frames Frames (oldest first) and their (K, 4, 4) T_world_sensor -> probabilities
+        (41, 3, H, W).
 
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
@@ -195,7 +210,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("log", help="the log holding the frames")
     p.add_argument("--session", required=True, help="session id")
     p.add_argument("--frame", type=int, required=True,
-                   help="index of the current frame (the two before it are used too)")
+                   help="index of the current frame (the run's earlier input frames are read too: 2 for 0.2 s)")
     p.add_argument("--out", help="write probabilities (41, 3, H, W) float16 and the latency to this .npz")
     p.add_argument("--device", help="cpu, cuda ... (default: cuda when available)")
     p.add_argument("--checkpoint", default="best", choices=("best", "last"))
@@ -222,7 +237,7 @@ def run(args) -> int:
     run_dir = Path(args.run)
     log = Log(args.log)
     session = log.session(args.session)
-    n_in = 3
+    n_in = Predictor.input_frames(run_dir)  # the window the run was trained on
     if not (n_in - 1 <= args.frame < len(session)):
         raise SogmError(f"--frame must be in {n_in - 1} .. {len(session) - 1} (needs the {n_in - 1} frames before it)",
                         session.root)

@@ -112,7 +112,7 @@ def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
     assert main(["costmap", "--sogm", str(tmp_path / "bad.npz"), "--out", str(tmp_path / "o2")]) == 2
 
 
-def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, monkeypatch, capsys):
+def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(tmp_path, monkeypatch, capsys):
     import sys
     import types
 
@@ -129,6 +129,12 @@ def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, mon
     seen = {}
 
     class FakePredictor:  # stands in for a trained run: records what the CLI hands it
+        window = 3  # sweeps the run was trained on
+
+        @classmethod
+        def input_frames(cls, run):
+            return cls.window
+
         @classmethod
         def from_run(cls, run):
             seen["run"] = run
@@ -152,6 +158,10 @@ def test_costmap_cli_with_a_run_reads_three_frames_and_their_poses(tmp_path, mon
     seen.clear()
     assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2
     assert "needs 2 earlier frames" in capsys.readouterr().err and not seen  # refused before the run is loaded
+    FakePredictor.window = 5  # a run trained on 0.4 s: frame 3 has only 3 earlier frames
+    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o4")]) == 2
+    assert "needs 4 earlier frames" in capsys.readouterr().err and not seen
+    FakePredictor.window = 3
     # the log instead of one of its sessions: the path is named, nothing is loaded or written
     assert main(["costmap", "myrun", str(tmp_path / "log"), "--out", str(tmp_path / "o3")]) == 2
     err = capsys.readouterr().err

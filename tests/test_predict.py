@@ -151,3 +151,22 @@ def test_forecast_by_speed_tabulates_what_the_forecast_keeps_per_speed_class(tra
         values = [float(v) for v in row.strip("|").split("|")[1:]]
         assert values[0] >= 1 and lo <= values[1] < hi  # the true median lies in its own class
         assert 0 <= values[3] <= 1 and 0 <= values[4] <= 1 and 0 <= values[6] <= 1
+
+
+def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, capsys):
+    import dataclasses
+    import json
+
+    log, _ = trained
+    cfg = tiny_config()
+    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, n_input_frames=5))
+    (tmp_path / "five.json").write_text(json.dumps(cfg.to_dict()))
+    torch.set_num_threads(1)
+    assert cli(["train", str(log.root), "--config", str(tmp_path / "five.json"), "--out", str(tmp_path / "run"),
+                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert Predictor.input_frames(tmp_path / "run") == 5
+    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "3"]) == 2
+    assert "needs the 4 frames before it" in capsys.readouterr().err
+    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert "frames 2..6" in capsys.readouterr().err

@@ -13,7 +13,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sogm.config import GridConfig
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
 from sogm.errors import SogmError
@@ -78,7 +77,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
         from sogm.datasets.sogm_labels import source_poses
 
         poses = source_poses(Log(session.root.parent.parent), session.id, which)
-    k = GridConfig().n_input_frames
+    k = Predictor.input_frames(run)  # the window the run was trained on
     indices = [len(session) - 1] if not indices else indices
     for i in indices:
         if not k - 1 <= i < len(session):
