@@ -14,7 +14,23 @@ class GridConfig:
     dt: float = 0.1  # s between stamps
     n_future: int = 40  # future steps 0.1 .. 4.0 s; with t = 0: 41 steps
     n_input_frames: int = 3  # merged input frames (-0.2, -0.1, 0.0 s)
+    # earlier sweeps, in steps of dt before the current one, that reach the network only as occupancy grids (the
+    # 2D stage's input, with net2d.occupancy_input): seconds of motion for the price of a few 2D channels, where
+    # the 3D points cost latency per frame. A sweep that does not exist (a session's first seconds) is empty.
+    history_steps: tuple[int, ...] = ()
     channels: tuple[str, ...] = ("permanent", "movable", "dynamic")
+
+    def __post_init__(self):
+        h = self.history_steps
+        if any(int(s) != s or s < self.n_input_frames for s in h) or len(set(h)) != len(h):
+            raise ValueError(f"grid.history_steps must be distinct whole steps before the input window "
+                             f"(>= n_input_frames = {self.n_input_frames}), got {list(h)}")
+
+    @property
+    def window_steps(self) -> tuple[int, ...]:
+        """Steps of dt before the current sweep of every sweep a prediction reads, oldest first: the history
+        steps, then the n_input_frames merged ones (..., 1, 0)."""
+        return tuple(sorted(self.history_steps, reverse=True)) + tuple(range(self.n_input_frames - 1, -1, -1))
 
     @property
     def size(self) -> int:

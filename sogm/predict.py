@@ -5,7 +5,7 @@
 Python:
     p = Predictor.from_run("runs/small")
     probs = p.predict_frames(frames, poses)     # K Frames (oldest first) + (K, 4, 4) T_world_sensor -> (41, 3, H, W)
-    Predictor.input_frames("runs/small")        # K: the run's grid.n_input_frames (3 = 0.2 s by default)
+    Predictor.run_config("runs/small").grid.window_steps  # the K sweeps' steps before the current one: (2, 1, 0)
     p.last_latency                              # ms: pyramid, 3d, 2d, propagation, total
 """
 
@@ -57,20 +57,28 @@ class _Clock:
 
 
 def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None):
-    """3 frames (oldest first) and their T_world_sensor -> the network input in the last frame's sensor frame:
-    points (N, 3) float32, one-hot frame features (N, 3) float32, occupancy (3, H, W) float32
-    (sogm.datasets.samples.merge_window, as in training)."""
-    from sogm.datasets.samples import merge_window
+    """The sweeps of grid.window_steps (oldest first; a history sweep may be None: it did not exist) and their
+    T_world_sensor (K, 4, 4) -> the network input in the last frame's sensor frame: points (N, 3) float32,
+    one-hot frame features (N, n_input_frames) float32, occupancy (n_input_frames + len(history_steps), H, W)
+    float32 (sogm.datasets.samples.merge_window and history_occupancy, as in training)."""
+    from sogm.datasets.samples import history_occupancy, merge_window
 
     poses = np.asarray(poses, np.float64)
-    n_input = grid.n_input_frames
-    if len(frames) != n_input or poses.shape != (n_input, 4, 4):
-        raise SogmError(f"need {n_input} frames and ({n_input}, 4, 4) poses, got {len(frames)} frames and poses "
+    n_window, n_input = len(grid.window_steps), grid.n_input_frames
+    if len(frames) != n_window or poses.shape != (n_window, 4, 4):
+        raise SogmError(f"need {n_window} frames and ({n_window}, 4, 4) poses, got {len(frames)} frames and poses "
                         f"of shape {poses.shape}")
-    points, idx, _, occupancy = merge_window([f.points for f in frames], np.linalg.inv(poses[-1]) @ poses, grid,
+    n_hist = n_window - n_input
+    if any(f is None for f in frames[n_hist:]):
+        raise SogmError(f"the last {n_input} frames (the merged input) must all exist")
+    to_current = np.linalg.inv(poses[-1]) @ poses
+    points, idx, _, occupancy = merge_window([f.points for f in frames[n_hist:]], to_current[n_hist:], grid,
                                              input_dl)
     if len(idx) == 0:
         raise SogmError(f"no points within {grid.radius} m of the sensor in the {n_input} frames")
+    if n_hist:
+        past = [None if f is None else f.points for f in frames[:n_hist]]
+        occupancy = np.concatenate([occupancy, history_occupancy(past, to_current[:n_hist], grid)])
     return points, np.eye(n_input, dtype=np.float32)[idx], occupancy
 
 
@@ -108,11 +116,6 @@ class Predictor:
             return SOGMConfig.from_dict(json.loads(cfg_path.read_text()), cfg_path)
         except json.JSONDecodeError as e:
             raise SogmError(f"cannot parse the run's config: {e}", cfg_path) from None
-
-    @classmethod
-    def input_frames(cls, run_dir: str | Path) -> int:
-        """How many consecutive sweeps the run reads per prediction (its grid's n_input_frames)."""
-        return cls.run_config(run_dir).grid.n_input_frames
 
     @classmethod
     def from_run(cls, run_dir: str | Path, device: torch.device | str | None = None,
@@ -187,8 +190,8 @@ class Predictor:
         return probs[0]
 
     def predict_frames(self, frames, poses: np.ndarray) -> torch.Tensor:
-        """The run's K = n_input_frames Frames (oldest first) and their (K, 4, 4) T_world_sensor -> probabilities
-        (41, 3, H, W).
+        """The Frames of the run's grid.window_steps (oldest first; None for a history sweep that does not exist)
+        and their (K, 4, 4) T_world_sensor (any pose where the frame is None) -> probabilities (41, 3, H, W).
 
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
@@ -237,7 +240,8 @@ def run(args) -> int:
     run_dir = Path(args.run)
     log = Log(args.log)
     session = log.session(args.session)
-    n_in = Predictor.input_frames(run_dir)  # the window the run was trained on
+    grid = Predictor.run_config(run_dir).grid  # the window the run was trained on
+    steps, n_in = grid.window_steps, grid.n_input_frames
     if not (n_in - 1 <= args.frame < len(session)):
         raise SogmError(f"--frame must be in {n_in - 1} .. {len(session) - 1} (needs the {n_in - 1} frames before it)",
                         session.root)
@@ -246,14 +250,16 @@ def run(args) -> int:
         info = run_dir / "run.json"
         which = json.loads(info.read_text()).get("source", "annotation") if info.exists() else "annotation"
     poses = session_poses(log, args.session, which)
-    idx = list(range(args.frame - n_in + 1, args.frame + 1))
-    frames = [session.read_frame(i) for i in idx]
+    idx = [args.frame - s for s in steps]  # history sweeps before the session's first frame are None
+    frames = [session.read_frame(i) if i >= 0 else None for i in idx]
     predictor = Predictor.from_run(run_dir, args.device, args.checkpoint)
     print(f"sogm predict: run {run_dir} ({predictor.config.preset}) on {predictor.device}; "
-          f"session {args.session} frames {idx[0]}..{idx[-1]} (poses: {which})", file=sys.stderr)
+          f"session {args.session} frames {idx[-n_in]}..{idx[-1]}"
+          + (f", history {', '.join(str(i) for i in idx[:-n_in])}" if len(idx) > n_in else "")
+          + f" (poses: {which})", file=sys.stderr)
     runs = []
     for _ in range(max(1, args.repeat)):
-        probs = predictor.predict_frames(frames, poses[idx])
+        probs = predictor.predict_frames(frames, poses[np.maximum(idx, 0)])
         runs.append(predictor.last_latency)
     latency = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
     print(f"latency{' (median of %d)' % len(runs) if len(runs) > 1 else ''}: {format_latency(latency)}")

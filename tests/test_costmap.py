@@ -130,10 +130,12 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
 
     class FakePredictor:  # stands in for a trained run: records what the CLI hands it
         window = 3  # sweeps the run was trained on
+        history = ()
 
         @classmethod
-        def input_frames(cls, run):
-            return cls.window
+        def run_config(cls, run):
+            from sogm.config import GridConfig
+            return types.SimpleNamespace(grid=GridConfig(n_input_frames=cls.window, history_steps=cls.history))
 
         @classmethod
         def from_run(cls, run):
@@ -141,7 +143,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
             return cls()
 
         def predict_frames(self, frames, poses):
-            seen["stamps"] = [f.stamp for f in frames]
+            seen["stamps"] = [None if f is None else f.stamp for f in frames]
             seen["x"] = poses[:, 0, 3].tolist()
             return _sogm()
 
@@ -161,7 +163,11 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     FakePredictor.window = 5  # a run trained on 0.4 s: frame 3 has only 3 earlier frames
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o4")]) == 2
     assert "needs 4 earlier frames" in capsys.readouterr().err and not seen
-    FakePredictor.window = 3
+    FakePredictor.window, FakePredictor.history = 3, (5, 3)  # history sweeps before the session are None
+    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o5")]) == 0
+    assert seen["stamps"][0] is None and seen["stamps"][1:] == pytest.approx([100.0, 100.1, 100.2, 100.3])
+    FakePredictor.window, FakePredictor.history = 3, ()
+    seen.clear()
     # the log instead of one of its sessions: the path is named, nothing is loaded or written
     assert main(["costmap", "myrun", str(tmp_path / "log"), "--out", str(tmp_path / "o3")]) == 2
     err = capsys.readouterr().err

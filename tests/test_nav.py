@@ -162,6 +162,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
 
     class FakePredictor:
         window = 3  # the run's grid.n_input_frames
+        history = ()  # and its grid.history_steps
 
         @classmethod
         def from_run(cls, run):
@@ -169,10 +170,10 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
 
         @property
         def config(self):
-            return types.SimpleNamespace(grid=GridConfig(n_input_frames=self.window))
+            return types.SimpleNamespace(grid=GridConfig(n_input_frames=self.window, history_steps=self.history))
 
         def predict_frames(self, frames, poses):
-            seen["stamps"], seen["poses"] = [f.stamp for f in frames], poses.shape
+            seen["stamps"], seen["poses"] = [None if f is None else f.stamp for f in frames], poses.shape
             out = np.zeros((41, 3, G.size, G.size), np.float32)
             out[:, 2, 10, 10] = 0.9
             return out
@@ -188,12 +189,12 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     net = DeepSOGM(m, "run")
     frames = [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(4)]
     pose = np.array([0.0, 0.0, 0.0])
-    obs = Observation(3.0, pose, [np.eye(4)] * 4, 0.1, frames)
+    obs = Observation(3.0, pose, [np.eye(4)] * 3, 0.1, frames[1:])
     s = net.predict(obs, Perceiver(m))
     assert seen["stamps"] == [1.0, 2.0, 3.0] and seen["poses"] == (3, 4, 4)
     assert s[5, 2, 10, 10] == pytest.approx(0.45) and s[0, 0, 47, 47] == 1.0  # network dynamic (on the risk
     assert seen["for_risk"]  # scale) + map static
-    early = net.predict(Observation(0.0, pose, [np.eye(4)], 0.1, frames[:1]), Perceiver(m))
+    early = net.predict(Observation(0.0, pose, [None, None, np.eye(4)], 0.1, [None, None, frames[0]]), Perceiver(m))
     assert early[:, 2].sum() == 0  # before 3 sweeps exist it falls back to NoPreds (nothing perceived here)
 
     # a person the lidar sees 1 m ahead and the network misses: occupied at t = 0, the future is the network's
@@ -209,13 +210,14 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     s = DeepSOGM(m, "run", observed_present=False).predict(obs, seen_by_lidar)
     assert s[0, 2][person] == 0.0
 
-    # a run trained on 0.4 s of lidar asks the navigator for 5 sweeps and gets the last 5
-    FakePredictor.window = 5
-    five = DeepSOGM(m, "run")
-    assert five.frames_needed == 5 and NoPreds(m).frames_needed == 1
-    frames = [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(6)]
-    five.predict(Observation(5.0, pose, [np.eye(4)] * 6, 0.1, frames), Perceiver(m))
-    assert seen["stamps"] == [1.0, 2.0, 3.0, 4.0, 5.0] and seen["poses"] == (5, 4, 4)
+    # a run trained on 0.4 s of lidar and 2 s of occupancy history asks the navigator for those sweeps; one from
+    # before the episode began reaches it as None
+    FakePredictor.window, FakePredictor.history = 5, (20, 10)
+    longer = DeepSOGM(m, "run")
+    assert longer.frame_steps == (20, 10, 4, 3, 2, 1, 0) and NoPreds(m).frame_steps == (0,)
+    frames = [None] + [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(6)]
+    longer.predict(Observation(5.0, pose, [None] + [np.eye(4)] * 6, 0.1, frames), Perceiver(m))
+    assert seen["stamps"] == [None, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0] and seen["poses"] == (7, 4, 4)
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():

@@ -165,7 +165,7 @@ def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, caps
     assert cli(["train", str(log.root), "--config", str(tmp_path / "five.json"), "--out", str(tmp_path / "run"),
                 "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
     capsys.readouterr()
-    assert Predictor.input_frames(tmp_path / "run") == 5
+    assert Predictor.run_config(tmp_path / "run").grid.window_steps == (4, 3, 2, 1, 0)
     assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "3"]) == 2
     assert "needs the 4 frames before it" in capsys.readouterr().err
     assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0

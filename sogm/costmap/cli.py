@@ -77,7 +77,8 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
         from sogm.datasets.sogm_labels import source_poses
 
         poses = source_poses(Log(session.root.parent.parent), session.id, which)
-    k = Predictor.input_frames(run)  # the window the run was trained on
+    grid = Predictor.run_config(run).grid  # the window the run was trained on
+    steps, k = grid.window_steps, grid.n_input_frames
     indices = [len(session) - 1] if not indices else indices
     for i in indices:
         if not k - 1 <= i < len(session):
@@ -86,8 +87,9 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
 
     def predictions():
         for i in indices:
-            window = list(range(i - k + 1, i + 1))
-            sogm = predictor.predict_frames([session.read_frame(j) for j in window], poses[window])
+            window = [i - s for s in steps]  # history sweeps before the session's first frame are None
+            frames = [session.read_frame(j) if j >= 0 else None for j in window]
+            sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)])
             yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
     return predictions()
 

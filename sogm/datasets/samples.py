@@ -7,7 +7,8 @@ A sample at frame i (stamp s_i):
                                point per voxel and frame)
     features  (N, 3) float32   one-hot frame index, column 0 = oldest frame, last column = current frame
     labels3d  (N,)   int64     sogm.labels.Label of each point (0 uncertain is ignored by the losses)
-    occupancy (3, H, W) float32 per frame, log1p of its occupied grid.dl voxels in each cell (merge_window)
+    occupancy (3, H, W) float32 per frame, log1p of its occupied grid.dl voxels in each cell (merge_window),
+                               then one grid per grid.history_steps sweep (empty where that sweep does not exist)
     sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
     future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
     meta      dict             log root, session id, frame index, stamp
@@ -103,6 +104,29 @@ def _nearest_frames(stamps: np.ndarray, want: np.ndarray, tolerance: float) -> t
     return j, np.abs(stamps[j] - want) <= tolerance
 
 
+def _in_current_frame(cloud: np.ndarray, rel: np.ndarray, xy_map: np.ndarray | None, z_scale: float) -> np.ndarray:
+    # float32 (the network's precision; the frames are in a local sensor frame, so nothing is far from 0)
+    p = np.asarray(cloud, np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
+    if xy_map is not None:
+        p[:, :2] = p[:, :2] @ np.asarray(xy_map, np.float32).T
+        p[:, 2] *= np.float32(z_scale)
+    return p
+
+
+def _column_occupancy(p: np.ndarray, grid: GridConfig) -> tuple[np.ndarray, np.ndarray]:
+    """-> indices of the points within grid.radius, (H * W) count of grid.dl voxels holding a point per cell."""
+    h = grid.size
+    keep = np.flatnonzero(np.square(p[:, 0]) + np.square(p[:, 1]) < np.float32(grid.radius) ** 2)
+    # voxels whose (x, y) extent is exactly a grid cell (cells are centred on multiples of dl)
+    cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2
+    rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+    z = np.floor(p[keep[inside], 2] / grid.dl).astype(np.int64)
+    voxel, span = dense_keys([rows[inside] * h + cols[inside], z])
+    first = first_of_each(voxel, span)
+    return keep, np.bincount((rows[inside] * h + cols[inside])[first], minlength=h * h)
+
+
 def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: GridConfig, input_dl: float | None,
                  xy_map: np.ndarray | None = None, z_scale: float = 1.0):
     """The network input of one window of frames (oldest first), in the current sensor frame.
@@ -120,20 +144,8 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
     occupancy = np.zeros((len(clouds), h * h), np.float32)
     start = 0
     for f, (cloud, rel) in enumerate(zip(clouds, to_current)):
-        # float32 (the network's precision; the frames are in a local sensor frame, so nothing is far from 0)
-        p = np.asarray(cloud, np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
-        if xy_map is not None:
-            p[:, :2] = p[:, :2] @ np.asarray(xy_map, np.float32).T
-            p[:, 2] *= np.float32(z_scale)
-        keep = np.flatnonzero(np.square(p[:, 0]) + np.square(p[:, 1]) < np.float32(grid.radius) ** 2)
-        # voxels whose (x, y) extent is exactly a grid cell (cells are centred on multiples of dl)
-        cols = np.round(p[keep, 0] / grid.dl).astype(np.int64) + h // 2
-        rows = np.round(p[keep, 1] / grid.dl).astype(np.int64) + h // 2
-        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
-        z = np.floor(p[keep[inside], 2] / grid.dl).astype(np.int64)
-        voxel, span = dense_keys([rows[inside] * h + cols[inside], z])
-        first = first_of_each(voxel, span)
-        occupancy[f] = np.bincount((rows[inside] * h + cols[inside])[first], minlength=h * h)
+        p = _in_current_frame(cloud, rel, xy_map, z_scale)
+        keep, occupancy[f] = _column_occupancy(p, grid)
         if input_dl:
             keep = keep[grid_subsample_indices(p[keep], input_dl)]
         pts.append(p[keep])
@@ -142,6 +154,18 @@ def merge_window(clouds: Sequence[np.ndarray], to_current: np.ndarray, grid: Gri
         start += len(cloud)
     return (np.concatenate(pts), np.concatenate(idx), np.concatenate(src),
             np.log1p(occupancy).reshape(len(clouds), h, h))
+
+
+def history_occupancy(clouds: Sequence[np.ndarray | None], to_current: Sequence[np.ndarray | None],
+                      grid: GridConfig, xy_map: np.ndarray | None = None, z_scale: float = 1.0) -> np.ndarray:
+    """The occupancy grids (F, H, W) of the history sweeps (grid.history_steps), as merge_window counts them;
+    a sweep given as None (before the session began) is an empty grid."""
+    h = grid.size
+    occupancy = np.zeros((len(clouds), h * h), np.float32)
+    for f, (cloud, rel) in enumerate(zip(clouds, to_current)):
+        if cloud is not None:
+            occupancy[f] = _column_occupancy(_in_current_frame(cloud, rel, xy_map, z_scale), grid)[1]
+    return np.log1p(occupancy).reshape(len(clouds), h, h)
 
 
 class SOGMDataset(torch.utils.data.Dataset):
@@ -183,13 +207,15 @@ class SOGMDataset(torch.utils.data.Dataset):
                 self._sessions.append((log, sid, poses))
                 self._session_objs.append(session)
                 offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
+                history = -np.asarray(sorted(grid.history_steps, reverse=True), float) * grid.dt
                 for i in range(len(stamps)):
                     j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
                     if not ok.all() or len(np.unique(j)) != len(j):
                         continue
                     if full_future_only and not self._valid(log, sid, i).all():
                         continue
-                    index.append((slot, i, j))
+                    jh, okh = _nearest_frames(stamps, stamps[i] + history, 0.5 * grid.dt)
+                    index.append((slot, i, j, np.where(okh, jh, -1)))  # -1: no history sweep then
         if sessions is not None:
             found = {sid for _, sid, _ in self._sessions}
             missing = [s for s in sessions if s not in found]
@@ -213,10 +239,10 @@ class SOGMDataset(torch.utils.data.Dataset):
 
     def frame_ids(self) -> list[tuple[str, str, int]]:
         """(log root, session id, frame index) of every sample, in order."""
-        return [(str(self._sessions[s][0].root), self._sessions[s][1], i) for s, i, _ in self._index]
+        return [(str(self._sessions[s][0].root), self._sessions[s][1], i) for s, i, _, _ in self._index]
 
     def __getitem__(self, k: int) -> dict:
-        slot, i, frames = self._index[k]
+        slot, i, frames, history = self._index[k]
         log, sid, poses = self._sessions[slot]
         session = self._session_objs[slot]
         clouds, labels = [], []
@@ -237,6 +263,10 @@ class SOGMDataset(torch.utils.data.Dataset):
             sogm = transform_grids(sogm, xy_map, self.grid)
         points, frame_idx, source, occupancy = merge_window(clouds, to_current, self.grid, self.input_dl,
                                                             xy_map, scale)
+        if len(history):
+            past = [session.read_frame(int(j)).points if j >= 0 else None for j in history]
+            rel = [np.linalg.inv(poses[i]) @ poses[j] if j >= 0 else None for j in history]
+            occupancy = np.concatenate([occupancy, history_occupancy(past, rel, self.grid, xy_map, scale)])
         if rng is not None:
             points += rng.normal(0, self.augment_config.noise_std, points.shape).astype(np.float32)
         labels = np.concatenate(labels)[source].astype(np.int64)
@@ -250,7 +280,7 @@ class SOGMDataset(torch.utils.data.Dataset):
     def has_dynamic(self) -> np.ndarray:
         """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""
         out = np.zeros(len(self), bool)
-        for k, (slot, i, _) in enumerate(self._index):
+        for k, (slot, i, _, _) in enumerate(self._index):
             log, sid, _ = self._sessions[slot]
             d = read_cached(log, sid, i, self.target_source, self.grid)  # the raw counts: no float expansion
             out[k] = d["dynamic"][d["valid"].astype(bool)].max() > 0
@@ -260,7 +290,7 @@ class SOGMDataset(torch.utils.data.Dataset):
 def collate_sogm(samples: list[dict], num_layers: int = 5, first_dl: float = 0.12, conv_radius: float = 2.5,
                  neighbor_limits: Sequence[int] | None = None, pyramid: bool = True) -> dict:
     """Stack samples into one batch: points (N, 3), features (N, C), labels3d (N,), lengths (B,) int64,
-    occupancy (B, 3, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of
+    occupancy (B, F, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of
     the points (sogm.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
     batch = {"points": torch.cat([s["points"] for s in samples]),
              "features": torch.cat([s["features"] for s in samples]),

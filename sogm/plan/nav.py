@@ -189,7 +189,8 @@ class Navigator:
         self.path = None  # last TimedPath (robot frame at plan time)
         self.path_pose = None
         self.path_time = 0.0
-        self.raw_frames, self.sensor_poses = [], []
+        self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
+        self.last_sweep_step = None
         self.last_maps = None
 
     # The GtSOGM oracle: the true future, with the robot moving on its current plan.
@@ -204,17 +205,23 @@ class Navigator:
             robot_xy = np.repeat(env.xy[None], n_steps, 0)
         return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
 
-    def observe(self, frame, dt: float) -> None:
+    def observe(self, frame, step: int) -> None:
+        """The sweep rendered at sim step `step`."""
         T = self.env.T_world_sensor
-        self.perceiver.update(frame.points, T, dt)
-        keep = self.builder.frames_needed
-        self.raw_frames = (self.raw_frames + [frame])[-keep:]
-        self.sensor_poses = (self.sensor_poses + [T])[-keep:]
+        last = self.last_sweep_step
+        self.perceiver.update(frame.points, T, self.env.dt * (step - last if last is not None else
+                                                              round(self.cfg.replan_period / self.env.dt)))
+        self.last_sweep_step = step
+        oldest = step - max(self.builder.frame_steps)
+        self.sweeps = {k: v for k, v in self.sweeps.items() if k >= oldest}
+        self.sweeps[step] = (frame, T)
 
-    def replan(self) -> None:
+    def replan(self, step: int) -> None:
+        """Replan after sim step `step`, from the sweeps the predictor reads."""
         env = self.env
         pose = env.pose
-        obs = Observation(env.time, pose, self.sensor_poses, env.dt, self.raw_frames)
+        sweeps = [self.sweeps.get(step - s, (None, None)) for s in self.builder.frame_steps]
+        obs = Observation(env.time, pose, [T for _, T in sweeps], env.dt, [f for f, _ in sweeps])
         sogm = self.builder.predict(obs, self.perceiver)
         maps = compute_risk(sogm, self.cfg.risk, self.grid, stamp=env.time, pose=pose)
         centres = cell_centres_world(pose, self.grid)
@@ -263,7 +270,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
         raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
-    frames_needed = nav.builder.frames_needed
+    frame_steps = nav.builder.frame_steps
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
     collisions = risky = stopped = contact = 0
@@ -275,7 +282,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
         trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
     for k in range(n_steps):
-        render = (k % every) >= every - frames_needed  # sweeps just before each replan
+        render = any((k + s + 1) % every == 0 for s in frame_steps)  # the sweeps some replan reads
         prev = env.xy
         frame = env.step(vel, render=render)
         steps += 1
@@ -292,7 +299,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         stopped += speed < 0.05
         contact += env.static_clearance() < 0
         if frame is not None:
-            nav.observe(frame, env.dt * (every if frames_needed == 1 else 1))
+            nav.observe(frame, k)
         if trace is not None:
             trace.t.append(env.time)
             trace.robot_xy.append(env.xy)
@@ -302,7 +309,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
             break
         if (k + 1) % every == 0:
             t0 = time.perf_counter()
-            nav.replan()
+            nav.replan(k)
             plan_s += time.perf_counter() - t0
             replans += 1
             if trace is not None:

@@ -28,8 +28,9 @@ PREDICTORS = ("nopreds", "linsogm", "deepsogm", "gtsogm")
 
 @dataclass
 class Observation:
-    """What the robot has at a replan: its pose (x, y, yaw) now, and the last few sweeps (sogm Frames in the
-    sensor frame, oldest first) with their T_world_sensor (4, 4), `dt` s apart (for the network)."""
+    """What the robot has at a replan: its pose (x, y, yaw) now, and the sweeps its predictor reads (sogm Frames
+    in the sensor frame, one per step of the predictor's frame_steps, oldest first; None where that sweep was
+    before the episode began) with their T_world_sensor (4, 4) (None likewise), `dt` s a step."""
 
     stamp: float
     pose: np.ndarray
@@ -86,7 +87,7 @@ class SogmBuilder(ABC):
     """Common frame of every predictor: the static channel and the layer/time bookkeeping."""
 
     name = "base"
-    frames_needed = 1  # consecutive sweeps each replan reads (the navigator renders and keeps that many)
+    frame_steps = (0,)  # sim steps before each replan of the sweeps it reads (the navigator renders and keeps them)
 
     def __init__(self, static_map: StaticMap, grid: GridConfig | None = None, body_dilation: int = 1):
         self.map = static_map
@@ -175,8 +176,8 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
 
 
 class DeepSOGM(SogmBuilder):
-    """The trained network on the last sweeps (as many as it was trained on: its grid's n_input_frames); its
-    dynamic channel beside the map's static one.
+    """The trained network on the sweeps it was trained on (its grid's window_steps); its dynamic channel beside
+    the map's static one.
 
     observed_present: the t = 0 layer is also 1 wherever the last sweep has points off the map, as for NoPreds.
     The present is measured, not predicted: where the network's segmentation misses a person next to the robot
@@ -194,15 +195,16 @@ class DeepSOGM(SogmBuilder):
         except ImportError as e:
             raise SogmError(f"DeepSOGM needs sogm.predict.Predictor ({e})") from None
         self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
-        self.frames_needed = self.predictor.config.grid.n_input_frames  # the run's window, not the navigator's
+        self.frame_steps = self.predictor.config.grid.window_steps  # the run's window, not the navigator's
+        self.n_input = self.predictor.config.grid.n_input_frames
 
     def predict(self, obs, perceiver):
         g = self.grid
-        n = self.frames_needed
-        if obs.raw_frames is None or len(obs.raw_frames) < n:
+        frames = obs.raw_frames
+        if frames is None or any(f is None for f in frames[-self.n_input:]):
             return NoPreds.predict(self, obs, perceiver)  # the first replans, before the network's sweeps exist
-        frames = obs.raw_frames[-n:]
-        poses = np.stack(obs.sensor_poses[-n:])
+        # a history sweep from before the episode is None (an empty grid, as in a session's first seconds)
+        poses = np.stack([np.eye(4) if T is None else T for T in obs.sensor_poses])
         sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses)), g)
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre

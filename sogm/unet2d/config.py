@@ -121,6 +121,11 @@ class SOGMConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def __post_init__(self):
+        if self.grid.history_steps and not self.net2d.occupancy_input:
+            raise ValueError("grid.history_steps reach the network as occupancy grids: they need "
+                             "net2d.occupancy_input")
+
     def replace(self, **sections) -> "SOGMConfig":
         """A copy with whole sections or fields of sections replaced: replace(train={"epochs": 3})."""
         changes = {}
@@ -149,8 +154,14 @@ class SOGMConfig:
             if bad:
                 raise SogmError(f"unknown field(s) {sorted(bad)} in config section {name!r}", where)
             # JSON turns tuples into lists; frozen dataclasses want hashable tuples back
-            kwargs[name] = typ(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
-        return cls(**kwargs)
+            try:
+                kwargs[name] = typ(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+            except ValueError as e:
+                raise SogmError(str(e), where) from None
+        try:
+            return cls(**kwargs)
+        except ValueError as e:
+            raise SogmError(str(e), where) from None
 
 
 def paper_config() -> SOGMConfig:
