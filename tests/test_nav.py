@@ -125,6 +125,39 @@ def test_short_episode_and_its_replay(tmp_path):
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"RRF2"
 
 
+def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monkeypatch):
+    import sys
+    import types
+
+    from sogm.plan.nav import NavConfig, run_episode
+
+    calls = []
+
+    class FakePredictor:  # a run with 3 input sweeps and occupancy history 0.5 and 1.0 s back
+        config = types.SimpleNamespace(grid=GridConfig(history_steps=(10, 5)))
+
+        @classmethod
+        def from_run(cls, run):
+            return cls()
+
+        def predict_frames(self, frames, poses):
+            calls.append(([None if f is None else round(f.stamp, 6) for f in frames], poses))
+            return np.zeros((41, 3, G.size, G.size), np.float32)
+
+        def for_risk(self, probs):
+            return probs
+
+    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0), run="run")
+    assert r.replans == 5 and len(calls) == 5  # every 0.4 s, each with the run's 3 sweeps in place
+    for k, (stamps, poses) in enumerate(calls):
+        step = 4 * (k + 1) - 1  # the sim step the replan follows
+        ago = [None if t is None else round(stamps[-1] - t, 3) for t in stamps]
+        assert ago == [round(s * 0.1, 3) if step >= s else None for s in (10, 5, 2, 1, 0)]
+        assert poses.shape == (5, 4, 4)  # a sweep from before the start is None (its pose any)
+    assert calls[-1][0][0] is not None and calls[0][0][:2] == [None, None]
+
+
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     from sogm.cli import main
 

@@ -170,3 +170,35 @@ def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, caps
     assert "needs the 4 frames before it" in capsys.readouterr().err
     assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
     assert "frames 2..6" in capsys.readouterr().err
+
+
+def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trained, tmp_path, capsys):
+    import dataclasses
+    import json
+
+    log, _ = trained
+    cfg = tiny_config()
+    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, history_steps=(5, 3)),
+                      net2d=dataclasses.replace(cfg.net2d, occupancy_input=True))
+    (tmp_path / "hist.json").write_text(json.dumps(cfg.to_dict()))
+    torch.set_num_threads(1)
+    assert cli(["train", str(log.root), "--config", str(tmp_path / "hist.json"), "--out", str(tmp_path / "run"),
+                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
+    p = Predictor.from_run(tmp_path / "run", device="cpu")
+    assert p.config.grid.window_steps == (5, 3, 2, 1, 0)
+    session = log.session("s01")
+    poses = session.gt_poses()
+    for frame in (4, 6):  # frame 4: the sweep 5 steps back would be before the session (None, an empty grid)
+        idx = [frame - s for s in p.config.grid.window_steps]
+        frames = [session.read_frame(i) if i >= 0 else None for i in idx]
+        probs = p.predict_frames(frames, poses[np.maximum(idx, 0)])
+        ds = SOGMDataset([log], source="gt", grid=p.config.grid, sessions=["s01"], input_dl=p.config.backbone.first_dl)
+        k = [i for i, (_, _, f) in enumerate(ds.frame_ids()) if f == frame][0]
+        assert torch.allclose(p.predict_batch(make_collate(p.config)([ds[k]]))[0], probs, atol=1e-5)
+    # the history reaches the network: without it the same frames predict something else
+    assert not torch.allclose(p.predict_frames([None, None] + frames[2:], poses[idx]), probs, atol=1e-4)
+    with pytest.raises(Exception, match="must all exist"):
+        p.predict_frames(frames[:-1] + [None], poses[idx])
+    capsys.readouterr()
+    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert "frames 4..6, history 1, 3" in capsys.readouterr().err

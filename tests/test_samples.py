@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -129,6 +131,25 @@ def test_augmentation_moves_occupancy_with_the_target(log):
         occupied = item["occupancy"][2] > np.log1p(3)  # columns of 4+ voxels in the current frame
         assert occupied.sum() > 10
         assert (item["sogm"][0].amax(0)[occupied] > 0).float().mean() > 0.8
+
+
+def test_history_sweeps_add_the_occupancy_of_earlier_frames_in_the_current_frame(log, dataset):
+    from sogm.datasets.sogm_labels import source_poses
+
+    hist = SOGMDataset([log], source="gt", grid=dataclasses.replace(GRID, history_steps=(4, 8)))
+    assert len(hist) == len(dataset)  # a missing history sweep drops no sample
+    item, plain = hist[8], dataset[8]  # frame 10 of s00: its sweeps 8 and 4 steps back are frames 2 and 6
+    assert item["meta"]["frame"] == 10 and item["occupancy"].shape == (5, 95, 95)
+    assert torch.equal(item["occupancy"][:3], plain["occupancy"]) and torch.equal(item["points"], plain["points"])
+    session, poses = log.session("s00"), source_poses(log, "s00", "gt")
+    for channel, j in ((3, 2), (4, 6)):  # oldest first, each counted as merge_window counts an input frame
+        rel = (np.linalg.inv(poses[10]) @ poses[j])[None]
+        want = merge_window([session.read_frame(j).points], rel, GRID, input_dl=None)[3][0]
+        assert np.array_equal(item["occupancy"][channel].numpy(), want) and want.sum() > 0
+    # the moving person's older cells differ from today's: the history shows motion
+    assert not torch.equal(item["occupancy"][3], item["occupancy"][2])
+    early = hist[2]  # frame 4: 8 steps back is before the session began -> an empty grid; 4 back is frame 0
+    assert early["meta"]["frame"] == 4 and early["occupancy"][3].sum() == 0 and early["occupancy"][4].sum() > 0
 
 
 def test_transform_grids_rotates_a_quarter_turn_exactly():

@@ -389,6 +389,15 @@ def test_config_presets_round_trip():
     with pytest.raises(SogmError, match="bogus"):
         SOGMConfig.from_dict({"train": {"bogus": 1}})
     assert preset("small").replace(train={"epochs": 3}).train.epochs == 3
+    # occupancy history: steps before the input window, read through the occupancy input; errors name the file
+    history = preset("small").replace(grid={"history_steps": (10, 5)})
+    assert history.grid.window_steps == (10, 5, 2, 1, 0)
+    for bad, why in (({"grid": {"history_steps": [2]}}, "before the input window"),
+                     ({"grid": {"history_steps": [5, 5]}}, "distinct"),
+                     ({"grid": {"history_steps": [5]}, "net2d": {"occupancy_input": False}}, "occupancy_input")):
+        with pytest.raises(SogmError, match=why) as e:
+            SOGMConfig.from_dict(bad, "cfg.json")
+        assert "cfg.json" in str(e.value)
 
 
 def test_splat_shares_each_cells_mass_bilinearly_where_it_lands_and_drops_what_leaves():
