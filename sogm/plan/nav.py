@@ -208,9 +208,9 @@ class Navigator:
     def observe(self, frame, step: int) -> None:
         """The sweep rendered at sim step `step`."""
         T = self.env.T_world_sensor
-        last = self.last_sweep_step
-        self.perceiver.update(frame.points, T, self.env.dt * (step - last if last is not None else
-                                                              round(self.cfg.replan_period / self.env.dt)))
+        last = self.last_sweep_step  # the first sweep has no tracks to move: any dt serves
+        self.perceiver.update(frame.points, T, self.env.dt * (step - last) if last is not None else
+                              self.cfg.replan_period)
         self.last_sweep_step = step
         oldest = step - max(self.builder.frame_steps)
         self.sweeps = {k: v for k, v in self.sweeps.items() if k >= oldest}
