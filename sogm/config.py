@@ -18,6 +18,9 @@ class GridConfig:
     # 2D stage's input, with net2d.occupancy_input): seconds of motion for the price of a few 2D channels, where
     # the 3D points cost latency per frame. A sweep that does not exist (a session's first seconds) is empty.
     history_steps: tuple[int, ...] = ()
+    # the constant-velocity tracker's velocity of each point of the current sweep, as two more 2D input grids
+    # (vx, vy; sogm.datasets.tracks): seconds of tracked motion, where the sweeps show ~0.2 s of it
+    track_velocity: bool = False
     channels: tuple[str, ...] = ("permanent", "movable", "dynamic")
 
     def __post_init__(self):
@@ -31,6 +34,11 @@ class GridConfig:
         """Steps of dt before the current sweep of every sweep a prediction reads, oldest first: the history
         steps, then the n_input_frames merged ones (..., 1, 0)."""
         return tuple(sorted(self.history_steps, reverse=True)) + tuple(range(self.n_input_frames - 1, -1, -1))
+
+    @property
+    def n_occupancy(self) -> int:
+        """Grids of a sample's 2D input: one per input frame, one per history sweep, then vx, vy if tracked."""
+        return self.n_input_frames + len(self.history_steps) + (2 if self.track_velocity else 0)
 
     @property
     def size(self) -> int:

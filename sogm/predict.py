@@ -56,12 +56,16 @@ class _Clock:
         self.t = now
 
 
-def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None):
+def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None, tracks=None):
     """The sweeps of grid.window_steps (oldest first; a history sweep may be None: it did not exist) and their
     T_world_sensor (K, 4, 4) -> the network input in the last frame's sensor frame: points (N, 3) float32,
-    one-hot frame features (N, n_input_frames) float32, occupancy (n_input_frames + len(history_steps), H, W)
-    float32 (sogm.datasets.samples.merge_window and history_occupancy, as in training)."""
+    one-hot frame features (N, n_input_frames) float32, occupancy (grid.n_occupancy, H, W) float32
+    (sogm.datasets.samples.merge_window, history_occupancy and tracks.sensor_velocity_grid, as in training).
+
+    tracks: with grid.track_velocity, the current sweep's tracked points as (xy (M, 2), v (M, 2)) in the world
+    (a sogm.datasets.tracks.SweepTracker's, or frame_tracks of a session's cache)."""
     from sogm.datasets.samples import history_occupancy, merge_window
+    from sogm.datasets.tracks import sensor_velocity_grid
 
     poses = np.asarray(poses, np.float64)
     n_window, n_input = len(grid.window_steps), grid.n_input_frames
@@ -79,6 +83,10 @@ def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None):
     if n_hist:
         past = [None if f is None else f.points for f in frames[:n_hist]]
         occupancy = np.concatenate([occupancy, history_occupancy(past, to_current[:n_hist], grid)])
+    if grid.track_velocity:
+        if tracks is None:
+            raise SogmError("this run reads tracked velocities (grid.track_velocity): pass the current sweep's tracks")
+        occupancy = np.concatenate([occupancy, sensor_velocity_grid(*tracks, poses[-1], grid)])
     return points, np.eye(n_input, dtype=np.float32)[idx], occupancy
 
 
@@ -173,8 +181,8 @@ class Predictor:
 
     def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor,
                        occupancy: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + occupancy (3, H, W)
-        (merge_frames) -> (41, 3, H, W)."""
+        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + occupancy (n_occupancy, H,
+        W) (merge_frames) -> (41, 3, H, W)."""
         from sogm.kpconv import build_pyramid
 
         b = self.config.backbone
@@ -189,13 +197,15 @@ class Predictor:
         self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
         return probs[0]
 
-    def predict_frames(self, frames, poses: np.ndarray) -> torch.Tensor:
+    def predict_frames(self, frames, poses: np.ndarray, tracks=None) -> torch.Tensor:
         """The Frames of the run's grid.window_steps (oldest first; None for a history sweep that does not exist)
         and their (K, 4, 4) T_world_sensor (any pose where the frame is None) -> probabilities (41, 3, H, W).
+        tracks: the current sweep's tracked points, for a run with grid.track_velocity (merge_frames).
 
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
-        points, features, occupancy = merge_frames(frames, poses, self.config.grid, self.config.backbone.first_dl)
+        points, features, occupancy = merge_frames(frames, poses, self.config.grid, self.config.backbone.first_dl,
+                                                   tracks)
         merge_ms = 1000 * (time.perf_counter() - t0)
         probs = self.predict_points(points, features, occupancy)
         self.last_latency["pyramid"] += merge_ms
@@ -233,6 +243,16 @@ def session_poses(log, session_id: str, which: str) -> np.ndarray:
     return source_poses(log, session_id, which)
 
 
+def session_tracks(log, session_id: str, frame: int, which: str):
+    """The tracked points of a session's frame, in the world of the `which` poses (sogm.datasets.tracks)."""
+    from sogm.datasets.tracks import build_tracks, frame_tracks
+
+    if which == "log":
+        raise SogmError("this run reads tracked velocities, which are tracked on labelled points: use --poses "
+                        "annotation (or gt)", log.session(session_id).root)
+    return frame_tracks(build_tracks(log, session_id, which), frame)
+
+
 def run(args) -> int:
     from sogm.datasets.log import Log
     from sogm.io import save_npz
@@ -252,6 +272,7 @@ def run(args) -> int:
     poses = session_poses(log, args.session, which)
     idx = [args.frame - s for s in steps]  # history sweeps before the session's first frame are None
     frames = [session.read_frame(i) if i >= 0 else None for i in idx]
+    tracks = session_tracks(log, args.session, args.frame, which) if grid.track_velocity else None
     predictor = Predictor.from_run(run_dir, args.device, args.checkpoint)
     print(f"sogm predict: run {run_dir} ({predictor.config.preset}) on {predictor.device}; "
           f"session {args.session} frames {idx[-n_in]}..{idx[-1]}"
@@ -259,7 +280,7 @@ def run(args) -> int:
           + f" (poses: {which})", file=sys.stderr)
     runs = []
     for _ in range(max(1, args.repeat)):
-        probs = predictor.predict_frames(frames, poses[np.maximum(idx, 0)])
+        probs = predictor.predict_frames(frames, poses[np.maximum(idx, 0)], tracks)
         runs.append(predictor.last_latency)
     latency = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
     print(f"latency{' (median of %d)' % len(runs) if len(runs) > 1 else ''}: {format_latency(latency)}")

@@ -8,7 +8,8 @@ A sample at frame i (stamp s_i):
     features  (N, 3) float32   one-hot frame index, column 0 = oldest frame, last column = current frame
     labels3d  (N,)   int64     sogm.labels.Label of each point (0 uncertain is ignored by the losses)
     occupancy (3, H, W) float32 per frame, log1p of its occupied grid.dl voxels in each cell (merge_window),
-                               then one grid per grid.history_steps sweep (empty where that sweep does not exist)
+                               then one grid per grid.history_steps sweep (empty where that sweep does not exist),
+                               then with grid.track_velocity the tracked (vx, vy) in m/s (sogm.datasets.tracks)
     sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
     future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
     meta      dict             log root, session id, frame index, stamp
@@ -34,6 +35,7 @@ from sogm.config import GridConfig
 from sogm.datasets.log import Log
 from sogm.datasets.sogm_labels import (build_sogm_labels, load_sogm, read_cached, source_available,
                                        source_labels, source_poses)
+from sogm.datasets.tracks import build_tracks, frame_tracks, sensor_velocity_grid
 from sogm.errors import SogmError
 
 
@@ -190,6 +192,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self._sessions: list[tuple[Log, str, np.ndarray]] = []  # (log, sid, poses)
         self._session_objs = []  # Session per slot: it caches its frame list (no directory scan per item)
+        self._tracks = []  # per slot: the session's tracked points (build_tracks), with grid.track_velocity
         index: list[tuple[int, int, np.ndarray]] = []  # (session slot, frame i, input frame indices)
         for log in self.logs:
             if sessions is None:
@@ -206,6 +209,8 @@ class SOGMDataset(torch.utils.data.Dataset):
                 slot = len(self._sessions)
                 self._sessions.append((log, sid, poses))
                 self._session_objs.append(session)
+                self._tracks.append(build_tracks(log, sid, self.source, progress=progress)
+                                    if grid.track_velocity else None)
                 offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
                 history = -np.asarray(sorted(grid.history_steps, reverse=True), float) * grid.dt
                 for i in range(len(stamps)):
@@ -267,6 +272,9 @@ class SOGMDataset(torch.utils.data.Dataset):
             past = [session.read_frame(int(j)).points if j >= 0 else None for j in history]
             rel = [np.linalg.inv(poses[i]) @ poses[j] if j >= 0 else None for j in history]
             occupancy = np.concatenate([occupancy, history_occupancy(past, rel, self.grid, xy_map, scale)])
+        if self.grid.track_velocity:
+            xy, v = frame_tracks(self._tracks[slot], i)
+            occupancy = np.concatenate([occupancy, sensor_velocity_grid(xy, v, poses[i], self.grid, xy_map)])
         if rng is not None:
             points += rng.normal(0, self.augment_config.noise_std, points.shape).astype(np.float32)
         labels = np.concatenate(labels)[source].astype(np.int64)

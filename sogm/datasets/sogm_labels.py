@@ -128,11 +128,12 @@ def source_fingerprint(log: Log, session_id: str, source: str) -> str:
 
 def label_grid(grid: GridConfig | dict) -> dict:
     """The grid settings the labels depend on, as params.json holds them: all but the network's input window
-    (n_input_frames, history_steps), so runs with other windows share one cache (older caches recorded
+    (n_input_frames, history_steps, track_velocity), so runs with other windows share one cache (older caches recorded
     n_input_frames; it is dropped)."""
     d = asdict(grid) if isinstance(grid, GridConfig) else dict(grid)
     d.pop("n_input_frames", None)
     d.pop("history_steps", None)
+    d.pop("track_velocity", None)
     return json.loads(json.dumps(d))  # through JSON, as params.json reads back (tuples become lists)
 
 

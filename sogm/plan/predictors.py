@@ -4,7 +4,8 @@ All share the static channels: the robot's static map of the session cropped to 
 channel). They differ in the dynamic channel, built from what the robot perceives (points not in the map):
     NoPreds   current frame only: today's occupancy repeated at every future step
     LinSOGM   clusters of new points tracked over frames; moving ones shifted at constant velocity
-    DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames; only its dynamic channel
+    DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames (and the perceiver's tracks,
+              for a run with grid.track_velocity); only its dynamic channel
               is used, so that static risk is the same for every predictor. At t = 0 the perceived points are
               occupied whatever the network says (observed_present)
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
@@ -197,6 +198,7 @@ class DeepSOGM(SogmBuilder):
         self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
         self.frame_steps = self.predictor.config.grid.window_steps  # the run's window, not the navigator's
         self.n_input = self.predictor.config.grid.n_input_frames
+        self.tracks_velocity = self.predictor.config.grid.track_velocity
 
     def predict(self, obs, perceiver):
         g = self.grid
@@ -205,7 +207,9 @@ class DeepSOGM(SogmBuilder):
             return NoPreds.predict(self, obs, perceiver)  # the first replans, before the network's sweeps exist
         # a history sweep from before the episode is None (an empty grid, as in a session's first seconds)
         poses = np.stack([np.eye(4) if T is None else T for T in obs.sensor_poses])
-        sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses)), g)
+        # a run with grid.track_velocity reads the perceiver's tracks, as training read the same tracker's
+        tracks = (perceiver.last_new, perceiver.point_velocities()) if self.tracks_velocity else None
+        sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses, tracks)), g)
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
         # locally and in the global cost-to-go alike) is the same for every predictor

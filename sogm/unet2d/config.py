@@ -125,6 +125,9 @@ class SOGMConfig:
         if self.grid.history_steps and not self.net2d.occupancy_input:
             raise ValueError("grid.history_steps reach the network as occupancy grids: they need "
                              "net2d.occupancy_input")
+        if self.grid.track_velocity and not self.net2d.occupancy_input:
+            raise ValueError("grid.track_velocity reaches the network as two grids beside the occupancy: it needs "
+                             "net2d.occupancy_input")
 
     def replace(self, **sections) -> "SOGMConfig":
         """A copy with whole sections or fields of sections replaced: replace(train={"epochs": 3})."""

@@ -38,7 +38,7 @@ class SOGMNet(nn.Module):
 
     forward(features (N0, 3) one-hot frame index, pyramid, occupancy) -> SOGMOutput, where the pyramid's level 0
     (`pyramid.points[0]` (N0, 3) in the current sensor frame, `pyramid.lengths[0]` (B,)) holds the points
-    the features belong to, and occupancy (B, 3, H, W) is the batch's per-frame occupancy (collate_sogm).
+    the features belong to, and occupancy (B, grid.n_occupancy, H, W) is the batch's 2D input grids (collate_sogm).
     `backbone` defaults to the config's KP-FCNN; any module with the same
     forward(features, pyramid) -> (point_features (N0, out_channels), logits3d) and `.out_channels` fits.
     """
@@ -48,8 +48,7 @@ class SOGMNet(nn.Module):
         self.config = config
         n2 = config.net2d
         self.backbone = build_backbone(config) if backbone is None else backbone
-        n_occupancy = config.grid.n_input_frames + len(config.grid.history_steps)
-        c_in = self.backbone.out_channels + (n_occupancy if n2.occupancy_input else 0)
+        c_in = self.backbone.out_channels + (config.grid.n_occupancy if n2.occupancy_input else 0)
         self.unet = UNet2D(c_in, n2.channels, n2.blocks_per_level, n2.bottleneck_ratio, n2.bn_momentum, n2.norm)
         c0, n_ch = self.unet.out_channels, len(config.grid.channels)
         self.init_head = nn.Conv2d(c0, n_ch, 1)
@@ -76,8 +75,8 @@ class SOGMNet(nn.Module):
         """Projection + U-Net + heads -> state (B, C_prop (+2 flow channels first with advect), H, W), initial logits
         (B, 3, H, W), merged (B, 3, H, W).
 
-        occupancy (B, n_input_frames + len(history_steps), H, W): the samples' per-frame occupancy grids, input
-        frames then history (needed with occupancy_input)."""
+        occupancy (B, grid.n_occupancy, H, W): the samples' per-frame occupancy grids, input frames then history,
+        then the tracked velocity (needed with occupancy_input)."""
         grid2d = project_max(point_features, pyramid.points[0], pyramid.lengths[0], self.config.grid)
         if self.config.net2d.occupancy_input:
             if occupancy is None:
