@@ -269,10 +269,10 @@ def run(args) -> int:
     if which is None:
         info = run_dir / "run.json"
         which = json.loads(info.read_text()).get("source", "annotation") if info.exists() else "annotation"
+    tracks = session_tracks(log, args.session, args.frame, which) if grid.track_velocity else None
     poses = session_poses(log, args.session, which)
     idx = [args.frame - s for s in steps]  # history sweeps before the session's first frame are None
     frames = [session.read_frame(i) if i >= 0 else None for i in idx]
-    tracks = session_tracks(log, args.session, args.frame, which) if grid.track_velocity else None
     predictor = Predictor.from_run(run_dir, args.device, args.checkpoint)
     print(f"sogm predict: run {run_dir} ({predictor.config.preset}) on {predictor.device}; "
           f"session {args.session} frames {idx[-n_in]}..{idx[-1]}"

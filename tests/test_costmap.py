@@ -142,7 +142,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
             seen["run"] = run
             return cls()
 
-        def predict_frames(self, frames, poses):
+        def predict_frames(self, frames, poses, tracks=None):
             seen["stamps"] = [None if f is None else f.stamp for f in frames]
             seen["x"] = poses[:, 0, 3].tolist()
             return _sogm()

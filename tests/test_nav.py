@@ -140,7 +140,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
         def from_run(cls, run):
             return cls()
 
-        def predict_frames(self, frames, poses):
+        def predict_frames(self, frames, poses, tracks=None):
             calls.append(([None if f is None else round(f.stamp, 6) for f in frames], poses))
             return np.zeros((41, 3, G.size, G.size), np.float32)
 
@@ -196,6 +196,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     class FakePredictor:
         window = 3  # the run's grid.n_input_frames
         history = ()  # and its grid.history_steps
+        tracked = False  # and its grid.track_velocity
 
         @classmethod
         def from_run(cls, run):
@@ -203,10 +204,12 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
 
         @property
         def config(self):
-            return types.SimpleNamespace(grid=GridConfig(n_input_frames=self.window, history_steps=self.history))
+            return types.SimpleNamespace(grid=GridConfig(n_input_frames=self.window, history_steps=self.history,
+                                                         track_velocity=self.tracked))
 
-        def predict_frames(self, frames, poses):
+        def predict_frames(self, frames, poses, tracks=None):
             seen["stamps"], seen["poses"] = [None if f is None else f.stamp for f in frames], poses.shape
+            seen["tracks"] = tracks
             out = np.zeros((41, 3, G.size, G.size), np.float32)
             out[:, 2, 10, 10] = 0.9
             return out
@@ -251,6 +254,18 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     frames = [None] + [Frame(float(i), np.zeros((5, 3), np.float32)) for i in range(6)]
     longer.predict(Observation(5.0, pose, [None] + [np.eye(4)] * 6, 0.1, frames), Perceiver(m))
     assert seen["stamps"] == [None, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0] and seen["poses"] == (7, 4, 4)
+    assert seen["tracks"] is None
+
+    # a run trained on tracked velocities reads the perceiver's: a walker tracked over three sweeps at 1 m/s
+    FakePredictor.window, FakePredictor.history, FakePredictor.tracked = 3, (), True
+    tracking, walker = DeepSOGM(m, "run"), Perceiver(m)
+    for k in range(3):
+        xy = _blob([1.0 + 0.1 * k, 0.0])
+        walker.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.1)
+    tracking.predict(obs, walker)
+    xy, v = seen["tracks"]
+    assert np.array_equal(xy, walker.last_new) and len(xy) > 0
+    assert np.allclose(v, [1.0, 0.0], atol=0.05)
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():

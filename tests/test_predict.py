@@ -202,3 +202,40 @@ def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trai
     capsys.readouterr()
     assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
     assert "frames 4..6, history 1, 3" in capsys.readouterr().err
+
+
+def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_paths(trained, tmp_path, capsys):
+    import dataclasses
+    import json
+
+    from sogm.datasets.tracks import build_tracks, frame_tracks
+    from sogm.errors import SogmError
+
+    log, _ = trained
+    cfg = tiny_config()
+    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, track_velocity=True),
+                      net2d=dataclasses.replace(cfg.net2d, occupancy_input=True))
+    (tmp_path / "tracked.json").write_text(json.dumps(cfg.to_dict()))
+    torch.set_num_threads(1)
+    assert cli(["train", str(log.root), "--config", str(tmp_path / "tracked.json"), "--out", str(tmp_path / "run"),
+                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
+    p = Predictor.from_run(tmp_path / "run", device="cpu")
+    session, poses = log.session("s01"), log.session("s01").gt_poses()
+    frames = [session.read_frame(i) for i in (4, 5, 6)]
+    tracks = frame_tracks(build_tracks(log, "s01", "gt"), 6)
+    assert np.abs(tracks[1]).max() > 0.5  # the walkers are tracked by frame 6
+    probs = p.predict_frames(frames, poses[4:7], tracks)
+    ds = SOGMDataset([log], source="gt", grid=p.config.grid, sessions=["s01"], input_dl=p.config.backbone.first_dl)
+    k = [i for i, (_, _, f) in enumerate(ds.frame_ids()) if f == 6][0]
+    assert torch.allclose(p.predict_batch(make_collate(p.config)([ds[k]]))[0], probs, atol=1e-5)
+    # the velocities reach the network: a walker 0.5 m ahead predicts something else than one standing there
+    ahead = poses[6][:2, 3][None] + [[0.5, 0.0]]
+    walking = p.predict_frames(frames, poses[4:7], (ahead, np.array([[1.0, 0.0]])))
+    assert not torch.allclose(p.predict_frames(frames, poses[4:7], (ahead, np.zeros((1, 2)))), walking, atol=1e-4)
+    with pytest.raises(SogmError, match="tracked velocities"):
+        p.predict_frames(frames, poses[4:7])
+    capsys.readouterr()
+    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6",
+                "--poses", "log"]) == 2
+    assert "--poses annotation" in capsys.readouterr().err

@@ -394,7 +394,8 @@ def test_config_presets_round_trip():
     assert history.grid.window_steps == (10, 5, 2, 1, 0)
     for bad, why in (({"grid": {"history_steps": [2]}}, "before the input window"),
                      ({"grid": {"history_steps": [5, 5]}}, "distinct"),
-                     ({"grid": {"history_steps": [5]}, "net2d": {"occupancy_input": False}}, "occupancy_input")):
+                     ({"grid": {"history_steps": [5]}, "net2d": {"occupancy_input": False}}, "occupancy_input"),
+                     ({"grid": {"track_velocity": True}, "net2d": {"occupancy_input": False}}, "occupancy_input")):
         with pytest.raises(SogmError, match=why) as e:
             SOGMConfig.from_dict(bad, "cfg.json")
         assert "cfg.json" in str(e.value)
