@@ -423,7 +423,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     # the inputs are subsampled at the backbone's first cell, so they are the pyramid's level 0
     data_kw = dict(source=source, grid=config.grid, seed=seed, input_dl=config.backbone.first_dl)
     if d.enabled and not d.main:
-        dist.barrier()  # rank 0 builds the SOGM label caches first, so processes never race on them
+        dist.barrier()  # rank 0 builds the SOGM label and track caches first, so processes never race on them
     train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
     val_ds = (SOGMDataset(val_logs, augment=False, sessions=val_ids, target_source=val_target, **data_kw)
               if val_ids else None)
