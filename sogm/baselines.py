@@ -14,6 +14,9 @@ labels3d = the input frames' labels: annotation labels on real logs).
   speeds are capped at 2.5 m/s (merged or split clusters).
   Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
   on simulated session s01_run (seed 0), the figures in benchmarks/RESULTS.md are on other sessions.
+- TrackedVelocity: the current frame's dynamic cells moved at the velocity the session's tracker gives them
+  (sogm.datasets.tracks; the sample's velocity grids, so only for a grid with track_velocity): the navigator's
+  LinSOGM on a network's own inputs, the peer of a run that reads those velocities.
 - FutureSOGM: the annotation-derived future SOGM of the frame (sogm.datasets.sogm_labels), i.e. the ceiling
   of a network trained on our labels. It reads the label cache, not the inputs.
 """
@@ -75,6 +78,29 @@ class StaticWorld:
 
     def __call__(self, samples: list[dict]) -> torch.Tensor:
         return torch.from_numpy(np.stack([self.predict_one(s) for s in samples]).astype(np.float32))
+
+
+class TrackedVelocity(StaticWorld):
+    """StaticWorld's dynamic cells shifted by their tracked velocity times t (blurred alike at every step)."""
+
+    name = "tracked_velocity"
+
+    def predict_one(self, sample: dict) -> np.ndarray:
+        g = self.grid
+        if not g.track_velocity:
+            raise ValueError("the tracked-velocity baseline reads the samples' velocity grids (grid.track_velocity)")
+        pts, frame, lab = _split(sample)
+        xy = pts[(lab == Label.DYNAMIC) & (frame == g.n_input_frames - 1), :2].astype(np.float64)
+        velocity = np.asarray(sample["occupancy"][-2:], np.float64)  # (vx, vy) per cell
+        half = g.size // 2
+        c = np.clip(np.round(xy[:, 0] / g.dl).astype(np.int64) + half, 0, g.size - 1)
+        r = np.clip(np.round(xy[:, 1] / g.dl).astype(np.int64) + half, 0, g.size - 1)
+        v = velocity[:, r, c].T  # points outside the grid are cropped at every step anyway
+        out = np.zeros((g.n_steps, 3, g.size, g.size), np.float32)
+        out[:, :2] = static_channels(pts, lab, g)[None]
+        for k in range(g.n_steps):
+            out[k, 2] = _blur(occupancy(xy + k * g.dt * v, g), self.sigma)
+        return out
 
 
 def _blur(img: np.ndarray, sigma: float, mode: str = "mass") -> np.ndarray:

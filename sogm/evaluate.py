@@ -5,7 +5,8 @@ method), else the annotation-derived SOGM. Inputs (points, poses, the input-fram
 the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
 Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), the model's own
 present repeated over the horizon (model_present: what its forecast adds to its perception), static world,
-constant velocity, and the annotation-derived future SOGM (the ceiling; only on annotated logs).
+constant velocity, for a run that reads tracked velocities the same tracker extrapolated (tracked_velocity),
+and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
 "n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...],
@@ -141,7 +142,7 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
-BASELINES = ("static", "constant_velocity")
+BASELINES = ("static", "constant_velocity", "tracked_velocity")
 
 
 def _number(v) -> float:
@@ -151,10 +152,10 @@ def _number(v) -> float:
 def steps_ahead(results: dict, method: str = "model", baselines: Sequence[str] = BASELINES,
                 channel: str = "dynamic", metric: str = "ap", span_s: tuple[float, float] = (1.0, 4.0)) -> dict | None:
     """At which horizon steps within span_s the method scores above every baseline present (issue 5's target:
-    the model ahead of static world and constant velocity at every step from 1 to 4 s). A baseline's undefined
-    value (no positives) is left out of the comparison; the method's counts as behind; a step where every value
-    is undefined (no valid future there) is not counted. None without the method or any baseline, or when no
-    step of span_s can be scored."""
+    the model ahead of static world, constant velocity and, where present, the tracked velocity at every step
+    from 1 to 4 s). A baseline's undefined value (no positives) is left out of the comparison; the method's
+    counts as behind; a step where every value is undefined (no valid future there) is not counted. None without
+    the method or any baseline, or when no step of span_s can be scored."""
     found = [b for b in baselines if b in results["methods"]]
     if method not in results["methods"] or not found:
         return None
@@ -278,7 +279,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
     parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
     parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model model_present static constant_velocity annotation_ceiling")
+                        help="subset of: model model_present static constant_velocity tracked_velocity (a run with "
+                             "grid.track_velocity) annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--baselines", type=Path, default=None, metavar="EARLIER.json",
@@ -295,7 +297,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
+    from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
 
     model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device,
                                                                      checkpoint=args.checkpoint, weights=args.weights)
@@ -309,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
         methods["model_present"] = PresentRepeated(model)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
+    if grid.track_velocity:  # the tracker a run with tracked velocities reads, extrapolated on its own
+        methods["tracked_velocity"] = TrackedVelocity(grid)
     if annotated:
         methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
     if args.methods:

@@ -7,7 +7,7 @@ import pytest
 import torch
 from synthetic_sogm_log import make_log
 
-from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
+from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
 from sogm.config import GridConfig
 from sogm.datasets.samples import SOGMDataset
 from sogm.evaluate import evaluate
@@ -98,6 +98,23 @@ def test_constant_velocity_beats_static_world_on_moving_people(dataset):
     assert ap["static"][0] > 0.8 and ap["cv"][0] > 0.8  # both see the present
     assert (ap["cv"][3:11] > ap["static"][3:11] + 0.05).all()  # only one of them sees the motion
     assert ap["static"][10] < 0.5
+
+
+def test_the_tracked_velocity_baseline_moves_each_person_at_its_tracked_velocity():
+    import dataclasses
+
+    grid = dataclasses.replace(GRID, track_velocity=True)
+    sample = hand_sample(np.random.default_rng(0))
+    velocity = np.zeros((2, 95, 95), np.float32)
+    r, c = cell(1.0, 2.0)
+    velocity[0, r - 3:r + 4, c - 3:c + 4] = 1.5  # the tracker has the walker at 1.5 m/s; nobody else moves
+    sample["occupancy"] = torch.from_numpy(np.concatenate([np.zeros((3, 95, 95), np.float32), velocity]))
+    out = TrackedVelocity(grid)([sample])[0].numpy()
+    assert np.array_equal(out[0], StaticWorld(grid).predict_one(sample)[0])  # the present as static world's
+    dyn = out[20, 2]  # 2 s on: the walker 3 m further, the standing person where she was
+    assert dyn[cell(1.0 + 3.0, 2.0)] > 0.3 and dyn[cell(1.0, 2.0)] == 0 and dyn[cell(-3.0, -1.0)] > 0.3
+    with pytest.raises(ValueError, match="track_velocity"):
+        TrackedVelocity(GRID)([sample])
 
 
 def test_label_ceiling_is_perfect_against_its_own_labels(dataset):

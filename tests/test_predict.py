@@ -239,3 +239,9 @@ def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_pat
     assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6",
                 "--poses", "log"]) == 2
     assert "--poses annotation" in capsys.readouterr().err
+    # its evaluation scores the tracker it reads beside it, as one more baseline
+    assert cli(["eval", str(tmp_path / "run"), str(log.root), "--sessions", "s01", "--json", str(tmp_path / "e.json"),
+                "--methods", "model", "tracked_velocity"]) == 0
+    res = json.loads((tmp_path / "e.json").read_text())
+    assert set(res["methods"]) == {"model", "tracked_velocity"}
+    assert len(res["methods"]["tracked_velocity"]["dynamic"]["ap"]) == len(res["horizons_s"])
