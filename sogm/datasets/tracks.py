@@ -6,13 +6,16 @@ gets that tracker's output as two more 2D input grids: the velocity (vx, vy) in 
 frame, that each point of the current sweep inherits from its track (zero while the track is young or slow),
 averaged per cell.
 
-Which points are tracked: those a map of permanent structure does not explain. The navigator has its static
-map; a labelled session has its labels, so training and evaluation track the points labelled movable or
-dynamic, with the same tracker, frame by frame over the whole session, and cache the result per session
-(log/sogm/<session>/<source>/tracks.npz, rebuilt when the labels or poses change).
+Which points are tracked: what moves. The navigator tracks the points off its static map; a labelled session
+has its labels, so training and evaluation track the points labelled dynamic (movable things stand still within
+a session, and merged into a walker's cluster they would only corrupt its centroid), with the same tracker,
+frame by frame over the whole session, and cache the result per session (log/sogm/<session>/<source>/
+tracks.npz, rebuilt when the labels, the poses or the tracker's settings change).
 """
 
 from __future__ import annotations
+
+from dataclasses import asdict
 
 import numpy as np
 
@@ -70,10 +73,10 @@ def sensor_velocity_grid(xy_world: np.ndarray, v_world: np.ndarray, T_world_sens
                          xy_map: np.ndarray | None = None) -> np.ndarray:
     """velocity_grid of world-frame tracked points, seen from the sensor at T_world_sensor (4, 4)."""
     R, t = T_world_sensor[:3, :3], T_world_sensor[:3, 3]
-    p = np.column_stack([np.asarray(xy_world, float).reshape(-1, 2), np.zeros(len(xy_world))])
+    p = np.column_stack([np.asarray(xy_world, float).reshape(-1, 2), np.full(len(xy_world), t[2])])
     vel = np.column_stack([np.asarray(v_world, float).reshape(-1, 2), np.zeros(len(v_world))])
-    # world -> sensor: R^T (p - t); velocities only rotate (the sensor's own motion is already out: the tracks
-    # are in the world)
+    # world -> sensor: R^T (p - t), the points taken at the sensor's height; velocities only rotate (the tracks
+    # are in the world, so the sensor's own motion is already out of them)
     return velocity_grid(((p - t) @ R)[:, :2], (vel @ R)[:, :2], grid, xy_map)
 
 
@@ -85,13 +88,14 @@ def _tracks_file(log: Log, session_id: str, source: str):
 
 def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: PerceptionConfig | None = None,
                  progress: bool = False) -> dict:
-    """Track the movable and dynamic points of every frame of a session; cache and return
+    """Track the dynamic points of every frame of a session; cache and return
     {"offsets": (F + 1,), "xy": (M, 2) world, "v": (M, 2) world velocity, "fingerprint": str}.
 
-    Frame i's points are xy[offsets[i]:offsets[i + 1]] (one per grid.dl / 2 cell, to keep the file small)."""
+    Frame i's points are xy[offsets[i]:offsets[i + 1]] (one per 0.06 m cell, to keep the file small)."""
     from sogm.datasets.sogm_labels import source_fingerprint, source_labels, source_poses
 
-    fingerprint = source_fingerprint(log, session_id, source)
+    cfg = cfg or PerceptionConfig()
+    fingerprint = f"{source_fingerprint(log, session_id, source)} {[int(v) for v in TRACKED_LABELS]} {asdict(cfg)}"
     path = _tracks_file(log, session_id, source)
     if path.exists():
         try:
