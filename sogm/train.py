@@ -373,7 +373,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     val_logs: validate on these logs (val_sessions of them, default all) and train on every session of `logs`.
     A world never trained on judges checkpoints as other unseen worlds will; a held-out session of a training
     world shares its walls and furniture with the training sessions, and rewards fitting them."""
-    from sogm.datasets.samples import SOGMDataset
+    from sogm.datasets.samples import AugmentConfig, SOGMDataset
 
     run = Path(out)
     d, dev = setup_distributed(device)
@@ -424,7 +424,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     data_kw = dict(source=source, grid=config.grid, seed=seed, input_dl=config.backbone.first_dl)
     if d.enabled and not d.main:
         dist.barrier()  # rank 0 builds the SOGM label and track caches first, so processes never race on them
-    train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids, **data_kw)
+    train_ds = SOGMDataset(logs, augment=t.augment, sessions=train_ids,
+                           augment_config=AugmentConfig(track_dropout=t.track_dropout), **data_kw)
     val_ds = (SOGMDataset(val_logs, augment=False, sessions=val_ids, target_source=val_target, **data_kw)
               if val_ids else None)
     if d.enabled and d.main:

@@ -74,6 +74,17 @@ def test_samples_read_the_tracks_in_the_current_sensor_frame_augmented_like_the_
     a, scale = augmentation_matrix(np.random.default_rng([3, 0, 8]), aug.augment_config)
     assert np.allclose(aug[8]["occupancy"][3:].numpy(),
                        sensor_velocity_grid(*frame_tracks(build_tracks(log, "s00", "gt"), frame), pose, grid, a))
+    # track dropout zeroes the velocities of that share of the samples, and nothing else
+    dropped = SOGMDataset([log], source="gt", grid=grid, augment=True, seed=3,
+                          augment_config=dataclasses.replace(aug.augment_config, track_dropout=0.5))
+    zeroed = []
+    for epoch in range(4):
+        dropped.set_epoch(epoch)
+        zeroed += [not dropped[k]["occupancy"][3:].any() for k in range(4, len(dropped))]  # all tracked by frame 6
+    assert 0.25 < np.mean(zeroed) < 0.75 and all(aug[k]["occupancy"][3:].any() for k in range(4, len(aug)))
+    dropped.set_epoch(0)
+    k = 4 + zeroed.index(True)
+    assert np.array_equal(dropped[k]["occupancy"][:3].numpy(), aug[k]["occupancy"][:3].numpy())
 
 
 def test_the_tracks_are_cached_rebuilt_when_unreadable_and_bad_labels_name_the_frame(log, monkeypatch):

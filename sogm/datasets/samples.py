@@ -45,6 +45,7 @@ class AugmentConfig:
     flip_prob: float = 0.5  # probability of x -> -x
     scale: tuple[float, float] = (0.99, 1.01)
     noise_std: float = 0.005  # m, Gaussian noise on the points only
+    track_dropout: float = 0.0  # probability that the tracked velocities (grid.track_velocity) are all zeroed
 
 
 def grid_subsample_indices(points: np.ndarray, dl: float) -> np.ndarray:
@@ -274,7 +275,11 @@ class SOGMDataset(torch.utils.data.Dataset):
             occupancy = np.concatenate([occupancy, history_occupancy(past, rel, self.grid, xy_map, scale)])
         if self.grid.track_velocity:
             xy, v = frame_tracks(self._tracks[slot], i)
-            occupancy = np.concatenate([occupancy, sensor_velocity_grid(xy, v, poses[i], self.grid, xy_map)])
+            velocity = sensor_velocity_grid(xy, v, poses[i], self.grid, xy_map)
+            drop = self.augment_config.track_dropout
+            if rng is not None and drop > 0 and rng.random() < drop:
+                velocity[:] = 0.0
+            occupancy = np.concatenate([occupancy, velocity])
         if rng is not None:
             points += rng.normal(0, self.augment_config.noise_std, points.shape).astype(np.float32)
         labels = np.concatenate(labels)[source].astype(np.int64)

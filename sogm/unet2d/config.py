@@ -103,6 +103,9 @@ class TrainConfig:
     val_batches: int = 50  # at most this many validation batches per epoch
     dynamic_weight: float = 20.0  # sampler over-weighting of frames with dynamic points
     augment: bool = True
+    # with grid.track_velocity: the share of augmented training samples whose tracked velocities are zeroed, as
+    # when a tracker has lost or not yet found the people (so that no velocity never reads as "nobody there")
+    track_dropout: float = 0.0
     amp: bool = True  # used on CUDA only
     log_every: int = 10  # steps between metric lines
     # > 0: validation, best.pt and prediction use an exponential moving average of the weights with this decay
