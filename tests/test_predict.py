@@ -153,38 +153,36 @@ def test_forecast_by_speed_tabulates_what_the_forecast_keeps_per_speed_class(tra
         assert 0 <= values[3] <= 1 and 0 <= values[4] <= 1 and 0 <= values[6] <= 1
 
 
-def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, capsys):
+def train_one_step(log, out, grid: dict, net2d: dict | None = None):
+    """A run of tiny_config with these grid (and net2d) fields, trained for one step through the CLI -> its dir."""
     import dataclasses
     import json
 
-    log, _ = trained
     cfg = tiny_config()
-    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, n_input_frames=5))
-    (tmp_path / "five.json").write_text(json.dumps(cfg.to_dict()))
+    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, **grid), net2d=dataclasses.replace(cfg.net2d, **(net2d or {})))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(cfg.to_dict()))
     torch.set_num_threads(1)
-    assert cli(["train", str(log.root), "--config", str(tmp_path / "five.json"), "--out", str(tmp_path / "run"),
+    assert cli(["train", str(log.root), "--config", str(out / "config.json"), "--out", str(out / "run"),
                 "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
+    return out / "run"
+
+
+def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, capsys):
+    log, _ = trained
+    run = train_one_step(log, tmp_path, {"n_input_frames": 5})
     capsys.readouterr()
-    assert Predictor.run_config(tmp_path / "run").grid.window_steps == (4, 3, 2, 1, 0)
-    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "3"]) == 2
+    assert Predictor.run_config(run).grid.window_steps == (4, 3, 2, 1, 0)
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "3"]) == 2
     assert "needs the 4 frames before it" in capsys.readouterr().err
-    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "6"]) == 0
     assert "frames 2..6" in capsys.readouterr().err
 
 
 def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trained, tmp_path, capsys):
-    import dataclasses
-    import json
-
     log, _ = trained
-    cfg = tiny_config()
-    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, history_steps=(5, 3)),
-                      net2d=dataclasses.replace(cfg.net2d, occupancy_input=True))
-    (tmp_path / "hist.json").write_text(json.dumps(cfg.to_dict()))
-    torch.set_num_threads(1)
-    assert cli(["train", str(log.root), "--config", str(tmp_path / "hist.json"), "--out", str(tmp_path / "run"),
-                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
-    p = Predictor.from_run(tmp_path / "run", device="cpu")
+    run = train_one_step(log, tmp_path, {"history_steps": (5, 3)}, {"occupancy_input": True})
+    p = Predictor.from_run(run, device="cpu")
     assert p.config.grid.window_steps == (5, 3, 2, 1, 0)
     session = log.session("s01")
     poses = session.gt_poses()
@@ -200,26 +198,19 @@ def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trai
     with pytest.raises(Exception, match="must all exist"):
         p.predict_frames(frames[:-1] + [None], poses[idx])
     capsys.readouterr()
-    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "6"]) == 0
     assert "frames 4..6, history 1, 3" in capsys.readouterr().err
 
 
 def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_paths(trained, tmp_path, capsys):
-    import dataclasses
     import json
 
     from sogm.datasets.tracks import build_tracks, frame_tracks
     from sogm.errors import SogmError
 
     log, _ = trained
-    cfg = tiny_config()
-    cfg = cfg.replace(grid=dataclasses.replace(cfg.grid, track_velocity=True),
-                      net2d=dataclasses.replace(cfg.net2d, occupancy_input=True))
-    (tmp_path / "tracked.json").write_text(json.dumps(cfg.to_dict()))
-    torch.set_num_threads(1)
-    assert cli(["train", str(log.root), "--config", str(tmp_path / "tracked.json"), "--out", str(tmp_path / "run"),
-                "--source", "gt", "--max-steps", "1", "--no-progress"]) == 0
-    p = Predictor.from_run(tmp_path / "run", device="cpu")
+    run = train_one_step(log, tmp_path, {"track_velocity": True}, {"occupancy_input": True})
+    p = Predictor.from_run(run, device="cpu")
     session, poses = log.session("s01"), log.session("s01").gt_poses()
     frames = [session.read_frame(i) for i in (4, 5, 6)]
     tracks = frame_tracks(build_tracks(log, "s01", "gt"), 6)
@@ -235,12 +226,12 @@ def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_pat
     with pytest.raises(SogmError, match="tracked velocities"):
         p.predict_frames(frames, poses[4:7])
     capsys.readouterr()
-    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6"]) == 0
-    assert cli(["predict", str(tmp_path / "run"), str(log.root), "--session", "s01", "--frame", "6",
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "6"]) == 0
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "6",
                 "--poses", "log"]) == 2
     assert "--poses annotation" in capsys.readouterr().err
     # its evaluation scores the tracker it reads beside it, as one more baseline
-    assert cli(["eval", str(tmp_path / "run"), str(log.root), "--sessions", "s01", "--json", str(tmp_path / "e.json"),
+    assert cli(["eval", str(run), str(log.root), "--sessions", "s01", "--json", str(tmp_path / "e.json"),
                 "--methods", "model", "tracked_velocity"]) == 0
     res = json.loads((tmp_path / "e.json").read_text())
     assert set(res["methods"]) == {"model", "tracked_velocity"}
