@@ -243,18 +243,19 @@ def session_poses(log, session_id: str, which: str) -> np.ndarray:
     return source_poses(log, session_id, which)
 
 
-def session_tracks(log, session_id: str, frame: int, which: str):
-    """The tracked points of a session's frame, in the world of the `which` poses (sogm.datasets.tracks)."""
-    from sogm.datasets.tracks import build_tracks, frame_tracks
+def session_tracks(log, session_id: str, which: str) -> dict:
+    """A session's tracked points (sogm.datasets.tracks.build_tracks), in the world of the `which` poses."""
+    from sogm.datasets.tracks import build_tracks
 
     if which == "log":
         raise SogmError("this run reads tracked velocities, which are tracked on labelled points: use --poses "
                         "annotation (or gt)", log.session(session_id).root)
-    return frame_tracks(build_tracks(log, session_id, which), frame)
+    return build_tracks(log, session_id, which)
 
 
 def run(args) -> int:
     from sogm.datasets.log import Log
+    from sogm.datasets.tracks import frame_tracks
     from sogm.io import save_npz
 
     run_dir = Path(args.run)
@@ -269,7 +270,7 @@ def run(args) -> int:
     if which is None:
         info = run_dir / "run.json"
         which = json.loads(info.read_text()).get("source", "annotation") if info.exists() else "annotation"
-    tracks = session_tracks(log, args.session, args.frame, which) if grid.track_velocity else None
+    tracks = frame_tracks(session_tracks(log, args.session, which), args.frame) if grid.track_velocity else None
     poses = session_poses(log, args.session, which)
     idx = [args.frame - s for s in steps]  # history sweeps before the session's first frame are None
     frames = [session.read_frame(i) if i >= 0 else None for i in idx]

@@ -131,11 +131,13 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     class FakePredictor:  # stands in for a trained run: records what the CLI hands it
         window = 3  # sweeps the run was trained on
         history = ()
+        tracked = False
 
         @classmethod
         def run_config(cls, run):
             from sogm.config import GridConfig
-            return types.SimpleNamespace(grid=GridConfig(n_input_frames=cls.window, history_steps=cls.history))
+            return types.SimpleNamespace(grid=GridConfig(n_input_frames=cls.window, history_steps=cls.history,
+                                                         track_velocity=cls.tracked))
 
         @classmethod
         def from_run(cls, run):
@@ -167,6 +169,12 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o5")]) == 0
     assert seen["stamps"][0] is None and seen["stamps"][1:] == pytest.approx([100.0, 100.1, 100.2, 100.3])
     FakePredictor.window, FakePredictor.history = 3, ()
+    seen.clear()
+    # a run that reads tracked velocities needs labelled points to track: the log's own poses have none
+    FakePredictor.tracked = True
+    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o6")]) == 2
+    assert "--poses annotation" in capsys.readouterr().err and not (tmp_path / "o6").exists()
+    FakePredictor.tracked = False
     seen.clear()
     # the log instead of one of its sessions: the path is named, nothing is loaded or written
     assert main(["costmap", "myrun", str(tmp_path / "log"), "--out", str(tmp_path / "o3")]) == 2

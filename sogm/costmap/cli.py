@@ -84,19 +84,20 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
         if not k - 1 <= i < len(session):
             raise SogmError(f"index {i} needs {k - 1} earlier frames and must be < {len(session)}", session.root)
     predictor = Predictor.from_run(run)
-    if grid.track_velocity:
+    tracks = None
+    if grid.track_velocity:  # built (or failing) before any prediction
         from sogm.datasets.log import Log
+        from sogm.datasets.tracks import frame_tracks
         from sogm.predict import session_tracks
 
-        log = Log(session.root.parent.parent)
-        session_tracks(log, session.id, indices[0], which)  # builds the session's tracks, or fails, before any work
+        tracks = session_tracks(Log(session.root.parent.parent), session.id, which)
 
     def predictions():
         for i in indices:
             window = [i - s for s in steps]  # history sweeps before the session's first frame are None
             frames = [session.read_frame(j) if j >= 0 else None for j in window]
-            tracks = session_tracks(log, session.id, i, which) if grid.track_velocity else None
-            sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)], tracks)
+            sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)],
+                                            None if tracks is None else frame_tracks(tracks, i))
             yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
     return predictions()
 
