@@ -243,19 +243,9 @@ def session_poses(log, session_id: str, which: str) -> np.ndarray:
     return source_poses(log, session_id, which)
 
 
-def session_tracks(log, session_id: str, which: str) -> dict:
-    """A session's tracked points (sogm.datasets.tracks.build_tracks), in the world of the `which` poses."""
-    from sogm.datasets.tracks import build_tracks
-
-    if which == "log":
-        raise SogmError("this run reads tracked velocities, which are tracked on labelled points: use --poses "
-                        "annotation (or gt)", log.session(session_id).root)
-    return build_tracks(log, session_id, which)
-
-
 def run(args) -> int:
     from sogm.datasets.log import Log
-    from sogm.datasets.tracks import frame_tracks
+    from sogm.datasets.tracks import frame_tracks, session_tracks
     from sogm.io import save_npz
 
     run_dir = Path(args.run)

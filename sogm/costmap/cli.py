@@ -87,8 +87,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
     tracks = None
     if grid.track_velocity:  # built (or failing) before any prediction
         from sogm.datasets.log import Log
-        from sogm.datasets.tracks import frame_tracks
-        from sogm.predict import session_tracks
+        from sogm.datasets.tracks import frame_tracks, session_tracks
 
         tracks = session_tracks(Log(session.root.parent.parent), session.id, which)
 

@@ -137,6 +137,15 @@ def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: Per
     return {**out, "fingerprint": fingerprint}
 
 
+def session_tracks(log: Log, session_id: str, poses: str) -> dict:
+    """build_tracks for a session whose frames are merged with `poses` (annotation | gt | log): the tracks live
+    in the world of a labelled source, so the log's own poses.txt cannot serve."""
+    if poses == "log":
+        raise SogmError("this run reads tracked velocities, which are tracked on labelled points: use --poses "
+                        "annotation (or gt)", log.session(session_id).root)
+    return build_tracks(log, session_id, poses)
+
+
 def frame_tracks(tracks: dict, i: int) -> tuple[np.ndarray, np.ndarray]:
     """(xy, v) world arrays of frame i of a build_tracks result."""
     a, b = int(tracks["offsets"][i]), int(tracks["offsets"][i + 1])
