@@ -181,8 +181,8 @@ class Predictor:
 
     def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor,
                        occupancy: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + occupancy (n_occupancy, H,
-        W) (merge_frames) -> (41, 3, H, W)."""
+        """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + the 2D input grids
+        (grid.n_occupancy, H, W) (merge_frames) -> (41, 3, H, W)."""
         from sogm.kpconv import build_pyramid
 
         b = self.config.backbone

@@ -198,7 +198,7 @@ class DeepSOGM(SogmBuilder):
         self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
         self.frame_steps = self.predictor.config.grid.window_steps  # the run's window, not the navigator's
         self.n_input = self.predictor.config.grid.n_input_frames
-        self.tracks_velocity = self.predictor.config.grid.track_velocity
+        self.reads_tracks = self.predictor.config.grid.track_velocity
 
     def predict(self, obs, perceiver):
         g = self.grid
@@ -208,7 +208,7 @@ class DeepSOGM(SogmBuilder):
         # a history sweep from before the episode is None (an empty grid, as in a session's first seconds)
         poses = np.stack([np.eye(4) if T is None else T for T in obs.sensor_poses])
         # a run with grid.track_velocity reads the perceiver's tracks, as training read the same tracker's
-        tracks = (perceiver.last_new, perceiver.point_velocities()) if self.tracks_velocity else None
+        tracks = (perceiver.last_new, perceiver.point_velocities()) if self.reads_tracks else None
         sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses, tracks)), g)
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
