@@ -24,7 +24,7 @@ from sogm.datasets.log import Log
 from sogm.errors import SogmError
 from sogm.io import atomic_path
 from sogm.labels import Label
-from sogm.plan.perception import PerceptionConfig, Tracker, cluster
+from sogm.plan.perception import PerceptionConfig, Tracker, cluster, robot_xy_to_cells
 
 TRACKS_FILE = "tracks.npz"
 TRACKED_LABELS = (Label.DYNAMIC,)
@@ -58,9 +58,7 @@ def velocity_grid(xy_sensor: np.ndarray, v_sensor: np.ndarray, grid: GridConfig,
         raise SogmError(f"{len(xy)} tracked points but {len(v)} velocities")
     if xy_map is not None:
         xy, v = xy @ np.asarray(xy_map).T, v @ np.asarray(xy_map).T
-    cols = np.round(xy[:, 0] / grid.dl).astype(np.int64) + h // 2
-    rows = np.round(xy[:, 1] / grid.dl).astype(np.int64) + h // 2
-    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+    rows, cols, inside = robot_xy_to_cells(xy, grid)
     cell = rows[inside] * h + cols[inside]
     n = np.bincount(cell, minlength=h * h)
     out = np.zeros((2, h * h), np.float32)
