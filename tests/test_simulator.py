@@ -313,3 +313,26 @@ def test_nobody_starts_on_the_robot():
     a = sim.agents()
     gaps = np.linalg.norm(a["xy"] - sim.robot_pose[:2, 3], axis=1) - a["radius"] - ROBOT_RADIUS
     assert gaps.min() > 1.0
+
+
+def test_inattentive_people_are_logged_and_older_logs_still_resume(tmp_path):
+    # sogm nav's crowds have people who ignore the robot; a log can have them too, so that a network is
+    # trained on people walking into the robot as it will meet them
+    log = simulate(tmp_path / "log", sessions=2, frames=2, seed=3, crowd="HIGH", progress=False, inattentive=0.5)
+    assert log.session("s01_run").meta["simulator"]["inattentive"] == 0.5
+    sim = Simulation(seed=3, crowd="HIGH", session_index=1, autopilot=True, inattentive=0.5)
+    assert 0 < sim.crowd.inattentive.sum() < sim.n_people
+    with pytest.raises(SogmError, match="inattentive"):
+        simulate(tmp_path / "bad", sessions=1, frames=1, progress=False, inattentive=1.5)
+    # a log written before the option (no key in its meta) had nobody inattentive: a rerun skips its sessions
+    old = simulate(tmp_path / "old", sessions=2, frames=2, seed=3, progress=False)
+    for s in old.sessions():
+        meta = json.loads((s.root / "meta.json").read_text())
+        del meta["simulator"]["inattentive"]
+        (s.root / "meta.json").write_text(json.dumps(meta))
+    frame = old.session("s01_run").frame_path(0)
+    before = frame.stat().st_mtime_ns
+    simulate(tmp_path / "old", sessions=2, frames=2, seed=3, progress=False)
+    assert frame.stat().st_mtime_ns == before
+    with pytest.raises(SogmError, match="other arguments"):
+        simulate(tmp_path / "old", sessions=2, frames=2, seed=3, progress=False, inattentive=0.5)

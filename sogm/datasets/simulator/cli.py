@@ -18,6 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--crowd", type=str.upper, choices=[c for c in CROWDS], default="MEDIUM",
                         help="pedestrian density in run sessions")
     parser.add_argument("--layout", choices=LAYOUTS, default=None, help="layout family (default: chosen by seed)")
+    parser.add_argument("--inattentive", type=float, default=0.0,
+                        help="share of people who do not avoid the robot (sogm nav uses 0.25)")
     parser.add_argument("--with-poses", action="store_true",
                         help="also write poses.txt (true poses) for pipelines that are given poses")
     parser.add_argument("--overview", type=str, default=None, metavar="PNG",
@@ -29,7 +31,8 @@ def run(args: argparse.Namespace) -> int:
     from sogm.datasets.simulator.simulate import simulate
 
     log = simulate(args.out, sessions=args.sessions, frames=args.frames, seed=args.seed, preset=args.preset,
-                   crowd=args.crowd, progress=not args.quiet, with_poses=args.with_poses, layout=args.layout)
+                   crowd=args.crowd, progress=not args.quiet, with_poses=args.with_poses, layout=args.layout,
+                   inattentive=args.inattentive)
     for s in log.sessions():
         m = s.meta
         print(f"{s.id}: {len(s)} frames, {m.get('people', '?')} people, layout {m.get('layout', '?')}")

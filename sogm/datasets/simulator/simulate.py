@@ -28,17 +28,21 @@ def session_id(index: int) -> str:
 
 def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 0, preset: str = "vlp32",
              crowd: str = "MEDIUM", progress: bool = True, with_poses: bool = False,
-             layout: str | None = None) -> Log:
+             layout: str | None = None, inattentive: float = 0.0) -> Log:
     """Simulate `sessions` sessions of `frames` sweeps each into the log at `out`; returns the Log.
 
     Session 0 is the mapping session (few or no people), the rest are runs. Same arguments give
     byte-identical files. Finished sessions (same arguments) are skipped on a rerun.
     with_poses=True also writes poses.txt (a copy of the true poses) for the "poses given" case.
+    inattentive: the share of people who do not avoid the robot (sogm.datasets.simulator.crowd), as in
+    `sogm nav`; with 0 nobody ever walks into the logging robot.
     """
     if sessions < 1 or frames < 1:
         raise SogmError(f"need sessions >= 1 and frames >= 1, got sessions={sessions}, frames={frames}")
     lidar = get_preset(preset)
     crowd_density(crowd)
+    if not 0.0 <= inattentive <= 1.0:
+        raise SogmError(f"inattentive must be a fraction in [0, 1], got {inattentive}")
     if Path(out).exists() and not Path(out).is_dir():
         raise SogmError("output exists and is not a directory", out)
     log = Log(out, create=True)
@@ -46,10 +50,13 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
     for s in range(sessions):
         sid = session_id(s)
         params = {"seed": int(seed), "frames": int(frames), "preset": preset, "crowd": str(crowd).upper(),
-                  "session_index": s, "with_poses": bool(with_poses), "layout": layout}
+                  "session_index": s, "with_poses": bool(with_poses), "layout": layout,
+                  "inattentive": float(inattentive)}
         root = log.root / "sessions" / sid
         if (root / "meta.json").exists():
             old = Session(root).meta
+            if old.get("simulator") is not None:  # logs from before the option had nobody inattentive
+                old["simulator"] = {"inattentive": 0.0, **old["simulator"]}
             if old.get("simulator") == params and old.get("simulator_version") == SIM_VERSION:
                 bar.update(frames)
                 continue
@@ -67,7 +74,8 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
 def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
     s, frames = params["session_index"], params["frames"]
     sim = Simulation(params["seed"], params["preset"], params["crowd"], s, autopilot=True,
-                     duration=frames * lidar.period + FUTURE_HORIZON, layout=params["layout"])
+                     duration=frames * lidar.period + FUTURE_HORIZON, layout=params["layout"],
+                     inattentive=params["inattentive"])
     stamps, poses = [], []
     for _ in range(frames):
         stamps.append(sim.stamp)
