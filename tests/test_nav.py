@@ -46,6 +46,18 @@ def test_tracker_estimates_constant_velocities():
     assert np.allclose(tr.velocities(tr.update(np.array([[9.0, 9.0]]), 0.3)), 0)  # a newcomer has no velocity
 
 
+def test_a_cluster_that_merges_with_a_neighbour_does_not_read_as_speed():
+    # a standing person's cluster merges with a passer-by's: the centroid jumps 0.3 m in 0.1 s
+    tr = Tracker()
+    for _ in range(5):
+        idx = tr.update(np.array([[0.0, 0.0]]), 0.1)
+    idx = tr.update(np.array([[0.3, 0.0]]), 0.1)
+    assert np.allclose(tr.velocities(idx), 0)
+    for k in range(1, 6):  # then the merged cluster drifts at 0.5 m/s: that is motion again
+        idx = tr.update(np.array([[0.3 + 0.05 * k, 0.0]]), 0.1)
+    assert np.allclose(tr.velocities(idx), [[0.5, 0.0]], atol=0.05)
+
+
 def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     m = _empty_map()
     p = Perceiver(m)

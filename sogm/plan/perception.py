@@ -24,6 +24,9 @@ class PerceptionConfig:
     cluster_gap: float = 0.36  # m: obstacle cells closer than this join one cluster
     gate: float = 0.9  # m: largest centroid jump matched to an existing track in one frame
     velocity_smoothing: float = 0.4  # weight of the newest velocity measurement
+    # m/s: a centroid that moves faster is two clusters merging or one splitting, not someone walking (people
+    # walk at up to ~2 m/s); the track takes the new position but keeps its velocity
+    max_speed: float = 2.5
     moving_speed: float = 0.3  # m/s: tracks faster than this are extrapolated
     min_age: int = 2  # frames a track must be seen before its velocity counts
     max_missed: int = 3  # frames a track survives unseen
@@ -160,8 +163,9 @@ class Tracker:
             for ti, ci in zip(rows[ok], cols[ok]):
                 t = self.tracks[ti]
                 measured = (centroids[ci] - t.position) / (dt * (1 + t.missed))
-                a = cfg.velocity_smoothing if t.age > 1 else 1.0
-                t.velocity = a * measured + (1 - a) * t.velocity
+                if np.hypot(*measured) <= cfg.max_speed:
+                    a = cfg.velocity_smoothing if t.age > 1 else 1.0
+                    t.velocity = a * measured + (1 - a) * t.velocity
                 t.position = centroids[ci].copy()
                 t.age += 1
                 t.missed = 0
