@@ -15,8 +15,8 @@ labels3d = the input frames' labels: annotation labels on real logs).
   Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
   on simulated session s01_run (seed 0), the figures in benchmarks/RESULTS.md are on other sessions.
 - TrackedVelocity: the current frame's dynamic cells moved at the velocity the session's tracker gives them
-  (sogm.datasets.tracks; the sample's velocity grids, so only for a grid with track_velocity): the navigator's
-  LinSOGM on a network's own inputs, the peer of a run that reads those velocities.
+  (sogm.datasets.tracks: the navigator's tracker run over the session's dynamic points, seconds of motion where
+  ConstantVelocity reads 0.2 s): the navigator's LinSOGM on a network's own inputs.
 - FutureSOGM: the annotation-derived future SOGM of the frame (sogm.datasets.sogm_labels), i.e. the ceiling
   of a network trained on our labels. It reads the label cache, not the inputs.
 """
@@ -81,17 +81,43 @@ class StaticWorld:
 
 
 class TrackedVelocity(StaticWorld):
-    """StaticWorld's dynamic cells shifted by their tracked velocity times t (blurred alike at every step)."""
+    """StaticWorld's dynamic cells shifted by their tracked velocity times t (blurred alike at every step).
+
+    A grid with track_velocity carries the velocity grids in the sample (what the network reads, augmented
+    alike); for any other grid they are built here from the sample's session (its tracks are cached on disk)."""
 
     name = "tracked_velocity"
 
+    def __init__(self, grid: GridConfig = GridConfig(), sigma_cells: float = 0.5):
+        super().__init__(grid, sigma_cells)
+        self._sessions: dict[tuple, tuple] = {}  # (log, session, source) -> (build_tracks result, poses)
+
+    def velocity(self, sample: dict) -> np.ndarray:
+        """(2, H, W) tracked (vx, vy) per cell in the sample's sensor frame."""
+        if self.grid.track_velocity:
+            return np.asarray(sample["occupancy"][-2:], np.float64)
+        from sogm.datasets.log import Log
+        from sogm.datasets.sogm_labels import source_poses
+        from sogm.datasets.tracks import build_tracks, frame_tracks, sensor_velocity_grid
+
+        meta = sample.get("meta")
+        if not meta or "source" not in meta:
+            raise ValueError("the tracked-velocity baseline needs the sample's session (meta with log, session, "
+                             "frame and source) or a grid with track_velocity")
+        key = (meta["log"], meta["session"], meta["source"])
+        if key not in self._sessions:
+            log = Log(meta["log"])
+            self._sessions[key] = (build_tracks(log, meta["session"], meta["source"]),
+                                   source_poses(log, meta["session"], meta["source"]))
+        tracks, poses = self._sessions[key]
+        xy, v = frame_tracks(tracks, meta["frame"])
+        return sensor_velocity_grid(xy, v, poses[meta["frame"]], self.grid).astype(np.float64)
+
     def predict_one(self, sample: dict) -> np.ndarray:
         g = self.grid
-        if not g.track_velocity:
-            raise ValueError("the tracked-velocity baseline reads the samples' velocity grids (grid.track_velocity)")
         pts, frame, lab = _split(sample)
         xy = pts[(lab == Label.DYNAMIC) & (frame == g.n_input_frames - 1), :2].astype(np.float64)
-        velocity = np.asarray(sample["occupancy"][-2:], np.float64)  # (vx, vy) per cell
+        velocity = self.velocity(sample)
         half = g.size // 2
         c = np.clip(np.round(xy[:, 0] / g.dl).astype(np.int64) + half, 0, g.size - 1)
         r = np.clip(np.round(xy[:, 1] / g.dl).astype(np.int64) + half, 0, g.size - 1)

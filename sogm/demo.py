@@ -146,7 +146,9 @@ def _summary_markdown(report: Path) -> str:
                 lines.append(f"| {method} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in cells) + " |")
         lines.append("")
         if check := m.get("model_vs_baselines"):
-            lines += [f"The model is ahead of {' and '.join(check['baselines'])} at {check['ahead']} of the "
+            names = check["baselines"]
+            names = " and ".join(names) if len(names) < 3 else ", ".join(names[:-1]) + " and " + names[-1]
+            lines += [f"The model is ahead of {names} at {check['ahead']} of the "
                       f"{check['steps']} steps from 1 to 4 s.", ""]
     nav = report / "nav" / "table.md"
     if nav.exists():

@@ -5,7 +5,7 @@ method), else the annotation-derived SOGM. Inputs (points, poses, the input-fram
 the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
 Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), the model's own
 present repeated over the horizon (model_present: what its forecast adds to its perception), static world,
-constant velocity, for a run that reads tracked velocities the same tracker extrapolated (tracked_velocity),
+constant velocity, the navigator's tracker run over the session and extrapolated (tracked_velocity),
 and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
@@ -279,8 +279,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
     parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
     parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model model_present static constant_velocity tracked_velocity (a run with "
-                             "grid.track_velocity) annotation_ceiling")
+                        help="subset of: model model_present static constant_velocity tracked_velocity "
+                             "annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--baselines", type=Path, default=None, metavar="EARLIER.json",
@@ -311,8 +311,7 @@ def run(args: argparse.Namespace) -> int:
         methods["model_present"] = PresentRepeated(model)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
-    if grid.track_velocity:  # the tracker a run with tracked velocities reads, extrapolated on its own
-        methods["tracked_velocity"] = TrackedVelocity(grid)
+    methods["tracked_velocity"] = TrackedVelocity(grid)
     if annotated:
         methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
     if args.methods:

@@ -100,6 +100,15 @@ def test_constant_velocity_beats_static_world_on_moving_people(dataset):
     assert ap["static"][10] < 0.5
 
 
+def test_the_tracked_velocity_baseline_tracks_the_session_for_any_run(dataset):
+    # a grid without track_velocity: the baseline runs the tracker over the sample's session itself
+    res = evaluate({"static": StaticWorld(GRID), "tracked": TrackedVelocity(GRID)}, dataset, progress=False,
+                   indices=range(9, len(dataset), 3))
+    ap = {m: np.array(res["methods"][m]["dynamic"]["ap"]) for m in res["methods"]}
+    assert ap["tracked"][0] == pytest.approx(ap["static"][0])  # the same present
+    assert (ap["tracked"][3:11] > ap["static"][3:11] + 0.05).all()
+
+
 def test_the_tracked_velocity_baseline_moves_each_person_at_its_tracked_velocity():
     import dataclasses
 
@@ -113,7 +122,7 @@ def test_the_tracked_velocity_baseline_moves_each_person_at_its_tracked_velocity
     assert np.array_equal(out[0], StaticWorld(grid).predict_one(sample)[0])  # the present as static world's
     dyn = out[20, 2]  # 2 s on: the walker 3 m further, the standing person where she was
     assert dyn[cell(1.0 + 3.0, 2.0)] > 0.3 and dyn[cell(1.0, 2.0)] == 0 and dyn[cell(-3.0, -1.0)] > 0.3
-    with pytest.raises(ValueError, match="track_velocity"):
+    with pytest.raises(ValueError, match="meta"):  # no velocity grids and no session to track
         TrackedVelocity(GRID)([sample])
 
 

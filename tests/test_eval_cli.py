@@ -29,7 +29,7 @@ def test_eval_baselines_only_writes_json_and_png(log, tmp_path, capsys):
                    "--max-frames", "5"])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert set(res["methods"]) == {"static", "constant_velocity"}  # no annotation: no ceiling, no model
+    assert set(res["methods"]) == {"static", "constant_velocity", "tracked_velocity"}  # no ceiling, no model
     assert res["n_frames"] == 5 and len(res["horizons_s"]) == 41 and res["horizons_s"][10] == 1.0
     assert res["logs"][str(log.root)] == {"input": "gt", "target": "gt", "sessions": ["s01"]}
     for per in res["methods"].values():
@@ -81,7 +81,7 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     out = tmp_path / "m.json"
     assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "1", "--batch-size", "1"]) == 0
     res = json.loads(out.read_text())
-    assert set(res["methods"]) == {"model", "model_present", "static", "constant_velocity"}
+    assert set(res["methods"]) == {"model", "model_present", "static", "constant_velocity", "tracked_velocity"}
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)
@@ -91,7 +91,8 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     assert eval_main([str(run), str(log.root), "--json", str(again), "--max-frames", "1", "--batch-size", "1",
                       "--methods", "model", "--baselines", str(out)]) == 0
     res2 = json.loads(again.read_text())
-    assert set(res2["methods"]) == {"model", "static", "constant_velocity"} and res2["baselines_from"] == str(out)
+    assert set(res2["methods"]) == {"model", "static", "constant_velocity", "tracked_velocity"}
+    assert res2["baselines_from"] == str(out)
     assert res2["methods"]["static"] == res["methods"]["static"]
     # baselines of other frames (no run: the inputs are subsampled at the grid cell, not the run's first_dl)
     other = tmp_path / "none.json"

@@ -288,7 +288,7 @@ class SOGMDataset(torch.utils.data.Dataset):
                 "labels3d": torch.from_numpy(labels), "occupancy": torch.from_numpy(occupancy), "sogm": sogm,
                 "future_valid": torch.from_numpy(valid),
                 "meta": {"log": str(log.root), "session": sid, "frame": int(i),
-                         "stamp": float(session.stamps[i])}}
+                         "stamp": float(session.stamps[i]), "source": self.source}}
 
     def has_dynamic(self) -> np.ndarray:
         """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""
