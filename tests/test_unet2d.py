@@ -401,6 +401,19 @@ def test_config_presets_round_trip():
         assert "cfg.json" in str(e.value)
 
 
+def test_the_spread_mixes_each_cell_with_its_3x3_mean_zero_padded():
+    import torch.nn.functional as F
+
+    from sogm.unet2d.propagation import box_mean3, spread
+
+    x = torch.rand(2, 1, 9, 11, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(box_mean3(x), F.avg_pool2d(x, 3, stride=1, padding=1), atol=1e-6)
+    one = torch.zeros(1, 1, 5, 5)
+    one[0, 0, 2, 2] = 1.0
+    out = spread(one, torch.full_like(one, 0.9))
+    assert out[0, 0, 2, 2] == pytest.approx(0.1 + 0.9 / 9) and out.sum() == pytest.approx(1.0)
+
+
 def test_splat_shares_each_cells_mass_bilinearly_where_it_lands_and_drops_what_leaves():
     from sogm.unet2d.propagation import splat
 
