@@ -28,5 +28,7 @@ demo: install
 test: install
 	$(BIN)/python -m pytest
 
+# nav_compare.py and flow_target.py read results and logs made by the others: they need their inputs
 bench: install
-	for b in benchmarks/*.py; do $(BIN)/python $$b || exit 1; done
+	for b in benchmarks/*.py; do case $$b in *nav_compare.py|*flow_target.py) continue;; esac; \
+		$(BIN)/python $$b || exit 1; done

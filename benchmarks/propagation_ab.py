@@ -1,10 +1,9 @@
-"""The `small` propagation of this checkout against another checkout's, side by side in one process.
+"""The `small` propagation of this checkout against the one of a git revision, side by side in one process.
 
-    git worktree add /tmp/old REV
-    .venv/bin/python benchmarks/propagation_ab.py /tmp/old [--repeat 60] [--threads 2]
+    .venv/bin/python benchmarks/propagation_ab.py [REV] [--repeat 60] [--threads 2]   # REV: default HEAD
 
 Both modules get the same weights (heads drawn non-zero, as in a trained run) and the same inputs, and are
-called alternately, so a machine whose speed drifts between runs (+-20 % here) slows both alike. Prints the
+called alternately (each going first in every other pair), so a machine whose speed drifts between runs (+-20 % here) slows both alike. Prints the
 largest difference of their logits, each median time and the median of the paired ratios. oneDNN is off, as
 sogm.predict runs narrow 2D nets.
 """
@@ -13,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -22,17 +23,23 @@ import torch
 from sogm.unet2d import SOGMNet, preset
 
 
-def load_other(root: Path):
-    path = root / "sogm" / "unet2d" / "propagation.py"
-    spec = importlib.util.spec_from_file_location("other_propagation", path)
+def load_at(rev: str):
+    """sogm.unet2d.propagation as it is at git revision `rev` of this checkout."""
+    root = Path(__file__).resolve().parents[1]
+    source = subprocess.run(["git", "show", f"{rev}:sogm/unet2d/propagation.py"], cwd=root, check=True,
+                            capture_output=True, text=True).stdout
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(source)
+    spec = importlib.util.spec_from_file_location("other_propagation", f.name)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    Path(f.name).unlink()
     return module
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("other", type=Path, help="root of the other checkout")
+    ap.add_argument("rev", nargs="?", default="HEAD", help="git revision to compare with (default HEAD)")
     ap.add_argument("--repeat", type=int, default=60)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
@@ -45,7 +52,7 @@ def main() -> None:
     for head in ours.heads:
         torch.nn.init.normal_(head.weight, std=0.1)
         torch.nn.init.normal_(head.bias, std=0.1)
-    theirs = load_other(args.other).Propagation(
+    theirs = load_at(args.rev).Propagation(
         n2.prop_channels, cfg.grid.n_future, n2.prop_blocks, shared=n2.shared_propagation, ratio=n2.bottleneck_ratio,
         norm=n2.norm, advect=n2.advect, state_stride=n2.prop_stride, keep_present=n2.keep_present,
         keep_by_speed=n2.keep_by_speed).eval()
@@ -57,15 +64,13 @@ def main() -> None:
         diff = float((ours(x, init) - theirs(x, init)).abs().max())
         for _ in range(5):
             ours(x, init), theirs(x, init)
-        for _ in range(args.repeat):
-            t = time.perf_counter()
-            theirs(x, init)
-            t_theirs.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            ours(x, init)
-            t_ours.append(time.perf_counter() - t)
+        for k in range(args.repeat):
+            for module, times in ((theirs, t_theirs), (ours, t_ours))[::1 if k % 2 else -1]:  # who goes first alternates
+                t = time.perf_counter()
+                module(x, init)
+                times.append(time.perf_counter() - t)
     ratio = np.median(np.array(t_ours) / np.array(t_theirs))
-    print(f"largest logit difference {diff:.2e} | other {1000 * np.median(t_theirs):.1f} ms, this checkout "
+    print(f"largest logit difference {diff:.2e} | {args.rev} {1000 * np.median(t_theirs):.1f} ms, this checkout "
           f"{1000 * np.median(t_ours):.1f} ms | paired ratio {ratio:.3f} ({args.repeat} pairs, {args.threads} threads)")
 
 

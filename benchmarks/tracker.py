@@ -2,7 +2,7 @@
 velocity is from the true velocity of the person it belongs to, with the shipped settings and without the cap
 on centroid jumps (max_speed), side by side on the same sweeps.
 
-    .venv/bin/python benchmarks/tracker.py LOG:SESSION [LOG:SESSION ...]
+    .venv/bin/python benchmarks/tracker.py [LOG:SESSION ...]   # default: one simulated HIGH-crowd session
 
 Reads simulated sessions (gt/ labels, poses, instances and agents): the points labelled dynamic are tracked
 frame by frame, as `sogm.datasets.tracks` does for training. The first second of each session is skipped
@@ -13,6 +13,7 @@ person walks faster than 1.55 m/s) and the error |v - v_true| (median, mean, mea
 from __future__ import annotations
 
 import argparse
+import tempfile
 from dataclasses import replace
 
 import numpy as np
@@ -50,8 +51,13 @@ def velocity_errors(log_dir: str, session_id: str, cfg: PerceptionConfig) -> dic
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("sessions", nargs="+", metavar="LOG:SESSION")
+    ap.add_argument("sessions", nargs="*", metavar="LOG:SESSION")
     args = ap.parse_args()
+    if not args.sessions:
+        from sogm.datasets.simulator import simulate
+
+        log = simulate(tempfile.mkdtemp(prefix="sogm_tracker_"), sessions=2, frames=80, seed=13, crowd="HIGH")
+        args.sessions = [f"{log.root}:s01_run"]
     settings = {"shipped": PerceptionConfig(), "no jump cap": replace(PerceptionConfig(), max_speed=np.inf)}
     print("session | setting | > 2.4 m/s % | |v - v_true| median / mean / walkers m/s")
     for spec in args.sessions:
