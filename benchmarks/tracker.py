@@ -53,19 +53,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sessions", nargs="*", metavar="LOG:SESSION")
     args = ap.parse_args()
-    if not args.sessions:
-        from sogm.datasets.simulator import simulate
+    with tempfile.TemporaryDirectory(prefix="sogm_tracker_") as tmp:
+        if not args.sessions:
+            from sogm.datasets.simulator import simulate
 
-        log = simulate(tempfile.mkdtemp(prefix="sogm_tracker_"), sessions=2, frames=80, seed=13, crowd="HIGH")
-        args.sessions = [f"{log.root}:s01_run"]
-    settings = {"shipped": PerceptionConfig(), "no jump cap": replace(PerceptionConfig(), max_speed=np.inf)}
-    print("session | setting | > 2.4 m/s % | |v - v_true| median / mean / walkers m/s")
-    for spec in args.sessions:
-        log_dir, _, session_id = spec.rpartition(":")
-        for name, cfg in settings.items():
-            r = velocity_errors(log_dir, session_id, cfg)
-            print(f"{spec} | {name} | {100 * r['fast']:.1f} | {r['median']:.2f} / {r['mean']:.2f} / "
-                  f"{r['walkers']:.2f}")
+            log = simulate(tmp, sessions=2, frames=80, seed=13, crowd="HIGH")
+            args.sessions = [f"{log.root}:s01_run"]
+        settings = {"shipped": PerceptionConfig(), "no jump cap": replace(PerceptionConfig(), max_speed=np.inf)}
+        print("session | setting | > 2.4 m/s % | |v - v_true| median / mean / walkers m/s")
+        for spec in args.sessions:
+            log_dir, _, session_id = spec.rpartition(":")
+            for name, cfg in settings.items():
+                r = velocity_errors(log_dir, session_id, cfg)
+                print(f"{spec} | {name} | {100 * r['fast']:.1f} | {r['median']:.2f} / {r['mean']:.2f} / "
+                      f"{r['walkers']:.2f}")
 
 
 if __name__ == "__main__":
