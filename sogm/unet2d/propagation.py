@@ -126,8 +126,8 @@ class Propagation(nn.Module):
         for t in range(self.steps):
             cells_per_step = flow_cells(flow)
             # before the field moves: each cell's mass goes where its own field says
-            moved = splat(mass[:, :1], cells_per_step, cells)
-            mass = moved if mass.shape[1] == 1 else torch.cat([moved, mass[:, 1:]], 1)
+            landed = splat(mass[:, :1], cells_per_step, cells)
+            mass = landed if mass.shape[1] == 1 else torch.cat([landed, mass[:, 1:]], 1)
             if stride == 1:
                 moved = advect(torch.cat([flow, x], 1), base, cells_per_step)  # field and state travel with content
                 flow, x = moved[:, :2], moved[:, 2:]
