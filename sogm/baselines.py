@@ -98,7 +98,7 @@ class TrackedVelocity(StaticWorld):
             return np.asarray(sample["occupancy"][-2:], np.float64)
         from sogm.datasets.log import Log
         from sogm.datasets.sogm_labels import source_poses
-        from sogm.datasets.tracks import build_tracks, frame_tracks, sensor_velocity_grid
+        from sogm.datasets.tracks import frame_tracks, sensor_velocity_grid, session_tracks
 
         meta = sample.get("meta")
         if not meta or "source" not in meta:
@@ -107,7 +107,7 @@ class TrackedVelocity(StaticWorld):
         key = (meta["log"], meta["session"], meta["source"])
         if key not in self._sessions:
             log = Log(meta["log"])
-            self._sessions[key] = (build_tracks(log, meta["session"], meta["source"]),
+            self._sessions[key] = (session_tracks(log, meta["session"], meta["source"]),
                                    source_poses(log, meta["session"], meta["source"]))
         tracks, poses = self._sessions[key]
         xy, v = frame_tracks(tracks, meta["frame"])
