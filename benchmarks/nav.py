@@ -1,11 +1,11 @@
 """Closed-loop navigation benchmark: every predictor on the same episodes (seeds x crowd levels).
 
     .venv/bin/python benchmarks/nav.py --out runs/bench_nav [--episodes 51] [--predictors nopreds linsogm gtsogm]
-                                       [--run RUN for deepsogm] [--quick]
+                                       [--run RUN for deepsogm, deeplinsogm] [--quick]
 
 Episodes are resumable (one json each under OUT/<predictor>/), so predictors can run in separate processes
 into one OUT and a last call with all of them prints the table. Prints the table, the ratios the issue's
-target asks for (DeepSOGM vs NoPreds and GtSOGM, else LinSOGM in its place), and writes table.md,
+target asks for (DeepSOGM, DeepLinSOGM and LinSOGM, each vs NoPreds and GtSOGM), and writes table.md,
 summary.json and metrics.png into OUT.
 """
 
@@ -21,7 +21,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench_nav"))
     ap.add_argument("--episodes", type=int, default=51, help="per predictor; crowd levels LOW/MEDIUM/HIGH cycle")
     ap.add_argument("--predictors", nargs="+", default=["nopreds", "linsogm", "gtsogm"])
-    ap.add_argument("--run", help="trained run directory, needed for deepsogm")
+    ap.add_argument("--run", help="trained run directory, needed for deepsogm and deeplinsogm")
     ap.add_argument("--seed", type=int, default=100, help="first seed (tests use low seeds)")
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     ap.add_argument("--network-present-only", action="store_true",
@@ -45,8 +45,7 @@ def main() -> None:
     print(f"{n} episodes per predictor, seeds {args.seed}..{args.seed + n - 1}, crowds LOW/MEDIUM/HIGH; "
           f"replan every {cfg.replan_period} s; load {os.getloadavg()[0]:.1f}")
     print(text)
-    cand = "deepsogm" if "deepsogm" in summaries else "linsogm" if "linsogm" in summaries else None
-    if cand and "nopreds" in summaries:
+    for cand in [p for p in ("deepsogm", "deeplinsogm", "linsogm") if p in summaries and "nopreds" in summaries]:
         # ratios over the same episodes, with paired bootstrap intervals (episodes resampled in pairs)
         fmt = lambda r: f"{r[0]:.2f} (95 % interval {r[1]:.2f}-{r[2]:.2f})"  # noqa: E731
         c, no = summaries[cand], summaries["nopreds"]

@@ -279,6 +279,14 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     assert np.array_equal(xy, walker.last_new) and len(xy) > 0
     assert np.allclose(v, [1.0, 0.0], atol=0.05)
 
+    # DeepLinSOGM: the tracker's walker, 2 s ahead, stays fully occupied beside what the network forecasts
+    from sogm.plan.predictors import DeepLinSOGM
+
+    both, lin = DeepLinSOGM(m, "run").predict(obs, walker), LinSOGM(m).predict(obs, walker)
+    assert lin[20, 2].sum() > 0 and both[20, 2][lin[20, 2] > 0].min() == 1.0
+    assert np.array_equal(both[:, 2], np.maximum(lin[:, 2], tracking.predict(obs, walker)[:, 2]))
+    assert both[5, 2, 10, 10] == pytest.approx(0.45) and both[0, 0, 47, 47] == 1.0
+
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
     from sogm.plan.nav import ContactLog, EpisodeResult, contact_summary

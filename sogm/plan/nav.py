@@ -33,8 +33,8 @@ from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
 from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
-from sogm.plan.predictors import (PREDICTORS, DeepSOGM, GtSOGM, LinSOGM, NoPreds, Observation, Perceiver,
-                                  SogmBuilder)
+from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
+                                  Observation, Perceiver, SogmBuilder)
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
 
 CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
@@ -162,10 +162,11 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
         return LinSOGM(static_map)
     if name == "gtsogm":
         return GtSOGM(static_map, env.future_for_oracle)
-    if name == "deepsogm":
+    if name in NETWORK_PREDICTORS:
         if run is None:
-            raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
-        return DeepSOGM(static_map, run, observed_present=(cfg or NavConfig()).observed_present)
+            raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
+        kind = DeepSOGM if name == "deepsogm" else DeepLinSOGM
+        return kind(static_map, run, observed_present=(cfg or NavConfig()).observed_present)
     raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")
 
 
@@ -454,7 +455,7 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     out/<predictor>/config.json records the settings; resuming with other settings is refused."""
     results = []
     if out is not None:
-        deep = bool(run) and predictor == "deepsogm"
+        deep = bool(run) and predictor in NETWORK_PREDICTORS
         settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None}
         if deep and (calibration := _calibration_record(run)) is not None:
             settings["calibration"] = calibration
@@ -520,7 +521,7 @@ def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> s
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=6, help="episodes per predictor (crowd levels cycle)")
     p.add_argument("--predictor", nargs="+", default=["nopreds"], choices=PREDICTORS)
-    p.add_argument("--run", help="trained run directory (for deepsogm)")
+    p.add_argument("--run", help="trained run directory (for deepsogm and deeplinsogm)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
     p.add_argument("--crowd", nargs="+", default=list(CROWD_LEVELS), help="crowd levels to cycle through")
@@ -529,15 +530,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
     p.add_argument("--network-present-only", action="store_true",
-                   help="deepsogm: t = 0 from the network alone, without the perceived points (NavConfig.observed_present)")
+                   help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points (NavConfig.observed_present)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
-    if "deepsogm" in args.predictor and not args.run:
-        raise SogmError("--predictor deepsogm needs --run RUN (a trained run directory)")
+    if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
+        raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
                     observed_present=not args.network_present_only)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))

@@ -8,6 +8,7 @@ channel). They differ in the dynamic channel, built from what the robot perceive
               for a run with grid.track_velocity); only its dynamic channel
               is used, so that static risk is the same for every predictor. At t = 0 the perceived points are
               occupied whatever the network says (observed_present)
+    DeepLinSOGM  DeepSOGM and LinSOGM together: in each cell and step the larger of the two
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
 """
 
@@ -24,7 +25,8 @@ from sogm.errors import SogmError
 from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, cluster, new_points,
                                   obstacle_points, robot_xy_to_cells, world_to_robot)
 
-PREDICTORS = ("nopreds", "linsogm", "deepsogm", "gtsogm")
+PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm")
+NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
 
 
 @dataclass
@@ -216,4 +218,18 @@ class DeepSOGM(SogmBuilder):
         s[:, 2] = sogm[:, 2]
         if self.observed_present:
             s[0, 2] = np.maximum(s[0, 2], self.perceived_now(obs, perceiver))
+        return s
+
+
+class DeepLinSOGM(DeepSOGM):
+    """The network's forecast and the constant-velocity tracker's together (the larger of the two per cell and
+    step). Why: the tracker keeps each perceived person a sharp, fully occupied disc on a straight line, which
+    the planner cannot cut through, while the network's probability near a person thins out with the horizon
+    (issue 6's traced contacts); the network adds where people turn, slow down or stop."""
+
+    name = "deeplinsogm"
+
+    def predict(self, obs, perceiver):
+        s = super().predict(obs, perceiver)
+        s[:, 2] = np.maximum(s[:, 2], LinSOGM.predict(self, obs, perceiver)[:, 2])
         return s
