@@ -5,6 +5,7 @@
 Input: 3 consecutive simulated VLP-32 sweeps (sogm.datasets.simulator), merged as at inference time.
 Weights are random (latency does not depend on them); BatchNorm is folded as in sogm.predict.Predictor;
 neighbour limits are calibrated (90th percentile) on a few windows of the same session, as training does.
+Each preset runs traced (the 2D stages as TorchScript, the Predictor's default on the CPU) and eager, alternately.
 Runs on the CPU, and on CUDA too when a GPU is present. Targets (issue 5): small <= 100 ms on 2 CPU cores,
 paper <= 30 ms on one GPU.
 """
@@ -47,17 +48,24 @@ def calibrated(cfg: SOGMConfig, windows) -> SOGMConfig:
 
 
 def bench(cfg, device: str, frames, poses, repeat: int) -> dict:
+    """Median latencies of the same weights with the 2D stages traced (the Predictor's default on the CPU) and
+    eager, called alternately so that a machine whose speed drifts slows both alike."""
     torch.manual_seed(0)
-    predictor = Predictor(SOGMNet(cfg), device)
-    for _ in range(2):  # warm-up: allocator, kernel selection
-        predictor.predict_frames(frames, poses)
-    runs = []
-    for _ in range(repeat):
-        c0 = time.process_time()
-        predictor.predict_frames(frames, poses)
-        # CPU time of the process (all threads): steadier than wall time on a shared machine
-        runs.append({**predictor.last_latency, "cpu": 1000 * (time.process_time() - c0)})
-    return {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    net = SOGMNet(cfg)
+    traced, eager = Predictor(net, device, trace=True), Predictor(net, device, trace=False)
+    for _ in range(2):  # warm-up: allocator, kernel selection, the traces
+        traced.predict_frames(frames, poses), eager.predict_frames(frames, poses)
+    runs = {"traced": [], "eager": []}
+    for k in range(repeat):
+        for name, predictor in (("traced", traced), ("eager", eager))[::1 if k % 2 else -1]:
+            c0 = time.process_time()
+            predictor.predict_frames(frames, poses)
+            # CPU time of the process (all threads): steadier than wall time on a shared machine
+            runs[name].append({**predictor.last_latency, "cpu": 1000 * (time.process_time() - c0)})
+    out = {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for name, rs in runs.items()}
+    out["paired"] = float(np.median([t["total"] / e["total"] for t, e in zip(runs["traced"], runs["eager"])]))
+    out["setup_s"] = traced.setup_s
+    return out
 
 
 def main() -> None:
@@ -87,12 +95,16 @@ def main() -> None:
             n_pts = len(merge_frames(frames, poses, cfg.grid, cfg.backbone.first_dl)[0])
             repeat = args.repeat if (name == "small" or device == "cuda") else max(1, args.repeat // 5)
             t0 = time.perf_counter()
-            ms = bench(cfg, device, frames, poses, repeat)
-            results[(name, device)] = ms
+            both = bench(cfg, device, frames, poses, repeat)
+            results[(name, device)] = both["traced"]
             target = TARGETS_MS.get((name, device))
-            tail = f"{target:>7.0f}ms{ms['total'] / target:>7.2f}" if target else f"{'-':>9}{'-':>7}"
-            print(f"{name:<7}{device:<7}{n_pts:>8}" + "".join(f"{ms[s]:>10.1f} ms" for s in (*STAGES, "total"))
-                  + f"{ms['cpu']:>8.1f} ms" + tail + f"   ({repeat} runs, {time.perf_counter() - t0:.0f} s)")
+            for mode in ("traced", "eager"):
+                m = both[mode]
+                tail = f"{target:>7.0f}ms{m['total'] / target:>7.2f}" if target else f"{'-':>9}{'-':>7}"
+                print(f"{name:<7}{device:<7}{n_pts:>8}" + "".join(f"{m[s]:>10.1f} ms" for s in (*STAGES, "total"))
+                      + f"{m['cpu']:>8.1f} ms" + tail + f"   {mode}")
+            print(f"# {name} on {device}: traced / eager {both['paired']:.3f} (median of {repeat} paired runs); "
+                  f"tracing took {both['setup_s']:.1f} s once; {time.perf_counter() - t0:.0f} s in all")
     for device in devices:
         if ("small", device) in results and ("paper", device) in results:
             r = results[("paper", device)]["total"] / results[("small", device)]["total"]

@@ -15,11 +15,13 @@ import argparse
 import json
 import sys
 import time
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from sogm.allocator import retain_freed_memory
 from sogm.errors import SogmError
@@ -40,6 +42,21 @@ def _onednn(enabled: bool):
         torch.backends.mkldnn.enabled = before
 
 
+class _Stage(nn.Module):
+    """One method of the model as a module, so that TorchScript can trace and freeze it with the weights."""
+
+    def __init__(self, model: nn.Module, method: str):
+        super().__init__()
+        self.model, self.method = model, method
+
+    def forward(self, *inputs):
+        return getattr(self.model, self.method)(*inputs)
+
+
+def _tensors(out) -> list:
+    return list(out) if isinstance(out, (tuple, list)) else [out]
+
+
 class _Clock:
     """Stage timer; synchronises CUDA before each reading so that asynchronous kernels are counted."""
 
@@ -54,6 +71,10 @@ class _Clock:
         now = time.perf_counter()
         self.ms[name] = self.ms.get(name, 0.0) + 1000 * (now - self.t)
         self.t = now
+
+    def exclude(self, seconds: float) -> None:
+        """Leave out of the current stage time spent on one-off setup."""
+        self.t += seconds
 
 
 def merge_frames(frames, poses: np.ndarray, grid, input_dl: float | None, tracks=None):
@@ -101,13 +122,21 @@ def find_checkpoint(run: Path, which: str = "best") -> Path:
 class Predictor:
     """A trained SOGMNet in eval mode on one device. `last_latency` holds the breakdown of the last call (ms).
 
-    retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions."""
+    retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions.
+    trace: run the 2D stages (U-Net and heads, propagation) as TorchScript traces, one per input shape, traced
+    at its first call (1-3 s, left out of last_latency and counted in setup_s) and checked there against the
+    eager module (which runs instead where they differ or tracing fails). Why: their fixed-shape grids are
+    thousands of small ops (the `small` propagation: ~50 ops a step, 40 steps), and the traced graph calls
+    them without Python in between (benchmarks/RESULTS.md). Default: on the CPU, where it was measured."""
 
     def __init__(self, model: SOGMNet, device: torch.device | str | None = None, calibration=None,
-                 checkpoint_step: int | None = None, retain_memory: bool = True):
+                 checkpoint_step: int | None = None, retain_memory: bool = True, trace: bool | None = None):
         if retain_memory:
             retain_freed_memory()
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        self.trace = self.device.type == "cpu" if trace is None else trace
+        self._stages: dict[tuple, object] = {}
+        self.setup_s = 0.0
         self.model = fold_batchnorm(model.to(self.device).eval())
         self.config: SOGMConfig = model.config
         self.calibration = calibration  # sogm.calibration.Calibration for the risk maps, or None
@@ -164,11 +193,42 @@ class Predictor:
         clock.lap("3d")
         # oneDNN's per-call setup outweighs the work of narrow 2D convs on the CPU (benchmarks/RESULTS.md)
         with _onednn(max(self.config.net2d.channels) >= ONEDNN_MIN_CHANNELS):
-            state, init_logits, _ = self.model.decode2d(point_features, pyramid, occupancy.to(self.device))
+            grid2d = self.model.grid_input(point_features, pyramid, occupancy.to(self.device))
+            state, init_logits, _ = self._stage("decode_grid", clock, grid2d)
             clock.lap("2d")
-            probs = torch.sigmoid(self.model.propagate(state, init_logits))
+            probs = torch.sigmoid(self._stage("propagate", clock, state, init_logits))
         clock.lap("propagation")
         return probs
+
+    def _stage(self, method: str, clock: _Clock, *inputs):
+        """self.model.<method>(*inputs), through its trace for these input shapes when tracing is on."""
+        if not self.trace:
+            return getattr(self.model, method)(*inputs)
+        key = (method, *((tuple(t.shape), t.dtype) for t in inputs))
+        if key not in self._stages:
+            t0 = time.perf_counter()
+            self._stages[key] = self._traced(method, inputs)
+            self.setup_s += time.perf_counter() - t0
+            clock.exclude(time.perf_counter() - t0)
+        return self._stages[key](*inputs)
+
+    def _traced(self, method: str, inputs: tuple):
+        """The frozen trace of self.model.<method> if it reproduces the eager output on `inputs`, else the method."""
+        eager = getattr(self.model, method)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TorchScript's deprecation and tracer warnings
+                traced = torch.jit.freeze(torch.jit.trace(_Stage(self.model, method).eval(), inputs, check_trace=False))
+                got, want = _tensors(traced(*inputs)), _tensors(eager(*inputs))
+                for _ in range(2):  # TorchScript profiles the first calls and optimises the graph after them
+                    traced(*inputs)
+        except Exception as e:  # noqa: BLE001 - any failure to trace leaves the eager module, which works
+            warnings.warn(f"sogm predict: {method} runs untraced ({type(e).__name__}: {e})")
+            return eager
+        if len(got) != len(want) or not all(torch.allclose(g, w, rtol=1e-4, atol=1e-5) for g, w in zip(got, want)):
+            warnings.warn(f"sogm predict: the trace of {method} differs from the module; it runs untraced")
+            return eager
+        return traced
 
     def predict_batch(self, batch: dict) -> torch.Tensor:
         """A collate_sogm batch (with its pyramid) -> probabilities (B, 41, 3, H, W) on the predictor's device."""

@@ -11,6 +11,14 @@ from sogm.kpconv import radius_neighbors
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
+@pytest.fixture(autouse=True, params=["cells", "all pairs"])
+def search_path(request, monkeypatch):
+    """Every test runs on both ways of searching: the cell lists, and every pair (small searches take it)."""
+    import sogm.kpconv.neighbors as module
+
+    monkeypatch.setattr(module, "_ALL_PAIRS", 0 if request.param == "cells" else 1 << 40)
+    return request.param
+
 
 def brute_force(queries, supports, q_lengths, s_lengths, radius, limit):
     """Full distance matrix per batch element; same float arithmetic (per-axis fused multiply-adds)."""
@@ -67,9 +75,11 @@ def test_self_neighbours_match_brute_force_put_each_point_first_and_respect_batc
     assert bool((first[:260] == real[:260]).all()) and not bool(first[260:].any())
 
 
-def test_small_chunks_give_the_same_result(monkeypatch):
+def test_small_chunks_give_the_same_result(monkeypatch, search_path):
     import sogm.kpconv.neighbors as module
 
+    if search_path == "all pairs":
+        pytest.skip("chunks and threads are the cell lists'")
     gen = torch.Generator().manual_seed(5)
     pts = torch.rand(800, 3, generator=gen)
     lengths = torch.tensor([800])
@@ -79,9 +89,11 @@ def test_small_chunks_give_the_same_result(monkeypatch):
 
 
 @pytest.mark.parametrize("limit", [1, 30])
-def test_two_threads_give_the_same_result(limit, monkeypatch):
+def test_two_threads_give_the_same_result(limit, monkeypatch, search_path):
     import sogm.kpconv.neighbors as module
 
+    if search_path == "all pairs":
+        pytest.skip("chunks and threads are the cell lists'")
     gen = torch.Generator().manual_seed(6)
     pts = torch.rand(6000, 3, generator=gen)
     lengths = torch.tensor([3500, 2500])

@@ -55,6 +55,30 @@ def test_predict_frames_matches_batch_path(trained):
     assert torch.allclose(from_batch[0], probs, atol=1e-5)
 
 
+def test_traced_2d_stages_predict_what_the_eager_model_does_and_a_failed_trace_falls_back(trained, monkeypatch):
+    log, run = trained
+    session = log.session("s01")
+    frames, poses = [session.read_frame(i) for i in (3, 4, 5)], session.gt_poses()[3:6]
+    eager = Predictor.from_run(run, device="cpu")
+    eager.trace = False
+    want = eager.predict_frames(frames, poses)
+    traced = Predictor.from_run(run, device="cpu")
+    assert traced.trace  # the default on the CPU
+    got = traced.predict_frames(frames, poses)
+    assert torch.allclose(got, want, atol=1e-6)
+    assert {key[0] for key in traced._stages} == {"decode_grid", "propagate"}
+    assert all(isinstance(stage, torch.jit.ScriptModule) for stage in traced._stages.values())
+    assert traced.setup_s > 0 and traced.last_latency["total"] < 1000 * traced.setup_s  # tracing is left out
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no TorchScript here")
+
+    monkeypatch.setattr(torch.jit, "trace", broken)
+    fallback = Predictor.from_run(run, device="cpu")
+    with pytest.warns(UserWarning, match="runs untraced"):
+        assert torch.allclose(fallback.predict_frames(frames, poses), want, atol=1e-6)
+
+
 def test_predict_cli(trained, tmp_path, capsys):
     log, run = trained
     out = tmp_path / "pred.npz"

@@ -33,6 +33,8 @@ _DENSE_CELLS, _DENSE_CELLS_PER_POINT = 1 << 22, 16
 _TABLE_SLACK, _TABLE_MIN = 4, 1 << 16
 # Candidates are pruned against each query cell's bounding box when cells hold at least this many queries on average.
 _SHARED_CELL = 2
+# Searches whose (queries, largest batch element's supports) table is at most this big test every pair instead.
+_ALL_PAIRS = 200_000  # the crossover is at ~0.2-0.3 M on a 2-core AVX2 VM (benchmarks/RESULTS.md)
 
 
 def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> None:
@@ -155,6 +157,8 @@ def radius_neighbors(
     supports = supports.to(queries.dtype)
     threads = torch.get_num_threads() if queries.device.type == "cpu" else 1
     with cpu_single_thread(queries.device):
+        if queries.shape[0] * int(s_lengths.max()) <= _ALL_PAIRS:
+            return _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit)
         if limit == 1:
             return _nearest(queries, supports, q_lengths, s_lengths, radius, threads)
         return _search(queries, supports, q_lengths, s_lengths, radius, limit, threads)
@@ -270,6 +274,42 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     back = torch.empty_like(q_order)
     back[q_order] = torch.arange(m, device=device)
     return out_sorted.index_select(0, back)  # rows back to the callers' query order
+
+
+def _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.Tensor:
+    """radius_neighbors by testing every (query, support) pair of each batch element, in one (M, widest batch
+    element) table. Why: a small layer's search is dominated by the fixed cost of the cell lists' ~60 small ops
+    (1-1.5 ms whatever the size); a few passes over a small table cost less. Same distances (the same float
+    operations), keys and order as _search."""
+    device, n = queries.device, supports.shape[0]
+    if len(q_lengths) == 1:  # one batch element (inference): every query pairs with every support, as they lie
+        pair_s = torch.arange(n, device=device)[None, :]
+        s_xyz = supports.T[:, None, :]  # (3, 1, N)
+    else:  # (M, W): the supports of each query's batch element, then the shadow
+        q_batch = batch_index(q_lengths, device)
+        s_lengths = s_lengths.to(device, torch.long)
+        col = torch.arange(int(s_lengths.max()), device=device)
+        pair_s = (torch.cumsum(s_lengths, 0) - s_lengths).index_select(0, q_batch)[:, None] + col
+        pair_s = torch.where(col < s_lengths.index_select(0, q_batch)[:, None], pair_s, n)
+        s_xyz = torch.cat([supports, supports.new_full((1, 3), float("inf"))]).T  # the shadow never hits
+        s_xyz = s_xyz.index_select(1, pair_s.view(-1)).view(3, *pair_s.shape)
+    q_xyz = queries.T[:, :, None]  # (3, M, 1)
+    d2 = None
+    for axis in range(3):
+        diff = s_xyz[axis] - q_xyz[axis]
+        d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
+    inside = d2 < radius * radius
+    key = torch.where(inside, (d2.float().view(torch.int32).long() << 32) | pair_s, _no_hit(n))
+    if limit == 1:
+        return key.amin(1, keepdim=True).bitwise_and_(0xFFFFFFFF)
+    width = int(inside.sum(1).max()) if limit is None else limit
+    if width < key.shape[1]:
+        key = torch.topk(key, width, dim=1, largest=False, sorted=True).values
+    elif key.device.type == "cpu":
+        key.numpy().sort(axis=1)
+    else:
+        key = torch.sort(key, dim=1).values
+    return _pad_columns(key.bitwise_and_(0xFFFFFFFF), width, n)
 
 
 def _near_query_boxes(cand, cand_len, s_xyz, q_xyz, qcell_inverse, radius: float):

@@ -77,11 +77,19 @@ class SOGMNet(nn.Module):
 
         occupancy (B, grid.n_occupancy, H, W): the samples' per-frame occupancy grids, input frames then history,
         then the tracked velocity (needed with occupancy_input)."""
+        return self.decode_grid(self.grid_input(point_features, pyramid, occupancy))
+
+    def grid_input(self, point_features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> torch.Tensor:
+        """The U-Net's input (B, C, H, W): the point features max-pooled into the grid (and the occupancy grids)."""
         grid2d = project_max(point_features, pyramid.points[0], pyramid.lengths[0], self.config.grid)
         if self.config.net2d.occupancy_input:
             if occupancy is None:
                 raise ValueError("this network reads occupancy grids (net2d.occupancy_input); pass the batch's")
             grid2d = torch.cat([grid2d, occupancy.to(grid2d)], dim=1)
+        return grid2d
+
+    def decode_grid(self, grid2d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """U-Net + heads on grid_input's output: decode2d after the projection (fixed shapes: traceable)."""
         x = self.unet(grid2d)
         state = self.to_state(x)
         if self.flow_head is not None:
