@@ -8,7 +8,8 @@ drops the candidates too far from the box around its own queries, and every quer
 left. Each hit becomes one exact integer key (float bits of the squared distance, support index), so exactly
 equal distances are ordered by support index. The keys of each chunk of queries are ordered in a padded
 (queries, longest row) table sorted along its rows (numpy's vectorised row sort on the CPU); nearest-only
-searches (limit 1) take a segmented min instead. Chunks run on Python threads (see run_parallel).
+searches (limit 1) take a segmented min instead. Chunks run on Python threads (see run_parallel). Small searches
+(the coarse layers) skip the cells and test every pair of a batch element in one table (_all_pairs).
 """
 
 from __future__ import annotations
