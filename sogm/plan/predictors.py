@@ -16,6 +16,8 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -178,6 +180,12 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=2)
+def _loaded(predictor_class, run: str, device: str | None):
+    """One Predictor per run and device in a process: the episodes of `sogm nav` share its weights and traces."""
+    return predictor_class.from_run(run) if device is None else predictor_class.from_run(run, device=device)
+
+
 class DeepSOGM(SogmBuilder):
     """The trained network on the sweeps it was trained on (its grid's window_steps); its dynamic channel beside
     the map's static one.
@@ -197,7 +205,7 @@ class DeepSOGM(SogmBuilder):
             from sogm.predict import Predictor
         except ImportError as e:
             raise SogmError(f"DeepSOGM needs sogm.predict.Predictor ({e})") from None
-        self.predictor = Predictor.from_run(run) if device is None else Predictor.from_run(run, device=device)
+        self.predictor = _loaded(Predictor, str(Path(run).resolve()), device)
         self.frame_steps = self.predictor.config.grid.window_steps  # the run's window, not the navigator's
         self.n_input = self.predictor.config.grid.n_input_frames
         self.reads_tracks = self.predictor.config.grid.track_velocity
