@@ -127,7 +127,9 @@ class Predictor:
     at its first call (1-3 s, left out of last_latency and counted in setup_s) and checked there against the
     eager module (which runs instead where they differ or tracing fails). Why: their fixed-shape grids are
     thousands of small ops (the `small` propagation: ~50 ops a step, 40 steps), and the traced graph calls
-    them without Python in between (benchmarks/RESULTS.md). Default: on the CPU, where it was measured."""
+    them without Python in between (benchmarks/RESULTS.md). Default: on the CPU, where it was measured.
+    TorchScript keeps what it traced for the life of the process (~150 MB for `small`, not freed with the
+    Predictor): make one Predictor per run and reuse it (as `sogm nav` does), or pass trace=False."""
 
     def __init__(self, model: SOGMNet, device: torch.device | str | None = None, calibration=None,
                  checkpoint_step: int | None = None, retain_memory: bool = True, trace: bool | None = None):
