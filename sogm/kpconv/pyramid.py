@@ -13,6 +13,11 @@ from sogm.kpconv.neighbors import cpu_single_thread, radius_neighbors, run_paral
 from sogm.kpconv.subsampling import grid_subsample
 
 
+# Layer-0 points from which the searches run on threads: 2 threads took 1.08x the time of one for 3.6k points
+# (the `small` preset's input) and 0.65x for 38.5k (benchmarks/RESULTS.md)
+_PARALLEL_MIN_POINTS = 10_000
+
+
 @dataclass
 class Pyramid:
     """Per layer l = 0..L-1 (layer 0 = the input points, layer l subsampled at first_dl * 2**l):
@@ -100,8 +105,9 @@ def build_pyramid(
     # The searches are independent: on the CPU they run side by side on Python threads, one torch thread each
     # (torch releases the GIL inside ops), where one search at a time leaves the second core waiting on the
     # many short ops of a small cloud. In DataLoader workers torch has one thread, and this runs them in turn.
+    # Below _PARALLEL_MIN_POINTS the threads cost more than they save (they contend for the GIL between ops).
     device = pyr.points[0].device
-    threads = torch.get_num_threads() if device.type == "cpu" else 1
+    threads = torch.get_num_threads() if device.type == "cpu" and len(pyr.points[0]) >= _PARALLEL_MIN_POINTS else 1
     with cpu_single_thread(device):
         results = run_parallel(radius_neighbors, searches, threads)
     for slot, result in zip(slots, results):
