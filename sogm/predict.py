@@ -124,7 +124,7 @@ class Predictor:
 
     retain_memory: call retain_freed_memory() (process-wide) for the latency of repeated predictions.
     trace: run the 2D stages (U-Net and heads, propagation) as TorchScript traces, one per input shape, traced
-    at its first call (1-3 s, left out of last_latency and counted in setup_s) and checked there against the
+    at its first call (a few seconds, left out of last_latency, counted in setup_s) and checked there against the
     eager module (which runs instead where they differ or tracing fails). Why: their fixed-shape grids are
     thousands of small ops (the `small` propagation: ~50 ops a step, 40 steps), and the traced graph calls
     them without Python in between (benchmarks/RESULTS.md). Default: on the CPU, where it was measured.

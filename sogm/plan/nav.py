@@ -530,7 +530,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
     p.add_argument("--network-present-only", action="store_true",
-                   help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points (NavConfig.observed_present)")
+                   help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points "
+                        "(NavConfig.observed_present)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
 
 
