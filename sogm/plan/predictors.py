@@ -128,14 +128,18 @@ class LinSOGM(NoPreds):
     name = "linsogm"
 
     def predict(self, obs, perceiver):
-        g = self.grid
         s = self.empty(obs.pose)
+        s[:, 2] = self.moved_at_constant_velocity(obs, perceiver)
+        return s
+
+    def moved_at_constant_velocity(self, obs, perceiver) -> np.ndarray:
+        """(T, H, W) dynamic layer: the perceived points moved by their tracks' velocities, step by step."""
+        g = self.grid
         p, v = perceiver.last_new, perceiver.point_velocities()
         t = np.arange(g.n_steps) * g.dt
         xy = (p[None] + t[:, None, None] * v[None]).reshape(-1, 2)  # (T * N, 2)
         layer = np.repeat(np.arange(g.n_steps), len(p))
-        s[:, 2] = _rasterise(world_to_robot(xy, obs.pose), layer, g.n_steps, g, self.body_dilation)
-        return s
+        return _rasterise(world_to_robot(xy, obs.pose), layer, g.n_steps, g, self.body_dilation)
 
 
 class GtSOGM(SogmBuilder):
@@ -239,5 +243,5 @@ class DeepLinSOGM(DeepSOGM):
 
     def predict(self, obs, perceiver):
         s = super().predict(obs, perceiver)
-        s[:, 2] = np.maximum(s[:, 2], LinSOGM.predict(self, obs, perceiver)[:, 2])
+        s[:, 2] = np.maximum(s[:, 2], LinSOGM.moved_at_constant_velocity(self, obs, perceiver))
         return s
