@@ -11,13 +11,21 @@ from sogm.kpconv import radius_neighbors
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(autouse=True, params=["cells", "all pairs"])
-def search_path(request, monkeypatch):
-    """Every test runs on both ways of searching: the cell lists, and every pair (small searches take it)."""
+@pytest.fixture(autouse=True, params=["cells", "cells in slices", "all pairs"])
+def search_path(request, monkeypatch, one_torch_thread):
+    """Every test runs on every way of searching: the cell lists, the cell lists on two slices of the queries in
+    parallel (big searches take it), and every pair (small searches take it)."""
     import sogm.kpconv.neighbors as module
 
-    monkeypatch.setattr(module, "_ALL_PAIRS", 0 if request.param == "cells" else 1 << 40)
-    return request.param
+    monkeypatch.setattr(module, "_ALL_PAIRS", 1 << 40 if request.param == "all pairs" else 0)
+    if request.param == "cells in slices":
+        monkeypatch.setattr(module, "_SPLIT_QUERIES", 1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(2)
+        yield request.param
+        torch.set_num_threads(threads)
+    else:
+        yield request.param
 
 
 def brute_force(queries, supports, q_lengths, s_lengths, radius, limit):
@@ -78,7 +86,7 @@ def test_self_neighbours_match_brute_force_put_each_point_first_and_respect_batc
 def test_small_chunks_give_the_same_result(monkeypatch, search_path):
     import sogm.kpconv.neighbors as module
 
-    if search_path == "all pairs":
+    if search_path != "cells":
         pytest.skip("chunks and threads are the cell lists'")
     gen = torch.Generator().manual_seed(5)
     pts = torch.rand(800, 3, generator=gen)
@@ -92,7 +100,7 @@ def test_small_chunks_give_the_same_result(monkeypatch, search_path):
 def test_two_threads_give_the_same_result(limit, monkeypatch, search_path):
     import sogm.kpconv.neighbors as module
 
-    if search_path == "all pairs":
+    if search_path != "cells":
         pytest.skip("chunks and threads are the cell lists'")
     gen = torch.Generator().manual_seed(6)
     pts = torch.rand(6000, 3, generator=gen)

@@ -36,6 +36,8 @@ _TABLE_SLACK, _TABLE_MIN = 4, 1 << 16
 _SHARED_CELL = 2
 # Searches whose (queries, largest batch element's supports) table is at most this big test every pair instead.
 _ALL_PAIRS = 200_000  # the crossover is at ~0.2-0.3 M on a 2-core AVX2 VM (benchmarks/RESULTS.md)
+# Searches with at least this many queries per thread run as one whole search per slice of queries, in parallel.
+_SPLIT_QUERIES = 10_000
 
 
 def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> None:
@@ -45,7 +47,8 @@ def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> No
         raise SogmError(f"{name} lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
     if int(lengths.sum()) != points.shape[0]:
         raise SogmError(f"{name} lengths sum to {int(lengths.sum())} but there are {points.shape[0]} points")
-    if not bool(torch.isfinite(points).all()):
+    # a sum is finite exactly when every term is (or for coordinates near 1e38): ~8x cheaper than isfinite().all()
+    if len(points) and not bool(torch.isfinite(points.sum())) and not bool(torch.isfinite(points).all()):
         raise SogmError(f"{name} contain NaN or infinite coordinates")
 
 
@@ -143,6 +146,14 @@ def radius_neighbors(
     first), the nearest `limit` kept, the rest padded with the shadow index N. limit=None keeps all
     (the width is then the largest count).
     """
+    threads = torch.get_num_threads() if queries.device.type == "cpu" else 1
+    # Why the checks run on one thread too: after a two-thread op, torch's idle OpenMP thread spins on a core for a
+    # while, and a search split across Python threads right after it ran 1.5x slower.
+    with cpu_single_thread(queries.device):
+        return _radius_neighbors(queries, supports, q_lengths, s_lengths, radius, limit, threads)
+
+
+def _radius_neighbors(queries, supports, q_lengths, s_lengths, radius, limit, threads: int) -> torch.Tensor:
     _check_stacked(queries, q_lengths, "queries")
     _check_stacked(supports, s_lengths, "supports")
     if len(q_lengths) != len(s_lengths):
@@ -156,13 +167,32 @@ def radius_neighbors(
     if queries.shape[0] == 0 or supports.shape[0] == 0:
         return torch.full((queries.shape[0], limit or 0), supports.shape[0], dtype=torch.long, device=queries.device)
     supports = supports.to(queries.dtype)
-    threads = torch.get_num_threads() if queries.device.type == "cpu" else 1
-    with cpu_single_thread(queries.device):
-        if queries.shape[0] * int(s_lengths.max()) <= _ALL_PAIRS:
-            return _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit)
-        if limit == 1:
-            return _nearest(queries, supports, q_lengths, s_lengths, radius, threads)
-        return _search(queries, supports, q_lengths, s_lengths, radius, limit, threads)
+    if queries.shape[0] * int(s_lengths.max()) <= _ALL_PAIRS:
+        return _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit)
+    if threads > 1 and queries.shape[0] >= _SPLIT_QUERIES * threads:
+        return _split_queries(queries, supports, q_lengths, s_lengths, radius, limit, threads)
+    return _cells(queries, supports, q_lengths, s_lengths, radius, limit, threads)
+
+
+def _cells(queries, supports, q_lengths, s_lengths, radius, limit, threads: int = 1,
+           chunk_pairs: int = _PAIRS_PER_CHUNK) -> torch.Tensor:
+    if limit == 1:
+        return _nearest(queries, supports, q_lengths, s_lengths, radius, threads, chunk_pairs)
+    return _search(queries, supports, q_lengths, s_lengths, radius, limit, threads, chunk_pairs)
+
+
+def _split_queries(queries, supports, q_lengths, s_lengths, radius, limit, threads: int) -> torch.Tensor:
+    """The whole search for `threads` consecutive slices of the queries, one slice per thread. Why: on a big
+    search the steps before the pair tests (bucketing, cell lookups) are a third of the time and run on one thread
+    in _search; here they run in parallel too (nearest-only at 38k queries: 14 -> 10 ms on 2 cores)."""
+    m = queries.shape[0]
+    q_batch = batch_index(q_lengths, queries.device)
+    bounds = [m * i // threads for i in range(threads + 1)]
+    args = [(queries[a:b], supports, torch.bincount(q_batch[a:b], minlength=len(q_lengths)), s_lengths, radius,
+             limit, 1, _PAIRS_PER_CHUNK // threads) for a, b in zip(bounds, bounds[1:]) if b > a]
+    parts = run_parallel(_cells, args, threads)
+    width = max(part.shape[1] for part in parts)  # limit=None: each slice is as wide as its own longest row
+    return torch.cat([_pad_columns(part, width, supports.shape[0]) for part in parts])
 
 
 def run_parallel(fn, args: list, threads: int) -> list:
@@ -180,7 +210,8 @@ def run_parallel(fn, args: list, threads: int) -> list:
 _NEAREST_STEPS = (0.4, 1.0)
 
 
-def _nearest(queries, supports, q_lengths, s_lengths, radius, threads: int = 1) -> torch.Tensor:
+def _nearest(queries, supports, q_lengths, s_lengths, radius, threads: int = 1,
+             chunk_pairs: int = _PAIRS_PER_CHUNK) -> torch.Tensor:
     n = supports.shape[0]
     out = torch.full((queries.shape[0], 1), n, dtype=torch.long, device=queries.device)
     todo = torch.arange(queries.shape[0], device=queries.device)
@@ -188,16 +219,18 @@ def _nearest(queries, supports, q_lengths, s_lengths, radius, threads: int = 1) 
     for fraction in _NEAREST_STEPS:
         sub_lengths = torch.bincount(q_batch.index_select(0, todo), minlength=len(q_lengths))
         found = _search(queries.index_select(0, todo), supports, sub_lengths, s_lengths, radius * fraction, 1,
-                        threads)[:, 0]
+                        threads, chunk_pairs)[:, 0]
         hit = found < n
-        out[todo[hit], 0] = found[hit]
-        todo = todo[~hit]
+        hit_at = flat_nonzero(hit)
+        out.index_copy_(0, todo.index_select(0, hit_at), found.index_select(0, hit_at)[:, None])
+        todo = todo.index_select(0, flat_nonzero(~hit))
         if len(todo) == 0:
             break
     return out
 
 
-def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int = 1) -> torch.Tensor:
+def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int = 1,
+            chunk_pairs: int = _PAIRS_PER_CHUNK) -> torch.Tensor:
     """radius_neighbors on validated, non-empty input."""
     device = queries.device
     m, n = queries.shape[0], supports.shape[0]
@@ -225,35 +258,35 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
         q_key = _cell_keys(queries, batch_index(q_lengths, device), lo, radius, dims)
         q_order = argsort_keys(q_key, stable=True)
         qcell_key, qcell_inverse = torch.unique_consecutive(q_key.index_select(0, q_order), return_inverse=True)
-    q_xyz = queries[q_order].T.contiguous()
+    q_xyz = queries.T.contiguous().index_select(1, q_order)
     d = torch.arange(-1, 2, device=device)
     offsets = ((d[:, None, None] * int(dims[1]) + d[None, :, None]) * int(dims[2]) + d[None, None, :]).reshape(-1)
     nb_key = qcell_key[:, None] + offsets[None, :]  # (Uq, 27), ascending along dim 1
     n_keys = int(dims.prod()) * len(q_lengths)
     if n_keys <= max(_DENSE_CELLS, _DENSE_CELLS_PER_POINT * (m + n)):  # a table of every cell: one gather per lookup
         slot = torch.full((n_keys,), len(cell_key), dtype=torch.long, device=device)
-        slot[cell_key] = torch.arange(len(cell_key), device=device)
-        pos = slot.index_select(0, nb_key.reshape(-1)).view(nb_key.shape)
-        found = pos < len(cell_key)
-        pos.clamp_(max=len(cell_key) - 1)
+        slot.index_copy_(0, cell_key, torch.arange(len(cell_key), device=device))
+        pos = slot.index_select(0, nb_key.view(-1))
     else:  # a sparse cloud over a big volume: binary search among the occupied cells
-        pos = torch.searchsorted(cell_key, nb_key).clamp_(max=len(cell_key) - 1)
-        found = cell_key[pos] == nb_key
-    nb_start = cell_start[pos]
-    nb_count = torch.where(found, cell_count[pos], torch.zeros_like(pos))
+        flat = nb_key.view(-1)
+        pos = torch.searchsorted(cell_key, flat).clamp_(max=len(cell_key) - 1)
+        pos.masked_fill_(cell_key.index_select(0, pos) != flat, len(cell_key))
+    # an empty cell reads the slot after the last: no supports (1-D index_select: advanced indexing is ~3x slower)
+    nb_start = torch.cat([cell_start, cell_start.new_zeros(1)]).index_select(0, pos).view(nb_key.shape)
+    nb_count = torch.cat([cell_count, cell_count.new_zeros(1)]).index_select(0, pos).view(nb_key.shape)
     cand = s_order.index_select(0, ragged_arange(nb_start.reshape(-1), nb_count.reshape(-1)))  # per query cell
     cand_len = nb_count.sum(1)  # (Uq,)
     if m >= _SHARED_CELL * len(qcell_key):  # cells whose candidate list serves several queries
         cand, cand_len = _near_query_boxes(cand, cand_len, s_xyz, q_xyz, qcell_inverse, radius)
     cand_off = torch.cumsum(cand_len, 0) - cand_len
-    per_query = cand_len[qcell_inverse]  # (M,)
+    per_query = cand_len.index_select(0, qcell_inverse)  # (M,)
     r2 = radius * radius
 
     def rows(q0: int, q1: int) -> torch.Tensor:
         """The finished rows of sorted queries q0..q1: test their candidates, order the hits."""
         counts = per_query[q0:q1]
         row = torch.repeat_interleave(counts, output_size=int(counts.sum()))  # rows stay grouped and ascending
-        pair_s = cand.index_select(0, ragged_arange(cand_off[qcell_inverse[q0:q1]], counts, row))
+        pair_s = cand.index_select(0, ragged_arange(cand_off.index_select(0, qcell_inverse[q0:q1]), counts, row))
         d2 = None
         for axis in range(3):  # per-axis 1-D gathers: a (T, 3) gather and a sum over dim 1 are several times slower
             diff = s_xyz[axis].index_select(0, pair_s).sub_(q_xyz[axis, q0:q1].index_select(0, row))
@@ -267,13 +300,12 @@ def _search(queries, supports, q_lengths, s_lengths, radius, limit, threads: int
     # chunks of queries bound the memory; `threads` chunks are in flight at once, together within _PAIRS_PER_CHUNK
     total = int(per_query.sum())
     threads = threads if total >= _PARALLEL_MIN_PAIRS else 1  # a thread pool costs more than a small search
-    budget = max(1, min(_PAIRS_PER_CHUNK, total) // max(threads, 1) + 1)
+    budget = max(1, min(chunk_pairs, total) // max(threads, 1) + 1)
     parts = run_parallel(rows, _chunks(per_query, budget), threads)
     width = limit if limit is not None else max(part.shape[1] for part in parts)
     out_sorted = torch.cat([_pad_columns(part, width, n) for part in parts]) if len(parts) > 1 else \
         _pad_columns(parts[0], width, n)
-    back = torch.empty_like(q_order)
-    back[q_order] = torch.arange(m, device=device)
+    back = torch.empty_like(q_order).index_copy_(0, q_order, torch.arange(m, device=device))
     return out_sorted.index_select(0, back)  # rows back to the callers' query order
 
 
@@ -285,7 +317,7 @@ def _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.
     device, n = queries.device, supports.shape[0]
     if len(q_lengths) == 1:  # one batch element (inference): every query pairs with every support, as they lie
         pair_s = torch.arange(n, device=device)[None, :]
-        s_xyz = supports.T[:, None, :]  # (3, 1, N)
+        s_xyz = supports.T.contiguous()[:, None, :]  # (3, 1, N); broadcasting a strided row is ~3x slower
     else:  # (M, W): the supports of each query's batch element, then the shadow
         q_batch = batch_index(q_lengths, device)
         s_lengths = s_lengths.to(device, torch.long)
@@ -300,14 +332,21 @@ def _all_pairs(queries, supports, q_lengths, s_lengths, radius, limit) -> torch.
         diff = s_xyz[axis] - q_xyz[axis]
         d2 = diff.square_() if d2 is None else d2.addcmul_(diff, diff)
     inside = d2 < radius * radius
-    key = torch.where(inside, (d2.float().view(torch.int32).long() << 32) | pair_s, _no_hit(n))
-    if limit == 1:
-        return key.amin(1, keepdim=True).bitwise_and_(0xFFFFFFFF)
+    if limit == 1:  # the first smallest distance is the smallest index among exact ties, as in the keys' order
+        d2 = d2.float().masked_fill_(~inside, float("inf"))
+        col = torch.from_numpy(d2.numpy().argmin(1)) if d2.device.type == "cpu" else d2.argmin(1)
+        best = pair_s.expand_as(d2).gather(1, col[:, None])
+        return best.masked_fill_(~inside.gather(1, col[:, None]), n)
+    key = ((d2.float().view(torch.int32).long() << 32) | pair_s).masked_fill_(~inside, _no_hit(n))
     width = int(inside.sum(1).max()) if limit is None else limit
-    if width < key.shape[1]:
+    if key.device.type == "cpu":  # numpy's row partition then sort of the kept columns: ~3x faster than topk
+        k = key.numpy()
+        if width < k.shape[1]:
+            k = np.partition(k, width - 1, axis=1)[:, :width]
+        k.sort(axis=1)
+        key = torch.from_numpy(k)
+    elif width < key.shape[1]:
         key = torch.topk(key, width, dim=1, largest=False, sorted=True).values
-    elif key.device.type == "cpu":
-        key.numpy().sort(axis=1)
     else:
         key = torch.sort(key, dim=1).values
     return _pad_columns(key.bitwise_and_(0xFFFFFFFF), width, n)

@@ -78,7 +78,15 @@ def build_pyramid(
     None keeps every neighbour (exact, but the widest row sets the width of the whole matrix).
     """
     _check_input(points, lengths, num_layers, neighbor_limits)
-    lengths = lengths.to(points.device, torch.long)
+    # Everything runs on one torch thread, the searches side by side on Python threads (see _build): after a
+    # two-thread op torch's idle OpenMP thread spins on a core for a while, and would slow the searches' threads.
+    threads = torch.get_num_threads() if points.device.type == "cpu" and len(points) >= _PARALLEL_MIN_POINTS else 1
+    with cpu_single_thread(points.device):
+        return _build(points, lengths.to(points.device, torch.long), num_layers, first_dl, conv_radius,
+                      neighbor_limits, threads)
+
+
+def _build(points, lengths, num_layers, first_dl, conv_radius, neighbor_limits, threads: int) -> Pyramid:
     pyr = Pyramid()
     dl = first_dl
     for layer in range(num_layers):  # the subsampled layers first: every search needs only them
@@ -106,10 +114,7 @@ def build_pyramid(
     # (torch releases the GIL inside ops), where one search at a time leaves the second core waiting on the
     # many short ops of a small cloud. In DataLoader workers torch has one thread, and this runs them in turn.
     # Below _PARALLEL_MIN_POINTS the threads cost more than they save (they contend for the GIL between ops).
-    device = pyr.points[0].device
-    threads = torch.get_num_threads() if device.type == "cpu" and len(pyr.points[0]) >= _PARALLEL_MIN_POINTS else 1
-    with cpu_single_thread(device):
-        results = run_parallel(radius_neighbors, searches, threads)
+    results = run_parallel(radius_neighbors, searches, threads)
     for slot, result in zip(slots, results):
         slot.append(result)
     return pyr
