@@ -8,7 +8,8 @@ drops the candidates too far from the box around its own queries, and every quer
 left. Each hit becomes one exact integer key (float bits of the squared distance, support index), so exactly
 equal distances are ordered by support index. The keys of each chunk of queries are ordered in a padded
 (queries, longest row) table sorted along its rows (numpy's vectorised row sort on the CPU); nearest-only
-searches (limit 1) take a segmented min instead. Chunks run on Python threads (see run_parallel). Small searches
+searches (limit 1) take a segmented min instead. Chunks run on Python threads (see run_parallel), and big
+searches run whole on slices of the queries side by side (_split_queries). Small searches
 (the coarse layers) skip the cells and test every pair of a batch element in one table (_all_pairs).
 """
 
@@ -47,7 +48,7 @@ def _check_stacked(points: torch.Tensor, lengths: torch.Tensor, name: str) -> No
         raise SogmError(f"{name} lengths must be a 1-D integer tensor, got {lengths.dtype} {tuple(lengths.shape)}")
     if int(lengths.sum()) != points.shape[0]:
         raise SogmError(f"{name} lengths sum to {int(lengths.sum())} but there are {points.shape[0]} points")
-    # a sum is finite exactly when every term is (or for coordinates near 1e38): ~8x cheaper than isfinite().all()
+    # a finite sum means every term is finite (~8x cheaper than isfinite().all(), which runs only otherwise)
     if len(points) and not bool(torch.isfinite(points.sum())) and not bool(torch.isfinite(points).all()):
         raise SogmError(f"{name} contain NaN or infinite coordinates")
 
