@@ -199,6 +199,12 @@ class DeformableKPConv(KPConv):
         return dense_aggregate(w.to(x.dtype), neighbors, x)
 
 
+# Max pooling gathers this many (row, neighbour, channel) values at a time. Why chunks: the whole (M, H, C) block
+# is 30-80 MB at the default widths, fresh pages on every call and out of cache for the passes that follow; blocks
+# of 4 MB halved the pooling time of the default KP-FCNN.
+_POOL_CHUNK = 1 << 20
+
+
 class _MaxPool(torch.autograd.Function):
     """Max over neighbour rows. amax finds the values; the winner (first maximal column) is found with another
     amax over a reversed column rank, because max/argmax along the middle dimension are ~10x slower on CPU.
@@ -207,12 +213,21 @@ class _MaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, neighbors):
         m, h = neighbors.shape
+        c = x.shape[1]
         padded = torch.cat([x, torch.full_like(x[:1], float("-inf"))])
-        gathered = padded.index_select(0, neighbors.reshape(-1)).view(m, h, -1)
-        pooled = gathered.amax(1)
-        if ctx.needs_input_grad[0]:
-            rank = torch.arange(h, 0, -1, dtype=torch.uint8 if h < 256 else torch.int32, device=x.device)
-            first = (gathered == pooled[:, None, :]).to(rank.dtype).mul_(rank[None, :, None]).amax(1)  # h - column of winner
+        pooled = x.new_empty((m, c))
+        want_winner = ctx.needs_input_grad[0]
+        rank = torch.arange(h, 0, -1, dtype=torch.uint8 if h < 256 else torch.int32, device=x.device)
+        first = torch.empty((m, c), dtype=rank.dtype, device=x.device)  # h - column of the winner
+        step = max(1, _POOL_CHUNK // max(h * c, 1))
+        for a in range(0, m, step):
+            rows = neighbors[a:a + step]
+            gathered = padded.index_select(0, rows.reshape(-1)).view(len(rows), h, c)
+            best = torch.amax(gathered, 1, out=pooled[a:a + step])
+            if want_winner:
+                torch.amax((gathered == best[:, None, :]).to(rank.dtype).mul_(rank[None, :, None]), 1,
+                           out=first[a:a + step])
+        if want_winner:
             winner = neighbors.gather(1, (h - first.long()).clamp_(0, h - 1))  # (M, C) rows of x
             ctx.save_for_backward(winner)
             ctx.num_rows = x.shape[0]
