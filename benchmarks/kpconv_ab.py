@@ -1,7 +1,7 @@
 """sogm.kpconv of this checkout against the one of a git revision, side by side in one process: the default pyramid
 build and the default KP-FCNN forward+backward on the indoor scan of benchmarks/kpconv.py.
 
-    .venv/bin/python benchmarks/kpconv_ab.py REV [--repeat 24] [--threads 2]
+    .venv/bin/python benchmarks/kpconv_ab.py [REV] [--repeat 24] [--threads 2]   # REV: default HEAD
 
 Both networks get the same weights and inputs and are called alternately (each going first in every other pair),
 so a machine whose speed drifts (+-10 % within minutes here) slows both alike. Prints whether their losses and
@@ -53,7 +53,7 @@ def paired(fns: dict, repeat: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("rev", help="git revision to compare with")
+    ap.add_argument("rev", nargs="?", default="HEAD", help="git revision to compare with (default HEAD)")
     ap.add_argument("--repeat", type=int, default=24)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
