@@ -124,7 +124,7 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     model = ModelMethod(run, device=device, checkpoint=checkpoint)
     grid = model.grid
     dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl)
-    acc, _, n = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
+    acc, _, n, _ = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
     best, raw = acc["model"].best_fbeta(beta)
     cal = Calibration(smooth_thresholds(raw, smooth_steps), anchor, beta, model.predictor.checkpoint_step)
     return cal, {"sessions": list(sessions), "n_frames": n, "best_f": best.tolist(), "thresholds_raw": raw.tolist()}

@@ -11,8 +11,9 @@ and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
 "n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...],
 "model_vs_baselines": {"ahead", "steps", "behind_s", ...} (steps_ahead: the model's dynamic AP against every
-baseline's at each step from 1 to 4 s), ...}. `--baselines EARLIER.json` reuses the baselines of an earlier
-evaluation of the same frames (they do not depend on the run, and constant velocity is slow).
+baseline's at each step from 1 to 4 s), ...}, all over the frames of every LOG pooled; with two or more LOGs also
+"per_log": {log: the same keys over that log's frames alone}. `--baselines EARLIER.json` reuses the baselines of an
+earlier evaluation of the same frames (they do not depend on the run, and constant velocity is slow).
 """
 
 from __future__ import annotations
@@ -75,43 +76,69 @@ class PresentRepeated:
 
 
 def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
-               indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None):
+               indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
+               groups: Sequence[str] | None = None):
     """Run every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
+    groups: a name per dataset index (`sogm eval`: its log), to score each group's frames on their own as well.
 
-    -> ({name: SOGMMetrics}, {name: seconds spent}, number of frames)."""
+    -> ({name: SOGMMetrics} over all frames, {name: seconds spent}, number of frames,
+        {group: {name: SOGMMetrics}} ({} without groups))."""
     from tqdm import tqdm
 
     grid = grid or getattr(dataset, "grid", None) or GridConfig()
     idx = list(range(len(dataset))) if indices is None else list(indices)
     if not idx:
         raise SogmError("nothing to evaluate: the dataset is empty")
-    acc = {name: SOGMMetrics(grid.n_steps, grid.channels, n_bins) for name in methods}
+    group_of = [None if groups is None else groups[k] for k in idx]
+    by_group: dict = {}
     spent = {name: 0.0 for name in methods}
     for start in tqdm(range(0, len(idx), batch_size), desc="eval", unit="batch", disable=not progress):
         samples = [dataset[k] for k in idx[start:start + batch_size]]
         target = torch.stack([s["sogm"] for s in samples])
         valid = torch.stack([s["future_valid"] for s in samples])
+        in_batch = group_of[start:start + batch_size]
+        rows = {g: torch.tensor([i for i, h in enumerate(in_batch) if h == g]) for g in dict.fromkeys(in_batch)}
         for name, method in methods.items():
             t0 = time.perf_counter()
             pred = method(samples)
             spent[name] += time.perf_counter() - t0
             if tuple(pred.shape) != tuple(target.shape):
                 raise SogmError(f"method {name!r} returned shape {tuple(pred.shape)}, expected {tuple(target.shape)}")
-            acc[name].update(pred.detach().float().cpu(), target, valid)
-    return acc, spent, len(idx)
+            pred = pred.detach().float().cpu()
+            for g, r in rows.items():
+                acc = by_group.setdefault(g, {}).setdefault(name, SOGMMetrics(grid.n_steps, grid.channels, n_bins))
+                if len(r) == len(samples):
+                    acc.update(pred, target, valid)
+                else:
+                    acc.update(pred[r], target[r], valid[r])
+    if len(by_group) == 1:
+        pooled = next(iter(by_group.values()))
+    else:
+        pooled = {name: SOGMMetrics(grid.n_steps, grid.channels, n_bins) for name in methods}
+        for per_method in by_group.values():
+            for name, acc in per_method.items():
+                pooled[name].add(acc)
+    return pooled, spent, len(idx), ({} if groups is None else by_group)
 
 
 def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
-             indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None) -> dict:
+             indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
+             groups: Sequence[str] | None = None) -> dict:
     """Score every method on the same samples of `dataset` (see `accumulate`).
 
-    -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}.
+    -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}, and
+    with two or more groups "per_log": {group: {"methods", "horizons_s", "n_frames"}}, each group's frames alone.
     """
     grid = grid or getattr(dataset, "grid", None) or GridConfig()
-    acc, spent, n = accumulate(methods, dataset, batch_size, progress, indices, n_bins, grid)
-    return {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in acc.items()},
-            "horizons_s": [round(k * grid.dt, 6) for k in range(grid.n_steps)], "n_frames": n,
-            "ms_per_frame": {name: 1000 * s / n for name, s in spent.items()}}
+    acc, spent, n, by_group = accumulate(methods, dataset, batch_size, progress, indices, n_bins, grid, groups)
+    horizons = [round(k * grid.dt, 6) for k in range(grid.n_steps)]
+    results = {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in acc.items()},
+               "horizons_s": horizons, "n_frames": n, "ms_per_frame": {name: 1000 * s / n for name, s in spent.items()}}
+    if len(by_group) > 1:
+        results["per_log"] = {g: {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in per.items()},
+                                  "horizons_s": horizons, "n_frames": next(iter(per.values())).n_frames}
+                              for g, per in by_group.items()}
+    return results
 
 
 def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
@@ -188,6 +215,9 @@ def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") ->
         rows.append(f"  model ahead of {' and '.join(check['baselines'])} at {check['ahead']} / {check['steps']} steps "
                     f"from {check['span_s'][0]:g} to {check['span_s'][1]:g} s"
                     + (f" (behind at {_spans(behind)} s)" if behind else ""))
+    for log, part in results.get("per_log", {}).items():
+        rows.append(f"{log} alone ({part['n_frames']} frames):")
+        rows.extend("  " + row for row in format_table(part, channel, metric).splitlines()[1:])
     return "\n".join(rows)
 
 
@@ -227,9 +257,17 @@ def merge_baselines(results: dict, path: Path) -> dict:
         if theirs[key] != value:
             raise SogmError(f"scored other frames than this evaluation ({key}: {theirs[key]!r} there, "
                             f"{value!r} here)", path)
-    taken = {k: v for k, v in earlier["methods"].items()
-             if k not in results["methods"] and k not in ("model", "model_present")}
-    return {**results, "methods": {**results["methods"], **taken}, "baselines_from": str(path)}
+    def lacking(mine: dict, theirs: dict) -> dict:
+        taken = {k: v for k, v in theirs.get("methods", {}).items()
+                 if k not in mine["methods"] and k not in ("model", "model_present")}
+        return {**mine, "methods": {**mine["methods"], **taken}}
+
+    merged = lacking(results, earlier)
+    if "per_log" in results:  # the logs are the same (checked above); an older JSON may lack the breakdown
+        earlier_logs = {str(Path(k).resolve()): v for k, v in earlier.get("per_log", {}).items()}
+        merged["per_log"] = {log: lacking(part, earlier_logs.get(str(Path(log).resolve()), {}))
+                             for log, part in results["per_log"].items()}
+    return {**merged, "baselines_from": str(path)}
 
 
 # ---- command line ----------------------------------------------------------------------------------------------
@@ -323,15 +361,17 @@ def run(args: argparse.Namespace) -> int:
     indices = None
     if args.max_frames and args.max_frames < n:
         indices = np.unique(np.linspace(0, n - 1, args.max_frames).round().astype(int)).tolist()
-    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid)
+    log_of = [log for log, part in zip(sources, dataset.datasets) for _ in range(len(part))]
+    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid, groups=log_of)
     results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt},
                     "input_dl": input_dl})
     results = to_json_safe(results)
     if args.baselines:
         results = merge_baselines(results, args.baselines)
-    check = steps_ahead(results)
-    if check is not None:
-        results["model_vs_baselines"] = check
+    for part in [results, *results.get("per_log", {}).values()]:
+        check = steps_ahead(part)
+        if check is not None:
+            part["model_vs_baselines"] = check
     write_json(args.json, results)
     print(format_table(results))
     print(f"eval: {results['n_frames']} frames, metrics -> {args.json}")

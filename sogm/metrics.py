@@ -69,6 +69,17 @@ class SOGMMetrics:
         np.add.at(self.iou_frames, step, has.astype(np.float64))
         self.n_frames += b
 
+    def add(self, other: "SOGMMetrics") -> "SOGMMetrics":
+        """Add another accumulator's counts (same steps, channels and bins): the metrics of both sets of frames
+        pooled, as if every batch had gone to this one."""
+        if (other.n_steps, other.channels, other.n_bins, other.threshold) != \
+                (self.n_steps, self.channels, self.n_bins, self.threshold):
+            raise ValueError("cannot pool SOGMMetrics of other steps, channels, bins or threshold")
+        for name in ("hist", "sq_err", "n_pixels", "iou_sum", "iou_frames"):
+            getattr(self, name).__iadd__(getattr(other, name))
+        self.n_frames += other.n_frames
+        return self
+
     def _curves(self):
         """Per (step, channel), highest score first over the bins: tp, precision, recall, n_pos."""
         t, c = self.n_steps, len(self.channels)

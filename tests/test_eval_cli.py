@@ -43,6 +43,24 @@ def test_eval_baselines_only_writes_json_and_png(log, tmp_path, capsys):
     assert "constant_velocity" in capsys.readouterr().out
 
 
+def test_eval_of_two_logs_pools_them_and_scores_each_alone(log, tmp_path, capsys):
+    other = make_log(tmp_path / "other", sessions=1, frames=8, seed=9)
+    both, alone = tmp_path / "both.json", tmp_path / "alone.json"
+    assert eval_main(["none", str(log.root), str(other.root), "--json", str(both), "--methods", "static"]) == 0
+    assert eval_main(["none", str(other.root), "--json", str(alone), "--methods", "static"]) == 0
+    res, single = json.loads(both.read_text()), json.loads(alone.read_text())
+    assert "per_log" not in single
+    assert list(res["per_log"]) == [str(log.root), str(other.root)]
+    assert res["n_frames"] == sum(part["n_frames"] for part in res["per_log"].values())
+    assert res["per_log"][str(other.root)]["methods"] == single["methods"]  # the same as evaluating it alone
+    assert res["methods"] != single["methods"]
+    assert f"{other.root} alone ({single['n_frames']} frames):" in capsys.readouterr().out
+    # the model's evaluation takes each log's baselines from the earlier one as well as the pooled ones
+    merged = merge_baselines({**res, "methods": {}, "per_log": {k: {**v, "methods": {}} for k, v in res["per_log"].items()}},
+                             both)
+    assert merged["per_log"] == res["per_log"] and merged["methods"] == res["methods"]
+
+
 def test_eval_errors_are_one_line(log, tmp_path, capsys):
     assert eval_main(["none", str(log.root), "--json", str(tmp_path / "m.json"), "--sessions", "zz"]) == 2
     assert "zz" in capsys.readouterr().err

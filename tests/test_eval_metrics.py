@@ -88,6 +88,23 @@ def test_invalid_steps_do_not_count():
         m.update(torch.zeros(1, 2, 3, 4, 4), y, torch.ones(1, 3, dtype=torch.bool))
 
 
+def test_pooled_accumulators_equal_one_fed_every_batch():
+    rng = np.random.default_rng(3)
+    whole, parts = SOGMMetrics(n_steps=5, channels=CH), [SOGMMetrics(n_steps=5, channels=CH) for _ in range(2)]
+    for part in parts:
+        pred, target = random_batch(rng)
+        valid = torch.tensor(rng.random((3, 5)) < 0.8)
+        whole.update(pred, target, valid)
+        part.update(pred, target, valid)
+    pooled = parts[0].add(parts[1])
+    assert pooled.n_frames == 6 and np.array_equal(pooled.hist, whole.hist)  # AP and best F1: the same counts
+    for ch, metrics in whole.compute().items():
+        for name, values in metrics.items():  # MSE and soft-IoU: the same sums, added in another order
+            np.testing.assert_allclose(pooled.compute()[ch][name], values, rtol=1e-12, err_msg=f"{ch} {name}")
+    with pytest.raises(ValueError):
+        pooled.add(SOGMMetrics(n_steps=4, channels=CH))
+
+
 def test_summaries_and_json():
     per_step = [float(k) for k in range(41)]
     s = summarise(per_step)
