@@ -37,6 +37,17 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             tmp.unlink()
 
 
+def remove_stale_temporaries(folder: str | Path) -> int:
+    """Remove what atomic_path leaves behind when its process is killed (`.NAME.XXXX.tmp.SUFFIX`), so that a
+    resumed stage does not carry it along. -> how many were removed."""
+    removed = 0
+    for p in Path(folder).glob(".*.tmp*"):
+        if p.is_file():
+            p.unlink()
+            removed += 1
+    return removed
+
+
 def write_bytes(path: str | Path, data: bytes) -> None:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)

@@ -54,7 +54,6 @@ def assert_nothing_imported(out):
      "bad LZF stream"),
     ("1.000000.pcd", b"VERSION .7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA zip\n", "DATA mode"),
     ("1.000000.pcd", b"VERSION .7\nFIELDS x y\nSIZE 4 4 4\nTYPE F F F\nDATA ascii\n1 2 3\n", "differ in length"),
-    ("1.000000.bin", b"", "empty file"),
     ("1.000000.bin", b"\0" * 20, "not a multiple of 16"),
 ])
 def test_corrupt_truncated_or_empty_frame_files(tmp_path, capsys, name, content, problem):
@@ -115,7 +114,7 @@ def test_field_lengths_and_bad_ring(tmp_path):
     with pytest.raises(SogmError, match="different lengths"):
         fields_to_frame({"x": np.zeros(3), "y": np.zeros(3), "z": np.zeros(2)}, 0.0, "f.ply")
     with pytest.raises(SogmError, match="not a laser index"):
-        fields_to_frame({"x": np.zeros(2), "y": np.zeros(2), "z": np.zeros(2), "ring": np.array([0.5, 1])}, 0.0, "f")
+        fields_to_frame({"x": np.ones(2), "y": np.ones(2), "z": np.ones(2), "ring": np.array([0.5, 1])}, 0.0, "f")
 
 
 # ---- stamps -------------------------------------------------------------------------------------

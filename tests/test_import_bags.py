@@ -118,7 +118,7 @@ def test_out_of_order_empty_and_all_nan_messages(tmp_path):
     s = Log(tmp_path / "log").session("b")
     np.testing.assert_allclose(s.stamps, [1.0, 1.2, 1.4])
     assert s.read_frame(0).time is None and s.read_frame(0).ring is None
-    assert any("message" in w and "no finite point" in w for w in summary.warnings)
+    assert any("message" in w and "no point with a return" in w for w in summary.warnings)
 
 
 def test_out_of_order_header_stamps_are_sorted(tmp_path):

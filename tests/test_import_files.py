@@ -225,10 +225,42 @@ def test_nan_points_dropped_and_counted_and_empty_frame_skipped(tmp_path):
     write_ply(src / "1.200000.ply", cloud(10, 2))
     (summary,) = import_log(src, tmp_path / "log")
     assert (summary.written, summary.empty, summary.dropped) == (2, 1, 7)
-    assert any("1.100000.ply" in w and "no finite point" in w for w in summary.warnings)
+    assert any("1.100000.ply" in w and "no point with a return" in w for w in summary.warnings)
     s = Log(tmp_path / "log").session("src")
     assert len(s) == 2
     assert_frame_matches(s.read_frame(0), f, keep=np.arange(40) >= 7)
+
+
+def test_points_at_the_origin_are_no_returns(tmp_path):
+    """Ouster drivers write no-return as (0, 0, 0): dropped like NaN, and a sweep of nothing else is skipped."""
+    src = tmp_path / "src"
+    src.mkdir()
+    f = cloud(40, 0)
+    for k in ("x", "y", "z"):
+        f[k][:9] = 0.0
+    write_ply(src / "1.000000.ply", f)
+    g = cloud(10, 1)
+    for k in ("x", "y", "z"):
+        g[k][:] = 0.0
+    write_ply(src / "1.100000.ply", g)
+    write_ply(src / "1.200000.ply", cloud(10, 2))
+    (summary,) = import_log(src, tmp_path / "log")
+    assert (summary.written, summary.empty, summary.dropped) == (2, 1, 9)
+    assert_frame_matches(Log(tmp_path / "log").session("src").read_frame(0), f, keep=np.arange(40) >= 9)
+
+
+def test_empty_kitti_bins_and_hidden_files_are_not_frames(tmp_path):
+    """A 0-byte .bin is a sweep without returns (skipped); macOS "._NAME" copies and dot-files are no frames."""
+    d = tmp_path / "velodyne"
+    d.mkdir()
+    clouds = [cloud(30, k, time=False, ring=False) for k in range(3)]
+    for k, f in enumerate(clouds):
+        write_kitti_bin(d / f"{k:06d}.bin", np.column_stack([f["x"], f["y"], f["z"]]), f["intensity"])
+    (d / "000003.bin").write_bytes(b"")
+    (d / "._000001.bin").write_bytes(b"\x00\x05\x16\x07" * 3)  # AppleDouble metadata, not a multiple of 16
+    (summary,) = import_log(d, tmp_path / "log")
+    assert (summary.written, summary.empty) == (3, 1)
+    np.testing.assert_allclose(Log(tmp_path / "log").session("velodyne").stamps, [0, 0.1, 0.2])
 
 
 def test_utin3d_runs_become_sessions(tmp_path):
@@ -276,10 +308,13 @@ def test_interrupted_import_resumes_and_session_appears_whole(tmp_path, monkeypa
     assert main(["import", str(src), str(out)]) == 130
     assert not (out / "sessions" / "src").exists()  # no half session
     assert len(list((out / ".import" / "src" / "frames").glob("*.ply"))) == 3
+    # a process killed inside a write leaves its temporary behind (an interrupt cleans up; a kill cannot)
+    (out / ".import" / "src" / "frames" / ".2.300000.ply.k1ll3d.tmp.ply").write_bytes(b"ply\nformat")
     monkeypatch.setattr(files, "read_points_file", real)
     (summary,) = import_log(src, out)
     assert (summary.already, summary.written) == (3, 2)
     assert len(Log(out).session("src")) == 5 and not (out / ".import").exists()
+    assert not list((out / "sessions" / "src" / "frames").glob(".*"))  # the temporary did not come along
     (again,) = import_log(src, out)  # rerun of a finished import: nothing new, role kept
     assert (again.already, again.written) == (5, 0)
     assert Log(out).session("src").role == "map"

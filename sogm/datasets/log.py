@@ -151,6 +151,8 @@ class Session:
                 raise SogmError("session has no frames/ directory", d)
             pairs = []
             for p in d.glob("*.ply"):
+                if p.name.startswith("."):  # hidden: a temporary of an interrupted write, or a copy's metadata
+                    continue
                 try:
                     pairs.append((float(p.stem), p.stem))
                 except ValueError:

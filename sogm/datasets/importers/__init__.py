@@ -9,7 +9,7 @@ Formats (`--format auto` picks by what SRC is):
 Bags import one sensor_msgs/PointCloud2 topic (--topic; default the only one).
 
 Roles: a session is "map" when the log has no map session yet (the first of several UTIn3D runs),
-else "run"; --role forces one role. Points with NaN/inf (no return) are dropped and counted.
+else "run"; --role forces one role. Points without a return (NaN/inf, or at the origin) are dropped and counted.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ field conventions live in one place:
     time | t | timestamp | ...      per-point time; relative or absolute -> seconds since the frame stamp
     ring | channel | laser_id       laser index -> uint16
     intensity | reflectivity | ...  -> float32
-Points with a non-finite value in any kept field (organised clouds mark no-return with NaN) are
-dropped and counted.
+Points without a return are dropped and counted: a non-finite value in any kept field (organised clouds mark
+no-return with NaN) or a point at the sensor's origin (Ouster drivers write no-return as 0, 0, 0).
 """
 
 from __future__ import annotations
@@ -27,15 +27,17 @@ INTENSITY_NAMES = ("intensity", "reflectivity", "i", "remission")
 _ABSOLUTE_SECONDS = 1e5
 # An integer time field is in nanoseconds; above this it is absolute (ns since the epoch).
 _ABSOLUTE_NS = 1e15
+# Nearer than this (m) is no measurement: no lidar ranges below a few centimetres.
+_NO_RETURN_RANGE = 1e-3
 
 
 @dataclass
 class Converted:
-    """A frame built from raw fields, or None when no finite point was left."""
+    """A frame built from raw fields, or None when no point with a return was left."""
 
     frame: Frame | None
     n_in: int  # points in the source
-    n_dropped: int  # non-finite points removed
+    n_dropped: int  # points without a return removed (non-finite, or at the origin)
 
 
 def _first(fields: dict, names: tuple[str, ...]) -> tuple[str | None, np.ndarray | None]:
@@ -85,6 +87,8 @@ def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> 
     get = lambda name: _first(fields, (name,))[1]  # noqa: E731
     xyz = np.column_stack([get("x"), get("y"), get("z")]).astype(np.float64)
     keep = np.isfinite(xyz).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        keep &= np.square(xyz).sum(1) >= _NO_RETURN_RANGE ** 2
 
     _, t = _first(fields, TIME_NAMES)
     time = None if t is None else relative_time(np.asarray(t), stamp)

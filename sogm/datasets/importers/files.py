@@ -46,6 +46,8 @@ class SessionSource:
 def read_kitti_bin(path: str | Path) -> dict[str, np.ndarray]:
     """KITTI velodyne .bin: float32 x, y, z, intensity per point."""
     path = Path(path)
+    if path.is_file() and path.stat().st_size == 0:  # a sweep without returns (the frame is then skipped)
+        return {k: np.zeros(0, np.float32) for k in ("x", "y", "z", "intensity")}
     raw = read_input_bytes(path)
     if len(raw) % 16:
         raise SogmError(f"size {len(raw)} bytes is not a multiple of 16 (float32 x, y, z, intensity); "
@@ -134,7 +136,9 @@ def folder_source(src: Path, rate: float = 10.0, name: str | None = None) -> Ses
     """A folder of frame files (one suffix), ordered by stamp."""
     src = Path(src)
     d = _frame_dir(src)
-    files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES]
+    # hidden files are no frames: macOS "._NAME" copies on USB drives, temporaries of interrupted writes
+    files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES
+             and not p.name.startswith(".")]
     if not files:
         raise SogmError(f"no frame files ({', '.join(FRAME_SUFFIXES)}) in folder", d)
     suffixes = sorted({p.suffix.lower() for p in files})

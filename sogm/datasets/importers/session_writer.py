@@ -22,7 +22,7 @@ from sogm.datasets.importers.files import SessionSource
 from sogm.datasets.importers.poses_in import PoseSource
 from sogm.datasets.log import Log, Session, read_frame, stamp_name, write_frame
 from sogm.errors import SogmError
-from sogm.io import write_json
+from sogm.io import remove_stale_temporaries, write_json
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
@@ -36,11 +36,11 @@ class ImportSummary:
     read: int = 0  # frames (files or messages) in the source
     written: int = 0
     already: int = 0  # already written by an earlier run
-    empty: int = 0  # skipped: no finite point
+    empty: int = 0  # skipped: no point with a return
     duplicate: int = 0  # skipped: repeated stamp
     out_of_order: int = 0
     points: int = 0
-    dropped: int = 0  # non-finite points removed
+    dropped: int = 0  # points without a return removed
     fields: list[str] = field(default_factory=list)
     poses: str = "none"
     warnings: list[str] = field(default_factory=list)
@@ -50,12 +50,12 @@ class ImportSummary:
         out = [f"read {self.source} ({self.format}): {self.read} frames",
                f"wrote {self.path}: {n} frames ({self.written} new, {self.already} already there), "
                f"{self.points} points, fields {' '.join(self.fields) or 'x y z'}, poses: {self.poses}"]
-        skipped = [f"{self.empty} empty or all-NaN clouds"] if self.empty else []
+        skipped = [f"{self.empty} clouds without a return"] if self.empty else []
         skipped += [f"{self.duplicate} repeated stamps"] if self.duplicate else []
         if skipped:
             out.append("skipped " + ", ".join(skipped))
         if self.dropped:
-            out.append(f"dropped {self.dropped} non-finite points (no return)")
+            out.append(f"dropped {self.dropped} points without a return (non-finite or at the origin)")
         if self.out_of_order:
             out.append(f"{self.out_of_order} frames arrived out of stamp order (stored in stamp order)")
         return out + [f"warning: {w}" for w in self.warnings]
@@ -107,6 +107,8 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
                         "--session-id", final)
     else:
         work = staging
+        if (staging / "frames").is_dir():  # resuming: a killed import can leave a half-written frame
+            remove_stale_temporaries(staging / "frames")
         ident_path = staging / "import.json"
         if ident_path.is_file() and json.loads(ident_path.read_text()) != identity:
             raise SogmError(f"an unfinished import of another source is in {staging}; remove it to start over",
@@ -140,7 +142,7 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
             conv = fields_to_frame(raw.load(), raw.stamp, raw.where)
             if conv.frame is None:
                 summary.empty += 1
-                summary.warnings.append(f"{raw.where}: no finite point ({conv.n_in} in the cloud); skipped")
+                summary.warnings.append(f"{raw.where}: no point with a return ({conv.n_in} in the cloud); skipped")
                 continue
             summary.dropped += conv.n_dropped
             frame = conv.frame
@@ -153,8 +155,8 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
         indices.append(index)
     bar.close()
     if not names:
-        example = next((w for w in summary.warnings if "no finite point" in w), "")
-        raise SogmError(f"no usable frames ({summary.read} read, {summary.empty} empty or all-NaN"
+        example = next((w for w in summary.warnings if "no point with a return" in w), "")
+        raise SogmError(f"no usable frames ({summary.read} read, {summary.empty} without a return"
                         + (f"; first: {example}" if example else "") + ")", src.source)
     order = np.argsort(stamps)
     names = [names[i] for i in order]
