@@ -358,3 +358,62 @@ def test_relative_time_conventions():
     ns = (np.int64(1700000000500000000) + (rel * 1e9).astype(np.int64)).astype(np.uint64)
     np.testing.assert_allclose(relative_time(ns, stamp), rel, atol=1e-6)  # Livox: epoch ns (integer)
     np.testing.assert_allclose(relative_time(ns.astype(np.float64), stamp), rel, atol=1e-6)  # epoch ns (float)
+
+
+def names_folder(tmp_path, stems, suffix=".pcd"):
+    d = tmp_path / "names"
+    d.mkdir()
+    for s in stems:
+        (d / f"{s}{suffix}").write_bytes(b"")  # folder_source reads names only; frames load later
+    return d
+
+
+@pytest.mark.parametrize("label, stems, expected, note", [
+    # ROS 2 pcl_ros pointcloud_to_pcd: f"{sec}.{nanosec}", nanoseconds not zero-padded
+    ("sec.nsec", [f"{1700000000 + (5 + 100 * k) // 1000}.{(5 + 100 * k) % 1000 * 1000000}" for k in range(12)],
+     1700000000.005 + 0.1 * np.arange(12), "pcl_ros"),
+    ("decimals, trailing zeros cut", [f"{10 + 0.05 * k:.2f}".rstrip("0").rstrip(".") for k in range(12)],
+     10 + 0.05 * np.arange(12), None),
+    ("sec_nsec", [f"1700000000_{k * 100000000 + 5}" for k in range(5)], 1700000000 + 0.1 * np.arange(5) + 5e-9, None),
+    ("microseconds", [str(1700000000000000 + k * 100000) for k in range(5)], 1700000000 + 0.1 * np.arange(5), " us"),
+    ("ns since boot", [str(123456789000 + k * 100000000) for k in range(5)], 123.456789 + 0.1 * np.arange(5), " ns"),
+    ("ns since the epoch", [str(1700000000000000000 + k * 100000000) for k in range(5)],
+     1700000000 + 0.1 * np.arange(5), None),
+])
+def test_stamps_from_file_names_in_every_common_convention(tmp_path, label, stems, expected, note):
+    from sogm.datasets.importers.files import folder_source
+
+    src = folder_source(names_folder(tmp_path, stems))
+    np.testing.assert_allclose(src.stamps, expected, rtol=0, atol=2e-6, err_msg=label)
+    assert any(note in n for n in src.notes) if note else not src.notes
+
+
+def test_stamps_in_an_unknown_unit_and_a_times_file_in_nanoseconds(tmp_path):
+    from sogm.datasets.importers.files import folder_source
+    from sogm.errors import SogmError
+
+    with pytest.raises(SogmError, match="unit of the stamps"):  # 5 s or 5 ms apart: no lidar rate
+        folder_source(names_folder(tmp_path, [str(2000000000 + 5 * k) for k in range(4)]))
+    d = tmp_path / "kitti"
+    d.mkdir()
+    for k in range(4):
+        (d / f"{k:06d}.bin").write_bytes(b"")
+    np.savetxt(d / "times.txt", 1700000000000000000 + 100000000 * np.arange(4), fmt="%d")
+    src = folder_source(d)
+    np.testing.assert_allclose(src.stamps, 1700000000 + 0.1 * np.arange(4), rtol=0, atol=1e-6)
+    assert any("read as ns" in n for n in src.notes)
+
+
+def test_per_point_times_from_another_clock_are_re_based_and_meaningless_ones_dropped(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    rel = np.linspace(0, 0.099, 50).astype(np.float32)
+    for k in range(3):  # a sensor clock an hour off the stamps: the sweep's shape is kept
+        write_ply(src / f"{5 + 0.1 * k:.6f}.ply", {**cloud(50, k, time=False), "time": rel.astype(np.float64) + 3600})
+    write_ply(src / "5.300000.ply", {**cloud(50, 3, time=False), "time": np.linspace(0, 40, 50, dtype=np.float32)})
+    (summary,) = import_log(src, tmp_path / "log")
+    s = Log(tmp_path / "log").session("src")
+    np.testing.assert_allclose(s.read_frame(0).time, rel, atol=1e-6)
+    assert s.read_frame(3).time is None  # 40 s within one sweep: no deskewing rather than a wrong one
+    assert any("re-based" in w and "(3 frames)" in w for w in summary.warnings)
+    assert any("dropped" in w and "(1 frames)" in w for w in summary.warnings)

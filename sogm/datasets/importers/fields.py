@@ -29,6 +29,8 @@ _ABSOLUTE_SECONDS = 1e5
 _ABSOLUTE_NS = 1e15
 # Nearer than this (m) is no measurement: no lidar ranges below a few centimetres.
 _NO_RETURN_RANGE = 1e-3
+# Per-point times of one sweep span less than this (s) and lie within it of the frame stamp (5-20 Hz lidars).
+_MAX_SWEEP_S = 1.0
 
 
 @dataclass
@@ -38,6 +40,7 @@ class Converted:
     frame: Frame | None
     n_in: int  # points in the source
     n_dropped: int  # points without a return removed (non-finite, or at the origin)
+    notes: tuple[str, ...] = ()  # what was made of implausible fields (the same text for every such frame)
 
 
 def _first(fields: dict, names: tuple[str, ...]) -> tuple[str | None, np.ndarray | None]:
@@ -49,27 +52,45 @@ def _first(fields: dict, names: tuple[str, ...]) -> tuple[str | None, np.ndarray
 
 
 def relative_time(t: np.ndarray, stamp: float) -> np.ndarray:
-    """Per-point times -> float32 seconds since `stamp`.
+    """Per-point times -> float64 seconds since `stamp` (float64, so that epoch times keep their microseconds).
 
     Integers are nanoseconds (Ouster `t`, Livox `timestamp`), floats are seconds (Velodyne `time`,
     Hesai `timestamp`) unless they exceed 1e15 (float nanoseconds); values that look like epoch
     times are made relative to the stamp.
     """
     if t.size == 0:
-        return t.astype(np.float32)
+        return t
     if np.issubdtype(t.dtype, np.integer):
         t64 = t.astype(np.int64)
         if np.abs(t64).max() > _ABSOLUTE_NS:
             stamp_ns = int(round(stamp * 1e9))
-            return ((t64 - stamp_ns) * 1e-9).astype(np.float32)
-        return (t64 * 1e-9).astype(np.float32)
+            return (t64 - stamp_ns) * 1e-9
+        return t64 * 1e-9
     t64 = t.astype(np.float64)
     finite = t64[np.isfinite(t64)]
     if finite.size and np.abs(finite).max() > _ABSOLUTE_NS:  # float nanoseconds since the epoch (Livox)
-        return (t64 * 1e-9 - stamp).astype(np.float32)
+        return t64 * 1e-9 - stamp
     if finite.size and np.abs(finite).max() > _ABSOLUTE_SECONDS:
-        return (t64 - stamp).astype(np.float32)
-    return t64.astype(np.float32)
+        return t64 - stamp
+    return t64
+
+
+def plausible_time(time: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+    """Per-point times (s since the stamp) as deskewing can use them, and a note when they were not.
+
+    Times spanning more than a sweep are of unknown meaning and dropped (no deskew rather than a wrong one); a
+    sweep that lies seconds away from its stamp (a sensor clock not synchronised with the stamps) is re-based
+    to start at the stamp."""
+    finite = time[np.isfinite(time)]
+    if not finite.size:
+        return time, None
+    lo, hi = float(finite.min()), float(finite.max())
+    if hi - lo > _MAX_SWEEP_S:
+        return None, f"per-point times span more than {_MAX_SWEEP_S:g} s (no sweep lasts that long); dropped"
+    if max(abs(lo), abs(hi)) > _MAX_SWEEP_S:
+        return time - lo, (f"per-point times lie more than {_MAX_SWEEP_S:g} s from the frame stamp (another "
+                           "clock?); re-based to start at the stamp")
+    return time, None
 
 
 def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> Converted:
@@ -91,7 +112,8 @@ def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> 
         keep &= np.square(xyz).sum(1) >= _NO_RETURN_RANGE ** 2
 
     _, t = _first(fields, TIME_NAMES)
-    time = None if t is None else relative_time(np.asarray(t), stamp)
+    time, time_note = (None, None) if t is None else plausible_time(relative_time(np.asarray(t), stamp))
+    time = None if time is None else time.astype(np.float32)
     if time is not None:
         keep &= np.isfinite(time)
 
@@ -114,10 +136,11 @@ def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> 
 
     n_in = len(xyz)
     n_keep = int(keep.sum())
+    notes = () if time_note is None else (time_note,)
     if n_keep == 0:
-        return Converted(None, n_in, n_in)
+        return Converted(None, n_in, n_in, notes)
     sel = lambda a: None if a is None else a[keep]  # noqa: E731
     frame = Frame(float(stamp), xyz[keep].astype(np.float32), sel(time), sel(ring), sel(intensity))
     if not np.isfinite(frame.points).all():  # finite in float64 but overflowing float32
         raise SogmError("point coordinates overflow float32", where)
-    return Converted(frame.validate(where), n_in, n_in - n_keep)
+    return Converted(frame.validate(where), n_in, n_in - n_keep, notes)

@@ -1,12 +1,16 @@
 """Frame sources made of files: a folder of .ply / .pcd / KITTI .bin frames, and UTIn3D runs.
 
 Stamps come from `times.txt` (KITTI: one stamp per frame, in file order) when present, else from
-the file names: `<seconds>.ply` (any decimals), `<nanoseconds>.ply` (>= 1e17) or, for plain frame
-numbers like KITTI's `000042.bin`, `index / rate`.
+the file names: `<seconds>.ply` (any decimals), `<seconds>_<nanoseconds>.ply`, `<seconds>.<nanoseconds>` as
+ROS 2's pcl_ros writes them (nanoseconds not zero-padded: told apart from decimals by which reading gives the
+steadier frame rate), whole numbers in s, ms, us or ns (the unit whose median frame spacing is 0.01-2 s; ns
+from 1e17 on) or, for plain frame numbers below 1e9 like KITTI's `000042.bin`, `index / rate`.
+A times.txt in ms, us or ns is read the same way.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator
@@ -81,7 +85,30 @@ def _frame_dir(src: Path) -> Path:
     return src
 
 
-def _read_times(path: Path, n: int) -> np.ndarray:
+# Frame spacings a lidar can have (s): what decides the unit of whole-number stamps.
+_SPACING_S = (0.01, 2.0)
+_UNITS = ((1.0, "s"), (1e-3, "ms"), (1e-6, "us"), (1e-9, "ns"))
+_STAMP_NAME = re.compile(r"^(\d+)(?:([._])(\d+))?$")
+
+
+def _unit_by_spacing(values: np.ndarray) -> tuple[float, str] | None:
+    """The unit (scale to seconds, name) in which the median spacing of `values` is a lidar's; None if none."""
+    d = np.diff(np.sort(np.asarray(values, np.float64)))
+    d = d[d > 0]
+    if not len(d):
+        return None
+    med = float(np.median(d))
+    return next(((k, u) for k, u in _UNITS if _SPACING_S[0] <= med * k <= _SPACING_S[1]), None)
+
+
+def _irregularity(values: np.ndarray) -> float:
+    """Median absolute deviation of the frame spacing over its median (0: a steady rate)."""
+    d = np.diff(np.sort(values))
+    med = np.median(d) if len(d) else 0.0
+    return float(np.median(np.abs(d - med)) / med) if med > 0 else np.inf
+
+
+def _read_times(path: Path, n: int) -> tuple[np.ndarray, list[str]]:
     try:
         t = np.loadtxt(path, ndmin=1, dtype=np.float64, comments="#")
     except ValueError as e:
@@ -90,33 +117,58 @@ def _read_times(path: Path, n: int) -> np.ndarray:
         raise SogmError(f"expected one stamp per line, got {t.shape[1]} columns", path)
     if len(t) != n:
         raise SogmError(f"has {len(t)} stamps for {n} frame files", path)
-    return t
+    unit = _unit_by_spacing(t)
+    if unit is not None and unit[0] < 1:
+        return t * unit[0], [f"stamps of {path} read as {unit[1]} (median spacing {np.median(np.diff(t)):g})"]
+    return t, []
 
 
 def _stamps_from_names(files: list[Path], rate: float) -> tuple[np.ndarray, list[str]]:
     notes = []
     stems = [p.stem for p in files]
-    try:
-        values = [float(s) for s in stems]
-    except ValueError:
-        bad = next(s for s in stems if not _is_float(s))
+    parts = [_STAMP_NAME.match(s) for s in stems]
+    bad = next((s for s, m in zip(stems, parts) if m is None), None)
+    if bad is not None:
         raise SogmError(f"cannot read a stamp from file name {bad!r}: name frames by their stamp "
-                        "(seconds) or add times.txt with one stamp per frame", files[0].parent) from None
-    v = np.array(values)
-    if all(s.isdigit() for s in stems) and v.max() < 1e9:  # frame numbers, not stamps
-        notes.append(f"file names are frame numbers; stamps = number / {rate:g} Hz (use --rate or times.txt)")
-        return v / rate, notes
-    if all(s.isdigit() for s in stems) and v.min() >= 1e17:
-        return np.array([int(s) for s in stems], dtype=np.int64) * 1e-9, notes
-    return v, notes
+                        "(seconds) or add times.txt with one stamp per frame", files[0].parent)
+    whole = np.array([int(m.group(1)) for m in parts], dtype=np.int64)
+    fracs = [m.group(3) for m in parts]
+    if all(f is None for f in fracs):  # whole numbers: frame numbers, or stamps in some unit
+        if whole.max() < 1e9:
+            notes.append(f"file names are frame numbers; stamps = number / {rate:g} Hz (use --rate or times.txt)")
+            return whole / rate, notes
+        if whole.min() >= 1e17:
+            return whole * 1e-9, notes
+        unit = _unit_by_spacing(whole)
+        if unit is None:
+            raise SogmError("cannot tell the unit of the stamps in the file names (their median spacing fits no "
+                            "lidar rate in s, ms, us or ns): add times.txt with one stamp (s) per frame",
+                            files[0].parent)
+        if unit[0] < 1:
+            notes.append(f"file names read as stamps in {unit[1]}")
+        return whole * unit[0], notes
+    frac = ["0" if f is None else f for f in fracs]
+    nanos = [m.group(2) == "_" for m in parts]
+    if any(len(f) > 9 for f, is_ns in zip(frac, nanos) if is_ns):
+        raise SogmError("file names <seconds>_<nanoseconds> need at most 9 digits after '_'", files[0].parent)
+    as_ns = whole + np.array([int(f) * 1e-9 for f in frac])
+    decimal = np.array([float(f"{m.group(1)}.{f}") for m, f in zip(parts, frac)])  # as float(name) always read them
+    if all(nanos):
+        return as_ns, notes
+    if not any(nanos) and len({len(f) for f in frac}) > 1 and max(map(len, frac)) <= 9 \
+            and _irregularity(as_ns) < 0.5 * _irregularity(decimal):
+        notes.append("file names read as <seconds>.<nanoseconds> without zero padding (as ROS 2's pcl_ros writes "
+                     "them): that reading gives the steadier frame rate")
+        return as_ns, notes
+    if any(nanos):
+        raise SogmError("file names mix <seconds>_<nanoseconds> and other stamps", files[0].parent)
+    return decimal, notes
 
 
-def _is_float(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
+def _file_order(p: Path) -> tuple:
+    """Sort key of frame files whose stamps come from times.txt: by the number in the name, else by name."""
+    m = _STAMP_NAME.match(p.stem)
+    return (int(m.group(1)), int(m.group(3) or 0), p.name) if m else (np.inf, 0, p.name)
 
 
 def check_increasing(stamps: np.ndarray, where: str | Path, names: list[str]) -> None:
@@ -147,10 +199,9 @@ def folder_source(src: Path, rate: float = 10.0, name: str | None = None) -> Ses
     times = next((p for p in (d / "times.txt", d.parent / "times.txt") if p.is_file()), None)
     notes = []
     if times is not None:
-        files.sort(key=lambda p: (float(p.stem) if _is_float(p.stem) else np.inf, p.name))  # file order
-        stamps = _read_times(times, len(files))
+        files.sort(key=_file_order)
+        stamps, notes = _read_times(times, len(files))
         check_increasing(stamps, times, [f"line {i + 1} ({files[i].name})" for i in range(len(files))])
-        notes.append(f"stamps from {times}")
     else:
         stamps, notes = _stamps_from_names(files, rate)
         order = np.argsort(stamps, kind="stable")

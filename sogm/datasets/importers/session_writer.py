@@ -121,6 +121,7 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
     summary.warnings += src.notes
     names, stamps, indices, fields = [], [], [], set()
     seen: set[str] = set()
+    field_notes: dict[str, int] = {}  # what was made of implausible fields, and in how many frames
     last = -np.inf
     bar = tqdm(src.frames(), total=src.count, desc=f"import {session_id}", unit="frame", leave=False)
     for index, raw in enumerate(bar):
@@ -140,6 +141,8 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
             frame = read_frame(path, raw.stamp)
         else:
             conv = fields_to_frame(raw.load(), raw.stamp, raw.where)
+            for note in conv.notes:
+                field_notes[note] = field_notes.get(note, 0) + 1
             if conv.frame is None:
                 summary.empty += 1
                 summary.warnings.append(f"{raw.where}: no point with a return ({conv.n_in} in the cloud); skipped")
@@ -154,6 +157,7 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
         stamps.append(raw.stamp)
         indices.append(index)
     bar.close()
+    summary.warnings += [f"{note} ({n} frames)" for note, n in field_notes.items()]
     if not names:
         example = next((w for w in summary.warnings if "no point with a return" in w), "")
         raise SogmError(f"no usable frames ({summary.read} read, {summary.empty} without a return"
