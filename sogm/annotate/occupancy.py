@@ -101,7 +101,7 @@ def build_voxels(src: FrameSource, cfg: AnnotateConfig, progress: bool = True):
             sens_pts.append(f.points)
             sens_rings.append(f.ring)
     keys, cent, hits = acc.result()
-    sensor = estimate_sensor(sens_pts, sens_rings)
+    sensor = estimate_sensor(sens_pts, sens_rings, min_range=cfg.min_range)
     normals = estimate_normals(cent, 3 * cfg.voxel)
     gm = fit_ground(cent, normals, cfg.ground_cell, cfg.ground_max_step, cfg.ground_normal_deg,
                     src.poses[:, 2, 3])

@@ -74,11 +74,19 @@ class SensorModel:
         return c
 
 
-def _elevation_centres_from_rings(el: np.ndarray, ring: np.ndarray) -> np.ndarray:
+def _elevation_centres_from_rings(el: np.ndarray, ring: np.ndarray) -> np.ndarray | None:
+    """Each ring's median elevation; None when the field does not hold rings of a spinning lidar, i.e. when
+    the rings' elevations overlap (Livox writes its `line`, each laser sweeping the whole field of view)."""
     ids, inv = np.unique(ring, return_inverse=True)
     order = np.argsort(inv, kind="stable")
     splits = np.cumsum(np.bincount(inv))[:-1]
-    return np.sort(np.array([np.median(g) for g in np.split(el[order], splits)]))
+    groups = np.split(el[order], splits)
+    centres = np.array([np.median(g) for g in groups])
+    spread = np.median([np.subtract(*np.percentile(g, [90, 10])) for g in groups])
+    gaps = np.diff(np.sort(centres))
+    if len(gaps) and (gaps.min() <= 0 or spread > np.median(gaps)):
+        return None
+    return np.sort(centres)
 
 
 def _elevation_centres_from_gaps(el: np.ndarray, resolution: float = np.radians(0.05)) -> np.ndarray | None:
@@ -99,19 +107,25 @@ def _elevation_centres_from_gaps(el: np.ndarray, resolution: float = np.radians(
     return centres
 
 
-def estimate_sensor(frames: list[np.ndarray], rings: list[np.ndarray | None], max_azimuth: int = 3600) -> SensorModel:
-    """Fit the binning to a few sensor-frame frames (N_i, 3), using the ring field where present.
+def estimate_sensor(frames: list[np.ndarray], rings: list[np.ndarray | None], max_azimuth: int = 3600,
+                    min_range: float = 0.4) -> SensorModel:
+    """Fit the binning to a few sensor-frame frames (N_i, 3), using the ring field where it holds rings.
 
-    Without rings, elevations are clustered; when they do not form rings (solid-state sensors),
-    uniform 0.5 deg elevation bins are used.
+    Without rings (or with a ring field whose rings overlap in elevation), elevations are clustered; when they
+    do not form rings (solid-state sensors), uniform 0.5 deg elevation bins are used. Points nearer than
+    min_range (m) are left out.
     """
     pts = np.concatenate(frames)
-    rho = np.hypot(pts[:, 0], pts[:, 1])
-    el = np.arctan2(pts[:, 2], rho)
-    have_rings = all(r is not None for r in rings)
-    if have_rings:
-        centres = _elevation_centres_from_rings(el, np.concatenate(rings))
-    else:
+    # Returns off the robot itself (or no-returns written as zeros) have no meaningful elevation.
+    far = np.linalg.norm(pts, axis=1) > min_range
+    if not far.any():
+        far[:] = True
+    rho = np.hypot(pts[far, 0], pts[far, 1])
+    el = np.arctan2(pts[far, 2], rho)
+    centres = None
+    if all(r is not None for r in rings):
+        centres = _elevation_centres_from_rings(el, np.concatenate(rings)[far])
+    if centres is None:
         centres = _elevation_centres_from_gaps(el)
     if centres is None or len(centres) < 2:
         step = np.radians(0.5)
