@@ -170,6 +170,29 @@ def test_kitti_folder_with_times_and_kitti_poses(tmp_path):
     for k, f in enumerate(clouds):
         assert_frame_matches(s.read_frame(k), f)
     assert s.meta["format"] == "folder/kitti" and summary.poses.startswith("4 (KITTI")
+    assert any("no calib.txt" in w for w in summary.warnings)
+
+
+def test_kitti_camera_poses_move_into_the_lidar_frame_by_calib_tr(tmp_path):
+    from scipy.spatial.transform import Rotation
+
+    seq = tmp_path / "sequences" / "00"
+    (seq / "velodyne").mkdir(parents=True)
+    for k in range(3):
+        f = cloud(50, k, time=False, ring=False)
+        write_kitti_bin(seq / "velodyne" / f"{k:06d}.bin", np.column_stack([f["x"], f["y"], f["z"]]), f["intensity"])
+    np.savetxt(seq / "times.txt", [0.0, 0.1, 0.2])
+    tr = np.eye(4)  # lidar (x forward, z up) -> camera (z forward, y down), as in KITTI's calib.txt
+    tr[:3, :] = [[0, -1, 0, -0.004], [0, 0, -1, -0.076], [1, 0, 0, -0.27]]
+    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:g}" for v in tr[:3].ravel()))
+    lidar = np.tile(np.eye(4), (3, 1, 1))  # the lidar drives 1 m per frame along x, turning about z (up)
+    lidar[:, :3, :3] = Rotation.from_euler("z", [[0], [10], [20]], degrees=True).as_matrix()
+    lidar[:, 0, 3] = [0, 1, 2]
+    camera = tr @ lidar @ np.linalg.inv(tr)  # what KITTI's poses/00.txt holds
+    np.savetxt(tmp_path / "00.txt", camera[:, :3, :].reshape(3, 12))
+    (summary,) = import_log(seq / "velodyne", tmp_path / "log", poses=tmp_path / "00.txt")
+    np.testing.assert_allclose(Log(tmp_path / "log").session("velodyne").poses(), lidar, atol=1e-9)
+    assert "calib.txt" in summary.poses
 
 
 def test_frame_numbers_without_times_use_the_rate(tmp_path):

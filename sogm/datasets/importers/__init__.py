@@ -85,6 +85,13 @@ def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str |
     if poses is not None and len(sources) > 1:
         raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", src)
     pose_source = PoseSource(poses) if poses is not None else None
+    if pose_source is not None and pose_source.kind == "kitti" and fmt == "folder":
+        seq = src.parent if src.name == "velodyne" else src  # sequences/NN/{velodyne/, calib.txt}
+        if (seq / "calib.txt").is_file():
+            pose_source.in_lidar_frame(seq / "calib.txt")
+        else:
+            sources[0].notes.append(f"KITTI poses taken as the lidar's own (no calib.txt in {seq}; KITTI "
+                                    "odometry's poses/NN.txt are the camera's and need its Tr)")
     if out.exists() and not out.is_dir():
         raise SogmError("output exists and is not a folder", out)
     if out.exists() and not (out / "sessions").is_dir() and any(out.iterdir()):

@@ -29,6 +29,7 @@ class PoseSource:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self.calib: Path | None = None  # the KITTI calib.txt whose Tr moved the poses into the lidar frame
         cols = _columns(self.path)
         if cols == 8:
             self.kind = "tum"
@@ -47,7 +48,27 @@ class PoseSource:
             raise SogmError(f"row {int(np.argmax(err > 1e-3)) + 1}: rotation is not orthonormal", self.path)
 
     def describe(self) -> str:
-        return f"{self.kind.upper()} {self.path}"
+        return f"{self.kind.upper()} {self.path}" + (f", lidar frame by {self.calib}" if self.calib else "")
+
+    def in_lidar_frame(self, calib: Path) -> None:
+        """KITTI odometry poses are of the left camera in the first camera frame (y down): with calib.txt's
+        Tr (T_camera_lidar) they become Tr^-1 T Tr, the lidar's poses in the first lidar frame (z up), as
+        SemanticKITTI reads them."""
+        tr = None
+        for line in calib.read_text(errors="replace").splitlines():
+            if line.startswith("Tr:"):
+                vals = line[3:].split()
+                if len(vals) != 12:
+                    raise SogmError(f"Tr has {len(vals)} values, expected 12 (3x4 row-major)", calib)
+                tr = np.eye(4)
+                try:
+                    tr[:3, :] = np.array(vals, float).reshape(3, 4)
+                except ValueError:
+                    raise SogmError("Tr is not 12 numbers", calib) from None
+        if tr is None:
+            raise SogmError("no Tr: row (the lidar-to-camera transform)", calib)
+        self.poses = np.linalg.inv(tr) @ self.poses @ tr
+        self.calib = calib
 
     def for_frames(self, stamps: np.ndarray, indices: np.ndarray, n_source: int | None = None) -> np.ndarray:
         """(N, 4, 4) poses for frames with these stamps and source indices.
