@@ -196,7 +196,8 @@ def folder_source(src: Path, rate: float = 10.0, name: str | None = None) -> Ses
     suffixes = sorted({p.suffix.lower() for p in files})
     if len(suffixes) > 1:
         raise SogmError(f"folder mixes frame types {', '.join(suffixes)}; keep one type per folder", d)
-    times = next((p for p in (d / "times.txt", d.parent / "times.txt") if p.is_file()), None)
+    beside = [d / "times.txt"] + ([d.parent / "times.txt"] if d.name == "velodyne" else [])  # KITTI: sequences/NN/
+    times = next((p for p in beside if p.is_file()), None)
     notes = []
     if times is not None:
         files.sort(key=_file_order)
