@@ -257,6 +257,7 @@ def merge_baselines(results: dict, path: Path) -> dict:
         if theirs[key] != value:
             raise SogmError(f"scored other frames than this evaluation ({key}: {theirs[key]!r} there, "
                             f"{value!r} here)", path)
+
     def lacking(mine: dict, theirs: dict) -> dict:
         taken = {k: v for k, v in theirs.get("methods", {}).items()
                  if k not in mine["methods"] and k not in ("model", "model_present")}
