@@ -219,6 +219,10 @@ def test_tum_poses_interpolated_at_frame_stamps(tmp_path):
     s = Log(tmp_path / "log").session("s1")
     assert s.role == "run"
     np.testing.assert_allclose(s.poses()[:, 0, 3], (stamps - 9.95) / 0.5 * 5, atol=1e-6)
+    # a pose track with a hole of more than half a second: interpolated, and said
+    write_tum(tmp_path / "holes.txt", np.array([9.95, 10.05, 10.65]), np.tile(np.eye(4), (3, 1, 1)))
+    (summary,) = import_log(src, tmp_path / "log2", poses=tmp_path / "holes.txt")
+    assert any(w.startswith("4 frames lie between pose stamps more than 0.5 s apart") for w in summary.warnings)
 
 
 def test_absolute_and_integer_point_times_become_relative(tmp_path):

@@ -12,6 +12,8 @@ from sogm.errors import SogmError
 
 # A frame may lie this far outside the span of TUM pose stamps and still take the end pose.
 STAMP_TOLERANCE = 0.01
+# Interpolating across a longer gap between TUM pose stamps (s) guesses the motion: the import warns.
+POSE_GAP = 0.5
 
 
 def _columns(path: Path) -> int:
@@ -69,6 +71,13 @@ class PoseSource:
             raise SogmError("no Tr: row (the lidar-to-camera transform)", calib)
         self.poses = np.linalg.inv(tr) @ self.poses @ tr
         self.calib = calib
+
+    def frames_in_gaps(self, stamps: np.ndarray) -> int:
+        """How many frame stamps lie between TUM pose stamps more than POSE_GAP apart (0 for KITTI rows)."""
+        if self.kind != "tum" or len(self.stamps) < 2:
+            return 0
+        k = np.clip(np.searchsorted(self.stamps, stamps), 1, len(self.stamps) - 1)
+        return int(np.sum(self.stamps[k] - self.stamps[k - 1] > POSE_GAP))
 
     def for_frames(self, stamps: np.ndarray, indices: np.ndarray, n_source: int | None = None) -> np.ndarray:
         """(N, 4, 4) poses for frames with these stamps and source indices.

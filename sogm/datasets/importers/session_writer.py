@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from sogm.datasets.importers.fields import fields_to_frame
 from sogm.datasets.importers.files import SessionSource
-from sogm.datasets.importers.poses_in import PoseSource
+from sogm.datasets.importers.poses_in import POSE_GAP, PoseSource
 from sogm.datasets.log import Log, Session, read_frame, stamp_name, write_frame
 from sogm.errors import SogmError
 from sogm.io import remove_stale_temporaries, write_json
@@ -170,6 +170,9 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
     session = Session(work)
     if poses is not None:
         session.write_poses(stamps_arr, poses.for_frames(stamps_arr, indices_arr, n_source=summary.read))
+        if gaps := poses.frames_in_gaps(stamps_arr):
+            summary.warnings.append(f"{gaps} frames lie between pose stamps more than {POSE_GAP:g} s apart in "
+                                    f"{poses.path}: their poses are interpolated across the gap")
         summary.poses = f"{len(stamps_arr)} ({poses.describe()})"
     meta = {"role": role, "source": src.source, "format": src.format,
             "sensor": _sensor_stats(work, names, stamps_arr), "fields": summary.fields,
