@@ -307,6 +307,7 @@ def session_poses(log, session_id: str, which: str) -> np.ndarray:
 
 def run(args) -> int:
     from sogm.datasets.log import Log
+    from sogm.datasets.samples import window_frames
     from sogm.datasets.tracks import frame_tracks, session_tracks
     from sogm.io import save_npz
 
@@ -314,17 +315,16 @@ def run(args) -> int:
     log = Log(args.log)
     session = log.session(args.session)
     grid = Predictor.run_config(run_dir).grid  # the window the run was trained on
-    steps, n_in = grid.window_steps, grid.n_input_frames
-    if not (n_in - 1 <= args.frame < len(session)):
-        raise SogmError(f"--frame must be in {n_in - 1} .. {len(session) - 1} (needs the {n_in - 1} frames before it)",
-                        session.root)
+    n_in = grid.n_input_frames
+    if not (0 <= args.frame < len(session)):
+        raise SogmError(f"--frame must be in 0 .. {len(session) - 1}", session.root)
+    idx = window_frames(session.stamps, args.frame, grid, session.root)  # history before the session: -1 (None)
     which = args.poses
     if which is None:
         info = run_dir / "run.json"
         which = json.loads(info.read_text()).get("source", "annotation") if info.exists() else "annotation"
     tracks = frame_tracks(session_tracks(log, args.session, which), args.frame) if grid.track_velocity else None
     poses = session_poses(log, args.session, which)
-    idx = [args.frame - s for s in steps]  # history sweeps before the session's first frame are None
     frames = [session.read_frame(i) if i >= 0 else None for i in idx]
     predictor = Predictor.from_run(run_dir, args.device, args.checkpoint)
     print(f"sogm predict: run {run_dir} ({predictor.config.preset}) on {predictor.device}; "

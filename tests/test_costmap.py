@@ -161,14 +161,22 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     assert c.stamp == pytest.approx(100.3) and np.allclose(c.robot_pose, [0.3, 0, 0])
     seen.clear()
     assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2
-    assert "needs 2 earlier frames" in capsys.readouterr().err and not seen  # refused before the run is loaded
+    assert "each of the 2 steps" in capsys.readouterr().err and not seen  # refused before the run is loaded
     FakePredictor.window = 5  # a run trained on 0.4 s: frame 3 has only 3 earlier frames
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o4")]) == 2
-    assert "needs 4 earlier frames" in capsys.readouterr().err and not seen
+    assert "each of the 4 steps" in capsys.readouterr().err and not seen
     FakePredictor.window, FakePredictor.history = 3, (5, 3)  # history sweeps before the session are None
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o5")]) == 0
     assert seen["stamps"][0] is None and seen["stamps"][1:] == pytest.approx([100.0, 100.1, 100.2, 100.3])
+
+    # a 20 Hz lidar: the window is chosen by stamp, every other sweep, as in training
+    fast = log.new_session("s20", {"role": "run"})
+    for i in range(7):
+        fast.write_frame(Frame(200.0 + 0.05 * i, np.random.default_rng(i).normal(size=(50, 3)).astype(np.float32)))
+    fast.write_poses(200.0 + 0.05 * np.arange(7), np.repeat(np.eye(4)[None], 7, 0))
     FakePredictor.window, FakePredictor.history = 3, ()
+    assert main(["costmap", "myrun", str(fast.root), "--index", "6", "--no-png", "--out", str(tmp_path / "o20")]) == 0
+    assert seen["stamps"] == pytest.approx([200.1, 200.2, 200.3])
     seen.clear()
     # a run that reads tracked velocities needs labelled points to track: the log's own poses have none
     FakePredictor.tracked = True

@@ -90,6 +90,8 @@ def test_predict_cli(trained, tmp_path, capsys):
     z = np.load(out)
     assert z["probs"].shape == (GRID.n_steps, 3, GRID.size, GRID.size) and int(z["frame"]) == 5
     assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "1"]) == 2
+    assert "frame 1 has no sweep" in capsys.readouterr().err
+    assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "999"]) == 2
     assert "--frame must be" in capsys.readouterr().err
     assert cli(["predict", str(tmp_path), str(log.root), "--session", "s01", "--frame", "5"]) == 2
 
@@ -198,7 +200,7 @@ def test_a_run_trained_on_five_sweeps_predicts_from_five(trained, tmp_path, caps
     capsys.readouterr()
     assert Predictor.run_config(run).grid.window_steps == (4, 3, 2, 1, 0)
     assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "3"]) == 2
-    assert "needs the 4 frames before it" in capsys.readouterr().err
+    assert "each of the 4 steps of 0.1 s before it" in capsys.readouterr().err
     assert cli(["predict", str(run), str(log.root), "--session", "s01", "--frame", "6"]) == 0
     assert "frames 2..6" in capsys.readouterr().err
 

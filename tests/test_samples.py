@@ -212,3 +212,17 @@ def test_collate_builds_the_kpconv_pyramid_on_the_samples(dataset):
     assert torch.equal(pyr.points[0], batch["points"]) and torch.equal(pyr.lengths[0], batch["lengths"])
     assert pyr.neighbors[0].shape == (len(batch["points"]), 20)
     assert pyr.points[1].shape[0] < pyr.points[0].shape[0]
+
+
+def test_a_predictions_window_is_chosen_by_stamp_whatever_the_lidar_rate():
+    from sogm.datasets.samples import window_frames
+
+    grid = GridConfig(n_input_frames=3, history_steps=(5,))
+    twenty_hz = 100 + 0.05 * np.arange(12)
+    assert window_frames(twenty_hz, 11, grid, "s") == [1, 7, 9, 11]  # 0.5, 0.2, 0.1, 0 s back
+    assert window_frames(twenty_hz, 4, grid, "s") == [-1, 0, 2, 4]  # history before the session: none
+    gap = np.array([0.0, 0.1, 0.2, 0.3, 0.7, 0.8, 0.9])
+    with pytest.raises(SogmError, match="frame 5 has no sweep"):  # 0.2 s before 0.8 falls in the gap
+        window_frames(gap, 5, grid, "s")
+    with pytest.raises(SogmError, match="slower than 10 Hz"):
+        window_frames(0.2 * np.arange(10), 9, grid, "s")  # 5 Hz: no sweep 0.1 s back

@@ -63,6 +63,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
     """Checks the run, the session and the indices first (a mistake fails before any work), then -> a generator
     of (sogm, stamp, pose)."""
     from sogm.datasets.log import Session
+    from sogm.datasets.samples import window_frames
     from sogm.predict import Predictor
 
     session = Session(Path(frames_dir))
@@ -78,11 +79,12 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
 
         poses = source_poses(Log(session.root.parent.parent), session.id, which)
     grid = Predictor.run_config(run).grid  # the window the run was trained on
-    steps, k = grid.window_steps, grid.n_input_frames
     indices = [len(session) - 1] if not indices else indices
+    windows = {}
     for i in indices:
-        if not k - 1 <= i < len(session):
-            raise SogmError(f"index {i} needs {k - 1} earlier frames and must be < {len(session)}", session.root)
+        if not 0 <= i < len(session):
+            raise SogmError(f"index {i} must be in 0 .. {len(session) - 1}", session.root)
+        windows[i] = window_frames(session.stamps, i, grid, session.root)  # checked before any prediction
     predictor = Predictor.from_run(run)
     tracks = None
     if grid.track_velocity:  # built (or failing) before any prediction
@@ -93,7 +95,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
 
     def predictions():
         for i in indices:
-            window = [i - s for s in steps]  # history sweeps before the session's first frame are None
+            window = windows[i]  # history sweeps before the session's first frame are None
             frames = [session.read_frame(j) if j >= 0 else None for j in window]
             sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)],
                                             None if tracks is None else frame_tracks(tracks, i))

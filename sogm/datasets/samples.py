@@ -107,6 +107,21 @@ def _nearest_frames(stamps: np.ndarray, want: np.ndarray, tolerance: float) -> t
     return j, np.abs(stamps[j] - want) <= tolerance
 
 
+def window_frames(stamps: np.ndarray, i: int, grid, where) -> list[int]:
+    """Frame indices of the sweeps a prediction at frame i reads (grid.window_steps, oldest first), chosen by
+    stamp as in training: the sweep nearest each step's time within half a step, whatever the lidar's rate.
+    A merged input sweep that is missing (a gap, or the session's start) -> SogmError; a missing history sweep
+    is -1 (an empty grid)."""
+    steps = np.asarray(grid.window_steps, float)
+    j, ok = _nearest_frames(stamps, stamps[i] - steps * grid.dt, 0.5 * grid.dt)
+    n_in = grid.n_input_frames
+    if not ok[-n_in:].all() or len(np.unique(j[-n_in:])) != n_in:
+        raise SogmError(f"frame {i} has no sweep within {0.5 * grid.dt:g} s of each of the {n_in - 1} steps of "
+                        f"{grid.dt:g} s before it (the run's input window; a gap, the session's start, or a lidar "
+                        f"slower than {1 / grid.dt:g} Hz)", where)
+    return np.where(ok, j, -1).tolist()
+
+
 def _in_current_frame(cloud: np.ndarray, rel: np.ndarray, xy_map: np.ndarray | None, z_scale: float) -> np.ndarray:
     # float32 (the network's precision; the frames are in a local sensor frame, so nothing is far from 0)
     p = np.asarray(cloud, np.float32) @ rel[:3, :3].T.astype(np.float32) + rel[:3, 3].astype(np.float32)
