@@ -23,6 +23,7 @@ resampled bilinearly; cells that the rotation brings in from outside the origina
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -210,6 +211,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         self._session_objs = []  # Session per slot: it caches its frame list (no directory scan per item)
         self._tracks = []  # per slot: the session's tracked points (build_tracks), with grid.track_velocity
         index: list[tuple[int, int, np.ndarray]] = []  # (session slot, frame i, input frame indices)
+        skipped: list[str] = []  # sessions without one full input window
         for log in self.logs:
             if sessions is None:
                 sids = [s for s in log.session_ids()
@@ -229,6 +231,7 @@ class SOGMDataset(torch.utils.data.Dataset):
                                     if grid.track_velocity else None)
                 offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
                 history = -np.asarray(sorted(grid.history_steps, reverse=True), float) * grid.dt
+                before = len(index)
                 for i in range(len(stamps)):
                     j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
                     if not ok.all() or len(np.unique(j)) != len(j):
@@ -237,12 +240,21 @@ class SOGMDataset(torch.utils.data.Dataset):
                         continue
                     jh, okh = _nearest_frames(stamps, stamps[i] + history, 0.5 * grid.dt)
                     index.append((slot, i, j, np.where(okh, jh, -1)))  # -1: no history sweep then
+                if len(index) == before and len(stamps) >= grid.n_input_frames:
+                    spacing = float(np.median(np.diff(stamps)))  # e.g. a 5 Hz lidar: no sweep 0.1 s back
+                    skipped.append(f"{session.root} (median frame spacing {spacing:.3g} s)")
         if sessions is not None:
             found = {sid for _, sid, _ in self._sessions}
             missing = [s for s in sessions if s not in found]
             if missing:
                 raise SogmError(f"session(s) {', '.join(missing)} not found in "
                                 f"{', '.join(str(lg.root) for lg in self.logs)}")
+        if skipped:
+            why = (f"no frame has a sweep within {0.5 * grid.dt:g} s of each of the {grid.n_input_frames - 1} steps "
+                   f"of {grid.dt:g} s before it (the input window needs a lidar of at least {1 / grid.dt:g} Hz)")
+            if not index:
+                raise SogmError(f"{why}: {'; '.join(skipped)}")
+            print(f"warning: sessions skipped, {why}: {'; '.join(skipped)}", file=sys.stderr)
         if not index:
             raise SogmError(f"no usable frames (need {grid.n_input_frames} consecutive frames and labels of source "
                             f"{self.source!r}) in {', '.join(str(lg.root) for lg in self.logs)}")
