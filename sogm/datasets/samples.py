@@ -231,16 +231,17 @@ class SOGMDataset(torch.utils.data.Dataset):
                                     if grid.track_velocity else None)
                 offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
                 history = -np.asarray(sorted(grid.history_steps, reverse=True), float) * grid.dt
-                before = len(index)
+                windows = 0  # frames with a full input window
                 for i in range(len(stamps)):
                     j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
                     if not ok.all() or len(np.unique(j)) != len(j):
                         continue
+                    windows += 1
                     if full_future_only and not self._valid(log, sid, i).all():
                         continue
                     jh, okh = _nearest_frames(stamps, stamps[i] + history, 0.5 * grid.dt)
                     index.append((slot, i, j, np.where(okh, jh, -1)))  # -1: no history sweep then
-                if len(index) == before and len(stamps) >= grid.n_input_frames:
+                if not windows and len(stamps) >= grid.n_input_frames:
                     spacing = float(np.median(np.diff(stamps)))  # e.g. a 5 Hz lidar: no sweep 0.1 s back
                     skipped.append(f"{session.root} (median frame spacing {spacing:.3g} s)")
         if sessions is not None:
