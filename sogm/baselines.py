@@ -7,9 +7,9 @@ labels3d = the input frames' labels: annotation labels on real logs).
 - StaticWorld: the current occupancy (t = 0) repeated over the horizon. Permanent / movable cells from the
   points of the 3 input frames, dynamic cells from the current frame.
 - ConstantVelocity: dynamic points of each input frame clustered by DBSCAN, the clusters tracked across the 3
-  frames by a constant-velocity Kalman filter (Hungarian association with a gate), each cluster of the current
-  frame shifted by its velocity times t and rendered with a Gaussian blur whose width follows the filter's
-  predicted position covariance. Tracks whose speed is within 2 posterior standard deviations of 0 are taken
+  frames by a constant-velocity Kalman filter stepped by their stamps (Hungarian association with a gate), each
+  cluster of the current frame shifted by its velocity times t and rendered with a Gaussian blur whose width
+  follows the filter's predicted position covariance. Tracks whose speed is within 2 posterior standard deviations of 0 are taken
   as standing (velocity 0, velocity and acceleration noise scaled down by 0.1 m/s / 2 m/s, so they stay sharp),
   speeds are capped at 2.5 m/s (merged or split clusters).
   Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
@@ -189,11 +189,13 @@ class ConstantVelocity:
         lab = DBSCAN(eps=self.cfg.eps, min_samples=self.cfg.min_samples).fit_predict(xy)
         return [np.flatnonzero(lab == k) for k in range(lab.max() + 1)]
 
-    def tracks(self, pts: np.ndarray, frame: np.ndarray, lab: np.ndarray) -> list[tuple[np.ndarray, np.ndarray,
-                                                                                        np.ndarray]]:
-        """Tracks alive in the current frame -> [(state (4,), covariance (4, 4), current points (M, 2))]."""
+    def tracks(self, pts: np.ndarray, frame: np.ndarray, lab: np.ndarray, times: list[float] | None = None
+               ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Tracks alive in the current frame -> [(state (4,), covariance (4, 4), current points (M, 2))].
+        times: the input frames' stamps (s, any origin), so the filter steps by the real spacing (a real
+        lidar's stamps jitter); default: grid.dt apart."""
         cfg, n_frames = self.cfg, self.grid.n_input_frames
-        f, q = _kf_matrices(self.grid.dt, cfg)
+        times = np.arange(n_frames) * self.grid.dt if times is None else np.asarray(times, float)
         r = cfg.meas_std ** 2 * np.eye(2)
         hmat = np.eye(2, 4)
         states: list[np.ndarray] = []
@@ -205,6 +207,7 @@ class ConstantVelocity:
             groups = self.clusters(xy)
             cents = np.array([xy[g].mean(0) for g in groups]).reshape(-1, 2)
             # predict every track one step
+            f, q = _kf_matrices(times[fi] - times[fi - 1] if fi else self.grid.dt, cfg)
             for k in range(len(states)):
                 states[k] = f @ states[k]
                 covs[k] = f @ covs[k] @ f.T + q
@@ -239,7 +242,7 @@ class ConstantVelocity:
         out = np.zeros((g.n_steps, 3, g.size, g.size), np.float32)
         out[:, :2] = static_channels(pts, lab, g)[None]
         tracks = []  # (state, covariance, current points, still?)
-        for state, cov, pts_k in self.tracks(pts, frame, lab):
+        for state, cov, pts_k in self.tracks(pts, frame, lab, sample.get("meta", {}).get("input_times")):
             state, cov = state.copy(), cov.copy()
             speed = np.hypot(*state[2:])
             still = speed < cfg.still_sigmas * np.sqrt(0.5 * (cov[2, 2] + cov[3, 3]))

@@ -21,11 +21,12 @@ def disc(centre, rng, n=60, r=0.25):
     return np.column_stack([centre[0] + d * np.cos(a), centre[1] + d * np.sin(a), rng.uniform(0, 1.5, n)])
 
 
-def hand_sample(rng):
-    """Three input frames: a walker at (1.5, 0) m/s, a standing person, a wall; a newcomer in the last frame."""
+def hand_sample(rng, times=None):
+    """Three input frames (at `times`, s before the current one; default 0.1 s apart): a walker at (1.5, 0) m/s,
+    a standing person, a wall; a newcomer in the last frame."""
     pts, frames, labels = [], [], []
     for f in range(3):
-        t = (f - 2) * GRID.dt
+        t = (f - 2) * GRID.dt if times is None else times[f]
         for centre in ([1.0 + 1.5 * t, 2.0], [-3.0, -1.0]):
             pts.append(disc(centre, rng))
             labels.append(np.full(60, Label.DYNAMIC))
@@ -39,6 +40,19 @@ def hand_sample(rng):
     pts = np.concatenate(pts).astype(np.float32)
     return {"points": torch.from_numpy(pts), "features": torch.from_numpy(np.eye(3, dtype=np.float32)[frames]),
             "labels3d": torch.from_numpy(np.concatenate(labels).astype(np.int64))}
+
+
+def test_constant_velocity_steps_by_the_input_frames_real_stamps():
+    """A lidar's stamps jitter: a sweep 0.13 s before the next one, not 0.1, must not read as a faster walker."""
+    from sogm.baselines import _split
+
+    times = [-0.23, -0.1, 0.0]
+    sample = hand_sample(np.random.default_rng(2), times)
+    cv = ConstantVelocity(GRID)
+    walker = lambda tracks: next(tr for tr in tracks if 0 < tr[0][0] < 2)  # noqa: E731
+    timed = walker(cv.tracks(*_split(sample), times))[0][2]
+    nominal = walker(cv.tracks(*_split(sample)))[0][2]
+    assert abs(timed - 1.5) < 0.1 < abs(nominal - 1.5)
 
 
 def cell(x, y):

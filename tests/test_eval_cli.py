@@ -56,8 +56,8 @@ def test_eval_of_two_logs_pools_them_and_scores_each_alone(log, tmp_path, capsys
     assert res["methods"] != single["methods"]
     assert f"{other.root} alone ({single['n_frames']} frames):" in capsys.readouterr().out
     # the model's evaluation takes each log's baselines from the earlier one as well as the pooled ones
-    merged = merge_baselines({**res, "methods": {}, "per_log": {k: {**v, "methods": {}} for k, v in res["per_log"].items()}},
-                             both)
+    model_only = {**res, "methods": {}, "per_log": {k: {**v, "methods": {}} for k, v in res["per_log"].items()}}
+    merged = merge_baselines(model_only, both)
     assert merged["per_log"] == res["per_log"] and merged["methods"] == res["methods"]
 
 

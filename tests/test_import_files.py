@@ -184,7 +184,8 @@ def test_kitti_camera_poses_move_into_the_lidar_frame_by_calib_tr(tmp_path):
     np.savetxt(seq / "times.txt", [0.0, 0.1, 0.2])
     tr = np.eye(4)  # lidar (x forward, z up) -> camera (z forward, y down), as in KITTI's calib.txt
     tr[:3, :] = [[0, -1, 0, -0.004], [0, 0, -1, -0.076], [1, 0, 0, -0.27]]
-    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:g}" for v in tr[:3].ravel()))
+    tr_row = " ".join(f"{v:g}" for v in tr[:3].ravel())
+    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + tr_row)
     lidar = np.tile(np.eye(4), (3, 1, 1))  # the lidar drives 1 m per frame along x, turning about z (up)
     lidar[:, :3, :3] = Rotation.from_euler("z", [[0], [10], [20]], degrees=True).as_matrix()
     lidar[:, 0, 3] = [0, 1, 2]

@@ -46,7 +46,7 @@ def test_item_fields(dataset):
     assert item["future_valid"].dtype == torch.bool
     assert torch.hypot(item["points"][:, 0], item["points"][:, 1]).max() < GRID.radius
     assert item["meta"] == {"log": str(dataset.logs[0].root), "session": "s00", "frame": 2,
-                            "stamp": pytest.approx(0.2), "source": "gt"}
+                            "stamp": pytest.approx(0.2), "source": "gt", "input_times": pytest.approx([-0.2, -0.1, 0])}
     assert all((item["features"][:, f] > 0).any() for f in range(3))
 
 

@@ -12,7 +12,8 @@ A sample at frame i (stamp s_i):
                                then with grid.track_velocity the tracked (vx, vy) in m/s (sogm.datasets.tracks)
     sogm      (41, 3, H, W)    float32 target (sogm.datasets.sogm_labels.load_sogm of `target_source`)
     future_valid (41,) bool    steps whose future frame exists (frames near a session end have fewer)
-    meta      dict             log root, session id, frame index, stamp
+    meta      dict             log root, session id, frame index, stamp, input_times (the merged sweeps'
+                               stamps, s before the current one)
 Only frames whose input frames exist (within half a dt of their stamps) are samples; frames with a partial
 future are kept (mask the loss with future_valid) unless full_future_only.
 
@@ -316,7 +317,9 @@ class SOGMDataset(torch.utils.data.Dataset):
                 "labels3d": torch.from_numpy(labels), "occupancy": torch.from_numpy(occupancy), "sogm": sogm,
                 "future_valid": torch.from_numpy(valid),
                 "meta": {"log": str(log.root), "session": sid, "frame": int(i),
-                         "stamp": float(session.stamps[i]), "source": self.source}}
+                         "stamp": float(session.stamps[i]), "source": self.source,
+                         # the merged input sweeps' stamps, s before this one (a real lidar's jitter included)
+                         "input_times": (session.stamps[frames] - session.stamps[i]).tolist()}}
 
     def has_dynamic(self) -> np.ndarray:
         """(len,) bool: samples whose target holds dynamic occupancy at any valid step (reads the cache only)."""
