@@ -9,9 +9,9 @@ labels3d = the input frames' labels: annotation labels on real logs).
 - ConstantVelocity: dynamic points of each input frame clustered by DBSCAN, the clusters tracked across the 3
   frames by a constant-velocity Kalman filter stepped by their stamps (Hungarian association with a gate), each
   cluster of the current frame shifted by its velocity times t and rendered with a Gaussian blur whose width
-  follows the filter's predicted position covariance. Tracks whose speed is within 2 posterior standard deviations of 0 are taken
-  as standing (velocity 0, velocity and acceleration noise scaled down by 0.1 m/s / 2 m/s, so they stay sharp),
-  speeds are capped at 2.5 m/s (merged or split clusters).
+  follows the filter's predicted position covariance. Tracks whose speed is within 2 posterior standard
+  deviations of 0 are taken as standing (velocity 0, velocity and acceleration noise scaled down by 0.1 m/s /
+  2 m/s, so they stay sharp), speeds are capped at 2.5 m/s (merged or split clusters).
   Static channels as StaticWorld. (The T-RO paper's LinSOGM.) Settings: KalmanConfig; the two gates were chosen
   on simulated session s01_run (seed 0), the figures in benchmarks/RESULTS.md are on other sessions.
 - TrackedVelocity: the current frame's dynamic cells moved at the velocity the session's tracker gives them

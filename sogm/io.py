@@ -38,7 +38,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def remove_stale_temporaries(folder: str | Path) -> int:
-    """Remove what atomic_path leaves behind when its process is killed (`.NAME.XXXX.tmp.SUFFIX`), so that a
+    """Remove what atomic_path leaves behind when its process is killed (`.NAME.<random>.tmp.SUFFIX`), so that a
     resumed stage does not carry it along. -> how many were removed."""
     removed = 0
     for p in Path(folder).glob(".*.tmp*"):

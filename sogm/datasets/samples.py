@@ -109,19 +109,27 @@ def _nearest_frames(stamps: np.ndarray, want: np.ndarray, tolerance: float) -> t
     return j, np.abs(stamps[j] - want) <= tolerance
 
 
-def window_frames(stamps: np.ndarray, i: int, grid, where) -> list[int]:
-    """Frame indices of the sweeps a prediction at frame i reads (grid.window_steps, oldest first), chosen by
-    stamp as in training: the sweep nearest each step's time within half a step, whatever the lidar's rate.
-    A merged input sweep that is missing (a gap, or the session's start) -> SogmError; a missing history sweep
-    is -1 (an empty grid)."""
-    steps = np.asarray(grid.window_steps, float)
-    j, ok = _nearest_frames(stamps, stamps[i] - steps * grid.dt, 0.5 * grid.dt)
+def _window(stamps: np.ndarray, i: int, grid) -> np.ndarray | None:
+    """Frame indices of the sweeps frame i reads (grid.window_steps, oldest first), by stamp: the sweep nearest
+    each step's time within half a step, whatever the lidar's rate; -1 for a missing history sweep (an empty
+    grid). None when a merged input sweep is missing (a gap, the session's start, a lidar slower than 1 / dt)."""
+    j, ok = _nearest_frames(stamps, stamps[i] - np.asarray(grid.window_steps, float) * grid.dt, 0.5 * grid.dt)
     n_in = grid.n_input_frames
     if not ok[-n_in:].all() or len(np.unique(j[-n_in:])) != n_in:
+        return None
+    return np.where(ok, j, -1)
+
+
+def window_frames(stamps: np.ndarray, i: int, grid, where) -> list[int]:
+    """The sweeps a prediction at frame i reads, chosen as in training (`_window`); a missing merged input sweep
+    -> SogmError naming `where`."""
+    w = _window(stamps, i, grid)
+    if w is None:
+        n_in = grid.n_input_frames
         raise SogmError(f"frame {i} has no sweep within {0.5 * grid.dt:g} s of each of the {n_in - 1} steps of "
                         f"{grid.dt:g} s before it (the run's input window; a gap, the session's start, or a lidar "
                         f"slower than {1 / grid.dt:g} Hz)", where)
-    return np.where(ok, j, -1).tolist()
+    return w.tolist()
 
 
 def _in_current_frame(cloud: np.ndarray, rel: np.ndarray, xy_map: np.ndarray | None, z_scale: float) -> np.ndarray:
@@ -230,18 +238,16 @@ class SOGMDataset(torch.utils.data.Dataset):
                 self._session_objs.append(session)
                 self._tracks.append(build_tracks(log, sid, self.source, progress=progress)
                                     if grid.track_velocity else None)
-                offsets = np.arange(-(grid.n_input_frames - 1), 1) * grid.dt
-                history = -np.asarray(sorted(grid.history_steps, reverse=True), float) * grid.dt
+                n_in = grid.n_input_frames
                 windows = 0  # frames with a full input window
                 for i in range(len(stamps)):
-                    j, ok = _nearest_frames(stamps, stamps[i] + offsets, 0.5 * grid.dt)
-                    if not ok.all() or len(np.unique(j)) != len(j):
+                    w = _window(stamps, i, grid)
+                    if w is None:
                         continue
                     windows += 1
                     if full_future_only and not self._valid(log, sid, i).all():
                         continue
-                    jh, okh = _nearest_frames(stamps, stamps[i] + history, 0.5 * grid.dt)
-                    index.append((slot, i, j, np.where(okh, jh, -1)))  # -1: no history sweep then
+                    index.append((slot, i, w[-n_in:], w[:-n_in]))  # history -1: no sweep then
                 if not windows and len(stamps) >= grid.n_input_frames:
                     spacing = float(np.median(np.diff(stamps)))  # e.g. a 5 Hz lidar: no sweep 0.1 s back
                     skipped.append(f"{session.root} (median frame spacing {spacing:.3g} s)")
