@@ -46,6 +46,29 @@ def test_tracker_estimates_constant_velocities():
     assert np.allclose(tr.velocities(tr.update(np.array([[9.0, 9.0]]), 0.3)), 0)  # a newcomer has no velocity
 
 
+def _standing_speed(dt: float, seconds: float = 30.0, sigma: float = 0.03) -> float:
+    """Median speed a tracker reads for someone standing still, centroid noise sigma m, one sweep per dt s."""
+    rng, tr, speeds = np.random.default_rng(0), Tracker(), []
+    for _ in range(int(seconds / dt)):
+        idx = tr.update(rng.normal(0.0, sigma, (1, 2)), dt)
+        speeds.append(np.hypot(*tr.tracks[idx[0]].velocity))
+    return float(np.median(speeds[int(1.0 / dt):]))
+
+
+def test_the_tracker_smooths_per_second_whatever_the_lidar_rate():
+    # per sweep, a 20 Hz lidar read a standing person twice as fast as a 10 Hz one (0.32 against 0.16 m/s)
+    assert _standing_speed(0.05) < 1.25 * _standing_speed(0.1)
+    # a track lives max_unseen seconds unseen, at any rate: 6 sweeps at 20 Hz, 3 at 10 Hz
+    for dt, sweeps in ((0.05, 6), (0.1, 3)):
+        tr = Tracker()
+        tr.update(np.zeros((1, 2)), dt)
+        for _ in range(sweeps):
+            tr.update(np.zeros((0, 2)), dt)
+        assert len(tr.tracks) == 1
+        tr.update(np.zeros((0, 2)), dt)
+        assert not tr.tracks
+
+
 def test_a_cluster_that_merges_with_a_neighbour_does_not_read_as_speed():
     # a standing person's cluster merges with a passer-by's: the centroid jumps 0.3 m in 0.1 s
     tr = Tracker()
@@ -64,8 +87,9 @@ def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     pose = np.array([0.0, 0.0, 0.0])
     T = np.eye(4)
     T[2, 3] = 0.6
-    for k in range(6):  # a person walking along +x at 1 m/s, seen every 0.3 s
-        xy = _blob([-2.0 + 0.3 * k, 1.0], seed=k)
+    ring = 0.2 * np.stack([np.cos(np.arange(40) * np.pi / 20), np.sin(np.arange(40) * np.pi / 20)], 1)
+    for k in range(6):  # a person walking along +x at 1 m/s, seen every 0.3 s (a ring: no centroid noise)
+        xy = np.array([-2.0 + 0.3 * k, 1.0]) + ring
         p.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.3)
     obs = Observation(0.0, pose, [], 0.3)
     lin, no = LinSOGM(m).predict(obs, p), NoPreds(m).predict(obs, p)

@@ -15,6 +15,10 @@ from scipy.optimize import linear_sum_assignment
 
 from sogm.config import GridConfig
 
+SMOOTHING_DT = 0.1  # s: the sweep spacing PerceptionConfig.velocity_smoothing is given for
+# slack of the tracker's time comparisons: stamps add up in floating point
+_EPS = 1e-6
+
 
 @dataclass(frozen=True)
 class PerceptionConfig:
@@ -23,13 +27,20 @@ class PerceptionConfig:
     map_margin: float = 0.25  # m: points this close to a static-map obstacle belong to the map
     cluster_gap: float = 0.36  # m: obstacle cells closer than this join one cluster
     gate: float = 0.9  # m: largest centroid jump matched to an existing track in one frame
-    velocity_smoothing: float = 0.4  # weight of the newest velocity measurement
+    # weight of the newest velocity measurement when it comes 0.1 s after the last one; per second, not per
+    # sweep, so that a 20 Hz lidar smooths over the same time as a 10 Hz one (per sweep, a standing person read
+    # 0.25 m/s at 20 Hz)
+    velocity_smoothing: float = 0.4
     # m/s: a centroid that moves faster is two clusters merging or one splitting, not someone walking (people
     # walk at up to ~2 m/s); the track takes the new position but keeps its velocity
     max_speed: float = 2.5
     moving_speed: float = 0.3  # m/s: tracks faster than this are extrapolated
-    min_age: int = 2  # frames a track must be seen before its velocity counts
-    max_missed: int = 3  # frames a track survives unseen
+    min_age: float = 0.1  # s a track must have been followed before its velocity counts
+    max_unseen: float = 0.3  # s a track survives unseen
+
+    def smoothing(self, dt: float) -> float:
+        """Weight of a velocity measured over dt seconds: velocity_smoothing at 0.1 s, the same decay per second."""
+        return 1.0 - (1.0 - self.velocity_smoothing) ** (dt / SMOOTHING_DT)
 
 
 def yaw_rotation(yaw: float) -> np.ndarray:
@@ -135,11 +146,14 @@ def cluster(xy_world: np.ndarray, cfg: PerceptionConfig, cell: float = 0.12) -> 
 
 @dataclass
 class Track:
+    """A followed cluster; times in s on the tracker's clock (the sum of the dt it was fed)."""
+
     id: int
     position: np.ndarray
     velocity: np.ndarray
-    age: int = 1
-    missed: int = 0
+    first_seen: float
+    last_seen: float
+    matched: bool = False  # whether it was ever matched again after it began (velocity 0 until then)
 
 
 class Tracker:
@@ -149,36 +163,36 @@ class Tracker:
         self.cfg = cfg or PerceptionConfig()
         self.tracks: list[Track] = []
         self._next = 0
+        self.time = 0.0
 
     def update(self, centroids: np.ndarray, dt: float) -> np.ndarray:
-        """Match this frame's cluster centroids (K, 2); returns (K,) index into self.tracks for each cluster."""
+        """Match this frame's cluster centroids (K, 2), dt s after the last frame; returns (K,) index into
+        self.tracks for each cluster."""
         cfg = self.cfg
+        self.time += dt
         k = len(centroids)
         assign = np.full(k, -1)
         if self.tracks and k:
-            pred = np.array([t.position + t.velocity * dt * (1 + t.missed) for t in self.tracks])
+            gap = np.array([max(self.time - t.last_seen, _EPS) for t in self.tracks])
+            pred = np.array([t.position for t in self.tracks]) + np.array([t.velocity for t in self.tracks]) * gap[:, None]
             d = np.hypot(*(pred[:, None] - centroids[None]).transpose(2, 0, 1))
             rows, cols = linear_sum_assignment(np.where(d < cfg.gate, d, 1e6))
             ok = d[rows, cols] < cfg.gate
             for ti, ci in zip(rows[ok], cols[ok]):
                 t = self.tracks[ti]
-                measured = (centroids[ci] - t.position) / (dt * (1 + t.missed))
+                measured = (centroids[ci] - t.position) / gap[ti]
                 if np.hypot(*measured) <= cfg.max_speed:
-                    a = cfg.velocity_smoothing if t.age > 1 else 1.0
+                    a = cfg.smoothing(gap[ti]) if t.matched else 1.0
                     t.velocity = a * measured + (1 - a) * t.velocity
+                t.matched = True
                 t.position = centroids[ci].copy()
-                t.age += 1
-                t.missed = 0
+                t.last_seen = self.time
                 assign[ci] = ti
-        matched = set(assign[assign >= 0].tolist())
-        for ti, t in enumerate(self.tracks):
-            if ti not in matched:
-                t.missed += 1
         for ci in np.flatnonzero(assign < 0):
-            self.tracks.append(Track(self._next, centroids[ci].copy(), np.zeros(2)))
+            self.tracks.append(Track(self._next, centroids[ci].copy(), np.zeros(2), self.time, self.time))
             self._next += 1
             assign[ci] = len(self.tracks) - 1
-        keep = [t.missed <= cfg.max_missed for t in self.tracks]
+        keep = [self.time - t.last_seen <= cfg.max_unseen + _EPS for t in self.tracks]
         new_index = np.cumsum(keep) - 1
         self.tracks = [t for t, kp in zip(self.tracks, keep) if kp]
         return new_index[assign]
@@ -186,7 +200,8 @@ class Tracker:
     def velocities(self, index: np.ndarray) -> np.ndarray:
         """(K, 2) velocity of the tracks at `index`, zero for young or slow tracks."""
         cfg = self.cfg
-        v = np.array([t.velocity if t.age >= cfg.min_age else np.zeros(2) for t in self.tracks]).reshape(-1, 2)
+        old = [t.matched and self.time - t.first_seen >= cfg.min_age - _EPS for t in self.tracks]
+        v = np.array([t.velocity if o else np.zeros(2) for t, o in zip(self.tracks, old)]).reshape(-1, 2)
         v = v[index] if len(index) else np.zeros((0, 2))
         slow = np.hypot(v[:, 0], v[:, 1]) < cfg.moving_speed
         v[slow] = 0.0
