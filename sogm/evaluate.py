@@ -296,7 +296,7 @@ def held_out_dataset(logs, sessions: list[str] | None, grid: GridConfig, input_d
     datasets, sources, annotated = [], {}, True
     for root in logs:
         log = Log(root)
-        sids = [s for s in (sessions or log.session_ids()) if s in log.session_ids()]
+        sids = log.select(sessions) if sessions else log.session_ids()
         if not sids:
             continue
         inputs, target = _choose_sources(log, sids, input_source, target_source)

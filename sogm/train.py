@@ -181,19 +181,22 @@ class WeightAverage:
 
 # ---- data ----------------------------------------------------------------------------------------------------
 def split_sessions(logs: list[Log], val_sessions: list[str] | None) -> tuple[list[str], list[str]]:
-    """(train ids, validation ids). Default validation: the last session of the last log."""
-    all_ids = sorted({sid for log in logs for sid in log.session_ids()})
-    if not all_ids:
+    """(training sessions, validation sessions), as Log.select reads them. val_sessions: "ID" holds out that
+    session of every log, "LOG/ID" one log's; default: the last session of the last log, and of no other log."""
+    keys = [lg.session_key(s) for lg in logs for s in lg.session_ids()]
+    if not keys:
         raise SogmError("the logs hold no sessions", logs[0].root / "sessions")
     if val_sessions is None:
-        val_sessions = [logs[-1].session_ids()[-1]] if len(all_ids) > 1 else []
-    unknown = sorted(set(val_sessions) - set(all_ids))
+        val_sessions = [logs[-1].session_key(logs[-1].session_ids()[-1])] if len(keys) > 1 else []
+    unknown = [v for v in val_sessions if not any(lg.select([v]) for lg in logs)]
     if unknown:
-        raise SogmError(f"unknown validation session(s) {unknown} (have: {', '.join(all_ids)})", logs[0].root)
-    train_ids = [s for s in all_ids if s not in val_sessions]
-    if not train_ids:
+        have = sorted({s for lg in logs for s in lg.session_ids()})
+        raise SogmError(f"unknown validation session(s) {unknown} (have: {', '.join(have)})", logs[0].root)
+    held = {lg.session_key(s) for lg in logs for s in lg.select(val_sessions)}
+    train = [k for k in keys if k not in held]
+    if not train:
         raise SogmError("every session is held out for validation; nothing left to train on", logs[0].root)
-    return train_ids, list(val_sessions)
+    return train, list(val_sessions)
 
 
 def make_collate(config: SOGMConfig):
@@ -408,7 +411,7 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
         train_ids, _ = split_sessions(log_objs, [])
         have = sorted({sid for v in val_objs for sid in v.session_ids()})
         val_ids = list(val_sessions or have)
-        if not val_ids or set(val_ids) - set(have):
+        if not val_ids or any(not any(v.select([s]) for v in val_objs) for s in val_ids):
             raise SogmError(f"validation sessions {val_ids} not all in the validation logs (have: {have})",
                             val_objs[0].root)
     else:
@@ -592,7 +595,7 @@ def validation_target(logs: list[Log], val_ids: list[str], source: str, choice: 
 
     if choice != "auto":
         return choice
-    sessions = [(log, s) for log in logs for s in val_ids if s in log.session_ids()]
+    sessions = [(log, s) for log in logs for s in log.select(val_ids)]
     return "gt" if sessions and all(source_available(log, s, "gt") for log, s in sessions) else source
 
 
@@ -608,8 +611,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float)
     p.add_argument("--max-minutes", type=float, help="stop (with a checkpoint) after this long")
     p.add_argument("--max-steps", type=int, help="stop (with a checkpoint) after this many steps in total")
-    p.add_argument("--val-sessions", help="comma-separated session ids held out for validation "
-                                          "(default: the last session of the last log; with --val-logs, all)")
+    p.add_argument("--val-sessions", help="comma-separated sessions held out for validation: ID (of every log) or "
+                                          "LOG/ID (of one log); default: the last session of the last log; "
+                                          "with --val-logs, all")
     p.add_argument("--val-logs", nargs="+", metavar="LOG",
                    help="validate on these logs (worlds never trained on) and train on every session of LOGS")
     p.add_argument("--source", default="annotation", choices=("annotation", "gt"), help="which labels to learn")

@@ -93,3 +93,30 @@ def test_alignment_finds_a_run_that_starts_beside_the_map_path():
     T, fitness = align_to_map(source, np.zeros(3), world, path)
     err = np.linalg.norm(source @ T[:3, :3].T + T[:3, 3] - seen, axis=1)
     assert fitness > 0.9 and np.percentile(err, 95) < 0.05
+
+
+def lidar_in_box(height, lo, hi, ceiling=3.0, elevations_deg=np.arange(-15, 16, 2.0), columns=900):
+    """A spinning lidar's returns (its sensor frame) at `height` over the floor of a box room whose walls stand at
+    x = lo[0], hi[0] and y = lo[1], hi[1] around it."""
+    el = np.radians(np.asarray(elevations_deg, float))[:, None]
+    az = np.linspace(0, 2 * np.pi, columns, endpoint=False)[None]
+    d = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.stack([np.where(d[:, k] > 0, hi[k] / d[:, k], lo[k] / d[:, k]) for k in (0, 1)]
+                     + [np.where(d[:, 2] < 0, -height / d[:, 2], (ceiling - height) / d[:, 2])], 1)
+    return d * np.nanmin(np.where(t > 0, t, np.inf), axis=1)[:, None]
+
+
+def test_floor_plane_of_a_high_narrow_lidar_that_sees_the_floor_only_far_ahead():
+    # a VLP-16 (+-15 deg) at 1.2 m near the end of a 2.5 m wide corridor: its lowest rings land on the floor
+    # 4.5-5.2 m away and only ahead, where walls fill the window; two low boxes lie in the lowest slab
+    rng = np.random.default_rng(0)
+    p = lidar_in_box(1.2, lo=(-1.0, -2.0), hi=(1.5, 12.0))
+    p = p + rng.normal(0, 0.01, p.shape)
+    boxes = [np.column_stack([rng.uniform(x - 0.3, x + 0.3, 40), rng.uniform(y - 0.3, y + 0.3, 40),
+                              np.full(40, z)]) for x, y, z in ((-0.8, -1.5, -1.05), (1.3, -1.8, -1.08))]
+    p = np.vstack([p, *boxes])
+    floor = np.abs(p[:, 2] + 1.2) < 0.03
+    assert (floor & (np.hypot(p[:, 0], p[:, 1]) < 6)).mean() < 0.05  # the floor is under 5 % of the window
+    n, d = floor_plane(p)
+    assert np.degrees(np.arccos(n[2])) < 0.3 and abs(d - 1.2) < 0.02

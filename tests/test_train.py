@@ -162,7 +162,7 @@ def test_a_validation_world_of_its_own_trains_on_every_session_of_the_training_l
         train([log.root], tmp_path / "x", cfg, source="gt", val_logs=[log.root], progress=False)
     train([log.root], tmp_path / "r", cfg, source="gt", seed=3, val_logs=[other.root], progress=False, max_steps=1)
     info = json.loads((tmp_path / "r" / "run.json").read_text())
-    assert info["train_sessions"] == sorted(log.session_ids())  # nothing of the training world held out
+    assert info["train_sessions"] == [log.session_key(s) for s in log.session_ids()]  # nothing held out
     assert info["val_sessions"] == sorted(other.session_ids()) and info["val_logs"] == [str(other.root.resolve())]
     summary = train([log.root], tmp_path / "r", source="gt", resume=True, progress=False)
     assert summary["stopped"] == "finished"
@@ -177,8 +177,24 @@ def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
 
     assert validation_target([log], ["s01"], "annotation", "auto") == "gt"
     assert validation_target([log], ["s01"], "annotation", "annotation") == "annotation"
-    real = SimpleNamespace(session_ids=lambda: ["r0"], session=lambda s: SimpleNamespace(has_gt=lambda: False))
+    real = SimpleNamespace(select=lambda chosen: [s for s in ["r0"] if s in chosen],
+                           session=lambda s: SimpleNamespace(has_gt=lambda: False))
     assert validation_target([log, real], ["s01", "r0"], "annotation", "auto") == "annotation"
+
+
+def test_the_default_split_holds_out_one_session_of_one_log(tmp_path):
+    # two logs with the same session ids (any two simulated logs): only the last log's last session is held out
+    from sogm.train import split_sessions
+
+    a, b = (make_log(tmp_path / name, sessions=2, frames=4) for name in ("a", "b"))
+    train_keys, val = split_sessions([a, b], None)
+    assert val == [b.session_key("s01")]
+    assert train_keys == [a.session_key("s00"), a.session_key("s01"), b.session_key("s00")]
+    assert a.select(val) == [] and b.select(val) == ["s01"] and a.select(train_keys) == ["s00", "s01"]
+    assert split_sessions([a, b], ["s01"])[0] == [a.session_key("s00"), b.session_key("s00")]  # an ID: every log
+    assert split_sessions([a, b], [f"{tmp_path}/a/s00"])[0][0] == a.session_key("s01")  # LOG/ID, as typed
+    with pytest.raises(SogmError, match="nosuch"):
+        split_sessions([a, b], [f"{tmp_path}/a/nosuch"])
 
 
 def test_train_rejects_bad_input(log, tmp_path):

@@ -16,23 +16,57 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 FLOOR_BANDS = (0.15, 0.05, 0.03)  # m, successive inlier bands of the plane fit (coarse start, then tight)
+# m: horizontal windows in which a floor is fitted; the fit that the most returns of the sweep lie on wins. Near
+# the robot is where the floor it stands on is densest, but a lidar mounted high or with a narrow field of view
+# sees little floor there: a VLP-16 (lowest beam -15 deg) at 1.2 m first hits it 4.5 m away, only 2 of its 16
+# rings fall within 6 m, and two low boxes then outweigh them.
+FLOOR_RANGES = (6.0, 12.0, 24.0)
 
 
-def floor_plane(points: np.ndarray, max_range: float = 6.0, max_tilt_deg: float = 15.0,
+def floor_plane(points: np.ndarray, ranges: tuple[float, ...] = FLOOR_RANGES, max_tilt_deg: float = 15.0,
                 min_inliers: int = 200) -> tuple[np.ndarray, float] | None:
     """The floor in one sweep's sensor frame: (unit normal n (3,) pointing up, offset d) with n . p + d = 0 on
-    the floor, or None when no plane of `min_inliers` points within the last band was found.
-
-    The start is the lowest populated height: the 5th percentile of z of the returns 0.5-max_range m away
-    horizontally (people and furniture stand on the floor, nothing is seen below it); least squares on the
-    points within each band of the current plane then refines it."""
+    the floor, or None when no plane of `min_inliers` points within the last band was found. Of the planes
+    fitted within each of the horizontal `ranges`, the one with the most returns within the last band wins
+    (ties: the nearest window); a plane that 10 x min_inliers returns lie on ends the search (the common case:
+    floor all around the robot)."""
     p = np.asarray(points, np.float64)
+    p = p[np.isfinite(p).all(axis=1)]
     r = np.hypot(p[:, 0], p[:, 1])
-    p = p[(r > 0.5) & (r < max_range) & np.isfinite(p).all(axis=1)]
+    best, support = None, 0
+    for max_range in ranges:
+        plane = _floor_within(p[(r > 0.5) & (r < max_range)], max_tilt_deg, min_inliers)
+        if plane is not None:
+            on = int((np.abs(p @ plane[0] + plane[1]) < FLOOR_BANDS[-1]).sum())
+            if on > support:
+                best, support = plane, on
+        if support >= 10 * min_inliers or max_range >= r.max(initial=0.0):
+            break  # the wider windows hold the same points
+    return best
+
+
+def _floor_within(p: np.ndarray, max_tilt_deg: float, min_inliers: int) -> tuple[np.ndarray, float] | None:
+    """floor_plane on the points of one window.
+
+    The start is the lowest populated height: the lowest slab of the first band's width that holds min_inliers
+    points (people and furniture stand on the floor, nothing is seen below it; where walls and furniture fill
+    the window, the floor can be under 5 % of its points). In that slab the plane through three points with the
+    most points within the last band wins (low objects in the slab, a kerb or a box, would tilt a least-squares
+    fit when the floor is seen only in a narrow sector); least squares on the points within each later band of
+    the current plane then refines it."""
     if len(p) < min_inliers:
         return None
-    n, d = np.array([0.0, 0.0, 1.0]), -float(np.percentile(p[:, 2], 5))
-    for band in FLOOR_BANDS:
+    z = np.sort(p[:, 2])
+    filled = np.searchsorted(z, z + FLOOR_BANDS[0]) - np.arange(len(z)) >= min_inliers
+    if not filled.any():
+        return None
+    z0 = z[np.argmax(filled)]
+    slab = p[(p[:, 2] >= z0) & (p[:, 2] <= z0 + FLOOR_BANDS[0])]
+    plane = _most_supported_plane(slab, max_tilt_deg)
+    if plane is None:
+        return None
+    n, d = plane
+    for band in FLOOR_BANDS[1:]:
         near = p[np.abs(p @ n + d) < band]
         if len(near) < min_inliers:
             return None
@@ -44,6 +78,27 @@ def floor_plane(points: np.ndarray, max_range: float = 6.0, max_tilt_deg: float 
     if tilted or (np.abs(p @ n + d) < FLOOR_BANDS[-1]).sum() < min_inliers:
         return None
     return n, d
+
+
+def _most_supported_plane(p: np.ndarray, max_tilt_deg: float, hypotheses: int = 64
+                          ) -> tuple[np.ndarray, float] | None:
+    """Among planes through 3 of the points (seeded, so deterministic), the one with the most points within
+    the last band, tilted at most max_tilt_deg from horizontal. Support is counted on at most 1000 of them."""
+    p = p[:: max(1, len(p) // 1000)]
+    idx = np.random.default_rng(0).integers(0, len(p), (hypotheses, 3))
+    a, b, c = p[idx[:, 0]], p[idx[:, 1]], p[idx[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-9
+    normals = normals[ok] / length[ok, None]
+    normals *= np.sign(normals[:, 2:3] + 1e-12)
+    keep = normals[:, 2] >= np.cos(np.radians(max_tilt_deg))
+    normals, offsets = normals[keep], -np.einsum("ij,ij->i", normals[keep], a[ok][keep])
+    if not len(normals):
+        return None
+    support = (np.abs(p @ normals.T + offsets) < FLOOR_BANDS[-1]).sum(axis=0)
+    best = int(np.argmax(support))
+    return normals[best], float(offsets[best])
 
 
 def session_floor_planes(session) -> list[tuple[np.ndarray, float] | None]:

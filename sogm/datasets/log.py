@@ -253,6 +253,24 @@ class Log:
     def sessions(self) -> list[Session]:
         return [self.session(s) for s in self.session_ids()]
 
+    def session_key(self, session_id: str) -> str:
+        """The name that picks this log's session and no other log's: LOG/ID (see select)."""
+        return f"{self.root.resolve()}/{session_id}"
+
+    def select(self, chosen) -> list[str]:
+        """This log's session ids picked by `chosen`: an "ID" picks that session of every log (simulated logs
+        all have s00_map, s01_run, ...), a "LOG/ID" only that log's (session_key)."""
+        have = self.session_ids()
+        mine = {self.session_key(s) for s in have}
+        picked = set()
+        for c in chosen:
+            c = str(c)
+            if "/" not in c:
+                picked.add(c)
+            elif str(Path(c).parent.resolve() / Path(c).name) in mine:
+                picked.add(Path(c).name)
+        return [s for s in have if s in picked]
+
     def new_session(self, session_id: str, meta: dict) -> Session:
         s = Session(self.root / "sessions" / session_id)
         s.root.mkdir(parents=True, exist_ok=True)

@@ -200,8 +200,8 @@ class SOGMDataset(torch.utils.data.Dataset):
     """Samples of every usable frame of the chosen sessions (see the module docstring for an item's fields).
 
     logs: Log objects or roots. source: labels and poses of the inputs ("annotation" or "gt").
-    target_source: labels of the target SOGM (default: source). sessions: session ids to use (default: every
-    session of each log that has labels of both sources). The SOGM caches are built on construction if missing.
+    target_source: labels of the target SOGM (default: source). sessions: the sessions to use, as Log.select
+    reads them (default: every session of each log that has labels of both sources). The SOGM caches are built on construction if missing.
     """
 
     def __init__(self, logs: Sequence[Log | str | Path] | Log | str | Path, source: str = "annotation",
@@ -226,7 +226,7 @@ class SOGMDataset(torch.utils.data.Dataset):
                 sids = [s for s in log.session_ids()
                         if source_available(log, s, self.source) and source_available(log, s, self.target_source)]
             else:
-                sids = [s for s in sessions if s in log.session_ids()]
+                sids = log.select(sessions)
             for sid in sids:
                 for src in {self.source, self.target_source}:
                     build_sogm_labels(log, sid, source=src, grid=grid, progress=progress)
@@ -252,8 +252,7 @@ class SOGMDataset(torch.utils.data.Dataset):
                     spacing = float(np.median(np.diff(stamps)))  # e.g. a 5 Hz lidar: no sweep 0.1 s back
                     skipped.append(f"{session.root} (median frame spacing {spacing:.3g} s)")
         if sessions is not None:
-            found = {sid for _, sid, _ in self._sessions}
-            missing = [s for s in sessions if s not in found]
+            missing = [s for s in sessions if not any(lg.select([s]) for lg in self.logs)]
             if missing:
                 raise SogmError(f"session(s) {', '.join(missing)} not found in "
                                 f"{', '.join(str(lg.root) for lg in self.logs)}")
