@@ -177,3 +177,21 @@ def test_cli_session_and_force(given, tmp_path, capsys):
     assert "not a sogm log" in capsys.readouterr().err
     report = json.loads((log.annotation_dir / sid / "report.json").read_text())
     assert set(report["counts"]) == {"uncertain", "ground", "permanent", "movable", "dynamic"}
+
+
+def test_odometry_starts_afresh_at_a_gap_in_the_stamps(tmp_path):
+    """2 s without frames (a recorder that stalled): kiss-icp's guess of one sweep's motion is metres and tens
+    of degrees off there; the part after the gap is joined to the part before by ICP, and the gap is reported."""
+    from sogm.annotate.odometry import estimate_poses
+    from sogm.datasets.simulator import simulate
+
+    log = simulate(tmp_path / "log", sessions=1, frames=45, seed=4, preset="vlp32", crowd="LOW")
+    s = log.sessions()[0]
+    gt = s.gt_poses()
+    for i in range(10, 30):
+        s.frame_path(i).unlink()
+    keep = np.r_[0:10, 30:45]
+    s = log.sessions()[0]  # the frame list is re-read
+    poses, gaps = estimate_poses(s, progress=False)
+    assert len(gaps) == 1 and abs(gaps[0]["gap_s"] - 2.1) < 0.01 and gaps[0]["join_fitness"] > 0.5, gaps
+    assert ate([poses], [gt[keep]])["ate_rmse"] < 0.1

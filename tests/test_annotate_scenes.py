@@ -144,3 +144,15 @@ def test_static_lidar_without_optional_fields(tmp_path):
     for w in ("wall_s", "wall_n", "wall_w", "wall_e"):
         assert share(obj[w], P) > 0.9, (w, obj[w])
     assert read_report(log, "s0")["counts"]["movable"] == 0  # needs other sessions: none claimed
+
+
+def test_a_parked_lidar_whose_odometry_jitters_never_moves():
+    # 120 sweeps of centimetre odometry noise add up to ~0.3 m of path; the sensor never got 0.1 m away
+    from sogm.annotate.pipeline import never_moves
+
+    poses = np.tile(np.eye(4), (120, 1, 1))
+    poses[:, :3, 3] = np.random.default_rng(0).normal(0, 0.002, (120, 3))
+    assert np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum() > 0.3
+    assert never_moves(poses)
+    poses[60:, 0, 3] += 0.5  # it drove half a metre
+    assert not never_moves(poses)

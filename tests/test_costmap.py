@@ -157,7 +157,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
     assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])
-    c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000000.npz")
+    c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000003.npz")  # named by the frame index
     assert c.stamp == pytest.approx(100.3) and np.allclose(c.robot_pose, [0.3, 0, 0])
     seen.clear()
     assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2

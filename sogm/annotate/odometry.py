@@ -21,11 +21,28 @@ def kiss_config(max_range: float, min_range: float, deskew: bool):
     return cfg
 
 
-def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = True) -> np.ndarray:
-    """(N, 4, 4) T_world_sensor at each frame stamp, world = the first frame's sensor frame.
+# a frame spacing this many times the median is a gap: kiss-icp guesses each sweep's motion from the last one, and
+# across 2 s without sweeps that guess (one sweep's motion) is metres and tens of degrees off
+GAP_FACTOR = 3.0
+JOIN_FRAMES = 10  # frames on each side of a gap whose clouds join the odometry before and after it
+
+
+def odometry_gaps(stamps: np.ndarray) -> np.ndarray:
+    """Indices i where the spacing stamps[i] - stamps[i - 1] is a gap (GAP_FACTOR x the median)."""
+    if len(stamps) < 3:
+        return np.zeros(0, int)
+    spacing = np.diff(stamps)
+    return np.flatnonzero(spacing > GAP_FACTOR * np.median(spacing)) + 1
+
+
+def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = True) -> tuple[np.ndarray, list]:
+    """(N, 4, 4) T_world_sensor at each frame stamp, world = the first frame's sensor frame; and one dict per
+    gap in the stamps ({"stamp", "gap_s", "join_fitness"}).
 
     kiss-icp deskews each sweep to its middle time and reports that pose; the poses are moved back
-    to the frame stamps by constant-velocity interpolation between neighbouring sweeps."""
+    to the frame stamps by constant-velocity interpolation between neighbouring sweeps. At a gap, odometry
+    starts afresh and the part after the gap is joined to the part before by the coarse-search ICP that aligns
+    sessions (align_to_map)."""
     from kiss_icp.kiss_icp import KissICP
 
     n = len(session)
@@ -33,26 +50,49 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     max_range = float(session.meta.get("sensor", {}).get("max_range") or 0) or float(
         np.percentile(np.linalg.norm(first.points, axis=1), 99.5))
     have_time = first.time is not None and np.ptp(first.time) > 0
-    odo = KissICP(kiss_config(max_range, min_range, have_time))
+    stamps = session.stamps
+    bounds = [0, *odometry_gaps(stamps).tolist(), n]
     mids, poses = np.zeros(n), np.zeros((n, 4, 4))
-    for i in tqdm(range(n), desc=f"odometry {session.id}", disable=not progress, leave=False):
-        f = first if i == 0 else session.read_frame(i)
-        t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
-        odo.register_frame(f.points.astype(np.float64), t)
-        poses[i] = odo.last_pose
-        mids[i] = f.stamp + (0.5 * (t.min() + t.max()) if len(t) else 0.0)
+    bar = tqdm(total=n, desc=f"odometry {session.id}", disable=not progress, leave=False)
+    for a, b in zip(bounds[:-1], bounds[1:]):  # the parts between gaps, each from a fresh odometry
+        odo = KissICP(kiss_config(max_range, min_range, have_time))
+        for i in range(a, b):
+            f = first if i == 0 else session.read_frame(i)
+            t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
+            odo.register_frame(f.points.astype(np.float64), t)
+            poses[i] = odo.last_pose
+            mids[i] = f.stamp + (0.5 * (t.min() + t.max()) if len(t) else 0.0)
+            bar.update()
+    bar.close()
     if not np.isfinite(poses).all():
         raise SogmError("kiss-icp diverged (non-finite pose)", session.root / "frames")
+    gaps = []
+    for a, b in zip(bounds[1:-1], bounds[2:]):
+        T, fit = _join(session, poses, a, b)
+        poses[a:b] = T @ poses[a:b]
+        gaps.append({"stamp": float(stamps[a]), "gap_s": float(stamps[a] - stamps[a - 1]), "join_fitness": fit})
     if n == 1 or not have_time:
-        return poses
+        return poses, gaps
     from sogm.annotate.frames import Trajectory
 
     # Constant-velocity extrapolation at the ends, interpolation inside.
-    stamps = session.stamps
     out = Trajectory(mids, poses).at(stamps)
     shift = stamps - np.clip(stamps, mids[0], mids[-1])
     for end, a, b in ((shift < 0, 0, 1), (shift > 0, -2, -1)):
         if end.any():
             v = (poses[b, :3, 3] - poses[a, :3, 3]) / max(mids[b] - mids[a], 1e-6)
             out[end, :3, 3] += shift[end, None] * v
-    return out
+    return out, gaps
+
+
+def _join(session: Session, poses: np.ndarray, a: int, b: int) -> tuple[np.ndarray, float]:
+    """The transform taking frames a..b-1 (odometry started afresh at a) into the frame of the poses before a,
+    from the clouds of up to JOIN_FRAMES frames on each side; and align_to_map's fitness."""
+    from sogm.annotate.align import align_to_map
+    from sogm.annotate.frames import world_points
+
+    def cloud(frames):
+        return np.vstack([world_points(session.read_frame(i), poses[i], None) for i in frames])
+
+    before, after = range(max(0, a - JOIN_FRAMES), a), range(a, min(b, a + JOIN_FRAMES))
+    return align_to_map(cloud(after), poses[a, :3, 3], cloud(before), poses[before.start:a, :3, 3])

@@ -106,13 +106,19 @@ def _trace_timings(log: Log, sid: str) -> dict:
     return {"voxels_s": float(t[0]), "ray_tracing_s": float(t[1])}
 
 
+def never_moves(poses: np.ndarray, reach: float = 0.1) -> bool:
+    """Whether the sensor never got `reach` m from where it started: odometry noise adds up to a path length for
+    a lidar that never moved (0.3 m over 120 sweeps), but not to a distance."""
+    return len(poses) == 0 or float(np.linalg.norm(poses[:, :3, 3] - poses[:1, :3, 3], axis=1).max()) < reach
+
+
 # ---- stage 1: poses ------------------------------------------------------------------------------
-def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float]:
+def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float, list]:
     from sogm.annotate.odometry import estimate_poses
 
     t0 = time.perf_counter()
-    poses = estimate_poses(Log(root).session(sid), min_range, progress)
-    return poses, time.perf_counter() - t0
+    poses, gaps = estimate_poses(Log(root).session(sid), min_range, progress)
+    return poses, time.perf_counter() - t0, gaps
 
 
 def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 30) -> np.ndarray:
@@ -161,6 +167,8 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
         poses = given[sid] if given[sid] is not None else results[sid][0]
         if sid in results:
             info["odometry_s"] = results[sid][1]
+            if results[sid][2]:
+                info["odometry_gaps"] = results[sid][2]
         if sid != map_sid and not all_given:
             if target is None:
                 target = _session_cloud(log, map_sid, map_poses)
@@ -362,8 +370,12 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
                         "static points of this session are labelled permanent")
     if info.get("alignment_fitness", 1.0) < 0.3:
         warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
+    for gap in info.get("odometry_gaps", []):
+        weak = gap["join_fitness"] < 0.3
+        warnings.append(f"{gap['gap_s']:.2f} s without frames before stamp {gap['stamp']:.3f}: odometry restarted "
+                        f"and joined by ICP (fitness {gap['join_fitness']:.2f}{'; weak, check the labels' if weak else ''})")
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
-    if travel < 0.1:
+    if never_moves(poses):
         warnings.append("the sensor never moves (static lidar): free space comes from one viewpoint only")
     n = int(counts.sum())
     report = {

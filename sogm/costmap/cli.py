@@ -1,4 +1,4 @@
-"""`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM).
+"""`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM, DIR/costmap_<frame index, 6 digits>).
 
     sogm costmap RUN FRAMES --out DIR [--index I ...]   predict with a trained run on a session's frames
     sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
@@ -56,7 +56,7 @@ def _load_sogms(path: Path):
     poses = np.zeros((n, 3)) if poses is None else np.asarray(poses, float).reshape(n, 3)
     if len(stamps) != n:
         raise SogmError(f"'stamps' has {len(stamps)} entries for {n} SOGMs", path)
-    return ((sogm[i], float(stamps[i]), poses[i]) for i in range(n))
+    return ((i, sogm[i], float(stamps[i]), poses[i]) for i in range(n))
 
 
 def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
@@ -99,7 +99,7 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
             frames = [session.read_frame(j) if j >= 0 else None for j in window]
             sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)],
                                             None if tracks is None else frame_tracks(tracks, i))
-            yield predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+            yield i, predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
     return predictions()
 
 
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
     cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
     written = 0
-    for i, (sogm, stamp, pose) in enumerate(tqdm(source, desc="costmaps", unit="sogm")):
+    for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
         maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)
         cm = Nav2Costmap.from_risk(maps)
         cm.save_npz(args.out / f"costmap_{i:06d}.npz")
