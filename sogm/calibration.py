@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sogm.datasets.log import Log
 from sogm.errors import SogmError
 from sogm.io import write_json
 
@@ -149,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(path, {**cal.to_dict(), "fitted_on": info})
     dyn = cal.thresholds[:, -1]
     shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in (0, 5, 10, 20, 40) if k < len(dyn))
-    print(f"calibrate: {info['n_frames']} frames of {', '.join(info['sessions'])}; dynamic thresholds {shown} "
+    names = ", ".join(Log.short_name(s) for s in info["sessions"])
+    print(f"calibrate: {info['n_frames']} frames of {names}; dynamic thresholds {shown} "
           f"-> {cal.anchor}; written to {path}")
     return 0

@@ -257,6 +257,11 @@ class Log:
         """The name that picks this log's session and no other log's: LOG/ID (see select)."""
         return f"{self.root.resolve()}/{session_id}"
 
+    @staticmethod
+    def short_name(chosen: str) -> str:
+        """A session as Log.select reads it, for printing: "ID", or "logname/ID" for a LOG/ID key."""
+        return f"{Path(chosen).parent.name}/{Path(chosen).name}" if "/" in str(chosen) else str(chosen)
+
     def select(self, chosen) -> list[str]:
         """This log's session ids picked by `chosen`: an "ID" picks that session of every log (simulated logs
         all have s00_map, s01_run, ...), a "LOG/ID" only that log's (session_key)."""
