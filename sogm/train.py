@@ -497,8 +497,9 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
                             config=config.to_dict())
 
     if d.main:
-        print(f"sogm train: {len(train_ds)} training frames ({', '.join(map(Log.short_name, train_ids))}), "
-              f"{len(val_ds) if val_ds else 0} validation frames ({', '.join(map(Log.short_name, val_ids)) or 'none'}), "
+        names = lambda keys: ", ".join(map(Log.short_name, keys)) or "none"  # noqa: E731
+        print(f"sogm train: {len(train_ds)} training frames ({names(train_ids)}), "
+              f"{len(val_ds) if val_ds else 0} validation frames ({names(val_ids)}), "
               f"preset {config.preset}, device {dev}, {d.world_size} process(es); writing {run}", file=sys.stderr)
     t0 = time.monotonic()
     if max_steps is not None and global_step >= max_steps:

@@ -195,3 +195,19 @@ def test_odometry_starts_afresh_at_a_gap_in_the_stamps(tmp_path):
     poses, gaps = estimate_poses(s, progress=False)
     assert len(gaps) == 1 and abs(gaps[0]["gap_s"] - 2.1) < 0.01 and gaps[0]["join_fitness"] > 0.5, gaps
     assert ate([poses], [gt[keep]])["ate_rmse"] < 0.1
+
+
+def test_odometry_registers_its_first_seconds_again_once_settled(tmp_path, monkeypatch):
+    """kiss-icp under-reads the first seconds of motion from an empty map: with a 16-beam lidar at 1.2 m in a
+    crowd it was 0.37 m off there, and ray tracing saw through walls."""
+    from sogm.annotate import odometry
+    from sogm.datasets.simulator import lidar
+    from sogm.datasets.simulator import simulate
+
+    rings = tuple(np.linspace(-15.0, 15.0, 16).round(4).tolist())
+    monkeypatch.setitem(lidar.PRESETS, "vlp16_high",
+                        lidar.LidarPreset("vlp16_high", rings, 900, 20.0, 0.1, 30.0, 1.2, 0.015, 0.005, 10))
+    log = simulate(tmp_path / "log", sessions=1, frames=80, seed=1, preset="vlp16_high", crowd="HIGH")
+    s = log.sessions()[0]
+    poses, _ = odometry.estimate_poses(s, progress=False)
+    assert ate([poses], [s.gt_poses()])["ate_max"] < 0.25

@@ -25,6 +25,10 @@ def kiss_config(max_range: float, min_range: float, deskew: bool):
 # across 2 s without sweeps that guess (one sweep's motion) is metres and tens of degrees off
 GAP_FACTOR = 3.0
 JOIN_FRAMES = 10  # frames on each side of a gap whose clouds join the odometry before and after it
+# kiss-icp starts from an empty local map and no motion, and under-reads the first seconds of motion (a 16-beam
+# lidar: 0.39 m off at the first sweep, 0.11 m after 1.5 s, so ray tracing saw through walls). Once it has
+# settled, the first RESTART_S seconds are registered again, backwards, against the map of the next MAP_S seconds.
+RESTART_S, MAP_S = 2.0, 1.0
 
 
 def odometry_gaps(stamps: np.ndarray) -> np.ndarray:
@@ -63,6 +67,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
             poses[i] = odo.last_pose
             mids[i] = f.stamp + (0.5 * (t.min() + t.max()) if len(t) else 0.0)
             bar.update()
+        _register_start_again(session, poses, a, b, kiss_config(max_range, min_range, have_time))
     bar.close()
     if not np.isfinite(poses).all():
         raise SogmError("kiss-icp diverged (non-finite pose)", session.root / "frames")
@@ -83,6 +88,39 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
             v = (poses[b, :3, 3] - poses[a, :3, 3]) / max(mids[b] - mids[a], 1e-6)
             out[end, :3, 3] += shift[end, None] * v
     return out, gaps
+
+
+def _register_start_again(session: Session, poses: np.ndarray, a: int, b: int, config) -> None:
+    """Replace the poses of the first RESTART_S seconds of frames a..b-1 (one odometry run) by registering those
+    sweeps backwards, from the forward pose and motion RESTART_S in, against a local map of the following MAP_S
+    seconds of sweeps at their forward poses. In reversed time a sweep's per-point times run backwards too."""
+    from kiss_icp.kiss_icp import KissICP
+
+    stamps = session.stamps[a:b]
+    if len(stamps) < 3:
+        return
+    period = float(np.median(np.diff(stamps)))
+    k, m = int(round(RESTART_S / period)), max(int(round(MAP_S / period)), 2)
+    if k < 1 or b - a < k + m:
+        return
+
+    def sweep(i):  # deskewed with the forward motion into sweep i (kiss-icp's own deskew would read time forwards)
+        f = session.read_frame(i)
+        points = f.points.astype(np.float64)
+        if not config.data.deskew or f.time is None:
+            return points
+        motion = np.linalg.inv(poses[i - 1]) @ poses[i] if i > a else np.linalg.inv(poses[i]) @ poses[i + 1]
+        return odo.preprocessor.preprocess(points, f.time.astype(np.float64), motion)
+
+    odo = KissICP(config)
+    for j in range(a + k, a + k + m):
+        odo.local_map.update(odo.voxelize(sweep(j))[1], poses[j])
+    odo.last_pose = poses[a + k].copy()
+    odo.last_delta = np.linalg.inv(poses[a + k]) @ poses[a + k - 1]
+    no_time = np.zeros(0)
+    for i in range(a + k - 1, a - 1, -1):
+        odo.register_frame(sweep(i), no_time)
+        poses[i] = odo.last_pose
 
 
 def _join(session: Session, poses: np.ndarray, a: int, b: int) -> tuple[np.ndarray, float]:

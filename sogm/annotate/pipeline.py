@@ -371,9 +371,9 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
     if info.get("alignment_fitness", 1.0) < 0.3:
         warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
     for gap in info.get("odometry_gaps", []):
-        weak = gap["join_fitness"] < 0.3
+        weak = "; weak, check the labels" if gap["join_fitness"] < 0.3 else ""
         warnings.append(f"{gap['gap_s']:.2f} s without frames before stamp {gap['stamp']:.3f}: odometry restarted "
-                        f"and joined by ICP (fitness {gap['join_fitness']:.2f}{'; weak, check the labels' if weak else ''})")
+                        f"and joined by ICP (fitness {gap['join_fitness']:.2f}{weak})")
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
     if never_moves(poses):
         warnings.append("the sensor never moves (static lidar): free space comes from one viewpoint only")

@@ -174,7 +174,7 @@ class Tracker:
         assign = np.full(k, -1)
         if self.tracks and k:
             gap = np.array([max(self.time - t.last_seen, _EPS) for t in self.tracks])
-            pred = np.array([t.position for t in self.tracks]) + np.array([t.velocity for t in self.tracks]) * gap[:, None]
+            pred = np.array([t.position + t.velocity * g for t, g in zip(self.tracks, gap)])
             d = np.hypot(*(pred[:, None] - centroids[None]).transpose(2, 0, 1))
             rows, cols = linear_sum_assignment(np.where(d < cfg.gate, d, 1e6))
             ok = d[rows, cols] < cfg.gate
