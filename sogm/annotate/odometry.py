@@ -93,7 +93,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
 def _register_start_again(session: Session, poses: np.ndarray, a: int, b: int, config) -> None:
     """Replace the poses of the first RESTART_S seconds of frames a..b-1 (one odometry run) by registering those
     sweeps backwards, from the forward pose and motion RESTART_S in, against a local map of the following MAP_S
-    seconds of sweeps at their forward poses. In reversed time a sweep's per-point times run backwards too."""
+    seconds of sweeps at their forward poses."""
     from kiss_icp.kiss_icp import KissICP
 
     stamps = session.stamps[a:b]

@@ -201,7 +201,8 @@ class SOGMDataset(torch.utils.data.Dataset):
 
     logs: Log objects or roots. source: labels and poses of the inputs ("annotation" or "gt").
     target_source: labels of the target SOGM (default: source). sessions: the sessions to use, as Log.select
-    reads them (default: every session of each log that has labels of both sources). The SOGM caches are built on construction if missing.
+    reads them (default: every session of each log that has labels of both sources). The SOGM caches are built
+    on construction if missing.
     """
 
     def __init__(self, logs: Sequence[Log | str | Path] | Log | str | Path, source: str = "annotation",
