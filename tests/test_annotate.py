@@ -100,6 +100,7 @@ def test_estimated_poses(tiny_log, tmp_path):
     log = _copy(tiny_log, tmp_path, with_poses=False, frames=12)
     reports = annotate_log(log, progress=False, workers=2)
     assert all(r["poses"]["source"] == "kiss-icp" for r in reports.values())
+    assert all(any("only 12 frames" in w for w in r["warnings"]) for r in reports.values())
     err = ate([annotation_poses(log, s.id) for s in log.sessions()], [s.gt_poses() for s in log.sessions()])
     assert err["ate_rmse"] < 0.15, err
     m = _confusion(log).summary()

@@ -106,6 +106,9 @@ def _trace_timings(log: Log, sid: str) -> dict:
     return {"voxels_s": float(t[0]), "ray_tracing_s": float(t[1])}
 
 
+SHORT_SESSION = 20  # frames: 2 s at 10 Hz (shorter sessions are ray traced frame by frame: config.trace_stride)
+
+
 def never_moves(poses: np.ndarray, reach: float = 0.1) -> bool:
     """Whether the sensor never got `reach` m from where it started: odometry noise adds up to a path length for
     a lidar that never moved (0.3 m over 120 sweeps), but not to a distance."""
@@ -375,6 +378,9 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
         warnings.append(f"{gap['gap_s']:.2f} s without frames before stamp {gap['stamp']:.3f}: odometry restarted "
                         f"and joined by ICP (fitness {gap['join_fitness']:.2f}{weak})")
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
+    if len(session) < SHORT_SESSION:
+        warnings.append(f"only {len(session)} frames: a moving thing is labelled dynamic where other frames saw its "
+                        "place empty, and a short session has few such frames; expect few dynamic labels")
     if never_moves(poses):
         warnings.append("the sensor never moves (static lidar): free space comes from one viewpoint only")
     n = int(counts.sum())
