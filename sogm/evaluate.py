@@ -10,9 +10,12 @@ and the annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
 "n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...],
-"model_vs_baselines": {"ahead", "steps", "behind_s", ...} (steps_ahead: the model's dynamic AP against every
-baseline's at each step from 1 to 4 s), ...}, all over the frames of every LOG pooled; with two or more LOGs also
-"per_log": {log: the same keys over that log's frames alone}. `--baselines EARLIER.json` reuses the baselines of an
+"model_vs_baselines" and "model_tracked_vs_baselines": {"ahead", "steps", "behind_s", ...} (steps_ahead: that
+method's dynamic AP against every baseline's at each step from 1 to 4 s; "surely_ahead_s" / "surely_behind_s": the
+steps where the 95 % interval of the lead lies above / below zero), "ahead_interval": {method: {"difference",
+"low", "high": per step, "blocks", "block_s", ...}} (a paired bootstrap over blocks of --block-s seconds of each
+session), all over the frames of every LOG pooled; with two or more LOGs also "per_log": {log: the same keys over
+that log's frames alone}. `--baselines EARLIER.json` reuses the baselines of an
 earlier evaluation of the same frames (they do not depend on the run, and constant velocity is slow).
 """
 
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -31,7 +35,7 @@ import torch
 from sogm.config import GridConfig
 from sogm.errors import SogmError
 from sogm.io import atomic_path, write_json
-from sogm.metrics import SOGMMetrics, to_json_safe, with_summaries
+from sogm.metrics import BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
 
 Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
 
@@ -47,18 +51,39 @@ class ModelMethod:
 
         self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint, weights=weights)
         self.grid: GridConfig = self.predictor.config.grid
-        self.last: tuple[list, torch.Tensor] | None = None  # the last batch and its prediction
 
     def __call__(self, samples: list) -> torch.Tensor:
         from sogm.datasets.samples import collate_sogm
 
-        if self.last is not None and self.last[0] is samples:  # asked again for the same batch (model_present)
-            return self.last[1]
         b = self.predictor.config.backbone
         batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
                              neighbor_limits=b.neighbor_limits)
-        pred = self.predictor.predict_batch(batch).float().cpu()
-        self.last = (samples, pred)
+        return self.predictor.predict_batch(batch).float().cpu()
+
+
+class Remembered:
+    """A method that answers a second question about the same batch from memory (the methods built on it)."""
+
+    def __init__(self, method: Method):
+        self.method = method
+        self.last: tuple[list, torch.Tensor] | None = None  # the last batch and its prediction
+
+    def __call__(self, samples: list) -> torch.Tensor:
+        if self.last is None or self.last[0] is not samples:
+            self.last = (samples, torch.as_tensor(self.method(samples)))
+        return self.last[1]
+
+
+class LargerDynamic:
+    """The larger of two methods' dynamic forecasts in each cell and step, the first's static channels: with the
+    model and the tracked velocity, what the navigator's DeepLinSOGM plans through (model_tracked)."""
+
+    def __init__(self, first: Method, second: Method):
+        self.first, self.second = first, second
+
+    def __call__(self, samples: list) -> torch.Tensor:
+        pred = self.first(samples).clone()
+        pred[:, :, -1] = torch.maximum(pred[:, :, -1], self.second(samples)[:, :, -1].to(pred))
         return pred
 
 
@@ -75,11 +100,19 @@ class PresentRepeated:
         return pred
 
 
+def block_key(sample: dict, block_s: float) -> tuple:
+    """The bootstrap block of a sample: its log, session and which block_s seconds of the session's clock."""
+    meta = sample.get("meta", {})
+    return meta.get("log"), meta.get("session"), math.floor(meta.get("stamp", 0.0) / block_s)
+
+
 def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
                indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
-               groups: Sequence[str] | None = None):
+               groups: Sequence[str] | None = None, blocks: BlockHistograms | None = None, block_s: float = 2.0,
+               block_methods: Sequence[str] = ()):
     """Run every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
     groups: a name per dataset index (`sogm eval`: its log), to score each group's frames on their own as well.
+    blocks: also fill these histograms for block_methods, per `block_key` of each sample.
 
     -> ({name: SOGMMetrics} over all frames, {name: seconds spent}, number of frames,
         {group: {name: SOGMMetrics}} ({} without groups))."""
@@ -105,6 +138,8 @@ def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progres
             if tuple(pred.shape) != tuple(target.shape):
                 raise SogmError(f"method {name!r} returned shape {tuple(pred.shape)}, expected {tuple(target.shape)}")
             pred = pred.detach().float().cpu()
+            if blocks is not None and name in block_methods:
+                blocks.update(name, [block_key(x, block_s) for x in samples], pred, target, valid)
             for g, r in rows.items():
                 acc = by_group.setdefault(g, {}).setdefault(name, SOGMMetrics(grid.n_steps, grid.channels, n_bins))
                 if len(r) == len(samples):
@@ -123,26 +158,39 @@ def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progres
 
 def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
              indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
-             groups: Sequence[str] | None = None) -> dict:
+             groups: Sequence[str] | None = None, block_s: float | None = 2.0) -> dict:
     """Score every method on the same samples of `dataset` (see `accumulate`).
 
     -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}, and
     with two or more groups "per_log": {group: {"methods", "horizons_s", "n_frames"}}, each group's frames alone.
+    With a model (LEADERS) and a baseline among the methods and block_s, each part also holds "ahead_interval":
+    {leader: `difference_interval`}, how sure its lead over the baselines is, from blocks of block_s seconds.
     """
     grid = grid or getattr(dataset, "grid", None) or GridConfig()
-    acc, spent, n, by_group = accumulate(methods, dataset, batch_size, progress, indices, n_bins, grid, groups)
+    leaders, baselines = [m for m in LEADERS if m in methods], [b for b in BASELINES if b in methods]
+    blocks = (BlockHistograms(grid.n_steps, list(grid.channels).index("dynamic"), n_bins)
+              if block_s and leaders and baselines and "dynamic" in grid.channels else None)
+    acc, spent, n, by_group = accumulate(methods, dataset, batch_size, progress, indices, n_bins, grid, groups,
+                                         blocks, block_s or 1.0, leaders + baselines)
     horizons = [round(k * grid.dt, 6) for k in range(grid.n_steps)]
     results = {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in acc.items()},
                "horizons_s": horizons, "n_frames": n, "ms_per_frame": {name: 1000 * s / n for name, s in spent.items()}}
+    if blocks is not None:
+        results["ahead_interval"] = {m: difference_interval(blocks, [m, *baselines], block_s) for m in leaders}
     if len(by_group) > 1:
         results["per_log"] = {g: {"methods": {name: with_summaries(a.compute(), grid.dt) for name, a in per.items()},
                                   "horizons_s": horizons, "n_frames": next(iter(per.values())).n_frames}
                               for g, per in by_group.items()}
+        if blocks is not None:
+            for g, part in results["per_log"].items():
+                part["ahead_interval"] = {m: difference_interval(blocks, [m, *baselines], block_s, log=g)
+                                          for m in leaders}
     return results
 
 
 def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
-    """PNG of AP vs horizon, one panel per channel, one line per method."""
+    """PNG of AP vs horizon, one panel per channel, one line per method; with "ahead_interval" a last panel of
+    each model's dynamic AP lead over the best baseline and its bootstrap interval."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -150,7 +198,22 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
 
     horizons = np.asarray(results["horizons_s"])
     channels = list(next(iter(results["methods"].values())).keys())
-    fig, axes = plt.subplots(1, len(channels), figsize=(4.2 * len(channels), 3.6), squeeze=False)
+    leads = results.get("ahead_interval", {})
+    n_panels = len(channels) + bool(leads)
+    fig, axes = plt.subplots(1, n_panels, figsize=(4.2 * n_panels, 3.6), squeeze=False)
+    if leads:
+        ax = axes[0][-1]
+        for name, lead in leads.items():
+            d, lo, hi = (np.array([np.nan if v is None else v for v in lead[k]], float)
+                         for k in ("difference", "low", "high"))
+            ax.plot(horizons[1:], d[1:], label=name, lw=1.6)
+            ax.fill_between(horizons[1:], lo[1:], hi[1:], alpha=0.25)
+        ax.axhline(0, color="k", lw=0.8)
+        level = 100 * next(iter(leads.values()))["level"]
+        ax.set_title(f"dynamic AP minus the best baseline ({level:g} %)", fontsize=9)
+        ax.set_xlabel("horizon (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     for ax, ch in zip(axes[0], channels):
         for name, per in results["methods"].items():
             ap = np.array([np.nan if v is None else v for v in per[ch]["ap"]], float)
@@ -160,7 +223,7 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
         ax.set_ylim(0, 1.02)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("AP")
-    axes[0][-1].legend(fontsize=8, loc="upper right")
+    axes[0][len(channels) - 1].legend(fontsize=8, loc="upper right")
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
@@ -170,6 +233,8 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
 
 
 BASELINES = ("static", "constant_velocity", "tracked_velocity")
+RUN_METHODS = ("model", "model_present", "model_tracked")  # those that depend on the run
+LEADERS = ("model", "model_tracked")  # those compared with the baselines step by step
 
 
 def _number(v) -> float:
@@ -188,19 +253,38 @@ def steps_ahead(results: dict, method: str = "model", baselines: Sequence[str] =
         return None
     horizons = results["horizons_s"]
     steps = [k for k, t in enumerate(horizons) if span_s[0] - 1e-9 <= t <= span_s[1] + 1e-9]
-    behind, scored = [], 0
+    behind, scored = [], []
     for k in steps:
         mine = _number(results["methods"][method][channel][metric][k])
         theirs = [_number(results["methods"][b][channel][metric][k]) for b in found]
         if np.isnan(mine) and np.isnan(theirs).all():
             continue
-        scored += 1
+        scored.append(k)
         if not mine > np.nanmax(theirs + [-np.inf]):
             behind.append(horizons[k])
     if not scored:
         return None
-    return {"method": method, "baselines": found, "channel": channel, "metric": metric, "span_s": list(span_s),
-            "steps": scored, "ahead": scored - len(behind), "behind_s": behind}
+    out = {"method": method, "baselines": found, "channel": channel, "metric": metric, "span_s": list(span_s),
+           "steps": len(scored), "ahead": len(scored) - len(behind), "behind_s": behind}
+    sure = results.get("ahead_interval", {}).get(method)
+    if sure and [sure[k] for k in ("method", "baselines", "channel", "metric")] == [method, found, channel, metric]:
+        # the steps where the bootstrap interval of the lead lies wholly above (below) zero
+        low, high = (np.array([_number(v) for v in sure[k]]) for k in ("low", "high"))
+        out.update(surely_ahead_s=[horizons[k] for k in scored if low[k] > 0],
+                   surely_behind_s=[horizons[k] for k in scored if high[k] < 0],
+                   interval={k: sure[k] for k in ("level", "block_s", "blocks")})
+    return out
+
+
+def difference_interval(blocks: BlockHistograms, compared: Sequence[str], block_s: float, log: str | None = None,
+                        level: float = 0.95) -> dict:
+    """The dynamic AP of compared[0] minus the best of the others at each step, with the `level` interval of a
+    paired bootstrap over blocks of block_s seconds (of one log, or of every log)."""
+    chosen = [k for k in blocks.hists[compared[0]] if log is None or k[0] == log]
+    estimate, low, high = blocks.ap_difference_interval(compared[0], compared[1:], chosen, level)
+    return {"method": compared[0], "baselines": list(compared[1:]), "channel": "dynamic", "metric": "ap",
+            "level": level, "block_s": block_s, "blocks": len(chosen), "difference": estimate.tolist(),
+            "low": low.tolist(), "high": high.tolist()}
 
 
 def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") -> str:
@@ -209,12 +293,20 @@ def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") ->
         s = per[channel]["summary"][metric]
         rows.append(f"  {name:<20} " + " ".join("  n/a " if s[k] is None or s[k] != s[k] else f"{s[k]:.3f}"
                                                  for k in ("1s", "2s", "3s", "4s", "mean")))
-    check = steps_ahead(results, channel=channel, metric=metric)
-    if check is not None:
+    for leader in LEADERS:
+        check = steps_ahead(results, leader, channel=channel, metric=metric)
+        if check is None:
+            continue
         behind = check["behind_s"]
-        rows.append(f"  model ahead of {' and '.join(check['baselines'])} at {check['ahead']} / {check['steps']} steps "
-                    f"from {check['span_s'][0]:g} to {check['span_s'][1]:g} s"
+        rows.append(f"  {leader} ahead of {' and '.join(check['baselines'])} at {check['ahead']} / {check['steps']} "
+                    f"steps from {check['span_s'][0]:g} to {check['span_s'][1]:g} s"
                     + (f" (behind at {_spans(behind)} s)" if behind else ""))
+        if "interval" in check:
+            i, sure_behind = check["interval"], check["surely_behind_s"]
+            rows.append(f"    surely ahead at {len(check['surely_ahead_s'])}, surely behind at {len(sure_behind)}"
+                        + (f" ({_spans(sure_behind)} s)" if sure_behind else "")
+                        + f": {100 * i['level']:g} % interval of the lead, bootstrap over {i['blocks']} blocks of "
+                          f"{i['block_s']:g} s")
     for log, part in results.get("per_log", {}).items():
         rows.append(f"{log} alone ({part['n_frames']} frames):")
         rows.extend("  " + row for row in format_table(part, channel, metric).splitlines()[1:])
@@ -260,7 +352,7 @@ def merge_baselines(results: dict, path: Path) -> dict:
 
     def lacking(mine: dict, theirs: dict) -> dict:
         taken = {k: v for k, v in theirs.get("methods", {}).items()
-                 if k not in mine["methods"] and k not in ("model", "model_present")}
+                 if k not in mine["methods"] and k not in RUN_METHODS}
         return {**mine, "methods": {**mine["methods"], **taken}}
 
     merged = lacking(results, earlier)
@@ -318,8 +410,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
     parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
     parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model model_present static constant_velocity tracked_velocity "
-                             "annotation_ceiling")
+                        help="subset of: model model_present model_tracked static constant_velocity "
+                             "tracked_velocity annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--baselines", type=Path, default=None, metavar="EARLIER.json",
@@ -327,6 +419,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "earlier evaluation JSON of the same frames, e.g. with --methods model")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
+    parser.add_argument("--block-s", type=float, default=2.0,
+                        help="seconds of a session per bootstrap block for the interval of the model's lead over "
+                             "the baselines (0: no interval)")
     parser.add_argument("--device", default=None)
     parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
                         help="which checkpoint of the run (best = highest validation dynamic AP)")
@@ -345,12 +440,14 @@ def run(args: argparse.Namespace) -> int:
     dataset, sources, annotated = held_out_dataset(args.logs, args.sessions, grid, input_dl, args.input_source,
                                                    args.target_source)
     methods: dict[str, Method] = {}
+    tracked = Remembered(TrackedVelocity(grid))
     if model is not None:
-        methods["model"] = model
-        methods["model_present"] = PresentRepeated(model)
+        methods["model"] = Remembered(model)
+        methods["model_present"] = PresentRepeated(methods["model"])
+        methods["model_tracked"] = LargerDynamic(methods["model"], tracked)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
-    methods["tracked_velocity"] = TrackedVelocity(grid)
+    methods["tracked_velocity"] = tracked
     if annotated:
         methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
     if args.methods:
@@ -363,16 +460,20 @@ def run(args: argparse.Namespace) -> int:
     if args.max_frames and args.max_frames < n:
         indices = np.unique(np.linspace(0, n - 1, args.max_frames).round().astype(int)).tolist()
     log_of = [log for log, part in zip(sources, dataset.datasets) for _ in range(len(part))]
-    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid, groups=log_of)
+    if args.block_s < 0 or not math.isfinite(args.block_s):
+        raise SogmError(f"--block-s must be >= 0 seconds, got {args.block_s}")
+    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid, groups=log_of,
+                       block_s=args.block_s)
     results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt},
                     "input_dl": input_dl})
     results = to_json_safe(results)
     if args.baselines:
         results = merge_baselines(results, args.baselines)
     for part in [results, *results.get("per_log", {}).values()]:
-        check = steps_ahead(part)
-        if check is not None:
-            part["model_vs_baselines"] = check
+        for leader in LEADERS:
+            check = steps_ahead(part, leader)
+            if check is not None:
+                part[f"{leader}_vs_baselines"] = check
     write_json(args.json, results)
     print(format_table(results))
     print(f"eval: {results['n_frames']} frames, metrics -> {args.json}")

@@ -15,6 +15,7 @@ Undefined values (no positives at a step) are NaN, written as null in JSON.
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -106,10 +107,10 @@ class SOGMMetrics:
 
     def compute(self) -> dict:
         """-> {channel: {metric: [value per step] (NaN where undefined), "n_positive": [...]}}."""
-        tp, precision, _, n_pos = self._curves()
         t, c = self.n_steps, len(self.channels)
+        hist = self.hist.reshape(t, c, 2, self.n_bins)
+        ap, n_pos = average_precision(hist), hist[:, :, 1].sum(-1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            ap = (np.diff(np.concatenate([np.zeros((t, c, 1)), tp], -1), axis=-1) * precision).sum(-1) / n_pos
             mse = self.sq_err / self.n_pixels[:, None]
             iou = self.iou_sum / self.iou_frames
         f1, f1_threshold = self.best_fbeta(1.0)
@@ -119,6 +120,80 @@ class SOGMMetrics:
                          "best_f1_threshold": f1_threshold[:, k].tolist(), "mse": mse[:, k].tolist(),
                          "n_positive": n_pos[:, k].astype(int).tolist()}
         return out
+
+
+def average_precision(hist: np.ndarray) -> np.ndarray:
+    """AP from score histograms (..., 2 (negative, positive), n_bins) -> (...); NaN without positives."""
+    hist = np.asarray(hist, np.float64)
+    neg, pos = hist[..., 0, ::-1], hist[..., 1, ::-1]  # highest score first
+    tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
+        return (pos * precision).sum(-1) / tp[..., -1]
+
+
+class BlockHistograms:
+    """One channel's score histograms per method and per block of frames, for paired block-bootstrap
+    intervals of AP differences (`ap_difference_interval`).
+
+    A block is a few consecutive seconds of one session: neighbouring frames share most of their 4 s future and
+    their people, so resampling frames one by one would count one crowd event many times over and give intervals
+    far too narrow. update(method, blocks, pred, target, valid) per batch, with the block key of each sample."""
+
+    def __init__(self, n_steps: int, channel: int, n_bins: int = 1000, positive_threshold: float = POSITIVE_THRESHOLD):
+        self.n_steps, self.channel, self.n_bins, self.threshold = n_steps, channel, n_bins, positive_threshold
+        self.hists: dict[str, dict] = {}  # method -> {block: (T, 2, n_bins) int32}
+
+    def update(self, method: str, blocks: list, pred, target, valid) -> None:
+        pred = _numpy(pred, np.float32)[:, :, self.channel]
+        target, valid = _numpy(target, np.float32)[:, :, self.channel], _numpy(valid, bool)
+        per_block = self.hists.setdefault(method, {})
+        t, n = self.n_steps, self.n_bins
+        for b, block in enumerate(blocks):
+            key = np.minimum((np.clip(pred[b], 0, 1) * n).astype(np.int32), n - 1)
+            key += (target[b] > self.threshold).astype(np.int32) * n
+            key += (np.arange(t, dtype=np.int32) * 2 * n)[:, None, None]
+            counts = np.bincount(key[valid[b]].ravel(), minlength=t * 2 * n).reshape(t, 2, n).astype(np.int32)
+            if block in per_block:
+                per_block[block] += counts
+            else:
+                per_block[block] = counts
+
+    def ap_difference_interval(self, method: str, baselines, blocks=None, level: float = 0.95,
+                               n_resamples: int = 1000, seed: int = 0):
+        """The AP of `method` minus the best of `baselines` at each step, over the chosen blocks (default all),
+        as (point estimate, low, high), each (T,): the level's central interval of the same difference over
+        `n_resamples` resamples of the blocks with replacement, the same resample for every method (paired).
+        NaN at steps without positives in a resample."""
+        names = [method, *baselines]
+        missing = [m for m in names if m not in self.hists]
+        if missing:
+            raise ValueError(f"no block histograms of {missing}")
+        chosen = list(self.hists[method]) if blocks is None else list(blocks)
+        if not chosen:
+            raise ValueError("no blocks to resample")
+        stacks = {m: np.stack([self.hists[m][k] for k in chosen]).reshape(len(chosen), -1).astype(np.float64)
+                  for m in names}
+        shape = (self.n_steps, 2, self.n_bins)
+
+        def difference(weights: np.ndarray) -> np.ndarray:  # (R, n_blocks) -> (R, T)
+            ap = {m: average_precision((weights @ h).reshape(len(weights), *shape)) for m, h in stacks.items()}
+            with np.errstate(invalid="ignore"):
+                return ap[method] - np.max([ap[b] for b in baselines], axis=0)
+
+        estimate = difference(np.ones((1, len(chosen))))[0]
+        rng = np.random.default_rng(seed)
+        samples = []
+        for start in range(0, n_resamples, 100):  # 100 resamples at a time bound the memory
+            r = min(100, n_resamples - start)
+            weights = rng.multinomial(len(chosen), np.full(len(chosen), 1 / len(chosen)), size=r)
+            samples.append(difference(weights.astype(np.float64)))
+        samples = np.concatenate(samples)
+        tail = 100 * (1 - level) / 2
+        with warnings.catch_warnings():  # steps without positives in any resample stay NaN
+            warnings.simplefilter("ignore", RuntimeWarning)
+            low, high = np.nanpercentile(samples, [tail, 100 - tail], axis=0)
+        return estimate, low, high
 
 
 def _numpy(x, dtype) -> np.ndarray:

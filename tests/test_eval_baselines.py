@@ -155,3 +155,26 @@ def test_present_repeated_keeps_the_static_channels_and_repeats_the_dynamic_one(
     out = PresentRepeated(lambda samples: pred)([{}, {}])
     assert torch.equal(out[:, :, :2], pred[:, :, :2]) and torch.equal(out[:, :, 2], pred[:, :1, 2].expand(-1, 5, -1, -1))
     assert torch.equal(pred, before)  # the wrapped method's own output is left as it was
+
+
+def test_model_tracked_takes_the_larger_dynamic_forecast_and_runs_each_method_once_per_batch():
+    from sogm.evaluate import LargerDynamic, Remembered
+
+    calls = {"model": 0, "tracked": 0}
+    model_pred, tracked_pred = torch.rand(2, 5, 3, 4, 4), torch.rand(2, 5, 3, 4, 4)
+
+    def counted(name, pred):
+        def method(samples):
+            calls[name] += 1
+            return pred
+        return Remembered(method)
+
+    model, tracked = counted("model", model_pred), counted("tracked", tracked_pred)
+    samples = [{}, {}]
+    out = LargerDynamic(model, tracked)(samples)
+    assert torch.equal(out[:, :, :2], model_pred[:, :, :2])  # the model's static channels
+    assert torch.equal(out[:, :, 2], torch.maximum(model_pred[:, :, 2], tracked_pred[:, :, 2]))
+    assert torch.equal(model(samples), model_pred) and torch.equal(tracked(samples), tracked_pred)
+    assert calls == {"model": 1, "tracked": 1}  # asked twice each, computed once
+    model([{}])  # another batch is computed again
+    assert calls["model"] == 2

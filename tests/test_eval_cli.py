@@ -99,10 +99,15 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     out = tmp_path / "m.json"
     assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "1", "--batch-size", "1"]) == 0
     res = json.loads(out.read_text())
-    assert set(res["methods"]) == {"model", "model_present", "static", "constant_velocity", "tracked_velocity"}
+    assert set(res["methods"]) == {"model", "model_present", "model_tracked", "static", "constant_velocity",
+                                   "tracked_velocity"}
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)
+    assert set(res["ahead_interval"]) == {"model", "model_tracked"}
+    interval = res["ahead_interval"]["model"]
+    assert interval["blocks"] == 1 and interval["baselines"] == ["static", "constant_velocity", "tracked_velocity"]
+    assert len(interval["low"]) == 5
 
     # the model alone, with the baselines of the evaluation above (same frames): nothing of the run is taken
     again = tmp_path / "again.json"
@@ -112,6 +117,7 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     assert set(res2["methods"]) == {"model", "static", "constant_velocity", "tracked_velocity"}
     assert res2["baselines_from"] == str(out)
     assert res2["methods"]["static"] == res["methods"]["static"]
+    assert "ahead_interval" not in res2  # the baselines did not run here: nothing to resample them from
     # baselines of other frames (no run: the inputs are subsampled at the grid cell, not the run's first_dl)
     other = tmp_path / "none.json"
     assert eval_main(["none", str(log.root), "--json", str(other), "--max-frames", "1"]) == 0
@@ -155,6 +161,17 @@ def test_steps_ahead_counts_the_steps_from_1_to_4_s_where_the_model_beats_every_
     for name in ("static", "constant_velocity"):
         res["methods"][name]["dynamic"]["summary"] = res["methods"]["model"]["dynamic"]["summary"]
     assert "at 27 / 30 steps from 1 to 4 s (behind at 1.1-1.2, 4.0 s)" in format_table(res)
+    # with the bootstrap interval of the lead: sure where it lies wholly on one side of zero
+    low, high = [0.01] * 41, [0.3] * 41
+    low[11] = low[12] = -0.2
+    high[12], low[20] = -0.01, None  # behind for sure at 1.2 s; no interval at 2.0 s
+    res["ahead_interval"] = {"model": {"method": "model", "baselines": ["static", "constant_velocity"],
+                                       "channel": "dynamic", "metric": "ap", "level": 0.95, "block_s": 2.0,
+                                       "blocks": 30, "low": low, "high": high}}
+    check = steps_ahead(res)
+    assert (len(check["surely_ahead_s"]), check["surely_behind_s"]) == (27, [1.2])
+    assert "surely ahead at 27, surely behind at 1 (1.2 s): 95 % interval" in format_table(res)
+    assert "surely_ahead_s" not in steps_ahead(res, baselines=("static",))  # an interval of other baselines
 
 
 def test_merge_baselines_refuses_a_file_that_is_not_an_evaluation(tmp_path):

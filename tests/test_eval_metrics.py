@@ -1,4 +1,5 @@
-"""SOGM metrics: AP and best F1 agree with scikit-learn, soft-IoU / MSE by hand, summaries and JSON safety."""
+"""SOGM metrics: AP and best F1 agree with scikit-learn, soft-IoU / MSE by hand, summaries and JSON safety; block
+bootstrap intervals of AP differences."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 from sklearn.metrics import average_precision_score, precision_recall_curve
 
-from sogm.metrics import SOGMMetrics, summarise, to_json_safe, with_summaries
+from sogm.metrics import BlockHistograms, SOGMMetrics, summarise, to_json_safe, with_summaries
 
 CH = ("permanent", "movable", "dynamic")
 
@@ -114,3 +115,34 @@ def test_summaries_and_json():
     safe = to_json_safe(full)
     assert safe["dynamic"]["summary"]["soft_iou"]["mean"] is None
     json.dumps(safe, allow_nan=False)  # raises if a NaN survived
+
+
+def _blocks_of(rng, n_blocks, better_in):
+    """A model and a baseline over n_blocks blocks of 2 frames: the same noisy scores but in the blocks of
+    `better_in`, where the model's scores are the truth."""
+    blocks = BlockHistograms(n_steps=3, channel=2)
+    per_method = {"model": SOGMMetrics(3, CH), "base": SOGMMetrics(3, CH)}
+    for k in range(n_blocks):
+        p, y = random_batch(rng, b=2, t=3)
+        valid = torch.ones(2, 3, dtype=torch.bool)
+        for name, pred in (("model", (y > 0.01).float() if k in better_in else p), ("base", p)):
+            blocks.update(name, [k, k], pred, y, valid)
+            per_method[name].update(pred, y, valid)
+    return blocks, {name: np.array(m.compute()["dynamic"]["ap"]) for name, m in per_method.items()}
+
+
+def test_block_bootstrap_calls_a_lead_sure_only_when_many_blocks_carry_it():
+    rng = np.random.default_rng(3)
+    blocks, ap = _blocks_of(rng, 20, better_in=range(20))
+    estimate, low, high = blocks.ap_difference_interval("model", ["base"])
+    assert estimate == pytest.approx(ap["model"] - ap["base"], abs=1e-12)  # the same AP as SOGMMetrics'
+    assert (low > 0).all() and (low <= estimate).all() and (estimate <= high).all()
+    # the same lead carried by one block of twenty: resamples without it show none, so it is not sure
+    blocks, ap = _blocks_of(rng, 20, better_in={7})
+    estimate, low, high = blocks.ap_difference_interval("model", ["base"])
+    assert (estimate > 0).all() and (low <= 1e-12).all()
+    # identical methods: no difference in any resample
+    estimate, low, high = blocks.ap_difference_interval("base", ["base"])
+    assert np.allclose([estimate, low, high], 0)
+    with pytest.raises(ValueError, match="other"):
+        blocks.ap_difference_interval("model", ["other"])
