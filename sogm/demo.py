@@ -148,8 +148,11 @@ def _summary_markdown(report: Path) -> str:
         if check := m.get("model_vs_baselines"):
             names = check["baselines"]
             names = " and ".join(names) if len(names) < 3 else ", ".join(names[:-1]) + " and " + names[-1]
+            sure = (f" Its lead is sure (95 % interval above zero, {check['interval']['blocks']} blocks of "
+                    f"{check['interval']['block_s']:g} s) at {len(check['surely_ahead_s'])} of them, and its deficit "
+                    f"at {len(check['surely_behind_s'])}." if "interval" in check else "")
             lines += [f"The model is ahead of {names} at {check['ahead']} of the "
-                      f"{check['steps']} steps from 1 to 4 s.", ""]
+                      f"{check['steps']} steps from 1 to 4 s.{sure}", ""]
     nav = report / "nav" / "table.md"
     if nav.exists():
         lines += ["## Navigation", "", nav.read_text(), ""]
