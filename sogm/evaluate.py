@@ -100,15 +100,18 @@ class PresentRepeated:
         return pred
 
 
-def block_key(sample: dict, block_s: float) -> tuple:
-    """The bootstrap block of a sample: its log, session and which block_s seconds of the session's clock."""
+def block_key(sample: dict, index: int, block_s: float, group=None) -> tuple:
+    """The bootstrap block of a sample (dataset index `index`): its group (log), session and which block_s seconds
+    of the session's clock; a sample without a stamp makes a block of its own."""
     meta = sample.get("meta", {})
-    return meta.get("log"), meta.get("session"), math.floor(meta.get("stamp", 0.0) / block_s)
+    if "stamp" not in meta:
+        return group, None, index
+    return group, meta.get("session"), math.floor(meta["stamp"] / block_s)
 
 
 def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
                indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
-               groups: Sequence[str] | None = None, blocks: BlockHistograms | None = None, block_s: float = 2.0,
+               groups: Sequence[str] | None = None, blocks: BlockHistograms | None = None, block_s: float = 4.0,
                block_methods: Sequence[str] = ()):
     """Run every method on the same samples of `dataset` (items of SOGMDataset, targets in item["sogm"]).
     groups: a name per dataset index (`sogm eval`: its log), to score each group's frames on their own as well.
@@ -139,7 +142,8 @@ def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progres
                 raise SogmError(f"method {name!r} returned shape {tuple(pred.shape)}, expected {tuple(target.shape)}")
             pred = pred.detach().float().cpu()
             if blocks is not None and name in block_methods:
-                blocks.update(name, [block_key(x, block_s) for x in samples], pred, target, valid)
+                keys = [block_key(x, k, block_s, g) for x, k, g in zip(samples, idx[start:], in_batch)]
+                blocks.update(name, keys, pred, target, valid)
             for g, r in rows.items():
                 acc = by_group.setdefault(g, {}).setdefault(name, SOGMMetrics(grid.n_steps, grid.channels, n_bins))
                 if len(r) == len(samples):
@@ -158,7 +162,7 @@ def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progres
 
 def evaluate(methods: dict[str, Method], dataset, batch_size: int = 4, progress: bool = True,
              indices: Sequence[int] | None = None, n_bins: int = 1000, grid: GridConfig | None = None,
-             groups: Sequence[str] | None = None, block_s: float | None = 2.0) -> dict:
+             groups: Sequence[str] | None = None, block_s: float | None = 4.0) -> dict:
     """Score every method on the same samples of `dataset` (see `accumulate`).
 
     -> {"methods": {name: per-channel metrics with summaries}, "horizons_s", "n_frames", "ms_per_frame"}, and
@@ -419,9 +423,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "earlier evaluation JSON of the same frames, e.g. with --methods model")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
-    parser.add_argument("--block-s", type=float, default=2.0,
+    parser.add_argument("--block-s", type=float, default=4.0,
                         help="seconds of a session per bootstrap block for the interval of the model's lead over "
-                             "the baselines (0: no interval)")
+                             "the baselines (default: the 4 s horizon, over which frames share their future; "
+                             "0: no interval)")
     parser.add_argument("--device", default=None)
     parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
                         help="which checkpoint of the run (best = highest validation dynamic AP)")
@@ -440,14 +445,14 @@ def run(args: argparse.Namespace) -> int:
     dataset, sources, annotated = held_out_dataset(args.logs, args.sessions, grid, input_dl, args.input_source,
                                                    args.target_source)
     methods: dict[str, Method] = {}
-    tracked = Remembered(TrackedVelocity(grid))
     if model is not None:
         methods["model"] = Remembered(model)
         methods["model_present"] = PresentRepeated(methods["model"])
-        methods["model_tracked"] = LargerDynamic(methods["model"], tracked)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
-    methods["tracked_velocity"] = tracked
+    methods["tracked_velocity"] = Remembered(TrackedVelocity(grid))
+    if model is not None:  # after the tracker, whose time is its own
+        methods["model_tracked"] = LargerDynamic(methods["model"], methods["tracked_velocity"])
     if annotated:
         methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
     if args.methods:
@@ -469,6 +474,11 @@ def run(args: argparse.Namespace) -> int:
     results = to_json_safe(results)
     if args.baselines:
         results = merge_baselines(results, args.baselines)
+        for part in [results, *results.get("per_log", {}).values()]:  # an interval of fewer baselines is no answer
+            found = [b for b in BASELINES if b in part["methods"]]
+            kept = {m: v for m, v in part.pop("ahead_interval", {}).items() if v["baselines"] == found}
+            if kept:
+                part["ahead_interval"] = kept
     for part in [results, *results.get("per_log", {}).values()]:
         for leader in LEADERS:
             check = steps_ahead(part, leader)

@@ -132,13 +132,16 @@ def average_precision(hist: np.ndarray) -> np.ndarray:
         return (pos * precision).sum(-1) / tp[..., -1]
 
 
+MIN_BLOCKS = 10  # fewer blocks give no bootstrap interval
+
+
 class BlockHistograms:
     """One channel's score histograms per method and per block of frames, for paired block-bootstrap
     intervals of AP differences (`ap_difference_interval`).
 
     A block is a few consecutive seconds of one session: neighbouring frames share most of their 4 s future and
     their people, so resampling frames one by one would count one crowd event many times over and give intervals
-    far too narrow. update(method, blocks, pred, target, valid) per batch, with the block key of each sample."""
+    far too narrow (`sogm eval` takes blocks as long as the horizon). update(method, blocks, pred, target, valid) per batch, with the block key of each sample."""
 
     def __init__(self, n_steps: int, channel: int, n_bins: int = 1000, positive_threshold: float = POSITIVE_THRESHOLD):
         self.n_steps, self.channel, self.n_bins, self.threshold = n_steps, channel, n_bins, positive_threshold
@@ -164,7 +167,9 @@ class BlockHistograms:
         """The AP of `method` minus the best of `baselines` at each step, over the chosen blocks (default all),
         as (point estimate, low, high), each (T,): the level's central interval of the same difference over
         `n_resamples` resamples of the blocks with replacement, the same resample for every method (paired).
-        NaN at steps without positives in a resample."""
+        The interval is NaN with fewer than MIN_BLOCKS blocks (a handful of blocks resample to nearly the same
+        set, so the interval would be far too narrow), and at steps where over 5 % of the resamples hold no
+        positive (the rest would all hold the few blocks that do)."""
         names = [method, *baselines]
         missing = [m for m in names if m not in self.hists]
         if missing:
@@ -193,6 +198,8 @@ class BlockHistograms:
         with warnings.catch_warnings():  # steps without positives in any resample stay NaN
             warnings.simplefilter("ignore", RuntimeWarning)
             low, high = np.nanpercentile(samples, [tail, 100 - tail], axis=0)
+        unsure = (np.isnan(samples).mean(0) > 0.05) | (len(chosen) < MIN_BLOCKS)
+        low[unsure], high[unsure] = np.nan, np.nan
         return estimate, low, high
 
 

@@ -107,7 +107,7 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     assert set(res["ahead_interval"]) == {"model", "model_tracked"}
     interval = res["ahead_interval"]["model"]
     assert interval["blocks"] == 1 and interval["baselines"] == ["static", "constant_velocity", "tracked_velocity"]
-    assert len(interval["low"]) == 5
+    assert len(interval["low"]) == 5 and interval["low"] == [None] * 5  # one block: no interval
 
     # the model alone, with the baselines of the evaluation above (same frames): nothing of the run is taken
     again = tmp_path / "again.json"
@@ -118,6 +118,10 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     assert res2["baselines_from"] == str(out)
     assert res2["methods"]["static"] == res["methods"]["static"]
     assert "ahead_interval" not in res2  # the baselines did not run here: nothing to resample them from
+    partial = tmp_path / "partial.json"  # static ran here, the others came from the file: no interval of static alone
+    assert eval_main([str(run), str(log.root), "--json", str(partial), "--max-frames", "1", "--batch-size", "1",
+                      "--methods", "model", "static", "--baselines", str(out)]) == 0
+    assert "ahead_interval" not in json.loads(partial.read_text())
     # baselines of other frames (no run: the inputs are subsampled at the grid cell, not the run's first_dl)
     other = tmp_path / "none.json"
     assert eval_main(["none", str(log.root), "--json", str(other), "--max-frames", "1"]) == 0

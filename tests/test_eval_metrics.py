@@ -146,3 +146,20 @@ def test_block_bootstrap_calls_a_lead_sure_only_when_many_blocks_carry_it():
     assert np.allclose([estimate, low, high], 0)
     with pytest.raises(ValueError, match="other"):
         blocks.ap_difference_interval("model", ["other"])
+
+
+def test_block_bootstrap_gives_no_interval_from_few_blocks_or_rare_positives():
+    rng = np.random.default_rng(4)
+    blocks, _ = _blocks_of(rng, 5, better_in=range(5))  # a lead in every block, but only 5 blocks
+    estimate, low, high = blocks.ap_difference_interval("model", ["base"])
+    assert (estimate > 0).all() and np.isnan(low).all() and np.isnan(high).all()
+    # positives in 1 block of 20 at the last step: most resamples hold none there
+    blocks = BlockHistograms(n_steps=2, channel=2)
+    for k in range(20):
+        p, y = random_batch(rng, b=1, t=2)
+        if k != 3:
+            y[:, 1] = 0
+        for name, pred in (("model", (y > 0.01).float()), ("base", p)):
+            blocks.update(name, [k], pred, y, torch.ones(1, 2, dtype=torch.bool))
+    estimate, low, high = blocks.ap_difference_interval("model", ["base"])
+    assert low[0] > 0 and estimate[1] > 0 and np.isnan(low[1]) and np.isnan(high[1])
