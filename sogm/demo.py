@@ -15,6 +15,7 @@ from pathlib import Path
 from sogm.datasets.log import Log
 from sogm.errors import SogmError
 from sogm.io import write_json, write_text
+from sogm.metrics import MIN_BLOCKS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -148,9 +149,12 @@ def _summary_markdown(report: Path) -> str:
         if check := m.get("model_vs_baselines"):
             names = check["baselines"]
             names = " and ".join(names) if len(names) < 3 else ", ".join(names[:-1]) + " and " + names[-1]
-            sure = (f" Its lead is sure (95 % interval above zero, {check['interval']['blocks']} blocks of "
-                    f"{check['interval']['block_s']:g} s) at {len(check['surely_ahead_s'])} of them, and its deficit "
-                    f"at {len(check['surely_behind_s'])}." if "interval" in check else "")
+            sure, i = "", check.get("interval")
+            if i and i["blocks"] < MIN_BLOCKS:
+                sure = f" {i['blocks']} blocks of {i['block_s']:g} s are too few to say how sure ({MIN_BLOCKS} needed)."
+            elif i:
+                sure = (f" Its lead is sure (95 % interval above zero, {i['blocks']} blocks of {i['block_s']:g} s) at "
+                        f"{len(check['surely_ahead_s'])} of them, and its deficit at {len(check['surely_behind_s'])}.")
             lines += [f"The model is ahead of {names} at {check['ahead']} of the "
                       f"{check['steps']} steps from 1 to 4 s.{sure}", ""]
     nav = report / "nav" / "table.md"

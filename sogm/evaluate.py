@@ -35,7 +35,7 @@ import torch
 from sogm.config import GridConfig
 from sogm.errors import SogmError
 from sogm.io import atomic_path, write_json
-from sogm.metrics import BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
+from sogm.metrics import MIN_BLOCKS, BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
 
 Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
 
@@ -305,7 +305,10 @@ def format_table(results: dict, channel: str = "dynamic", metric: str = "ap") ->
         rows.append(f"  {leader} ahead of {' and '.join(check['baselines'])} at {check['ahead']} / {check['steps']} "
                     f"steps from {check['span_s'][0]:g} to {check['span_s'][1]:g} s"
                     + (f" (behind at {_spans(behind)} s)" if behind else ""))
-        if "interval" in check:
+        if "interval" in check and check["interval"]["blocks"] < MIN_BLOCKS:
+            rows.append(f"    no interval of the lead: {check['interval']['blocks']} blocks of "
+                        f"{check['interval']['block_s']:g} s, {MIN_BLOCKS} needed")
+        elif "interval" in check:
             i, sure_behind = check["interval"], check["surely_behind_s"]
             rows.append(f"    surely ahead at {len(check['surely_ahead_s'])}, surely behind at {len(sure_behind)}"
                         + (f" ({_spans(sure_behind)} s)" if sure_behind else "")

@@ -22,9 +22,12 @@ def test_the_report_says_how_sure_the_models_lead_is(tmp_path):
 
     ap = {"dynamic": {"summary": {"ap": {"1s": 0.2, "2s": 0.1, "3s": 0.1, "4s": 0.1, "mean": 0.15}}}}
     check = {"baselines": ["static", "constant_velocity"], "ahead": 30, "steps": 31, "surely_ahead_s": [1.0] * 12,
-             "surely_behind_s": [], "interval": {"level": 0.95, "block_s": 2.0, "blocks": 9}}
+             "surely_behind_s": [], "interval": {"level": 0.95, "block_s": 4.0, "blocks": 19}}
     (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
     text = _summary_markdown(tmp_path)
     assert "| model | 0.200 | 0.100 | 0.100 | 0.100 | 0.150 |" in text
     assert ("ahead of static and constant_velocity at 30 of the 31 steps from 1 to 4 s. Its lead is sure (95 % "
-            "interval above zero, 9 blocks of 2 s) at 12 of them, and its deficit at 0.") in text
+            "interval above zero, 19 blocks of 4 s) at 12 of them, and its deficit at 0.") in text
+    check["interval"]["blocks"] = 3  # a short held-out session
+    (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
+    assert "31 steps from 1 to 4 s. 3 blocks of 4 s are too few to say how sure (10 needed)." in _summary_markdown(tmp_path)

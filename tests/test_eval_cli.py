@@ -176,6 +176,8 @@ def test_steps_ahead_counts_the_steps_from_1_to_4_s_where_the_model_beats_every_
     assert (len(check["surely_ahead_s"]), check["surely_behind_s"]) == (27, [1.2])
     assert "surely ahead at 27, surely behind at 1 (1.2 s): 95 % interval" in format_table(res)
     assert "surely_ahead_s" not in steps_ahead(res, baselines=("static",))  # an interval of other baselines
+    res["ahead_interval"]["model"]["blocks"] = 4
+    assert "no interval of the lead: 4 blocks of 2 s, 10 needed" in format_table(res)
 
 
 def test_merge_baselines_refuses_a_file_that_is_not_an_evaluation(tmp_path):
