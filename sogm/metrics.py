@@ -141,7 +141,8 @@ class BlockHistograms:
 
     A block is a few consecutive seconds of one session: neighbouring frames share most of their 4 s future and
     their people, so resampling frames one by one would count one crowd event many times over and give intervals
-    far too narrow (`sogm eval` takes blocks as long as the horizon). update(method, blocks, pred, target, valid) per batch, with the block key of each sample."""
+    far too narrow (`sogm eval` takes blocks as long as the horizon).
+    update(method, blocks, pred, target, valid) per batch, with the block key of each sample."""
 
     def __init__(self, n_steps: int, channel: int, n_bins: int = 1000, positive_threshold: float = POSITIVE_THRESHOLD):
         self.n_steps, self.channel, self.n_bins, self.threshold = n_steps, channel, n_bins, positive_threshold

@@ -30,4 +30,5 @@ def test_the_report_says_how_sure_the_models_lead_is(tmp_path):
             "interval above zero, 19 blocks of 4 s) at 12 of them, and its deficit at 0.") in text
     check["interval"]["blocks"] = 3  # a short held-out session
     (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
-    assert "31 steps from 1 to 4 s. 3 blocks of 4 s are too few to say how sure (10 needed)." in _summary_markdown(tmp_path)
+    text = _summary_markdown(tmp_path)
+    assert "31 steps from 1 to 4 s. 3 blocks of 4 s are too few to say how sure (10 needed)." in text
