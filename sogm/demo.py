@@ -151,7 +151,8 @@ def _summary_markdown(report: Path) -> str:
             names = " and ".join(names) if len(names) < 3 else ", ".join(names[:-1]) + " and " + names[-1]
             sure, i = "", check.get("interval")
             if i and i["blocks"] < MIN_BLOCKS:
-                sure = f" {i['blocks']} blocks of {i['block_s']:g} s are too few to say how sure ({MIN_BLOCKS} needed)."
+                sure = (f" Too few blocks of {i['block_s']:g} s to say how sure ({i['blocks']}, {MIN_BLOCKS} "
+                        "needed).")
             elif i:
                 sure = (f" Its lead is sure (95 % interval above zero, {i['blocks']} blocks of {i['block_s']:g} s) at "
                         f"{len(check['surely_ahead_s'])} of them, and its deficit at {len(check['surely_behind_s'])}.")

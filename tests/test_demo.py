@@ -31,4 +31,4 @@ def test_the_report_says_how_sure_the_models_lead_is(tmp_path):
     check["interval"]["blocks"] = 3  # a short held-out session
     (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
     text = _summary_markdown(tmp_path)
-    assert "31 steps from 1 to 4 s. 3 blocks of 4 s are too few to say how sure (10 needed)." in text
+    assert "31 steps from 1 to 4 s. Too few blocks of 4 s to say how sure (3, 10 needed)." in text
