@@ -5,8 +5,9 @@ method), else the annotation-derived SOGM. Inputs (points, poses, the input-fram
 the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
 Methods: the run's model (sogm.predict.Predictor; RUN = "none" scores the baselines only), the model's own
 present repeated over the horizon (model_present: what its forecast adds to its perception), static world,
-constant velocity, the navigator's tracker run over the session and extrapolated (tracked_velocity),
-and the annotation-derived future SOGM (the ceiling; only on annotated logs).
+constant velocity, the navigator's tracker run over the session and extrapolated (tracked_velocity), the larger
+of the model's and the tracker's dynamic forecast per cell (model_tracked: the navigator's DeepLinSOGM), and the
+annotation-derived future SOGM (the ceiling; only on annotated logs).
 
 The JSON: {"methods": {method: {channel: {"ap" | "soft_iou" | "best_f1" | "mse": [value per step 0 .. 40],
 "n_positive": [...], "summary": {metric: {"1s", "2s", "3s", "4s", "mean"}}}}}, "horizons_s": [...],
