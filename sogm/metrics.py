@@ -83,13 +83,9 @@ class SOGMMetrics:
 
     def _curves(self):
         """Per (step, channel), highest score first over the bins: tp, precision, recall, n_pos."""
-        t, c = self.n_steps, len(self.channels)
-        hist = self.hist.reshape(t, c, 2, self.n_bins).astype(np.float64)
-        neg, pos = hist[:, :, 0, ::-1], hist[:, :, 1, ::-1]
-        tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
+        _, tp, precision = precision_curve(self.hist.reshape(self.n_steps, len(self.channels), 2, self.n_bins))
         n_pos = tp[..., -1]
         with np.errstate(invalid="ignore", divide="ignore"):
-            precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
             recall = tp / n_pos[..., None]
         return tp, precision, recall, n_pos
 
@@ -122,13 +118,19 @@ class SOGMMetrics:
         return out
 
 
+def precision_curve(hist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Score histograms (..., 2 (negative, positive), n_bins) -> positives per bin, cumulative true positives and
+    precision, each (..., n_bins), highest score first."""
+    hist = np.asarray(hist, np.float64)
+    neg, pos = hist[..., 0, ::-1], hist[..., 1, ::-1]
+    tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
+    return pos, tp, np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
+
+
 def average_precision(hist: np.ndarray) -> np.ndarray:
     """AP from score histograms (..., 2 (negative, positive), n_bins) -> (...); NaN without positives."""
-    hist = np.asarray(hist, np.float64)
-    neg, pos = hist[..., 0, ::-1], hist[..., 1, ::-1]  # highest score first
-    tp, fp = np.cumsum(pos, -1), np.cumsum(neg, -1)
+    pos, tp, precision = precision_curve(hist)
     with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
         return (pos * precision).sum(-1) / tp[..., -1]
 
 
