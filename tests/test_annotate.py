@@ -198,6 +198,28 @@ def test_odometry_starts_afresh_at_a_gap_in_the_stamps(tmp_path):
     assert ate([poses], [gt[keep]])["ate_rmse"] < 0.1
 
 
+def test_odometry_poses_are_for_the_frame_stamps_while_turning(tmp_path):
+    """kiss-icp 1.x reports a sweep's pose at the time of its last point. Read as the sweep's middle, every pose was
+    half a sweep late: the yaw error followed the turn rate (slope 0.05 s, 3.5 deg at 70 deg/s), and on 40 s
+    sessions 80 % of the points labelled dynamic were walls cleared by misplaced rays."""
+    from sogm.annotate.odometry import estimate_poses
+    from sogm.datasets.simulator import simulate
+
+    log = simulate(tmp_path / "log", sessions=1, frames=60, seed=26, preset="vlp32", crowd="NONE")
+    s = log.sessions()[0]
+    poses, _ = estimate_poses(s, progress=False)
+    gt = s.gt_poses()
+
+    def yaw(T):
+        return np.unwrap(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+
+    err = np.degrees((yaw(poses) - yaw(poses)[0]) - (yaw(gt) - yaw(gt)[0]))
+    rate = np.degrees(np.gradient(yaw(gt), s.stamps))
+    assert np.abs(rate).max() > 20  # the robot does turn
+    slope = np.polyfit(rate, err, 1)[0]  # s: how late the poses are
+    assert abs(slope) < 0.015, slope
+
+
 def test_odometry_registers_its_first_seconds_again_once_settled(tmp_path, monkeypatch):
     """kiss-icp under-reads the first seconds of motion from an empty map: with a 16-beam lidar at 1.2 m in a
     crowd it was 0.37 m off there, and ray tracing saw through walls."""

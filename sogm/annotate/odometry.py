@@ -43,8 +43,9 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     """(N, 4, 4) T_world_sensor at each frame stamp, world = the first frame's sensor frame; and one dict per
     gap in the stamps ({"stamp", "gap_s", "join_fitness"}).
 
-    kiss-icp deskews each sweep to its middle time and reports that pose; the poses are moved back
-    to the frame stamps by constant-velocity interpolation between neighbouring sweeps. At a gap, odometry
+    kiss-icp (1.x) deskews each sweep to the time of its last point and reports the pose there; the poses are
+    moved back to the frame stamps by constant-velocity interpolation between neighbouring sweeps. (Taking that
+    pose for the sweep's middle put every pose half a sweep late: 3.5 deg of yaw off while turning at 70 deg/s.) At a gap, odometry
     starts afresh and the part after the gap is joined to the part before by the coarse-search ICP that aligns
     sessions (align_to_map)."""
     from kiss_icp.kiss_icp import KissICP
@@ -56,7 +57,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     have_time = first.time is not None and np.ptp(first.time) > 0
     stamps = session.stamps
     bounds = [0, *odometry_gaps(stamps).tolist(), n]
-    mids, poses = np.zeros(n), np.zeros((n, 4, 4))
+    at, poses = np.zeros(n), np.zeros((n, 4, 4))  # at: the time each pose is for
     bar = tqdm(total=n, desc=f"odometry {session.id}", disable=not progress, leave=False)
     for a, b in zip(bounds[:-1], bounds[1:]):  # the parts between gaps, each from a fresh odometry
         odo = KissICP(kiss_config(max_range, min_range, have_time))
@@ -65,7 +66,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
             t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
             odo.register_frame(f.points.astype(np.float64), t)
             poses[i] = odo.last_pose
-            mids[i] = f.stamp + (0.5 * (t.min() + t.max()) if len(t) else 0.0)
+            at[i] = f.stamp + (t.max() if len(t) else 0.0)
             bar.update()
         _register_start_again(session, poses, a, b, kiss_config(max_range, min_range, have_time))
     bar.close()
@@ -80,14 +81,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
         return poses, gaps
     from sogm.annotate.frames import Trajectory
 
-    # Constant-velocity extrapolation at the ends, interpolation inside.
-    out = Trajectory(mids, poses).at(stamps)
-    shift = stamps - np.clip(stamps, mids[0], mids[-1])
-    for end, a, b in ((shift < 0, 0, 1), (shift > 0, -2, -1)):
-        if end.any():
-            v = (poses[b, :3, 3] - poses[a, :3, 3]) / max(mids[b] - mids[a], 1e-6)
-            out[end, :3, 3] += shift[end, None] * v
-    return out, gaps
+    return Trajectory(at, poses).at(stamps), gaps  # interpolated inside, constant velocity before the first
 
 
 def _register_start_again(session: Session, poses: np.ndarray, a: int, b: int, config) -> None:
