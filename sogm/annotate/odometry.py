@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from tqdm import tqdm
 
@@ -39,13 +41,28 @@ def odometry_gaps(stamps: np.ndarray) -> np.ndarray:
     return np.flatnonzero(spacing > GAP_FACTOR * np.median(spacing)) + 1
 
 
+@functools.lru_cache(maxsize=1)
+def deskew_instant() -> float:
+    """Where in a sweep (0: its first point, 1: its last) kiss-icp's deskewed cloud, and so its pose, lies.
+
+    Probed on kiss-icp's own preprocessor, not assumed: 1.3 deskews to the last point, and taking that pose for
+    the sweep's middle put every pose half a sweep late, with a yaw error that followed the turn rate (3.5 deg at
+    70 deg/s): rays of misplaced sweeps cleared walls, which were labelled dynamic."""
+    from kiss_icp.preprocess import get_preprocessor
+
+    probe = np.array([[5.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    motion = np.eye(4)
+    motion[0, 3] = 1.0  # 1 m along x over the sweep: a point at fraction s moves by (s - instant) m
+    out = get_preprocessor(kiss_config(100.0, 0.0, True)).preprocess(probe, np.array([0.0, 1.0]), motion)
+    return float(np.clip(5.0 - out[0, 0], 0.0, 1.0))
+
+
 def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = True) -> tuple[np.ndarray, list]:
     """(N, 4, 4) T_world_sensor at each frame stamp, world = the first frame's sensor frame; and one dict per
     gap in the stamps ({"stamp", "gap_s", "join_fitness"}).
 
-    kiss-icp (1.x) deskews each sweep to the time of its last point and reports the pose there; the poses are
-    moved back to the frame stamps by constant-velocity interpolation between neighbouring sweeps. (Taking that
-    pose for the sweep's middle put every pose half a sweep late: 3.5 deg of yaw off while turning at 70 deg/s.) At a gap, odometry
+    kiss-icp deskews each sweep to one instant of it and reports the pose there (`deskew_instant`); the poses are
+    moved back to the frame stamps by constant-velocity interpolation between neighbouring sweeps. At a gap, odometry
     starts afresh and the part after the gap is joined to the part before by the coarse-search ICP that aligns
     sessions (align_to_map)."""
     from kiss_icp.kiss_icp import KissICP
@@ -57,6 +74,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     have_time = first.time is not None and np.ptp(first.time) > 0
     stamps = session.stamps
     bounds = [0, *odometry_gaps(stamps).tolist(), n]
+    instant = deskew_instant()
     at, poses = np.zeros(n), np.zeros((n, 4, 4))  # at: the time each pose is for
     bar = tqdm(total=n, desc=f"odometry {session.id}", disable=not progress, leave=False)
     for a, b in zip(bounds[:-1], bounds[1:]):  # the parts between gaps, each from a fresh odometry
@@ -66,7 +84,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
             t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
             odo.register_frame(f.points.astype(np.float64), t)
             poses[i] = odo.last_pose
-            at[i] = f.stamp + (t.max() if len(t) else 0.0)
+            at[i] = f.stamp + (t.min() + instant * np.ptp(t) if len(t) else 0.0)
             bar.update()
         _register_start_again(session, poses, a, b, kiss_config(max_range, min_range, have_time))
     bar.close()
