@@ -128,7 +128,11 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     acc, _, n, _ = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
     best, raw = acc["model"].best_fbeta(beta)
     cal = Calibration(smooth_thresholds(raw, smooth_steps), anchor, beta, model.predictor.checkpoint_step)
-    return cal, {"sessions": list(sessions), "n_frames": n, "best_f": best.tolist(), "thresholds_raw": raw.tolist()}
+    # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
+    # future it covers (recall) and how much of it is right (precision)
+    precision, recall = acc["model"].at_thresholds(cal.thresholds)
+    return cal, {"sessions": list(sessions), "n_frames": n, "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
+                 "precision": precision.tolist(), "recall": recall.tolist()}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -148,9 +152,12 @@ def run(args: argparse.Namespace) -> int:
                                 device=args.device)
     path = Path(args.run) / CALIBRATION_FILE
     write_json(path, {**cal.to_dict(), "fitted_on": info})
-    dyn = cal.thresholds[:, -1]
-    shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in (0, 5, 10, 20, 40) if k < len(dyn))
+    dyn, recall = cal.thresholds[:, -1], np.array(info["recall"], float)[:, -1]
+    steps = [k for k in (0, 5, 10, 20, 40) if k < len(dyn)]
+    shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in steps)
+    covered = ", ".join(f"{k * 0.1:.1f} s {recall[k]:.2f}" for k in steps)
     names = ", ".join(Log.short_name(s) for s in info["sessions"])
     print(f"calibrate: {info['n_frames']} frames of {names}; dynamic thresholds {shown} "
           f"-> {cal.anchor}; written to {path}")
+    print(f"calibrate: share of the true future dynamic cells at or above the threshold (recall) {covered}")
     return 0

@@ -101,6 +101,19 @@ class SOGMMetrics:
         threshold = np.where(n_pos > 0, (self.n_bins - 1 - f.argmax(-1)) / self.n_bins, np.nan)
         return best, threshold
 
+    def at_thresholds(self, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(T, C) precision and recall of calling the pixels at or above `thresholds` (T, C) positive, to the bin
+        (a threshold inside a bin counts that whole bin); NaN where a threshold is NaN or a step has no positives."""
+        _, precision, recall, n_pos = self._curves()
+        th = np.asarray(thresholds, np.float64)
+        if th.shape != n_pos.shape:
+            raise ValueError(f"thresholds of shape {th.shape}, expected {n_pos.shape}")
+        first_bin = np.clip(np.floor(np.nan_to_num(th) * self.n_bins + 1e-9).astype(int), 0, self.n_bins - 1)
+        at = (self.n_bins - 1 - first_bin)[..., None]  # its place in the highest-first order
+        bad = ~np.isfinite(th) | (n_pos == 0)
+        pick = lambda curve: np.where(bad, np.nan, np.take_along_axis(curve, at, -1)[..., 0])  # noqa: E731
+        return pick(precision), pick(recall)
+
     def compute(self) -> dict:
         """-> {channel: {metric: [value per step] (NaN where undefined), "n_positive": [...]}}."""
         t, c = self.n_steps, len(self.channels)

@@ -54,6 +54,13 @@ def test_fbeta_thresholds_follow_the_metrics_and_weigh_recall_with_beta():
     assert f1[0, 2] == pytest.approx(m.compute()["dynamic"]["best_f1"][0])
     _, t3 = m.best_fbeta(3.0)
     assert (t3 <= t1).all() and (t3 < t1).any()  # recall-weighted: calls more cells occupied
+    # what a threshold calls occupied, counted directly on the binned scores
+    precision, recall = m.at_thresholds(t1)
+    called, pos = np.floor(p[:, 0, 2] * 100) >= round(t1[0, 2] * 100), y[:, 0, 2] > 0.01
+    assert recall[0, 2] == pytest.approx((called & pos).sum() / pos.sum())
+    assert precision[0, 2] == pytest.approx((called & pos).sum() / called.sum())
+    assert 2 * precision[0, 2] * recall[0, 2] / (precision[0, 2] + recall[0, 2]) == pytest.approx(f1[0, 2])
+    assert np.isnan(m.at_thresholds(np.full((1, 3), np.nan))[1]).all()
 
 
 def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, capsys):

@@ -101,9 +101,12 @@ def test_calibrate_fits_on_the_validation_sessions_and_the_predictor_applies_it(
 
     log, run = trained
     assert cli(["calibrate", str(run)]) == 0  # defaults: the run's logs and validation sessions (s01)
-    assert "frames of log/s01" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "frames of log/s01" in out and "(recall) 0.0 s" in out
     saved = json.loads((run / "calibration.json").read_text())
     assert saved["fitted_on"]["sessions"] == [log.session_key("s01")] and len(saved["thresholds"]) == GRID.n_steps
+    recall = np.array(saved["fitted_on"]["recall"], float)  # NaN where a step has no threshold (no positives)
+    assert np.array_equal(np.isnan(recall), np.isnan(np.array(saved["thresholds"], float)))
     p = Predictor.from_run(run, device="cpu")
     assert p.calibration is not None and p.calibration.checkpoint_step == p.checkpoint_step
     session = log.session("s01")
