@@ -128,12 +128,17 @@ class Propagation(nn.Module):
             # before the field moves: each cell's mass goes where its own field says
             landed = splat(mass[:, :1], cells_per_step, cells)
             mass = landed if mass.shape[1] == 1 else torch.cat([landed, mass[:, 1:]], 1)
+            # the field and state travel with content, but no gradient runs through where they are read from:
+            # through the sampling positions each step's Jacobian holds the field's spatial derivative, sharp at a
+            # person's edge, and their product over 40 steps reached gradient norms of 1e7 (runB1, from step ~600)
+            # that the clip turned into steps which trained nothing else. The mass's splat keeps its gradient.
+            carry = cells_per_step.detach()
             if stride == 1:
-                moved = advect(torch.cat([flow, x], 1), base, cells_per_step)  # field and state travel with content
+                moved = advect(torch.cat([flow, x], 1), base, carry)
                 flow, x = moved[:, :2], moved[:, 2:]
             else:
-                flow = advect(flow, base, cells_per_step)
-                x = advect(x, coarse_base, F.avg_pool2d(cells_per_step, stride, ceil_mode=True) / stride)
+                flow = advect(flow, base, carry)
+                x = advect(x, coarse_base, F.avg_pool2d(carry, stride, ceil_mode=True) / stride)
             x = self.blocks[0 if self.shared else t](x)
             change = self.heads[t](x)
             if stride > 1:
