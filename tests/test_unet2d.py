@@ -228,6 +228,29 @@ def test_keep_by_speed_fades_a_walkers_present_and_keeps_a_standing_one():
     assert x0.grad[0, :2].abs().max() < 1e-9
 
 
+def test_gradients_stay_bounded_over_40_steps_of_a_sharp_field():
+    # a field that flips between +-3 cells per step from one cell to the next, as at a person's edge: reading the
+    # field and state at positions the field itself sets compounds its spatial derivative over 40 steps (gradient
+    # norms of 1e15 and inf here before; 1e7 in runB1's training), which the clip turns into steps that learn nothing
+    from sogm.unet2d.propagation import MAX_FLOW, Propagation
+
+    for seed in range(3):
+        torch.manual_seed(seed)
+        prop = Propagation(8, steps=40, blocks=1, shared=True, per_step_norm=True, advect=True, keep_present=True,
+                           keep_by_speed=True)
+        for head in prop.heads:
+            nn.init.normal_(head.weight, std=0.3)  # trained heads turn the field and change the rates
+        x0 = torch.randn(2, 11, 32, 32)
+        x0[:, :2] = MAX_FLOW * torch.sign(torch.randn(2, 2, 32, 32))
+        x0.requires_grad_(True)
+        out = prop(x0, torch.randn(2, 3, 32, 32))
+        target = (torch.rand_like(out) < 0.05).float()
+        torch.nn.functional.binary_cross_entropy_with_logits(out, target, pos_weight=torch.tensor(20.0)).backward()
+        norm = torch.cat([p.grad.flatten() for p in prop.parameters() if p.grad is not None]).norm()
+        assert torch.isfinite(norm) and norm < 1e3, (seed, float(norm))
+        assert x0.grad[:, :2].abs().sum() > 0  # the field still learns, through where the mass lands
+
+
 def test_occupancy_input_reaches_the_grid():
     torch.manual_seed(0)
     net = SOGMNet(tiny_config(occupancy_input=True), backbone=PointMLP()).eval()
