@@ -12,13 +12,17 @@ tau) lands on `anchor` (0.5, the lethal probability):
 
 It is fitted on the run's own validation sessions (run.json), never on the frames or episodes it is judged on.
 Being monotone per step, it leaves AP and best F1 unchanged; `sogm eval` scores the raw forecast.
-Thresholds of the future steps are smoothed by a running median over `smooth_steps` (noisy where F is low).
+Each future step's threshold is the best F-beta of its validation histograms pooled over `smooth_steps` steps
+(`smooth="pooled"`): one step's F is noisy where it is low, and can have two near-equal peaks that the threshold
+would jump between. `smooth="median"` takes the running median of the per-step thresholds instead, which can
+land between the peaks, in a valley of F.
 The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import warnings
 from dataclasses import dataclass
@@ -31,6 +35,7 @@ from sogm.errors import SogmError
 from sogm.io import write_json
 
 CALIBRATION_FILE = "calibration.json"
+SMOOTHING = ("pooled", "median")
 
 
 @dataclass(frozen=True)
@@ -86,6 +91,19 @@ def smooth_thresholds(thresholds: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+def pooled_over_steps(metrics, window: int):
+    """A copy of SOGMMetrics `metrics` whose histogram at each future step (1 ..) is the sum over the future steps
+    within window // 2 of it; step 0 keeps its own."""
+    out = copy.copy(metrics)
+    hist = metrics.hist.reshape(metrics.n_steps, -1)
+    pooled = hist.copy()
+    h = window // 2
+    for k in range(1, metrics.n_steps):
+        pooled[k] = hist[max(1, k - h):k + h + 1].sum(0)
+    out.hist = pooled.reshape(metrics.hist.shape)
+    return out
+
+
 def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Calibration | None:
     """RUN/calibration.json, or None where there is none or it was fitted for another checkpoint step."""
     path = Path(run) / CALIBRATION_FILE
@@ -103,7 +121,7 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
 
 
 def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
-                    anchor: float = 0.5, smooth_steps: int = 5, device: str | None = None,
+                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "pooled", device: str | None = None,
                     batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
     """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
 
@@ -113,6 +131,8 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     run = Path(run)
     if beta <= 0 or not 0 < anchor < 1:
         raise SogmError(f"need beta > 0 and 0 < anchor < 1, got {beta}, {anchor}")
+    if smooth not in SMOOTHING:
+        raise SogmError(f"smooth must be one of {SMOOTHING}, got {smooth!r}")
     if logs is None or sessions is None:
         info_path = run / "run.json"
         if not info_path.exists():
@@ -126,12 +146,17 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     grid = model.grid
     dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl)
     acc, _, n, _ = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
-    best, raw = acc["model"].best_fbeta(beta)
-    cal = Calibration(smooth_thresholds(raw, smooth_steps), anchor, beta, model.predictor.checkpoint_step)
+    metrics = acc["model"]
+    best, raw = metrics.best_fbeta(beta)
+    if smooth == "pooled":
+        thresholds = pooled_over_steps(metrics, smooth_steps).best_fbeta(beta)[1]
+    else:
+        thresholds = smooth_thresholds(raw, smooth_steps)
+    cal = Calibration(thresholds, anchor, beta, model.predictor.checkpoint_step)
     # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
     # future it covers (recall) and how much of it is right (precision)
-    precision, recall = acc["model"].at_thresholds(cal.thresholds)
-    return cal, {"sessions": list(sessions), "n_frames": n, "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
+    precision, recall = metrics.at_thresholds(cal.thresholds)
+    return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps, "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
                  "precision": precision.tolist(), "recall": recall.tolist()}
 
 
@@ -142,13 +167,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default="best", choices=("best", "last"))
     p.add_argument("--beta", type=float, default=1.0, help="F-beta whose best threshold is anchored (>1: recall)")
     p.add_argument("--anchor", type=float, default=0.5, help="calibrated probability of that threshold")
-    p.add_argument("--smooth-steps", type=int, default=5, help="running median window over horizon steps")
+    p.add_argument("--smooth-steps", type=int, default=5, help="window over horizon steps")
+    p.add_argument("--smooth", default="pooled", choices=SMOOTHING,
+                   help="pooled: best F of the window's pooled histograms; median: running median of thresholds")
     p.add_argument("--device", default=None)
 
 
 def run(args: argparse.Namespace) -> int:
     cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
-                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
+                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps, smooth=args.smooth,
                                 device=args.device)
     path = Path(args.run) / CALIBRATION_FILE
     write_json(path, {**cal.to_dict(), "fitted_on": info})

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sogm.calibration import Calibration, load_calibration, smooth_thresholds
+from sogm.calibration import Calibration, load_calibration, pooled_over_steps, smooth_thresholds
 from sogm.errors import SogmError
 from sogm.metrics import SOGMMetrics
 
@@ -42,6 +42,26 @@ def test_smoothing_is_a_running_median_over_future_steps_that_keeps_the_present(
     assert out[3, 0] == pytest.approx(0.3)  # the outlier is voted down by its neighbours
     assert out[5, 0] == pytest.approx(0.3) and np.isnan(out[6, 0])  # all-NaN windows stay NaN
     assert np.array_equal(smooth_thresholds(th, 1), th, equal_nan=True)
+
+
+def test_pooled_thresholds_are_the_best_f_of_the_window_and_keep_the_present():
+    rng = np.random.default_rng(1)
+    steps = 6
+    y = (rng.random((8, steps, 3, 12, 12)) < 0.2).astype(np.float32)
+    p = np.clip(0.3 * y + 0.6 * rng.random(y.shape), 0, 1).astype(np.float32)
+    m = SOGMMetrics(n_steps=steps, n_bins=100)
+    m.update(p, y, np.ones((8, steps), bool))
+    before = m.hist.copy()
+    pooled = pooled_over_steps(m, 3)
+    _, own = m.best_fbeta(1.0)
+    _, th = pooled.best_fbeta(1.0)
+    assert th[0, 2] == own[0, 2]  # the present is its own
+    # step 2's threshold is the best F of steps 1-3 scored as one set, counted directly on the same binned scores
+    s, t = np.floor(p[:, 1:4, 2] * 100), y[:, 1:4, 2] > 0.01
+    f = [2 * (c := s >= b)[t].sum() / (c.sum() + t.sum()) for b in range(100)]
+    assert th[2, 2] == pytest.approx(np.argmax(f) / 100)
+    assert pooled.hist.sum() > m.hist.sum() and np.array_equal(m.hist, before)  # the original is untouched
+    assert np.array_equal(pooled_over_steps(m, 1).hist, m.hist)
 
 
 def test_fbeta_thresholds_follow_the_metrics_and_weigh_recall_with_beta():
