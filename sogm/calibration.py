@@ -12,10 +12,10 @@ tau) lands on `anchor` (0.5, the lethal probability):
 
 It is fitted on the run's own validation sessions (run.json), never on the frames or episodes it is judged on.
 Being monotone per step, it leaves AP and best F1 unchanged; `sogm eval` scores the raw forecast.
-Each future step's threshold is the best F-beta of its validation histograms pooled over `smooth_steps` steps
-(`smooth="pooled"`): one step's F is noisy where it is low, and can have two near-equal peaks that the threshold
-would jump between. `smooth="median"` takes the running median of the per-step thresholds instead, which can
-land between the peaks, in a valley of F.
+One step's F is noisy where it is low, so the future steps' thresholds are smoothed over `smooth_steps` steps:
+by a running median of the per-step thresholds (`smooth="median"`, the default, which every navigation table was
+measured with), or as the best F-beta of the window's histograms pooled (`smooth="pooled"`). Where F has two
+near-equal peaks the median can land between them, in a valley of F; the pooled threshold is always an optimum.
 The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
 """
 
@@ -35,7 +35,7 @@ from sogm.errors import SogmError
 from sogm.io import write_json
 
 CALIBRATION_FILE = "calibration.json"
-SMOOTHING = ("pooled", "median")
+SMOOTHING = ("median", "pooled")
 
 
 @dataclass(frozen=True)
@@ -121,7 +121,7 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
 
 
 def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
-                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "pooled", device: str | None = None,
+                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", device: str | None = None,
                     batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
     """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
 
@@ -168,8 +168,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--beta", type=float, default=1.0, help="F-beta whose best threshold is anchored (>1: recall)")
     p.add_argument("--anchor", type=float, default=0.5, help="calibrated probability of that threshold")
     p.add_argument("--smooth-steps", type=int, default=5, help="window over horizon steps")
-    p.add_argument("--smooth", default="pooled", choices=SMOOTHING,
-                   help="pooled: best F of the window's pooled histograms; median: running median of thresholds")
+    p.add_argument("--smooth", default="median", choices=SMOOTHING,
+                   help="median: running median of the steps' thresholds; pooled: best F of the window's pooled histograms")
     p.add_argument("--device", default=None)
 
 
