@@ -156,7 +156,8 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
     # future it covers (recall) and how much of it is right (precision)
     precision, recall = metrics.at_thresholds(cal.thresholds)
-    return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps, "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
+    return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps,
+                 "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
                  "precision": precision.tolist(), "recall": recall.tolist()}
 
 
@@ -169,14 +170,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--anchor", type=float, default=0.5, help="calibrated probability of that threshold")
     p.add_argument("--smooth-steps", type=int, default=5, help="window over horizon steps")
     p.add_argument("--smooth", default="median", choices=SMOOTHING,
-                   help="median: running median of the steps' thresholds; pooled: best F of the window's pooled histograms")
+                   help="median: running median of the steps' thresholds; "
+                        "pooled: best F of the window's pooled histograms")
     p.add_argument("--device", default=None)
 
 
 def run(args: argparse.Namespace) -> int:
     cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
-                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps, smooth=args.smooth,
-                                device=args.device)
+                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
+                                smooth=args.smooth, device=args.device)
     path = Path(args.run) / CALIBRATION_FILE
     write_json(path, {**cal.to_dict(), "fitted_on": info})
     dyn, recall = cal.thresholds[:, -1], np.array(info["recall"], float)[:, -1]
