@@ -127,6 +127,17 @@ def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
     assert np.allclose(future[10], a.people()[0], atol=1e-9)
 
 
+def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
+    """Episode 294 HIGH: only 5 of the 6 people meant to start near the robot fit there; the sixth starts
+    elsewhere (this crashed a 102-episode benchmark with "world too small for 25 people")."""
+    from sogm.plan.simenv import NavSim
+
+    env = NavSim(294, "HIGH")
+    xy = env.people()[0]
+    assert len(xy) == 25 and np.isfinite(xy).all()
+    assert np.hypot(*(xy - env.xy).T).min() > 2.0  # nobody starts on the robot
+
+
 def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside():
     from sogm.plan.simenv import NavSim
 

@@ -87,11 +87,11 @@ class Crowd:
         # start positions: leaders anywhere free, followers next to their leader
         n_lead = int(self.leader.sum())
         n_focus = int(round(0.4 * n_lead))
-        start = np.concatenate([
-            world.sample_free(rng, n_focus, inflate=0.45, min_sep=1.2, avoid=np.atleast_2d(robot_xy), avoid_dist=2.5,
-                              near=focus, near_dist=6.0),
-            world.sample_free(rng, n_lead - n_focus, inflate=0.45, min_sep=1.2, avoid=np.atleast_2d(robot_xy),
-                              avoid_dist=2.5)])
+        near_focus = world.sample_free(rng, n_focus, inflate=0.45, min_sep=1.2, avoid=np.atleast_2d(robot_xy),
+                                       avoid_dist=2.5, near=focus, near_dist=6.0)
+        # a cramped focus is a preference, not a failure: whoever does not fit near it starts anywhere free
+        start = np.concatenate([near_focus, world.sample_free(rng, n_lead - len(near_focus), inflate=0.45, min_sep=1.2,
+                                                              avoid=np.atleast_2d(robot_xy), avoid_dist=2.5)])
         if len(start) < self.leader.sum():
             raise SogmError(f"world too small for {n} people")
         xy = np.zeros((n, 2))
