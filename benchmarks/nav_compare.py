@@ -6,7 +6,8 @@ Each DIR is a predictor folder written by benchmarks/nav.py or `sogm nav` (OUT/<
 episode); several DIRs under one NAME are pooled (e.g. the ranges from seeds 100 and 151). Only the episodes
 that every NAME ran (same seed and crowd) enter the table, so its rows compare like with like. Per row:
 success, collision ratio, the paired ratio of collisions against each `--against` name (default: the first
-NAME) with its bootstrap 95 % interval, time to finish, risk ratio and the contacts (% from behind the robot).
+NAME) with its bootstrap 95 % interval, time to finish, its ratio to the first `--against` name's on the
+episodes both reached the goal in, risk ratio and the contacts (% from behind the robot).
 """
 
 from __future__ import annotations

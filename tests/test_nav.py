@@ -383,7 +383,7 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     from dataclasses import asdict
 
     from sogm.errors import SogmError
-    from sogm.plan.nav import EpisodeResult, compare_table, read_episodes
+    from sogm.plan.nav import EpisodeResult, compare_table, paired_time_ratio, read_episodes
 
     def write(folder, seeds, collision):
         folder.mkdir(parents=True)
@@ -399,7 +399,11 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     b = read_episodes(write(tmp_path / "b" / "deepsogm", [1, 2, 3, 4], 1.0))
     text = compare_table({"a": a, "b": b}, ["a"])
     assert "3 common episodes" in text
-    assert "| b | 100.0 | 1.00 | 3 | 0.50x (0.50-0.50) |" in text  # episode 4 does not count
+    assert "| b | 100.0 | 1.00 | 3 | 0.50x (0.50-0.50) | 10.00 | 1.00x (3) |" in text  # episode 4 does not count
+    # time to finish pairs the episodes both reached: b's failure and its slow episode 4 are left out
+    b_times = [EpisodeResult(s, "LOW", "b", 5, ok, t, 0.0, 0.0, 0.0, 0.0, 9.0, 20, 1.0)
+               for s, ok, t in [(1, True, 12.0), (2, False, 35.0), (4, True, 30.0)]]
+    assert paired_time_ratio(b_times, a) == (pytest.approx(1.2), 1)
     with pytest.raises(SogmError, match="share no episode"):
         compare_table({"a": a, "c": read_episodes(write(tmp_path / "c" / "x", [7], 1.0))}, ["a"])
     with pytest.raises(SogmError, match="no episodes"):

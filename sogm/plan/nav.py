@@ -370,6 +370,16 @@ def paired_ratio(a: list[EpisodeResult], b: list[EpisodeResult], key: str, level
     return float(pairs[:, 0].sum() / pairs[:, 1].sum()), float(lo), float(hi)
 
 
+def paired_time_ratio(a: list[EpisodeResult], b: list[EpisodeResult]) -> tuple[float, int]:
+    """Time to finish of a over b's on the episodes both reached the goal in, and how many those are: each
+    predictor's own mean covers the episodes it finished, and one that gives up on the hard ones looks fast."""
+    bk = {(r.seed, r.crowd): r.time_to_finish for r in b if r.success}
+    both = np.array([(r.time_to_finish, bk[(r.seed, r.crowd)]) for r in a if r.success and (r.seed, r.crowd) in bk])
+    if len(both) == 0:
+        return float("nan"), 0
+    return float(both[:, 0].sum() / both[:, 1].sum()), len(both)
+
+
 def summarise(results: list[EpisodeResult]) -> dict:
     if not results:
         return {}
@@ -505,15 +515,18 @@ def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> s
     rows = {k: [r for r in rs if (r.seed, r.crowd) in common] for k, rs in rows.items()}
     head = (f"| {len(common)} common episodes | success % | collision ratio % | episodes with a contact | "
             + " | ".join(f"collisions / {a}" for a in against)
-            + " | time to finish s | risk ratio % | contacts (% from behind) |")
-    lines = [head, "|" + "---|" * (7 + len(against))]
+            + f" | time to finish s | time / {against[0]} (episodes both reached) | risk ratio % | "
+            "contacts (% from behind) |")
+    lines = [head, "|" + "---|" * (8 + len(against))]
     for name, rs in rows.items():
         s = summarise(rs)
         ratios = [("" if a == name else "%.2fx (%.2f-%.2f)" % paired_ratio(rs, rows[a], "collision_ratio"))
                   for a in against]
         lines.append(f"| {name} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "
                      f"{sum(r.collision_ratio > 0 for r in rs)} | " + " | ".join(ratios)
-                     + f" | {s['time_to_finish']:.2f} | {s['risk_ratio']:.2f} | {s['contacts']} "
+                     + f" | {s['time_to_finish']:.2f} | "
+                     + ("" if name == against[0] else "%.2fx (%d)" % paired_time_ratio(rs, rows[against[0]]))
+                     + f" | {s['risk_ratio']:.2f} | {s['contacts']} "
                      f"({s['contacts_from_behind']:.0f}) |")
     return "\n".join(lines)
 
