@@ -16,6 +16,10 @@ One step's F is noisy where it is low, so the future steps' thresholds are smoot
 by a running median of the per-step thresholds (`smooth="median"`, the default, which every navigation table was
 measured with), or as the best F-beta of the window's histograms pooled (`smooth="pooled"`). Where F has two
 near-equal peaks the median can land between them, in a valley of F; the pooled threshold is always an optimum.
+Where the forecast is weak (far ahead), the best F is reached by calling nearly everything near a person occupied:
+at a threshold of 0.02 with 1 % of its cells occupied, which would make most of the room lethal. `min_precision`
+raises any threshold whose cells would be less than that share occupied on the validation sessions, and a step
+where no threshold reaches it gets 1.0: nothing there is lethal, its scores are only halved.
 The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
 """
 
@@ -121,7 +125,8 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
 
 
 def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
-                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", device: str | None = None,
+                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", min_precision: float = 0.0,
+                    device: str | None = None,
                     batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
     """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
 
@@ -129,8 +134,9 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     from sogm.evaluate import ModelMethod, accumulate, held_out_dataset
 
     run = Path(run)
-    if beta <= 0 or not 0 < anchor < 1:
-        raise SogmError(f"need beta > 0 and 0 < anchor < 1, got {beta}, {anchor}")
+    if beta <= 0 or not 0 < anchor < 1 or not 0 <= min_precision < 1:
+        raise SogmError(f"need beta > 0, 0 < anchor < 1 and 0 <= min_precision < 1, got {beta}, {anchor}, "
+                        f"{min_precision}")
     if smooth not in SMOOTHING:
         raise SogmError(f"smooth must be one of {SMOOTHING}, got {smooth!r}")
     if logs is None or sessions is None:
@@ -152,11 +158,14 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
         thresholds = pooled_over_steps(metrics, smooth_steps).best_fbeta(beta)[1]
     else:
         thresholds = smooth_thresholds(raw, smooth_steps)
+    if min_precision > 0:
+        thresholds = np.fmax(thresholds, metrics.lowest_threshold_with_precision(min_precision))
     cal = Calibration(thresholds, anchor, beta, model.predictor.checkpoint_step)
     # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
     # future it covers (recall) and how much of it is right (precision)
     precision, recall = metrics.at_thresholds(cal.thresholds)
     return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps,
+                 "min_precision": min_precision,
                  "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
                  "precision": precision.tolist(), "recall": recall.tolist()}
 
@@ -172,21 +181,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--smooth", default="median", choices=SMOOTHING,
                    help="median: running median of the steps' thresholds; "
                         "pooled: best F of the window's pooled histograms")
+    p.add_argument("--min-precision", type=float, default=0.0,
+                   help="raise thresholds whose cells are less than this share occupied (1.0 where none is)")
     p.add_argument("--device", default=None)
 
 
 def run(args: argparse.Namespace) -> int:
     cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
                                 beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
-                                smooth=args.smooth, device=args.device)
+                                smooth=args.smooth, min_precision=args.min_precision, device=args.device)
     path = Path(args.run) / CALIBRATION_FILE
     write_json(path, {**cal.to_dict(), "fitted_on": info})
     dyn, recall = cal.thresholds[:, -1], np.array(info["recall"], float)[:, -1]
+    precision = np.array(info["precision"], float)[:, -1]
     steps = [k for k in (0, 5, 10, 20, 40) if k < len(dyn)]
     shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in steps)
-    covered = ", ".join(f"{k * 0.1:.1f} s {recall[k]:.2f}" for k in steps)
+    covered = ", ".join(f"{k * 0.1:.1f} s {recall[k]:.2f} / {precision[k]:.2f}" for k in steps)
     names = ", ".join(Log.short_name(s) for s in info["sessions"])
     print(f"calibrate: {info['n_frames']} frames of {names}; dynamic thresholds {shown} "
           f"-> {cal.anchor}; written to {path}")
-    print(f"calibrate: share of the true future dynamic cells at or above the threshold (recall) {covered}")
+    print(f"calibrate: at the thresholds, recall / precision of the true future dynamic cells: {covered}")
     return 0

@@ -101,6 +101,15 @@ class SOGMMetrics:
         threshold = np.where(n_pos > 0, (self.n_bins - 1 - f.argmax(-1)) / self.n_bins, np.nan)
         return best, threshold
 
+    def lowest_threshold_with_precision(self, min_precision: float) -> np.ndarray:
+        """(T, C) the lowest score (a bin's lower edge) at which the pixels at or above it are still at least
+        `min_precision` positive; 1.0 where no score is, NaN where a step has no positives."""
+        _, precision, _, n_pos = self._curves()
+        ok = precision >= min_precision
+        last = self.n_bins - 1 - np.argmax(ok[..., ::-1], -1)  # the last qualifying bin, highest-first order
+        threshold = np.where(ok.any(-1), (self.n_bins - 1 - last) / self.n_bins, 1.0)
+        return np.where(n_pos > 0, threshold, np.nan)
+
     def at_thresholds(self, thresholds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(T, C) precision and recall of calling the pixels at or above `thresholds` (T, C) positive, to the bin
         (a threshold inside a bin counts that whole bin); NaN where a threshold is NaN or a step has no positives."""

@@ -83,6 +83,22 @@ def test_fbeta_thresholds_follow_the_metrics_and_weigh_recall_with_beta():
     assert np.isnan(m.at_thresholds(np.full((1, 3), np.nan))[1]).all()
 
 
+def test_the_precision_floor_is_the_lowest_score_whose_called_cells_are_that_often_occupied():
+    rng = np.random.default_rng(2)
+    y = (rng.random((4, 2, 3, 16, 16)) < 0.1).astype(np.float32)
+    p = rng.random(y.shape).astype(np.float32)
+    p[:, 0] = np.clip(p[:, 0] * 0.5 + 0.5 * y[:, 0], 0, 1)  # step 0 informative; step 1 noise (about 10 % precise)
+    m = SOGMMetrics(n_steps=2, n_bins=100)
+    m.update(p, y, np.ones((4, 2), bool))
+    th = m.lowest_threshold_with_precision(0.3)
+    s, t = np.floor(p[:, 0, 2] * 100), y[:, 0, 2] > 0.01
+    ok = [b for b in range(100) if (c := s >= b).any() and (c & t).sum() / c.sum() >= 0.3]
+    assert th[0, 2] == pytest.approx(min(ok) / 100)  # counted directly on the binned scores
+    assert m.at_thresholds(th)[0][0, 2] >= 0.3
+    assert (m.lowest_threshold_with_precision(0.0) == 0).all()  # no floor: every cell may be called
+    assert m.lowest_threshold_with_precision(0.99)[1, 2] == 1.0  # noise reaches no such precision: nothing is
+
+
 def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, capsys):
     cal = Calibration(np.array([[0.4, np.nan, 0.0]]), anchor=0.5, beta=2.0, checkpoint_step=7)  # 0: all occupied
     (tmp_path / "calibration.json").write_text(json.dumps(cal.to_dict()))

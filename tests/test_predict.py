@@ -102,7 +102,7 @@ def test_calibrate_fits_on_the_validation_sessions_and_the_predictor_applies_it(
     log, run = trained
     assert cli(["calibrate", str(run)]) == 0  # defaults: the run's logs and validation sessions (s01)
     out = capsys.readouterr().out
-    assert "frames of log/s01" in out and "(recall) 0.0 s" in out
+    assert "frames of log/s01" in out and "recall / precision of the true future dynamic cells: 0.0 s" in out
     saved = json.loads((run / "calibration.json").read_text())
     assert saved["fitted_on"]["sessions"] == [log.session_key("s01")] and len(saved["thresholds"]) == GRID.n_steps
     recall = np.array(saved["fitted_on"]["recall"], float)  # NaN where a step has no threshold (no positives)
@@ -117,6 +117,13 @@ def test_calibrate_fits_on_the_validation_sessions_and_the_predictor_applies_it(
     raw, cal = probs[5, 2].numpy().ravel(), risk_scale[5, 2].ravel()
     order = np.argsort(raw, kind="stable")
     assert (np.diff(cal[order]) >= -1e-7).all()
+    # a precision floor only raises thresholds, and where it binds the lethal cells are that often occupied
+    assert cli(["calibrate", str(run), "--min-precision", "0.5"]) == 0
+    floored = json.loads((run / "calibration.json").read_text())
+    th0, th1 = (np.array(d["thresholds"], float) for d in (saved, floored))
+    assert (np.nan_to_num(th1) >= np.nan_to_num(th0)).all() and floored["fitted_on"]["min_precision"] == 0.5
+    raised = th1 > np.nan_to_num(th0) + 1e-9
+    assert (np.array(floored["fitted_on"]["precision"], float)[raised & (th1 < 1)] >= 0.5).all()
     (run / "calibration.json").unlink()
     assert Predictor.from_run(run, device="cpu").calibration is None
     assert cli(["calibrate", str(run), str(log.root), "--sessions", "nope"]) == 2
