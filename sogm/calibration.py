@@ -18,8 +18,8 @@ measured with), or as the best F-beta of the window's histograms pooled (`smooth
 near-equal peaks the median can land between them, in a valley of F; the pooled threshold is always an optimum.
 Where the forecast is weak (far ahead), the best F is reached by calling nearly everything near a person occupied:
 at a threshold of 0.02 with 1 % of its cells occupied, which would make most of the room lethal. `min_precision`
-raises any threshold whose cells would be less than that share occupied on the validation sessions, and a step
-where no threshold reaches it gets 1.0: nothing there is lethal, its scores are only halved.
+raises any threshold whose cells would be less than that share occupied on the validation sessions; at a step
+where no threshold reaches it, the threshold goes above every validation score there (nothing lethal).
 The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
 """
 
@@ -126,8 +126,7 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
 
 def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
                     anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", min_precision: float = 0.0,
-                    device: str | None = None,
-                    batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
+                    device: str | None = None, batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
     """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
 
     -> (the calibration, a summary {"sessions", "n_frames", "best_f", "thresholds_raw"})."""
@@ -182,7 +181,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="median: running median of the steps' thresholds; "
                         "pooled: best F of the window's pooled histograms")
     p.add_argument("--min-precision", type=float, default=0.0,
-                   help="raise thresholds whose cells are less than this share occupied (1.0 where none is)")
+                   help="raise thresholds whose cells are less than this share occupied on validation")
     p.add_argument("--device", default=None)
 
 

@@ -103,7 +103,8 @@ class SOGMMetrics:
 
     def lowest_threshold_with_precision(self, min_precision: float) -> np.ndarray:
         """(T, C) the lowest score (a bin's lower edge) at which the pixels at or above it are still at least
-        `min_precision` positive; 1.0 where no score is, NaN where a step has no positives."""
+        `min_precision` positive, NaN where a step has no positives. Where no score is, it is the lowest score
+        above every pixel's (bins nobody reached count as precise), at most 1.0."""
         _, precision, _, n_pos = self._curves()
         ok = precision >= min_precision
         last = self.n_bins - 1 - np.argmax(ok[..., ::-1], -1)  # the last qualifying bin, highest-first order
