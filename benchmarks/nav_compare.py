@@ -7,7 +7,8 @@ episode); several DIRs under one NAME are pooled (e.g. the ranges from seeds 100
 that every NAME ran (same seed and crowd) enter the table, so its rows compare like with like. Per row:
 success, collision ratio, the paired ratio of collisions against each `--against` name (default: the first
 NAME) with its bootstrap 95 % interval, time to finish, its ratio to the first `--against` name's on the
-episodes both reached the goal in, risk ratio and the contacts (% from behind the robot).
+episodes both reached the goal in, risk ratio and the contacts (% from behind the robot); then success,
+collision ratio and time stopped per crowd level.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ def main() -> None:
     args = ap.parse_args()
     from sogm.errors import SogmError
     from sogm.io import write_text
-    from sogm.plan.nav import compare_table, read_episodes
+    from sogm.plan.nav import compare_table, crowd_table, read_episodes
 
     rows = {}
     for spec in args.rows:
@@ -39,7 +40,7 @@ def main() -> None:
     unknown = [a for a in against if a not in rows]
     if unknown:
         raise SystemExit(f"nav_compare: --against {', '.join(unknown)}: not a row (have {', '.join(rows)})")
-    text = compare_table(rows, against)
+    text = compare_table(rows, against) + "\n\nPer crowd level (episodes):\n\n" + crowd_table(rows)
     print(text)
     if args.out:
         write_text(args.out, text + "\n")

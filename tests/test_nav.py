@@ -383,7 +383,7 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     from dataclasses import asdict
 
     from sogm.errors import SogmError
-    from sogm.plan.nav import EpisodeResult, compare_table, paired_time_ratio, read_episodes
+    from sogm.plan.nav import EpisodeResult, compare_table, crowd_table, paired_time_ratio, read_episodes
 
     def write(folder, seeds, collision):
         folder.mkdir(parents=True)
@@ -404,6 +404,12 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     b_times = [EpisodeResult(s, "LOW", "b", 5, ok, t, 0.0, 0.0, 0.0, 0.0, 9.0, 20, 1.0)
                for s, ok, t in [(1, True, 12.0), (2, False, 35.0), (4, True, 30.0)]]
     assert paired_time_ratio(b_times, a) == (pytest.approx(1.2), 1)
+    # per crowd level: a MEDIUM episode that only b failed shows in b's MEDIUM cell alone
+    medium = EpisodeResult(1, "MEDIUM", "b", 5, False, 35.0, 3.0, 0.0, 40.0, 0.0, 9.0, 20, 1.0)
+    per_crowd = crowd_table({"a": a + [EpisodeResult(1, "MEDIUM", "a", 5, True, 10.0, 0.0, 0.0, 0.0, 0.0, 9.0,
+                                                     20, 1.0)], "b": b + [medium]})
+    assert "| LOW (3) | MEDIUM (1) |" in per_crowd
+    assert "| b | 100 / 1.00 / 0.0 | 0 / 3.00 / 40.0 |" in per_crowd
     with pytest.raises(SogmError, match="share no episode"):
         compare_table({"a": a, "c": read_episodes(write(tmp_path / "c" / "x", [7], 1.0))}, ["a"])
     with pytest.raises(SogmError, match="no episodes"):

@@ -507,13 +507,19 @@ def read_episodes(folder: Path) -> list[EpisodeResult]:
     return sorted((read_episode(f) for f in files), key=lambda r: (r.seed, r.crowd))
 
 
-def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> str:
-    """A markdown table of the episodes every row ran, with collisions paired against each row in `against`."""
+def common_episodes(rows: dict[str, list[EpisodeResult]]) -> dict[str, list[EpisodeResult]]:
+    """Each row cut to the episodes (seed, crowd) that every row ran, so that rows compare like with like."""
     common = set.intersection(*({(r.seed, r.crowd) for r in rs} for rs in rows.values()))
     if not common:
         raise SogmError("the rows share no episode (same seed and crowd)")
-    rows = {k: [r for r in rs if (r.seed, r.crowd) in common] for k, rs in rows.items()}
-    head = (f"| {len(common)} common episodes | success % | collision ratio % | episodes with a contact | "
+    return {k: [r for r in rs if (r.seed, r.crowd) in common] for k, rs in rows.items()}
+
+
+def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> str:
+    """A markdown table of the episodes every row ran, with collisions paired against each row in `against`."""
+    rows = common_episodes(rows)
+    n = len(next(iter(rows.values())))
+    head = (f"| {n} common episodes | success % | collision ratio % | episodes with a contact | "
             + " | ".join(f"collisions / {a}" for a in against)
             + f" | time to finish s | time / {against[0]} (episodes both reached) | risk ratio % | "
             "contacts (% from behind) |")
@@ -528,6 +534,25 @@ def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> s
                      + ("" if name == against[0] else "%.2fx (%d)" % paired_time_ratio(rs, rows[against[0]]))
                      + f" | {s['risk_ratio']:.2f} | {s['contacts']} "
                      f"({s['contacts_from_behind']:.0f}) |")
+    return "\n".join(lines)
+
+
+def crowd_table(rows: dict[str, list[EpisodeResult]]) -> str:
+    """Success, collision ratio and time stopped per crowd level, on the episodes every row ran: where a
+    predictor gains or loses is usually one crowd level, which the pooled row hides."""
+    rows = common_episodes(rows)
+    crowds = sorted({r.crowd for rs in rows.values() for r in rs},
+                    key=lambda c: CROWD_LEVELS.index(c) if c in CROWD_LEVELS else len(CROWD_LEVELS))
+    counts = {c: sum(r.crowd == c for r in next(iter(rows.values()))) for c in crowds}
+    head = "| success % / collision ratio % / time stopped % | " + " | ".join(
+        f"{c} ({counts[c]})" for c in crowds) + " |"
+    lines = [head, "|" + "---|" * (1 + len(crowds))]
+    for name, rs in rows.items():
+        cells = []
+        for c in crowds:
+            s = summarise([r for r in rs if r.crowd == c])
+            cells.append(f"{s['success_rate']:.0f} / {s['collision_ratio']:.2f} / {s['stopped_ratio']:.1f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
