@@ -1,7 +1,7 @@
 """Closed-loop navigation benchmark: every predictor on the same episodes (seeds x crowd levels).
 
     .venv/bin/python benchmarks/nav.py --out runs/bench_nav [--episodes 51] [--predictors nopreds linsogm gtsogm]
-                                       [--run RUN for deepsogm, deeplinsogm] [--quick]
+                                       [--run RUN for deepsogm, deeplinsogm] [--workers 2] [--quick]
 
 Episodes are resumable (one json each under OUT/<predictor>/), so predictors can run in separate processes
 into one OUT and a last call with all of them prints the table. Prints the table, the ratios the issue's
@@ -23,6 +23,7 @@ def main() -> None:
     ap.add_argument("--predictors", nargs="+", default=["nopreds", "linsogm", "gtsogm"])
     ap.add_argument("--run", help="trained run directory, needed for deepsogm and deeplinsogm")
     ap.add_argument("--seed", type=int, default=100, help="first seed (tests use low seeds)")
+    ap.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     ap.add_argument("--network-present-only", action="store_true",
                     help="deepsogm: t = 0 from the network alone, without the perceived points")
@@ -36,7 +37,7 @@ def main() -> None:
     n = 3 if args.quick else args.episodes
     out = args.out / ("quick" if args.quick else "")
     plan = episode_plan(n, args.seed)
-    results = {p: run_many(p, plan, cfg, out, args.run) for p in args.predictors}
+    results = {p: run_many(p, plan, cfg, out, args.run, workers=args.workers) for p in args.predictors}
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)
     write_text(out / "table.md", text + "\n")

@@ -206,7 +206,10 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
 
 
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
+    from dataclasses import replace
+
     from sogm.cli import main
+    from sogm.plan.nav import read_episodes
 
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
             "--out", str(tmp_path)]
@@ -216,6 +219,12 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert (tmp_path / "table.md").read_text().startswith("| predictor")
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
+    # two episodes in two processes: the same results as one process, episode for episode
+    two = ["nav", "--episodes", "2", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW"]
+    assert main(two + ["--out", str(tmp_path / "one")]) == 0
+    assert main(two + ["--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+    same = [[replace(r, plan_ms=0.0) for r in read_episodes(tmp_path / d / "nopreds")] for d in ("one", "two")]
+    assert len(same[0]) == 2 and same[0] == same[1]  # all but the planner's wall time
     assert main(args + ["--inattentive", "0.5"]) == 2  # other settings would mix two experiments in one table
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2

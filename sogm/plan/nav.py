@@ -38,6 +38,7 @@ from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, D
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
 
 CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -460,10 +461,13 @@ def _calibration_record(run: str) -> dict | None:
 
 
 def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
-             traces: bool = False) -> list[EpisodeResult]:
+             traces: bool = False, workers: int = 1) -> list[EpisodeResult]:
     """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused.
-    out/<predictor>/config.json records the settings; resuming with other settings is refused."""
-    results = []
+    out/<predictor>/config.json records the settings; resuming with other settings is refused. `workers` > 1
+    runs episodes in that many processes, the cores shared among them; every episode is seeded, so the results
+    are the same as in one process."""
+    if workers < 1:
+        raise SogmError(f"workers must be >= 1, got {workers}")
     if out is not None:
         deep = bool(run) and predictor in NETWORK_PREDICTORS
         settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None}
@@ -475,19 +479,52 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
             raise SogmError("these episodes were run with other settings; choose a new --out or delete this file",
                             recorded)
         write_json(recorded, settings)
-    for seed, crowd in tqdm(plan, desc=f"nav {predictor}", unit="ep"):
-        path = None if out is None else out / predictor / f"{seed:04d}_{crowd}.json"
-        if path is not None and path.exists():
-            results.append(read_episode(path))
-            continue
-        tr = EpisodeTrace() if traces else None
-        r = run_episode(seed, crowd, predictor, cfg, run, tr)
-        results.append(r)
-        if path is not None:
-            if tr is not None:
-                tr.save(path.with_suffix(".trace.npz"))
-            write_json(path, asdict(r))
-    return results
+    paths = [None if out is None else out / predictor / f"{seed:04d}_{crowd}.json" for seed, crowd in plan]
+    done = {i: read_episode(p) for i, p in enumerate(paths) if p is not None and p.exists()}
+    jobs = [(seed, crowd, predictor, cfg, run, traces, paths[i]) for i, (seed, crowd) in enumerate(plan)
+            if i not in done]
+    bar = tqdm(total=len(plan), initial=len(done), desc=f"nav {predictor}", unit="ep")
+    if workers == 1 or len(jobs) < 2:
+        results = []
+        for job in jobs:
+            results.append(_episode_job(job))
+            bar.update()
+    else:
+        import multiprocessing
+        import os
+        from concurrent.futures import ProcessPoolExecutor
+
+        threads = str(max(1, (os.cpu_count() or 1) // workers))
+        saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
+        os.environ.update(dict.fromkeys(THREAD_VARIABLES, threads))  # the children's BLAS and torch pools
+        try:
+            # spawn: a forked child of a process whose torch thread pool has started can hang
+            with ProcessPoolExecutor(min(workers, len(jobs)), multiprocessing.get_context("spawn")) as pool:
+                results = []
+                for r in pool.map(_episode_job, jobs):  # in plan order; each episode is written as it ends
+                    results.append(r)
+                    bar.update()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    bar.close()
+    new = iter(results)
+    return [done[i] if i in done else next(new) for i in range(len(plan))]
+
+
+def _episode_job(job) -> EpisodeResult:
+    """One episode of run_many, written to its json (and trace) when it has a path."""
+    seed, crowd, predictor, cfg, run, traces, path = job
+    tr = EpisodeTrace() if traces else None
+    r = run_episode(seed, crowd, predictor, cfg, run, tr)
+    if path is not None:
+        if tr is not None:
+            tr.save(path.with_suffix(".trace.npz"))
+        write_json(path, asdict(r))
+    return r
 
 
 def read_episode(path: Path) -> EpisodeResult:
@@ -571,6 +608,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points "
                         "(NavConfig.observed_present)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
+    p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -581,7 +619,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
                     observed_present=not args.network_present_only)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
-    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace) for p in args.predictor}
+    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)
     write_text(args.out / "table.md", text + "\n")
