@@ -158,6 +158,20 @@ def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside
     assert np.allclose(future[5], env.people()[0], atol=1e-9)
 
 
+def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact_one():
+    """GtSOGM rolls ORCA at 2 sim steps a step; the inattentive people step in their own simulator, which once
+    kept the fine step and so walked half as far in the oracle's future as in the episode."""
+    from sogm.plan.simenv import NavSim
+
+    env = NavSim(384, "HIGH", inattentive=1.0)
+    still = np.repeat(env.xy[None], 21, 0)
+    exact, _ = env.true_future(21, still, stride=1)
+    coarse, _ = env.true_future(21, still, stride=2)
+    walked = np.hypot(*(exact[-1] - exact[0]).T)
+    assert walked.max() > 1.0  # someone walks over the 2 s
+    assert np.abs(coarse - exact).max() < 0.25 * walked.max()
+
+
 def test_short_episode_and_its_replay(tmp_path):
     from sogm.plan.nav import EpisodeTrace, NavConfig, run_episode
     from sogm.viz.nav_view import load_trace, write_recording

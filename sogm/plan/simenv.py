@@ -99,8 +99,7 @@ class NavSim:
         dt0 = crowd.dt
         try:
             for a, b in zip(knots[:-1], knots[1:]):
-                crowd.dt = (b - a) * dt0
-                crowd.sim.set_time_step(crowd.dt)
+                crowd.set_time_step((b - a) * dt0)
                 vel = (robot_xy[b] - robot_xy[a]) / crowd.dt
                 out.append(crowd.step(robot_xy[a], vel).xy.copy())
         finally:

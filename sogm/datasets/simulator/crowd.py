@@ -266,6 +266,13 @@ class Crowd:
         self.state = CrowdState(xy, vel, heading, phase, swing)
         return self.state
 
+    def set_time_step(self, dt: float) -> None:
+        """Step by dt from now on: both ORCA simulators, the inattentive people's included."""
+        self.dt = dt
+        for sim in (self.sim, self.sim_blind):
+            if sim is not None:
+                sim.set_time_step(dt)
+
     def snapshot(self) -> dict:
         """Everything a step changes (states, goals, waits, RNG, ORCA agents incl. the robot's)."""
         ids = range(self.sim.get_num_agents())
@@ -281,8 +288,7 @@ class Crowd:
         self.wait_left, self.goal = snap["wait_left"].copy(), snap["goal"].copy()
         self.best_remaining, self.stall = snap["best_remaining"].copy(), snap["stall"].copy()
         self.rng.bit_generator.state = snap["rng"]
-        self.dt = snap["dt"]
-        self.sim.set_time_step(self.dt)
+        self.set_time_step(snap["dt"])
         for a, (p, v) in enumerate(snap["orca"]):
             self.sim.set_agent_position(a, p)
             self.sim.set_agent_velocity(a, v)
