@@ -27,16 +27,13 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     ap.add_argument("--network-present-only", action="store_true",
                     help="deepsogm: t = 0 from the network alone, without the perceived points")
-    ap.add_argument("--velocity-spread", type=float, default=0.0,
-                    help="m/s: linsogm, deeplinsogm: the tracked footprint grows this much per second of horizon")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
-    from sogm.plan.nav import NavConfig, PerceptionConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
+    from sogm.plan.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
     from sogm.io import write_json, write_text
 
     cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
-                    observed_present=not args.network_present_only,
-                    perception=PerceptionConfig(velocity_spread=args.velocity_spread))
+                    observed_present=not args.network_present_only)
     n = 3 if args.quick else args.episodes
     out = args.out / ("quick" if args.quick else "")
     plan = episode_plan(n, args.seed)

@@ -99,14 +99,6 @@ def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     assert abs((cols_4s.mean() - cols_now.mean()) * G.dl - 4.0) < 0.3  # 1 m/s for 4 s
     assert np.array_equal(no[0, 2], no[40, 2]) and np.array_equal(no[0, 2], lin[0, 2])
     assert lin[0, 0].sum() == 0  # the wall at x = -12 is outside the 95 x 95 grid
-    # velocity_spread: the same walker's footprint grows with the horizon (0.1 m/s: 0.4 m wider each side at
-    # 4 s) and stays centred where it was; the present is unchanged
-    p.cfg = PerceptionConfig(velocity_spread=0.1)
-    wide = LinSOGM(m).predict(obs, p)
-    assert np.array_equal(wide[0, 2], lin[0, 2])
-    grown = (wide[40, 2].any(0).sum() - lin[40, 2].any(0).sum()) * G.dl
-    assert 0.6 < grown < 1.0
-    assert abs(np.nonzero(wide[40, 2].any(0))[0].mean() - cols_4s.mean()) < 1
 
 
 def test_gtsogm_rasterises_the_given_future():

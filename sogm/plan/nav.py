@@ -607,8 +607,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--network-present-only", action="store_true",
                    help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points "
                         "(NavConfig.observed_present)")
-    p.add_argument("--velocity-spread", type=float, default=PerceptionConfig.velocity_spread,
-                   help="m/s: linsogm, deeplinsogm: the tracked footprint grows this much per second of horizon")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
     p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
 
@@ -619,8 +617,7 @@ def run(args: argparse.Namespace) -> int:
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
-                    observed_present=not args.network_present_only,
-                    perception=PerceptionConfig(velocity_spread=args.velocity_spread))
+                    observed_present=not args.network_present_only)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}

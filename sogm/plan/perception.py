@@ -37,9 +37,6 @@ class PerceptionConfig:
     moving_speed: float = 0.3  # m/s: tracks faster than this are extrapolated
     min_age: float = 0.1  # s a track must have been followed before its velocity counts
     max_unseen: float = 0.3  # s a track survives unseen
-    # m/s: LinSOGM's moved footprint grows by this per second of horizon, for the turns and changes of pace a
-    # constant velocity does not foresee (0: the perceived points only, moved rigidly)
-    velocity_spread: float = 0.0
 
     def smoothing(self, dt: float) -> float:
         """Weight of a velocity measured over dt seconds: velocity_smoothing at 0.1 s, the same decay per second."""

@@ -133,20 +133,13 @@ class LinSOGM(NoPreds):
         return s
 
     def moved_at_constant_velocity(self, obs, perceiver) -> np.ndarray:
-        """(T, H, W) dynamic layer: the perceived points moved by their tracks' velocities, step by step, grown
-        by perceiver.cfg.velocity_spread per second of horizon around the moving ones."""
+        """(T, H, W) dynamic layer: the perceived points moved by their tracks' velocities, step by step."""
         g = self.grid
         p, v = perceiver.last_new, perceiver.point_velocities()
         t = np.arange(g.n_steps) * g.dt
-        xy = world_to_robot((p[None] + t[:, None, None] * v[None]).reshape(-1, 2), obs.pose)  # (T * N, 2)
+        xy = (p[None] + t[:, None, None] * v[None]).reshape(-1, 2)  # (T * N, 2)
         layer = np.repeat(np.arange(g.n_steps), len(p))
-        moving = np.tile(np.hypot(v[:, 0], v[:, 1]) > 0, g.n_steps)
-        out = _rasterise(xy[~moving], layer[~moving], g.n_steps, g, self.body_dilation)
-        grow = np.rint(perceiver.cfg.velocity_spread * t / g.dl).astype(int)  # extra cells per layer
-        for extra in np.unique(grow):
-            sel = moving & (grow[layer] == extra)
-            out = np.maximum(out, _rasterise(xy[sel], layer[sel], g.n_steps, g, self.body_dilation + extra))
-        return out
+        return _rasterise(world_to_robot(xy, obs.pose), layer, g.n_steps, g, self.body_dilation)
 
 
 class GtSOGM(SogmBuilder):
