@@ -159,8 +159,8 @@ def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside
 
 
 def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact_one():
-    """GtSOGM rolls ORCA at 2 sim steps a step; the inattentive people step in their own simulator, which once
-    kept the fine step and so walked half as far in the oracle's future as in the episode."""
+    """A coarse rollout (ORCA at 2 sim steps a step) steps the inattentive people's own simulator at the coarse
+    step too: it once kept the fine one, and they walked half as far in the oracle's future as in the episode."""
     from sogm.plan.simenv import NavSim
 
     env = NavSim(384, "HIGH", inattentive=1.0)
