@@ -54,11 +54,14 @@ def lethal_at(tr: dict, replan: int, xy: np.ndarray, radius: float, layer: int, 
 
 
 def diagnose(tr: dict, robot_radius: float, grid) -> list[dict]:
-    """One record per contact onset of a trace: foreseen / perceived per lead, speeds at the onset."""
+    """One record per contact onset of a trace: time, person, and foreseen / perceived per lead."""
     out = []
     t, replan_t = tr["t"], tr["replan_t"]
     layer_dt = float(tr["dt"] * tr["layer_stride"])
-    step = lambda time: int(np.argmin(np.abs(t - time)))  # noqa: E731  (the trace step nearest a time)
+
+    def step(time: float) -> int:  # the trace step nearest a time
+        return int(np.argmin(np.abs(t - time)))
+
     for k, a in contact_onsets(tr, robot_radius):
         rec = {"t": float(t[k]), "person": a, "foreseen": {}, "perceived": {}}
         for lead in LEADS:
