@@ -112,7 +112,10 @@ def main() -> None:
     if not recorded:
         raise SystemExit(f"nav_contacts: no episode with a contact in {args.episodes}")
     plan = [(r.seed, r.crowd) for r in recorded]
-    rerun = run_many(args.predictor, plan, NavConfig(), args.out, args.run, traces=True, workers=args.workers)
+    try:
+        rerun = run_many(args.predictor, plan, NavConfig(), args.out, args.run, traces=True, workers=args.workers)
+    except SogmError as e:
+        raise SystemExit(f"nav_contacts: {e}") from None
     records, lines = [], []
     for old, new in zip(recorded, rerun):
         name = f"{new.seed:04d}_{new.crowd}"
