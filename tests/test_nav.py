@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -242,6 +243,40 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert main(args + ["--inattentive", "0.5"]) == 2  # other settings would mix two experiments in one table
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
+
+
+def test_nav_workers_end_with_a_killed_parent(tmp_path):
+    """`sogm nav --workers 2` killed outright (SIGKILL, as by a job scheduler) leaves no worker running."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "sogm.cli", "nav", "--episodes", "6", "--predictor", "nopreds", "--crowd", "LOW",
+           "--workers", "2", "--out", str(out)]
+    parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    children = []
+    while time.time() < deadline and len(children) < 2:  # the two workers have started
+        time.sleep(0.5)
+        listed = Path(f"/proc/{parent.pid}/task/{parent.pid}/children").read_text().split()
+        children = [int(c) for c in listed if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+    assert len(children) == 2
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    time.sleep(3)
+    alive = []
+    for c in children:
+        try:
+            os.kill(c, 0)
+            alive.append(c)
+        except ProcessLookupError:
+            pass
+    for c in alive:
+        os.kill(c, signal.SIGKILL)
+    assert not alive
 
 
 def test_fit_grid_centres_other_grid_sizes():

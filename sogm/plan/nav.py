@@ -501,7 +501,8 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
         os.environ.update(dict.fromkeys(THREAD_VARIABLES, threads))  # the children's BLAS and torch pools
         try:
             # spawn: a forked child of a process whose torch thread pool has started can hang
-            with ProcessPoolExecutor(min(workers, len(jobs)), multiprocessing.get_context("spawn")) as pool:
+            with ProcessPoolExecutor(min(workers, len(jobs)), multiprocessing.get_context("spawn"),
+                                     initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
                 results = []
                 for r in pool.map(_episode_job, jobs):  # in plan order; each episode is written as it ends
                     results.append(r)
@@ -515,6 +516,20 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     bar.close()
     new = iter(results)
     return [done[i] if i in done else next(new) for i in range(len(plan))]
+
+
+def _exit_with_parent(parent: int) -> None:
+    """In a worker of run_many: end when the process that started it is gone. A parent killed outright (not
+    interrupted) would otherwise leave its workers running episodes nobody reads, on the cores of the next run."""
+    import os
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
 
 
 def _episode_job(job) -> EpisodeResult:
