@@ -10,8 +10,6 @@ import json
 import shutil
 import time
 from dataclasses import replace
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 
 import numpy as np
 from tqdm import tqdm
@@ -28,6 +26,7 @@ from sogm.datasets.poses import write_tum
 from sogm.errors import SogmError
 from sogm.io import atomic_path, save_npy, write_json
 from sogm.labels import LABEL_NAMES, Label
+from sogm.workers import spawn_pool
 
 MAP_VERSION = 1
 
@@ -45,7 +44,7 @@ class _Workers:
         if self.n <= 1 or len(jobs) <= 1:
             return [fn(*j) for j in jobs]
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.n, mp_context=get_context("spawn"))
+            self._pool = spawn_pool(self.n)
         return list(self._pool.map(fn, *zip(*jobs)))
 
     def close(self) -> None:

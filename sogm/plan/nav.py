@@ -36,6 +36,7 @@ from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world
 from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
                                   Observation, Perceiver, SogmBuilder)
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
+from sogm.workers import spawn_pool
 
 CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
@@ -492,17 +493,13 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
             results.append(_episode_job(job))
             bar.update()
     else:
-        import multiprocessing
         import os
-        from concurrent.futures import ProcessPoolExecutor
 
         threads = str(max(1, (os.cpu_count() or 1) // workers))
         saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
         os.environ.update(dict.fromkeys(THREAD_VARIABLES, threads))  # the children's BLAS and torch pools
         try:
-            # spawn: a forked child of a process whose torch thread pool has started can hang
-            with ProcessPoolExecutor(min(workers, len(jobs)), multiprocessing.get_context("spawn"),
-                                     initializer=_exit_with_parent, initargs=(os.getpid(),)) as pool:
+            with spawn_pool(min(workers, len(jobs))) as pool:
                 results = []
                 for r in pool.map(_episode_job, jobs):  # in plan order; each episode is written as it ends
                     results.append(r)
@@ -516,20 +513,6 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     bar.close()
     new = iter(results)
     return [done[i] if i in done else next(new) for i in range(len(plan))]
-
-
-def _exit_with_parent(parent: int) -> None:
-    """In a worker of run_many: end when the process that started it is gone. A parent killed outright (not
-    interrupted) would otherwise leave its workers running episodes nobody reads, on the cores of the next run."""
-    import os
-    import threading
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True).start()
 
 
 def _episode_job(job) -> EpisodeResult:
