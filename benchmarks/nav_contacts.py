@@ -8,10 +8,11 @@ contact is run again with its trace (episodes are seeded; each must reproduce it
 under the default NavConfig that benchmarks/nav.py uses). For each contact onset (the robot disc first overlaps
 a person) and lead L, the replan made at least L s before the onset is read: the contact was foreseen L s ahead
 when that replan's dynamic costmap is LETHAL (forecast occupancy >= lethal_probability) anywhere on the
-person's body (their disc grown by a cell: a lidar sees only a person's near side). The trace keeps every 5th SOGM layer (0.5 s apart), so the layer read is the one nearest the
-onset, against where the person really was at that layer's time. Also: whether the person was perceived at that replan (LETHAL at their position
-in layer 0). A contact foreseen 1.5 s ahead that still happened is the planner's or the robot's dynamics'; one
-never foreseen although perceived is the forecast's; one not even perceived is occlusion or field of view.
+person's body (their disc grown by a cell: a lidar sees only a person's near side). The trace keeps every 5th
+SOGM layer (0.5 s apart), so the layer read is the one nearest the onset, against where the person really was
+at that layer's time. Also: whether the person was perceived at that replan (LETHAL at their position in layer
+0). A contact foreseen 1.5 s ahead that still happened is the planner's or the robot's dynamics'; one never
+foreseen although perceived is the forecast's; one not even perceived is occlusion or field of view.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def contact_onsets(tr: dict, robot_radius: float) -> list[tuple[int, int]]:
 def lethal_at(tr: dict, replan: int, xy: np.ndarray, radius: float, layer: int, grid) -> bool | None:
     """Whether stored layer `layer` of the replan's dynamic costmap is LETHAL within radius + one cell of world
     `xy` (None: the point is off the grid or the layer past the stored ones)."""
-    from sogm.costmap.nav2 import LETHAL
+    from sogm.costmap.nav2 import LETHAL, disc_footprint
     from sogm.plan.perception import robot_xy_to_cells, world_to_robot
 
     cost = tr["dynamic_cost"][replan]
@@ -45,10 +46,8 @@ def lethal_at(tr: dict, replan: int, xy: np.ndarray, radius: float, layer: int, 
     r, c, inside = robot_xy_to_cells(world_to_robot(xy[None], tr["replan_pose"][replan]), grid)
     if not inside[0]:
         return None
-    n = int(np.ceil(radius / grid.dl)) + 1
-    rr, cc = np.mgrid[-n:n + 1, -n:n + 1]
-    near = np.hypot(rr, cc) * grid.dl <= radius + grid.dl
-    rr, cc = rr[near] + r[0], cc[near] + c[0]
+    disc = disc_footprint(radius + grid.dl, grid.dl)
+    rr, cc = (np.argwhere(disc) - disc.shape[0] // 2 + [r[0], c[0]]).T
     ok = (rr >= 0) & (rr < cost.shape[1]) & (cc >= 0) & (cc < cost.shape[2])
     return bool((cost[layer, rr[ok], cc[ok]] == LETHAL).any())
 
@@ -125,8 +124,9 @@ def main() -> None:
         for rec in diagnose(load_trace(args.out / args.predictor / f"{name}.trace.npz"), ROBOT_RADIUS,
                             GridConfig()):
             records.append(rec)
-            cells = " ".join(f"{lead:.1f}s:{'F' if rec['foreseen'].get(lead) else ('p' if rec['perceived'].get(lead) else '-')}"
-                             for lead in LEADS)
+            marks = ["F" if rec["foreseen"].get(lead) else "p" if rec["perceived"].get(lead) else "-"
+                     for lead in LEADS]
+            cells = " ".join(f"{lead:.1f}s:{m}" for lead, m in zip(LEADS, marks))
             lines.append(f"{name} t={rec['t']:.1f} person {rec['person']}: {cells}")
     text = summary_table(records)
     text += "\n\nper contact (F foreseen, p perceived but not foreseen, - neither):\n" + "\n".join(lines)

@@ -62,7 +62,8 @@ def main() -> None:
             err = np.concatenate(errors[s][inatt], axis=1)
             cells = " | ".join(f"{np.nanmedian(row):.2f} / {np.nanpercentile(row, 95):.2f}" for row in err)
             who = "inattentive" if inatt else "attentive"
-            print(f"| {s} | {who} ({int(np.isfinite(err[-1]).sum())} at 4 s) | {cells} | {1e3 * np.mean(seconds[s]):.0f} |")
+            n = int(np.isfinite(err[-1]).sum())
+            print(f"| {s} | {who} ({n} at 4 s) | {cells} | {1e3 * np.mean(seconds[s]):.0f} |")
 
 
 if __name__ == "__main__":

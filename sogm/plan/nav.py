@@ -48,7 +48,7 @@ class NavConfig:
     time_limit: float = 35.0  # s
     goal_distance: float = 9.0  # m of path from start to goal
     # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and a rollout costs
-    # 25-50 ms of a ~300 ms replan (benchmarks/oracle_stride.py: stride 2 strays 0.5 m at 2 s, 95th percentile)
+    # 25-50 ms of a 210-290 ms replan (benchmarks/oracle_stride.py: stride 2 strays 0.5 m at 2 s, 95th percentile)
     oracle_stride: int = 1
     goal_tolerance: float = 0.5  # m
     lookahead: float = 0.6  # s along the plan for the velocity command
