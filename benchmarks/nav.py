@@ -5,8 +5,8 @@
 
 Episodes are resumable (one json each under OUT/<predictor>/), so predictors can run in separate processes
 into one OUT and a last call with all of them prints the table. Prints the table, the ratios the issue's
-target asks for (DeepSOGM, DeepLinSOGM and LinSOGM, each vs NoPreds and GtSOGM), and writes table.md,
-summary.json and metrics.png into OUT.
+target asks for (DeepSOGM, DeepLinSOGM, LinSOGM and GtLinSOGM, each vs NoPreds and GtSOGM), and writes
+table.md, summary.json and metrics.png into OUT.
 """
 
 from __future__ import annotations
@@ -46,7 +46,8 @@ def main() -> None:
     print(f"{n} episodes per predictor, seeds {args.seed}..{args.seed + n - 1}, crowds LOW/MEDIUM/HIGH; "
           f"replan every {cfg.replan_period} s; load {os.getloadavg()[0]:.1f}")
     print(text)
-    for cand in [p for p in ("deepsogm", "deeplinsogm", "linsogm") if p in summaries and "nopreds" in summaries]:
+    candidates = ("deepsogm", "deeplinsogm", "linsogm", "gtlinsogm")
+    for cand in [p for p in candidates if p in summaries and "nopreds" in summaries]:
         # ratios over the same episodes, with paired bootstrap intervals (episodes resampled in pairs)
         fmt = lambda r: f"{r[0]:.2f} (95 % interval {r[1]:.2f}-{r[2]:.2f})"  # noqa: E731
         c, no = summaries[cand], summaries["nopreds"]

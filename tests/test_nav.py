@@ -475,3 +475,20 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     (tmp_path / "b" / "deepsogm" / "0005_LOW.json").write_text('{"seed": 5')  # cut short
     with pytest.raises(SogmError, match="0005_LOW.json"):
         read_episodes(tmp_path / "b" / "deepsogm")
+
+
+def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity():
+    from sogm.plan.nav import Navigator, NavConfig
+    from sogm.plan.simenv import NavSim
+
+    env = NavSim(5, "HIGH", inattentive=0.5)
+    for _ in range(10):  # let people get walking
+        env.step(np.zeros(2), render=False)
+    nav = Navigator(env, "gtlinsogm", NavConfig())
+    xy, radius = nav.future_at_constant_velocity(21, 0.1)
+    now = env.sim.agents()
+    assert xy.shape == (21, env.sim.n_people, 2) and np.array_equal(radius, now["radius"])
+    assert np.allclose(xy[0], now["xy"]) and np.allclose(xy[20] - xy[0], 2.0 * now["vel"])
+    assert np.hypot(*now["vel"].T).max() > 0.3  # somebody walks
+    env.step(np.zeros(2), render=False)
+    assert np.abs(env.people()[0] - xy[1]).max() < 0.1  # one 0.1 s step ahead, nearly the truth (people turn)

@@ -166,6 +166,8 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
         return LinSOGM(static_map)
     if name == "gtsogm":
         return GtSOGM(static_map, env.future_for_oracle)
+    if name == "gtlinsogm":
+        return GtSOGM(static_map, env.future_at_constant_velocity)
     if name in NETWORK_PREDICTORS:
         if run is None:
             raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
@@ -209,6 +211,12 @@ class Navigator:
         else:
             robot_xy = np.repeat(env.xy[None], n_steps, 0)
         return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
+
+    def future_at_constant_velocity(self, n_steps: int, dt: float):
+        """GtLinSOGM: every person now, moved on at their true present velocity."""
+        people = self.env.sim.agents()
+        t = np.arange(n_steps) * dt
+        return people["xy"][None] + t[:, None, None] * people["vel"][None], people["radius"]
 
     def observe(self, frame, step: int) -> None:
         """The sweep rendered at sim step `step`."""

@@ -10,6 +10,8 @@ channel). They differ in the dynamic channel, built from what the robot perceive
               occupied whatever the network says (observed_present)
     DeepLinSOGM  DeepSOGM and LinSOGM together: in each cell and step the larger of the two
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
+    GtLinSOGM every simulated person (occluded ones too) moved at their true present velocity: an oracle of
+              perception but not of intent, the best a constant-velocity forecast could do (a reference)
 """
 
 from __future__ import annotations
@@ -24,10 +26,10 @@ import numpy as np
 from sogm.config import GridConfig
 from sogm.costmap.nav2 import disc_footprint
 from sogm.errors import SogmError
-from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, cluster, new_points,
-                                  obstacle_points, robot_xy_to_cells, world_to_robot)
+from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, obstacle_points,
+                                  robot_xy_to_cells, world_to_robot)
 
-PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm")
+PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
 
 
@@ -157,11 +159,19 @@ class GtSOGM(SogmBuilder):
         xy, radius = self.future(g.n_steps, g.dt)  # (T, A, 2), (A,)
         if xy.size == 0:
             return s
-        centres = cell_centres_world(obs.pose, g)  # (H, W, 2)
-        # distance of every cell to every person at every step, chunked over steps to bound memory
-        for k in range(g.n_steps):
-            d = np.hypot(centres[..., None, 0] - xy[k, :, 0], centres[..., None, 1] - xy[k, :, 1])
-            s[k, 2] = (d <= radius[None, None] + 0.5 * g.dl).any(-1)
+        h, dl = g.size, g.dl
+        reach = radius + 0.5 * dl  # a cell is occupied when its centre is this close to the person's
+        n = int(np.ceil(reach.max() / dl))
+        # per step and person, only the (2n+1)^2 cells around them: the robot-frame grid is axis-aligned
+        p = world_to_robot(xy.reshape(-1, 2), obs.pose).reshape(xy.shape)  # (T, A, 2)
+        off = np.arange(-n, n + 1)
+        cols = np.rint(p[..., 0] / dl).astype(int)[..., None, None] + off[None, None, None, :]  # (T, A, 1, 2n+1)
+        rows = np.rint(p[..., 1] / dl).astype(int)[..., None, None] + off[None, None, :, None]  # (T, A, 2n+1, 1)
+        d = np.hypot(cols * dl - p[..., 0, None, None], rows * dl - p[..., 1, None, None])
+        rows, cols = rows + h // 2, cols + h // 2
+        hit = (d <= reach[None, :, None, None]) & (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+        k = np.broadcast_to(np.arange(len(xy))[:, None, None, None], hit.shape)
+        s[k[hit], 2, np.broadcast_to(rows, hit.shape)[hit], np.broadcast_to(cols, hit.shape)[hit]] = 1.0
         return s
 
 
