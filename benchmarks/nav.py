@@ -27,13 +27,15 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     ap.add_argument("--network-present-only", action="store_true",
                     help="deepsogm: t = 0 from the network alone, without the perceived points")
+    ap.add_argument("--track-at-replans", action="store_true",
+                    help="the tracker reads only the sweeps the replans read (as before 2026-12-23)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     from sogm.plan.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
     from sogm.io import write_json, write_text
 
     cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
-                    observed_present=not args.network_present_only)
+                    observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     n = 3 if args.quick else args.episodes
     out = args.out / ("quick" if args.quick else "")
     plan = episode_plan(n, args.seed)

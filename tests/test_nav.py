@@ -102,6 +102,31 @@ def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     assert lin[0, 0].sum() == 0  # the wall at x = -12 is outside the 95 x 95 grid
 
 
+
+def test_linsogm_still_draws_a_walker_that_one_sweep_missed_until_the_track_is_dropped():
+    m = _empty_map()
+    T = np.eye(4)
+    ring = 0.2 * np.stack([np.cos(np.arange(40) * np.pi / 20), np.sin(np.arange(40) * np.pi / 20)], 1)
+    obs = Observation(0.0, np.zeros(3), [], 0.1)
+
+    def walked(coast: bool, missed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Dynamic layers after 6 sweeps of a walker (+x, 1 m/s, 10 Hz), then after `missed` empty sweeps."""
+        p = Perceiver(m, PerceptionConfig(coast=coast))
+        for k in range(6):
+            p.update(np.column_stack([np.array([-2.0 + 0.1 * k, 1.0]) + ring, np.full(40, 0.4)]), T, 0.1)
+        seen = LinSOGM(m).predict(obs, p)[:, 2]
+        for _ in range(missed):
+            p.update(np.zeros((0, 3)), T, 0.1)
+        return seen, LinSOGM(m).predict(obs, p)[:, 2]
+
+    assert not walked(False, 1)[1].any()  # the last sweep's points only: the walker is gone
+    seen, coasted = walked(True, 1)
+    cols = lambda layer: np.nonzero(layer.any(0))[0].mean()  # noqa: E731
+    for t in (0, 10, 40):  # drawn where the walker is now: one step (0.1 m) on from the last sight
+        assert abs((cols(coasted[t]) - cols(seen[t])) * G.dl - 0.1) < 0.07
+    assert walked(True, 3)[1].any() and not walked(True, 4)[1].any()  # until the track dies (max_unseen 0.3 s)
+
+
 def test_gtsogm_rasterises_the_given_future():
     from sogm.plan.predictors import GtSOGM
 
@@ -218,6 +243,20 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
         assert ago == [round(s * 0.1, 3) if step >= s else None for s in (10, 5, 2, 1, 0)]
         assert poses.shape == (5, 4, 4)  # a sweep from before the start is None (its pose any)
     assert calls[-1][0][0] is not None and calls[0][0][:2] == [None, None]
+
+
+def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypatch):
+    from sogm.plan.nav import NavConfig, run_episode
+    from sogm.plan.predictors import Perceiver
+
+    update = Perceiver.update
+    for every_sweep, step in ((True, 0.1), (False, 0.4)):
+        dts = []
+        monkeypatch.setattr(Perceiver, "update", lambda self, p, T, dt: (dts.append(dt), update(self, p, T, dt)))
+        r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=2.0, track_every_sweep=every_sweep))
+        assert r.replans == 5
+        assert len(dts) == (20 if every_sweep else 5)
+        assert np.allclose(dts[1:], step)  # the first sweep has no track to move on
 
 
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):

@@ -47,8 +47,9 @@ class NavConfig:
     replan_period: float = 0.4  # s between replans (a multiple of the 0.1 s sim step)
     time_limit: float = 35.0  # s
     goal_distance: float = 9.0  # m of path from start to goal
-    # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and a rollout costs
-    # 25-50 ms of a 210-290 ms replan (benchmarks/oracle_stride.py: stride 2 strays 0.5 m at 2 s, 95th percentile)
+    # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and its ~50 ms rollout is
+    # most of a 72 ms GtSOGM replan (RESULTS.md; benchmarks/oracle_stride.py: stride 2 strays 0.5 m at 2 s, 95th
+    # percentile)
     oracle_stride: int = 1
     goal_tolerance: float = 0.5  # m
     lookahead: float = 0.6  # s along the plan for the velocity command
@@ -63,6 +64,9 @@ class NavConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     risk: RiskConfig = field(default_factory=RiskConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    # the tracker reads every lidar sweep, as a robot's would; False: only the sweeps some replan reads (the
+    # behaviour until 2026-12-23, when LinSOGM's tracks stepped 0.4 s, a replan period, at a time)
+    track_every_sweep: bool = True
 
 
 @dataclass
@@ -295,7 +299,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
         trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
     for k in range(n_steps):
-        render = any((k + s + 1) % every == 0 for s in frame_steps)  # the sweeps some replan reads
+        render = cfg.track_every_sweep or any((k + s + 1) % every == 0 for s in frame_steps)
         prev = env.xy
         frame = env.step(vel, render=render)
         steps += 1
@@ -615,6 +619,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--network-present-only", action="store_true",
                    help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points "
                         "(NavConfig.observed_present)")
+    p.add_argument("--track-at-replans", action="store_true",
+                   help="the tracker reads only the sweeps the replans read (NavConfig.track_every_sweep off)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm.viz.nav_view)")
     p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
 
@@ -625,7 +631,7 @@ def run(args: argparse.Namespace) -> int:
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
-                    observed_present=not args.network_present_only)
+                    observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}

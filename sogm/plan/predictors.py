@@ -47,7 +47,10 @@ class Observation:
 
 
 class Perceiver:
-    """Per-sweep perception shared by the perception-based predictors: new points, clusters, tracks."""
+    """Per-sweep perception shared by the perception-based predictors: new points, clusters, tracks.
+
+    Each track keeps the points of its last cluster, so that a person missed by one or two sweeps (occluded by
+    someone passing, or too few returns) is still drawn, moved on, until the tracker drops them (max_unseen)."""
 
     def __init__(self, static_map: StaticMap, cfg: PerceptionConfig | None = None):
         self.map = static_map
@@ -56,17 +59,38 @@ class Perceiver:
         self.last_new = np.zeros((0, 2))
         self.last_labels = np.zeros(0, int)
         self.last_tracks = np.zeros(0, int)
+        self.shapes: dict[int, np.ndarray] = {}  # track id -> its last cluster's points about its centroid
 
     def update(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, dt: float) -> None:
         xy = obstacle_points(points_sensor, T_world_sensor, self.cfg)
         self.last_new = new_points(xy, self.map, self.cfg)
         self.last_labels, centroids = cluster(self.last_new, self.cfg)
         self.last_tracks = self.tracker.update(centroids, dt)
+        tracks = self.tracker.tracks
+        shapes = {t.id: self.shapes[t.id] for t in tracks if t.id in self.shapes}
+        for k, ti in enumerate(self.last_tracks):
+            shapes[tracks[ti].id] = self.last_new[self.last_labels == k] - centroids[k]
+        self.shapes = shapes
 
     def point_velocities(self) -> np.ndarray:
         """(N, 2) world velocity of every new point of the last sweep (its track's, 0 if not moving)."""
         v = self.tracker.velocities(self.last_tracks)
         return v[self.last_labels] if len(self.last_labels) else np.zeros((0, 2))
+
+    def coasted(self) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 2) world points and (M, 2) velocities of the live tracks the last sweep missed: their last
+        cluster, moved on to now."""
+        tracker = self.tracker
+        missed = np.setdiff1d(np.arange(len(tracker.tracks)), self.last_tracks)
+        if not len(missed):
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        v = tracker.velocities(missed)
+        pts, vel = [], []
+        for ti, vi in zip(missed, v):
+            t = tracker.tracks[ti]
+            pts.append(t.position + vi * (tracker.time - t.last_seen) + self.shapes[t.id])
+            vel.append(np.broadcast_to(vi, pts[-1].shape))
+        return np.concatenate(pts), np.concatenate(vel)
 
 
 def _rasterise(xy_robot: np.ndarray, layer_of_point: np.ndarray, n_layers: int, grid: GridConfig,
@@ -138,6 +162,9 @@ class LinSOGM(NoPreds):
         """(T, H, W) dynamic layer: the perceived points moved by their tracks' velocities, step by step."""
         g = self.grid
         p, v = perceiver.last_new, perceiver.point_velocities()
+        if perceiver.cfg.coast:
+            cp, cv = perceiver.coasted()
+            p, v = np.concatenate([p, cp]), np.concatenate([v, cv])
         t = np.arange(g.n_steps) * g.dt
         xy = (p[None] + t[:, None, None] * v[None]).reshape(-1, 2)  # (T * N, 2)
         layer = np.repeat(np.arange(g.n_steps), len(p))
