@@ -299,6 +299,7 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
         trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
         trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
     for k in range(n_steps):
+        # every sweep for the tracker, or at least those some replan reads
         render = cfg.track_every_sweep or any((k + s + 1) % every == 0 for s in frame_steps)
         prev = env.xy
         frame = env.step(vel, render=render)

@@ -3,7 +3,8 @@
 All share the static channels: the robot's static map of the session cropped to the local grid (permanent
 channel). They differ in the dynamic channel, built from what the robot perceives (points not in the map):
     NoPreds   current frame only: today's occupancy repeated at every future step
-    LinSOGM   clusters of new points tracked over frames; moving ones shifted at constant velocity
+    LinSOGM   clusters of new points tracked over sweeps; moving ones shifted at constant velocity (with the
+              tracks the last sweep missed, from their last cluster)
     DeepSOGM  the trained network (sogm.predict.Predictor) on the last 3 frames (and the perceiver's tracks,
               for a run with grid.track_velocity); only its dynamic channel
               is used, so that static risk is the same for every predictor. At t = 0 the perceived points are
