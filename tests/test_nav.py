@@ -102,7 +102,6 @@ def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():
     assert lin[0, 0].sum() == 0  # the wall at x = -12 is outside the 95 x 95 grid
 
 
-
 def test_linsogm_still_draws_a_walker_that_one_sweep_missed_until_the_track_is_dropped():
     m = _empty_map()
     T = np.eye(4)
@@ -247,7 +246,6 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
 
 def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypatch):
     from sogm.plan.nav import NavConfig, run_episode
-    from sogm.plan.predictors import Perceiver
 
     update = Perceiver.update
     for every_sweep, step in ((True, 0.1), (False, 0.4)):
