@@ -37,7 +37,8 @@ class PerceptionConfig:
     moving_speed: float = 0.3  # m/s: tracks faster than this are extrapolated
     min_age: float = 0.1  # s a track must have been followed before its velocity counts
     max_unseen: float = 0.3  # s a track survives unseen
-    coast: bool = True  # LinSOGM draws the tracks the last sweep missed too (sogm.plan.predictors.Perceiver)
+    # LinSOGM (and so DeepLinSOGM) draws the tracks the last sweep missed too (sogm.plan.predictors.Perceiver)
+    coast: bool = True
 
     def smoothing(self, dt: float) -> float:
         """Weight of a velocity measured over dt seconds: velocity_smoothing at 0.1 s, the same decay per second."""
