@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/nav.py --out runs/bench_nav [--episodes 51] [--predictors nopreds linsogm gtsogm]
                                        [--run RUN for deepsogm, deeplinsogm] [--workers 2] [--quick]
+                                       [--replan-period 0.2]
 
 Episodes are resumable (one json each under OUT/<predictor>/), so predictors can run in separate processes
 into one OUT and a last call with all of them prints the table. Prints the table, the ratios the issue's
@@ -27,6 +28,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 short episodes per predictor (a smoke test)")
     ap.add_argument("--network-present-only", action="store_true",
                     help="deepsogm: t = 0 from the network alone, without the perceived points")
+    ap.add_argument("--replan-period", type=float, default=None, help="s between replans (NavConfig's default)")
     ap.add_argument("--track-at-replans", action="store_true",
                     help="the tracker reads only the sweeps the replans read (as before 2026-12-23)")
     args = ap.parse_args()
@@ -35,6 +37,7 @@ def main() -> None:
     from sogm.io import write_json, write_text
 
     cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
+                    replan_period=args.replan_period or NavConfig.replan_period,
                     observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     n = 3 if args.quick else args.episodes
     out = args.out / ("quick" if args.quick else "")

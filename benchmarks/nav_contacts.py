@@ -1,12 +1,12 @@
 """Where a predictor's collisions come from: how long before each contact its forecast held the person there.
 
     .venv/bin/python benchmarks/nav_contacts.py EPISODES_DIR --predictor deeplinsogm --run RUN --out OUT
-                                                [--workers 2]
+                                                [--workers 2] [--replan-period 0.2]
 
 EPISODES_DIR is a predictor folder of benchmarks/nav.py (one json per episode). Every episode there with a
 contact is run again with its trace (episodes are seeded; each must reproduce its recorded collision ratio,
-under the default NavConfig that benchmarks/nav.py uses). For each contact onset (the robot disc first overlaps
-a person) and lead L, the replan made at least L s before the onset is read: the contact was foreseen L s ahead
+under the default NavConfig that benchmarks/nav.py uses but for the replan period). For each contact onset
+(the robot disc first overlaps a person) and lead L, the replan made at least L s before the onset is read: the contact was foreseen L s ahead
 when that replan's dynamic costmap is LETHAL (forecast occupancy >= lethal_probability) anywhere on the
 person's body (their disc grown by a cell: a lidar sees only a person's near side). The trace keeps every 5th
 SOGM layer (0.5 s apart), so the layer read is the one nearest the onset, against where the person really was
@@ -96,6 +96,7 @@ def main() -> None:
     ap.add_argument("--run", help="trained run directory, for deepsogm and deeplinsogm")
     ap.add_argument("--out", type=Path, required=True, help="where the re-run episodes and their traces go")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--replan-period", type=float, default=None, help="s between replans (NavConfig's default)")
     args = ap.parse_args()
     from sogm.config import GridConfig
     from sogm.datasets.simulator.robot import ROBOT_RADIUS
@@ -112,7 +113,8 @@ def main() -> None:
         raise SystemExit(f"nav_contacts: no episode with a contact in {args.episodes}")
     plan = [(r.seed, r.crowd) for r in recorded]
     try:
-        rerun = run_many(args.predictor, plan, NavConfig(), args.out, args.run, traces=True, workers=args.workers)
+        cfg = NavConfig(replan_period=args.replan_period or NavConfig.replan_period)
+        rerun = run_many(args.predictor, plan, cfg, args.out, args.run, traces=True, workers=args.workers)
     except SogmError as e:
         raise SystemExit(f"nav_contacts: {e}") from None
     records, lines = [], []
