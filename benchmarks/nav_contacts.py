@@ -10,9 +10,10 @@ under the default NavConfig that benchmarks/nav.py uses but for the replan perio
 contact was foreseen L s ahead when that replan's dynamic costmap is LETHAL (forecast occupancy >=
 lethal_probability) anywhere on the person's body (their disc grown by a cell: a lidar sees only a person's
 near side). The trace keeps every 5th SOGM layer (0.5 s apart), so the layer read is the one nearest the
-onset, against where the person really was at that layer's time. Also: whether the person was perceived at that replan (LETHAL at their position in layer
-0). A contact foreseen 1.5 s ahead that still happened is the planner's or the robot's dynamics'; one never
-foreseen although perceived is the forecast's; one not even perceived is occlusion or field of view.
+onset, against where the person really was at that layer's time. Also: whether the person was perceived at
+that replan (LETHAL at their position in layer 0). A contact foreseen 1.5 s ahead that still happened is the
+planner's or the robot's dynamics'; one never foreseen although perceived is the forecast's; one not even
+perceived is occlusion or field of view.
 """
 
 from __future__ import annotations
