@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sogm.config import GridConfig
+from sogm.errors import SogmError
 from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points
 from sogm.plan.predictors import LinSOGM, NoPreds, Observation, Perceiver
 
@@ -257,6 +258,44 @@ def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypa
         assert np.allclose(dts[1:], step)  # the first sweep has no track to move on
 
 
+def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
+    from sogm.plan.nav import Navigator, NavConfig, run_episode
+
+    driven = []  # (sim time, time of the sweep the driven plan was made from)
+    command = Navigator.command
+
+    def logged(self, v):
+        out = command(self, v)
+        driven.append((self.env.time, None if self.driven is None else self.driven[2]))
+        return out
+
+    monkeypatch.setattr(Navigator, "command", logged)
+    r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=1.6, replan_period=0.2, latency=0.3))
+    assert r.replans == 8
+    for t, t_plan in driven:
+        if t < 0.2 + 0.3 - 1e-9:  # the first plan (from the sweep at 0.2 s) is not driven yet: the robot stands
+            assert t_plan is None
+        else:  # the newest plan whose latency has passed, never a newer one
+            assert t - 0.3 - 0.2 < t_plan + 1e-9 <= t - 0.3 + 2e-9
+    assert driven[-1][1] is not None
+    with pytest.raises(SogmError, match="latency"):
+        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, latency=0.15))
+
+
+def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
+    from sogm.cli import main
+
+    args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW",
+            "--out", str(tmp_path)]
+    assert main(args) == 0
+    recorded = tmp_path / "nopreds" / "config.json"
+    settings = json.loads(recorded.read_text())
+    del settings["nav"]["latency"]  # as written before NavConfig.latency was added
+    recorded.write_text(json.dumps(settings))
+    assert main(args) == 0  # the new field's default is the old behaviour
+    assert main(args + ["--latency", "0.1"]) == 2  # but another value is another experiment
+
+
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     from dataclasses import replace
 
@@ -477,7 +516,6 @@ def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
 def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     from dataclasses import asdict
 
-    from sogm.errors import SogmError
     from sogm.plan.nav import EpisodeResult, compare_table, crowd_table, paired_time_ratio, read_episodes
 
     def write(folder, seeds, collision):

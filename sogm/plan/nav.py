@@ -45,6 +45,10 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 @dataclass(frozen=True)
 class NavConfig:
     replan_period: float = 0.4  # s between replans (a multiple of the 0.1 s sim step)
+    # s from a sweep to the robot driving the plan made from it (a multiple of the sim step): the time the robot's
+    # computer takes to predict and plan. The simulator stands still while the robot thinks, so without it a
+    # 190 ms network replan acts as early as a 40 ms tracker's
+    latency: float = 0.0
     time_limit: float = 35.0  # s
     goal_distance: float = 9.0  # m of path from start to goal
     # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and its ~50 ms rollout is
@@ -200,6 +204,8 @@ class Navigator:
         self.path = None  # last TimedPath (robot frame at plan time)
         self.path_pose = None
         self.path_time = 0.0
+        self.pending = []  # (TimedPath, pose, plan time) not yet driven: their latency has not passed
+        self.driven = None  # the (TimedPath, pose, plan time) the robot follows now
         self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
         self.last_sweep_step = None
         self.last_maps = None
@@ -208,10 +214,11 @@ class Navigator:
     def future_for_oracle(self, n_steps: int, dt: float):
         env = self.env
         t = np.arange(n_steps) * dt
-        if self.path is not None:
-            tp = self.path.t + self.path_time - env.time
-            local = np.stack([np.interp(t, tp, self.path.xy[:, 0]), np.interp(t, tp, self.path.xy[:, 1])], -1)
-            robot_xy = robot_to_world(local, self.path_pose)
+        if self.driven is not None:
+            path, pose, t_plan = self.driven
+            tp = path.t + t_plan - env.time
+            local = np.stack([np.interp(t, tp, path.xy[:, 0]), np.interp(t, tp, path.xy[:, 1])], -1)
+            robot_xy = robot_to_world(local, pose)
         else:
             robot_xy = np.repeat(env.xy[None], n_steps, 0)
         return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
@@ -252,20 +259,23 @@ class Navigator:
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
         self.path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.path_pose, self.path_time = pose, env.time
+        self.pending.append((self.path, pose, env.time))
         self.last_maps = maps
 
     def command(self, current_velocity: np.ndarray) -> np.ndarray:
         """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""
         cfg, env = self.cfg, self.env
-        if self.path is None:
+        while self.pending and env.time >= self.pending[0][2] + cfg.latency - 1e-9:
+            self.driven = self.pending.pop(0)
+        if self.driven is None:
             return np.zeros(2)
         if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
             return np.zeros(2)
-        elapsed = env.time - self.path_time
-        p = self.path
+        p, pose, t_plan = self.driven
+        elapsed = env.time - t_plan
         tt = np.clip(elapsed + cfg.lookahead, p.t[1], p.t[-1])
         target = np.array([np.interp(tt, p.t, p.xy[:, 0]), np.interp(tt, p.t, p.xy[:, 1])])
-        target_w = robot_to_world(target[None], self.path_pose)[0]
+        target_w = robot_to_world(target[None], pose)[0]
         v = (target_w - env.xy) / max(tt - elapsed, env.dt)
         speed = np.hypot(*v)
         if speed > cfg.planner.v_max:
@@ -287,6 +297,8 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
         raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
+    if cfg.latency < 0 or abs(cfg.latency / env.dt - round(cfg.latency / env.dt)) > 1e-6:
+        raise SogmError(f"latency {cfg.latency} must be >= 0 and a multiple of the sim step {env.dt}")
     frame_steps = nav.builder.frame_steps
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
@@ -491,7 +503,7 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
             settings["calibration"] = calibration
         settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
         recorded = out / predictor / "config.json"
-        if recorded.exists() and json.loads(recorded.read_text()) != settings:
+        if recorded.exists() and _with_new_fields(json.loads(recorded.read_text())) != settings:
             raise SogmError("these episodes were run with other settings; choose a new --out or delete this file",
                             recorded)
         write_json(recorded, settings)
@@ -526,6 +538,23 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     bar.close()
     new = iter(results)
     return [done[i] if i in done else next(new) for i in range(len(plan))]
+
+
+def _with_new_fields(recorded: dict) -> dict:
+    """The recorded settings with the fields added to NavConfig since they were written, at their defaults: a new
+    field's default keeps the old behaviour, so episodes run before it existed resume."""
+    defaults = json.loads(json.dumps({"nav": asdict(NavConfig())}))
+
+    def fill(rec, new):
+        out = dict(rec)
+        for k, v in new.items():
+            if k not in out:
+                out[k] = v
+            elif isinstance(v, dict) and isinstance(out[k], dict):
+                out[k] = fill(out[k], v)
+        return out
+
+    return fill(recorded, defaults) if "nav" in recorded else recorded
 
 
 def _episode_job(job) -> EpisodeResult:
@@ -615,6 +644,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crowd", nargs="+", default=list(CROWD_LEVELS), help="crowd levels to cycle through")
     p.add_argument("--time-limit", type=float, default=NavConfig.time_limit)
     p.add_argument("--replan-period", type=float, default=NavConfig.replan_period)
+    p.add_argument("--latency", type=float, default=NavConfig.latency,
+                   help="s from a sweep to driving the plan made from it: the robot's compute time "
+                        "(NavConfig.latency)")
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
     p.add_argument("--network-present-only", action="store_true",
@@ -631,7 +663,8 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
-    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, inattentive=args.inattentive,
+    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, latency=args.latency,
+                    inattentive=args.inattentive,
                     observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
