@@ -203,7 +203,7 @@ def test_short_episode_and_its_replay(tmp_path):
     from sogm.viz.nav_view import load_trace, write_recording
 
     tr = EpisodeTrace()
-    r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5), trace=tr)
+    r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5, replan_period=0.4), trace=tr)
     assert r.replans == 3 and not r.success and r.time_to_finish == 1.5  # every 0.4 s
     assert 0 <= r.collision_ratio <= r.risk_ratio <= 100 and r.path_length > 0.1
     assert len(tr.plan_xy) == 3 and tr.dynamic_cost[0].shape == (9, G.size, G.size)
@@ -235,7 +235,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
             return probs
 
     monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
-    r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0), run="run")
+    r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0, replan_period=0.4), run="run")
     assert r.replans == 5 and len(calls) == 5  # every 0.4 s, each with the run's 3 sweeps in place
     for k, (stamps, poses) in enumerate(calls):
         step = 4 * (k + 1) - 1  # the sim step the replan follows
@@ -252,7 +252,8 @@ def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypa
     for every_sweep, step in ((True, 0.1), (False, 0.4)):
         dts = []
         monkeypatch.setattr(Perceiver, "update", lambda self, p, T, dt: (dts.append(dt), update(self, p, T, dt)))
-        r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=2.0, track_every_sweep=every_sweep))
+        r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=2.0, replan_period=0.4,
+                                                              track_every_sweep=every_sweep))
         assert r.replans == 5
         assert len(dts) == (20 if every_sweep else 5)
         assert np.allclose(dts[1:], step)  # the first sweep has no track to move on
@@ -306,7 +307,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
             "--out", str(tmp_path)]
     assert main(args) == 0
     ep = json.loads((tmp_path / "nopreds" / "0000_LOW.json").read_text())
-    assert ep["replans"] == 2 and ep["predictor"] == "nopreds" and ep["contacts"] == []
+    assert ep["replans"] == 4 and ep["predictor"] == "nopreds" and ep["contacts"] == []
     assert (tmp_path / "table.md").read_text().startswith("| predictor")
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
