@@ -203,11 +203,10 @@ class Navigator:
         self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
                                      blocked, m.resolution, weight=cfg.planner.w_static)
         self.robot_blocked = disc_footprint(env.robot_radius, self.grid.dl)
-        self.path = None  # last TimedPath (robot frame at plan time)
-        self.path_pose = None
-        self.path_time = 0.0
-        self.pending = []  # (TimedPath, pose, plan time) not yet driven: their latency has not passed
-        self.driven = None  # the (TimedPath, pose, plan time) the robot follows now
+        # plans as (TimedPath in the robot frame at plan time, that pose, plan time)
+        self.latest = None  # the last one made
+        self.pending = []  # those not driven yet: their latency has not passed
+        self.driven = None  # the one the robot follows now
         self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
         self.last_sweep_step = None
         self.last_maps = None
@@ -259,9 +258,9 @@ class Navigator:
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_blocked)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
-        self.path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
-        self.path_pose, self.path_time = pose, env.time
-        self.pending.append((self.path, pose, env.time))
+        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
+        self.latest = (path, pose, env.time)
+        self.pending.append(self.latest)
         self.last_maps = maps
 
     def command(self, current_velocity: np.ndarray) -> np.ndarray:
@@ -356,10 +355,11 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
 
 def _record(trace: EpisodeTrace, nav: Navigator) -> None:
     cm = Nav2Costmap.from_risk(nav.last_maps)
-    trace.replan_t.append(nav.path_time)
-    trace.replan_pose.append(nav.path_pose.copy())
-    trace.plan_xy.append(robot_to_world(nav.path.xy, nav.path_pose))
-    trace.plan_t.append(nav.path.t.copy())
+    path, pose, t_plan = nav.latest
+    trace.replan_t.append(t_plan)
+    trace.replan_pose.append(pose.copy())
+    trace.plan_xy.append(robot_to_world(path.xy, pose))
+    trace.plan_t.append(path.t.copy())
     trace.static_cost.append(cm.static_cost)
     trace.dynamic_cost.append(cm.dynamic_cost[::trace.layer_stride])
 
