@@ -45,7 +45,7 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 @dataclass(frozen=True)
 class NavConfig:
     # s between replans (a multiple of the 0.1 s sim step); 0.2 since 2026-12-24 (0.4 before): with a forecast, 5 Hz
-    # halves the collisions (benchmarks/RESULTS.md)
+    # brings ~0.6x the collisions (benchmarks/RESULTS.md)
     replan_period: float = 0.2
     # s from a sweep to the robot driving the plan made from it (a multiple of the sim step): the time the robot's
     # computer takes to predict and plan. The simulator stands still while the robot thinks, so without it a
