@@ -283,45 +283,6 @@ def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
         run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, latency=0.15))
 
 
-def test_with_latency_compensation_the_robot_plans_from_where_it_will_be(monkeypatch):
-    from sogm.plan.nav import Navigator, NavConfig, run_episode
-    from sogm.plan.perception import world_to_robot
-    from sogm.plan.spatiotemporal import SpatiotemporalPlanner
-
-    plans = []  # (forecast layers, start cell, robot velocity, pose) per replan
-    plan = SpatiotemporalPlanner.plan
-    replan = Navigator.replan
-
-    now = {}
-
-    def logged_replan(self, step):
-        now["robot"] = (self.velocity.copy(), self.env.pose.copy(), self.env.xy.copy())
-        replan(self, step)
-        plans[-1] += (self.latest,)
-
-    def logged_plan(self, dynamic, terminal, static=None, start=None, blocked=None, origin=(0.0, 0.0)):
-        plans.append((len(dynamic), start) + now["robot"])
-        return plan(self, dynamic, terminal, static, start, blocked, origin)
-
-    monkeypatch.setattr(Navigator, "replan", logged_replan)
-    monkeypatch.setattr(SpatiotemporalPlanner, "plan", logged_plan)
-    cfg = NavConfig(time_limit=2.0, replan_period=0.2, latency=0.2, latency_compensation=True)
-    r = run_episode(4, "LOW", "linsogm", cfg)
-    assert r.replans == 10 and r.path_length > 0.5
-    moving = 0
-    for layers, start, vel, pose, xy, (path, _, _) in plans:
-        assert layers == 41 - 2  # the forecast from 0.2 s on
-        x, y = world_to_robot((xy + 0.2 * vel)[None], pose)[0]  # where the robot will be, in the plan's frame
-        assert tuple(start) == (47 + round(y / 0.12), 47 + round(x / 0.12))
-        assert path.t[0] == pytest.approx(0.2) and np.allclose(path.xy[0], [(start[1] - 47) * 0.12,
-                                                                           (start[0] - 47) * 0.12])
-        moving += np.hypot(*vel) > 0.3
-    assert moving >= 5  # the start moved off the robot's own cell
-    plans.clear()
-    run_episode(4, "LOW", "linsogm", NavConfig(time_limit=0.6, replan_period=0.2, latency=0.2))
-    assert all(layers == 41 and start is None for layers, start, *_ in plans)  # off: from here and now
-
-
 def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
     from sogm.cli import main
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,7 @@ from sogm.costmap.risk import RiskConfig, compute_risk, static_risk
 from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
-from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world, world_to_robot
+from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
 from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
                                   Observation, Perceiver, SogmBuilder)
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
@@ -51,10 +51,6 @@ class NavConfig:
     # computer takes to predict and plan. The simulator stands still while the robot thinks, so without it a
     # 190 ms network replan acts as early as a 40 ms tracker's
     latency: float = 0.0
-    # plan from where the robot will be when the plan takes over (its velocity now, `latency` s on) and through the
-    # forecast from then on, as a robot that knows its own latency does; without it a plan's first `latency` s
-    # are a motion the robot can no longer make
-    latency_compensation: bool = False
     time_limit: float = 35.0  # s
     goal_distance: float = 9.0  # m of path from start to goal
     # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and its ~50 ms rollout is
@@ -211,7 +207,6 @@ class Navigator:
         self.latest = None  # the last one made
         self.pending = []  # those not driven yet: their latency has not passed
         self.driven = None  # the one the robot follows now
-        self.velocity = np.zeros(2)  # world (vx, vy) the robot drives now: the last command
         self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
         self.last_sweep_step = None
         self.last_maps = None
@@ -261,18 +256,9 @@ class Navigator:
         terminal = np.full(centres.shape[:2], np.inf)
         terminal[inside] = self.global_ctg[ij[inside][:, 1], ij[inside][:, 0]]
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_blocked)
-        hg, dl = self.grid.size // 2, self.grid.dl
-        origin = (-hg * dl, -hg * dl)
-        lead = self.cfg.latency if self.cfg.latency_compensation else 0.0
-        start, shift = None, 0
-        if lead > 0:
-            x, y = world_to_robot((env.xy + lead * self.velocity)[None], pose)[0]
-            start = (int(np.clip(hg + round(y / dl), 0, 2 * hg)), int(np.clip(hg + round(x / dl), 0, 2 * hg)))
-            shift = int(round(lead / self.grid.dt))
-        path = self.planner.plan(maps.dynamic[shift:], terminal, maps.static, start=start, blocked=blocked,
-                                 origin=origin)
-        if lead > 0:
-            path = replace(path, t=path.t + lead)  # times from the sweep, as every plan's
+        hg = self.grid.size // 2
+        origin = (-hg * self.grid.dl, -hg * self.grid.dl)
+        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.latest = (path, pose, env.time)
         self.pending.append(self.latest)
         self.last_maps = maps
@@ -282,9 +268,10 @@ class Navigator:
         cfg, env = self.cfg, self.env
         while self.pending and env.time >= self.pending[0][2] + cfg.latency - 1e-9:
             self.driven = self.pending.pop(0)
-        if self.driven is None or np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
-            self.velocity = np.zeros(2)
-            return self.velocity
+        if self.driven is None:
+            return np.zeros(2)
+        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+            return np.zeros(2)
         p, pose, t_plan = self.driven
         elapsed = env.time - t_plan
         tt = np.clip(elapsed + cfg.lookahead, p.t[1], p.t[-1])
@@ -297,8 +284,7 @@ class Navigator:
         dv = v - current_velocity
         lim = cfg.accel_max * env.dt
         n = np.hypot(*dv)
-        self.velocity = current_velocity + (dv * lim / n if n > lim else dv)
-        return self.velocity
+        return current_velocity + (dv * lim / n if n > lim else dv)
 
 
 def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
@@ -663,9 +649,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency", type=float, default=NavConfig.latency,
                    help="s from a sweep to driving the plan made from it: the robot's compute time "
                         "(NavConfig.latency)")
-    p.add_argument("--latency-compensation", action="store_true",
-                   help="plan from where the robot will be once the latency has passed, through the forecast from "
-                        "then on (NavConfig.latency_compensation)")
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
     p.add_argument("--network-present-only", action="store_true",
@@ -683,7 +666,7 @@ def run(args: argparse.Namespace) -> int:
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, latency=args.latency,
-                    latency_compensation=args.latency_compensation, inattentive=args.inattentive,
+                    inattentive=args.inattentive,
                     observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
