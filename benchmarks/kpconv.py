@@ -246,24 +246,26 @@ def gemm_bound(net, step, n_points: int, device, repeats: int) -> None:
 
     The dense products (KPConv weights, unary layers, head) are counted by torch's FlopCounterMode with every KPConv
     on its dense path, where the aggregation is a bmm and every mm / addmm left is one of the sparse path's too
-    (the counter would read the sparse CSR product as a dense one). The rate is the best of a GEMM of the
-    network's most expensive shape."""
+    (the counter would read the sparse CSR product as a dense one). The rate: the best of an (N, 960) x (960, 128)
+    fp32 GEMM, N the layer-0 points, at the benchmark's thread count."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from sogm.kpconv.ops import KPConv
 
     convs = [m for m in net.modules() if isinstance(m, KPConv)]
     saved = [m.sparse for m in convs]
-    for m in convs:
-        m.sparse = False
-    with FlopCounterMode(display=False) as counter:
-        step()
-    for m, s in zip(convs, saved):
-        m.sparse = s
+    try:
+        for m in convs:
+            m.sparse = False
+        with FlopCounterMode(display=False) as counter:
+            step()
+    finally:
+        for m, s in zip(convs, saved):
+            m.sparse = s
     counts = {str(k): v for k, v in counter.get_flop_counts()["Global"].items()}
     flops = counts.get("aten.mm", 0) + counts.get("aten.addmm", 0)
-    a = torch.randn(n_points, 15 * 64, device=device)  # layer 0's KPConv: (N, K * C_in) x (K * C_in, C_out)
-    b = torch.randn(15 * 64, 128, device=device)
+    a = torch.randn(n_points, 960, device=device)
+    b = torch.randn(960, 128, device=device)
     t, _ = best_of(lambda: a @ b, repeats)
     rate = 2 * a.shape[0] * a.shape[1] * b.shape[1] / t
     print(f"dense matrix products: {flops / 1e9:.0f} GFLOP per forward+backward; this machine's GEMM "
