@@ -244,26 +244,28 @@ def network_benchmark(pts, pyr, device, precision: str, repeats: int) -> None:
 def gemm_bound(net, step, n_points: int, device, repeats: int) -> None:
     """How fast one step could be if it were nothing but its dense matrix products, at this machine's GEMM rate.
 
-    The dense products (KPConv weights, unary layers, head) are counted by torch's FlopCounterMode with every KPConv
-    on its dense path, where the aggregation is a bmm and every mm / addmm left is one of the sparse path's too
-    (the counter would read the sparse CSR product as a dense one). The rate: the best of an (N, 960) x (960, 128)
+    The dense products (the KPConv weights, per kernel point, unary layers, head) are counted by torch's
+    FlopCounterMode in a step whose sparse aggregations are stood in for by zeros of the same shape (the
+    counter would read a sparse CSR product as a dense one). The rate: the best of an (N, 960) x (960, 128)
     fp32 GEMM, N the layer-0 points, at the benchmark's thread count."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from sogm.kpconv.ops import KPConv
+    from sogm.kpconv import ops
 
-    convs = [m for m in net.modules() if isinstance(m, KPConv)]
-    saved = [m.sparse for m in convs]
+    class NoAggregation:
+        @staticmethod
+        def apply(crow, col, val, num_rows, x):
+            return x.new_zeros((num_rows, x.shape[1])) + 0.0 * x[:1]
+
+    real = ops._SparseAggregate
     try:
-        for m in convs:
-            m.sparse = False
+        ops._SparseAggregate = NoAggregation
         with FlopCounterMode(display=False) as counter:
             step()
     finally:
-        for m, s in zip(convs, saved):
-            m.sparse = s
+        ops._SparseAggregate = real
     counts = {str(k): v for k, v in counter.get_flop_counts()["Global"].items()}
-    flops = counts.get("aten.mm", 0) + counts.get("aten.addmm", 0)
+    flops = counts.get("aten.mm", 0) + counts.get("aten.addmm", 0) + counts.get("aten.bmm", 0)
     a = torch.randn(n_points, 960, device=device)
     b = torch.randn(960, 128, device=device)
     t, _ = best_of(lambda: a @ b, repeats)

@@ -14,12 +14,12 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 
-def cloud(n_q=40, n_s=90, seed=0, dtype=torch.float32):
+def cloud(n_q=40, n_s=90, seed=0, dtype=torch.float32, channels=5):
     gen = torch.Generator().manual_seed(seed)
     s_pts = (torch.rand(n_s, 3, generator=gen) * 0.6).to(dtype)
     q_pts = (torch.rand(n_q, 3, generator=gen) * 0.6).to(dtype)
     nb = radius_neighbors(q_pts, s_pts, torch.tensor([n_q]), torch.tensor([n_s]), 0.25, 20)
-    x = torch.randn(n_s, 5, generator=gen, dtype=dtype)
+    x = torch.randn(n_s, channels, generator=gen, dtype=dtype)
     return q_pts, s_pts, nb, x
 
 
@@ -36,10 +36,12 @@ def paper_kpconv(q_pts, s_pts, nb, x, kpoints, weight, extent, kind):
     return torch.einsum("mhk,mhc,kco->mo", h, x[idx], weight)
 
 
-@pytest.mark.parametrize("kind,sparse", [("linear", True), ("linear", False), ("gaussian", False)])
-def test_kpconv_equals_the_paper_formula(kind, sparse):
-    q_pts, s_pts, nb, x = cloud()
-    conv = KPConv(5, 7, radius=0.25, kp_extent=0.12, influence=kind, sparse=sparse)
+# 16 input channels: the sparse path's per-kernel-point weight products (fewer channels: one dense product)
+@pytest.mark.parametrize("kind,sparse,channels", [("linear", True, 5), ("linear", True, 16), ("linear", False, 5),
+                                                  ("gaussian", False, 5)])
+def test_kpconv_equals_the_paper_formula(kind, sparse, channels):
+    q_pts, s_pts, nb, x = cloud(channels=channels)
+    conv = KPConv(channels, 7, radius=0.25, kp_extent=0.12, influence=kind, sparse=sparse)
     want = paper_kpconv(q_pts, s_pts, nb, x, conv.kernel_points, conv.weight, 0.12, kind)
     torch.testing.assert_close(conv(q_pts, s_pts, nb, x), want, rtol=1e-4, atol=1e-5)
     assert want.abs().max() > 0.1  # the neighbourhoods really reach the kernel points
@@ -65,11 +67,12 @@ def tmp_cache(tmp_path, monkeypatch):
     return tmp_path
 
 
-@pytest.mark.parametrize("kind,sparse", [("linear", True), ("gaussian", False)])
-def test_gradcheck_float64(kind, sparse, tmp_cache):
-    q_pts, s_pts, nb, x = cloud(n_q=12, n_s=30, seed=2, dtype=torch.float64)
-    x = x[:, :2].clone().requires_grad_(True)
-    conv = KPConv(2, 3, radius=0.25, kp_extent=0.15, num_kernel_points=5, influence=kind, sparse=sparse).double()
+@pytest.mark.parametrize("kind,sparse,channels", [("linear", True, 2), ("linear", True, 16), ("gaussian", False, 2)])
+def test_gradcheck_float64(kind, sparse, channels, tmp_cache):
+    q_pts, s_pts, nb, x = cloud(n_q=12, n_s=30, seed=2, dtype=torch.float64, channels=channels)
+    x = x.requires_grad_(True)
+    conv = KPConv(channels, 3, radius=0.25, kp_extent=0.15, num_kernel_points=5, influence=kind,
+                  sparse=sparse).double()
     weight = conv.weight.detach().clone().requires_grad_(True)
     run = lambda f, w: functional_call(conv, {"weight": w}, (q_pts, s_pts, nb, f))  # noqa: E731
     assert torch.autograd.gradcheck(run, (x, weight))

@@ -2,11 +2,14 @@
 
 Neighbour matrices are (M, H) long indices into the N supports, padded with the shadow index N.
 
-Kernel influences are computed from |r|^2 + |k|^2 - 2 r.k (a (M, H, 3) x (3, K) product), never from the
-(M, H, K, 3) difference tensor. Rigid linear influences vanish beyond kp_extent, so only ~10-15 % of the
-(query, neighbour, kernel point) triples are non-zero: the aggregation is then a sparse (M*K, N) x (N, C)
+Kernel influences are computed from |r|^2 + |k|^2 - 2 r.k (products of relative positions and kernel points),
+never from the (M, H, K, 3) difference tensor. Rigid linear influences vanish beyond kp_extent, so only ~10-15 % of the
+(query, neighbour, kernel point) triples are non-zero: the aggregation is then a sparse (R, N) x (N, C)
 product, which never gathers the (M, H, C) neighbour features and whose backward is the transposed product
-instead of a scatter-add. Gaussian influences and the deformable variant use the dense gather + bmm.
+instead of a scatter-add. Its R rows are only the (kernel point, query) pairs with a neighbour in reach: in
+lidar scans ~40 % of pairs have none (kernel points off the scanned surface), and the weight product skips
+them too, one (R_k, C_in) x (C_in, C_out) product per kernel point. Gaussian influences and the deformable
+variant use the dense gather + bmm.
 """
 
 from __future__ import annotations
@@ -91,17 +94,83 @@ class _SparseAggregate(torch.autograd.Function):
             return None, None, None, None, s_t @ grad.to(val.dtype).contiguous()
 
 
+# On the CPU the reach test below works on blocks of about this many (kernel point, neighbour) pairs, whole kernel
+# points at a time. Why blocks: one (K, 3) x (3, M * H) product for all pairs at once writes far out of cache and
+# took 2x the time on the 38k-point layer 0; a small layer still fits in one block, one product.
+_REACH_BLOCK = 1 << 20
+
+
 @torch.no_grad()
-def sparse_linear_influence(q_pts, s_pts, neighbors, kpoints, kp_extent):
-    """CSR parts (crow, col, val) of the (M*K, N) influence matrix of rigid linear kernel points."""
+def sparse_linear_influence(q_pts, s_pts, neighbors, kpoints, kp_extent, skip_empty: bool = True):
+    """The non-zero influences of rigid linear kernel points as CSR parts (crow, col, val) of an (R, N) matrix
+    whose rows are (kernel point, query) pairs k * M + m in increasing order, and pair (R,): those pairs.
+
+    skip_empty: only pairs with at least one neighbour in the kernel point's reach get a row (in lidar scans ~40 %
+    have none); otherwise every one of the K * M pairs does (pair is then None). Relative positions are laid out
+    coordinate-major, so that each kernel point's test |r|^2 - 2 r.k + |k|^2 < extent^2 is one product."""
     m, h = neighbors.shape
-    k = kpoints.shape[0]
-    sq = squared_distances(relative_positions(q_pts, s_pts, neighbors), kpoints)  # (M, K, H)
-    flat = flat_nonzero(sq.view(-1) < kp_extent * kp_extent)
-    val = 1.0 - sq.view(-1).index_select(0, flat).sqrt_().div_(kp_extent)
-    row = flat // h  # m * K + k, already sorted
-    col = neighbors.reshape(-1).index_select(0, (row // k) * h + (flat - row * h))
-    return _crow_from_sorted_rows(row, m * k), col, val
+    num_kp = kpoints.shape[0]
+    shadow = torch.full((3, 1), _FAR, dtype=s_pts.dtype, device=s_pts.device)
+    rel = torch.cat([s_pts.T, shadow], 1).index_select(1, neighbors.reshape(-1)).view(3, m, h)
+    rel = rel.sub_(q_pts.T[:, :, None]).view(3, m * h)
+    rel_sq = rel.square().sum(0)
+    kp_sq = kpoints.square().sum(1, keepdim=True)
+    step = max(1, min(num_kp, _REACH_BLOCK // max(m * h, 1))) if rel.device.type == "cpu" else num_kp
+    flat, sq = [], []
+    for k in range(0, num_kp, step):
+        part = torch.addmm(rel_sq, -2.0 * kpoints[k:k + step], rel).add_(kp_sq[k:k + step]).view(-1)
+        found = flat_nonzero(part < kp_extent * kp_extent)
+        sq.append(part.index_select(0, found))
+        flat.append(found.add_(k * m * h))
+    flat = torch.cat(flat)  # k * M * H + m * H + j, sorted
+    val = 1.0 - torch.cat(sq).clamp_min_(0.0).sqrt_() / kp_extent
+    col = neighbors.reshape(-1).index_select(0, flat % (m * h))
+    counts = torch.bincount(flat // h, minlength=num_kp * m)  # entries per pair k * M + m
+    pair = flat_nonzero(counts > 0) if skip_empty else None
+    crow = torch.zeros(num_kp * m + 1 if pair is None else len(pair) + 1, dtype=torch.long, device=flat.device)
+    torch.cumsum(counts if pair is None else counts.index_select(0, pair), 0, out=crow[1:])
+    return crow, col, val, pair
+
+
+class _KernelPointProduct(torch.autograd.Function):
+    """out (M, C_out): every row r of rows (R, C_in) times weight[k_r] (C_in, C_out), added to out[m_r].
+    The rows are sorted by kernel point (bounds[k]:bounds[k + 1] are kernel point k's), so this is one dense
+    product per kernel point; its backward gathers the output gradient of each row's query."""
+
+    @staticmethod
+    def forward(ctx, rows, weight, query, bounds, num_queries):
+        dtype = torch.get_autocast_dtype(rows.device.type) if torch.is_autocast_enabled(rows.device.type) \
+            else rows.dtype
+        rows_d, weight_d = rows.to(dtype), weight.to(dtype)
+        out = rows_d.new_zeros((num_queries, weight.shape[2]))
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            if b > a:
+                out.index_add_(0, query[a:b], rows_d[a:b] @ weight_d[k])
+        ctx.save_for_backward(rows_d, weight_d, query)
+        ctx.bounds, ctx.dtypes = bounds, (rows.dtype, weight.dtype)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        rows, weight, query = ctx.saved_tensors
+        grad = grad.to(rows.dtype)
+        grad_rows = torch.empty_like(rows) if ctx.needs_input_grad[0] else None
+        grad_weight = torch.zeros_like(weight)
+        for k, (a, b) in enumerate(zip(ctx.bounds[:-1], ctx.bounds[1:])):
+            if b > a:
+                g = grad.index_select(0, query[a:b])
+                torch.mm(rows[a:b].T, g, out=grad_weight[k])
+                if grad_rows is not None:
+                    torch.mm(g, weight[k].T, out=grad_rows[a:b])
+        grad_rows = None if grad_rows is None else grad_rows.to(ctx.dtypes[0])
+        return grad_rows, grad_weight.to(ctx.dtypes[1]), None, None, None
+
+
+# Below this many input channels the sparse path keeps every pair's row and makes one wide (M, K * C_in) weight
+# product: K products with so short an inner dimension, and their scatter, cost more than the empty rows save.
+# Measured forward+backward per kernel point against one wide product, on the 38k-point layer 0: C_in = 8 even,
+# 16 1.1-1.3x faster, 32 1.3-2.4x; C_in = 3 with no input gradient (the first layer) 3x slower.
+_PER_KERNEL_POINT_MIN_CHANNELS = 16
 
 
 def _crow_from_sorted_rows(row: torch.Tensor, num_rows: int) -> torch.Tensor:
@@ -145,23 +214,32 @@ class KPConv(nn.Module):
                 f"extent={self.kp_extent:.3g}, influence={self.influence}, sparse={self.sparse}")
 
     def aggregate(self, q_pts, s_pts, neighbors, x) -> torch.Tensor:
-        """(M, K, C_in): per kernel point, the influence-weighted sum of neighbour features."""
-        m, k = neighbors.shape[0], self.num_kernel_points
-        kp = self.kernel_points.to(q_pts.dtype)
-        if self.sparse:
-            crow, col, val = sparse_linear_influence(q_pts, s_pts, neighbors, kp, self.kp_extent)
-            # Sparse kernels want matching float32/float64 operands (also under bf16 autocast).
-            dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
-            return _SparseAggregate.apply(crow, col, val.to(dtype), m * k, x.to(dtype)).view(m, k, -1)
+        """(M, K, C_in): per kernel point, the influence-weighted sum of neighbour features (dense path)."""
         with torch.no_grad():
-            w = influence(squared_distances(relative_positions(q_pts, s_pts, neighbors), kp),
-                          self.kp_extent, self.influence)
+            w = influence(squared_distances(relative_positions(q_pts, s_pts, neighbors),
+                                            self.kernel_points.to(q_pts.dtype)), self.kp_extent, self.influence)
         return dense_aggregate(w.to(x.dtype), neighbors, x)
+
+    def sparse_forward(self, q_pts, s_pts, neighbors, x) -> torch.Tensor:
+        m, k = neighbors.shape[0], self.num_kernel_points
+        per_kernel_point = self.in_channels >= _PER_KERNEL_POINT_MIN_CHANNELS
+        crow, col, val, pair = sparse_linear_influence(q_pts, s_pts, neighbors, self.kernel_points.to(q_pts.dtype),
+                                                       self.kp_extent, skip_empty=per_kernel_point)
+        # Sparse kernels want matching float32/float64 operands (also under bf16 autocast).
+        dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
+        rows = _SparseAggregate.apply(crow, col, val.to(dtype), len(crow) - 1, x.to(dtype))  # (R, C_in)
+        if not per_kernel_point:  # rows is (K, M, C_in): one wide product
+            dense = rows.view(k, m, self.in_channels).transpose(0, 1).reshape(m, k * self.in_channels)
+            return dense @ self.weight.view(-1, self.out_channels)
+        bounds = torch.cumsum(torch.bincount(pair // m, minlength=k), 0).tolist()
+        return _KernelPointProduct.apply(rows, self.weight, pair % m, [0] + bounds, m)
 
     def forward(self, q_pts, s_pts, neighbors, x) -> torch.Tensor:
         if x.shape[0] != s_pts.shape[0] or neighbors.shape[0] != q_pts.shape[0]:
             raise SogmError(f"KPConv got {x.shape[0]} feature rows for {s_pts.shape[0]} supports and "
                             f"{neighbors.shape[0]} neighbour rows for {q_pts.shape[0]} queries")
+        if self.sparse:
+            return self.sparse_forward(q_pts, s_pts, neighbors, x)
         weighted = self.aggregate(q_pts, s_pts, neighbors, x)
         return weighted.reshape(len(q_pts), -1) @ self.weight.view(-1, self.out_channels)
 
