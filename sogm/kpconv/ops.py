@@ -285,7 +285,10 @@ _POOL_CHUNK = 1 << 20
 
 class _MaxPool(torch.autograd.Function):
     """Max over neighbour rows. amax finds the values; the winner (first maximal column) is found with another
-    amax over a reversed column rank, because max/argmax along the middle dimension are ~10x slower on CPU.
+    amax over a reversed column rank, because max/argmax along a reduced dimension are ~10x slower on CPU.
+    The neighbours are gathered column-major, (H, rows, C), so both reductions run over the outermost dimension
+    (elementwise maxima of contiguous (rows, C) slices): 1.3x faster than reducing the middle dimension of
+    (rows, H, C) on the default network's layer 0 (C = 64), level on its wider layers.
     The backward scatters only the (M, C) winners instead of the (M, H, C) gathered block."""
 
     @staticmethod
@@ -300,11 +303,10 @@ class _MaxPool(torch.autograd.Function):
         step = max(1, _POOL_CHUNK // max(h * c, 1))
         for a in range(0, m, step):
             rows = neighbors[a:a + step]
-            gathered = padded.index_select(0, rows.reshape(-1)).view(len(rows), h, c)
-            best = torch.amax(gathered, 1, out=pooled[a:a + step])
+            gathered = padded.index_select(0, rows.T.reshape(-1)).view(h, len(rows), c)
+            best = torch.amax(gathered, 0, out=pooled[a:a + step])
             if want_winner:
-                torch.amax((gathered == best[:, None, :]).to(rank.dtype).mul_(rank[None, :, None]), 1,
-                           out=first[a:a + step])
+                torch.amax((gathered == best).to(rank.dtype).mul_(rank[:, None, None]), 0, out=first[a:a + step])
         if want_winner:
             winner = neighbors.gather(1, (h - first.long()).clamp_(0, h - 1))  # (M, C) rows of x
             ctx.save_for_backward(winner)
