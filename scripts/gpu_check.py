@@ -201,7 +201,8 @@ def check_sogm_network(device, raw) -> None:
              "pyramid": build_pyramid(stacked, lengths, b.num_layers, b.first_dl, b.conv_radius, limits).to(device),
              "occupancy": occupancy[None].repeat(batch_size, 1, 1, 1).to(device),
              "labels3d": torch.randint(1, 5, (batch_size * n,)).to(device),
-             "sogm": (torch.rand(batch_size, cfg.grid.n_steps, 3, cfg.grid.size, cfg.grid.size) > 0.97).float().to(device),
+             "sogm": (torch.rand(batch_size, cfg.grid.n_steps, 3, cfg.grid.size, cfg.grid.size) > 0.97).float()
+             .to(device),
              "future_valid": torch.ones(batch_size, cfg.grid.n_steps, dtype=torch.bool).to(device)}
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()

@@ -2,14 +2,14 @@
 
 Neighbour matrices are (M, H) long indices into the N supports, padded with the shadow index N.
 
-Kernel influences are computed from |r|^2 + |k|^2 - 2 r.k (products of relative positions and kernel points),
-never from the (M, H, K, 3) difference tensor. Rigid linear influences vanish beyond kp_extent, so only ~10-15 % of the
-(query, neighbour, kernel point) triples are non-zero: the aggregation is then a sparse (R, N) x (N, C)
-product, which never gathers the (M, H, C) neighbour features and whose backward is the transposed product
-instead of a scatter-add. Its R rows are only the (kernel point, query) pairs with a neighbour in reach: in
-lidar scans ~40 % of pairs have none (kernel points off the scanned surface), and the weight product skips
-them too, one (R_k, C_in) x (C_in, C_out) product per kernel point. Gaussian influences and the deformable
-variant use the dense gather + bmm.
+Kernel influences are computed from |r|^2 + |k|^2 - 2 r.k (products of relative positions and kernel
+points), never from the (M, H, K, 3) difference tensor. Rigid linear influences vanish beyond kp_extent, so
+only ~10-15 % of the (query, neighbour, kernel point) triples are non-zero: the aggregation is then a sparse
+(R, N) x (N, C) product, which never gathers the (M, H, C) neighbour features and whose backward is the
+transposed product instead of a scatter-add. Its R rows are only the (kernel point, query) pairs with a
+neighbour in reach: in lidar scans ~40 % of pairs have none (kernel points off the scanned surface), and the
+weight product skips them too, one (R_k, C_in) x (C_in, C_out) product per kernel point. Gaussian influences
+and the deformable variant use the dense gather + bmm.
 """
 
 from __future__ import annotations
