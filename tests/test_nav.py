@@ -10,7 +10,8 @@ import pytest
 
 from sogm.config import GridConfig
 from sogm.errors import SogmError
-from sogm.plan.perception import PerceptionConfig, StaticMap, Tracker, cluster, new_points
+from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, split_merged,
+                                  track_clusters)
 from sogm.plan.predictors import LinSOGM, NoPreds, Observation, Perceiver
 
 G = GridConfig()
@@ -81,6 +82,44 @@ def test_a_cluster_that_merges_with_a_neighbour_does_not_read_as_speed():
     for k in range(1, 6):  # then the merged cluster drifts at 0.5 m/s: that is motion again
         idx = tr.update(np.array([[0.3 + 0.05 * k, 0.0]]), 0.1)
     assert np.allclose(tr.velocities(idx), [[0.5, 0.0]], atol=0.05)
+
+
+def _person(centre, seed, n=30, r=0.22):
+    """Lidar returns on the near half of a person's outline, as a robot far off at -y sees it (evenly spread
+    across the body's width)."""
+    u = np.random.default_rng(seed).uniform(-r, r, n)
+    return np.asarray(centre) + np.stack([u, -np.sqrt(r * r - u * u)], 1)
+
+
+@pytest.mark.parametrize("split", [True, False])
+def test_people_who_pass_within_the_cluster_gap_keep_their_own_velocities(split):
+    # two people walk past each other 0.45 m apart (centres): their returns form one cluster for ~1 s
+    cfg = PerceptionConfig() if split else PerceptionConfig(split_claim=0.0, max_person_reach=np.inf)
+    tr, errors = Tracker(cfg), []
+    v_true = np.array([[1.2, 0.0], [-1.2, 0.0]])
+    for k in range(40):
+        t = 0.1 * k
+        centres = np.array([[-2.4, 0.0], [2.4, 0.45]]) + v_true * t
+        xy = np.concatenate([_person(c, seed=2 * k + i) for i, c in enumerate(centres)])
+        labels, _, tracks = track_clusters(xy, tr, 0.1)
+        if k >= 10:
+            v = tr.velocities(tracks)[labels]
+            errors.append(np.hypot(*(v - np.repeat(v_true, 30, 0)).T).mean())
+    assert (max(errors) < 0.3) == split  # without splitting the merged cluster reads neither walker
+
+
+def test_a_group_wider_than_anyone_is_cut_into_people_and_one_person_never_is():
+    cfg = PerceptionConfig()
+    group = np.concatenate([_person([0.6 * i, 0.0], seed=i) for i in range(3)])  # three abreast, arrived together
+    labels, cent = cluster(group, cfg)
+    assert len(cent) == 1
+    labels, cent = split_merged(group, labels, np.zeros((0, 2)), cfg)
+    assert len(cent) == 3 and np.allclose(np.sort(cent[:, 0]), [0.0, 0.6, 1.2], atol=0.1)
+    assert (np.bincount(labels) == 30).all()  # each part is exactly one person's returns
+    for seed in range(20):  # a single person, whatever the returns, stays whole
+        one = _blob([1.0, 2.0], n=60, r=0.28, seed=seed)
+        assert len(split_merged(one, *cluster(one, cfg)[:1], np.zeros((0, 2)), cfg)[1]) == 1
+    assert split_merged(np.zeros((0, 2)), np.zeros(0, int), np.zeros((3, 2)), cfg)[1].shape == (0, 2)
 
 
 def test_linsogm_shifts_moving_clusters_and_nopreds_repeats_the_present():

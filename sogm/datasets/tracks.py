@@ -24,7 +24,7 @@ from sogm.datasets.log import Log
 from sogm.errors import SogmError
 from sogm.io import atomic_path
 from sogm.labels import Label
-from sogm.plan.perception import PerceptionConfig, Tracker, cluster, robot_xy_to_cells
+from sogm.plan.perception import PerceptionConfig, Tracker, robot_xy_to_cells, track_clusters
 
 TRACKS_FILE = "tracks.npz"
 TRACKED_LABELS = (Label.DYNAMIC,)
@@ -39,8 +39,7 @@ class SweepTracker:
 
     def update(self, xy_world: np.ndarray, dt: float) -> np.ndarray:
         """(N, 2) world xy of this sweep's points -> (N, 2) world velocity of each (its track's, 0 if not moving)."""
-        labels, centroids = cluster(xy_world, self.cfg)
-        tracks = self.tracker.update(centroids, dt)
+        labels, _, tracks = track_clusters(xy_world, self.tracker, dt)
         v = self.tracker.velocities(tracks)
         return v[labels] if len(labels) else np.zeros((0, 2))
 

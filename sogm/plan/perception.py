@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 
 from sogm.config import GridConfig
 
@@ -39,6 +40,15 @@ class PerceptionConfig:
     max_unseen: float = 0.3  # s a track survives unseen
     # LinSOGM (and so DeepLinSOGM) draws the tracks the last sweep missed too (sogm.plan.predictors.Perceiver)
     coast: bool = True
+    # Splitting clusters that hold several people (people closer than cluster_gap merge into one cluster, whose
+    # centroid then moves with none of them). A cluster is cut between the tracks predicted inside it: tracks
+    # whose predicted position is within split_claim of one of its points, at least split_separation apart.
+    split_claim: float = 0.3  # m; 0: never
+    split_separation: float = 0.3  # m
+    # A cluster reaching farther than this from its centroid is wider than anyone (a person's horizontal slice
+    # is ~0.6 m across) and is cut into parts about split_piece across; inf: never
+    max_person_reach: float = 0.6  # m
+    split_piece: float = 0.7  # m
 
     def smoothing(self, dt: float) -> float:
         """Weight of a velocity measured over dt seconds: velocity_smoothing at 0.1 s, the same decay per second."""
@@ -146,6 +156,79 @@ def cluster(xy_world: np.ndarray, cfg: PerceptionConfig, cell: float = 0.12) -> 
     return remap[labels], cent[keep] / counts[keep, None]
 
 
+def _relabel(xy: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Labels made dense (0..K-1) and the centroid of each."""
+    _, labels = np.unique(labels, return_inverse=True)
+    counts = np.bincount(labels)
+    cent = np.stack([np.bincount(labels, xy[:, d]) for d in range(2)], 1) / counts[:, None]
+    return labels, cent
+
+
+def _kmeans(pts: np.ndarray, starts: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """(N,) index of the nearest centre after a few Lloyd iterations from `starts` (K, 2)."""
+    centres = starts.astype(float, copy=True)
+    for _ in range(iterations + 1):
+        nearest = np.argmin(((pts[:, None] - centres[None]) ** 2).sum(-1), 1)
+        for q in range(len(centres)):
+            if (nearest == q).any():
+                centres[q] = pts[nearest == q].mean(0)
+    return nearest
+
+
+def _spread_starts(pts: np.ndarray, k: int) -> np.ndarray:
+    """k points of pts, each the farthest from those chosen before (the first: pts[0])."""
+    chosen = [0]
+    d = ((pts - pts[0]) ** 2).sum(1)
+    for _ in range(k - 1):
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, ((pts - pts[chosen[-1]]) ** 2).sum(1))
+    return pts[chosen]
+
+
+def split_merged(xy_world: np.ndarray, labels: np.ndarray, predicted: np.ndarray,
+                 cfg: PerceptionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Cut the clusters of `cluster` that hold several people; returns new (labels, centroids).
+
+    predicted (T, 2): where the live tracks should be now. A cluster that two or more of them fall in (see
+    PerceptionConfig.split_claim) is cut between them, so that people who walk into each other's cluster_gap
+    keep their own tracks. A cluster wider than max_person_reach is then cut into split_piece parts (a group
+    that arrived together). Both cuts are k-means on the cluster's points."""
+    if len(xy_world) == 0:
+        return labels, np.zeros((0, 2))
+    labels = labels.copy()
+    fresh = int(labels.max()) + 1
+    if len(predicted) >= 2 and cfg.split_claim > 0:
+        d, j = cKDTree(xy_world).query(predicted, distance_upper_bound=cfg.split_claim)
+        inside = np.isfinite(d)
+        owner, seeds = labels[j[inside]], predicted[inside]
+        for k in np.unique(owner):
+            starts = []
+            for s in seeds[owner == k]:
+                if all(np.hypot(*(s - o)) >= cfg.split_separation for o in starts):
+                    starts.append(s)
+            if len(starts) < 2:
+                continue
+            idx = np.flatnonzero(labels == k)
+            part = _kmeans(xy_world[idx], np.array(starts))
+            labels[idx[part > 0]] = fresh + part[part > 0]
+            fresh += len(starts)
+    labels, cent = _relabel(xy_world, labels)
+    if np.isfinite(cfg.max_person_reach):
+        reach = np.zeros(len(cent))
+        np.maximum.at(reach, labels, np.hypot(*(xy_world - cent[labels]).T))
+        for k in np.flatnonzero(reach > cfg.max_person_reach):
+            idx = np.flatnonzero(labels == k)
+            pts = xy_world[idx]
+            n_parts = int(np.ceil(np.hypot(*np.ptp(pts, 0)) / cfg.split_piece))
+            if n_parts < 2:
+                continue
+            part = _kmeans(pts, _spread_starts(pts, n_parts))
+            labels[idx[part > 0]] = fresh + part[part > 0]
+            fresh += n_parts
+        labels, cent = _relabel(xy_world, labels)
+    return labels, cent
+
+
 @dataclass
 class Track:
     """A followed cluster; times in s on the tracker's clock (the sum of the dt it was fed)."""
@@ -199,6 +282,11 @@ class Tracker:
         self.tracks = [t for t, kp in zip(self.tracks, keep) if kp]
         return new_index[assign]
 
+    def predicted_positions(self, dt: float) -> np.ndarray:
+        """(T, 2) where each live track should be dt s from now, at its velocity."""
+        now = self.time + dt
+        return np.array([t.position + t.velocity * (now - t.last_seen) for t in self.tracks]).reshape(-1, 2)
+
     def velocities(self, index: np.ndarray) -> np.ndarray:
         """(K, 2) velocity of the tracks at `index`, zero for young or slow tracks."""
         cfg = self.cfg
@@ -208,3 +296,11 @@ class Tracker:
         slow = np.hypot(v[:, 0], v[:, 1]) < cfg.moving_speed
         v[slow] = 0.0
         return v
+
+
+def track_clusters(xy_world: np.ndarray, tracker: Tracker, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One sweep's points (N, 2) -> clusters split by the tracks (split_merged) -> tracks. Returns the points'
+    cluster labels (N,), the centroids (K, 2) and each cluster's index into tracker.tracks (K,)."""
+    labels, centroids = cluster(xy_world, tracker.cfg)
+    labels, centroids = split_merged(xy_world, labels, tracker.predicted_positions(dt), tracker.cfg)
+    return labels, centroids, tracker.update(centroids, dt)

@@ -27,8 +27,8 @@ import numpy as np
 from sogm.config import GridConfig
 from sogm.costmap.nav2 import disc_footprint
 from sogm.errors import SogmError
-from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, obstacle_points,
-                                  robot_xy_to_cells, world_to_robot)
+from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, new_points, obstacle_points,
+                                  robot_xy_to_cells, track_clusters, world_to_robot)
 
 PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
@@ -65,8 +65,7 @@ class Perceiver:
     def update(self, points_sensor: np.ndarray, T_world_sensor: np.ndarray, dt: float) -> None:
         xy = obstacle_points(points_sensor, T_world_sensor, self.cfg)
         self.last_new = new_points(xy, self.map, self.cfg)
-        self.last_labels, centroids = cluster(self.last_new, self.cfg)
-        self.last_tracks = self.tracker.update(centroids, dt)
+        self.last_labels, centroids, self.last_tracks = track_clusters(self.last_new, self.tracker, dt)
         tracks = self.tracker.tracks
         shapes = {t.id: self.shapes[t.id] for t in tracks if t.id in self.shapes}
         for k, ti in enumerate(self.last_tracks):
