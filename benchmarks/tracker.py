@@ -2,7 +2,8 @@
 velocity is from the true velocity of the person it belongs to, with the shipped settings, without splitting
 merged clusters (split_merged) and without the cap on centroid jumps (max_speed), side by side on the same sweeps.
 
-    .venv/bin/python benchmarks/tracker.py [LOG:SESSION ...]   # default: six simulated worlds, 120 sweeps each
+    .venv/bin/python benchmarks/tracker.py [LOG:SESSION ...] [--worlds SEED:CROWD ...]
+                                            # default: six simulated worlds, 120 sweeps each
 
 Reads simulated sessions (gt/ labels, poses, instances and agents): the points labelled dynamic are tracked
 frame by frame, as `sogm.datasets.tracks` does for training. The first second of each session is skipped
@@ -57,12 +58,15 @@ def velocity_errors(log_dir: str, session_id: str, cfg: PerceptionConfig) -> dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("sessions", nargs="*", metavar="LOG:SESSION")
+    ap.add_argument("--worlds", nargs="+", metavar="SEED:CROWD", help="the worlds to simulate when no session is "
+                    "given (default: " + " ".join(f"{s}:{c}" for s, c in DEFAULT_WORLDS) + ")")
     args = ap.parse_args()
+    worlds = [(int(w.split(":")[0]), w.split(":")[1]) for w in args.worlds] if args.worlds else DEFAULT_WORLDS
     with tempfile.TemporaryDirectory(prefix="sogm_tracker_") as tmp:
         if not args.sessions:
             from sogm.datasets.simulator import simulate
 
-            for seed, crowd in DEFAULT_WORLDS:
+            for seed, crowd in worlds:
                 log = simulate(f"{tmp}/{seed}", sessions=2, frames=120, seed=seed, crowd=crowd, progress=False)
                 args.sessions.append(f"{log.root}:s01_run")
         shipped = PerceptionConfig()
