@@ -147,17 +147,12 @@ def cluster(xy_world: np.ndarray, cfg: PerceptionConfig, cell: float = 0.12) -> 
     occ[ij[:, 0], ij[:, 1]] = True
     n = max(1, int(round(cfg.cluster_gap / cell / 2)))
     grown = ndimage.binary_dilation(occ, iterations=n)
-    lab, k = ndimage.label(grown, structure=np.ones((3, 3)))
-    labels = lab[ij[:, 0], ij[:, 1]] - 1
-    counts = np.bincount(labels, minlength=k)
-    cent = np.stack([np.bincount(labels, xy_world[:, d], minlength=k) for d in range(2)], 1)
-    keep = counts > 0
-    remap = np.cumsum(keep) - 1
-    return remap[labels], cent[keep] / counts[keep, None]
+    lab, _ = ndimage.label(grown, structure=np.ones((3, 3)))
+    return _relabel(xy_world, lab[ij[:, 0], ij[:, 1]])  # components holding no point drop out
 
 
 def _relabel(xy: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Labels made dense (0..K-1) and the centroid of each."""
+    """Labels made dense (0..K-1, in their order) and the centroid of each."""
     _, labels = np.unique(labels, return_inverse=True)
     counts = np.bincount(labels)
     cent = np.stack([np.bincount(labels, xy[:, d]) for d in range(2)], 1) / counts[:, None]
