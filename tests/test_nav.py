@@ -320,6 +320,8 @@ def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
     assert driven[-1][1] is not None
     with pytest.raises(SogmError, match="latency"):
         run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, latency=0.15))
+    with pytest.raises(SogmError, match="network_latency"):
+        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, network_latency=-0.1))
 
 
 def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
@@ -495,6 +497,66 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     assert lin[20, 2].sum() > 0 and both[20, 2][lin[20, 2] > 0].min() == 1.0
     assert np.array_equal(both[:, 2], np.maximum(lin[:, 2], tracking.predict(obs, walker)[:, 2]))
     assert both[5, 2, 10, 10] == pytest.approx(0.45) and both[0, 0, 47, 47] == 1.0
+
+
+def test_a_forecast_carried_forward_keeps_its_people_where_they_were_in_the_world():
+    from sogm.plan.predictors import carried_forward
+
+    h = G.size // 2
+    then = np.zeros((G.n_steps, G.size, G.size), np.float32)
+    then[:, h, h + 10] = np.arange(G.n_steps)  # world (1.2, 0) from the robot at the origin, layer k holds k
+    # 0.3 s later the robot has turned left by 90 degrees: the cell is 1.2 m to its right, 3 layers on
+    now = carried_forward(then, np.zeros(3), np.array([0.0, 0.0, np.pi / 2]), 3, G)
+    assert now[:, h - 10, h].tolist() == [min(k + 3, G.n_steps - 1) for k in range(G.n_steps)]
+    assert np.count_nonzero(now[5]) == 1
+    # and 0.6 m on along x: 5 cells nearer; what the old grid did not cover is empty
+    now = carried_forward(then, np.zeros(3), np.array([0.6, 0.0, 0.0]), 0, G)
+    assert now[7, h, h + 5] == 7 and now[:, :, -5:].max() == 0
+    assert np.array_equal(carried_forward(then, np.zeros(3), np.zeros(3), 0, G), then)
+
+
+def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_enough(monkeypatch):
+    import sys
+    import types
+
+    from sogm.datasets.log import Frame
+    from sogm.plan.predictors import DeepSOGM
+
+    class StampedForecast:  # layer k of the forecast of the sweep at time s holds s + k / 100 at world (1.2, 0)
+        @classmethod
+        def from_run(cls, run):
+            return cls()
+
+        config = types.SimpleNamespace(grid=GridConfig())
+
+        def predict_frames(self, frames, poses, tracks=None):
+            out = np.zeros((41, 3, G.size, G.size), np.float32)
+            out[:, 2, G.size // 2, G.size // 2 + 10] = frames[-1].stamp + np.arange(41) / 100
+            return out
+
+        def for_risk(self, probs):
+            return probs
+
+    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=StampedForecast))
+    m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
+    n = len(G.window_steps)
+
+    def obs(t, x):  # the robot at (x, 0) at time t, with its sweeps
+        frames = [Frame(t, np.zeros((5, 3), np.float32))] * n
+        return Observation(t, np.array([x, 0.0, 0.0]), [np.eye(4)] * n, 0.1, frames)
+
+    h = G.size // 2
+    beside, inline = DeepSOGM(m, "run", network_latency=0.2), DeepSOGM(m, "run")
+    assert beside.predict(obs(1.0, 0.0), Perceiver(m))[:, 2].max() == 0  # nothing has reached the planner yet
+    now = beside.predict(obs(1.2, 0.6), Perceiver(m))[:, 2]
+    # the forecast of the sweep at 1.0 s, two steps on, where that person is from the robot 0.6 m further on
+    assert now[:, h, h + 5] == pytest.approx(1.0 + np.minimum(np.arange(41) + 2, 40) / 100)
+    assert np.count_nonzero(now) == 41
+    assert inline.predict(obs(1.2, 0.6), Perceiver(m))[:, 2][:, h, h + 10] == pytest.approx(1.2 + np.arange(41) / 100)
+    assert len(beside.forecasts) == 2  # the newest that reached the planner, and the one not yet arrived
+    assert beside.network_s > 0
+    same = DeepSOGM(m, "run", network_latency=0.0)  # one that arrives at once is the network in the replan
+    assert np.array_equal(same.predict(obs(1.2, 0.6), Perceiver(m)), inline.predict(obs(1.2, 0.6), Perceiver(m)))
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():

@@ -51,6 +51,10 @@ class NavConfig:
     # computer takes to predict and plan. The simulator stands still while the robot thinks, so without it a
     # 190 ms network replan acts as early as a 40 ms tracker's
     latency: float = 0.0
+    # DeepSOGM, DeepLinSOGM: None, the network runs in the replan, and `latency` covers it. A number of s (a
+    # multiple of the sim step): the network runs beside the planner, and its forecast of a sweep reaches the
+    # planner that long after the sweep; `latency` is then the planner's own (predictors.DeepSOGM)
+    network_latency: float | None = None
     time_limit: float = 35.0  # s
     goal_distance: float = 9.0  # m of path from start to goal
     # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and its ~50 ms rollout is
@@ -91,6 +95,9 @@ class EpisodeResult:
     replans: int
     plan_ms: float  # mean wall time of predictor + risk + plan per replan
     contacts: list = field(default_factory=list)  # ContactLog.events
+    # of plan_ms, the network's (DeepSOGM, DeepLinSOGM); with NavConfig.network_latency the network runs beside
+    # the planner, whose own time is then plan_ms - network_ms
+    network_ms: float = 0.0
 
 
 class ContactLog:
@@ -182,7 +189,8 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
         if run is None:
             raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
         kind = DeepSOGM if name == "deepsogm" else DeepLinSOGM
-        return kind(static_map, run, observed_present=(cfg or NavConfig()).observed_present)
+        cfg = cfg or NavConfig()
+        return kind(static_map, run, observed_present=cfg.observed_present, network_latency=cfg.network_latency)
     raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")
 
 
@@ -298,8 +306,10 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
         raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
-    if cfg.latency < 0 or abs(cfg.latency / env.dt - round(cfg.latency / env.dt)) > 1e-6:
-        raise SogmError(f"latency {cfg.latency} must be >= 0 and a multiple of the sim step {env.dt}")
+    for name in ("latency", "network_latency"):
+        value = getattr(cfg, name)
+        if value is not None and (value < 0 or abs(value / env.dt - round(value / env.dt)) > 1e-6):
+            raise SogmError(f"{name} {value} must be >= 0 and a multiple of the sim step {env.dt}")
     frame_steps = nav.builder.frame_steps
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
@@ -350,7 +360,8 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     return EpisodeResult(seed, env.crowd_level, predictor, int(env.sim.n_people), success,
                          env.time if success else cfg.time_limit, 100.0 * collisions / n, 100.0 * risky / n,
                          100.0 * stopped / n, 100.0 * contact / n, length, replans,
-                         1e3 * plan_s / max(replans, 1), contacts.events)
+                         1e3 * plan_s / max(replans, 1), contacts.events,
+                         1e3 * getattr(nav.builder, "network_s", 0.0) / max(replans, 1))
 
 
 def _record(trace: EpisodeTrace, nav: Navigator) -> None:
@@ -423,7 +434,8 @@ def summarise(results: list[EpisodeResult]) -> dict:
             "time_to_finish": mean([r.time_to_finish for r in ok]),
             "stopped_ratio": mean([r.stopped_ratio for r in results]),
             "static_contact_ratio": mean([r.static_contact_ratio for r in results]),
-            "plan_ms": mean([r.plan_ms for r in results]), **contact_summary(results)}
+            "plan_ms": mean([r.plan_ms for r in results]), "network_ms": mean([r.network_ms for r in results]),
+            **contact_summary(results)}
 
 
 def contact_summary(results: list[EpisodeResult]) -> dict:
@@ -439,14 +451,15 @@ def contact_summary(results: list[EpisodeResult]) -> dict:
 
 def table(summaries: dict[str, dict]) -> str:
     head = ("| predictor | episodes | success % | collision ratio % (95 % interval) | risk ratio % | time to finish s "
-            "| time stopped % | wall contact % | contacts (% from behind) | replan ms |")
+            "| time stopped % | wall contact % | contacts (% from behind) | replan ms (of it the network) |")
     lines = [head, "|" + "---|" * 10]
     for name, s in summaries.items():
         lo, hi = s.get("collision_ratio_ci95", (float("nan"),) * 2)
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} "
                      f"({lo:.2f}-{hi:.2f}) | {s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | "
                      f"{s['stopped_ratio']:.1f} | {s['static_contact_ratio']:.2f} | {s.get('contacts', 0)} "
-                     f"({s.get('contacts_from_behind', float('nan')):.0f}) | {s['plan_ms']:.0f} |")
+                     f"({s.get('contacts_from_behind', float('nan')):.0f}) | {s['plan_ms']:.0f} "
+                     f"({s.get('network_ms', 0.0):.0f}) |")
     return "\n".join(lines)
 
 
@@ -649,6 +662,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--latency", type=float, default=NavConfig.latency,
                    help="s from a sweep to driving the plan made from it: the robot's compute time "
                         "(NavConfig.latency)")
+    p.add_argument("--network-latency", type=float, default=NavConfig.network_latency,
+                   help="deepsogm, deeplinsogm: run the network beside the planner, its forecast reaching the planner "
+                        "this many s after its sweep (then --latency is the planner's own); default: in the replan")
     p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
                    help="fraction of people who do not avoid the robot")
     p.add_argument("--network-present-only", action="store_true",
@@ -666,7 +682,7 @@ def run(args: argparse.Namespace) -> int:
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, latency=args.latency,
-                    inattentive=args.inattentive,
+                    network_latency=args.network_latency, inattentive=args.inattentive,
                     observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}

@@ -21,14 +21,15 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+import time
 
 import numpy as np
 
 from sogm.config import GridConfig
 from sogm.costmap.nav2 import disc_footprint
 from sogm.errors import SogmError
-from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, new_points, obstacle_points,
-                                  robot_xy_to_cells, track_clusters, world_to_robot)
+from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, new_points,
+                                  obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot)
 
 PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
@@ -221,6 +222,20 @@ def fit_grid(sogm: np.ndarray, grid: GridConfig) -> np.ndarray:
     return out
 
 
+def carried_forward(dynamic: np.ndarray, pose_then: np.ndarray, pose_now: np.ndarray, steps: int,
+                    grid: GridConfig) -> np.ndarray:
+    """A (T, H, W) forecast made `steps` forecast steps ago in the robot frame of pose_then -> the same forecast
+    from now on, in the robot frame of pose_now: layer i is the old layer i + steps (the last one held beyond the
+    horizon), resampled at the nearest old cell; cells the old grid did not cover are 0."""
+    t = len(dynamic)
+    then = world_to_robot(cell_centres_world(pose_now, grid).reshape(-1, 2), pose_then)
+    r, c, inside = robot_xy_to_cells(then, grid)
+    out = np.zeros((t, grid.size * grid.size), dynamic.dtype)
+    layers = np.minimum(np.arange(t) + steps, t - 1)
+    out[:, inside] = dynamic[layers][:, r[inside], c[inside]]
+    return out.reshape(t, grid.size, grid.size)
+
+
 @lru_cache(maxsize=2)
 def _loaded(predictor_class, run: str, device: str | None):
     """One Predictor per run and device in a process: the episodes of `sogm nav` share its weights and traces."""
@@ -234,14 +249,23 @@ class DeepSOGM(SogmBuilder):
     observed_present: the t = 0 layer is also 1 wherever the last sweep has points off the map, as for NoPreds.
     The present is measured, not predicted: where the network's segmentation misses a person next to the robot
     (its t = 0 AP is ~0.8), the risk maps, which diffuse t = 0 over the first second, would otherwise let the
-    planner drive into someone the lidar sees."""
+    planner drive into someone the lidar sees.
+
+    network_latency: None, the network runs in the replan (the planner waits for it). A number of seconds: the
+    network runs beside the planner (a GPU, or a core of its own) on each replan's sweeps, and its forecast
+    reaches the planner that long after the sweep it read. Each replan then reads the newest forecast that old,
+    carried forward to its own time and pose, while the parts measured now (the perceived present, and
+    DeepLinSOGM's tracks) are from the newest sweep. network_s: the network's wall time so far."""
 
     name = "deepsogm"
 
     def __init__(self, static_map, run, grid=None, body_dilation: int = 1, device: str | None = None,
-                 observed_present: bool = True):
+                 observed_present: bool = True, network_latency: float | None = None):
         super().__init__(static_map, grid, body_dilation)
         self.observed_present = observed_present
+        self.network_latency = network_latency
+        self.forecasts = []  # with network_latency: (stamp, pose, dynamic layer) of those not yet superseded
+        self.network_s = 0.0
         try:
             from sogm.predict import Predictor
         except ImportError as e:
@@ -251,20 +275,43 @@ class DeepSOGM(SogmBuilder):
         self.n_input = self.predictor.config.grid.n_input_frames
         self.reads_tracks = self.predictor.config.grid.track_velocity
 
-    def predict(self, obs, perceiver):
-        g = self.grid
+    def network_forecast(self, obs, perceiver) -> np.ndarray | None:
+        """(T, H, W) the network's dynamic channel on the sweeps of `obs`, on the risk maps' scale; None before
+        the sweeps it reads exist (the first replans)."""
         frames = obs.raw_frames
         if frames is None or any(f is None for f in frames[-self.n_input:]):
-            return NoPreds.predict(self, obs, perceiver)  # the first replans, before the network's sweeps exist
+            return None
+        t0 = time.perf_counter()
         # a history sweep from before the episode is None (an empty grid, as in a session's first seconds)
         poses = np.stack([np.eye(4) if T is None else T for T in obs.sensor_poses])
         # a run with grid.track_velocity reads the perceiver's tracks, as training read the same tracker's
         tracks = (perceiver.last_new, perceiver.point_velocities()) if self.reads_tracks else None
-        sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses, tracks)), g)
+        sogm = fit_grid(self.predictor.for_risk(self.predictor.predict_frames(frames, poses, tracks)), self.grid)
+        self.network_s += time.perf_counter() - t0
+        return sogm[:, 2]
+
+    def newest_ready(self, obs, forecast: np.ndarray | None) -> np.ndarray | None:
+        """With network_latency: queue this replan's forecast and return the newest one old enough to have
+        reached the planner, carried forward to now (None while there is none)."""
+        if forecast is not None:
+            self.forecasts.append((obs.stamp, obs.pose.copy(), forecast))
+        ready = [k for k, f in enumerate(self.forecasts) if f[0] <= obs.stamp - self.network_latency + 1e-9]
+        if not ready:
+            return None
+        stamp, pose, dynamic = self.forecasts[ready[-1]]
+        del self.forecasts[:ready[-1]]  # the older ones are superseded
+        return carried_forward(dynamic, pose, obs.pose, int(round((obs.stamp - stamp) / self.grid.dt)), self.grid)
+
+    def predict(self, obs, perceiver):
+        dynamic = self.network_forecast(obs, perceiver)
+        if self.network_latency is not None:
+            dynamic = self.newest_ready(obs, dynamic)
+        if dynamic is None:
+            return NoPreds.predict(self, obs, perceiver)  # the first replans, before a forecast exists
         s = self.empty(obs.pose)
         # only the dynamic channel: the static channels stay the map's, so the static risk (charged per metre
         # locally and in the global cost-to-go alike) is the same for every predictor
-        s[:, 2] = sogm[:, 2]
+        s[:, 2] = dynamic
         if self.observed_present:
             s[0, 2] = np.maximum(s[0, 2], self.perceived_now(obs, perceiver))
         return s
