@@ -17,11 +17,11 @@ channel). They differ in the dynamic channel, built from what the robot perceive
 
 from __future__ import annotations
 
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-import time
 
 import numpy as np
 
