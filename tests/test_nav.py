@@ -192,6 +192,21 @@ def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
     assert np.allclose(future[10], a.people()[0], atol=1e-9)
 
 
+def test_the_goal_is_its_distance_away_along_paths_the_robot_fits_through():
+    """Episode 105 HIGH: measured through gaps narrower than the robot, its goal used to be 9 m away and was
+    11.6 m for the robot (and 24 m along the route that keeps clear of the shelves)."""
+    from sogm.plan.astar import cost_to_go
+    from sogm.plan.simenv import NavSim
+
+    env = NavSim(105, "HIGH", goal_distance=9.0)
+    m = env.static_map
+    start = np.rint((env.xy - m.origin) / m.resolution).astype(int)[::-1]
+    goal = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
+    field = cost_to_go(np.zeros(m.occupied.shape), start, env.robot_blocked, m.resolution, weight=0.0)
+    assert abs(field[tuple(goal)] - 9.0) < 0.5
+    assert not env.robot_blocked[tuple(goal)]
+
+
 def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
     """Episode 294 HIGH: only 5 of the 6 people meant to start near the robot fit there; the sixth starts
     elsewhere (this crashed a 102-episode benchmark with "world too small for 25 people")."""
@@ -359,6 +374,11 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     same = [[replace(r, plan_ms=0.0) for r in read_episodes(tmp_path / d / "nopreds")] for d in ("one", "two")]
     assert len(same[0]) == 2 and same[0] == same[1]  # all but the planner's wall time
     assert main(args + ["--inattentive", "0.5"]) == 2  # other settings would mix two experiments in one table
+    recorded = tmp_path / "nopreds" / "config.json"
+    old = json.loads(recorded.read_text())
+    del old["episode_version"]  # a folder from before the episodes' goals changed
+    recorded.write_text(json.dumps(old))
+    assert main(args) == 2
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
 
@@ -669,3 +689,26 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
     assert np.hypot(*now["vel"].T).max() > 0.3  # somebody walks
     env.step(np.zeros(2), render=False)
     assert np.abs(env.people()[0] - xy[1]).max() < 0.1  # one 0.1 s step ahead, nearly the truth (people turn)
+
+
+def test_a_replan_is_asked_to_follow_the_last_plan_where_it_lies_in_the_world():
+    from sogm.plan.nav import Navigator, NavConfig
+    from sogm.plan.perception import robot_to_world
+    from sogm.plan.simenv import NavSim
+    from sogm.plan.spatiotemporal import TimedPath
+
+    env = NavSim(5, "LOW")
+    nav = Navigator(env, "nopreds", NavConfig())
+    assert nav.last_plan_ahead(env.pose, env.time) is None
+    k = nav.cfg.planner.n_steps
+    t = np.arange(k + 1) * nav.cfg.planner.dt
+    plan = TimedPath(np.zeros((k + 1, 2), int), np.stack([0.8 * t, 0.2 * t], 1), t, 0.0)  # straight, robot frame
+    pose0 = np.array([3.0, 1.0, 0.5])
+    nav.latest = (plan, pose0, 10.0)
+    pose = np.array([3.5, 1.2, -1.0])  # 0.2 s later, moved and turned
+    ahead = nav.last_plan_ahead(pose, 10.2)
+    assert ahead.shape == (k, 2)
+    # step j ends at 0.2 + 0.3 (j + 1) s on the old plan's clock; beyond its end the plan holds its last point
+    tj = np.minimum(0.2 + t[1:], t[-1])
+    want = robot_to_world(np.stack([0.8 * tj, 0.2 * tj], 1), pose0)
+    assert np.allclose(robot_to_world(ahead, pose), want, atol=1e-9)

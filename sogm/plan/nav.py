@@ -32,9 +32,10 @@ from sogm.costmap.risk import RiskConfig, compute_risk, static_risk
 from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
-from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
+from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world, world_to_robot
 from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
                                   Observation, Perceiver, SogmBuilder)
+from sogm.plan.simenv import EPISODE_VERSION, NavSim
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
 from sogm.workers import spawn_pool
 
@@ -206,11 +207,10 @@ class Navigator:
         self.builder = make_builder(predictor, m, self, run, cfg)
         self.perceiver = Perceiver(m, cfg.perception)
         self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
-        blocked = binary_dilation(m.occupied, structure=disc_footprint(env.robot_radius + 0.05, m.resolution))
         goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
         self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
-                                     blocked, m.resolution, weight=cfg.planner.w_static)
-        self.robot_blocked = disc_footprint(env.robot_radius, self.grid.dl)
+                                     env.robot_blocked, m.resolution, weight=cfg.planner.w_static)
+        self.robot_disc = disc_footprint(env.robot_radius, self.grid.dl)
         # plans as (TimedPath in the robot frame at plan time, that pose, plan time)
         self.latest = None  # the last one made
         self.pending = []  # those not driven yet: their latency has not passed
@@ -263,13 +263,25 @@ class Navigator:
         inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
         terminal = np.full(centres.shape[:2], np.inf)
         terminal[inside] = self.global_ctg[ij[inside][:, 1], ij[inside][:, 0]]
-        blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_blocked)
+        blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_disc)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
-        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
+        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin,
+                                 follow=self.last_plan_ahead(pose, env.time))
         self.latest = (path, pose, env.time)
         self.pending.append(self.latest)
         self.last_maps = maps
+
+    def last_plan_ahead(self, pose: np.ndarray, now: float) -> np.ndarray | None:
+        """(K, 2) where the last plan has the robot at the end of each of the next K planning steps, in the robot
+        frame at `pose` (held at its end beyond it); None before the first plan."""
+        if self.latest is None:
+            return None
+        path, pose0, t0 = self.latest
+        cfg = self.cfg.planner
+        t = now - t0 + cfg.dt * np.arange(1, cfg.n_steps + 1)
+        ahead = np.stack([np.interp(t, path.t, path.xy[:, 0]), np.interp(t, path.t, path.xy[:, 1])], -1)
+        return world_to_robot(robot_to_world(ahead, pose0), pose)
 
     def command(self, current_velocity: np.ndarray) -> np.ndarray:
         """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""
@@ -298,8 +310,6 @@ class Navigator:
 def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
                 trace: EpisodeTrace | None = None) -> EpisodeResult:
     """One closed-loop episode; deterministic for a seed. Fills `trace` when given."""
-    from sogm.plan.simenv import NavSim
-
     cfg = cfg or NavConfig()
     env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
     nav = Navigator(env, predictor, cfg, run)
@@ -513,7 +523,8 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
         raise SogmError(f"workers must be >= 1, got {workers}")
     if out is not None:
         deep = bool(run) and predictor in NETWORK_PREDICTORS
-        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None}
+        settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None,
+                    "episode_version": EPISODE_VERSION}
         if deep and (calibration := _calibration_record(run)) is not None:
             settings["calibration"] = calibration
         settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back

@@ -8,16 +8,24 @@ The simulator is stepped with drive="xy": the robot is a holonomic disc commande
 from __future__ import annotations
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
+from sogm.costmap.nav2 import disc_footprint
 from sogm.datasets.simulator import ROBOT_RADIUS, Simulation
 from sogm.plan.astar import cost_to_go
 from sogm.plan.perception import StaticMap
 
 
+# Bumped whenever a seed's episode changes (its world, start or goal), so that run_many does not resume a folder of
+# episodes from before. 2: goals measured along paths the robot fits through (2026-12-24)
+EPISODE_VERSION = 2
+CLEARANCE_MARGIN = 0.05  # m kept between the robot disc and a wall by every path the robot plans
+
+
 class NavSim:
-    """One episode's world. goal_distance: the goal is the free point whose path distance from the start is
-    nearest to this (m); the robot starts where the simulator puts it. inattentive: the fraction of people
-    who do not avoid the robot."""
+    """One episode's world. goal_distance: the goal is the free point whose path distance from the start, along
+    paths the robot's disc fits through, is nearest to this (m); the robot starts where the simulator puts it.
+    inattentive: the fraction of people who do not avoid the robot."""
 
     def __init__(self, seed: int, crowd: str = "MEDIUM", preset: str = "vlp32", session_index: int = 1,
                  goal_distance: float = 11.0, map_resolution: float = 0.12, inattentive: float = 0.0):
@@ -28,6 +36,9 @@ class NavSim:
         self.static_map = StaticMap(occ, origin, map_resolution)
         self.robot_radius = ROBOT_RADIUS
         self.dt = self.sim.dt
+        # cells the robot's centre must not enter: the map grown by its radius and the margin
+        self.robot_blocked = binary_dilation(occ, structure=disc_footprint(ROBOT_RADIUS + CLEARANCE_MARGIN,
+                                                                           map_resolution))
         self.goal = self._pick_goal(goal_distance)
 
     def _pick_goal(self, distance: float) -> np.ndarray:
@@ -36,7 +47,11 @@ class NavSim:
         m = self.static_map
         start = self.xy
         cell = np.rint((start - m.origin) / m.resolution).astype(int)[::-1]
-        field = cost_to_go(np.zeros(m.occupied.shape), cell, m.occupied, m.resolution, weight=0.0)
+        # until 2026-12-24 the field ignored the robot's size, and 11 of the 204 goals of benchmarks/RESULTS.md
+        # were 10.7-15.8 m away through gaps the robot cannot pass
+        field = cost_to_go(np.zeros(m.occupied.shape), cell, self.robot_blocked, m.resolution, weight=0.0)
+        if np.isfinite(field).sum() <= 1:  # a start squeezed against a wall: ignore the robot's size
+            field = cost_to_go(np.zeros(m.occupied.shape), cell, m.occupied, m.resolution, weight=0.0)
         ij = np.rint((cands - m.origin) / m.resolution).astype(int)
         d = field[ij[:, 1], ij[:, 0]]
         d = np.where(np.isfinite(d), d, 1e9)
