@@ -690,25 +690,3 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
     env.step(np.zeros(2), render=False)
     assert np.abs(env.people()[0] - xy[1]).max() < 0.1  # one 0.1 s step ahead, nearly the truth (people turn)
 
-
-def test_a_replan_is_asked_to_follow_the_last_plan_where_it_lies_in_the_world():
-    from sogm.plan.nav import Navigator, NavConfig
-    from sogm.plan.perception import robot_to_world
-    from sogm.plan.simenv import NavSim
-    from sogm.plan.spatiotemporal import TimedPath
-
-    env = NavSim(5, "LOW")
-    nav = Navigator(env, "nopreds", NavConfig())
-    assert nav.last_plan_ahead(env.pose, env.time) is None
-    k = nav.cfg.planner.n_steps
-    t = np.arange(k + 1) * nav.cfg.planner.dt
-    plan = TimedPath(np.zeros((k + 1, 2), int), np.stack([0.8 * t, 0.2 * t], 1), t, 0.0)  # straight, robot frame
-    pose0 = np.array([3.0, 1.0, 0.5])
-    nav.latest = (plan, pose0, 10.0)
-    pose = np.array([3.5, 1.2, -1.0])  # 0.2 s later, moved and turned
-    ahead = nav.last_plan_ahead(pose, 10.2)
-    assert ahead.shape == (k, 2)
-    # step j ends at 0.2 + 0.3 (j + 1) s on the old plan's clock; beyond its end the plan holds its last point
-    tj = np.minimum(0.2 + t[1:], t[-1])
-    want = robot_to_world(np.stack([0.8 * tj, 0.2 * tj], 1), pose0)
-    assert np.allclose(robot_to_world(ahead, pose), want, atol=1e-9)

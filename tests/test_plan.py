@@ -119,28 +119,6 @@ def test_robot_waits_or_dodges_a_person_instead_of_walking_into_them():
     assert np.hypot(*v) <= 1.0 + 1e-9
 
 
-def test_a_replan_keeps_the_side_of_an_obstacle_its_last_plan_chose():
-    # a standing person dead ahead on the way to the goal: passing left and passing right cost the same
-    h = 41
-    risk = np.zeros((41, h, h), np.float32)
-    risk[:, h // 2 - 2:h // 2 + 3, h // 2 + 6:h // 2 + 11] = 1.0
-    terminal = cost_to_go(np.zeros((h, h)), (h // 2, h - 1))
-    planner = SpatiotemporalPlanner(PlannerConfig(w_commit=1.0), dl=0.12)
-    origin = (-(h // 2) * 0.12, -(h // 2) * 0.12)
-    sides = []
-    t = planner.cfg.dt * np.arange(1, planner.cfg.n_steps + 1)
-    for side in (1, -1):  # the last plan went round by +y, then one that went by -y
-        follow = np.stack([0.9 * t, np.full_like(t, side * 0.6)], 1)
-        path = planner.plan(risk, terminal, origin=origin, follow=follow)
-        sides.append(np.sign(path.xy[np.argmax(path.xy[:, 0] > 0.9), 1]))
-        # the sweep's optimum is still exact with the commitment term
-        cells = (follow - origin)[:, ::-1] / 0.12
-        assert path.cost == pytest.approx(heap_dijkstra(planner, risk, terminal, follow_cells=cells), rel=1e-5)
-    assert sides == [1, -1]
-    with pytest.raises(SogmError, match="follow"):
-        planner.plan(risk, terminal, origin=origin, follow=np.zeros((3, 2)))
-
-
 def test_planner_rejects_bad_shapes_and_configs():
     with pytest.raises(SogmError):
         SpatiotemporalPlanner().plan(np.zeros((41, 9, 9)), np.zeros((8, 8)))

@@ -32,7 +32,7 @@ from sogm.costmap.risk import RiskConfig, compute_risk, static_risk
 from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
-from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world, world_to_robot
+from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
 from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
                                   Observation, Perceiver, SogmBuilder)
 from sogm.plan.simenv import EPISODE_VERSION, NavSim
@@ -266,22 +266,10 @@ class Navigator:
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_disc)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
-        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin,
-                                 follow=self.last_plan_ahead(pose, env.time))
+        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.latest = (path, pose, env.time)
         self.pending.append(self.latest)
         self.last_maps = maps
-
-    def last_plan_ahead(self, pose: np.ndarray, now: float) -> np.ndarray | None:
-        """(K, 2) where the last plan has the robot at the end of each of the next K planning steps, in the robot
-        frame at `pose` (held at its end beyond it); None before the first plan."""
-        if self.latest is None:
-            return None
-        path, pose0, t0 = self.latest
-        cfg = self.cfg.planner
-        t = now - t0 + cfg.dt * np.arange(1, cfg.n_steps + 1)
-        ahead = np.stack([np.interp(t, path.t, path.xy[:, 0]), np.interp(t, path.t, path.xy[:, 1])], -1)
-        return world_to_robot(robot_to_world(ahead, pose0), pose)
 
     def command(self, current_velocity: np.ndarray) -> np.ndarray:
         """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""

@@ -47,8 +47,8 @@ class NavSim:
         m = self.static_map
         start = self.xy
         cell = np.rint((start - m.origin) / m.resolution).astype(int)[::-1]
-        # until 2026-12-24 the field ignored the robot's size, and 11 of the 204 goals of benchmarks/RESULTS.md
-        # were 10.7-15.8 m away through gaps the robot cannot pass
+        # until 2026-12-24 the field ignored the robot's size: 11 of the 204 goals of benchmarks/RESULTS.md were
+        # 10.7-15.8 m away for the robot, because the nearer way went through gaps it cannot pass
         field = cost_to_go(np.zeros(m.occupied.shape), cell, self.robot_blocked, m.resolution, weight=0.0)
         if np.isfinite(field).sum() <= 1:  # a start squeezed against a wall: ignore the robot's size
             field = cost_to_go(np.zeros(m.occupied.shape), cell, m.occupied, m.resolution, weight=0.0)

@@ -9,7 +9,6 @@ Objective, in seconds:
     sum over steps k of   w_risk * dt * dyn_k[cell_{k+1}]                      (time spent near people)
                         + |move| * (w_motion + w_static * static[cell_{k+1}] / v_max)   (metres near walls)
                         + w_time * dt * [terminal(cell_{k+1}) > 0]                   (time not yet at the goal)
-                        + w_commit * dt * [|cell_{k+1} - follow_{k+1}| > commit_radius]  (leaving the last plan)
     + terminal(cell_K) / v_max
 where dyn_k is the dynamic risk averaged over the SOGM layers in (k dt, (k+1) dt], then maximised over the robot
 disc, and terminal is the remaining static path cost in metres, e.g. sogm.plan.astar.cost_to_go with
@@ -19,9 +18,6 @@ Time costs only until the goal is reached (terminal 0): far from the goal every 
 the terminal term rewards progress; once the goal is within reach, arriving early is cheaper. Without it every
 path that reaches the goal within the horizon cost the same, ties went to waiting first, and a robot replanning
 near its goal waited there forever.
-The commitment term (optional: `follow`, where the last plan puts the robot at each step) makes a replan keep the
-way around a group it chose before unless another is clearly better: without it, two ways of near-equal cost
-swap from one 0.2 s replan to the next as the forecast shifts, and the robot weaves between them.
 
 Because time only moves forward, the time-expanded graph is a DAG: A* or Dijkstra on it reduces to one exact
 forward sweep per time layer, vectorised over all cells and moves (M x H x W per layer). The tests check the
@@ -51,8 +47,6 @@ class PlannerConfig:
     w_static: float = 4.0  # extra cost per metre at static risk 1 (also the weight of the terminal cost_to_go)
     w_time: float = 1.0  # s per s spent away from the goal
     map_dt: float = 0.1  # s between risk layers
-    w_commit: float = 0.0  # s per s spent farther than commit_radius from where the last plan would have been
-    commit_radius: float = 0.5  # m
 
     def __post_init__(self):
         if self.v_max <= 0 or self.dt <= 0 or self.horizon < self.dt:
@@ -117,22 +111,12 @@ class SpatiotemporalPlanner:
         self.moves = move_set(self.cfg.v_max, self.cfg.dt, dl)
 
     def cell_costs(self, dynamic: np.ndarray, static: np.ndarray | None, blocked: np.ndarray | None,
-                   terminal: np.ndarray | None = None, follow_cells: np.ndarray | None = None):
-        """Per-step arrival cost (K, H, W) and per-metre static cost (H, W) of the objective. follow_cells: (K, 2)
-        (row, col), fractional, where the last plan is at the end of each step."""
+                   terminal: np.ndarray | None = None):
+        """Per-step arrival cost (K, H, W) and per-metre static cost (H, W) of the objective."""
         cfg = self.cfg
         cell = cfg.w_risk * cfg.dt * footprint_max(step_risk(dynamic, cfg), cfg.robot_radius, self.dl)
         if terminal is not None:
             cell = cell + cfg.w_time * cfg.dt * (np.asarray(terminal) > 0).astype(np.float32)[None]
-        if follow_cells is not None and cfg.w_commit > 0:
-            follow_cells = np.asarray(follow_cells, np.float32)
-            if follow_cells.shape != (cfg.n_steps, 2):
-                raise SogmError(f"follow must be ({cfg.n_steps}, 2), one point per planning step, got "
-                                f"{follow_cells.shape}")
-            rows, cols = np.arange(dynamic.shape[1], dtype=np.float32), np.arange(dynamic.shape[2], dtype=np.float32)
-            d2 = ((rows[None, :, None] - follow_cells[:, 0, None, None]) ** 2
-                  + (cols[None, None, :] - follow_cells[:, 1, None, None]) ** 2)
-            cell = cell + cfg.w_commit * cfg.dt * (d2 > (cfg.commit_radius / self.dl) ** 2)
         if blocked is not None:
             cell = cell + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
         h, w = dynamic.shape[1:]
@@ -142,11 +126,10 @@ class SpatiotemporalPlanner:
         return cell.astype(np.float32), per_m
 
     def plan(self, dynamic: np.ndarray, terminal: np.ndarray, static: np.ndarray | None = None, start=None,
-             blocked: np.ndarray | None = None, origin=(0.0, 0.0), follow: np.ndarray | None = None) -> TimedPath:
+             blocked: np.ndarray | None = None, origin=(0.0, 0.0)) -> TimedPath:
         """dynamic (T, H, W) risk in [0, 1] (layer k at k * map_dt); terminal (H, W) remaining path cost (m, inf
         allowed); static (H, W) risk; start (row, col), the centre cell by default; blocked (H, W) bool;
-        origin: (x, y) of cell (0, 0)'s centre in the output frame; follow: (K, 2) xy in the output frame where
-        the last plan has the robot at the end of each of the K steps (the commitment term), or None."""
+        origin: (x, y) of cell (0, 0)'s centre in the output frame."""
         cfg = self.cfg
         dynamic = np.asarray(dynamic, dtype=np.float32)
         if dynamic.ndim != 3 or terminal.shape != dynamic.shape[1:]:
@@ -156,8 +139,7 @@ class SpatiotemporalPlanner:
             raise SogmError(f"static risk has shape {static.shape}, expected {terminal.shape}")
         _, h, w = dynamic.shape
         sr, sc = (h // 2, w // 2) if start is None else (int(start[0]), int(start[1]))
-        follow_cells = None if follow is None else (np.asarray(follow, np.float64) - origin)[:, ::-1] / self.dl
-        cell_cost, per_m = self.cell_costs(dynamic, static, blocked, terminal, follow_cells)
+        cell_cost, per_m = self.cell_costs(dynamic, static, blocked, terminal)
         lengths = np.hypot(self.moves[:, 0], self.moves[:, 1]) * self.dl
         n = int(np.abs(self.moves).max())
         inf = np.float32(np.inf)
@@ -189,8 +171,7 @@ class SpatiotemporalPlanner:
 
 
 def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal: np.ndarray,
-                  static: np.ndarray | None = None, start=None, blocked: np.ndarray | None = None,
-                  follow_cells: np.ndarray | None = None) -> float:
+                  static: np.ndarray | None = None, start=None, blocked: np.ndarray | None = None) -> float:
     """The same optimum by a plain heap Dijkstra over the time-expanded graph (k, r, c), one node at a time.
 
     A reference for the vectorised sweep (tests) and its peer in benchmarks/planner.py; returns the optimal cost.
@@ -199,7 +180,7 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal:
 
     cfg = planner.cfg
     _, h, w = dynamic.shape
-    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal, follow_cells)
+    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal)
     cell_cost, per_m = cell_cost.tolist(), per_m.tolist()
     terminal = (np.asarray(terminal, np.float64) / cfg.v_max).tolist()
     steps = [(int(dr), int(dc), float(np.hypot(dr, dc) * planner.dl)) for dr, dc in planner.moves]
