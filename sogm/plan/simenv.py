@@ -24,7 +24,8 @@ CLEARANCE_MARGIN = 0.05  # m kept between the robot disc and a wall by every pat
 
 class NavSim:
     """One episode's world. goal_distance: the goal is the free point whose path distance from the start, along
-    paths the robot's disc fits through, is nearest to this (m); the robot starts where the simulator puts it.
+    paths the robot's disc fits through, is nearest to this (m); the robot starts where the simulator puts it
+    (at least 0.3 m clear of the walls).
     inattentive: the fraction of people who do not avoid the robot."""
 
     def __init__(self, seed: int, crowd: str = "MEDIUM", preset: str = "vlp32", session_index: int = 1,
@@ -50,8 +51,6 @@ class NavSim:
         # until 2026-12-24 the field ignored the robot's size: 11 of the 204 goals of benchmarks/RESULTS.md were
         # 10.7-15.8 m away for the robot, because the nearer way went through gaps it cannot pass
         field = cost_to_go(np.zeros(m.occupied.shape), cell, self.robot_blocked, m.resolution, weight=0.0)
-        if np.isfinite(field).sum() <= 1:  # a start squeezed against a wall: ignore the robot's size
-            field = cost_to_go(np.zeros(m.occupied.shape), cell, m.occupied, m.resolution, weight=0.0)
         ij = np.rint((cands - m.origin) / m.resolution).astype(int)
         d = field[ij[:, 1], ij[:, 0]]
         d = np.where(np.isfinite(d), d, 1e9)
