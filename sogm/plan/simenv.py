@@ -48,8 +48,8 @@ class NavSim:
         m = self.static_map
         start = self.xy
         cell = np.rint((start - m.origin) / m.resolution).astype(int)[::-1]
-        # until 2026-12-24 the field ignored the robot's size: 11 of the 204 goals of benchmarks/RESULTS.md were
-        # 10.7-15.8 m away for the robot, because the nearer way went through gaps it cannot pass
+        # until 2026-12-24 the field ignored the robot's size (episode 105 HIGH: a goal 9 m away by it was 11.6 m
+        # for the robot); 70 of the 204 goals of benchmarks/RESULTS.md changed with this
         field = cost_to_go(np.zeros(m.occupied.shape), cell, self.robot_blocked, m.resolution, weight=0.0)
         ij = np.rint((cands - m.origin) / m.resolution).astype(int)
         d = field[ij[:, 1], ij[:, 0]]
