@@ -357,7 +357,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     from dataclasses import replace
 
     from sogm.cli import main
-    from sogm.plan.nav import read_episodes
+    from sogm.plan.nav import NavConfig, read_episodes, run_many
 
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
             "--out", str(tmp_path)]
@@ -378,7 +378,8 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     old = json.loads(recorded.read_text())
     del old["episode_version"]  # a folder from before the episodes' goals changed
     recorded.write_text(json.dumps(old))
-    assert main(args) == 2
+    with pytest.raises(SogmError, match="episode version 1"):
+        run_many("nopreds", [(0, "LOW")], NavConfig(time_limit=0.9), tmp_path)
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
 

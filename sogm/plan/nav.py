@@ -517,9 +517,14 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
             settings["calibration"] = calibration
         settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
         recorded = out / predictor / "config.json"
-        if recorded.exists() and _with_new_fields(json.loads(recorded.read_text())) != settings:
-            raise SogmError("these episodes were run with other settings; choose a new --out or delete this file",
-                            recorded)
+        if recorded.exists():
+            old = json.loads(recorded.read_text())
+            if old.get("episode_version", 1) != EPISODE_VERSION:
+                raise SogmError(f"these episodes are of episode version {old.get('episode_version', 1)} and this "
+                                f"sogm runs version {EPISODE_VERSION}, whose goals differ; choose a new --out", recorded)
+            if _with_new_fields(old) != settings:
+                raise SogmError("these episodes were run with other settings; choose a new --out or delete this "
+                                "file", recorded)
         write_json(recorded, settings)
     paths = [None if out is None else out / predictor / f"{seed:04d}_{crowd}.json" for seed, crowd in plan]
     done = {i: read_episode(p) for i, p in enumerate(paths) if p is not None and p.exists()}
