@@ -691,3 +691,19 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
     env.step(np.zeros(2), render=False)
     assert np.abs(env.people()[0] - xy[1]).max() < 0.1  # one 0.1 s step ahead, nearly the truth (people turn)
 
+
+
+def test_the_robot_blind_oracle_is_the_crowd_s_own_future_without_the_robot():
+    from sogm.plan.nav import Navigator, NavConfig
+    from sogm.plan.simenv import NavSim
+
+    env = NavSim(5, "HIGH", inattentive=0.25)
+    for _ in range(10):
+        env.step(np.zeros(2), render=False)
+    nav = Navigator(env, "gtblindsogm", NavConfig())
+    blind, radius = nav.future_without_robot(41, 0.1)
+    assert blind.shape == (41, env.sim.n_people, 2) and np.allclose(blind[0], env.people()[0])
+    with_robot, _ = env.true_future(41, np.repeat(env.xy[None], 41, 0))
+    far, _ = env.true_future(41, np.repeat(env.xy[None] + 500.0, 41, 0))
+    # people make way for a robot standing among them, and for no robot at all the same as for one far away
+    assert np.abs(with_robot - blind).max() > 0.05 and np.abs(far - blind).max() < 1e-9

@@ -186,6 +186,8 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
         return GtSOGM(static_map, env.future_for_oracle)
     if name == "gtlinsogm":
         return GtSOGM(static_map, env.future_at_constant_velocity)
+    if name == "gtblindsogm":
+        return GtSOGM(static_map, env.future_without_robot)
     if name in NETWORK_PREDICTORS:
         if run is None:
             raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
@@ -231,6 +233,10 @@ class Navigator:
         else:
             robot_xy = np.repeat(env.xy[None], n_steps, 0)
         return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
+
+    def future_without_robot(self, n_steps: int, dt: float):
+        """GtBlindSOGM: the true future of the crowd rolled forward as if the robot were not there."""
+        return self.env.true_future(n_steps, None, self.cfg.oracle_stride)
 
     def future_at_constant_velocity(self, n_steps: int, dt: float):
         """GtLinSOGM: every person now, moved on at their true present velocity."""

@@ -13,6 +13,8 @@ channel). They differ in the dynamic channel, built from what the robot perceive
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
     GtLinSOGM every simulated person (occluded ones too) moved at their true present velocity: an oracle of
               perception but not of intent, the best a constant-velocity forecast could do (a reference)
+    GtBlindSOGM the true future of the crowd with the robot taken out of it: an oracle of where people mean to go,
+              but not of how they will make way for the robot (a reference)
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from sogm.errors import SogmError
 from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, new_points,
                                   obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot)
 
-PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm")
+PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm", "gtblindsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
 
 

@@ -95,9 +95,10 @@ class NavSim:
         return self.sim.step((float(velocity[0]), float(velocity[1])), render=render)
 
     # ---- the oracle -----------------------------------------------------------------------
-    def true_future(self, n_steps: int, robot_xy: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    def true_future(self, n_steps: int, robot_xy: np.ndarray | None, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """(n_steps, A, 2) people positions over the next n_steps sim steps (step 0 = now) and (A,) radii,
         by rolling the crowd forward with the robot on `robot_xy` (n_steps, 2) and then restoring it exactly.
+        robot_xy None: the robot is taken out of the rollout (parked far beyond anyone's sight).
 
         stride > 1 rolls the crowd with `stride` sim steps per ORCA step (the same model at a coarser step,
         linearly interpolated back to the sim step) to cut the oracle's cost; stride 1 is exact.
@@ -105,6 +106,8 @@ class NavSim:
         crowd = self.sim.crowd
         if crowd.n == 0:
             return np.zeros((n_steps, 0, 2)), np.zeros(0)
+        if robot_xy is None:
+            robot_xy = np.full((n_steps, 2), 1e6)
         snap = crowd.snapshot()
         knots = list(range(0, n_steps, stride))
         if knots[-1] != n_steps - 1:
