@@ -1,4 +1,4 @@
-"""The four ways the navigating robot fills its SOGM (41, 3, H, W) at each replan.
+"""The ways the navigating robot fills its SOGM (41, 3, H, W) at each replan.
 
 All share the static channels: the robot's static map of the session cropped to the local grid (permanent
 channel). They differ in the dynamic channel, built from what the robot perceives (points not in the map):
