@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.plan.nav import Navigator
+from sogm.plan.nav import NavConfig, Navigator, episode_plan, run_many, summarise, table
 
 FORESIGHT_VARIABLE = "SOGM_BENCH_FORESIGHT"  # how the worker processes (spawned: they re-import this file) learn F
 
@@ -43,13 +43,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    from sogm.plan.nav import NavConfig, episode_plan, run_many, summarise, table
-
     cfg = NavConfig(replan_period=0.2, latency=0.1)
+    Navigator.future_without_robot = _future_cut_short  # for episodes run in this process (one worker)
     rows = {}
     for f in args.foresight:
         os.environ[FORESIGHT_VARIABLE] = str(f)
-        Navigator.future_without_robot = _future_cut_short
         out = args.out / f"foresight_{f:g}"
         rows[f"foresight {f:g} s"] = summarise(run_many("gtblindsogm", episode_plan(args.episodes, args.seed), cfg,
                                                         out, workers=args.workers))
