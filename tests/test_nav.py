@@ -655,11 +655,17 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     b = read_episodes(write(tmp_path / "b" / "deepsogm", [1, 2, 3, 4], 1.0))
     text = compare_table({"a": a, "b": b}, ["a"])
     assert "3 common episodes" in text
-    assert "| b | 100.0 | 1.00 | 3 | 0.50x (0.50-0.50) | 10.00 | 1.00x (3) |" in text  # episode 4 does not count
+    # episode 4 does not count
+    assert "| b | 100.0 | 1.00 | 3 | 0.50x (0.50-0.50) | 10.00 | 1.00x (1.00-1.00, 3) |" in text
     # time to finish pairs the episodes both reached: b's failure and its slow episode 4 are left out
     b_times = [EpisodeResult(s, "LOW", "b", 5, ok, t, 0.0, 0.0, 0.0, 0.0, 9.0, 20, 1.0)
                for s, ok, t in [(1, True, 12.0), (2, False, 35.0), (4, True, 30.0)]]
-    assert paired_time_ratio(b_times, a) == (pytest.approx(1.2), 1)
+    assert paired_time_ratio(b_times, a) == (pytest.approx(1.2),) * 3 + (1,)
+    # the interval resamples the episodes both reached: one 10 % slower, one 30 % slower
+    two = [EpisodeResult(s, "LOW", "b", 5, True, t, 0.0, 0.0, 0.0, 0.0, 9.0, 20, 1.0)
+           for s, t in [(1, 11.0), (2, 13.0)]]
+    ratio, lo, hi, count = paired_time_ratio(two, a)
+    assert (ratio, lo, hi, count) == (pytest.approx(1.2), pytest.approx(1.1), pytest.approx(1.3), 2)
     # per crowd level: a MEDIUM episode that only b failed shows in b's MEDIUM cell alone
     medium = EpisodeResult(1, "MEDIUM", "b", 5, False, 35.0, 3.0, 0.0, 40.0, 0.0, 9.0, 20, 1.0)
     per_crowd = crowd_table({"a": a + [EpisodeResult(1, "MEDIUM", "a", 5, True, 10.0, 0.0, 0.0, 0.0, 0.0, 9.0,

@@ -405,6 +405,11 @@ def paired_ratio(a: list[EpisodeResult], b: list[EpisodeResult], key: str, level
     resampling episodes in pairs (the same worlds for both predictors). NaN where b's mean is 0."""
     bk = {(r.seed, r.crowd): getattr(r, key) for r in b}
     pairs = np.array([(getattr(r, key), bk[(r.seed, r.crowd)]) for r in a if (r.seed, r.crowd) in bk], float)
+    return _ratio_of_sums(pairs, level, n, seed)
+
+
+def _ratio_of_sums(pairs: np.ndarray, level: float, n: int, seed: int) -> tuple[float, float, float]:
+    """sum(a) / sum(b) of (E, 2) pairs (a, b) and its bootstrap interval over the pairs; NaN where sum(b) is 0."""
     if len(pairs) == 0 or pairs[:, 1].sum() == 0:
         return float("nan"), float("nan"), float("nan")
     pick = pairs[np.random.default_rng(seed).integers(0, len(pairs), (n, len(pairs)))]  # (n, E, 2)
@@ -416,14 +421,15 @@ def paired_ratio(a: list[EpisodeResult], b: list[EpisodeResult], key: str, level
     return float(pairs[:, 0].sum() / pairs[:, 1].sum()), float(lo), float(hi)
 
 
-def paired_time_ratio(a: list[EpisodeResult], b: list[EpisodeResult]) -> tuple[float, int]:
-    """Time to finish of a over b's on the episodes both reached the goal in, and how many those are: each
-    predictor's own mean covers the episodes it finished, and one that gives up on the hard ones looks fast."""
+def paired_time_ratio(a: list[EpisodeResult], b: list[EpisodeResult], level: float = 0.95, n: int = 4000,
+                      seed: int = 0) -> tuple[float, float, float, int]:
+    """Time to finish of a over b's on the episodes both reached the goal in, its bootstrap interval over those
+    episodes, and how many they are: each predictor's own mean covers the episodes it finished, and one that
+    gives up on the hard ones looks fast."""
     bk = {(r.seed, r.crowd): r.time_to_finish for r in b if r.success}
-    both = np.array([(r.time_to_finish, bk[(r.seed, r.crowd)]) for r in a if r.success and (r.seed, r.crowd) in bk])
-    if len(both) == 0:
-        return float("nan"), 0
-    return float(both[:, 0].sum() / both[:, 1].sum()), len(both)
+    both = np.array([(r.time_to_finish, bk[(r.seed, r.crowd)]) for r in a if r.success and (r.seed, r.crowd) in bk],
+                    float).reshape(-1, 2)
+    return (*_ratio_of_sums(both, level, n, seed), len(both))
 
 
 def summarise(results: list[EpisodeResult]) -> dict:
@@ -635,7 +641,8 @@ def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> s
         lines.append(f"| {name} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} | "
                      f"{sum(r.collision_ratio > 0 for r in rs)} | " + " | ".join(ratios)
                      + f" | {s['time_to_finish']:.2f} | "
-                     + ("" if name == against[0] else "%.2fx (%d)" % paired_time_ratio(rs, rows[against[0]]))
+                     + ("" if name == against[0] else
+                        "%.2fx (%.2f-%.2f, %d)" % paired_time_ratio(rs, rows[against[0]]))
                      + f" | {s['risk_ratio']:.2f} | {s['contacts']} "
                      f"({s['contacts_from_behind']:.0f}) |")
     return "\n".join(lines)
