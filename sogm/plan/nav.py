@@ -415,7 +415,7 @@ def _ratio_of_sums(pairs: np.ndarray, level: float, n: int, seed: int) -> tuple[
     pick = pairs[np.random.default_rng(seed).integers(0, len(pairs), (n, len(pairs)))]  # (n, E, 2)
     num, den = pick[..., 0].sum(1), pick[..., 1].sum(1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        ratios = np.where(den > 0, num / den, np.where(num > 0, np.inf, np.nan))  # inf: b never collided there
+        ratios = np.where(den > 0, num / den, np.where(num > 0, np.inf, np.nan))  # inf: b is 0 in that resample
     ratios = ratios[~np.isnan(ratios)]
     lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2], method="nearest")
     return float(pairs[:, 0].sum() / pairs[:, 1].sum()), float(lo), float(hi)
