@@ -382,6 +382,14 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
         run_many("nopreds", [(0, "LOW")], NavConfig(time_limit=0.9), tmp_path)
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
+    # a run that is not one is refused before a folder is made or a worker starts
+    with pytest.raises(SogmError, match="not a run folder"):
+        run_many("deeplinsogm", [(0, "LOW")], NavConfig(), tmp_path / "r", run=str(tmp_path / "nothing"), workers=2)
+    assert not (tmp_path / "r").exists()
+    # settings no episode can run with are named, all at once
+    with pytest.raises(SogmError, match="replan_period must be > 0.*latency must be >= 0"):
+        NavConfig(replan_period=-0.2, latency=-0.1)
+    assert main(args[:-2] + ["--out", str(tmp_path / "n"), "--replan-period", "0"]) == 2
 
 
 def test_nav_workers_end_with_a_killed_parent(tmp_path):

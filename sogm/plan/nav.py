@@ -79,6 +79,22 @@ class NavConfig:
     # behaviour until 2026-12-23, when LinSOGM's tracks stepped 0.4 s, a replan period, at a time)
     track_every_sweep: bool = True
 
+    def __post_init__(self):
+        # multiples of the sim step are checked by run_episode, which knows the step
+        positive = {"replan_period": self.replan_period, "time_limit": self.time_limit,
+                    "goal_distance": self.goal_distance, "goal_tolerance": self.goal_tolerance,
+                    "lookahead": self.lookahead, "accel_max": self.accel_max}
+        not_negative = {"latency": self.latency, "risk_margin": self.risk_margin,
+                        "network_latency": 0.0 if self.network_latency is None else self.network_latency}
+        bad = [f"{k} must be > 0, got {v}" for k, v in positive.items() if not v > 0]
+        bad += [f"{k} must be >= 0, got {v}" for k, v in not_negative.items() if not v >= 0]
+        if self.oracle_stride < 1:
+            bad.append(f"oracle_stride must be >= 1, got {self.oracle_stride}")
+        if not 0.0 <= self.inattentive <= 1.0:
+            bad.append(f"inattentive must be a fraction in [0, 1], got {self.inattentive}")
+        if bad:
+            raise SogmError("NavConfig: " + "; ".join(bad))
+
 
 @dataclass
 class EpisodeResult:
@@ -521,6 +537,12 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     are the same as in one process."""
     if workers < 1:
         raise SogmError(f"workers must be >= 1, got {workers}")
+    if predictor in NETWORK_PREDICTORS:  # before anything is written or any worker starts
+        if not run:
+            raise SogmError(f"predictor {predictor} needs a trained run")
+        from sogm.predict import Predictor
+
+        Predictor.run_config(run)
     if out is not None:
         deep = bool(run) and predictor in NETWORK_PREDICTORS
         settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None,
