@@ -22,7 +22,11 @@ The truth is the simulator with the robot standing at its start (people make way
 Walkers are the people moving faster than 0.3 m/s at the forecast's start, sampled every 0.5 s.
 
     .venv/bin/python benchmarks/forecast_floor.py [--episodes 12] [--seed 100] [--seconds 60]     # ~1 min
-    .venv/bin/python benchmarks/forecast_floor.py --nav OUT --episodes 204 [--forecast inferred]     # closed loop, 9 min
+    .venv/bin/python benchmarks/forecast_floor.py --nav OUT --episodes 204 [--forecast inferred]     # 9-10 min
+
+With --nav the robot navigates (sogm nav's episodes, replanning every 0.2 s, latency 0.1 s) with one of the
+intent forecasts in place of GtBlindSOGM's rollout, every person (the occluded ones too) forecast from their true
+present state, as GtLinSOGM does; the episodes go to OUT/FORECAST/gtblindsogm.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from sogm.plan.nav import NavConfig, Navigator, episode_plan, run_many, summaris
 HORIZONS = (0.5, 1.0, 2.0, 4.0)  # s
 N_STEPS = 41  # the SOGM horizon: 4 s at the simulator's 0.1 s
 WALKING = 0.3  # m/s
-NAV_VARIABLE = "SOGM_BENCH_INTENT"
+NAV_VARIABLE = "SOGM_BENCH_FLOOR_FORECAST"  # how --nav's spawned workers learn the forecast
 
 
 def constant_velocity(xy, vel, dt):
@@ -109,23 +113,6 @@ def intent(crowd, xy, vel, dt, relaxation=None, n_steps=N_STEPS):
         p = p + v * dt
         out.append(p.copy())
     return np.stack(out)
-
-
-def _nav_future(self, n_steps: int, dt: float):
-    """Navigator.future_without_robot for --nav: the forecast named by NAV_VARIABLE, from the true present."""
-    people, env = self.env.sim.agents(), self.env
-    if os.environ[NAV_VARIABLE] == "intent":
-        return intent(env.sim.crowd, people["xy"], people["vel"], dt, 0.5, n_steps), people["radius"]
-    if not hasattr(self, "goal_fields"):  # once per episode; then the states of the last 1 s of replans
-        self.goal_fields, self.people_seen = goal_fields(env.static_map, 40, np.random.default_rng(env.seed)), []
-    self.people_seen = [(t, xy, v) for t, xy, v in self.people_seen if t > env.time - 1.0 + 1e-6]
-    self.people_seen.append((env.time, people["xy"], people["vel"]))
-    xy_hist, vel_hist = (np.stack([s[i] for s in self.people_seen]) for i in (1, 2))
-    return inferred_goals(self.goal_fields, env.static_map, xy_hist, vel_hist, dt, n_steps=n_steps), people["radius"]
-
-
-if NAV_VARIABLE in os.environ:  # in the worker processes of --nav (spawned: they re-import this file)
-    Navigator.future_without_robot = _nav_future
 
 
 _PROBES = np.stack([np.cos(np.arange(16) * np.pi / 8), np.sin(np.arange(16) * np.pi / 8)], -1)
@@ -221,6 +208,23 @@ def episode_errors(seed: int, crowd_level: str, seconds: float) -> dict[str, np.
     return {name: np.concatenate(e, 1) for name, e in errors.items()}
 
 
+def _nav_future(self, n_steps: int, dt: float):
+    """Navigator.future_without_robot for --nav: the forecast named by NAV_VARIABLE, from the true present."""
+    people, env = self.env.sim.agents(), self.env
+    if os.environ[NAV_VARIABLE] == "intent":
+        return intent(env.sim.crowd, people["xy"], people["vel"], dt, 0.5, n_steps), people["radius"]
+    if not hasattr(self, "goal_fields"):  # once per episode; then the states of the last 1 s of replans
+        self.goal_fields, self.people_seen = goal_fields(env.static_map, 40, np.random.default_rng(env.seed)), []
+    self.people_seen = [(t, xy, v) for t, xy, v in self.people_seen if t > env.time - 1.0 + 1e-6]
+    self.people_seen.append((env.time, people["xy"], people["vel"]))
+    xy_hist, vel_hist = (np.stack([s[i] for s in self.people_seen]) for i in (1, 2))
+    return inferred_goals(self.goal_fields, env.static_map, xy_hist, vel_hist, dt, n_steps=n_steps), people["radius"]
+
+
+if NAV_VARIABLE in os.environ:  # in the worker processes of --nav (spawned: they re-import this file)
+    Navigator.future_without_robot = _nav_future
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=12, help="worlds (seeds), crowd levels cycling as in sogm nav")
@@ -228,7 +232,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0, help="simulated per world")
     ap.add_argument("--nav", type=Path, metavar="OUT",
                     help="instead, navigate with --forecast as the oracle of `sogm nav --predictor gtblindsogm`, "
-                         "into OUT/gtblindsogm (the episodes of sogm nav: --episodes 204 for the reference table)")
+                         "into OUT/FORECAST/gtblindsogm (the episodes of sogm nav: --episodes 204 for the "
+                         "reference table)")
     ap.add_argument("--forecast", choices=("intent", "inferred"), default="intent",
                     help="with --nav: intent from the present velocity, or inferred goals")
     ap.add_argument("--workers", type=int, default=2, help="with --nav")
@@ -237,8 +242,8 @@ def main() -> None:
         os.environ[NAV_VARIABLE] = args.forecast
         Navigator.future_without_robot = _nav_future  # for episodes run in this process (one worker)
         cfg = NavConfig(replan_period=0.2, latency=0.1)
-        rows = {args.forecast: summarise(run_many("gtblindsogm", episode_plan(args.episodes, args.seed), cfg, args.nav,
-                                             workers=args.workers))}
+        rows = {args.forecast: summarise(run_many("gtblindsogm", episode_plan(args.episodes, args.seed), cfg,
+                                                  args.nav / args.forecast, workers=args.workers))}
         print(table(rows))
         return
     pooled: dict[str, list] = {}
