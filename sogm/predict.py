@@ -27,6 +27,7 @@ from sogm.allocator import retain_freed_memory
 from sogm.errors import SogmError
 from sogm.unet2d.config import SOGMConfig
 from sogm.unet2d.network import SOGMNet
+from sogm.unet2d.propagation import flow_cells
 from sogm.unet2d.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
@@ -144,6 +145,8 @@ class Predictor:
         self.calibration = calibration  # sogm.calibration.Calibration for the risk maps, or None
         self.checkpoint_step = checkpoint_step
         self.last_latency: dict[str, float] = {}
+        # a run with net2d.advect: the t = 0 motion field (B, 2, H, W) of the last prediction, cells per step (x, y)
+        self.last_flow: torch.Tensor | None = None
 
     @staticmethod
     def run_config(run_dir: str | Path) -> SOGMConfig:
@@ -197,6 +200,8 @@ class Predictor:
         with _onednn(max(self.config.net2d.channels) >= ONEDNN_MIN_CHANNELS):
             grid2d = self.model.grid_input(point_features, pyramid, occupancy.to(self.device))
             state, init_logits, _ = self._stage("decode_grid", clock, grid2d)
+            if self.model.flow_head is not None:
+                self.last_flow = flow_cells(state[:, :2])
             clock.lap("2d")
             probs = torch.sigmoid(self._stage("propagate", clock, state, init_logits))
         clock.lap("propagation")

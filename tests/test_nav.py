@@ -588,6 +588,57 @@ def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_
     assert np.array_equal(same.predict(obs(1.2, 0.6), Perceiver(m)), inline.predict(obs(1.2, 0.6), Perceiver(m)))
 
 
+def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_field(monkeypatch):
+    import sys
+    import types
+
+    import torch
+
+    from sogm.datasets.log import Frame
+    from sogm.plan.predictors import DeepFlowSOGM
+
+    class FlowNet:  # every cell moves at 1 m/s along the robot's x; the occupancy forecast is empty
+        model = types.SimpleNamespace(flow_head=object())
+        config = types.SimpleNamespace(grid=GridConfig())
+
+        @classmethod
+        def from_run(cls, run):
+            return cls()
+
+        def predict_frames(self, frames, poses, tracks=None):
+            g = self.config.grid
+            self.last_flow = torch.zeros(1, 2, g.size, g.size)
+            self.last_flow[:, 0] = 1.0 * g.dt / g.dl  # cells per step
+            return np.zeros((41, 3, g.size, g.size), np.float32)
+
+        def for_risk(self, probs):
+            return probs
+
+    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FlowNet))
+    m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
+    pose = np.array([0.0, 0.0, np.pi / 2])  # the robot looks along world +y
+    n = len(G.window_steps)
+    obs = Observation(1.0, pose, [np.eye(4)] * n, 0.1, [Frame(1.0, np.zeros((5, 3), np.float32))] * n)
+    seen = Perceiver(m)
+    xy = _blob([0.0, 1.0])  # a person 1 m ahead of the robot
+    T = np.eye(4)
+    T[2, 3] = 0.6
+    seen.update(np.column_stack([xy, np.full(len(xy), 0.4)]), T, 0.1)
+    s = DeepFlowSOGM(m, "run").predict(obs, seen)[:, 2]
+    h, cells = G.size // 2, round(1.0 / G.dl)
+    # 2 s on, the person is 3 m ahead of the robot (robot-frame x), where the lidar saw them at t = 0
+    assert s[0, h, h + cells] == 1.0 and s[20, h, h + 3 * cells] == 1.0 and s[20, h, h + cells] == 0.0
+    # beside the planner: the perceived present alone until the first flow arrives, then that flow moves the
+    # newest sweep's points
+    beside = DeepFlowSOGM(m, "run", network_latency=0.2)
+    assert np.array_equal(beside.predict(obs, seen), NoPreds(m).predict(obs, seen))
+    later = Observation(1.2, pose, obs.sensor_poses, 0.1, obs.raw_frames)
+    assert np.array_equal(beside.predict(later, seen)[:, 2], s)
+    FlowNet.model = types.SimpleNamespace(flow_head=None)
+    with pytest.raises(SogmError, match="flow head"):
+        DeepFlowSOGM(m, "run")
+
+
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
     from sogm.plan.nav import ContactLog, EpisodeResult, contact_summary
 

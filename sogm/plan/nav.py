@@ -33,8 +33,8 @@ from sogm.errors import SogmError
 from sogm.io import write_json, write_text
 from sogm.plan.astar import cost_to_go
 from sogm.plan.perception import PerceptionConfig, StaticMap, cell_centres_world, robot_to_world
-from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds,
-                                  Observation, Perceiver, SogmBuilder)
+from sogm.plan.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepFlowSOGM, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM,
+                                  NoPreds, Observation, Perceiver, SogmBuilder)
 from sogm.plan.simenv import EPISODE_VERSION, NavSim
 from sogm.plan.spatiotemporal import PlannerConfig, SpatiotemporalPlanner
 from sogm.workers import spawn_pool
@@ -207,7 +207,7 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
     if name in NETWORK_PREDICTORS:
         if run is None:
             raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
-        kind = DeepSOGM if name == "deepsogm" else DeepLinSOGM
+        kind = {"deepsogm": DeepSOGM, "deeplinsogm": DeepLinSOGM, "deepflowsogm": DeepFlowSOGM}[name]
         cfg = cfg or NavConfig()
         return kind(static_map, run, observed_present=cfg.observed_present, network_latency=cfg.network_latency)
     raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")

@@ -31,10 +31,10 @@ from sogm.config import GridConfig
 from sogm.costmap.nav2 import disc_footprint
 from sogm.errors import SogmError
 from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, new_points,
-                                  obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot)
+                                  obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot, yaw_rotation)
 
-PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "gtsogm", "gtlinsogm", "gtblindsogm")
-NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm")  # those that need a trained run
+PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "deepflowsogm", "gtsogm", "gtlinsogm", "gtblindsogm")
+NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm", "deepflowsogm")  # those that need a trained run
 
 
 @dataclass
@@ -117,6 +117,14 @@ def _rasterise(xy_robot: np.ndarray, layer_of_point: np.ndarray, n_layers: int, 
     return out
 
 
+def _moved_on(xy: np.ndarray, vel: np.ndarray, pose: np.ndarray, grid: GridConfig, dilate: int) -> np.ndarray:
+    """(T, H, W): world points (N, 2) moved on at their world velocities (N, 2), step by step, in pose's frame."""
+    t = np.arange(grid.n_steps) * grid.dt
+    moved = (xy[None] + t[:, None, None] * vel[None]).reshape(-1, 2)  # (T * N, 2)
+    layer = np.repeat(np.arange(grid.n_steps), len(xy))
+    return _rasterise(world_to_robot(moved, pose), layer, grid.n_steps, grid, dilate)
+
+
 class SogmBuilder(ABC):
     """Common frame of every predictor: the static channel and the layer/time bookkeeping."""
 
@@ -168,10 +176,7 @@ class LinSOGM(NoPreds):
         if perceiver.cfg.coast:
             cp, cv = perceiver.coasted()
             p, v = np.concatenate([p, cp]), np.concatenate([v, cv])
-        t = np.arange(g.n_steps) * g.dt
-        xy = (p[None] + t[:, None, None] * v[None]).reshape(-1, 2)  # (T * N, 2)
-        layer = np.repeat(np.arange(g.n_steps), len(p))
-        return _rasterise(world_to_robot(xy, obs.pose), layer, g.n_steps, g, self.body_dilation)
+        return _moved_on(p, v, obs.pose, g, self.body_dilation)
 
 
 class GtSOGM(SogmBuilder):
@@ -292,16 +297,25 @@ class DeepSOGM(SogmBuilder):
         self.network_s += time.perf_counter() - t0
         return sogm[:, 2]
 
-    def newest_ready(self, obs, forecast: np.ndarray | None) -> np.ndarray | None:
-        """With network_latency: queue this replan's forecast and return the newest one old enough to have
-        reached the planner, carried forward to now (None while there is none)."""
-        if forecast is not None:
-            self.forecasts.append((obs.stamp, obs.pose.copy(), forecast))
-        ready = [k for k, f in enumerate(self.forecasts) if f[0] <= obs.stamp - self.network_latency + 1e-9]
+    def ready(self, obs, output) -> tuple | None:
+        """Queue this replan's network output (None: there is none) and return (stamp, pose, output) of the
+        newest one that has reached the planner: at once without network_latency, else that long after its sweep
+        (None while there is none)."""
+        if output is not None:
+            self.forecasts.append((obs.stamp, obs.pose.copy(), output))
+        wait = 0.0 if self.network_latency is None else self.network_latency
+        ready = [k for k, f in enumerate(self.forecasts) if f[0] <= obs.stamp - wait + 1e-9]
         if not ready:
             return None
-        stamp, pose, dynamic = self.forecasts[ready[-1]]
+        newest = self.forecasts[ready[-1]]
         del self.forecasts[:ready[-1]]  # the older ones are superseded
+        return newest
+
+    def newest_ready(self, obs, forecast: np.ndarray | None) -> np.ndarray | None:
+        """With network_latency: the newest forecast that has reached the planner, carried forward to now."""
+        if (newest := self.ready(obs, forecast)) is None:
+            return None
+        stamp, pose, dynamic = newest
         return carried_forward(dynamic, pose, obs.pose, int(round((obs.stamp - stamp) / self.grid.dt)), self.grid)
 
     def predict(self, obs, perceiver):
@@ -330,4 +344,40 @@ class DeepLinSOGM(DeepSOGM):
     def predict(self, obs, perceiver):
         s = super().predict(obs, perceiver)
         s[:, 2] = np.maximum(s[:, 2], LinSOGM.moved_at_constant_velocity(self, obs, perceiver))
+        return s
+
+
+class DeepFlowSOGM(DeepSOGM):
+    """The network's own motion field (net2d.advect runs: its t = 0 flow head) in place of the tracker: every
+    point of the last sweep off the map moved on at the network's flow where it lies, as LinSOGM moves it at its
+    track's velocity, and like it only where that is faster than PerceptionConfig.moving_speed. No tracker is
+    read; the network's occupancy forecast is not used."""
+
+    name = "deepflowsogm"
+
+    def __init__(self, static_map, run, **kwargs):
+        super().__init__(static_map, run, **kwargs)
+        if self.predictor.model.flow_head is None:
+            raise SogmError("deepflowsogm needs a run trained with net2d.advect (a flow head)", run)
+
+    def network_flow(self, obs, perceiver) -> np.ndarray | None:
+        """(2, h, w) the network's t = 0 velocity (m/s, x then y) on its own grid in the robot frame of obs."""
+        if self.network_forecast(obs, perceiver) is None:
+            return None
+        g = self.predictor.config.grid
+        return self.predictor.last_flow[0].float().cpu().numpy() * (g.dl / g.dt)
+
+    def predict(self, obs, perceiver):
+        if (newest := self.ready(obs, self.network_flow(obs, perceiver))) is None:
+            return NoPreds.predict(self, obs, perceiver)
+        _, pose, flow = newest  # the flow of the sweep it read: sampled where the points are now, in its frame
+        g, h = self.predictor.config.grid, flow.shape[-1]
+        xy = world_to_robot(perceiver.last_new, pose)
+        cols, rows = (np.rint(xy[:, i] / g.dl).astype(int) + h // 2 for i in (0, 1))
+        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
+        v = np.zeros_like(xy)
+        v[inside] = flow[:, rows[inside], cols[inside]].T
+        v[np.hypot(v[:, 0], v[:, 1]) < perceiver.cfg.moving_speed] = 0.0  # as LinSOGM moves only moving tracks
+        s = self.empty(obs.pose)
+        s[:, 2] = _moved_on(perceiver.last_new, v @ yaw_rotation(pose[2]).T, obs.pose, self.grid, self.body_dilation)
         return s
