@@ -28,7 +28,8 @@ demo: install
 test: install
 	$(BIN)/python -m pytest
 
-# nav_compare.py and flow_target.py read results and logs made by the others: they need their inputs
+# nav_compare.py, nav_contacts.py, flow_target.py and nav_velocity.py read results, logs and runs made by the others:
+# they need their inputs
 bench: install
-	for b in benchmarks/*.py; do case $$b in *nav_compare.py|*flow_target.py) continue;; esac; \
+	for b in benchmarks/*.py; do case $$b in *nav_compare.py|*nav_contacts.py|*flow_target.py|*nav_velocity.py) continue;; esac; \
 		$(BIN)/python $$b || exit 1; done
