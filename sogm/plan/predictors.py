@@ -10,6 +10,8 @@ channel). They differ in the dynamic channel, built from what the robot perceive
               is used, so that static risk is the same for every predictor. At t = 0 the perceived points are
               occupied whatever the network says (observed_present)
     DeepLinSOGM  DeepSOGM and LinSOGM together: in each cell and step the larger of the two
+    DeepFlowSOGM the network alone without its occupancy forecast: the perceived points moved on at the network's
+              own t = 0 motion field (its flow head), as LinSOGM moves them at their tracks' velocities
     GtSOGM    the true future of the simulated people (an oracle; the only one that reads simulator state)
     GtLinSOGM every simulated person (occluded ones too) moved at their true present velocity: an oracle of
               perception but not of intent, the best a constant-velocity forecast could do (a reference)
