@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 from sogm.plan.nav import NavConfig, Navigator, episode_plan, run_episode
-from sogm.plan.perception import world_to_robot, yaw_rotation
+from sogm.plan.perception import robot_xy_to_cells, world_to_robot, yaw_rotation
 
 
 def main() -> None:
@@ -37,11 +37,8 @@ def main() -> None:
         d = np.hypot(*(points[:, None] - people["xy"][None]).transpose(2, 0, 1))
         on = np.argmin(d, 1)
         f = flow[0].float().cpu().numpy() * (grid.dl / grid.dt)  # m/s, robot frame, x then y
-        h = f.shape[-1]
-        xy = world_to_robot(points, pose)
-        cols, rows = (np.rint(xy[:, i] / grid.dl).astype(int) + h // 2 for i in (0, 1))
-        keep = (d[np.arange(len(points)), on] < people["radius"][on] + 0.15) & (rows >= 0) & (rows < h) \
-            & (cols >= 0) & (cols < h)
+        rows, cols, inside = robot_xy_to_cells(world_to_robot(points, pose), grid)
+        keep = (d[np.arange(len(points)), on] < people["radius"][on] + 0.15) & inside
         found["network"].append(f[:, rows[keep], cols[keep]].T @ yaw_rotation(pose[2]).T)
         found["tracker"].append(nav.perceiver.point_velocities()[keep])
         found["true"].append(people["vel"][on[keep]])

@@ -544,7 +544,7 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
 
         Predictor.run_config(run)
     if out is not None:
-        deep = bool(run) and predictor in NETWORK_PREDICTORS
+        deep = predictor in NETWORK_PREDICTORS  # and so has a run (checked above)
         settings = {"nav": asdict(cfg), "run": str(Path(run).resolve()) if deep else None,
                     "episode_version": EPISODE_VERSION}
         if deep and (calibration := _calibration_record(run)) is not None:

@@ -373,11 +373,8 @@ class DeepFlowSOGM(DeepSOGM):
         if (newest := self.ready(obs, self.network_flow(obs, perceiver))) is None:
             return NoPreds.predict(self, obs, perceiver)
         _, pose, flow = newest  # the flow of the sweep it read: sampled where the points are now, in its frame
-        g, h = self.predictor.config.grid, flow.shape[-1]
-        xy = world_to_robot(perceiver.last_new, pose)
-        cols, rows = (np.rint(xy[:, i] / g.dl).astype(int) + h // 2 for i in (0, 1))
-        inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < h)
-        v = np.zeros_like(xy)
+        rows, cols, inside = robot_xy_to_cells(world_to_robot(perceiver.last_new, pose), self.predictor.config.grid)
+        v = np.zeros_like(perceiver.last_new)
         v[inside] = flow[:, rows[inside], cols[inside]].T
         v[np.hypot(v[:, 0], v[:, 1]) < perceiver.cfg.moving_speed] = 0.0  # as LinSOGM moves only moving tracks
         s = self.empty(obs.pose)
