@@ -1,4 +1,4 @@
-"""How well the motion field's training target (sogm.unet2d.losses.flow_target) reads people's true speed.
+"""How well the motion field's training target (sogm.model.losses.flow_target) reads people's true speed.
 
     .venv/bin/python benchmarks/flow_target.py LOG [LOG ...] [--steps 4] [--every 7]
 
@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sogm.datasets.log import Log
-from sogm.unet2d.config import LossConfig
-from sogm.unet2d.losses import flow_target
+from sogm.data.log import Log
+from sogm.model.config import LossConfig
+from sogm.model.losses import flow_target
 from sogm.viz.log_view import load_agents
 
 CELL, DT = 0.12, 0.1

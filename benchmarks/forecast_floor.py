@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.plan.nav import NavConfig, Navigator, episode_plan, run_many, summarise, table
+from sogm.navigation.nav import NavConfig, Navigator, episode_plan, run_many, summarise, table
 
 HORIZONS = (0.5, 1.0, 2.0, 4.0)  # s
 N_STEPS = 41  # the SOGM horizon: 4 s at the simulator's 0.1 s
@@ -82,7 +82,7 @@ def off_the_walls(xy, vel, radius, static_map, dt):
 def interactions(crowd, xy, vel, dt):
     import pyrvo
 
-    # the simulator's ORCA settings (sogm.datasets.simulator.crowd), with the present velocity as the wish
+    # the simulator's ORCA settings (sogm.simulator.crowd), with the present velocity as the wish
     sim = pyrvo.RVOSimulator(dt, 3.0, 10, 2.0, 0.4, 0.3, 2.5)
     for a in range(len(xy)):
         sim.add_agent((float(xy[a, 0]), float(xy[a, 1])))
@@ -123,7 +123,7 @@ def goal_fields(static_map, n_goals: int, rng) -> np.ndarray:
     from scipy.ndimage import binary_dilation
 
     from sogm.costmap.nav2 import disc_footprint
-    from sogm.plan.astar import cost_to_go
+    from sogm.planning.astar import cost_to_go
 
     blocked = binary_dilation(static_map.occupied, structure=disc_footprint(0.25, static_map.resolution))
     free = np.argwhere(~blocked)
@@ -164,7 +164,7 @@ def inferred_goals(fields, static_map, xy_hist, vel_hist, dt, relaxation=2.0, n_
 
 def episode_errors(seed: int, crowd_level: str, seconds: float) -> dict[str, np.ndarray]:
     """{forecast: (N_STEPS, walkers) displacement error (m)} over one world's samples."""
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(seed, crowd_level)
     dt, crowd = env.dt, env.sim.crowd

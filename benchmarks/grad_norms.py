@@ -29,9 +29,9 @@ def main() -> None:
     import torch
     from torch.utils.data import DataLoader, Subset
 
-    from sogm.datasets.samples import AugmentConfig, SOGMDataset
-    from sogm.train import forward_loss, load_checkpoint, loss_generator, make_collate
-    from sogm.unet2d import SOGMConfig, SOGMLoss, SOGMNet
+    from sogm.labels.samples import AugmentConfig, SOGMDataset
+    from sogm.training.train import forward_loss, load_checkpoint, loss_generator, make_collate
+    from sogm.model import SOGMConfig, SOGMLoss, SOGMNet
 
     config = SOGMConfig.from_dict(json.loads((args.run / "config.json").read_text()))
     meta = json.loads((args.run / "run.json").read_text())

@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/inference.py [--threads 2] [--repeat 10] [--presets small,paper]
 
-Input: 3 consecutive simulated VLP-32 sweeps (sogm.datasets.simulator), merged as at inference time.
-Weights are random (latency does not depend on them); BatchNorm is folded as in sogm.predict.Predictor;
+Input: 3 consecutive simulated VLP-32 sweeps (sogm.simulator), merged as at inference time.
+Weights are random (latency does not depend on them); BatchNorm is folded as in sogm.inference.predict.Predictor;
 neighbour limits are calibrated (90th percentile) on a few windows of the same session, as training does.
 Each preset runs traced (the 2D stages as TorchScript, the Predictor's default on the CPU) and eager, alternately.
 Runs on the CPU, and on CUDA too when a GPU is present. Targets (issue 5): small <= 100 ms on 2 CPU cores,
@@ -20,10 +20,10 @@ import time
 import numpy as np
 import torch
 
-from sogm.datasets.simulator import simulate
-from sogm.kpconv import neighbor_limits_from_data
-from sogm.predict import STAGES, Predictor, merge_frames
-from sogm.unet2d import SOGMConfig, SOGMNet, preset
+from sogm.simulator import simulate
+from sogm.model.kpconv import neighbor_limits_from_data
+from sogm.inference.predict import STAGES, Predictor, merge_frames
+from sogm.model import SOGMConfig, SOGMNet, preset
 
 TARGETS_MS = {("small", "cpu"): 100.0, ("paper", "cuda"): 30.0}
 

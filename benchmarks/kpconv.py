@@ -1,10 +1,10 @@
-"""Benchmark sogm.kpconv: neighbour search vs scipy cKDTree, subsampling vs Open3D, pyramid build, and the
+"""Benchmark sogm.model.kpconv: neighbour search vs scipy cKDTree, subsampling vs Open3D, pyramid build, and the
 default 5-level KP-FCNN forward / forward+backward on a synthetic indoor lidar scan (~40k points at layer 0).
 
     .venv/bin/python benchmarks/kpconv.py [--threads 2] [--device cpu|cuda] [--repeats 5] [--default-malloc]
 
 Every figure is the best of --repeats runs (the machine may be shared); ratios compare runs of the same call.
-The process keeps freed memory mapped (sogm.allocator.retain_freed_memory), as `sogm train` and the Predictor
+The process keeps freed memory mapped (sogm.core.allocator.retain_freed_memory), as `sogm train` and the Predictor
 do; --default-malloc measures under glibc's defaults instead (both sides of every ratio run under the same).
 """
 
@@ -18,8 +18,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from sogm.allocator import retain_freed_memory
-from sogm.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data, radius_neighbors
+from sogm.core.allocator import retain_freed_memory
+from sogm.model.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data, radius_neighbors
 
 FIRST_DL, CONV_RADIUS, NUM_LAYERS = 0.12, 2.5, 5
 
@@ -176,7 +176,7 @@ def original_style_kpconv(q_pts, s_pts, neighbors, x, kpoints, weight, extent):
 def layer_benchmark(pts, lengths, device, repeats: int, width: int = 64, limit: int = 42) -> None:
     """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42 as in FACTS.md section 6), ours vs the
     original-style formulation, forward and forward+backward."""
-    from sogm.kpconv import KPConv
+    from sogm.model.kpconv import KPConv
 
     pts_d = pts.to(device)
     nb = radius_neighbors(pts_d, pts_d, lengths.to(device), lengths.to(device), CONV_RADIUS * FIRST_DL, limit)
@@ -250,7 +250,7 @@ def gemm_bound(net, step, n_points: int, device, repeats: int) -> None:
     fp32 GEMM, N the layer-0 points, at the benchmark's thread count."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    from sogm.kpconv import ops
+    from sogm.model.kpconv import ops
 
     class NoAggregation:
         @staticmethod

@@ -1,4 +1,4 @@
-"""sogm.kpconv of this checkout against the one of a git revision, side by side in one process: the default pyramid
+"""sogm.model.kpconv of this checkout against the one of a git revision, side by side in one process: the default pyramid
 build and the default KP-FCNN forward+backward on the indoor scan of benchmarks/kpconv.py.
 
     .venv/bin/python benchmarks/kpconv_ab.py [REV] [--repeat 24] [--threads 2]   # REV: default HEAD
@@ -22,18 +22,18 @@ import numpy as np
 import torch
 
 from kpconv import CONV_RADIUS, FIRST_DL, NUM_LAYERS, indoor_scan
-from sogm.allocator import retain_freed_memory
+from sogm.core.allocator import retain_freed_memory
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def kpconv_at(path: Path):
-    """The sogm.kpconv package found under `path` (a fresh import: sogm modules loaded before are dropped)."""
+    """The sogm.model.kpconv package found under `path` (a fresh import: sogm modules loaded before are dropped)."""
     for name in [n for n in sys.modules if n == "sogm" or n.startswith("sogm.")]:
         del sys.modules[name]
     sys.path.insert(0, str(path))
     try:
-        return importlib.import_module("sogm.kpconv")
+        return importlib.import_module("sogm.model.kpconv")
     finally:
         sys.path.pop(0)
 

@@ -33,8 +33,8 @@ def main() -> None:
                     help="the tracker reads only the sweeps the replans read (as before 2026-12-23)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
-    from sogm.plan.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
-    from sogm.io import write_json, write_text
+    from sogm.navigation.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
+    from sogm.core.io import write_json, write_text
 
     cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
                     replan_period=args.replan_period or NavConfig.replan_period,

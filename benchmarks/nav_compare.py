@@ -23,9 +23,9 @@ def main() -> None:
     ap.add_argument("--against", nargs="*", default=None, help="names to pair every row against")
     ap.add_argument("--out", type=Path, help="also write the table (markdown) here")
     args = ap.parse_args()
-    from sogm.errors import SogmError
-    from sogm.io import write_text
-    from sogm.plan.nav import compare_table, crowd_table, read_episodes
+    from sogm.core.errors import SogmError
+    from sogm.core.io import write_text
+    from sogm.navigation.nav import compare_table, crowd_table, read_episodes
 
     rows = {}
     for spec in args.rows:

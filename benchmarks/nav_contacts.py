@@ -39,7 +39,7 @@ def lethal_at(tr: dict, replan: int, xy: np.ndarray, radius: float, layer: int, 
     """Whether stored layer `layer` of the replan's dynamic costmap is LETHAL within radius + one cell of world
     `xy` (None: the point is off the grid or the layer past the stored ones)."""
     from sogm.costmap.nav2 import LETHAL, disc_footprint
-    from sogm.plan.perception import robot_xy_to_cells, world_to_robot
+    from sogm.tracking.perception import robot_xy_to_cells, world_to_robot
 
     cost = tr["dynamic_cost"][replan]
     if layer >= len(cost):
@@ -99,11 +99,11 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--replan-period", type=float, default=None, help="s between replans (NavConfig's default)")
     args = ap.parse_args()
-    from sogm.config import GridConfig
-    from sogm.datasets.simulator.robot import ROBOT_RADIUS
-    from sogm.errors import SogmError
-    from sogm.io import write_text
-    from sogm.plan.nav import NavConfig, read_episodes, run_many
+    from sogm.core.grid import GridConfig
+    from sogm.simulator.robot import ROBOT_RADIUS
+    from sogm.core.errors import SogmError
+    from sogm.core.io import write_text
+    from sogm.navigation.nav import NavConfig, read_episodes, run_many
     from sogm.viz.nav_view import load_trace
 
     try:

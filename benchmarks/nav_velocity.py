@@ -15,8 +15,8 @@ import argparse
 
 import numpy as np
 
-from sogm.plan.nav import NavConfig, Navigator, episode_plan, run_episode
-from sogm.plan.perception import robot_xy_to_cells, world_to_robot, yaw_rotation
+from sogm.navigation.nav import NavConfig, Navigator, episode_plan, run_episode
+from sogm.tracking.perception import robot_xy_to_cells, world_to_robot, yaw_rotation
 
 
 def main() -> None:

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/oracle_stride.py [--episodes 24] [--strides 2 4]
 
-The oracle (sogm.plan.simenv.NavSim.true_future) rolls the crowd 4 s forward at every replan; stride s runs ORCA
+The oracle (sogm.navigation.simenv.NavSim.true_future) rolls the crowd 4 s forward at every replan; stride s runs ORCA
 at s sim steps a step and interpolates. Stride 1 is exact: the episode, stepped on, repeats it. For worlds of
 every crowd level, a robot driving a straight line, and rollouts every 2 s, this prints the position error of
 each stride against stride 1 at 1, 2, 3 and 4 s ahead (median and 95th percentile over the people who walk at
@@ -23,8 +23,8 @@ def main() -> None:
     ap.add_argument("--strides", type=int, nargs="+", default=[2, 4])
     ap.add_argument("--inattentive", type=float, default=0.25)
     args = ap.parse_args()
-    from sogm.plan.nav import CROWD_LEVELS
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.nav import CROWD_LEVELS
+    from sogm.navigation.simenv import NavSim
 
     n_steps, horizons = 41, (10, 20, 30, 40)
     errors = {s: {True: [], False: []} for s in args.strides}

@@ -17,7 +17,7 @@ import numpy as np
 
 
 def synthetic_sogm(seed: int = 0, people: int = 12) -> np.ndarray:
-    from sogm.config import GridConfig
+    from sogm.core.grid import GridConfig
 
     g = GridConfig()
     h, dl = g.size, g.dl
@@ -64,8 +64,8 @@ def main() -> None:
 
     from sogm.costmap import compute_risk
     from sogm.costmap.nav2 import disc_footprint
-    from sogm.plan import PlannerConfig, SpatiotemporalPlanner, astar_2d, cost_to_go
-    from sogm.plan.spatiotemporal import heap_dijkstra
+    from sogm.planning import PlannerConfig, SpatiotemporalPlanner, astar_2d, cost_to_go
+    from sogm.planning.spatiotemporal import heap_dijkstra
 
     sogm = synthetic_sogm()
     h = sogm.shape[-1]

@@ -5,7 +5,7 @@
 Both modules get the same weights (heads drawn non-zero, as in a trained run) and the same inputs, and are
 called alternately (each going first in every other pair), so a machine whose speed drifts between runs (+-20 % here) slows both alike. Prints the
 largest difference of their logits, each median time and the median of the paired ratios. oneDNN is off, as
-sogm.predict runs narrow 2D nets.
+sogm.inference.predict runs narrow 2D nets.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sogm.unet2d import SOGMNet, preset
+from sogm.model import SOGMNet, preset
 
 
 def load_at(rev: str):
-    """sogm.unet2d.propagation as it is at git revision `rev` of this checkout."""
+    """sogm.model.propagation as it is at git revision `rev` of this checkout."""
     root = Path(__file__).resolve().parents[1]
     source = subprocess.run(["git", "show", f"{rev}:sogm/unet2d/propagation.py"], cwd=root, check=True,
                             capture_output=True, text=True).stdout

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import open3d as o3d
 
-from sogm.datasets.simulator import Simulation, simulate
+from sogm.simulator import Simulation, simulate
 
 
 def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
@@ -49,7 +49,7 @@ def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
 
 def quality(s) -> None:
     """Figures that say whether a run session looks like a real one."""
-    from sogm.datasets.simulator import ROBOT_RADIUS, World
+    from sogm.simulator import ROBOT_RADIUS, World
 
     n = len(s)
     labels = [s.gt_labels(i) for i in range(n)]

@@ -33,14 +33,14 @@ def main() -> int:
                     help="labels/poses of the inputs (auto: the annotation where the log has one)")
     args = ap.parse_args()
 
-    from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld
-    from sogm.datasets.log import Log
-    from sogm.datasets.samples import SOGMDataset
-    from sogm.datasets.sogm_labels import build_sogm_labels, source_available
-    from sogm.evaluate import evaluate
+    from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld
+    from sogm.data.log import Log
+    from sogm.labels.samples import SOGMDataset
+    from sogm.labels.sogm_labels import build_sogm_labels, source_available
+    from sogm.evaluation.evaluate import evaluate
 
     if args.log is None:
-        from sogm.datasets.simulator import simulate
+        from sogm.simulator import simulate
 
         log = simulate(args.out / "log", sessions=args.n_sessions, frames=args.frames, seed=args.seed,
                        progress=False)

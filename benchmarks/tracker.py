@@ -1,4 +1,4 @@
-"""The navigator's tracker (sogm.plan.perception.Tracker) against simulator truth: how far each tracked point's
+"""The navigator's tracker (sogm.tracking.perception.Tracker) against simulator truth: how far each tracked point's
 velocity is from the true velocity of the person it belongs to, with the shipped settings, without splitting
 merged clusters (split_merged) and without the cap on centroid jumps (max_speed), side by side on the same sweeps.
 
@@ -6,7 +6,7 @@ merged clusters (split_merged) and without the cap on centroid jumps (max_speed)
                                             # default: six simulated worlds, 120 sweeps each
 
 Reads simulated sessions (gt/ labels, poses, instances and agents): the points labelled dynamic are tracked
-frame by frame, as `sogm.datasets.tracks` does for training. The first second of each session is skipped
+frame by frame, as `sogm.labels.tracks` does for training. The first second of each session is skipped
 (tracks are young). Per session and setting: the share of points whose track reads > 2.4 m/s (no simulated
 person walks faster than 1.55 m/s), the error |v - v_true| (median, mean, mean over walkers > 0.5 m/s) and the
 share of the walkers' points whose cluster holds more than one person.
@@ -20,9 +20,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from sogm.datasets.log import Log, stamp_name
-from sogm.labels import Label
-from sogm.plan.perception import PerceptionConfig, Tracker, track_clusters
+from sogm.data.log import Log, stamp_name
+from sogm.core.classes import Label
+from sogm.tracking.perception import PerceptionConfig, Tracker, track_clusters
 
 SKIP_FRAMES = 10
 DEFAULT_WORLDS = ((13, "HIGH"), (14, "LOW"), (15, "MEDIUM"), (16, "HIGH"), (17, "MEDIUM"), (18, "HIGH"))
@@ -64,7 +64,7 @@ def main() -> None:
     worlds = [(int(w.split(":")[0]), w.split(":")[1]) for w in args.worlds] if args.worlds else DEFAULT_WORLDS
     with tempfile.TemporaryDirectory(prefix="sogm_tracker_") as tmp:
         if not args.sessions:
-            from sogm.datasets.simulator import simulate
+            from sogm.simulator import simulate
 
             for seed, crowd in worlds:
                 log = simulate(f"{tmp}/{seed}", sessions=2, frames=120, seed=seed, crowd=crowd, progress=False)

@@ -3,7 +3,7 @@
 
 import sys
 
-from sogm.evaluate import main
+from sogm.evaluation.evaluate import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -3,7 +3,7 @@
     .venv/bin/python scripts/forecast_by_speed.py RUN LOG [--sessions ID ...] [--checkpoint last] [--frames 40]
 
 For every cell that is dynamic at t = 0 in the target (simulator truth where the log has it), the target's own
-motion over the next second (sogm.unet2d.losses.flow_target, refined) sorts it into a speed class. Per class it prints
+motion over the next second (sogm.model.losses.flow_target, refined) sorts it into a speed class. Per class it prints
 the speed of the run's t = 0 motion field there, the forecast at that same cell at t = 0 and `--horizon` (2 s), and how
 often the target still holds someone there then. A forecast that tells standing people from walkers keeps the
 first and lets the others go; one that keeps both alike ranks walkers' old cells as high as standing people,
@@ -32,10 +32,10 @@ def main() -> None:
     ap.add_argument("--flow-horizon", type=float, default=1.0, help="s over which the target's motion is read")
     args = ap.parse_args()
 
-    from sogm.datasets.samples import collate_sogm
-    from sogm.evaluate import ModelMethod, held_out_dataset
-    from sogm.unet2d.losses import flow_target
-    from sogm.unet2d.propagation import flow_cells
+    from sogm.labels.samples import collate_sogm
+    from sogm.evaluation.evaluate import ModelMethod, held_out_dataset
+    from sogm.model.losses import flow_target
+    from sogm.model.propagation import flow_cells
 
     method = ModelMethod(args.run, checkpoint=args.checkpoint)
     predictor, b = method.predictor, method.predictor.config.backbone

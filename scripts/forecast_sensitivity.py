@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-import sogm.unet2d.propagation as propagation
+import sogm.model.propagation as propagation
 
 
 @contextmanager
@@ -42,7 +42,7 @@ class NudgedModel:
     """A run as an evaluation method, predicting under `nudged(**change)`."""
 
     def __init__(self, run: str, checkpoint: str, weights: str, fade_scale: float = 1.0, **change):
-        from sogm.evaluate import ModelMethod
+        from sogm.evaluation.evaluate import ModelMethod
 
         self.method = ModelMethod(run, device="cpu", checkpoint=checkpoint, weights=weights)
         self.change = change
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="last", choices=("best", "last"))
     ap.add_argument("--weights", default="auto", choices=("auto", "ema", "live"))
     args = ap.parse_args()
-    from sogm.evaluate import evaluate, held_out_dataset
+    from sogm.evaluation.evaluate import evaluate, held_out_dataset
 
     kw = dict(checkpoint=args.checkpoint, weights=args.weights)
     methods = {"unchanged": NudgedModel(args.run, **kw)}

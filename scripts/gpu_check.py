@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from kpconv import CONV_RADIUS, FIRST_DL, NUM_LAYERS, indoor_scan  # noqa: E402
 
-from sogm.kpconv import (KPFCNN, DeformableKPConv, KPConv, build_pyramid, grid_subsample, max_pool,  # noqa: E402
+from sogm.model.kpconv import (KPFCNN, DeformableKPConv, KPConv, build_pyramid, grid_subsample, max_pool,  # noqa: E402
                          neighbor_limits_from_data, radius_neighbors)
 
 failures: list[str] = []
@@ -139,7 +139,7 @@ def check_kpfcnn(device, pts, pyr) -> None:
 def sogm_input(raw, cfg):
     """Three sweeps of the scan cropped to the grid, as the network reads them: points, one-hot frame features,
     empty 2D input grids (latency does not depend on their values)."""
-    from sogm.datasets.samples import grid_subsample_indices
+    from sogm.labels.samples import grid_subsample_indices
 
     per_frame = raw.view(3, -1, 3) if len(raw) % 3 == 0 else raw[: len(raw) // 3 * 3].view(3, -1, 3)
     pts, frame = [], []
@@ -157,10 +157,10 @@ def sogm_input(raw, cfg):
 def check_sogm_network(device, raw) -> None:
     """The `paper` SOGM network: the same forward on the device and on the CPU, then its inference latency
     (Predictor, median of 30) and training steps per second with AMP (batch of 4 windows, median of 10)."""
-    from sogm.predict import Predictor
-    from sogm.train import amp_settings, forward_loss, make_optimizer
-    from sogm.unet2d import SOGMNet, preset
-    from sogm.unet2d.losses import SOGMLoss
+    from sogm.inference.predict import Predictor
+    from sogm.training.train import amp_settings, forward_loss, make_optimizer
+    from sogm.model import SOGMNet, preset
+    from sogm.model.losses import SOGMLoss
 
     cfg = preset("paper")
     points, features, occupancy = sogm_input(raw, cfg)

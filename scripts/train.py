@@ -7,7 +7,7 @@
 
 import sys
 
-from sogm.train import main
+from sogm.training.train import main
 
 if __name__ == "__main__":
     sys.exit(main())

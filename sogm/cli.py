@@ -9,22 +9,22 @@ import argparse
 import importlib
 import sys
 
-from sogm.errors import SogmError
+from sogm.core.errors import SogmError
 
 # name -> (module, one-line help). One place to see every command.
 COMMANDS = {
-    "simulate": ("sogm.datasets.simulator.cli", "simulate a world and write a log with ground truth"),
-    "import": ("sogm.datasets.importers", "convert .ply/.pcd/.bin folders, UTIn3D runs or bags into a log"),
-    "view": ("sogm.viz.cli", "write a rerun recording of a log, its annotation and SOGMs"),
-    "annotate": ("sogm.annotate.cli", "label every point of a log by ray tracing free space"),
-    "sogm-labels": ("sogm.datasets.sogm_labels", "build and cache SOGM labels from annotated logs"),
-    "train": ("sogm.train", "train a SOGM network"),
-    "eval": ("sogm.evaluate", "evaluate a trained run against baselines"),
-    "predict": ("sogm.predict", "predict SOGMs for a frame window, with latency breakdown"),
-    "calibrate": ("sogm.calibration", "fit a run's forecast to the risk maps' scale on its validation sessions"),
-    "costmap": ("sogm.costmap.cli", "turn SOGMs into static and dynamic risk costmaps"),
-    "nav": ("sogm.plan.nav", "closed-loop navigation among simulated crowds"),
-    "demo": ("sogm.demo", "the main job: simulate, annotate, train, evaluate, report"),
+    "simulate": ("sogm.commands.simulate", "simulate a world and write a log with ground truth"),
+    "import": ("sogm.importers", "convert .ply/.pcd/.bin folders, UTIn3D runs or bags into a log"),
+    "view": ("sogm.commands.view", "write a rerun recording of a log, its annotation and SOGMs"),
+    "annotate": ("sogm.commands.annotate", "label every point of a log by ray tracing free space"),
+    "sogm-labels": ("sogm.labels.sogm_labels", "build and cache SOGM labels from annotated logs"),
+    "train": ("sogm.training.train", "train a SOGM network"),
+    "eval": ("sogm.evaluation.evaluate", "evaluate a trained run against baselines"),
+    "predict": ("sogm.inference.predict", "predict SOGMs for a frame window, with latency breakdown"),
+    "calibrate": ("sogm.inference.calibration", "fit a run's forecast to the risk maps' scale on its validation sessions"),
+    "costmap": ("sogm.commands.costmap", "turn SOGMs into static and dynamic risk costmaps"),
+    "nav": ("sogm.navigation.nav", "closed-loop navigation among simulated crowds"),
+    "demo": ("sogm.commands.demo", "the main job: simulate, annotate, train, evaluate, report"),
 }
 
 

@@ -10,7 +10,7 @@ import torch
 def tiny_log(tmp_path_factory):
     """A 2-session simulated log (a mapping session and one run), 20 frames each, MEDIUM crowd.
     Treat it as read-only; copy it (shutil.copytree) before writing into it."""
-    from sogm.datasets.simulator import simulate
+    from sogm.simulator import simulate
 
     out = tmp_path_factory.mktemp("tiny_log")
     return simulate(out, sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM")

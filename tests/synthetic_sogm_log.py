@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.datasets.log import Frame, Log
-from sogm.labels import Label
+from sogm.data.log import Frame, Log
+from sogm.core.classes import Label
 
 SENSOR_HEIGHT = 0.6
 

@@ -11,8 +11,8 @@ import pytest
 
 from sogm.annotate import annotate_log, annotation_labels, annotation_poses, is_annotated
 from sogm.annotate.metrics import Confusion, ate
-from sogm.datasets.log import Log
-from sogm.errors import SogmError
+from sogm.data.log import Log
+from sogm.core.errors import SogmError
 
 
 def _copy(log: Log, dst, with_poses: bool, frames: int | None = None) -> Log:
@@ -184,7 +184,7 @@ def test_odometry_starts_afresh_at_a_gap_in_the_stamps(tmp_path):
     """2 s without frames (a recorder that stalled): kiss-icp's guess of one sweep's motion is metres and tens
     of degrees off there; the part after the gap is joined to the part before by ICP, and the gap is reported."""
     from sogm.annotate.odometry import estimate_poses
-    from sogm.datasets.simulator import simulate
+    from sogm.simulator import simulate
 
     log = simulate(tmp_path / "log", sessions=1, frames=45, seed=4, preset="vlp32", crowd="LOW")
     s = log.sessions()[0]
@@ -203,7 +203,7 @@ def test_odometry_poses_are_for_the_frame_stamps_while_turning(tmp_path):
     half a sweep late: the yaw error followed the turn rate (slope 0.05 s, 3.5 deg at 70 deg/s), and on 40 s
     sessions 80 % of the points labelled dynamic were walls cleared by misplaced rays."""
     from sogm.annotate.odometry import estimate_poses
-    from sogm.datasets.simulator import simulate
+    from sogm.simulator import simulate
 
     log = simulate(tmp_path / "log", sessions=1, frames=60, seed=26, preset="vlp32", crowd="NONE")
     s = log.sessions()[0]
@@ -224,8 +224,8 @@ def test_odometry_registers_its_first_seconds_again_once_settled(tmp_path, monke
     """kiss-icp under-reads the first seconds of motion from an empty map: with a 16-beam lidar at 1.2 m in a
     crowd it was 0.37 m off there, and ray tracing saw through walls."""
     from sogm.annotate import odometry
-    from sogm.datasets.simulator import lidar
-    from sogm.datasets.simulator import simulate
+    from sogm.simulator import lidar
+    from sogm.simulator import simulate
 
     rings = tuple(np.linspace(-15.0, 15.0, 16).round(4).tolist())
     monkeypatch.setitem(lidar.PRESETS, "vlp16_high",

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.datasets.importers.bags import write_bag
-from sogm.datasets.importers.files import write_kitti_bin
-from sogm.datasets.importers.pcd import write_pcd
-from sogm.datasets.importers.pointcloud2 import encode_pointcloud2
-from sogm.datasets.log import Frame, Log, write_frame
-from sogm.datasets.ply import write_ply
-from sogm.datasets.poses import write_tum
-from sogm.errors import SogmError
+from sogm.importers.bags import write_bag
+from sogm.importers.files import write_kitti_bin
+from sogm.importers.pcd import write_pcd
+from sogm.importers.pointcloud2 import encode_pointcloud2
+from sogm.data.log import Frame, Log, write_frame
+from sogm.data.ply import write_ply
+from sogm.data.poses import write_tum
+from sogm.core.errors import SogmError
 
 
 def cloud(n=20, seed=0):
@@ -109,7 +109,7 @@ def test_only_nan_frames_is_an_error(tmp_path, capsys):
 
 
 def test_field_lengths_and_bad_ring(tmp_path):
-    from sogm.datasets.importers.fields import fields_to_frame
+    from sogm.importers.fields import fields_to_frame
 
     with pytest.raises(SogmError, match="different lengths"):
         fields_to_frame({"x": np.zeros(3), "y": np.zeros(3), "z": np.zeros(2)}, 0.0, "f.ply")

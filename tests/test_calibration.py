@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from sogm.calibration import Calibration, load_calibration, pooled_over_steps, smooth_thresholds
-from sogm.errors import SogmError
-from sogm.metrics import SOGMMetrics
+from sogm.inference.calibration import Calibration, load_calibration, pooled_over_steps, smooth_thresholds
+from sogm.core.errors import SogmError
+from sogm.evaluation.metrics import SOGMMetrics
 
 
 def test_the_validation_threshold_lands_on_the_anchor_and_order_is_kept():

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sogm.config import GridConfig
+from sogm.core.grid import GridConfig
 from sogm.costmap import (INSCRIBED, LETHAL, NO_INFORMATION, Nav2Costmap, RiskConfig, compute_risk, hysteresis,
                           radial_kernel, temporal_kernel)
-from sogm.errors import SogmError
+from sogm.core.errors import SogmError
 
 H = GridConfig().size
 
@@ -117,7 +117,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     import types
 
     from sogm.cli import main
-    from sogm.datasets.log import Frame, Log
+    from sogm.data.log import Frame, Log
 
     log = Log(tmp_path / "log", create=True)
     s = log.new_session("s1", {"role": "run"})
@@ -135,7 +135,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
 
         @classmethod
         def run_config(cls, run):
-            from sogm.config import GridConfig
+            from sogm.core.grid import GridConfig
             return types.SimpleNamespace(grid=GridConfig(n_input_frames=cls.window, history_steps=cls.history,
                                                          track_velocity=cls.tracked))
 
@@ -153,7 +153,7 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
             return probs
 
     # a stand-in module, so the test needs neither a trained run nor torch
-    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
     assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])

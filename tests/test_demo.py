@@ -6,7 +6,7 @@ import json
 
 import torch
 
-from sogm.demo import training_processes
+from sogm.commands.demo import training_processes
 
 
 def test_main_job_trains_data_parallel_on_a_cpu_and_resumes_with_the_count_it_started_with(tmp_path):
@@ -18,7 +18,7 @@ def test_main_job_trains_data_parallel_on_a_cpu_and_resumes_with_the_count_it_st
 
 
 def test_the_report_says_how_sure_the_models_lead_is(tmp_path):
-    from sogm.demo import _summary_markdown
+    from sogm.commands.demo import _summary_markdown
 
     ap = {"dynamic": {"summary": {"ap": {"1s": 0.2, "2s": 0.1, "3s": 0.1, "4s": 0.1, "mean": 0.15}}}}
     check = {"baselines": ["static", "constant_velocity"], "ahead": 30, "steps": 31, "surely_ahead_s": [1.0] * 12,

@@ -7,11 +7,11 @@ import pytest
 import torch
 from synthetic_sogm_log import make_log
 
-from sogm.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
-from sogm.config import GridConfig
-from sogm.datasets.samples import SOGMDataset
-from sogm.evaluate import evaluate
-from sogm.labels import Label
+from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
+from sogm.core.grid import GridConfig
+from sogm.labels.samples import SOGMDataset
+from sogm.evaluation.evaluate import evaluate
+from sogm.core.classes import Label
 
 GRID = GridConfig()
 
@@ -44,7 +44,7 @@ def hand_sample(rng, times=None):
 
 def test_constant_velocity_steps_by_the_input_frames_real_stamps():
     """A lidar's stamps jitter: a sweep 0.13 s before the next one, not 0.1, must not read as a faster walker."""
-    from sogm.baselines import _split
+    from sogm.evaluation.baselines import _split
 
     times = [-0.23, -0.1, 0.0]
     sample = hand_sample(np.random.default_rng(2), times)
@@ -72,7 +72,7 @@ def test_constant_velocity_tracks_and_extrapolates():
     rng = np.random.default_rng(1)
     sample = hand_sample(rng)
     cv = ConstantVelocity(GRID)
-    from sogm.baselines import _split
+    from sogm.evaluation.baselines import _split
 
     tracks = sorted(cv.tracks(*_split(sample)), key=lambda tr: tr[0][0])
     assert len(tracks) == 3
@@ -148,7 +148,7 @@ def test_label_ceiling_is_perfect_against_its_own_labels(dataset):
 
 
 def test_present_repeated_keeps_the_static_channels_and_repeats_the_dynamic_one():
-    from sogm.evaluate import PresentRepeated
+    from sogm.evaluation.evaluate import PresentRepeated
 
     pred = torch.rand(2, 5, 3, 4, 4)
     before = pred.clone()
@@ -158,7 +158,7 @@ def test_present_repeated_keeps_the_static_channels_and_repeats_the_dynamic_one(
 
 
 def test_model_tracked_takes_the_larger_dynamic_forecast_and_runs_each_method_once_per_batch():
-    from sogm.evaluate import LargerDynamic, Remembered
+    from sogm.evaluation.evaluate import LargerDynamic, Remembered
 
     calls = {"model": 0, "tracked": 0}
     model_pred, tracked_pred = torch.rand(2, 5, 3, 4, 4), torch.rand(2, 5, 3, 4, 4)

@@ -11,9 +11,9 @@ import pytest
 from synthetic_sogm_log import make_log
 
 from sogm.cli import main as cli_main
-from sogm.errors import SogmError
-from sogm.evaluate import main as eval_main
-from sogm.evaluate import format_table, merge_baselines, steps_ahead
+from sogm.core.errors import SogmError
+from sogm.evaluation.evaluate import main as eval_main
+from sogm.evaluation.evaluate import format_table, merge_baselines, steps_ahead
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,10 +83,10 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     """An (untrained) run of a small config on a small grid: the model goes through Predictor and the pyramid."""
     import torch
 
-    from sogm.config import GridConfig
-    from sogm.io import write_json
-    from sogm.unet2d.config import preset
-    from sogm.unet2d.network import SOGMNet
+    from sogm.core.grid import GridConfig
+    from sogm.core.io import write_json
+    from sogm.model.config import preset
+    from sogm.model.network import SOGMNet
 
     grid = GridConfig(radius=3.0, n_future=4)
     config = preset("small").replace(grid=grid)

@@ -11,7 +11,7 @@ import pytest
 import torch
 from sklearn.metrics import average_precision_score, precision_recall_curve
 
-from sogm.metrics import BlockHistograms, SOGMMetrics, summarise, to_json_safe, with_summaries
+from sogm.evaluation.metrics import BlockHistograms, SOGMMetrics, summarise, to_json_safe, with_summaries
 
 CH = ("permanent", "movable", "dynamic")
 

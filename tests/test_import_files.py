@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.datasets.importers import detect_format, import_log
-from sogm.datasets.importers.files import write_kitti_bin
-from sogm.datasets.importers.pcd import lzf_decompress, read_pcd, write_pcd
-from sogm.datasets.log import Log
-from sogm.datasets.ply import write_ply
-from sogm.datasets.poses import write_tum
+from sogm.importers import detect_format, import_log
+from sogm.importers.files import write_kitti_bin
+from sogm.importers.pcd import lzf_decompress, read_pcd, write_pcd
+from sogm.data.log import Log
+from sogm.data.ply import write_ply
+from sogm.data.poses import write_tum
 
 
 def cloud(n: int, seed: int, time: bool = True, ring: bool = True, intensity: bool = True) -> dict:
@@ -317,7 +317,7 @@ def test_utin3d_runs_become_sessions(tmp_path):
 
 
 def test_interrupted_import_resumes_and_session_appears_whole(tmp_path, monkeypatch):
-    import sogm.datasets.importers.files as files
+    import sogm.importers.files as files
 
     src = tmp_path / "src"
     src.mkdir()
@@ -377,7 +377,7 @@ def test_reimport_a_simulated_session_folder(tiny_log, tmp_path):
 
 
 def test_relative_time_conventions():
-    from sogm.datasets.importers.fields import relative_time
+    from sogm.importers.fields import relative_time
 
     stamp, rel = 1700000000.5, np.array([0.0, 0.05, 0.099])
     np.testing.assert_allclose(relative_time(rel.astype(np.float32), stamp), rel, atol=1e-7)  # Velodyne
@@ -409,7 +409,7 @@ def names_folder(tmp_path, stems, suffix=".pcd"):
      1700000000 + 0.1 * np.arange(5), None),
 ])
 def test_stamps_from_file_names_in_every_common_convention(tmp_path, label, stems, expected, note):
-    from sogm.datasets.importers.files import folder_source
+    from sogm.importers.files import folder_source
 
     src = folder_source(names_folder(tmp_path, stems))
     np.testing.assert_allclose(src.stamps, expected, rtol=0, atol=2e-6, err_msg=label)
@@ -417,8 +417,8 @@ def test_stamps_from_file_names_in_every_common_convention(tmp_path, label, stem
 
 
 def test_stamps_in_an_unknown_unit_and_a_times_file_in_nanoseconds(tmp_path):
-    from sogm.datasets.importers.files import folder_source
-    from sogm.errors import SogmError
+    from sogm.importers.files import folder_source
+    from sogm.core.errors import SogmError
 
     with pytest.raises(SogmError, match="unit of the stamps"):  # 5 s or 5 ms apart: no lidar rate
         folder_source(names_folder(tmp_path, [str(2000000000 + 5 * k) for k in range(4)]))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sogm.errors import SogmError
-from sogm.kpconv import radius_neighbors
+from sogm.core.errors import SogmError
+from sogm.model.kpconv import radius_neighbors
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -15,7 +15,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def search_path(request, monkeypatch, one_torch_thread):
     """Every test runs on every way of searching: the cell lists, the cell lists on two slices of the queries in
     parallel (big searches take it), and every pair (small searches take it)."""
-    import sogm.kpconv.neighbors as module
+    import sogm.model.kpconv.neighbors as module
 
     monkeypatch.setattr(module, "_ALL_PAIRS", 1 << 40 if request.param == "all pairs" else 0)
     if request.param == "cells in slices":
@@ -84,7 +84,7 @@ def test_self_neighbours_match_brute_force_put_each_point_first_and_respect_batc
 
 
 def test_small_chunks_give_the_same_result(monkeypatch, search_path):
-    import sogm.kpconv.neighbors as module
+    import sogm.model.kpconv.neighbors as module
 
     if search_path != "cells":
         pytest.skip("chunks and threads are the cell lists'")
@@ -98,7 +98,7 @@ def test_small_chunks_give_the_same_result(monkeypatch, search_path):
 
 @pytest.mark.parametrize("limit", [1, 30])
 def test_two_threads_give_the_same_result(limit, monkeypatch, search_path):
-    import sogm.kpconv.neighbors as module
+    import sogm.model.kpconv.neighbors as module
 
     if search_path != "cells":
         pytest.skip("chunks and threads are the cell lists'")
@@ -117,7 +117,7 @@ def test_two_threads_give_the_same_result(limit, monkeypatch, search_path):
 
 @pytest.mark.parametrize("path", ["table", "binary search", "one sort"])
 def test_every_lookup_and_ordering_path_matches_brute_force(path, monkeypatch):
-    import sogm.kpconv.neighbors as module
+    import sogm.model.kpconv.neighbors as module
 
     gen = torch.Generator().manual_seed(7)
     # a crowded clump among scattered points: rows of very different lengths
@@ -185,7 +185,7 @@ def test_exact_ties_are_ordered_by_index_like_a_stable_brute_force(limit):
 
 
 def test_argsort_keys_is_a_stable_argsort_for_every_key_range():
-    from sogm.kpconv.neighbors import argsort_keys
+    from sogm.model.kpconv.neighbors import argsort_keys
 
     gen = torch.Generator().manual_seed(8)
     small = torch.randint(0, 50, (5000,), generator=gen)  # many ties: packed path

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from sogm.errors import SogmError
-from sogm.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data
+from sogm.core.errors import SogmError
+from sogm.model.kpconv import KPFCNN, build_pyramid, grid_subsample, neighbor_limits_from_data
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 from torch.func import functional_call
 
-from sogm.kpconv import DeformableKPConv, KPConv, kernel_points, max_pool, nearest_upsample, radius_neighbors
-from sogm.kpconv.kernel_dispositions import SHIPPED_DIR, optimise_kernel_points
+from sogm.model.kpconv import DeformableKPConv, KPConv, kernel_points, max_pool, nearest_upsample, radius_neighbors
+from sogm.model.kpconv.kernel_dispositions import SHIPPED_DIR, optimise_kernel_points
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -121,7 +121,7 @@ def test_kernel_points_are_deterministic_shipped_and_spread(tmp_cache):
 
 
 def test_upsample_unary_block_equals_upsample_concat_unary():
-    from sogm.kpconv import Pyramid, UnaryBlock, UpsampleUnaryBlock
+    from sogm.model.kpconv import Pyramid, UnaryBlock, UpsampleUnaryBlock
 
     gen = torch.Generator().manual_seed(6)
     coarse, skip = torch.randn(7, 4, generator=gen), torch.randn(20, 3, generator=gen)

@@ -8,8 +8,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sogm.errors import SogmError
-from sogm.kpconv import grid_subsample
+from sogm.core.errors import SogmError
+from sogm.model.kpconv import grid_subsample
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

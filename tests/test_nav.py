@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sogm.config import GridConfig
-from sogm.errors import SogmError
-from sogm.plan.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, split_merged,
+from sogm.core.grid import GridConfig
+from sogm.core.errors import SogmError
+from sogm.tracking.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, split_merged,
                                   track_clusters)
-from sogm.plan.predictors import LinSOGM, NoPreds, Observation, Perceiver
+from sogm.navigation.predictors import LinSOGM, NoPreds, Observation, Perceiver
 
 G = GridConfig()
 
@@ -167,7 +167,7 @@ def test_linsogm_still_draws_a_walker_that_one_sweep_missed_until_the_track_is_d
 
 
 def test_gtsogm_rasterises_the_given_future():
-    from sogm.plan.predictors import GtSOGM
+    from sogm.navigation.predictors import GtSOGM
 
     m = _empty_map()
     fut = lambda n, dt: (np.array([[[1.0 + k * dt, 0.0]] for k in range(n)]), np.array([0.25]))  # noqa: E731
@@ -179,7 +179,7 @@ def test_gtsogm_rasterises_the_given_future():
 
 
 def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.simenv import NavSim
 
     a = NavSim(2, "MEDIUM")
     v = np.array([0.4, -0.2])
@@ -195,8 +195,8 @@ def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
 def test_the_goal_is_its_distance_away_along_paths_the_robot_fits_through():
     """Episode 105 HIGH: measured through gaps narrower than the robot, its goal used to be 9 m away and was
     11.6 m for the robot (and 24 m along the route that keeps clear of the shelves)."""
-    from sogm.plan.astar import cost_to_go
-    from sogm.plan.simenv import NavSim
+    from sogm.planning.astar import cost_to_go
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(105, "HIGH", goal_distance=9.0)
     m = env.static_map
@@ -210,7 +210,7 @@ def test_the_goal_is_its_distance_away_along_paths_the_robot_fits_through():
 def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
     """Episode 294 HIGH: only 5 of the 6 people meant to start near the robot fit there; the sixth starts
     elsewhere (this crashed a 102-episode benchmark with "world too small for 25 people")."""
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(294, "HIGH")
     xy = env.people()[0]
@@ -219,7 +219,7 @@ def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
 
 
 def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside():
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.simenv import NavSim
 
     overlaps = {}
     for frac in (0.0, 1.0):
@@ -241,7 +241,7 @@ def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside
 def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact_one():
     """A coarse rollout (ORCA at 2 sim steps a step) steps the inattentive people's own simulator at the coarse
     step too: it once kept the fine one, and they walked half as far in the oracle's future as in the episode."""
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(384, "HIGH", inattentive=1.0)
     still = np.repeat(env.xy[None], 21, 0)
@@ -253,7 +253,7 @@ def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact
 
 
 def test_short_episode_and_its_replay(tmp_path):
-    from sogm.plan.nav import EpisodeTrace, NavConfig, run_episode
+    from sogm.navigation.nav import EpisodeTrace, NavConfig, run_episode
     from sogm.viz.nav_view import load_trace, write_recording
 
     tr = EpisodeTrace()
@@ -270,7 +270,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
     import sys
     import types
 
-    from sogm.plan.nav import NavConfig, run_episode
+    from sogm.navigation.nav import NavConfig, run_episode
 
     calls = []
 
@@ -288,7 +288,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
     r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0, replan_period=0.4), run="run")
     assert r.replans == 5 and len(calls) == 5  # every 0.4 s, each with the run's 3 sweeps in place
     for k, (stamps, poses) in enumerate(calls):
@@ -300,7 +300,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
 
 
 def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypatch):
-    from sogm.plan.nav import NavConfig, run_episode
+    from sogm.navigation.nav import NavConfig, run_episode
 
     update = Perceiver.update
     for every_sweep, step in ((True, 0.1), (False, 0.4)):
@@ -314,7 +314,7 @@ def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypa
 
 
 def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
-    from sogm.plan.nav import Navigator, NavConfig, run_episode
+    from sogm.navigation.nav import Navigator, NavConfig, run_episode
 
     driven = []  # (sim time, time of the sweep the driven plan was made from)
     command = Navigator.command
@@ -357,7 +357,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     from dataclasses import replace
 
     from sogm.cli import main
-    from sogm.plan.nav import NavConfig, read_episodes, run_many
+    from sogm.navigation.nav import NavConfig, read_episodes, run_many
 
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
             "--out", str(tmp_path)]
@@ -427,7 +427,7 @@ def test_nav_workers_end_with_a_killed_parent(tmp_path):
 
 
 def test_fit_grid_centres_other_grid_sizes():
-    from sogm.plan.predictors import fit_grid
+    from sogm.navigation.predictors import fit_grid
 
     small = np.zeros((21, 3, 51, 51), np.float32)
     small[:, 2, 25, 25] = 1.0
@@ -440,8 +440,8 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     import sys
     import types
 
-    from sogm.datasets.log import Frame
-    from sogm.plan.predictors import DeepSOGM
+    from sogm.data.log import Frame
+    from sogm.navigation.predictors import DeepSOGM
 
     seen = {}
 
@@ -470,7 +470,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
             seen["for_risk"] = True
             return probs * 0.5
 
-    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
     occ = np.zeros((200, 200), bool)
     occ[100, 100] = True  # an obstacle at world (0, 0)
     m = StaticMap(occ, np.array([-12.0, -12.0]), 0.12)
@@ -520,7 +520,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     assert np.allclose(v, [1.0, 0.0], atol=0.05)
 
     # DeepLinSOGM: the tracker's walker, 2 s ahead, stays fully occupied beside what the network forecasts
-    from sogm.plan.predictors import DeepLinSOGM
+    from sogm.navigation.predictors import DeepLinSOGM
 
     both, lin = DeepLinSOGM(m, "run").predict(obs, walker), LinSOGM(m).predict(obs, walker)
     assert lin[20, 2].sum() > 0 and both[20, 2][lin[20, 2] > 0].min() == 1.0
@@ -529,7 +529,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
 
 
 def test_a_forecast_carried_forward_keeps_its_people_where_they_were_in_the_world():
-    from sogm.plan.predictors import carried_forward
+    from sogm.navigation.predictors import carried_forward
 
     h = G.size // 2
     then = np.zeros((G.n_steps, G.size, G.size), np.float32)
@@ -548,8 +548,8 @@ def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_
     import sys
     import types
 
-    from sogm.datasets.log import Frame
-    from sogm.plan.predictors import DeepSOGM
+    from sogm.data.log import Frame
+    from sogm.navigation.predictors import DeepSOGM
 
     class StampedForecast:  # layer k of the forecast of the sweep at time s holds s + k / 100 at world (1.2, 0)
         @classmethod
@@ -566,7 +566,7 @@ def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=StampedForecast))
+    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=StampedForecast))
     m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
     n = len(G.window_steps)
 
@@ -594,8 +594,8 @@ def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_f
 
     import torch
 
-    from sogm.datasets.log import Frame
-    from sogm.plan.predictors import DeepFlowSOGM
+    from sogm.data.log import Frame
+    from sogm.navigation.predictors import DeepFlowSOGM
 
     class FlowNet:  # every cell moves at 1 m/s along the robot's x; the occupancy forecast is empty
         model = types.SimpleNamespace(flow_head=object())
@@ -614,7 +614,7 @@ def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_f
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.predict", types.SimpleNamespace(Predictor=FlowNet))
+    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FlowNet))
     m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
     pose = np.array([0.0, 0.0, np.pi / 2])  # the robot looks along world +y
     n = len(G.window_steps)
@@ -640,7 +640,7 @@ def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_f
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
-    from sogm.plan.nav import ContactLog, EpisodeResult, contact_summary
+    from sogm.navigation.nav import ContactLog, EpisodeResult, contact_summary
 
     log, dt = ContactLog(0.1), 0.1
     radius = np.array([0.25, 0.25])
@@ -668,7 +668,7 @@ def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
 
 
 def test_a_seed_range_split_across_processes_runs_the_same_episodes():
-    from sogm.plan.nav import episode_plan
+    from sogm.navigation.nav import episode_plan
 
     whole = episode_plan(51, 151)
     assert episode_plan(26, 151) + episode_plan(25, 177) == whole
@@ -677,7 +677,7 @@ def test_a_seed_range_split_across_processes_runs_the_same_episodes():
 
 
 def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
-    from sogm.plan.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise
+    from sogm.navigation.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise
 
     def ep(seed, collision, predictor="a"):
         return EpisodeResult(seed, "HIGH", predictor, 5, True, 10.0, collision, collision, 0.0, 0.0, 9.0, 20, 1.0)
@@ -698,7 +698,7 @@ def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
 def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
     from dataclasses import asdict
 
-    from sogm.plan.nav import EpisodeResult, compare_table, crowd_table, paired_time_ratio, read_episodes
+    from sogm.navigation.nav import EpisodeResult, compare_table, crowd_table, paired_time_ratio, read_episodes
 
     def write(folder, seeds, collision):
         folder.mkdir(parents=True)
@@ -741,8 +741,8 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
 
 
 def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity():
-    from sogm.plan.nav import Navigator, NavConfig
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.nav import Navigator, NavConfig
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(5, "HIGH", inattentive=0.5)
     for _ in range(10):  # let people get walking
@@ -759,8 +759,8 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
 
 
 def test_the_robot_blind_oracle_is_the_crowd_s_own_future_without_the_robot():
-    from sogm.plan.nav import Navigator, NavConfig
-    from sogm.plan.simenv import NavSim
+    from sogm.navigation.nav import Navigator, NavConfig
+    from sogm.navigation.simenv import NavSim
 
     env = NavSim(5, "HIGH", inattentive=0.25)
     for _ in range(10):

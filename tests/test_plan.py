@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sogm.errors import SogmError
-from sogm.plan import PlannerConfig, SpatiotemporalPlanner, astar_2d, cost_to_go, move_set
-from sogm.plan.spatiotemporal import footprint_max, heap_dijkstra
+from sogm.core.errors import SogmError
+from sogm.planning import PlannerConfig, SpatiotemporalPlanner, astar_2d, cost_to_go, move_set
+from sogm.planning.spatiotemporal import footprint_max, heap_dijkstra
 
 
 def test_astar_goes_around_a_wall_and_matches_the_cost_to_go_field():

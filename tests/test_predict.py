@@ -11,9 +11,9 @@ from test_train import GRID, tiny_config
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 from sogm.cli import main as cli
-from sogm.datasets.samples import SOGMDataset
-from sogm.predict import STAGES, Predictor
-from sogm.train import make_collate
+from sogm.labels.samples import SOGMDataset
+from sogm.inference.predict import STAGES, Predictor
+from sogm.training.train import make_collate
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +137,8 @@ def test_retained_memory_spares_repeated_predictions_their_page_faults():
     # process-wide, and the first predictions touch their pages in any case
     code = """
 import resource, sys, torch
-from sogm.predict import Predictor
-from sogm.unet2d import SOGMNet, preset
+from sogm.inference.predict import Predictor
+from sogm.model import SOGMNet, preset
 torch.manual_seed(0)
 cfg = preset("small")
 p = Predictor(SOGMNet(cfg), "cpu", retain_memory=sys.argv[1] == "1")
@@ -241,8 +241,8 @@ def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trai
 def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_paths(trained, tmp_path, capsys):
     import json
 
-    from sogm.datasets.tracks import build_tracks, frame_tracks
-    from sogm.errors import SogmError
+    from sogm.labels.tracks import build_tracks, frame_tracks
+    from sogm.core.errors import SogmError
 
     log, _ = trained
     run = train_one_step(log, tmp_path, {"track_velocity": True}, {"occupancy_input": True})

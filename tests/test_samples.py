@@ -9,11 +9,11 @@ import pytest
 import torch
 from synthetic_sogm_log import make_log, people_positions, robot_pose
 
-from sogm.config import GridConfig
-from sogm.datasets.samples import (AugmentConfig, SOGMDataset, collate_sogm, dynamic_weighted_sampler,
+from sogm.core.grid import GridConfig
+from sogm.labels.samples import (AugmentConfig, SOGMDataset, collate_sogm, dynamic_weighted_sampler,
                                    merge_window, transform_grids)
-from sogm.errors import SogmError
-from sogm.labels import Label
+from sogm.core.errors import SogmError
+from sogm.core.classes import Label
 
 GRID = GridConfig()
 
@@ -134,7 +134,7 @@ def test_augmentation_moves_occupancy_with_the_target(log):
 
 
 def test_history_sweeps_add_the_occupancy_of_earlier_frames_in_the_current_frame(log, dataset):
-    from sogm.datasets.sogm_labels import source_poses
+    from sogm.labels.sogm_labels import source_poses
 
     hist = SOGMDataset([log], source="gt", grid=dataclasses.replace(GRID, history_steps=(4, 8)))
     assert len(hist) == len(dataset)  # a missing history sweep drops no sample
@@ -215,7 +215,7 @@ def test_collate_builds_the_kpconv_pyramid_on_the_samples(dataset):
 
 
 def test_a_predictions_window_is_chosen_by_stamp_whatever_the_lidar_rate():
-    from sogm.datasets.samples import window_frames
+    from sogm.labels.samples import window_frames
 
     grid = GridConfig(n_input_frames=3, history_steps=(5,))
     twenty_hz = 100 + 0.05 * np.arange(12)

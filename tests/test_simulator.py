@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.datasets.log import Log
-from sogm.datasets.simulator import ROBOT_RADIUS, Simulation, World, simulate
-from sogm.errors import SogmError
-from sogm.labels import Label
+from sogm.data.log import Log
+from sogm.simulator import ROBOT_RADIUS, Simulation, World, simulate
+from sogm.core.errors import SogmError
+from sogm.core.classes import Label
 
 
 def _labels(session) -> np.ndarray:
@@ -197,9 +197,9 @@ def test_presets():
 
 
 def test_glass_lets_most_rays_through_and_windows_none():
-    from sogm.datasets.simulator.lidar import Lidar, get_preset
-    from sogm.datasets.simulator.robot import poses_from_xy_yaw
-    from sogm.datasets.simulator.world import Part, Thing
+    from sogm.simulator.lidar import Lidar, get_preset
+    from sogm.simulator.robot import poses_from_xy_yaw
+    from sogm.simulator.world import Part, Thing
 
     glass = Thing("glass", int(Label.PERMANENT), 0.05, [Part(3.0, 0.0, 0.0, 3.0, 0.1, 3.0)], ("box", 3.0, 0.0, 0.1, 3.0, 0.0),
                   transmit=0.8)
@@ -287,8 +287,8 @@ def test_each_slice_of_the_rolling_sweep_casts_whole_bodies_and_sees_the_people_
     # people are posed per slice of the sweep; each slice's copies of the bodies sit in their own height band.
     # The band once followed the vertex order, which is by body part, so most bodies were split across bands
     # and people in all but the first slices went unseen (a robot drove through a person standing 1 m ahead)
-    from sogm.datasets.simulator.body import people_mesh
-    from sogm.datasets.simulator.lidar import BAND
+    from sogm.simulator.body import people_mesh
+    from sogm.simulator.lidar import BAND
 
     sim = Simulation(seed=2, crowd="HIGH", session_index=1)
     sim.step((0.0, 0.0), render=False)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from sogm.config import GridConfig
+from sogm.core.grid import GridConfig
 from sogm.viz.sogm_view import log_sogm_sequence, sogm_images, sogm_to_xyt
 
 GRID = GridConfig()
@@ -55,8 +55,8 @@ def test_a_method_on_a_session_rides_with_the_robot(tmp_path):
     import rerun as rr
     from synthetic_sogm_log import make_log
 
-    from sogm.baselines import StaticWorld
-    from sogm.datasets.samples import SOGMDataset
+    from sogm.evaluation.baselines import StaticWorld
+    from sogm.labels.samples import SOGMDataset
     from sogm.viz.sogm_view import log_method_on_session
 
     ds = SOGMDataset([make_log(tmp_path / "log", sessions=1, frames=8)], source="gt")

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from synthetic_sogm_log import make_log, people_positions
 
-from sogm.config import GridConfig
-from sogm.datasets.samples import SOGMDataset, augmentation_matrix
-from sogm.datasets.sogm_labels import source_poses
-from sogm.datasets.tracks import (TRACKS_FILE, build_tracks, frame_tracks, sensor_velocity_grid,
+from sogm.core.grid import GridConfig
+from sogm.labels.samples import SOGMDataset, augmentation_matrix
+from sogm.labels.sogm_labels import source_poses
+from sogm.labels.tracks import (TRACKS_FILE, build_tracks, frame_tracks, sensor_velocity_grid,
                                   velocity_grid)
-from sogm.errors import SogmError
+from sogm.core.errors import SogmError
 
 GRID = GridConfig()
 WALKERS = np.array([[1.2, 0.0], [-1.0, 0.0], [0.0, 1.1], [0.0, 0.0]])  # synthetic_sogm_log's people
@@ -88,8 +88,8 @@ def test_samples_read_the_tracks_in_the_current_sensor_frame_augmented_like_the_
 
 
 def test_the_tracks_are_cached_rebuilt_when_unreadable_and_bad_labels_name_the_frame(log, monkeypatch):
-    import sogm.datasets.log as log_module
-    import sogm.datasets.sogm_labels as labels_module
+    import sogm.data.log as log_module
+    import sogm.labels.sogm_labels as labels_module
 
     first = build_tracks(log, "s00", "gt")
     path = log.sogm_dir / "s00" / "gt" / TRACKS_FILE

@@ -11,13 +11,13 @@ import torch
 from sklearn.metrics import average_precision_score
 from synthetic_sogm_log import make_log
 
-from sogm.config import GridConfig
-from sogm.errors import SogmError
-from sogm.predict import Predictor
-from sogm.train import StopFlag, WeightAverage, WeightedEpochSampler, checkpoint_score, train
-from sogm.unet2d.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
-from sogm.unet2d.network import SOGMNet
-from sogm.unet2d.validation import StreamingSOGMMetrics
+from sogm.core.grid import GridConfig
+from sogm.core.errors import SogmError
+from sogm.inference.predict import Predictor
+from sogm.training.train import StopFlag, WeightAverage, WeightedEpochSampler, checkpoint_score, train
+from sogm.model.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
+from sogm.model.network import SOGMNet
+from sogm.training.validation import StreamingSOGMMetrics
 
 GRID = GridConfig(radius=2.0, n_future=10)  # 23 x 23 cells, 11 steps
 
@@ -173,7 +173,7 @@ def test_a_validation_world_of_its_own_trains_on_every_session_of_the_training_l
 def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
     from types import SimpleNamespace
 
-    from sogm.train import validation_target
+    from sogm.training.train import validation_target
 
     assert validation_target([log], ["s01"], "annotation", "auto") == "gt"
     assert validation_target([log], ["s01"], "annotation", "annotation") == "annotation"
@@ -184,7 +184,7 @@ def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
 
 def test_the_default_split_holds_out_one_session_of_one_log(tmp_path):
     # two logs with the same session ids (any two simulated logs): only the last log's last session is held out
-    from sogm.train import split_sessions
+    from sogm.training.train import split_sessions
 
     a, b = (make_log(tmp_path / name, sessions=2, frames=4) for name in ("a", "b"))
     train_keys, val = split_sessions([a, b], None)

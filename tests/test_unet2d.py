@@ -12,12 +12,12 @@ import pytest
 import torch
 from torch import nn
 
-from sogm.config import GridConfig
-from sogm.errors import SogmError
-from sogm.unet2d import (SOGMConfig, SOGMLoss, SOGMNet, UNet2D, merged_target, preset, project_max,
+from sogm.core.grid import GridConfig
+from sogm.core.errors import SogmError
+from sogm.model import (SOGMConfig, SOGMLoss, SOGMNet, UNet2D, merged_target, preset, project_max,
                          propagation_mask)
-from sogm.unet2d.config import LossConfig, Net2DConfig
-from sogm.unet2d.unet import fold_batchnorm
+from sogm.model.config import LossConfig, Net2DConfig
+from sogm.model.unet import fold_batchnorm
 
 GRID = GridConfig(radius=1.0, n_future=4)  # 11 x 11 cells, 5 steps
 
@@ -122,7 +122,7 @@ def test_norms_without_running_statistics_agree_in_train_and_eval(norm):
 
 
 def test_advection_carries_content_along_its_flow():
-    from sogm.unet2d.propagation import MAX_FLOW, Propagation, advect, identity_grid
+    from sogm.model.propagation import MAX_FLOW, Propagation, advect, identity_grid
 
     x = torch.zeros(1, 3, 9, 11)
     x[0, 2, 4, 3] = 1.0
@@ -179,7 +179,7 @@ def test_advection_carries_content_along_its_flow():
 
 
 def test_keep_present_adds_what_moves_to_the_present():
-    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, Propagation
+    from sogm.model.propagation import KEEP_BIAS, MAX_FLOW, Propagation
 
     prop = Propagation(4, steps=3, blocks=1, advect=True, norm="none", keep_present=True)
     x0 = torch.zeros(1, 7, 9, 11)
@@ -205,7 +205,7 @@ def test_keep_present_adds_what_moves_to_the_present():
 
 
 def test_keep_by_speed_fades_a_walkers_present_and_keeps_a_standing_one():
-    from sogm.unet2d.propagation import KEEP_BIAS, MAX_FLOW, SPEED_FADE_INIT, Propagation
+    from sogm.model.propagation import KEEP_BIAS, MAX_FLOW, SPEED_FADE_INIT, Propagation
 
     with pytest.raises(ValueError, match="keep_present"):
         Propagation(4, steps=3, advect=True, keep_by_speed=True)
@@ -232,7 +232,7 @@ def test_gradients_stay_bounded_over_40_steps_of_a_sharp_field():
     # a field that flips between +-3 cells per step from one cell to the next, as at a person's edge: reading the
     # field and state at positions the field itself sets compounds its spatial derivative over 40 steps (gradient
     # norms of 1e15 and inf here before; 1e7 in runB1's training), which the clip turns into steps that learn nothing
-    from sogm.unet2d.propagation import MAX_FLOW, Propagation
+    from sogm.model.propagation import MAX_FLOW, Propagation
 
     for seed in range(3):
         torch.manual_seed(seed)
@@ -324,7 +324,7 @@ def test_loss_terms_weights_and_ignore():
 
 
 def test_flow_target_refined_reads_a_walker_beside_a_bystander_at_full_speed():
-    from sogm.unet2d.losses import flow_target
+    from sogm.model.losses import flow_target
 
     dyn = torch.zeros(1, 5, 40, 40)
     for t in range(5):
@@ -342,7 +342,7 @@ def test_flow_target_refined_reads_a_walker_beside_a_bystander_at_full_speed():
 
 
 def test_flow_target_reads_each_persons_motion_off_the_future():
-    from sogm.unet2d.losses import flow_target
+    from sogm.model.losses import flow_target
 
     dyn = torch.zeros(1, 9, 30, 40)
     for t in range(9):
@@ -427,7 +427,7 @@ def test_config_presets_round_trip():
 def test_the_spread_mixes_each_cell_with_its_3x3_mean_zero_padded():
     import torch.nn.functional as F
 
-    from sogm.unet2d.propagation import box_mean3, spread
+    from sogm.model.propagation import box_mean3, spread
 
     x = torch.rand(2, 1, 9, 11, generator=torch.Generator().manual_seed(0))
     assert torch.allclose(box_mean3(x), F.avg_pool2d(x, 3, stride=1, padding=1), atol=1e-6)
@@ -438,7 +438,7 @@ def test_the_spread_mixes_each_cell_with_its_3x3_mean_zero_padded():
 
 
 def test_splat_shares_each_cells_mass_bilinearly_where_it_lands_and_drops_what_leaves():
-    from sogm.unet2d.propagation import splat
+    from sogm.model.propagation import splat
 
     g = torch.Generator().manual_seed(0)
     b, h, w = 2, 5, 7

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.datasets.log import Frame, Log
-from sogm.io import save_npy, save_npz
+from sogm.data.log import Frame, Log
+from sogm.core.io import save_npy, save_npz
 from sogm.viz import overview_png
 from sogm.viz.log_view import load_agents, session_poses, write_recording
 
@@ -97,7 +97,7 @@ def test_points_are_in_the_world_frame(tmp_path):
 
 
 def test_pose_priority_annotation_then_log_then_gt(tmp_path):
-    from sogm.datasets.poses import write_tum
+    from sogm.data.poses import write_tum
 
     log = synthetic_log(tmp_path / "log")
     s = log.session("s0")
@@ -151,7 +151,7 @@ def test_viewer_bad_input_exit_2_and_nothing_written(tmp_path, capsys):
 
 
 def test_corrupt_agents_file(tmp_path):
-    from sogm.errors import SogmError
+    from sogm.core.errors import SogmError
 
     log = synthetic_log(tmp_path / "log")
     s = log.session("s0")

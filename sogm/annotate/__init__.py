@@ -1,9 +1,9 @@
 """Self-supervised annotation of lidar logs by ray tracing free space (FACTS.md section 1, improved).
 
     annotate_log(log_or_path, workers=1, session=None, progress=True) -> {session id: report}
-    sogm.annotate.output: annotation_labels, annotation_poses, is_annotated, read_report
+    sogm.data.annotation: annotation_labels, annotation_poses, is_annotated, read_report
 
-Labels (sogm.labels.Label): 0 uncertain, 1 ground, 2 permanent, 3 movable, 4 dynamic.
+Labels (sogm.core.classes.Label): 0 uncertain, 1 ground, 2 permanent, 3 movable, 4 dynamic.
 
 Stages (sogm.annotate.pipeline), each reading back what the previous one wrote, so reruns resume:
 1. poses: poses.txt as given, else kiss-icp per session (odometry.py) and a coarse yaw search + ICP
@@ -22,15 +22,7 @@ rings), the permanent map takes static structure from every session (not only th
 coverage may be partial), and a furniture prior (config.furniture_prior) labels unmoved furniture movable.
 """
 
-from sogm.annotate.output import annotation_labels, annotation_poses, is_annotated
-
-
-def annotate_log(log_or_path, workers: int = 1, session: str | None = None, progress: bool = True,
-                 force: bool = False, config=None) -> dict:
-    """Label every point of every frame; see sogm.annotate.pipeline.annotate_log."""
-    from sogm.annotate.pipeline import annotate_log as _run
-
-    return _run(log_or_path, workers=workers, session=session, progress=progress, force=force, config=config)
-
+from sogm.annotate.pipeline import annotate_log
+from sogm.data.annotation import annotation_labels, annotation_poses, is_annotated
 
 __all__ = ["annotate_log", "annotation_labels", "annotation_poses", "is_annotated"]

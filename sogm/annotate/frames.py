@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from sogm.datasets.log import Frame
+from sogm.data.log import Frame
 
 
 class Trajectory:

@@ -102,7 +102,7 @@ def _most_supported_plane(p: np.ndarray, max_tilt_deg: float, hypotheses: int = 
 
 
 def session_floor_planes(session) -> list[tuple[np.ndarray, float] | None]:
-    """floor_plane of every frame of a session (sogm.datasets.log.Session)."""
+    """floor_plane of every frame of a session (sogm.data.log.Session)."""
     return [floor_plane(session.read_frame(i).points) for i in range(len(session))]
 
 

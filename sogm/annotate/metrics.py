@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sogm.labels import LABEL_NAMES, Label
+from sogm.core.classes import LABEL_NAMES, Label
 
 CLASSES = (Label.GROUND, Label.PERMANENT, Label.MOVABLE, Label.DYNAMIC)
 

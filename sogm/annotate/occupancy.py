@@ -18,7 +18,7 @@ from sogm.annotate.frames import Trajectory, to_sensor, world_points
 from sogm.annotate.ground import GroundModel, fit_ground
 from sogm.annotate.raytrace import SensorModel, estimate_sensor, range_image, trace
 from sogm.annotate.voxels import VoxelAccumulator
-from sogm.datasets.log import Session
+from sogm.data.log import Session
 
 
 def estimate_normals(points: np.ndarray, radius: float) -> np.ndarray:

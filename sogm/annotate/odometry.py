@@ -7,8 +7,8 @@ import functools
 import numpy as np
 from tqdm import tqdm
 
-from sogm.datasets.log import Session
-from sogm.errors import SogmError
+from sogm.data.log import Session
+from sogm.core.errors import SogmError
 
 
 def kiss_config(max_range: float, min_range: float, deskew: bool):

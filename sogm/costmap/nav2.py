@@ -29,8 +29,8 @@ import numpy as np
 from scipy.ndimage import binary_dilation
 
 from sogm.costmap.risk import RiskMaps
-from sogm.errors import SogmError
-from sogm.io import atomic_path, save_npz
+from sogm.core.errors import SogmError
+from sogm.core.io import atomic_path, save_npz
 
 FREE, MAX_NON_OBSTACLE, INSCRIBED, LETHAL, NO_INFORMATION = 0, 252, 253, 254, 255
 FRAME_ID = "base_link"

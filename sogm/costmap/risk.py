@@ -1,7 +1,7 @@
 """Static and dynamic risk maps from an SOGM (FACTS.md section 4, the original's deployed defaults).
 
 An SOGM is a (T, 3, H, W) array of probabilities (channels permanent, movable, dynamic; T = 41 steps of
-0.1 s from t = 0) on the robot-centred grid of `sogm.config.GridConfig`: cell (r, c) has its centre at
+0.1 s from t = 0) on the robot-centred grid of `sogm.core.grid.GridConfig`: cell (r, c) has its centre at
 x = (c - W//2) * dl, y = (r - H//2) * dl in the robot frame at t = 0 (rows are y, columns are x).
 
     static risk   (H, W):    hysteresis(max(permanent, movable) at t = 0), convolved with the static kernel,
@@ -25,8 +25,8 @@ import numpy as np
 from scipy.ndimage import convolve1d
 from scipy.signal import fftconvolve
 
-from sogm.config import GridConfig
-from sogm.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.errors import SogmError
 
 PERMANENT, MOVABLE, DYNAMIC = 0, 1, 2
 

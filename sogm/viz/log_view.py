@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sogm.datasets.log import Log, Session, load_labels
-from sogm.errors import SogmError
-from sogm.io import atomic_path
-from sogm.labels import LABEL_COLORS, LABEL_NAMES
+from sogm.data.log import Log, Session, load_labels
+from sogm.core.errors import SogmError
+from sogm.core.io import atomic_path
+from sogm.core.classes import LABEL_COLORS, LABEL_NAMES
 
 DISAGREE_COLOR = (255, 0, 255)
 POINT_RADIUS = 0.03
@@ -103,7 +103,7 @@ def _set_time(rec, stamp: float, frame: int) -> None:
 
 
 def log_label_context(rec, path: str = "world") -> None:
-    """Annotation context so that class_ids render with sogm.labels colours and names."""
+    """Annotation context so that class_ids render with sogm.core.classes colours and names."""
     import rerun as rr
 
     rec.log(path, rr.AnnotationContext([(int(k), LABEL_NAMES[int(k)], LABEL_COLORS[k]) for k in LABEL_COLORS]),

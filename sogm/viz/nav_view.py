@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.errors import SogmError
-from sogm.io import atomic_path
+from sogm.core.errors import SogmError
+from sogm.core.io import atomic_path
 
 _KEYS = ("t", "robot_xy", "people_xy", "people_radius", "goal", "replan_t", "replan_pose", "plan_xy", "plan_t",
          "static_cost", "dynamic_cost", "layer_stride", "map_occupied", "map_origin", "map_resolution", "dt")

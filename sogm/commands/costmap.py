@@ -1,0 +1,125 @@
+"""`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM, DIR/costmap_<frame index, 6 digits>).
+
+    sogm costmap RUN FRAMES --out DIR [--index I ...]   predict with a trained run on a session's frames
+    sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
+                                                        optional 'stamps' (N,), 'poses' (N,3) x,y,yaw)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sogm.costmap.nav2 import Nav2Costmap
+from sogm.costmap.risk import RiskConfig, compute_risk
+from sogm.core.errors import SogmError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", nargs="?", help="trained run directory (sogm.inference.predict.Predictor.from_run)")
+    p.add_argument("frames", nargs="?", help="a log session directory (sessions/<id>) with frames/ and poses.txt")
+    p.add_argument("--sogm", type=Path, help="npz with precomputed SOGMs instead of RUN FRAMES")
+    p.add_argument("--index", type=int, nargs="*", help="frame indices to predict at (default: the last frame)")
+    p.add_argument("--poses", choices=("log", "annotation", "gt"), default=None,
+                   help="poses that merge the frames (default: the session's poses.txt, else the annotation's)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--no-png", action="store_true", help="write only the npz files")
+    for name, default in RiskConfig().__dict__.items():
+        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
+
+
+def _yaw_pose(T: np.ndarray) -> np.ndarray:
+    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+def _load_sogms(path: Path):
+    if not path.exists():
+        raise SogmError("no such file", path)
+    try:
+        with np.load(path) as z:
+            if "sogm" not in z:
+                raise SogmError(f"npz has no 'sogm' array (keys: {', '.join(z.files) or 'none'})", path)
+            sogm = z["sogm"]
+            stamps = z["stamps"] if "stamps" in z else None
+            poses = z["poses"] if "poses" in z else None
+    except (OSError, ValueError) as e:
+        raise SogmError(f"cannot read npz: {e}", path) from None
+    if sogm.ndim == 4:
+        sogm = sogm[None]
+    if sogm.ndim != 5:
+        raise SogmError(f"'sogm' has shape {sogm.shape}, expected (T,3,H,W) or (N,T,3,H,W)", path)
+    n = len(sogm)
+    stamps = np.zeros(n) if stamps is None else np.atleast_1d(stamps).astype(float)
+    poses = np.zeros((n, 3)) if poses is None else np.asarray(poses, float).reshape(n, 3)
+    if len(stamps) != n:
+        raise SogmError(f"'stamps' has {len(stamps)} entries for {n} SOGMs", path)
+    return ((i, sogm[i], float(stamps[i]), poses[i]) for i in range(n))
+
+
+def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
+    """Checks the run, the session and the indices first (a mistake fails before any work), then -> a generator
+    of (sogm, stamp, pose)."""
+    from sogm.data.log import Session
+    from sogm.labels.samples import window_frames
+    from sogm.inference.predict import Predictor
+
+    session = Session(Path(frames_dir))
+    session.stamps  # noqa: B018  reads frames/: a path that is no session fails here, named
+    which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
+    if which == "log":
+        poses = session.poses()
+        if poses is None:
+            raise SogmError("session has no poses.txt (run `sogm annotate` or pass --poses)", session.root)
+    else:  # a session directory sits at <log>/sessions/<id>
+        from sogm.data.log import Log
+        from sogm.labels.sogm_labels import source_poses
+
+        poses = source_poses(Log(session.root.parent.parent), session.id, which)
+    grid = Predictor.run_config(run).grid  # the window the run was trained on
+    indices = [len(session) - 1] if not indices else indices
+    windows = {}
+    for i in indices:
+        if not 0 <= i < len(session):
+            raise SogmError(f"index {i} must be in 0 .. {len(session) - 1}", session.root)
+        windows[i] = window_frames(session.stamps, i, grid, session.root)  # checked before any prediction
+    predictor = Predictor.from_run(run)
+    tracks = None
+    if grid.track_velocity:  # built (or failing) before any prediction
+        from sogm.data.log import Log
+        from sogm.labels.tracks import frame_tracks, session_tracks
+
+        tracks = session_tracks(Log(session.root.parent.parent), session.id, which)
+
+    def predictions():
+        for i in indices:
+            window = windows[i]  # history sweeps before the session's first frame are None
+            frames = [session.read_frame(j) if j >= 0 else None for j in window]
+            sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)],
+                                            None if tracks is None else frame_tracks(tracks, i))
+            yield i, predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+    return predictions()
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.sogm is not None:
+        if args.run or args.frames:
+            raise SogmError("give either RUN FRAMES or --sogm, not both")
+        source, what = _load_sogms(args.sogm), str(args.sogm)
+    elif args.run and args.frames:
+        source, what = _predict_sogms(args.run, args.frames, args.index, args.poses), f"{args.run} on {args.frames}"
+    else:
+        raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
+    cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
+    written = 0
+    for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
+        maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)
+        cm = Nav2Costmap.from_risk(maps)
+        cm.save_npz(args.out / f"costmap_{i:06d}.npz")
+        if not args.no_png:
+            cm.save_png(args.out / f"costmap_{i:06d}.png")
+        written += 1
+    print(f"read {what}; wrote {written} costmap(s) (npz{'' if args.no_png else ' + png'}) to {args.out}")
+    return 0

@@ -1,5 +1,0 @@
-"""Log readers/writers, importers, the simulator, SOGM labels and torch datasets."""
-
-from sogm.datasets.log import Frame, Log, Session, read_frame, write_frame
-
-__all__ = ["Frame", "Log", "Session", "read_frame", "write_frame"]

@@ -1,0 +1,145 @@
+"""`sogm import SRC OUT`: convert lidar recordings into the log layout of sogm.data.log.
+
+Formats (`--format auto` picks by what SRC is):
+    folder   a folder of .ply / .pcd / KITTI .bin frames (stamps from times.txt or the file names)
+    utin3d   runs/<date>/velodyne_frames/<stamp>.ply; every run becomes a session named <date>
+    rosbag   a ROS 1 .bag file
+    ros2     a ROS 2 bag folder (metadata.yaml + .db3)
+    mcap     a ROS 2 bag folder with mcap storage, or a bare .mcap file
+Bags import one sensor_msgs/PointCloud2 topic (--topic; default the only one).
+
+Roles: a session is "map" when the log has no map session yet (the first of several UTIn3D runs),
+else "run"; --role forces one role. Points without a return (NaN/inf, or at the origin) are dropped and counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from sogm.importers.bags import bag_kind, bag_source
+from sogm.importers.files import FRAME_SUFFIXES, SessionSource, folder_source, utin3d_sources
+from sogm.importers.poses_in import PoseSource
+from sogm.importers.session_writer import ImportSummary, check_session_id, import_session, safe_id
+from sogm.data.log import ROLES, Log, Session
+from sogm.core.errors import SogmError
+
+FORMATS = ("auto", "folder", "utin3d", "rosbag", "ros2", "mcap")
+
+__all__ = ["FORMATS", "ImportSummary", "detect_format", "import_log", "add_arguments", "run"]
+
+
+def detect_format(src: Path) -> str:
+    """The format of SRC, or SogmError saying what SRC looked like."""
+    if not src.exists():
+        raise SogmError("source not found", src)
+    kind = bag_kind(src)
+    if kind:
+        return kind
+    if src.is_dir():
+        if (src / "velodyne_frames").is_dir() or (src / "runs").is_dir() or any(
+                (p / "velodyne_frames").is_dir() for p in src.iterdir() if p.is_dir()):
+            return "utin3d"
+        if any(p.suffix.lower() in FRAME_SUFFIXES for p in src.iterdir()) or (src / "velodyne").is_dir():
+            return "folder"
+        raise SogmError(f"unknown format: folder has no frame files ({', '.join(FRAME_SUFFIXES)}), "
+                        "no runs/, and no metadata.yaml", src)
+    raise SogmError(f"unknown format {src.suffix!r} (expected a folder, .bag, .mcap or a ROS 2 bag folder)", src)
+
+
+def _sources(src: Path, fmt: str, topic: str | None, rate: float) -> list[SessionSource]:
+    if topic is not None and fmt in ("folder", "utin3d"):
+        raise SogmError(f"--topic applies to bags, not to the {fmt} format", src)
+    if fmt == "folder":
+        if not src.is_dir():
+            raise SogmError("--format folder needs a folder", src)
+        return [folder_source(src, rate)]
+    if fmt == "utin3d":
+        if not src.is_dir():
+            raise SogmError("--format utin3d needs a folder", src)
+        return utin3d_sources(src)
+    if fmt in ("rosbag", "ros2", "mcap"):
+        found = bag_kind(src)
+        if found is None or (found != fmt and {found, fmt} != {"ros2", "mcap"}):
+            raise SogmError(f"not a {fmt} bag" + (f" (looks like {found})" if found else ""), src)
+        return [bag_source(src, fmt, topic)]
+    raise SogmError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})", src)
+
+
+def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str | None = None,
+               poses: str | Path | None = None, session_id: str | None = None, role: str | None = None,
+               rate: float = 10.0) -> list[ImportSummary]:
+    """Import SRC into the log at OUT (created if needed); returns one summary per session."""
+    src, out = Path(src), Path(out)
+    if role is not None and role not in ROLES:
+        raise SogmError(f"role must be one of {ROLES}, got {role!r}")
+    if not src.exists():
+        raise SogmError("source not found", src)
+    fmt = detect_format(src) if fmt == "auto" else fmt
+    sources = _sources(src, fmt, topic, rate)
+    if session_id is not None:
+        check_session_id(session_id)
+        if len(sources) > 1:
+            raise SogmError(f"--session-id names one session but SRC holds {len(sources)} runs", src)
+    if poses is not None and len(sources) > 1:
+        raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", src)
+    pose_source = PoseSource(poses) if poses is not None else None
+    if pose_source is not None and pose_source.kind == "kitti" and fmt == "folder":
+        seq = src.parent if src.name == "velodyne" else src  # sequences/NN/{velodyne/, calib.txt}
+        if (seq / "calib.txt").is_file():
+            pose_source.in_lidar_frame(seq / "calib.txt")
+        else:
+            sources[0].notes.append(f"KITTI poses taken as the lidar's own (no calib.txt in {seq}; KITTI "
+                                    "odometry's poses/NN.txt are the camera's and need its Tr)")
+    if out.exists() and not out.is_dir():
+        raise SogmError("output exists and is not a folder", out)
+    if out.exists() and not (out / "sessions").is_dir() and any(out.iterdir()):
+        raise SogmError("output folder exists and is not a sogm log (no sessions/)", out)
+    log = Log(out, create=True)
+
+    ids = [session_id or safe_id(s.name) for s in sources]
+    if len(set(ids)) != len(ids):
+        raise SogmError("runs give repeated session ids", src)
+    existing = {}
+    for sid in log.session_ids():
+        if (log.root / "sessions" / sid / "meta.json").is_file():
+            existing[sid] = Session(log.root / "sessions" / sid).meta["role"]
+    have_map = "map" in existing.values()
+    summaries = []
+    for sid, s in zip(ids, sources):
+        r = role or existing.get(sid) or ("run" if have_map else "map")
+        have_map |= r == "map"
+        summaries.append(import_session(log, s, sid, r, pose_source))
+    return summaries
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("src", type=Path, help="folder of frames, UTIn3D root, .bag, ROS 2 bag folder or .mcap")
+    p.add_argument("out", type=Path, help="log folder to create or add sessions to")
+    p.add_argument("--format", default="auto", choices=FORMATS, help="source format (default: detect)")
+    p.add_argument("--topic", help="PointCloud2 topic of a bag (default: the only one)")
+    p.add_argument("--poses", type=Path, help="TUM (t x y z qx qy qz qw) or KITTI (3x4 rows) T_world_sensor")
+    p.add_argument("--session-id", help="session id (default: the source's name; UTIn3D: each run's date)")
+    p.add_argument("--role", choices=ROLES, help="session role (default: map if the log has none, else run)")
+    p.add_argument("--rate", type=float, default=10.0,
+                   help="frame rate for frames named by number without times.txt (default 10 Hz)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.rate <= 0:
+        raise SogmError(f"--rate must be positive, got {args.rate}")
+    summaries = import_log(args.src, args.out, args.format, args.topic, args.poses, args.session_id,
+                           args.role, args.rate)
+    for s in summaries:
+        lines = s.lines()
+        shown = [ln for ln in lines if not ln.startswith("warning:")]
+        warn = [ln for ln in lines if ln.startswith("warning:")]
+        print(f"session {s.session_id}:")
+        for ln in shown:
+            print("  " + ln)
+        for ln in warn[:10]:
+            print(f"  {ln}", file=sys.stderr)
+        if len(warn) > 10:
+            print(f"  ... and {len(warn) - 10} more warnings", file=sys.stderr)
+    return 0
