@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from sogm.inference.calibration import Calibration, load_calibration, pooled_over_steps, smooth_thresholds
+from sogm.evaluation.calibrate import pooled_over_steps, smooth_thresholds
+from sogm.inference.calibration import Calibration, load_calibration
 from sogm.core.errors import SogmError
 from sogm.evaluation.metrics import SOGMMetrics
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import runpy
 import sys
 from pathlib import Path
 
@@ -12,10 +11,13 @@ from synthetic_sogm_log import make_log
 
 from sogm.cli import main as cli_main
 from sogm.core.errors import SogmError
-from sogm.evaluation.evaluate import main as eval_main
 from sogm.evaluation.evaluate import format_table, merge_baselines, steps_ahead
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def eval_main(argv: list[str]) -> int:
+    return cli_main(["eval", *argv])
 
 
 @pytest.fixture(scope="module")
@@ -68,15 +70,6 @@ def test_eval_errors_are_one_line(log, tmp_path, capsys):
     assert "config.json" in capsys.readouterr().err
     assert eval_main(["none", str(log.root), "--json", str(tmp_path / "m.json"), "--methods", "oracle"]) == 2
     assert not (tmp_path / "m.json").exists()
-
-
-def test_script_is_a_thin_wrapper(monkeypatch, capsys):
-    monkeypatch.setattr(sys, "argv", ["eval.py", "--help"])
-    with pytest.raises(SystemExit) as exit_:
-        runpy.run_path(str(ROOT / "scripts" / "eval.py"), run_name="__main__")
-    assert exit_.value.code == 0
-    out = capsys.readouterr().out
-    assert "--json" in out and "--png" in out
 
 
 def test_eval_scores_a_run_beside_the_baselines(tmp_path):

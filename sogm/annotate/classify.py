@@ -14,6 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 from sogm.annotate.config import AnnotateConfig
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from sogm.annotate.voxels import ijk_to_key, key_to_ijk, lookup
 
 UNDECIDED, STATIC, DYNAMIC = 0, 1, 2
 
@@ -41,10 +44,6 @@ def seen_free_elsewhere(free: np.ndarray, occ: np.ndarray, cfg: AnnotateConfig) 
 
 def components(keys: np.ndarray) -> np.ndarray:
     """(V,) component id of each voxel (sorted keys (V,)), 26-neighbourhood connectivity."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    from sogm.annotate.voxels import ijk_to_key, key_to_ijk, lookup
 
     n = len(keys)
     if n == 0:

@@ -9,6 +9,9 @@ from tqdm import tqdm
 
 from sogm.data.log import Session
 from sogm.core.errors import SogmError
+from sogm.annotate.align import align_to_map
+from sogm.annotate.frames import Trajectory
+from sogm.annotate.frames import world_points
 
 
 def kiss_config(max_range: float, min_range: float, deskew: bool):
@@ -97,8 +100,6 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
         gaps.append({"stamp": float(stamps[a]), "gap_s": float(stamps[a] - stamps[a - 1]), "join_fitness": fit})
     if n == 1 or not have_time:
         return poses, gaps
-    from sogm.annotate.frames import Trajectory
-
     return Trajectory(at, poses).at(stamps), gaps  # interpolated inside, constant velocity before the first
 
 
@@ -138,9 +139,6 @@ def _register_start_again(session: Session, poses: np.ndarray, a: int, b: int, c
 def _join(session: Session, poses: np.ndarray, a: int, b: int) -> tuple[np.ndarray, float]:
     """The transform taking frames a..b-1 (odometry started afresh at a) into the frame of the poses before a,
     from the clouds of up to JOIN_FRAMES frames on each side; and align_to_map's fitness."""
-    from sogm.annotate.align import align_to_map
-    from sogm.annotate.frames import world_points
-
     def cloud(frames):
         return np.vstack([world_points(session.read_frame(i), poses[i], None) for i in frames])
 

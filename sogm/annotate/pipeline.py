@@ -27,6 +27,10 @@ from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path, save_npy, write_json
 from sogm.core.classes import LABEL_NAMES, Label
 from sogm.core.workers import spawn_pool
+from sogm.annotate.align import align_to_map
+from sogm.annotate.frames import world_points
+from sogm.annotate.level import level_poses, session_floor_planes
+from sogm.annotate.odometry import estimate_poses
 
 MAP_VERSION = 1
 
@@ -116,24 +120,18 @@ def never_moves(poses: np.ndarray, reach: float = 0.1) -> bool:
 
 # ---- stage 1: poses ------------------------------------------------------------------------------
 def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float, list]:
-    from sogm.annotate.odometry import estimate_poses
-
     t0 = time.perf_counter()
     poses, gaps = estimate_poses(Log(root).session(sid), min_range, progress)
     return poses, time.perf_counter() - t0, gaps
 
 
 def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 30) -> np.ndarray:
-    from sogm.annotate.frames import world_points
-
     s = log.session(sid)
     idx = np.unique(np.linspace(0, len(s) - 1, min(len(s), max_frames)).round().astype(int))
     return np.vstack([world_points(s.read_frame(i), poses[i], None) for i in idx])
 
 
 def _level(log: Log, sid: str, poses: np.ndarray, floor_height: float | None):
-    from sogm.annotate.level import level_poses, session_floor_planes
-
     return level_poses(poses, session_floor_planes(log.session(sid)), floor_height)
 
 
@@ -174,8 +172,6 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
         if sid != map_sid and not all_given:
             if target is None:
                 target = _session_cloud(log, map_sid, map_poses)
-            from sogm.annotate.align import align_to_map
-
             t0 = time.perf_counter()
             T, fit = align_to_map(_session_cloud(log, sid, poses), poses[0, :3, 3], target, map_poses[:, :3, 3])
             poses = T @ poses

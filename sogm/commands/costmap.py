@@ -13,9 +13,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sogm.commands import add_settings_arguments
+from sogm.core.settings import settings_from_args
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
 from sogm.core.errors import SogmError
+from sogm.data.log import Log
+from sogm.data.log import Session
+from sogm.inference.predict import Predictor
+from sogm.labels.samples import window_frames
+from sogm.labels.sogm_labels import source_poses
+from sogm.labels.tracks import frame_tracks, session_tracks
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,6 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-png", action="store_true", help="write only the npz files")
     for name, default in RiskConfig().__dict__.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
+    add_settings_arguments(p, "risk map (sogm.costmap.risk.RiskConfig)")
 
 
 def _yaw_pose(T: np.ndarray) -> np.ndarray:
@@ -62,10 +71,6 @@ def _load_sogms(path: Path):
 def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
     """Checks the run, the session and the indices first (a mistake fails before any work), then -> a generator
     of (sogm, stamp, pose)."""
-    from sogm.data.log import Session
-    from sogm.labels.samples import window_frames
-    from sogm.inference.predict import Predictor
-
     session = Session(Path(frames_dir))
     session.stamps  # noqa: B018  reads frames/: a path that is no session fails here, named
     which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
@@ -74,9 +79,6 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
         if poses is None:
             raise SogmError("session has no poses.txt (run `sogm annotate` or pass --poses)", session.root)
     else:  # a session directory sits at <log>/sessions/<id>
-        from sogm.data.log import Log
-        from sogm.labels.sogm_labels import source_poses
-
         poses = source_poses(Log(session.root.parent.parent), session.id, which)
     grid = Predictor.run_config(run).grid  # the window the run was trained on
     indices = [len(session) - 1] if not indices else indices
@@ -88,9 +90,6 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
     predictor = Predictor.from_run(run)
     tracks = None
     if grid.track_velocity:  # built (or failing) before any prediction
-        from sogm.data.log import Log
-        from sogm.labels.tracks import frame_tracks, session_tracks
-
         tracks = session_tracks(Log(session.root.parent.parent), session.id, which)
 
     def predictions():
@@ -104,6 +103,8 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
 
 
 def run(args: argparse.Namespace) -> int:
+    cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
+    cfg = settings_from_args(cfg, args.config, args.set)
     if args.sogm is not None:
         if args.run or args.frames:
             raise SogmError("give either RUN FRAMES or --sogm, not both")
@@ -112,7 +113,6 @@ def run(args: argparse.Namespace) -> int:
         source, what = _predict_sogms(args.run, args.frames, args.index, args.poses), f"{args.run} on {args.frames}"
     else:
         raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
-    cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
     written = 0
     for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
         maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)

@@ -12,6 +12,9 @@ import json
 import time
 from pathlib import Path
 
+import torch
+
+from sogm.commands import run_command
 from sogm.data.log import Log
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
@@ -54,8 +57,6 @@ def training_processes(run_dir: Path) -> int:
     busy, so two one-thread processes train 1.6x the samples per second of one two-thread process
     (benchmarks/training.py); a GPU trains in one. A run being resumed keeps the count it started with (an
     exact resume needs it)."""
-    import torch
-
     started = run_dir / "run.json"
     if started.exists():
         return int(json.loads(started.read_text()).get("world_size", 1))
@@ -73,9 +74,7 @@ def run(args) -> int:
     summary: dict = {"args": {k: str(v) for k, v in vars(args).items()}}
 
     def sogm(*argv) -> None:
-        from sogm.cli import main as cli_main
-
-        rc = cli_main([str(a) for a in argv])
+        rc = run_command([str(a) for a in argv])
         if rc != 0:
             raise SogmError(f"stage 'sogm {argv[0]}' failed with exit code {rc}", out)
 

@@ -7,6 +7,8 @@ import argparse
 from sogm.simulator.crowd import CROWDS
 from sogm.simulator.lidar import PRESETS
 from sogm.simulator.layouts import LAYOUTS
+from sogm.simulator.overview import overview_png
+from sogm.simulator.simulate import simulate
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,8 +30,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sogm.simulator.simulate import simulate
-
     log = simulate(args.out, sessions=args.sessions, frames=args.frames, seed=args.seed, preset=args.preset,
                    crowd=args.crowd, progress=not args.quiet, with_poses=args.with_poses, layout=args.layout,
                    inattentive=args.inattentive)
@@ -38,7 +38,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"{s.id}: {len(s)} frames, {m.get('people', '?')} people, layout {m.get('layout', '?')}")
     print(f"wrote {log.root}")
     if args.overview:
-        from sogm.simulator.overview import overview_png
-
         print(f"wrote {overview_png(log, args.overview)}")
     return 0

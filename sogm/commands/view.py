@@ -10,6 +10,9 @@ import argparse
 from pathlib import Path
 
 from sogm.core.errors import SogmError
+from sogm.viz.log_view import write_recording
+from sogm.viz.overview import overview_png
+from sogm.viz.sogm_view import log_run
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,24 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", type=Path, help="a trained run folder: add its predicted and true SOGMs")
 
 
-def _sogm_layer(run_dir: Path, session_ids, max_frames):
-    try:
-        from sogm.viz.sogm_view import log_run
-    except ImportError as e:
-        raise SogmError(f"--run needs sogm.viz.sogm_view.log_run, which is not available ({e})", run_dir) from None
-    return lambda rec, log: log_run(rec, log, run_dir, session_ids, max_frames)
-
-
 def run(args: argparse.Namespace) -> int:
-    from sogm.viz.log_view import write_recording
-
     if args.max_frames is not None and args.max_frames < 1:
         raise SogmError(f"--max-frames must be at least 1, got {args.max_frames}")
     if args.out.suffix != ".rrd":
         raise SogmError("recording file must end in .rrd", args.out)
     if args.run is not None and not args.run.is_dir():
         raise SogmError("run folder not found", args.run)
-    extra = [_sogm_layer(args.run, args.session, args.max_frames)] if args.run is not None else []
+    extra = [] if args.run is None else [lambda rec, log: log_run(rec, log, args.run, args.session, args.max_frames)]
     shown = write_recording(args.log, args.out, args.session, args.max_frames, extra=extra)
     print(f"read {args.log}: {len(shown)} session(s)" + (f" and run {args.run}" if args.run else ""))
     for s in shown:
@@ -47,15 +40,6 @@ def run(args: argparse.Namespace) -> int:
               + (f", {s['disagreements']} annotation/gt disagreements" if s['disagreements'] else ""))
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB)")
     if args.png:
-        from sogm.viz.overview import overview_png
-
         overview_png(args.log, args.png, session_id=args.session[0] if args.session else None)
         print(f"wrote {args.png}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Run `sogm view` with these arguments (as the CLI would; SogmError -> exit code 2)."""
-    from sogm.cli import main as cli_main
-
-    return cli_main(["view", *(argv or [])])

@@ -1,6 +1,8 @@
 """Process-wide memory allocator settings for repeated tensor work on the CPU."""
 
 from __future__ import annotations
+import ctypes
+import ctypes.util
 
 # glibc malloc: blocks up to this size come from the heap, and up to _TRIM_BYTES of freed heap stay mapped
 _MMAP_MAX_BYTES, _TRIM_BYTES = 32 << 20, 256 << 20
@@ -15,9 +17,6 @@ def retain_freed_memory() -> bool:
     touched ~5.5k new pages and every conv-layer neighbour search ~20k (each a page fault plus zeroing); with
     the heap kept it is ~100-250. The cost: up to 256 MB of freed memory stays with the process. Off glibc
     (macOS, Windows) nothing changes."""
-    import ctypes
-    import ctypes.util
-
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name or "libc.so.6")

@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from sogm.core.errors import SogmError
 from sogm.core.io import write_text
+from scipy.spatial.transform import Slerp
 
 
 def matrices_to_tum(stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -89,8 +90,6 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
 
 def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Poses at `query` stamps: linear in translation, slerp in rotation, clamped at the ends."""
-    from scipy.spatial.transform import Slerp
-
     q = np.clip(query, stamps[0], stamps[-1])
     if len(stamps) == 1:
         return np.repeat(poses[:1], len(q), axis=0)

@@ -33,6 +33,11 @@ from sklearn.cluster import DBSCAN
 
 from sogm.core.grid import GridConfig
 from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.data.log import Log
+from sogm.labels.sogm_labels import build_sogm_labels, load_sogm
+from sogm.labels.sogm_labels import source_poses
+from sogm.labels.tracks import frame_tracks, sensor_velocity_grid, session_tracks
 
 
 def occupancy(xy: np.ndarray, grid: GridConfig) -> np.ndarray:
@@ -96,10 +101,6 @@ class TrackedVelocity(StaticWorld):
         """(2, H, W) tracked (vx, vy) per cell in the sample's sensor frame."""
         if self.grid.track_velocity:
             return np.asarray(sample["occupancy"][-2:], np.float64)
-        from sogm.data.log import Log
-        from sogm.labels.sogm_labels import source_poses
-        from sogm.labels.tracks import frame_tracks, sensor_velocity_grid, session_tracks
-
         meta = sample.get("meta")
         if not meta or "source" not in meta:
             raise ValueError("the tracked-velocity baseline needs the sample's session (meta with log, session, "
@@ -284,9 +285,6 @@ class FutureSOGM:
         self.grid, self.source = grid, source
 
     def __call__(self, samples: list[dict]) -> torch.Tensor:
-        from sogm.labels.sogm_labels import build_sogm_labels, load_sogm
-        from sogm.core.errors import SogmError
-
         out = []
         for s in samples:
             m = s["meta"]

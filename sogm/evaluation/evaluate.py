@@ -22,7 +22,6 @@ earlier evaluation of the same frames (they do not depend on the run, and consta
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -37,6 +36,14 @@ from sogm.core.grid import GridConfig
 from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path, write_json
 from sogm.evaluation.metrics import MIN_BLOCKS, BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
+from sogm.data.log import Log
+from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
+from sogm.inference.predict import Predictor
+from sogm.labels.samples import SOGMDataset
+from sogm.labels.samples import collate_sogm
+from sogm.labels.sogm_labels import source_available
+from torch.utils.data import ConcatDataset
+from tqdm import tqdm
 
 Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
 
@@ -48,14 +55,10 @@ class ModelMethod:
 
     def __init__(self, run_dir: str | Path, device: str | None = None, checkpoint: str = "best",
                  weights: str = "auto"):
-        from sogm.inference.predict import Predictor
-
         self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint, weights=weights)
         self.grid: GridConfig = self.predictor.config.grid
 
     def __call__(self, samples: list) -> torch.Tensor:
-        from sogm.labels.samples import collate_sogm
-
         b = self.predictor.config.backbone
         batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
                              neighbor_limits=b.neighbor_limits)
@@ -120,8 +123,6 @@ def accumulate(methods: dict[str, Method], dataset, batch_size: int = 4, progres
 
     -> ({name: SOGMMetrics} over all frames, {name: seconds spent}, number of frames,
         {group: {name: SOGMMetrics}} ({} without groups))."""
-    from tqdm import tqdm
-
     grid = grid or getattr(dataset, "grid", None) or GridConfig()
     idx = list(range(len(dataset))) if indices is None else list(indices)
     if not idx:
@@ -371,10 +372,7 @@ def merge_baselines(results: dict, path: Path) -> dict:
     return {**merged, "baselines_from": str(path)}
 
 
-# ---- command line ----------------------------------------------------------------------------------------------
 def _choose_sources(log, sids: list[str], input_source: str, target_source: str) -> tuple[str, str]:
-    from sogm.labels.sogm_labels import source_available
-
     if target_source == "auto":
         target_source = "gt" if all(source_available(log, s, "gt") for s in sids) else "annotation"
     if input_source == "auto":
@@ -387,12 +385,6 @@ def held_out_dataset(logs, sessions: list[str] | None, grid: GridConfig, input_d
     """The frames of `sessions` (default: all) in `logs`, as `sogm eval` scores them.
 
     -> (dataset, {log: {"input", "target", "sessions"}}, whether every chosen session is annotated)."""
-    from torch.utils.data import ConcatDataset
-
-    from sogm.data.log import Log
-    from sogm.labels.samples import SOGMDataset
-    from sogm.labels.sogm_labels import source_available
-
     datasets, sources, annotated = [], {}, True
     for root in logs:
         log = Log(root)
@@ -411,43 +403,10 @@ def held_out_dataset(logs, sessions: list[str] | None, grid: GridConfig, input_d
     return ConcatDataset(datasets), sources, annotated
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", help='a training run folder, or "none" for the baselines only')
-    parser.add_argument("logs", nargs="+", type=Path, metavar="LOG")
-    parser.add_argument("--json", type=Path, required=True, help="write the metrics here")
-    parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
-    parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
-    parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model model_present model_tracked static constant_velocity "
-                             "tracked_velocity annotation_ceiling")
-    parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
-    parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")
-    parser.add_argument("--baselines", type=Path, default=None, metavar="EARLIER.json",
-                        help="take the methods this evaluation lacks (static, constant_velocity, ...) from an "
-                             "earlier evaluation JSON of the same frames, e.g. with --methods model")
-    parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--max-frames", type=int, default=None, help="evenly spaced subset of the frames")
-    parser.add_argument("--block-s", type=float, default=4.0,
-                        help="seconds of a session per bootstrap block for the interval of the model's lead over "
-                             "the baselines (default: the 4 s horizon, over which frames share their future; "
-                             "0: no interval)")
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--checkpoint", default="best", choices=("best", "last"),
-                        help="which checkpoint of the run (best = highest validation dynamic AP)")
-    parser.add_argument("--weights", default="auto", choices=("auto", "ema", "live"),
-                        help="the checkpoint's moving average of the weights (auto: where it has one) or the "
-                             "live weights")
-
-
-def run(args: argparse.Namespace) -> int:
-    from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
-
-    model = None if str(args.run).lower() == "none" else ModelMethod(args.run, device=args.device,
-                                                                     checkpoint=args.checkpoint, weights=args.weights)
-    grid = model.grid if model is not None else GridConfig()
-    input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
-    dataset, sources, annotated = held_out_dataset(args.logs, args.sessions, grid, input_dl, args.input_source,
-                                                   args.target_source)
+def eval_methods(model: ModelMethod | None, grid: GridConfig, annotated: bool,
+                 names: Sequence[str] | None = None) -> dict[str, Method]:
+    """The methods `sogm eval` scores: the model and its variants (with a run), the baselines, and the
+    annotation's own future (where the sessions are annotated); `names` picks some of them."""
     methods: dict[str, Method] = {}
     if model is not None:
         methods["model"] = Remembered(model)
@@ -459,25 +418,39 @@ def run(args: argparse.Namespace) -> int:
         methods["model_tracked"] = LargerDynamic(methods["model"], methods["tracked_velocity"])
     if annotated:
         methods["annotation_ceiling"] = FutureSOGM(grid, "annotation")
-    if args.methods:
-        unknown = set(args.methods) - set(methods)
+    if names:
+        unknown = set(names) - set(methods)
         if unknown:
             raise SogmError(f"unknown or unavailable method(s) {sorted(unknown)}; available: {sorted(methods)}")
-        methods = {k: v for k, v in methods.items() if k in args.methods}
+        methods = {k: v for k, v in methods.items() if k in names}
+    return methods
+
+
+def evaluate_run(run: str | Path | None, logs, sessions: list[str] | None = None, *, methods=None,
+                 input_source: str = "auto", target_source: str = "auto", baselines: Path | None = None,
+                 batch_size: int = 4, max_frames: int | None = None, block_s: float = 4.0, device=None,
+                 checkpoint: str = "best", weights: str = "auto") -> dict:
+    """`sogm eval`: score a run (None: the baselines only) on `sessions` of `logs` -> the results dict, with
+    each leader's steps ahead of the baselines (`model_vs_baselines`) pooled and per log."""
+    if block_s < 0 or not math.isfinite(block_s):
+        raise SogmError(f"--block-s must be >= 0 seconds, got {block_s}")
+    model = None if run is None else ModelMethod(run, device=device, checkpoint=checkpoint, weights=weights)
+    grid = model.grid if model is not None else GridConfig()
+    input_dl = model.predictor.config.backbone.first_dl if model is not None else grid.dl
+    dataset, sources, annotated = held_out_dataset(logs, sessions, grid, input_dl, input_source, target_source)
+    chosen = eval_methods(model, grid, annotated, methods)
     n = len(dataset)
     indices = None
-    if args.max_frames and args.max_frames < n:
-        indices = np.unique(np.linspace(0, n - 1, args.max_frames).round().astype(int)).tolist()
+    if max_frames and max_frames < n:
+        indices = np.unique(np.linspace(0, n - 1, max_frames).round().astype(int)).tolist()
     log_of = [log for log, part in zip(sources, dataset.datasets) for _ in range(len(part))]
-    if args.block_s < 0 or not math.isfinite(args.block_s):
-        raise SogmError(f"--block-s must be >= 0 seconds, got {args.block_s}")
-    results = evaluate(methods, dataset, batch_size=args.batch_size, indices=indices, grid=grid, groups=log_of,
-                       block_s=args.block_s)
-    results.update({"run": str(args.run), "logs": sources, "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt},
-                    "input_dl": input_dl})
+    results = evaluate(chosen, dataset, batch_size=batch_size, indices=indices, grid=grid, groups=log_of,
+                       block_s=block_s)
+    results.update({"run": str(run) if run is not None else "none", "logs": sources,
+                    "grid": {"dl": grid.dl, "size": grid.size, "dt": grid.dt}, "input_dl": input_dl})
     results = to_json_safe(results)
-    if args.baselines:
-        results = merge_baselines(results, args.baselines)
+    if baselines:
+        results = merge_baselines(results, baselines)
         for part in [results, *results.get("per_log", {}).values()]:  # an interval of fewer baselines is no answer
             found = [b for b in BASELINES if b in part["methods"]]
             kept = {m: v for m, v in part.pop("ahead_interval", {}).items() if v["baselines"] == found}
@@ -488,17 +461,4 @@ def run(args: argparse.Namespace) -> int:
             check = steps_ahead(part, leader)
             if check is not None:
                 part[f"{leader}_vs_baselines"] = check
-    write_json(args.json, results)
-    print(format_table(results))
-    print(f"eval: {results['n_frames']} frames, metrics -> {args.json}")
-    if args.png:
-        plot_ap(results, args.png, title=f"AP vs horizon ({results['n_frames']} frames)")
-        print(f"eval: plot -> {args.png}")
-    return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point for scripts/eval.py and the main job (same options as `sogm eval`)."""
-    from sogm.cli import main as cli_main
-
-    return cli_main(["eval", *(sys.argv[1:] if argv is None else argv)])
+    return results

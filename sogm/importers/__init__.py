@@ -1,4 +1,4 @@
-"""`sogm import SRC OUT`: convert lidar recordings into the log layout of sogm.data.log.
+"""Convert lidar recordings into the log layout of sogm.data.log.
 
 Formats (`--format auto` picks by what SRC is):
     folder   a folder of .ply / .pcd / KITTI .bin frames (stamps from times.txt or the file names)
@@ -14,8 +14,6 @@ else "run"; --role forces one role. Points without a return (NaN/inf, or at the 
 
 from __future__ import annotations
 
-import argparse
-import sys
 from pathlib import Path
 
 from sogm.importers.bags import bag_kind, bag_source
@@ -27,7 +25,7 @@ from sogm.core.errors import SogmError
 
 FORMATS = ("auto", "folder", "utin3d", "rosbag", "ros2", "mcap")
 
-__all__ = ["FORMATS", "ImportSummary", "detect_format", "import_log", "add_arguments", "run"]
+__all__ = ["FORMATS", "ImportSummary", "detect_format", "import_log"]
 
 
 def detect_format(src: Path) -> str:
@@ -114,32 +112,3 @@ def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str |
     return summaries
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", type=Path, help="folder of frames, UTIn3D root, .bag, ROS 2 bag folder or .mcap")
-    p.add_argument("out", type=Path, help="log folder to create or add sessions to")
-    p.add_argument("--format", default="auto", choices=FORMATS, help="source format (default: detect)")
-    p.add_argument("--topic", help="PointCloud2 topic of a bag (default: the only one)")
-    p.add_argument("--poses", type=Path, help="TUM (t x y z qx qy qz qw) or KITTI (3x4 rows) T_world_sensor")
-    p.add_argument("--session-id", help="session id (default: the source's name; UTIn3D: each run's date)")
-    p.add_argument("--role", choices=ROLES, help="session role (default: map if the log has none, else run)")
-    p.add_argument("--rate", type=float, default=10.0,
-                   help="frame rate for frames named by number without times.txt (default 10 Hz)")
-
-
-def run(args: argparse.Namespace) -> int:
-    if args.rate <= 0:
-        raise SogmError(f"--rate must be positive, got {args.rate}")
-    summaries = import_log(args.src, args.out, args.format, args.topic, args.poses, args.session_id,
-                           args.role, args.rate)
-    for s in summaries:
-        lines = s.lines()
-        shown = [ln for ln in lines if not ln.startswith("warning:")]
-        warn = [ln for ln in lines if ln.startswith("warning:")]
-        print(f"session {s.session_id}:")
-        for ln in shown:
-            print("  " + ln)
-        for ln in warn[:10]:
-            print(f"  {ln}", file=sys.stderr)
-        if len(warn) > 10:
-            print(f"  ... and {len(warn) - 10} more warnings", file=sys.stderr)
-    return 0

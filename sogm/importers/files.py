@@ -21,6 +21,7 @@ from sogm.importers.pcd import read_pcd
 from sogm.data.ply import read_ply
 from sogm.core.errors import SogmError
 from sogm.core.io import read_input_bytes
+from sogm.core.io import write_bytes
 
 FRAME_SUFFIXES = (".ply", ".pcd", ".bin")
 
@@ -61,8 +62,6 @@ def read_kitti_bin(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def write_kitti_bin(path: str | Path, points: np.ndarray, intensity: np.ndarray) -> None:
-    from sogm.core.io import write_bytes
-
     write_bytes(path, np.column_stack([points, intensity]).astype("<f4").tobytes())
 
 

@@ -89,10 +89,9 @@ def _sensor_stats(session_root: Path, names: list[str], stamps: np.ndarray) -> d
     return stats
 
 
-def import_session(log: Log, src: SessionSource, session_id: str, role: str,
-                   poses: PoseSource | None = None) -> ImportSummary:
-    """Import `src` as session `session_id` of `log`; see the module docstring."""
-    check_session_id(session_id)
+def _work_folder(log: Log, src: SessionSource, session_id: str) -> Path:
+    """Where the session's frames are written: the finished session when adding to it, else a staging folder
+    (resumed if a killed import of the same source left one) that is renamed into place at the end."""
     final = log.root / "sessions" / session_id
     staging = log.root / ".import" / session_id
     identity = {"source": src.source, "format": src.format}
@@ -101,29 +100,28 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
         if meta.get("source") != src.source:
             raise SogmError(f"session {session_id!r} was imported from {meta.get('source')!r}; "
                             "choose another --session-id", final)
-        work = final
-    elif final.exists():
+        return final
+    if final.exists():
         raise SogmError("exists but is not a complete session (no meta.json); remove it or choose another "
                         "--session-id", final)
-    else:
-        work = staging
-        if (staging / "frames").is_dir():  # resuming: a killed import can leave a half-written frame
-            remove_stale_temporaries(staging / "frames")
-        ident_path = staging / "import.json"
-        if ident_path.is_file() and json.loads(ident_path.read_text()) != identity:
-            raise SogmError(f"an unfinished import of another source is in {staging}; remove it to start over",
-                            staging)
-        write_json(ident_path, identity)
-    if poses is not None and src.stamps is not None:
-        poses.for_frames(src.stamps, np.arange(len(src.stamps)))  # fail before writing any frame
+    if (staging / "frames").is_dir():  # resuming: a killed import can leave a half-written frame
+        remove_stale_temporaries(staging / "frames")
+    ident_path = staging / "import.json"
+    if ident_path.is_file() and json.loads(ident_path.read_text()) != identity:
+        raise SogmError(f"an unfinished import of another source is in {staging}; remove it to start over",
+                        staging)
+    write_json(ident_path, identity)
+    return staging
 
-    summary = ImportSummary(session_id, final, src.source, src.format)
-    summary.warnings += src.notes
+
+def _write_frames(src: SessionSource, work: Path, summary: ImportSummary) -> tuple[list, list, list, set]:
+    """Convert and write every frame not yet written (a bad one is skipped and counted) -> the kept frames'
+    names, stamps and source indices, in arrival order, and the optional fields they have."""
     names, stamps, indices, fields = [], [], [], set()
     seen: set[str] = set()
     field_notes: dict[str, int] = {}  # what was made of implausible fields, and in how many frames
     last = -np.inf
-    bar = tqdm(src.frames(), total=src.count, desc=f"import {session_id}", unit="frame", leave=False)
+    bar = tqdm(src.frames(), total=src.count, desc=f"import {summary.session_id}", unit="frame", leave=False)
     for index, raw in enumerate(bar):
         summary.read += 1
         name = stamp_name(raw.stamp)
@@ -158,6 +156,21 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
         indices.append(index)
     bar.close()
     summary.warnings += [f"{note} ({n} frames)" for note, n in field_notes.items()]
+    return names, stamps, indices, fields
+
+
+def import_session(log: Log, src: SessionSource, session_id: str, role: str,
+                   poses: PoseSource | None = None) -> ImportSummary:
+    """Import `src` as session `session_id` of `log`; see the module docstring."""
+    check_session_id(session_id)
+    final, staging = log.root / "sessions" / session_id, log.root / ".import" / session_id
+    work = _work_folder(log, src, session_id)
+    if poses is not None and src.stamps is not None:
+        poses.for_frames(src.stamps, np.arange(len(src.stamps)))  # fail before writing any frame
+
+    summary = ImportSummary(session_id, final, src.source, src.format)
+    summary.warnings += src.notes
+    names, stamps, indices, fields = _write_frames(src, work, summary)
     if not names:
         example = next((w for w in summary.warnings if "no point with a return" in w), "")
         raise SogmError(f"no usable frames ({summary.read} read, {summary.empty} without a return"

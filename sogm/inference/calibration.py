@@ -1,42 +1,23 @@
-"""`sogm calibrate RUN [LOG...]`: fit the run's forecast to the risk maps' probability scale, on validation data.
+"""A run's calibration: its forecast mapped, per horizon step and channel, onto the risk maps' scale.
 
-The risk maps (sogm.costmap.risk) read an SOGM through fixed probabilities taken from the original system:
-hysteresis at 0.15-0.2, the high dynamic term above 0.4, lethal cells at 0.5. They suit a sharp forecast. Ours
-spreads its mass as it grows uncertain, so half a second ahead the cells a person will occupy often stay under
-0.4 and cost the planner little. A calibration maps each horizon step and channel monotonically so that the
-score that best separates occupied from free cells on the run's validation sessions (the best F-beta threshold
-tau) lands on `anchor` (0.5, the lethal probability):
+Fitted by sogm.evaluation.calibrate (`sogm calibrate`), read here by the Predictor. The mapping, with tau the
+threshold fitted for a step and `anchor` the probability it lands on:
 
     p' = p * anchor / tau                                  for p < tau
     p' = anchor + (p - tau) * (1 - anchor) / (1 - tau)     for p >= tau
 
-It is fitted on the run's own validation sessions (run.json), never on the frames or episodes it is judged on.
-Being monotone per step, it leaves AP and best F1 unchanged; `sogm eval` scores the raw forecast.
-One step's F is noisy where it is low, so the future steps' thresholds are smoothed over `smooth_steps` steps:
-by a running median of the per-step thresholds (`smooth="median"`, the default, which every navigation table was
-measured with), or as the best F-beta of the window's histograms pooled (`smooth="pooled"`). Where F has two
-near-equal peaks the median can land between them, in a valley of F; the pooled threshold is always an optimum.
-Where the forecast is weak (far ahead), the best F is reached by calling nearly everything near a person occupied:
-at a threshold of 0.02 with 1 % of its cells occupied, which would make most of the room lethal. `min_precision`
-raises any threshold whose cells would be less than that share occupied on the validation sessions; at a step
-where no threshold reaches it, the threshold goes above every validation score there (nothing lethal).
 The file RUN/calibration.json records the checkpoint step it was fitted for; a Predictor ignores a stale one.
 """
 
 from __future__ import annotations
 
-import argparse
-import copy
 import json
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sogm.data.log import Log
 from sogm.core.errors import SogmError
-from sogm.core.io import write_json
 
 CALIBRATION_FILE = "calibration.json"
 SMOOTHING = ("median", "pooled")
@@ -81,33 +62,6 @@ class Calibration:
         return cls(th, anchor, float(d.get("beta", 1.0)), None if step is None else int(step))
 
 
-def smooth_thresholds(thresholds: np.ndarray, window: int) -> np.ndarray:
-    """Running median over the future steps (1 ..) of (T, C) thresholds, NaNs ignored; step 0 is kept."""
-    out = thresholds.copy()
-    if window <= 1 or len(thresholds) < 3:
-        return out
-    future = thresholds[1:]
-    h = window // 2
-    with warnings.catch_warnings():  # an all-NaN window (no positives nearby) stays NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        for k in range(len(future)):
-            out[1 + k] = np.nanmedian(future[max(0, k - h):k + h + 1], 0)
-    return out
-
-
-def pooled_over_steps(metrics, window: int):
-    """A copy of SOGMMetrics `metrics` whose histogram at each future step (1 ..) is the sum over the future steps
-    within window // 2 of it; step 0 keeps its own."""
-    out = copy.copy(metrics)
-    hist = metrics.hist.reshape(metrics.n_steps, -1)
-    pooled = hist.copy()
-    h = window // 2
-    for k in range(1, metrics.n_steps):
-        pooled[k] = hist[max(1, k - h):k + h + 1].sum(0)
-    out.hist = pooled.reshape(metrics.hist.shape)
-    return out
-
-
 def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Calibration | None:
     """RUN/calibration.json, or None where there is none or it was fitted for another checkpoint step."""
     path = Path(run) / CALIBRATION_FILE
@@ -124,80 +78,3 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
     return cal
 
 
-def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
-                    anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", min_precision: float = 0.0,
-                    device: str | None = None, batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
-    """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
-
-    -> (the calibration, a summary {"sessions", "n_frames", "best_f", "thresholds_raw"})."""
-    from sogm.evaluation.evaluate import ModelMethod, accumulate, held_out_dataset
-
-    run = Path(run)
-    if beta <= 0 or not 0 < anchor < 1 or not 0 <= min_precision < 1:
-        raise SogmError(f"need beta > 0, 0 < anchor < 1 and 0 <= min_precision < 1, got {beta}, {anchor}, "
-                        f"{min_precision}")
-    if smooth not in SMOOTHING:
-        raise SogmError(f"smooth must be one of {SMOOTHING}, got {smooth!r}")
-    if logs is None or sessions is None:
-        info_path = run / "run.json"
-        if not info_path.exists():
-            raise SogmError("run has no run.json; pass LOG... and --sessions", run)
-        info = json.loads(info_path.read_text())
-        logs = logs or info.get("val_logs") or info["logs"]
-        sessions = sessions or info["val_sessions"]
-        if not sessions:
-            raise SogmError("the run has no validation sessions; pass --sessions", run)
-    model = ModelMethod(run, device=device, checkpoint=checkpoint)
-    grid = model.grid
-    dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl)
-    acc, _, n, _ = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
-    metrics = acc["model"]
-    best, raw = metrics.best_fbeta(beta)
-    if smooth == "pooled":
-        thresholds = pooled_over_steps(metrics, smooth_steps).best_fbeta(beta)[1]
-    else:
-        thresholds = smooth_thresholds(raw, smooth_steps)
-    if min_precision > 0:
-        thresholds = np.fmax(thresholds, metrics.lowest_threshold_with_precision(min_precision))
-    cal = Calibration(thresholds, anchor, beta, model.predictor.checkpoint_step)
-    # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
-    # future it covers (recall) and how much of it is right (precision)
-    precision, recall = metrics.at_thresholds(cal.thresholds)
-    return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps,
-                 "min_precision": min_precision,
-                 "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
-                 "precision": precision.tolist(), "recall": recall.tolist()}
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("run", help="a trained run folder")
-    p.add_argument("logs", nargs="*", type=Path, metavar="LOG", help="default: the run's training logs")
-    p.add_argument("--sessions", nargs="*", default=None, help="default: the run's validation sessions")
-    p.add_argument("--checkpoint", default="best", choices=("best", "last"))
-    p.add_argument("--beta", type=float, default=1.0, help="F-beta whose best threshold is anchored (>1: recall)")
-    p.add_argument("--anchor", type=float, default=0.5, help="calibrated probability of that threshold")
-    p.add_argument("--smooth-steps", type=int, default=5, help="window over horizon steps")
-    p.add_argument("--smooth", default="median", choices=SMOOTHING,
-                   help="median: running median of the steps' thresholds; "
-                        "pooled: best F of the window's pooled histograms")
-    p.add_argument("--min-precision", type=float, default=0.0,
-                   help="raise thresholds whose cells are less than this share occupied on validation")
-    p.add_argument("--device", default=None)
-
-
-def run(args: argparse.Namespace) -> int:
-    cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
-                                beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
-                                smooth=args.smooth, min_precision=args.min_precision, device=args.device)
-    path = Path(args.run) / CALIBRATION_FILE
-    write_json(path, {**cal.to_dict(), "fitted_on": info})
-    dyn, recall = cal.thresholds[:, -1], np.array(info["recall"], float)[:, -1]
-    precision = np.array(info["precision"], float)[:, -1]
-    steps = [k for k in (0, 5, 10, 20, 40) if k < len(dyn)]
-    shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in steps)
-    covered = ", ".join(f"{k * 0.1:.1f} s {recall[k]:.2f} / {precision[k]:.2f}" for k in steps)
-    names = ", ".join(Log.short_name(s) for s in info["sessions"])
-    print(f"calibrate: {info['n_frames']} frames of {names}; dynamic thresholds {shown} "
-          f"-> {cal.anchor}; written to {path}")
-    print(f"calibrate: at the thresholds, recall / precision of the true future dynamic cells: {covered}")
-    return 0

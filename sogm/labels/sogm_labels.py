@@ -25,7 +25,6 @@ annotation: see source_fingerprint), rebuild the session.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import shutil
@@ -41,6 +40,10 @@ from sogm.data.log import Log
 from sogm.core.errors import SogmError
 from sogm.core.io import save_npz, write_json
 from sogm.core.classes import Label
+from sogm.data.annotation import annotation_labels
+from sogm.data.annotation import annotation_poses
+from sogm.data.annotation import is_annotated
+from tqdm import tqdm
 
 SOURCES = ("annotation", "gt")
 COUNT_CLIP = 10  # FACTS.md section 2: the dynamic value is min(count, 10) / 10
@@ -80,8 +83,6 @@ def source_available(log: Log, session_id: str, source: str) -> bool:
     _check_source(source)
     if source == "gt":
         return log.session(session_id).has_gt()
-    from sogm.data.annotation import is_annotated
-
     return is_annotated(log, session_id)
 
 
@@ -94,8 +95,6 @@ def source_poses(log: Log, session_id: str, source: str) -> np.ndarray:
         if poses is None:
             raise SogmError("session has no gt/poses.txt (gt SOGM labels need simulator truth)", session.root / "gt")
         return poses
-    from sogm.data.annotation import annotation_poses
-
     return np.asarray(annotation_poses(log, session_id), np.float64)
 
 
@@ -108,8 +107,6 @@ def source_labels(log: Log, session_id: str, i: int, source: str) -> np.ndarray:
         if labels is None:
             raise SogmError(f"no gt labels for frame {i}", session.root / "gt" / "labels")
         return labels
-    from sogm.data.annotation import annotation_labels
-
     return np.asarray(annotation_labels(log, session_id, i))
 
 
@@ -268,8 +265,6 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     Resumable: frames already cached with the same settings are skipped. Different settings (or force=True)
     rebuild the whole session.
     """
-    from tqdm import tqdm
-
     log = log if isinstance(log, Log) else Log(log)
     _check_source(source)
     session = log.session(session_id)
@@ -366,20 +361,3 @@ def load_future_valid(log: Log | str | Path, session_id: str, i: int, source: st
     return read_cached(log, session_id, i, source, grid)["valid"].astype(bool)
 
 
-# ---- command line ----------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("logs", nargs="+", type=Path, metavar="LOG", help="log root(s)")
-    parser.add_argument("--source", choices=SOURCES, default="annotation",
-                        help="labels from `sogm annotate` (default) or from simulator truth (gt/)")
-    parser.add_argument("--sessions", nargs="*", default=None, help="only these session ids (default: all)")
-    parser.add_argument("--force", action="store_true", help="rebuild even if cached")
-
-
-def run(args: argparse.Namespace) -> int:
-    for root in args.logs:
-        log = Log(root)
-        sids = args.sessions if args.sessions else log.session_ids()
-        for sid in sids:
-            out = build_sogm_labels(log, sid, source=args.source, force=args.force)
-            print(f"sogm-labels: {log.root} session {sid} ({args.source}): {len(log.session(sid))} frames -> {out}")
-    return 0

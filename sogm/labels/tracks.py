@@ -25,6 +25,9 @@ from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path
 from sogm.core.classes import Label
 from sogm.tracking.perception import PerceptionConfig, Tracker, robot_xy_to_cells, track_clusters
+from sogm.labels.sogm_labels import cache_dir
+from sogm.labels.sogm_labels import source_fingerprint, source_labels, source_poses
+from tqdm import tqdm
 
 TRACKS_FILE = "tracks.npz"
 TRACKED_LABELS = (Label.DYNAMIC,)
@@ -78,8 +81,6 @@ def sensor_velocity_grid(xy_world: np.ndarray, v_world: np.ndarray, T_world_sens
 
 
 def _tracks_file(log: Log, session_id: str, source: str):
-    from sogm.labels.sogm_labels import cache_dir
-
     return cache_dir(log, session_id, source) / TRACKS_FILE
 
 
@@ -89,8 +90,6 @@ def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: Per
     {"offsets": (F + 1,), "xy": (M, 2) world, "v": (M, 2) world velocity, "fingerprint": str}.
 
     Frame i's points are xy[offsets[i]:offsets[i + 1]] (one per 0.06 m cell, to keep the file small)."""
-    from sogm.labels.sogm_labels import source_fingerprint, source_labels, source_poses
-
     cfg = cfg or PerceptionConfig()
     fingerprint = f"{source_fingerprint(log, session_id, source)} {[int(v) for v in TRACKED_LABELS]} {asdict(cfg)}"
     path = _tracks_file(log, session_id, source)
@@ -110,8 +109,6 @@ def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: Per
     offsets, xys, vs = [0], [], []
     frames = range(len(stamps))
     if progress:
-        from tqdm import tqdm
-
         frames = tqdm(frames, desc=f"tracks {log.root.name}/{session_id}", leave=False)
     for i in frames:
         frame = session.read_frame(i)

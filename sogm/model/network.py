@@ -11,6 +11,7 @@ from sogm.model.config import SOGMConfig
 from sogm.model.projection import project_max
 from sogm.model.propagation import Propagation, flow_cells
 from sogm.model.unet import UNet2D, conv_bn
+from sogm.model.kpconv import KPFCNN
 
 
 @dataclass
@@ -25,8 +26,6 @@ class SOGMOutput:
 
 def build_backbone(config: SOGMConfig) -> nn.Module:
     """The KP-FCNN of the config (sogm.model.kpconv)."""
-    from sogm.model.kpconv import KPFCNN
-
     b = config.backbone
     return KPFCNN(config.grid.n_input_frames, b.num_classes, first_features=b.first_features, num_layers=b.num_layers,
                   first_dl=b.first_dl, conv_radius=b.conv_radius, kp_extent=b.kp_extent,

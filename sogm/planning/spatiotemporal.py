@@ -32,6 +32,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter
 
 from sogm.core.errors import SogmError
+import heapq
 
 BLOCKED_COST = 1e4  # finite so that a robot already inside an obstacle still gets a way out
 
@@ -176,8 +177,6 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal:
 
     A reference for the vectorised sweep (tests) and its peer in benchmarks/planner.py; returns the optimal cost.
     """
-    import heapq
-
     cfg = planner.cfg
     _, h, w = dynamic.shape
     cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal)

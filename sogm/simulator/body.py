@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sogm.simulator import geometry
+import sogm.simulator.geometry as geometry
 
 LIMB_SIDES, TRUNK_SIDES = 6, 8
 LIMBS, TRUNKS = 4, 3  # two legs + two arms; hips, chest, head

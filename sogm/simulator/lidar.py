@@ -146,8 +146,16 @@ class Lidar:
         poses (C, 4, 4): T_world_sensor at each column's time (self.col_time after the stamp).
         people: the bodies of every slice in one mesh (see PeopleBatch), or None.
         """
-        p = self.preset
-        C, R = p.columns, p.rings
+        rays = self._rays(poses)
+        hits = self._cast(rays)
+        self._through_glass(rays, hits, rng)
+        if people is not None and len(people.columns):
+            self._hit_people(rays, hits, people)
+        return self._sensor_effects(rays, hits, rng)
+
+    def _rays(self, poses: np.ndarray) -> np.ndarray:
+        """(C * R, 6) world ray origins and directions of every column and ring."""
+        C, R = self.preset.columns, self.preset.rings
         rays = np.empty((C, R, 6), np.float32)
         rays[..., :3] = poses[:, None, :3, 3]
         rot = poses[:, :3, :3]
@@ -163,67 +171,80 @@ class Lidar:
                 np.multiply(self.dirs[..., 0], rot32[:, None, i, 0], out=out)
                 out += self.dirs[..., 1] * rot32[:, None, i, 1]
                 out += self.dirs[..., 2] * rot32[:, None, i, 2]
-        rays = rays.reshape(-1, 6)
+        return rays.reshape(-1, 6)
+
+    def _cast(self, rays: np.ndarray) -> dict:
+        """Per-ray results over all C * R rays (range, hit, normal, label, thing, reflectivity); no-hits (inf) and
+        hits beyond max_range are dropped by _sensor_effects."""
         hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        # per-ray results over all C * R rays; no-hits (inf) and hits beyond max_range are dropped at the end
         r_all = hit["t_hit"].numpy().copy()
-        hit_any = r_all <= p.max_range
+        hit_any = r_all <= self.preset.max_range
         gid = np.where(hit_any, hit["geometry_ids"].numpy(), 0).astype(np.int64)
         prim = np.where(hit_any, hit["primitive_ids"].numpy(), 0).astype(np.int64)
-        normal_all = hit["primitive_normals"].numpy().copy()
-        labels_all = self._label_lut[gid]
-        thing_all = self._owners[self._owner_offset[gid] + prim]
-        refl_all = self.thing_refl[thing_all]  # thing -1 (ground) -> the floor's reflectivity
-        # glass: most rays pass through and return from what lies behind; the rest return from the pane
-        # (and only near normal incidence, see below)
+        thing = self._owners[self._owner_offset[gid] + prim]
+        return {"r": r_all, "hit": hit_any, "normal": hit["primitive_normals"].numpy().copy(),
+                "label": self._label_lut[gid], "thing": thing,
+                "refl": self.thing_refl[thing]}  # thing -1 (ground) -> the floor's reflectivity
+
+    def _through_glass(self, rays: np.ndarray, hits: dict, rng: np.random.Generator) -> None:
+        """Glass: most rays pass through and return from what lies behind; the rest return from the pane (and
+        only near normal incidence, see _sensor_effects)."""
+        r_all, hit_any, thing_all = hits["r"], hits["hit"], hits["thing"]
         glass = np.flatnonzero(hit_any & (self.thing_transmit[thing_all] > 0))
-        if len(glass):
-            through = glass[rng.random(len(glass), dtype=np.float32) < self.thing_transmit[thing_all[glass]]]
-            for _ in range(4):  # in, out of the pane, and maybe a second pane
-                if len(through) == 0:
-                    break
-                start = r_all[through] + 1e-3
-                re = rays[through].copy()
-                re[:, :3] += re[:, 3:] * start[:, None]
-                h2 = self.scene.cast_rays(o3d.core.Tensor.from_numpy(re))
-                t2 = h2["t_hit"].numpy() + start
-                ok = t2 <= p.max_range
-                g2 = np.where(ok, h2["geometry_ids"].numpy(), 0).astype(np.int64)
-                p2 = np.where(ok, h2["primitive_ids"].numpy(), 0).astype(np.int64)
-                th2 = self._owners[self._owner_offset[g2] + p2]
-                pane = thing_all[through]
-                r_all[through] = np.where(ok, t2, np.inf)
-                hit_any[through] = ok
-                normal_all[through] = h2["primitive_normals"].numpy()
-                labels_all[through], thing_all[through] = self._label_lut[g2], th2
-                refl_all[through] = self.thing_refl[th2]
-                through = through[ok & (th2 == pane)]  # at the far side of the same pane: go on through
-        if people is not None and len(people.columns):
-            # one scene holds every slice's bodies, slice k lifted by k * BAND; each ray is lifted with its
-            # slice, so it can only meet the bodies of its own time within the sensor's range
-            ids = (people.columns[:, None] * R + np.arange(R)[None]).ravel()
-            lift = BAND * self.column_slice[people.columns].repeat(R)
-            if people.min_dist is not None:  # a ray stopped by a wall or the floor well before anyone: skip
-                reach = np.repeat(people.min_dist - 0.6, R)
-                near = ~hit_any[ids] | (r_all[ids] >= reach)
-                ids, lift = ids[near], lift[near]
-            sub = rays[ids].copy()
-            sub[:, 2] += lift
-            sc = o3d.t.geometry.RaycastingScene()
-            sc.add_triangles(o3d.core.Tensor.from_numpy(people.vertices), o3d.core.Tensor.from_numpy(people.triangles))
-            ph = sc.cast_rays(o3d.core.Tensor.from_numpy(sub))
-            pt = ph["t_hit"].numpy()
-            closer = np.flatnonzero(pt < np.where(hit_any[ids], r_all[ids], p.max_range))
-            if len(closer):
-                ids = ids[closer]
-                pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
-                r_all[ids], normal_all[ids] = pt[closer], ph["primitive_normals"].numpy()[closer]
-                labels_all[ids], refl_all[ids], thing_all[ids] = int(Label.DYNAMIC), people.reflectivity[pid], pid
-                hit_any[ids] = True
-        valid = np.flatnonzero(hit_any)
-        r, normal, labels = r_all[valid], normal_all[valid], labels_all[valid]
-        refl, thing = refl_all[valid], thing_all[valid]
-        # sensor effects
+        if not len(glass):
+            return
+        through = glass[rng.random(len(glass), dtype=np.float32) < self.thing_transmit[thing_all[glass]]]
+        for _ in range(4):  # in, out of the pane, and maybe a second pane
+            if len(through) == 0:
+                break
+            start = r_all[through] + 1e-3
+            re = rays[through].copy()
+            re[:, :3] += re[:, 3:] * start[:, None]
+            h2 = self.scene.cast_rays(o3d.core.Tensor.from_numpy(re))
+            t2 = h2["t_hit"].numpy() + start
+            ok = t2 <= self.preset.max_range
+            g2 = np.where(ok, h2["geometry_ids"].numpy(), 0).astype(np.int64)
+            p2 = np.where(ok, h2["primitive_ids"].numpy(), 0).astype(np.int64)
+            th2 = self._owners[self._owner_offset[g2] + p2]
+            pane = thing_all[through]
+            r_all[through] = np.where(ok, t2, np.inf)
+            hit_any[through] = ok
+            hits["normal"][through] = h2["primitive_normals"].numpy()
+            hits["label"][through], thing_all[through] = self._label_lut[g2], th2
+            hits["refl"][through] = self.thing_refl[th2]
+            through = through[ok & (th2 == pane)]  # at the far side of the same pane: go on through
+
+    def _hit_people(self, rays: np.ndarray, hits: dict, people: "PeopleBatch") -> None:
+        """One scene holds every slice's bodies, slice k lifted by k * BAND; each ray is lifted with its slice, so
+        it can only meet the bodies of its own time within the sensor's range."""
+        R = self.preset.rings
+        r_all, hit_any = hits["r"], hits["hit"]
+        ids = (people.columns[:, None] * R + np.arange(R)[None]).ravel()
+        lift = BAND * self.column_slice[people.columns].repeat(R)
+        if people.min_dist is not None:  # a ray stopped by a wall or the floor well before anyone: skip
+            reach = np.repeat(people.min_dist - 0.6, R)
+            near = ~hit_any[ids] | (r_all[ids] >= reach)
+            ids, lift = ids[near], lift[near]
+        sub = rays[ids].copy()
+        sub[:, 2] += lift
+        sc = o3d.t.geometry.RaycastingScene()
+        sc.add_triangles(o3d.core.Tensor.from_numpy(people.vertices), o3d.core.Tensor.from_numpy(people.triangles))
+        ph = sc.cast_rays(o3d.core.Tensor.from_numpy(sub))
+        pt = ph["t_hit"].numpy()
+        closer = np.flatnonzero(pt < np.where(hit_any[ids], r_all[ids], self.preset.max_range))
+        if len(closer):
+            ids = ids[closer]
+            pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
+            r_all[ids], hits["normal"][ids] = pt[closer], ph["primitive_normals"].numpy()[closer]
+            hits["label"][ids], hits["refl"][ids], hits["thing"][ids] = int(Label.DYNAMIC), people.reflectivity[pid], pid
+            hit_any[ids] = True
+
+    def _sensor_effects(self, rays: np.ndarray, hits: dict, rng: np.random.Generator) -> Sweep:
+        """Range noise, returns lost by received power and dropout, and intensity, for the rays that hit."""
+        p, R = self.preset, self.preset.rings
+        valid = np.flatnonzero(hits["hit"])
+        r, normal, labels = hits["r"][valid], hits["normal"][valid], hits["label"][valid]
+        refl, thing = hits["refl"][valid], hits["thing"][valid]
         n = len(valid)
         u = rng.random(n, dtype=np.float32)
         noise = rng.standard_normal(n, dtype=np.float32) * np.float32(p.range_sigma)

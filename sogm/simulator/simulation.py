@@ -24,6 +24,7 @@ from sogm.simulator.furniture import session_world
 from sogm.simulator.layouts import permanent_world
 from sogm.simulator.world import World
 from sogm.core.errors import SogmError
+from scipy import ndimage
 
 EPOCH = 1_750_000_000.0  # stamps look like a real recording's (float64 seconds)
 
@@ -175,7 +176,6 @@ class Simulation:
         """Static obstacles of this session: (H, W) bool (row = y) and the xy of cell (0, 0)'s centre."""
         occ, origin = self.world.occupancy(0.1)
         if resolution != 0.1 or inflate > 0:
-            from scipy import ndimage
             dist = ndimage.distance_transform_edt(~occ) * 0.1
             H, W = occ.shape
             ys = origin[1] - 0.05 + resolution * (np.arange(int(np.ceil(H * 0.1 / resolution))) + 0.5)

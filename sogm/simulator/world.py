@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from sogm.simulator import geometry
+import sogm.simulator.geometry as geometry
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json
 from sogm.core.classes import Label

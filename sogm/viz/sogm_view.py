@@ -18,6 +18,10 @@ import numpy as np
 
 from sogm.core.grid import GridConfig
 from sogm.core.classes import LABEL_COLORS, Label
+from sogm.data.log import Log
+from sogm.evaluation.evaluate import ModelMethod
+from sogm.labels.samples import SOGMDataset
+from sogm.labels.sogm_labels import source_available
 
 STATIC_COLORS = np.array([LABEL_COLORS[Label.PERMANENT], LABEL_COLORS[Label.MOVABLE]], np.float32)
 DYNAMIC_COLOR = np.array(LABEL_COLORS[Label.DYNAMIC], np.float32)
@@ -141,11 +145,6 @@ def log_method_on_session(rec, dataset, method, session_id: str, max_frames: int
 def log_run(rec, log, run_dir: str | Path, session_ids=None, max_frames: int | None = None) -> list[dict]:
     """The SOGMs a trained run predicts for each session, beside the true ones (gt where the log has it, else the
     annotation), under world/<session>/robot/sogm (used by `sogm view --run`)."""
-    from sogm.data.log import Log
-    from sogm.labels.samples import SOGMDataset
-    from sogm.labels.sogm_labels import source_available
-    from sogm.evaluation.evaluate import ModelMethod
-
     log = log if isinstance(log, Log) else Log(log)
     model = ModelMethod(run_dir)
     shown = []
