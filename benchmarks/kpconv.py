@@ -174,7 +174,7 @@ def original_style_kpconv(q_pts, s_pts, neighbors, x, kpoints, weight, extent):
 
 
 def layer_benchmark(pts, lengths, device, repeats: int, width: int = 64, limit: int = 42) -> None:
-    """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42 as in FACTS.md section 6), ours vs the
+    """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42, the original KPConv's neighbour count at that layer), ours vs the
     original-style formulation, forward and forward+backward."""
     from sogm.model.kpconv import KPConv
 

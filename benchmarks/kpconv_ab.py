@@ -32,8 +32,9 @@ def kpconv_at(path: Path):
     for name in [n for n in sys.modules if n == "sogm" or n.startswith("sogm.")]:
         del sys.modules[name]
     sys.path.insert(0, str(path))
-    try:
-        return importlib.import_module("sogm.model.kpconv")
+    try:  # sogm/model/kpconv, or sogm/kpconv in revisions before the stage layout
+        name = "sogm.model.kpconv" if (path / "sogm" / "model" / "kpconv").is_dir() else "sogm.kpconv"
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
 

@@ -26,8 +26,13 @@ from sogm.model import SOGMNet, preset
 def load_at(rev: str):
     """sogm.model.propagation as it is at git revision `rev` of this checkout."""
     root = Path(__file__).resolve().parents[1]
-    source = subprocess.run(["git", "show", f"{rev}:sogm/unet2d/propagation.py"], cwd=root, check=True,
-                            capture_output=True, text=True).stdout
+    for path in ("sogm/model/propagation.py", "sogm/unet2d/propagation.py"):  # before the stage layout: unet2d/
+        shown = subprocess.run(["git", "show", f"{rev}:{path}"], cwd=root, capture_output=True, text=True)
+        if shown.returncode == 0:
+            break
+    else:
+        raise SystemExit(f"no propagation module at revision {rev}")
+    source = shown.stdout
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
         f.write(source)
     spec = importlib.util.spec_from_file_location("other_propagation", f.name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import sogm.commands.costmap as costmap_command
 from sogm.core.grid import GridConfig
 from sogm.costmap import (INSCRIBED, LETHAL, NO_INFORMATION, Nav2Costmap, RiskConfig, compute_risk, hysteresis,
                           radial_kernel, temporal_kernel)
@@ -113,7 +114,6 @@ def test_costmap_cli_from_a_precomputed_sogm(tmp_path):
 
 
 def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(tmp_path, monkeypatch, capsys):
-    import sys
     import types
 
     from sogm.cli import main
@@ -152,8 +152,8 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
         def for_risk(self, probs):
             return probs
 
-    # a stand-in module, so the test needs neither a trained run nor torch
-    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    # a stand-in for the trained run, so the test needs none
+    monkeypatch.setattr(costmap_command, "Predictor", FakePredictor)
     assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
     assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])

@@ -1,4 +1,4 @@
-"""Self-supervised annotation of lidar logs by ray tracing free space (FACTS.md section 1, improved).
+"""Self-supervised annotation of lidar logs by ray tracing free space (docs/pipeline.md, "Annotation").
 
     annotate_log(log_or_path, workers=1, session=None, progress=True) -> {session id: report}
     sogm.data.annotation: annotation_labels, annotation_poses, is_annotated, read_report

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class GridConfig:
-    """The SOGM grid around the robot (FACTS.md section 2)."""
+    """The SOGM grid around the robot (docs/pipeline.md, "The SOGM grid")."""
 
     dl: float = 0.12  # cell size, m
     radius: float = 8.0  # the grid is the square inscribed in this radius

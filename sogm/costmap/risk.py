@@ -1,4 +1,4 @@
-"""Static and dynamic risk maps from an SOGM (FACTS.md section 4, the original's deployed defaults).
+"""Static and dynamic risk maps from an SOGM (docs/costmap.md: the original system's deployed defaults).
 
 An SOGM is a (T, 3, H, W) array of probabilities (channels permanent, movable, dynamic; T = 41 steps of
 0.1 s from t = 0) on the robot-centred grid of `sogm.core.grid.GridConfig`: cell (r, c) has its centre at

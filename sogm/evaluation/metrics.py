@@ -1,4 +1,4 @@
-"""SOGM metrics per channel and horizon step: AP, soft-IoU, best F1, MSE (FACTS.md section 5).
+"""SOGM metrics per channel and horizon step: AP, soft-IoU, best F1, MSE (docs/pipeline.md, "Evaluation").
 
 - A pixel is positive when its target is > 0.01 (the original's threshold); only valid steps count.
 - AP is scikit-learn's definition, sum_k (R_k - R_{k-1}) P_k over the distinct score thresholds, pooled over every

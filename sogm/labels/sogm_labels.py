@@ -3,7 +3,7 @@
 For frame i (stamp s_i) the grid is expressed in the sensor frame at s_i (GridConfig: row = y, col = x,
 cell (r, c) centred at x = (c - H//2) dl, y = (r - H//2) dl). Step k (k = 0 .. 40) holds the labelled
 points of the frame whose stamp is nearest s_i + k dt, moved into frame i with the poses of the source:
-    dynamic channel, per step:    min(count, 10) / 10            (FACTS.md section 2)
+    dynamic channel, per step:    min(count, 10) / 10            (docs/pipeline.md, "The SOGM grid")
     permanent / movable channels: the same per-step value averaged over the valid steps (they do not move).
 Before counting, each frame's points are grid-subsampled in world (x, y) at `sub_dl` (dl / 3 by default), so a
 count measures how much of a cell is covered, not the lidar density (which falls with range): a fully covered
@@ -46,7 +46,7 @@ from sogm.data.annotation import is_annotated
 from tqdm import tqdm
 
 SOURCES = ("annotation", "gt")
-COUNT_CLIP = 10  # FACTS.md section 2: the dynamic value is min(count, 10) / 10
+COUNT_CLIP = 10  # docs/pipeline.md, "The SOGM grid": the dynamic value is min(count, 10) / 10
 CACHE_VERSION = 1
 
 

@@ -15,7 +15,7 @@ from sogm.core.errors import SogmError
 
 @dataclass(frozen=True)
 class BackboneConfig:
-    """KP-FCNN settings (FACTS.md section 3 for `paper`)."""
+    """KP-FCNN settings (docs/pipeline.md, "The network and its loss", for `paper`)."""
 
     first_features: int = 128
     num_layers: int = 5
@@ -56,7 +56,7 @@ class Net2DConfig:
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Weights of the loss terms (FACTS.md section 3). All of them are configurable."""
+    """Weights of the loss terms (docs/pipeline.md, "The network and its loss"). All of them are configurable."""
 
     w_3d: float = 1.0  # 3D cross-entropy
     w_init: float = 1.0  # BCE of the t = 0 head
@@ -171,7 +171,7 @@ class SOGMConfig:
 
 
 def paper_config() -> SOGMConfig:
-    """The original T-RO network and training (FACTS.md section 3). Meant for one GPU."""
+    """The original T-RO network and training (docs/pipeline.md, "The network and its loss"). Meant for one GPU."""
     return SOGMConfig(preset="paper")
 
 

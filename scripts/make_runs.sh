@@ -1,0 +1,103 @@
+#!/usr/bin/env bash
+# The trained runs that benchmarks/RESULTS.md's tables name, rebuilt on the data of scripts/make_data.sh.
+#     bash scripts/make_runs.sh DATA OUT [RUN ...]      # default: every run below; e.g. ... DATA OUT runC0if
+# DATA is make_data.sh's folder (built here where missing: DATA/train, DATA/heldout). runC0i trains on
+# DATA/inattentive/train: the same 14 worlds with a quarter of their people inattentive (TRAIN_INATTENTIVE=0.25),
+# also built here; its held-out logs are DATA/heldout's. Runs go to OUT/RUN; a run whose last checkpoint exists
+# is skipped. Every run stops at the step count of the run in benchmarks/journal/ (--max-steps), so the steps
+# do not depend on the machine; --max-minutes is only a cap. On a 2-core CPU a run takes 35-70 min (all 12: ~11 h).
+# --config takes a configs/*.json file: the preset it names, with the fields it lists changed.
+# The data are rebuilt with today's annotation: runE0 to runR0 trained on the labels of 2026-12-17/18, before the
+# kiss-icp timing fix of 2026-12-20, so their rebuilds will not repeat those runs' figures digit for digit.
+set -euo pipefail
+data=${1:?usage: make_runs.sh DATA OUT [RUN ...]}
+out=${2:?usage: make_runs.sh DATA OUT [RUN ...]}
+shift 2
+wanted=("$@")
+here=$(cd "$(dirname "$0")/.." && pwd)
+sogm=${SOGM:-$here/.venv/bin/sogm}
+export SOGM=$sogm
+cfg=$here/configs
+
+want() {  # RUN: is it asked for (no RUN given: every run)
+    [ ${#wanted[@]} -eq 0 ] && return 0
+    local w
+    for w in "${wanted[@]}"; do [ "$w" = "$1" ] && return 0; done
+    return 1
+}
+done_run() {  # RUN: already trained
+    if [ -e "$out/$1/checkpoints/last.pt" ]; then echo "$out/$1 exists, skipped"; return 0; fi
+    return 1
+}
+
+bash "$here/scripts/make_data.sh" "$data"
+train=("$data"/train/logA2 "$data"/train/logB2 "$data"/train/logG{0..11})
+mkdir -p "$out"
+
+# Forecast: the shipped recipe, two seeds (2026-12-20)
+if want runC0 && ! done_run runC0; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runC0" \
+        --max-steps 2097 --max-minutes 85 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runC1 && ! done_run runC1; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runC1" \
+        --max-steps 2097 --max-minutes 85 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+
+# Navigation: the same recipe on training worlds with inattentive people (runC0i), calibrated at a precision
+# floor of 0.1 (runC0if, what every DeepSOGM / DeepLinSOGM / DeepFlowSOGM row reads; 2026-12-22 to 2026-12-24)
+if want runC0i || want runC0if; then
+    mkdir -p "$data/inattentive"
+    [ -e "$data/inattentive/heldout" ] || ln -s ../heldout "$data/inattentive/heldout"
+    TRAIN_INATTENTIVE=0.25 bash "$here/scripts/make_data.sh" "$data/inattentive"
+    itrain=("$data"/inattentive/train/logA2 "$data"/inattentive/train/logB2 "$data"/inattentive/train/logG{0..11})
+    if ! done_run runC0i; then
+        "$sogm" train "${itrain[@]}" --preset small --out "$out/runC0i" \
+            --max-steps 2097 --max-minutes 85 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+    fi
+    if want runC0if && [ ! -e "$out/runC0if/calibration.json" ]; then
+        rm -rf "$out/runC0if"
+        cp -r "$out/runC0i" "$out/runC0if"
+        "$sogm" calibrate "$out/runC0if" --min-precision 0.1
+    fi
+fi
+
+# Forecast, options that ship off by default (2026-12-17 and 2026-12-18), each beside its same-seed small run.
+# The journal's runE0, runH0, runV0 and runR0 stopped at 55 min; the steps below are where they stopped.
+if want runE0 && ! done_run runE0; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runE0" \
+        --max-steps 2028 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runE1 && ! done_run runE1; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runE1" \
+        --max-steps 2149 --max-minutes 120 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runK0 && ! done_run runK0; then
+    "$sogm" train "${train[@]}" --config "$cfg/track_velocity.json" --out "$out/runK0" \
+        --max-steps 2028 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runK1 && ! done_run runK1; then
+    "$sogm" train "${train[@]}" --config "$cfg/track_velocity.json" --out "$out/runK1" \
+        --max-steps 2140 --max-minutes 120 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runKD0 && ! done_run runKD0; then
+    "$sogm" train "${train[@]}" --config "$cfg/track_dropout.json" --out "$out/runKD0" \
+        --max-steps 2028 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runH0 && ! done_run runH0; then
+    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH0" \
+        --max-steps 2510 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runH1 && ! done_run runH1; then
+    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH1" \
+        --max-steps 2140 --max-minutes 120 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runV0 && ! done_run runV0; then
+    "$sogm" train "${train[@]}" --config "$cfg/five_frames.json" --out "$out/runV0" \
+        --max-steps 2209 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+if want runR0 && ! done_run runR0; then
+    "$sogm" train "${train[@]}" --config "$cfg/flow_refine.json" --out "$out/runR0" \
+        --max-steps 2403 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+echo "runs in $out"
