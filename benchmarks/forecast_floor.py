@@ -37,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.navigation.nav import NavConfig, Navigator, episode_plan, run_many, summarise, table
+from sogm.navigation.config import NavConfig
+from sogm.navigation.episode import Navigator
+from sogm.navigation.runner import episode_plan, run_many
+from sogm.navigation.stats import summarise, table
 
 HORIZONS = (0.5, 1.0, 2.0, 4.0)  # s
 N_STEPS = 41  # the SOGM horizon: 4 s at the simulator's 0.1 s

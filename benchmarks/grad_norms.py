@@ -30,7 +30,9 @@ def main() -> None:
     from torch.utils.data import DataLoader, Subset
 
     from sogm.labels.samples import AugmentConfig, SOGMDataset
-    from sogm.training.train import forward_loss, load_checkpoint, loss_generator, make_collate
+    from sogm.training.checkpoint import load_checkpoint
+    from sogm.model.batch import collate_for
+    from sogm.training.step import forward_loss, loss_generator
     from sogm.model import SOGMConfig, SOGMLoss, SOGMNet
 
     config = SOGMConfig.from_dict(json.loads((args.run / "config.json").read_text()))
@@ -46,7 +48,7 @@ def main() -> None:
     loss_fn = SOGMLoss(config.loss)
     order = torch.randperm(len(ds), generator=torch.Generator().manual_seed(args.seed))
     loader = DataLoader(Subset(ds, order[: args.batches * t.batch_size].tolist()), batch_size=t.batch_size,
-                        collate_fn=make_collate(config))
+                        collate_fn=collate_for(config))
     norms = []
     for i, batch in enumerate(loader):
         terms = forward_loss(model, loss_fn, batch, (False, torch.float32), loss_generator(args.seed, i, 0, cpu))

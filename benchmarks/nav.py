@@ -30,11 +30,13 @@ def main() -> None:
                     help="deepsogm: t = 0 from the network alone, without the perceived points")
     ap.add_argument("--replan-period", type=float, default=None, help="s between replans (NavConfig's default)")
     ap.add_argument("--track-at-replans", action="store_true",
-                    help="the tracker reads only the sweeps the replans read (as before 2026-12-23)")
+                    help="the tracker reads only the sweeps the replans read (NavConfig.track_every_sweep off)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "2")
-    from sogm.navigation.nav import NavConfig, episode_plan, paired_ratio, plot, run_many, summarise, table
     from sogm.core.io import write_json, write_text
+    from sogm.navigation.config import NavConfig
+    from sogm.navigation.runner import episode_plan, plot, run_many
+    from sogm.navigation.stats import paired_ratio, summarise, table
 
     cfg = NavConfig(time_limit=4.0 if args.quick else NavConfig.time_limit,
                     replan_period=args.replan_period or NavConfig.replan_period,

@@ -25,7 +25,8 @@ def main() -> None:
     args = ap.parse_args()
     from sogm.core.errors import SogmError
     from sogm.core.io import write_text
-    from sogm.navigation.nav import compare_table, crowd_table, read_episodes
+    from sogm.navigation.runner import read_episodes
+    from sogm.navigation.stats import compare_table, crowd_table
 
     rows = {}
     for spec in args.rows:

@@ -103,7 +103,8 @@ def main() -> None:
     from sogm.simulator.robot import ROBOT_RADIUS
     from sogm.core.errors import SogmError
     from sogm.core.io import write_text
-    from sogm.navigation.nav import NavConfig, read_episodes, run_many
+    from sogm.navigation.config import NavConfig
+    from sogm.navigation.runner import read_episodes, run_many
     from sogm.viz.nav_view import load_trace
 
     try:

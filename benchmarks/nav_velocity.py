@@ -15,7 +15,9 @@ import argparse
 
 import numpy as np
 
-from sogm.navigation.nav import NavConfig, Navigator, episode_plan, run_episode
+from sogm.navigation.config import NavConfig
+from sogm.navigation.episode import Navigator, run_episode
+from sogm.navigation.runner import episode_plan
 from sogm.tracking.perception import robot_xy_to_cells, world_to_robot, yaw_rotation
 
 

@@ -2,11 +2,11 @@
 
     .venv/bin/python benchmarks/oracle_foresight.py --out DIR [--foresight 1.0 2.0] [--episodes 204] [--workers 2]
 
-GtBlindSOGM (sogm.navigation.nav.Navigator.future_without_robot) knows the crowd's true future without the robot. Here it
-knows it only for the first F s of each forecast; after that every person goes on at the velocity they have at F s
-(F = 0.1 is close to GtLinSOGM: perfect perception, constant velocity). Each F is run on the same episodes as
-`sogm nav` (seeds from 100, replanning every 0.2 s, latency 0.1 s) into DIR/foresight_F/gtblindsogm, and the table
-printed; `benchmarks/nav_compare.py` pairs the folders with GtBlindSOGM's and GtLinSOGM's.
+GtBlindSOGM (sogm.navigation.episode.Navigator.future_without_robot) knows the crowd's true future without the
+robot. Here it knows it only for the first F s of each forecast; after that every person goes on at the velocity
+they have at F s (F = 0.1 is close to GtLinSOGM: perfect perception, constant velocity). Each F is run on the same
+episodes as `sogm nav` (seeds from 100, replanning every 0.2 s, latency 0.1 s) into DIR/foresight_F/gtblindsogm,
+and the table printed; `benchmarks/nav_compare.py` pairs the folders with GtBlindSOGM's and GtLinSOGM's.
 """
 
 from __future__ import annotations
@@ -17,7 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.navigation.nav import NavConfig, Navigator, episode_plan, run_many, summarise, table
+from sogm.navigation.config import NavConfig
+from sogm.navigation.episode import Navigator
+from sogm.navigation.runner import episode_plan, run_many
+from sogm.navigation.stats import summarise, table
 
 FORESIGHT_VARIABLE = "SOGM_BENCH_FORESIGHT"  # how the worker processes (spawned: they re-import this file) learn F
 

@@ -23,7 +23,7 @@ def main() -> None:
     ap.add_argument("--strides", type=int, nargs="+", default=[2, 4])
     ap.add_argument("--inattentive", type=float, default=0.25)
     args = ap.parse_args()
-    from sogm.navigation.nav import CROWD_LEVELS
+    from sogm.navigation.config import CROWD_LEVELS
     from sogm.navigation.simenv import NavSim
 
     n_steps, horizons = 41, (10, 20, 30, 40)

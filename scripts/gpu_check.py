@@ -158,7 +158,7 @@ def check_sogm_network(device, raw) -> None:
     """The `paper` SOGM network: the same forward on the device and on the CPU, then its inference latency
     (Predictor, median of 30) and training steps per second with AMP (batch of 4 windows, median of 10)."""
     from sogm.inference.predict import Predictor
-    from sogm.training.train import amp_settings, forward_loss, make_optimizer
+    from sogm.training.step import amp_settings, forward_loss, make_optimizer
     from sogm.model import SOGMNet, preset
     from sogm.model.losses import SOGMLoss
 

@@ -3,16 +3,37 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
-from sogm.core.grid import GridConfig
+from sogm.cli import main
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.settings import settings_from_args
+from sogm.data.log import Frame
+from sogm.navigation import predictors
+from sogm.navigation.config import NavConfig
+from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace, Navigator, run_episode
+from sogm.navigation.predictors import (DeepFlowSOGM, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds, Observation,
+                                        Perceiver, carried_forward, fit_grid)
+from sogm.navigation.runner import episode_plan, read_episodes, run_many
+from sogm.navigation.simenv import NavSim
+from sogm.navigation.stats import (bootstrap_mean_ci, compare_table, contact_summary, crowd_table, paired_ratio,
+                                   paired_time_ratio, summarise)
+from sogm.planning.astar import cost_to_go
 from sogm.tracking.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, split_merged,
-                                  track_clusters)
-from sogm.navigation.predictors import LinSOGM, NoPreds, Observation, Perceiver
+                                      track_clusters)
+from sogm.viz.nav_view import load_trace, write_recording
 
 G = GridConfig()
 
@@ -167,8 +188,6 @@ def test_linsogm_still_draws_a_walker_that_one_sweep_missed_until_the_track_is_d
 
 
 def test_gtsogm_rasterises_the_given_future():
-    from sogm.navigation.predictors import GtSOGM
-
     m = _empty_map()
     fut = lambda n, dt: (np.array([[[1.0 + k * dt, 0.0]] for k in range(n)]), np.array([0.25]))  # noqa: E731
     s = GtSOGM(m, fut).predict(Observation(0.0, np.array([0.0, 0.0, np.pi / 2]), [], 0.1), None)
@@ -179,8 +198,6 @@ def test_gtsogm_rasterises_the_given_future():
 
 
 def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
-    from sogm.navigation.simenv import NavSim
-
     a = NavSim(2, "MEDIUM")
     v = np.array([0.4, -0.2])
     path = a.xy + np.outer(np.arange(11) * 0.1, v)
@@ -193,11 +210,8 @@ def test_true_future_is_the_future_and_the_rollout_leaves_no_trace():
 
 
 def test_the_goal_is_its_distance_away_along_paths_the_robot_fits_through():
-    """Episode 105 HIGH: measured through gaps narrower than the robot, its goal used to be 9 m away and was
-    11.6 m for the robot (and 24 m along the route that keeps clear of the shelves)."""
-    from sogm.planning.astar import cost_to_go
-    from sogm.navigation.simenv import NavSim
-
+    """Episode 105 HIGH: measured through gaps narrower than the robot, a goal 9 m away would be 11.6 m for the
+    robot (and 24 m along the route that keeps clear of the shelves)."""
     env = NavSim(105, "HIGH", goal_distance=9.0)
     m = env.static_map
     start = np.rint((env.xy - m.origin) / m.resolution).astype(int)[::-1]
@@ -210,8 +224,6 @@ def test_the_goal_is_its_distance_away_along_paths_the_robot_fits_through():
 def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
     """Episode 294 HIGH: only 5 of the 6 people meant to start near the robot fit there; the sixth starts
     elsewhere (this crashed a 102-episode benchmark with "world too small for 25 people")."""
-    from sogm.navigation.simenv import NavSim
-
     env = NavSim(294, "HIGH")
     xy = env.people()[0]
     assert len(xy) == 25 and np.isfinite(xy).all()
@@ -219,8 +231,6 @@ def test_a_crowd_that_does_not_fit_near_the_robot_still_gets_everyone():
 
 
 def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside():
-    from sogm.navigation.simenv import NavSim
-
     overlaps = {}
     for frac in (0.0, 1.0):
         env = NavSim(3, "HIGH", inattentive=frac)
@@ -240,9 +250,7 @@ def test_inattentive_people_walk_into_a_standing_robot_and_the_others_step_aside
 
 def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact_one():
     """A coarse rollout (ORCA at 2 sim steps a step) steps the inattentive people's own simulator at the coarse
-    step too: it once kept the fine one, and they walked half as far in the oracle's future as in the episode."""
-    from sogm.navigation.simenv import NavSim
-
+    step too: at the fine one they would walk half as far in the oracle's future as in the episode."""
     env = NavSim(384, "HIGH", inattentive=1.0)
     still = np.repeat(env.xy[None], 21, 0)
     exact, _ = env.true_future(21, still, stride=1)
@@ -253,9 +261,6 @@ def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact
 
 
 def test_short_episode_and_its_replay(tmp_path):
-    from sogm.navigation.nav import EpisodeTrace, NavConfig, run_episode
-    from sogm.viz.nav_view import load_trace, write_recording
-
     tr = EpisodeTrace()
     r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5, replan_period=0.4), trace=tr)
     assert r.replans == 3 and not r.success and r.time_to_finish == 1.5  # every 0.4 s
@@ -264,14 +269,14 @@ def test_short_episode_and_its_replay(tmp_path):
     tr.save(tmp_path / "t.npz")
     out = write_recording(load_trace(tmp_path / "t.npz"), tmp_path / "ep.rrd")
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"RRF2"
+    # the same recording from the command line; a file that is no trace is bad input
+    assert main(["nav-view", str(tmp_path / "t.npz"), "--out", str(tmp_path / "cli.rrd")]) == 0
+    assert (tmp_path / "cli.rrd").read_bytes()[:4] == b"RRF2"
+    (tmp_path / "x.npz").write_bytes(b"not an npz")
+    assert main(["nav-view", str(tmp_path / "x.npz"), "--out", str(tmp_path / "x.rrd")]) == 2
 
 
 def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monkeypatch):
-    import sys
-    import types
-
-    from sogm.navigation.nav import NavConfig, run_episode
-
     calls = []
 
     class FakePredictor:  # a run with 3 input sweeps and occupancy history 0.5 and 1.0 s back
@@ -288,7 +293,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    monkeypatch.setattr(predictors, "Predictor", FakePredictor)
     r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0, replan_period=0.4), run="run")
     assert r.replans == 5 and len(calls) == 5  # every 0.4 s, each with the run's 3 sweeps in place
     for k, (stamps, poses) in enumerate(calls):
@@ -300,8 +305,6 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
 
 
 def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypatch):
-    from sogm.navigation.nav import NavConfig, run_episode
-
     update = Perceiver.update
     for every_sweep, step in ((True, 0.1), (False, 0.4)):
         dts = []
@@ -314,8 +317,6 @@ def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypa
 
 
 def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
-    from sogm.navigation.nav import Navigator, NavConfig, run_episode
-
     driven = []  # (sim time, time of the sweep the driven plan was made from)
     command = Navigator.command
 
@@ -340,8 +341,6 @@ def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
 
 
 def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
-    from sogm.cli import main
-
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW",
             "--out", str(tmp_path)]
     assert main(args) == 0
@@ -354,11 +353,6 @@ def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
 
 
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
-    from dataclasses import replace
-
-    from sogm.cli import main
-    from sogm.navigation.nav import NavConfig, read_episodes, run_many
-
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
             "--out", str(tmp_path)]
     assert main(args) == 0
@@ -392,14 +386,49 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert main(args[:-2] + ["--out", str(tmp_path / "n"), "--replan-period", "0"]) == 2
 
 
+QUICK = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW"]
+
+
+def test_nav_settings_from_a_file_and_set_reach_the_episodes(tmp_path):
+    out = tmp_path / "o"
+    assert main(QUICK + ["--out", str(out), "--set", "planner.w_time=2", "--set", "perception.coast=false",
+                         "--set", "replan_period=0.4"]) == 0
+    nav = json.loads((out / "nopreds" / "config.json").read_text())["nav"]
+    assert nav["planner"]["w_time"] == 2.0 and nav["perception"]["coast"] is False and nav["replan_period"] == 0.4
+    assert nav["planner"]["v_max"] == NavConfig().planner.v_max  # the fields not named keep their defaults
+    assert json.loads((out / "nopreds" / "0000_LOW.json").read_text())["replans"] == 1  # one in 0.5 s at 0.4 s
+    # a file applies after the flags (--time-limit 0.5), --set after the file
+    settings = {"time_limit": 0.9, "replan_period": 0.3, "risk": {"kernel_power": 2}}
+    (tmp_path / "nav.json").write_text(json.dumps(settings))
+    file_out = tmp_path / "f"
+    assert main(QUICK + ["--out", str(file_out), "--config", str(tmp_path / "nav.json"),
+                         "--set", "replan_period=0.1"]) == 0
+    nav = json.loads((file_out / "nopreds" / "config.json").read_text())["nav"]
+    assert (nav["time_limit"], nav["replan_period"], nav["risk"]["kernel_power"]) == (0.9, 0.1, 2.0)
+    assert json.loads((file_out / "nopreds" / "0000_LOW.json").read_text())["replans"] == 9
+
+
+def test_configs_nav_json_is_the_default_navigation_config():
+    path = Path(__file__).resolve().parents[1] / "configs" / "nav.json"
+    assert json.loads(path.read_text()) == json.loads(json.dumps(asdict(NavConfig())))
+    assert settings_from_args(NavConfig(time_limit=1.0), path, None) == NavConfig()
+
+
+@pytest.mark.parametrize("bad, named", [(["--set", "planner.w_tme=2"], "planner.w_tme"),
+                                        (["--set", "replan_perod=0.4"], "replan_perod"),
+                                        (["--set", "planner.w_time"], "planner.w_time"),
+                                        (["--set", "replan_period=0"], "replan_period"),
+                                        (["--config", "missing.json"], "missing.json")])
+def test_an_unknown_or_bad_setting_is_named_before_any_folder_is_made(tmp_path, capsys, bad, named):
+    out = tmp_path / "o"
+    assert main(QUICK + ["--out", str(out)] + bad) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("sogm nav: error:") and named in err
+    assert not out.exists()
+
+
 def test_nav_workers_end_with_a_killed_parent(tmp_path):
     """`sogm nav --workers 2` killed outright (SIGKILL, as by a job scheduler) leaves no worker running."""
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "sogm.cli", "nav", "--episodes", "6", "--predictor", "nopreds", "--crowd", "LOW",
            "--workers", "2", "--out", str(out)]
@@ -427,8 +456,6 @@ def test_nav_workers_end_with_a_killed_parent(tmp_path):
 
 
 def test_fit_grid_centres_other_grid_sizes():
-    from sogm.navigation.predictors import fit_grid
-
     small = np.zeros((21, 3, 51, 51), np.float32)
     small[:, 2, 25, 25] = 1.0
     big = fit_grid(small, G)
@@ -437,12 +464,6 @@ def test_fit_grid_centres_other_grid_sizes():
 
 
 def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monkeypatch):
-    import sys
-    import types
-
-    from sogm.data.log import Frame
-    from sogm.navigation.predictors import DeepSOGM
-
     seen = {}
 
     class FakePredictor:
@@ -470,7 +491,7 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
             seen["for_risk"] = True
             return probs * 0.5
 
-    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FakePredictor))
+    monkeypatch.setattr(predictors, "Predictor", FakePredictor)
     occ = np.zeros((200, 200), bool)
     occ[100, 100] = True  # an obstacle at world (0, 0)
     m = StaticMap(occ, np.array([-12.0, -12.0]), 0.12)
@@ -520,8 +541,6 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
     assert np.allclose(v, [1.0, 0.0], atol=0.05)
 
     # DeepLinSOGM: the tracker's walker, 2 s ahead, stays fully occupied beside what the network forecasts
-    from sogm.navigation.predictors import DeepLinSOGM
-
     both, lin = DeepLinSOGM(m, "run").predict(obs, walker), LinSOGM(m).predict(obs, walker)
     assert lin[20, 2].sum() > 0 and both[20, 2][lin[20, 2] > 0].min() == 1.0
     assert np.array_equal(both[:, 2], np.maximum(lin[:, 2], tracking.predict(obs, walker)[:, 2]))
@@ -529,8 +548,6 @@ def test_deepsogm_feeds_the_sweeps_its_run_was_trained_on_and_keeps_the_map(monk
 
 
 def test_a_forecast_carried_forward_keeps_its_people_where_they_were_in_the_world():
-    from sogm.navigation.predictors import carried_forward
-
     h = G.size // 2
     then = np.zeros((G.n_steps, G.size, G.size), np.float32)
     then[:, h, h + 10] = np.arange(G.n_steps)  # world (1.2, 0) from the robot at the origin, layer k holds k
@@ -545,12 +562,6 @@ def test_a_forecast_carried_forward_keeps_its_people_where_they_were_in_the_worl
 
 
 def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_enough(monkeypatch):
-    import sys
-    import types
-
-    from sogm.data.log import Frame
-    from sogm.navigation.predictors import DeepSOGM
-
     class StampedForecast:  # layer k of the forecast of the sweep at time s holds s + k / 100 at world (1.2, 0)
         @classmethod
         def from_run(cls, run):
@@ -566,7 +577,7 @@ def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=StampedForecast))
+    monkeypatch.setattr(predictors, "Predictor", StampedForecast)
     m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
     n = len(G.window_steps)
 
@@ -589,14 +600,6 @@ def test_a_network_beside_the_planner_hands_each_replan_the_newest_forecast_old_
 
 
 def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_field(monkeypatch):
-    import sys
-    import types
-
-    import torch
-
-    from sogm.data.log import Frame
-    from sogm.navigation.predictors import DeepFlowSOGM
-
     class FlowNet:  # every cell moves at 1 m/s along the robot's x; the occupancy forecast is empty
         model = types.SimpleNamespace(flow_head=object())
         config = types.SimpleNamespace(grid=GridConfig())
@@ -614,7 +617,7 @@ def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_f
         def for_risk(self, probs):
             return probs
 
-    monkeypatch.setitem(sys.modules, "sogm.inference.predict", types.SimpleNamespace(Predictor=FlowNet))
+    monkeypatch.setattr(predictors, "Predictor", FlowNet)
     m = StaticMap(np.zeros((200, 200), bool), np.array([-12.0, -12.0]), 0.12)
     pose = np.array([0.0, 0.0, np.pi / 2])  # the robot looks along world +y
     n = len(G.window_steps)
@@ -640,8 +643,6 @@ def test_deepflowsogm_moves_what_the_lidar_sees_along_the_network_s_own_motion_f
 
 
 def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
-    from sogm.navigation.nav import ContactLog, EpisodeResult, contact_summary
-
     log, dt = ContactLog(0.1), 0.1
     radius = np.array([0.25, 0.25])
     for k in range(40):  # robot at 0.5 m/s along +x; person 0 overtakes it from behind at 1.5 m/s, looking ahead
@@ -668,8 +669,6 @@ def test_contact_log_tells_a_walker_from_behind_from_a_robot_cutting_across():
 
 
 def test_a_seed_range_split_across_processes_runs_the_same_episodes():
-    from sogm.navigation.nav import episode_plan
-
     whole = episode_plan(51, 151)
     assert episode_plan(26, 151) + episode_plan(25, 177) == whole
     assert [c for _, c in whole[:3]] == ["LOW", "MEDIUM", "HIGH"]  # the crowd levels still cycle
@@ -677,8 +676,6 @@ def test_a_seed_range_split_across_processes_runs_the_same_episodes():
 
 
 def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
-    from sogm.navigation.nav import EpisodeResult, bootstrap_mean_ci, paired_ratio, summarise
-
     def ep(seed, collision, predictor="a"):
         return EpisodeResult(seed, "HIGH", predictor, 5, True, 10.0, collision, collision, 0.0, 0.0, 9.0, 20, 1.0)
 
@@ -696,10 +693,6 @@ def test_collision_intervals_cover_the_mean_and_pair_the_same_episodes():
 
 
 def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
-    from dataclasses import asdict
-
-    from sogm.navigation.nav import EpisodeResult, compare_table, crowd_table, paired_time_ratio, read_episodes
-
     def write(folder, seeds, collision):
         folder.mkdir(parents=True)
         (folder / "config.json").write_text("{}")  # run_many's settings record is not an episode
@@ -741,9 +734,6 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
 
 
 def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity():
-    from sogm.navigation.nav import Navigator, NavConfig
-    from sogm.navigation.simenv import NavSim
-
     env = NavSim(5, "HIGH", inattentive=0.5)
     for _ in range(10):  # let people get walking
         env.step(np.zeros(2), render=False)
@@ -759,9 +749,6 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
 
 
 def test_the_robot_blind_oracle_is_the_crowd_s_own_future_without_the_robot():
-    from sogm.navigation.nav import Navigator, NavConfig
-    from sogm.navigation.simenv import NavSim
-
     env = NavSim(5, "HIGH", inattentive=0.25)
     for _ in range(10):
         env.step(np.zeros(2), render=False)

@@ -13,7 +13,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 from sogm.cli import main as cli
 from sogm.labels.samples import SOGMDataset
 from sogm.inference.predict import STAGES, Predictor
-from sogm.training.train import make_collate
+from sogm.model.batch import collate_for
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_predict_frames_matches_batch_path(trained):
     cfg = p.config
     ds = SOGMDataset([log], source="gt", grid=cfg.grid, sessions=["s01"], input_dl=cfg.backbone.first_dl)
     k = [i for i, (_, sid, f) in enumerate(ds.frame_ids()) if f == 5][0]
-    batch = make_collate(cfg)([ds[k]])
+    batch = collate_for(cfg)([ds[k]])
     from_batch = p.predict_batch(batch)
     assert from_batch.shape == (1, *probs.shape)
     assert torch.allclose(from_batch[0], probs, atol=1e-5)
@@ -228,7 +228,7 @@ def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trai
         probs = p.predict_frames(frames, poses[np.maximum(idx, 0)])
         ds = SOGMDataset([log], source="gt", grid=p.config.grid, sessions=["s01"], input_dl=p.config.backbone.first_dl)
         k = [i for i, (_, _, f) in enumerate(ds.frame_ids()) if f == frame][0]
-        assert torch.allclose(p.predict_batch(make_collate(p.config)([ds[k]]))[0], probs, atol=1e-5)
+        assert torch.allclose(p.predict_batch(collate_for(p.config)([ds[k]]))[0], probs, atol=1e-5)
     # the history reaches the network: without it the same frames predict something else
     assert not torch.allclose(p.predict_frames([None, None] + frames[2:], poses[idx]), probs, atol=1e-4)
     with pytest.raises(Exception, match="must all exist"):
@@ -254,7 +254,7 @@ def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_pat
     probs = p.predict_frames(frames, poses[4:7], tracks)
     ds = SOGMDataset([log], source="gt", grid=p.config.grid, sessions=["s01"], input_dl=p.config.backbone.first_dl)
     k = [i for i, (_, _, f) in enumerate(ds.frame_ids()) if f == 6][0]
-    assert torch.allclose(p.predict_batch(make_collate(p.config)([ds[k]]))[0], probs, atol=1e-5)
+    assert torch.allclose(p.predict_batch(collate_for(p.config)([ds[k]]))[0], probs, atol=1e-5)
     # the velocities reach the network: a walker 0.5 m ahead predicts something else than one standing there
     ahead = poses[6][:2, 3][None] + [[0.5, 0.0]]
     walking = p.predict_frames(frames, poses[4:7], (ahead, np.array([[1.0, 0.0]])))

@@ -10,7 +10,8 @@ import torch
 from synthetic_sogm_log import make_log, people_positions, robot_pose
 
 from sogm.core.grid import GridConfig
-from sogm.labels.samples import (AugmentConfig, SOGMDataset, collate_sogm, dynamic_weighted_sampler,
+from sogm.model.batch import collate_sogm
+from sogm.labels.samples import (AugmentConfig, SOGMDataset, dynamic_weighted_sampler,
                                    merge_window, transform_grids)
 from sogm.core.errors import SogmError
 from sogm.core.classes import Label

@@ -89,7 +89,7 @@ def test_samples_read_the_tracks_in_the_current_sensor_frame_augmented_like_the_
 
 def test_the_tracks_are_cached_rebuilt_when_unreadable_and_bad_labels_name_the_frame(log, monkeypatch):
     import sogm.data.log as log_module
-    import sogm.labels.sogm_labels as labels_module
+    import sogm.labels.tracks as tracks_module
 
     first = build_tracks(log, "s00", "gt")
     path = log.sogm_dir / "s00" / "gt" / TRACKS_FILE
@@ -105,7 +105,7 @@ def test_the_tracks_are_cached_rebuilt_when_unreadable_and_bad_labels_name_the_f
     path.write_bytes(b"not an npz")
     assert np.array_equal(build_tracks(log, "s00", "gt")["xy"], first["xy"])
     path.unlink()
-    monkeypatch.setattr(labels_module, "source_labels", lambda *a: np.zeros(3, np.uint8))
+    monkeypatch.setattr(tracks_module, "source_labels", lambda *a: np.zeros(3, np.uint8))
     with pytest.raises(SogmError, match="3 labels for") as e:
         build_tracks(log, "s00", "gt")
     assert "frame" in str(e.value) or ".ply" in str(e.value)

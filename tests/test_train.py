@@ -1,9 +1,14 @@
-"""Training: the resumable weighted sampler, streaming validation AP, the weight average, and exact resume of a
-tiny run."""
+"""Training: the resumable weighted sampler, streaming validation AP, the weight average, exact resume of a
+tiny run, and configs from files and --set."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import signal
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,13 +16,23 @@ import torch
 from sklearn.metrics import average_precision_score
 from synthetic_sogm_log import make_log
 
-from sogm.core.grid import GridConfig
+from sogm.commands import COMMANDS, run_command
+from sogm.commands.train import add_arguments, config_from_args
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
 from sogm.inference.predict import Predictor
-from sogm.training.train import StopFlag, WeightAverage, WeightedEpochSampler, checkpoint_score, train
-from sogm.model.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig
+from sogm.model.config import BackboneConfig, Net2DConfig, SOGMConfig, TrainConfig, preset
 from sogm.model.network import SOGMNet
+from sogm.training.checkpoint import checkpoint_score
+from sogm.training.config_files import load_config
+from sogm.training.data import split_sessions, validation_target
+from sogm.training.epoch import StopFlag
+from sogm.training.sampling import WeightedEpochSampler
+from sogm.training.step import WeightAverage
+from sogm.training.train import train
 from sogm.training.validation import StreamingSOGMMetrics
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 GRID = GridConfig(radius=2.0, n_future=10)  # 23 x 23 cells, 11 steps
 
@@ -171,10 +186,6 @@ def test_a_validation_world_of_its_own_trains_on_every_session_of_the_training_l
 
 
 def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
-    from types import SimpleNamespace
-
-    from sogm.training.train import validation_target
-
     assert validation_target([log], ["s01"], "annotation", "auto") == "gt"
     assert validation_target([log], ["s01"], "annotation", "annotation") == "annotation"
     real = SimpleNamespace(select=lambda chosen: [s for s in ["r0"] if s in chosen],
@@ -184,8 +195,6 @@ def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
 
 def test_the_default_split_holds_out_one_session_of_one_log(tmp_path):
     # two logs with the same session ids (any two simulated logs): only the last log's last session is held out
-    from sogm.training.train import split_sessions
-
     a, b = (make_log(tmp_path / name, sessions=2, frames=4) for name in ("a", "b"))
     train_keys, val = split_sessions([a, b], None)
     assert val == [b.session_key("s01")]
@@ -205,9 +214,6 @@ def test_train_rejects_bad_input(log, tmp_path):
 
 
 def test_stop_flag_turns_ctrl_c_into_a_clean_stop():
-    import os
-    import signal
-
     before = signal.getsignal(signal.SIGINT)
     flag = StopFlag()
     os.kill(os.getpid(), signal.SIGINT)  # first Ctrl-C: finish the step, checkpoint, stop
@@ -216,3 +222,59 @@ def test_stop_flag_turns_ctrl_c_into_a_clean_stop():
         os.kill(os.getpid(), signal.SIGINT)
     flag.restore()
     assert signal.getsignal(signal.SIGINT) is before
+
+
+def train_args(*argv: str) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(["LOG", "--out", "RUN", *argv])
+
+
+@pytest.mark.parametrize("name", ["small", "paper"])
+def test_the_preset_files_are_the_presets(name):
+    path = CONFIGS / f"{name}.json"
+    assert load_config(path) == preset(name)
+    assert SOGMConfig.from_dict(json.loads(path.read_text())) == preset(name)  # whole configs, as a run's
+    assert json.loads(path.read_text()) == json.loads(json.dumps(preset(name).to_dict()))  # every field
+    assert config_from_args(train_args("--config", str(path), "--preset", "small" if name == "paper" else "paper")) \
+        == preset(name)  # the file's preset wins
+
+
+def test_config_file_then_shortcuts_then_sets(tmp_path):
+    config = config_from_args(train_args("--config", str(CONFIGS / "small.json"), "--set", "train.epochs=2",
+                                         "--set", "grid.dl=0.1"))
+    assert config.train.epochs == 2 and config.grid.dl == 0.1
+    assert config == preset("small").replace(train={"epochs": 2}, grid={"dl": 0.1})
+    config = config_from_args(train_args("--epochs", "5", "--lr", "0.1", "--set", "train.epochs=2"))
+    assert config == preset("small").replace(train={"epochs": 2, "lr": 0.1})  # --set comes after the shortcuts
+    partial = tmp_path / "partial.json"
+    partial.write_text(json.dumps({"train": {"epochs": 3}, "net2d": {"channels": [8, 8, 16]}}))
+    assert config_from_args(train_args("--config", str(partial), "--preset", "paper")) == \
+        preset("paper").replace(train={"epochs": 3}, net2d={"channels": (8, 8, 16)})  # no preset key: --preset
+    whole = tmp_path / "run_config.json"  # a run's config.json of no preset: read as it stands
+    whole.write_text(json.dumps(tiny_config(epochs=7).to_dict()))
+    assert load_config(whole) == tiny_config(epochs=7)
+
+
+def test_unknown_settings_name_the_file_and_the_name(tmp_path, capsys):
+    assert run_command(["train", str(tmp_path / "nolog"), "--out", str(tmp_path / "run"),
+                        "--set", "train.nosuch=1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "train.nosuch" in err and "\n" not in err
+    bad = tmp_path / "bad.json"
+    for tree, name in (({"preset": "small", "train": {"epoch": 3}}, "train.epoch"), ({"trian": {}}, "trian"),
+                       ({"preset": "smal", "train": {}}, "smal")):
+        bad.write_text(json.dumps(tree))
+        with pytest.raises(SogmError, match=name) as e:
+            load_config(bad)
+        assert str(bad) in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_every_training_config_file_loads():
+    """configs/COMMAND.json holds another command's settings (configs/nav.json: `sogm nav --config`); every other
+    file there is a training config."""
+    files = [p for p in sorted(CONFIGS.glob("*.json")) if p.stem not in COMMANDS or p.stem == "train"]
+    assert {"small", "paper"} <= {p.stem for p in files}
+    for path in files:
+        assert isinstance(load_config(path), SOGMConfig), path

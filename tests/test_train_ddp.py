@@ -23,7 +23,7 @@ def test_torchrun_two_gloo_processes(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     args = [str(log.root), "--config", str(cfg), "--source", "gt", "--seed", "3", "--max-steps", "3", "--no-progress",
             "--device", "cpu"]
-    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "sogm.training.train", *args, "--out", str(run)]
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "sogm.cli", "train", *args, "--out", str(run)]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((run / "summary.json").read_text())
@@ -38,13 +38,13 @@ def test_torchrun_two_gloo_processes(tmp_path):
 
     # the same run without torchrun: sogm train --processes 2 spawns the process group itself
     run2 = tmp_path / "run2"
-    cmd = [sys.executable, "-m", "sogm.training.train", *args, "--out", str(run2), "--processes", "2"]
+    cmd = [sys.executable, "-m", "sogm.cli", "train", *args, "--out", str(run2), "--processes", "2"]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     summary2 = json.loads((run2 / "summary.json").read_text())
     assert summary2["world_size"] == 2 and summary2["rank_checksums"] == summary["rank_checksums"]
     # a failing process ends the command with its message, not a hang
-    res = subprocess.run([sys.executable, "-m", "sogm.training.train", str(tmp_path / "missing"), "--config", str(cfg),
+    res = subprocess.run([sys.executable, "-m", "sogm.cli", "train", str(tmp_path / "missing"), "--config", str(cfg),
                           "--out", str(tmp_path / "run3"), "--processes", "2", "--no-progress"], env=env,
                          capture_output=True, text=True, timeout=300)
     assert res.returncode != 0 and "missing" in res.stderr

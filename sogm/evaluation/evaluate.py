@@ -40,7 +40,7 @@ from sogm.data.log import Log
 from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
 from sogm.inference.predict import Predictor
 from sogm.labels.samples import SOGMDataset
-from sogm.labels.samples import collate_sogm
+from sogm.model.batch import collate_for
 from sogm.labels.sogm_labels import source_available
 from torch.utils.data import ConcatDataset
 from tqdm import tqdm
@@ -57,11 +57,10 @@ class ModelMethod:
                  weights: str = "auto"):
         self.predictor = Predictor.from_run(run_dir, device=device, checkpoint=checkpoint, weights=weights)
         self.grid: GridConfig = self.predictor.config.grid
+        self.collate = collate_for(self.predictor.config)
 
     def __call__(self, samples: list) -> torch.Tensor:
-        b = self.predictor.config.backbone
-        batch = collate_sogm(samples, num_layers=b.num_layers, first_dl=b.first_dl, conv_radius=b.conv_radius,
-                             neighbor_limits=b.neighbor_limits)
+        batch = self.collate(samples)
         return self.predictor.predict_batch(batch).float().cpu()
 
 

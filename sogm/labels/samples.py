@@ -1,4 +1,4 @@
-"""Training samples: 3 merged lidar frames around the robot and their future SOGM, a collate, a sampler.
+"""Training samples: 3 merged lidar frames around the robot and their future SOGM, and a sampler.
 
 A sample at frame i (stamp s_i):
     points    (N, 3) float32   frames at s_i - 0.2, s_i - 0.1, s_i moved into the sensor frame at s_i with the
@@ -335,28 +335,6 @@ class SOGMDataset(torch.utils.data.Dataset):
             d = read_cached(log, sid, i, self.target_source, self.grid)  # the raw counts: no float expansion
             out[k] = d["dynamic"][d["valid"].astype(bool)].max() > 0
         return out
-
-
-def collate_sogm(samples: list[dict], num_layers: int = 5, first_dl: float = 0.12, conv_radius: float = 2.5,
-                 neighbor_limits: Sequence[int] | None = None, pyramid: bool = True) -> dict:
-    """Stack samples into one batch: points (N, 3), features (N, C), labels3d (N,), lengths (B,) int64,
-    occupancy (B, F, H, W), sogm (B, 41, 3, H, W), future_valid (B, 41), meta (list), and the KPConv pyramid of
-    the points (sogm.model.kpconv.build_pyramid; pyramid=False skips it, e.g. for methods that do not need it)."""
-    batch = {"points": torch.cat([s["points"] for s in samples]),
-             "features": torch.cat([s["features"] for s in samples]),
-             "labels3d": torch.cat([s["labels3d"] for s in samples]),
-             "occupancy": torch.stack([s["occupancy"] for s in samples]),
-             "lengths": torch.tensor([len(s["points"]) for s in samples], dtype=torch.int64),
-             "sogm": torch.stack([s["sogm"] for s in samples]),
-             "future_valid": torch.stack([s["future_valid"] for s in samples]),
-             "meta": [s["meta"] for s in samples]}
-    if pyramid:
-        from sogm.model.kpconv import build_pyramid
-
-        with torch.no_grad():
-            batch["pyramid"] = build_pyramid(batch["points"], batch["lengths"], num_layers, first_dl, conv_radius,
-                                             neighbor_limits)
-    return batch
 
 
 def dynamic_weighted_sampler(dataset: SOGMDataset, weight: float = 20.0, num_samples: int | None = None,

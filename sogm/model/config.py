@@ -109,7 +109,7 @@ class TrainConfig:
     amp: bool = True  # used on CUDA only
     log_every: int = 10  # steps between metric lines
     # > 0: validation, best.pt and prediction use an exponential moving average of the weights with this decay
-    # per step (sogm.training.train.WeightAverage); 0: the live weights
+    # per step (sogm.training.step.WeightAverage); 0: the live weights
     ema_decay: float = 0.0
 
 

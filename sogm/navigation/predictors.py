@@ -29,11 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.costmap.nav2 import disc_footprint
-from sogm.core.errors import SogmError
+from sogm.inference.predict import Predictor
 from sogm.tracking.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, new_points,
-                                  obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot, yaw_rotation)
+                                      obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot,
+                                      yaw_rotation)
 
 PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "deepflowsogm", "gtsogm", "gtlinsogm", "gtblindsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm", "deepflowsogm")  # those that need a trained run
@@ -275,10 +277,6 @@ class DeepSOGM(SogmBuilder):
         self.network_latency = network_latency
         self.forecasts = []  # with network_latency: (stamp, pose, dynamic layer) of those not yet superseded
         self.network_s = 0.0
-        try:
-            from sogm.inference.predict import Predictor
-        except ImportError as e:
-            raise SogmError(f"DeepSOGM needs sogm.inference.predict.Predictor ({e})") from None
         self.predictor = _loaded(Predictor, str(Path(run).resolve()), device)
         self.frame_steps = self.predictor.config.grid.window_steps  # the run's window, not the navigator's
         self.n_input = self.predictor.config.grid.n_input_frames

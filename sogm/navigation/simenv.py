@@ -17,7 +17,7 @@ from sogm.tracking.perception import StaticMap
 
 
 # Bumped whenever a seed's episode changes (its world, start or goal), so that run_many does not resume a folder of
-# episodes from before. 2: goals measured along paths the robot fits through (2026-12-24)
+# episodes of another version. 2: goals measured along paths the robot fits through
 EPISODE_VERSION = 2
 CLEARANCE_MARGIN = 0.05  # m kept between the robot disc and a wall by every path the robot plans
 
@@ -48,8 +48,8 @@ class NavSim:
         m = self.static_map
         start = self.xy
         cell = np.rint((start - m.origin) / m.resolution).astype(int)[::-1]
-        # until 2026-12-24 the field ignored the robot's size (episode 105 HIGH: a goal 9 m away by it was 11.6 m
-        # for the robot); 70 of the 204 goals of benchmarks/RESULTS.md changed with this
+        # distances along paths the robot's disc fits through: measured through narrower gaps, a goal 9 m away
+        # can be 11.6 m for the robot (episode 105 HIGH)
         field = cost_to_go(np.zeros(m.occupied.shape), cell, self.robot_blocked, m.resolution, weight=0.0)
         ij = np.rint((cands - m.origin) / m.resolution).astype(int)
         d = field[ij[:, 1], ij[:, 0]]

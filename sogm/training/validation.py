@@ -1,4 +1,4 @@
-"""Streaming validation metrics for training: dynamic-channel AP and soft-IoU at chosen horizons.
+"""Validation during training: mean loss terms, and streaming dynamic-channel AP and soft-IoU at chosen horizons.
 
 The evaluation of record is `sogm eval` (sogm.evaluation.metrics, scikit-learn AP). During training we need something
 cheap that adds up over batches and processes, so this keeps per-horizon histograms of the predicted
@@ -8,11 +8,20 @@ integrates precision over recall from them; it matches scikit-learn's AP up to t
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader
 
 from sogm.core.grid import GridConfig
+from sogm.model.config import SOGMConfig
+from sogm.training.data import to_device
+from sogm.training.distributed import Dist, all_reduce_sum, unwrap
+from sogm.training.step import LOSS_KEYS, forward_loss, loss_generator
 
-POSITIVE = 0.01  # GT dynamic value above which a pixel is positive (FACTS.md section 5)
+POSITIVE = 0.01  # GT dynamic value above which a pixel is positive (docs/pipeline.md, "Evaluation")
 
 
 class StreamingSOGMMetrics:
@@ -46,8 +55,6 @@ class StreamingSOGMMetrics:
     def compute(self, d=None) -> dict[str, float]:
         hist, iou = self.hist, self.iou
         if d is not None and d.enabled:
-            import torch.distributed as dist
-
             hist, iou = hist.clone(), iou.clone()
             dist.all_reduce(hist)
             dist.all_reduce(iou)
@@ -65,3 +72,33 @@ class StreamingSOGMMetrics:
                 inter, sp, sy = iou[k]
                 out[f"dyn_siou_{name}"] = float(inter / (sp + sy - inter).clamp(min=1e-9))
         return out
+
+
+@torch.no_grad()
+def validate(model, loss_fn, dataset, collate, config: SOGMConfig, d: Dist, device, amp, seed: int) -> dict:
+    """Mean loss terms and dynamic-channel AP / soft-IoU at 1, 2, 3, 4 s over (at most val_batches) batches."""
+    model = unwrap(model)  # no gradient sync needed, and ranks may run different numbers of batches
+    model.eval()
+    bs = config.train.batch_size
+    n_batches = min(config.train.val_batches, math.ceil(len(dataset) / bs))
+    # an even spread of frames over the validation sessions, split between ranks
+    picks = np.linspace(0, len(dataset) - 1, min(len(dataset), n_batches * bs)).round().astype(int)
+    mine = picks[d.rank::d.world_size].tolist()
+    loader = DataLoader(dataset, batch_sampler=[mine[i:i + bs] for i in range(0, len(mine), bs)], collate_fn=collate)
+    sums, count = None, 0
+    metrics = StreamingSOGMMetrics(config.grid, device=device)
+    for i, batch in enumerate(loader):
+        batch = to_device(batch, device)
+        terms = forward_loss(model, loss_fn, batch, amp, loss_generator(seed, -1 - i, d.rank, device))
+        values = torch.stack([terms[k].detach().float() for k in LOSS_KEYS])
+        sums = values if sums is None else sums + values
+        count += 1
+        metrics.update(torch.sigmoid(terms["logits"].float()), batch["sogm"], batch["future_valid"])
+    model.train()
+    keys = LOSS_KEYS
+    if sums is None:
+        sums = torch.zeros(len(keys), device=device)
+    totals = all_reduce_sum(torch.cat([sums, torch.tensor([float(count)], device=device)]), d)
+    result = {f"val/{k}": (totals[j] / totals[-1].clamp(min=1)).item() for j, k in enumerate(keys)}
+    result.update({f"val/{k}": v for k, v in metrics.compute(d).items()})
+    return result

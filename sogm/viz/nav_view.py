@@ -1,6 +1,6 @@
 """Replay a navigation episode in rerun, written to an .rrd file (headless, no viewer needed).
 
-    python -m sogm.viz.nav_view TRACE.npz --out episode.rrd      (traces: `sogm nav ... --trace`)
+    sogm nav-view TRACE.npz --out episode.rrd      (traces: `sogm nav ... --trace`)
     rerun episode.rrd
 
 Two 2D spaces on the timeline `sim_time` (s):
@@ -11,7 +11,6 @@ Two 2D spaces on the timeline `sim_time` (s):
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +47,7 @@ def _cost_rgb(cost: np.ndarray) -> np.ndarray:
 
 def write_recording(trace: dict, out: str | Path, layer_times=(0.0, 1.0, 2.0, 3.0)) -> Path:
     """Write the episode to an .rrd file; returns its path."""
-    import rerun as rr
+    import rerun as rr  # optional and slow to import: only a recording needs it
 
     out = Path(out)
     rec = rr.RecordingStream("sogm_nav")
@@ -104,20 +103,3 @@ def write_recording(trace: dict, out: str | Path, layer_times=(0.0, 1.0, 2.0, 3.
         rec.disconnect()
     return out
 
-
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sogm.viz.nav_view", description=__doc__.splitlines()[0])
-    ap.add_argument("trace", type=Path, help="an episode trace (.trace.npz from `sogm nav --trace`)")
-    ap.add_argument("--out", type=Path, required=True, help="output .rrd")
-    args = ap.parse_args(argv)
-    try:
-        path = write_recording(load_trace(args.trace), args.out)
-    except SogmError as e:
-        print(f"nav_view: error: {e}")
-        return 2
-    print(f"read {args.trace}; wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

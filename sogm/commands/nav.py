@@ -1,0 +1,81 @@
+"""`sogm nav --episodes N --predictor P ... --out DIR`: closed-loop navigation among simulated crowds.
+
+Runs every predictor on the same episodes (sogm.navigation.runner.run_many: resumable, one json per episode under
+DIR/<predictor>/) and writes DIR/table.md, summary.json and metrics.png.
+
+Settings: the flags below set the common NavConfig fields; `--config FILE` (JSON, e.g. configs/nav.json) and
+`--set section.field=value` (repeatable) reach every field, the nested planner, risk and perception sections
+included, and apply after the flags, --set last:
+    sogm nav --out DIR --set planner.w_time=2 --set perception.coast=false --set replan_period=0.4
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sogm.core.errors import SogmError
+from sogm.core.io import write_json, write_text
+from sogm.core.settings import settings_from_args
+from sogm.navigation.config import CROWD_LEVELS, NavConfig
+from sogm.navigation.predictors import NETWORK_PREDICTORS, PREDICTORS
+from sogm.navigation.runner import episode_plan, plot, run_many
+from sogm.navigation.stats import summarise, table
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--episodes", type=int, default=6, help="episodes per predictor (crowd levels cycle)")
+    p.add_argument("--predictor", nargs="+", default=["nopreds"], choices=PREDICTORS)
+    p.add_argument("--run", help="trained run directory (for deepsogm and deeplinsogm)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=0, help="first episode seed")
+    p.add_argument("--crowd", nargs="+", default=list(CROWD_LEVELS), help="crowd levels to cycle through")
+    p.add_argument("--time-limit", type=float, default=NavConfig.time_limit)
+    p.add_argument("--replan-period", type=float, default=NavConfig.replan_period)
+    p.add_argument("--latency", type=float, default=NavConfig.latency,
+                   help="s from a sweep to driving the plan made from it: the robot's compute time "
+                        "(NavConfig.latency)")
+    p.add_argument("--network-latency", type=float, default=NavConfig.network_latency,
+                   help="deepsogm, deeplinsogm: run the network beside the planner, its forecast reaching the planner "
+                        "this many s after its sweep (then --latency is the planner's own); default: in the replan")
+    p.add_argument("--inattentive", type=float, default=NavConfig.inattentive,
+                   help="fraction of people who do not avoid the robot")
+    p.add_argument("--network-present-only", action="store_true",
+                   help="deepsogm, deeplinsogm: t = 0 from the network alone, without the perceived points "
+                        "(NavConfig.observed_present)")
+    p.add_argument("--track-at-replans", action="store_true",
+                   help="the tracker reads only the sweeps the replans read (NavConfig.track_every_sweep off)")
+    p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm nav-view)")
+    p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
+    p.add_argument("--config", type=Path, metavar="FILE",
+                   help="a settings file (JSON) of NavConfig fields, with planner, risk and perception sections, "
+                        "e.g. configs/nav.json; applied after the flags above")
+    p.add_argument("--set", action="append", metavar="SECTION.FIELD=VALUE",
+                   help="one NavConfig field, e.g. planner.w_time=2 or replan_period=0.4 (repeatable; applied "
+                        "after --config)")
+
+
+def nav_config(args: argparse.Namespace) -> NavConfig:
+    """The NavConfig of the flags, then --config, then --set."""
+    cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, latency=args.latency,
+                    network_latency=args.network_latency, inattentive=args.inattentive,
+                    observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
+    return settings_from_args(cfg, args.config, args.set)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
+    if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
+        raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
+    cfg = nav_config(args)
+    plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
+    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
+    summaries = {p: summarise(r) for p, r in results.items()}
+    text = table(summaries)
+    write_text(args.out / "table.md", text + "\n")
+    write_json(args.out / "summary.json", summaries)
+    plot(results, args.out / "metrics.png")
+    print(text)
+    print(f"wrote {args.out / 'table.md'}, summary.json, metrics.png and per-episode json under {args.out}")
+    return 0

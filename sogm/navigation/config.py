@@ -1,0 +1,69 @@
+"""The settings of a navigation episode (NavConfig) and the crowd levels episodes cycle through.
+
+`sogm nav --config FILE --set section.field=value` reads the same fields (sogm.core.settings); configs/nav.json is
+the full default config, the one of the reference navigation table (benchmarks/RESULTS.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from sogm.core.errors import SogmError
+from sogm.costmap.risk import RiskConfig
+from sogm.planning.spatiotemporal import PlannerConfig
+from sogm.tracking.perception import PerceptionConfig
+
+CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
+
+
+@dataclass(frozen=True)
+class NavConfig:
+    # s between replans (a multiple of the 0.1 s sim step): with a forecast, 5 Hz brings ~0.6x the collisions of
+    # 2.5 Hz (benchmarks/RESULTS.md)
+    replan_period: float = 0.2
+    # s from a sweep to the robot driving the plan made from it (a multiple of the sim step): the time the robot's
+    # computer takes to predict and plan. The simulator stands still while the robot thinks, so without it a
+    # 190 ms network replan acts as early as a 40 ms tracker's
+    latency: float = 0.0
+    # DeepSOGM, DeepLinSOGM: None, the network runs in the replan, and `latency` covers it. A number of s (a
+    # multiple of the sim step): the network runs beside the planner, and its forecast of a sweep reaches the
+    # planner that long after the sweep; `latency` is then the planner's own (predictors.DeepSOGM)
+    network_latency: float | None = None
+    time_limit: float = 35.0  # s
+    goal_distance: float = 9.0  # m of path from start to goal
+    # GtSOGM rolls the crowd forward with ORCA steps of this many sim steps; 1 is exact, and its ~50 ms rollout is
+    # most of a 72 ms GtSOGM replan (RESULTS.md; benchmarks/oracle_stride.py: stride 2 strays 0.5 m at 2 s, 95th
+    # percentile)
+    oracle_stride: int = 1
+    goal_tolerance: float = 0.5  # m
+    lookahead: float = 0.6  # s along the plan for the velocity command
+    accel_max: float = 2.0  # m/s^2
+    risk_margin: float = 0.3  # m, person closer than this to the robot disc counts as risky
+    # fraction of people who do not avoid the robot (sogm.simulator.crowd): with every person
+    # yielding as ORCA does, no predictor ever collides and the collision ratio compares nothing
+    inattentive: float = 0.25
+    # DeepSOGM: the last sweep's off-map points are occupied at t = 0 whatever the network says (predictors.py)
+    observed_present: bool = True
+    preset: str = "vlp32"
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    risk: RiskConfig = field(default_factory=RiskConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    # the tracker reads every lidar sweep, as a robot's would; False: only the sweeps some replan reads, so that
+    # its tracks step a replan period at a time (a reference for how much the sweep rate matters)
+    track_every_sweep: bool = True
+
+    def __post_init__(self):
+        # multiples of the sim step are checked by run_episode, which knows the step
+        positive = {"replan_period": self.replan_period, "time_limit": self.time_limit,
+                    "goal_distance": self.goal_distance, "goal_tolerance": self.goal_tolerance,
+                    "lookahead": self.lookahead, "accel_max": self.accel_max}
+        not_negative = {"latency": self.latency, "risk_margin": self.risk_margin,
+                        "network_latency": 0.0 if self.network_latency is None else self.network_latency}
+        bad = [f"{k} must be > 0, got {v}" for k, v in positive.items() if not v > 0]
+        bad += [f"{k} must be >= 0, got {v}" for k, v in not_negative.items() if not v >= 0]
+        if self.oracle_stride < 1:
+            bad.append(f"oracle_stride must be >= 1, got {self.oracle_stride}")
+        if not 0.0 <= self.inattentive <= 1.0:
+            bad.append(f"inattentive must be a fraction in [0, 1], got {self.inattentive}")
+        if bad:
+            raise SogmError("NavConfig: " + "; ".join(bad))

@@ -1,0 +1,335 @@
+"""One closed-loop navigation episode among a simulated crowd: the robot's Navigator and `run_episode`.
+
+Each episode: a seeded simulated session (sogm.simulator), a goal ~9 m of path away.
+Every `replan_period` s the robot takes a lidar sweep, fills an SOGM with one predictor
+(sogm.navigation.predictors), turns it into risk maps (sogm.costmap) and plans through them (sogm.planning.
+spatiotemporal); between replans it follows the plan. People react to the robot (it is an ORCA agent).
+
+Metrics (per episode, EpisodeResult; sogm.navigation.stats averages them):
+    success          reached the goal (within goal_tolerance) before time_limit
+    collision ratio  % of 0.1 s steps with the robot disc overlapping a person
+    risk ratio       % of steps with a person closer than risk_margin to the robot disc
+    time to finish   s, successful episodes only
+    time stopped     % of steps with speed < 0.05 m/s
+    contacts         each contact's start, length, speeds and geometry (ContactLog): who walked into whom
+An EpisodeTrace, when given, records what `sogm nav-view` replays.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import binary_dilation
+
+from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.io import save_npz
+from sogm.costmap.nav2 import Nav2Costmap, disc_footprint
+from sogm.costmap.risk import compute_risk, static_risk
+from sogm.navigation.config import NavConfig
+from sogm.navigation.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepFlowSOGM, DeepLinSOGM, DeepSOGM,
+                                        GtSOGM, LinSOGM, NoPreds, Observation, Perceiver, SogmBuilder)
+from sogm.navigation.simenv import NavSim
+from sogm.planning.astar import cost_to_go
+from sogm.planning.spatiotemporal import SpatiotemporalPlanner
+from sogm.tracking.perception import StaticMap, cell_centres_world, robot_to_world
+
+
+@dataclass
+class EpisodeResult:
+    seed: int
+    crowd: str
+    predictor: str
+    people: int
+    success: bool
+    time_to_finish: float  # s (time_limit when it failed)
+    collision_ratio: float  # %
+    risk_ratio: float  # %
+    stopped_ratio: float  # %
+    static_contact_ratio: float  # % of steps touching a wall or object
+    path_length: float  # m
+    replans: int
+    plan_ms: float  # mean wall time of predictor + risk + plan per replan
+    contacts: list = field(default_factory=list)  # ContactLog.events
+    # of plan_ms, the network's (DeepSOGM, DeepLinSOGM); with NavConfig.network_latency the network runs beside
+    # the planner, whose own time is then plan_ms - network_ms
+    network_ms: float = 0.0
+
+
+class ContactLog:
+    """The contacts of one episode, one event per person and touch: where collisions come from.
+
+    Each event: t (s, start), duration (s), person_speed and robot_speed (m/s, at the start), approach_deg (where
+    the person is seen from the robot: 0 straight ahead of its heading, 180 behind it), in_view_deg (where the
+    robot is seen from the person: 0 straight ahead of their heading) and inattentive (the person ignores the
+    robot). A person who walks into the robot's back with the robot in front of them reads approach ~180,
+    in_view ~0; a robot that cuts across someone's path from their side reads approach ~0-90, in_view ~90."""
+
+    def __init__(self, dt: float):
+        self.dt, self.events, self._open = dt, [], {}
+
+    @property
+    def touching(self) -> bool:
+        return bool(self._open)
+
+    def update(self, t: float, gaps: np.ndarray, robot_xy: np.ndarray, robot_yaw: float, robot_speed: float,
+               people_xy: np.ndarray, people_vel: np.ndarray, people_heading: np.ndarray,
+               inattentive: np.ndarray) -> None:
+        touching = set(np.flatnonzero(np.asarray(gaps) < 0).tolist())
+        for a in list(self._open):
+            if a not in touching:
+                del self._open[a]
+        for a in touching:
+            if a in self._open:
+                self._open[a]["duration"] = round(self._open[a]["duration"] + self.dt, 6)
+                continue
+            to_person = people_xy[a] - robot_xy
+            bearing = np.arctan2(to_person[1], to_person[0])
+            event = {"t": round(float(t), 6), "duration": round(self.dt, 6),
+                     "person_speed": float(np.hypot(*people_vel[a])), "robot_speed": float(robot_speed),
+                     "approach_deg": _angle_deg(bearing - robot_yaw),
+                     "in_view_deg": _angle_deg(bearing + np.pi - people_heading[a]),
+                     "inattentive": bool(inattentive[a])}
+            self.events.append(event)
+            self._open[a] = event
+
+
+def _angle_deg(a: float) -> float:
+    """|a| wrapped to [0, 180] degrees."""
+    return float(abs(np.degrees((a + np.pi) % (2 * np.pi) - np.pi)))
+
+
+@dataclass
+class EpisodeTrace:
+    """What the viewer replays: per step robot/people; per replan the costmap and timed plan (world frame)."""
+
+    t: list = field(default_factory=list)
+    robot_xy: list = field(default_factory=list)
+    people_xy: list = field(default_factory=list)
+    people_radius: np.ndarray | None = None
+    goal: np.ndarray | None = None
+    replan_t: list = field(default_factory=list)
+    replan_pose: list = field(default_factory=list)
+    plan_xy: list = field(default_factory=list)  # (K+1, 2) world
+    plan_t: list = field(default_factory=list)  # (K+1,) s after the replan
+    static_cost: list = field(default_factory=list)  # (H, W) uint8
+    dynamic_cost: list = field(default_factory=list)  # (T', H, W) uint8, every `layer_stride`-th layer
+    layer_stride: int = 5
+    map_occupied: np.ndarray | None = None  # the static map (row = y)
+    map_origin: np.ndarray | None = None  # world xy of cell (0, 0)'s centre
+    map_resolution: float = 0.12
+    dt: float = 0.1  # s between dynamic layers before striding
+
+    def save(self, path: Path) -> None:
+        save_npz(path, t=np.array(self.t), robot_xy=np.array(self.robot_xy), people_xy=np.array(self.people_xy),
+                 people_radius=self.people_radius, goal=self.goal, replan_t=np.array(self.replan_t),
+                 replan_pose=np.array(self.replan_pose), plan_xy=np.array(self.plan_xy),
+                 plan_t=np.array(self.plan_t), static_cost=np.array(self.static_cost),
+                 dynamic_cost=np.array(self.dynamic_cost), layer_stride=np.int64(self.layer_stride),
+                 map_occupied=self.map_occupied, map_origin=self.map_origin,
+                 map_resolution=np.float64(self.map_resolution), dt=np.float64(self.dt))
+
+
+def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: NavConfig | None = None) -> SogmBuilder:
+    if name == "nopreds":
+        return NoPreds(static_map)
+    if name == "linsogm":
+        return LinSOGM(static_map)
+    if name == "gtsogm":
+        return GtSOGM(static_map, env.future_for_oracle)
+    if name == "gtlinsogm":
+        return GtSOGM(static_map, env.future_at_constant_velocity)
+    if name == "gtblindsogm":
+        return GtSOGM(static_map, env.future_without_robot)
+    if name in NETWORK_PREDICTORS:
+        if run is None:
+            raise SogmError(f"--predictor {name} needs --run RUN (a trained run directory)")
+        kind = {"deepsogm": DeepSOGM, "deeplinsogm": DeepLinSOGM, "deepflowsogm": DeepFlowSOGM}[name]
+        cfg = cfg or NavConfig()
+        return kind(static_map, run, observed_present=cfg.observed_present, network_latency=cfg.network_latency)
+    raise SogmError(f"unknown predictor {name!r} (choose from {', '.join(PREDICTORS)})")
+
+
+class Navigator:
+    """The robot's brain for one episode: global cost-to-go, perception, SOGM, risk, plan, command."""
+
+    def __init__(self, env, predictor: str, cfg: NavConfig, run: str | None = None, grid: GridConfig | None = None):
+        self.env, self.cfg, self.grid = env, cfg, grid or GridConfig()
+        m = env.static_map
+        if abs(m.resolution - self.grid.dl) > 1e-9:
+            raise SogmError(f"static map resolution {m.resolution} must equal the SOGM cell {self.grid.dl}")
+        self.map = m
+        self.builder = make_builder(predictor, m, self, run, cfg)
+        self.perceiver = Perceiver(m, cfg.perception)
+        self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
+        goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
+        self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
+                                     env.robot_blocked, m.resolution, weight=cfg.planner.w_static)
+        self.robot_disc = disc_footprint(env.robot_radius, self.grid.dl)
+        # plans as (TimedPath in the robot frame at plan time, that pose, plan time)
+        self.latest = None  # the last one made
+        self.pending = []  # those not driven yet: their latency has not passed
+        self.driven = None  # the one the robot follows now
+        self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
+        self.last_sweep_step = None
+        self.last_maps = None
+
+    # The GtSOGM oracle: the true future, with the robot moving on its current plan.
+    def future_for_oracle(self, n_steps: int, dt: float):
+        env = self.env
+        t = np.arange(n_steps) * dt
+        if self.driven is not None:
+            path, pose, t_plan = self.driven
+            tp = path.t + t_plan - env.time
+            local = np.stack([np.interp(t, tp, path.xy[:, 0]), np.interp(t, tp, path.xy[:, 1])], -1)
+            robot_xy = robot_to_world(local, pose)
+        else:
+            robot_xy = np.repeat(env.xy[None], n_steps, 0)
+        return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
+
+    def future_without_robot(self, n_steps: int, dt: float):
+        """GtBlindSOGM: the true future of the crowd rolled forward as if the robot were not there."""
+        return self.env.true_future(n_steps, None, self.cfg.oracle_stride)
+
+    def future_at_constant_velocity(self, n_steps: int, dt: float):
+        """GtLinSOGM: every person now, moved on at their true present velocity."""
+        people = self.env.sim.agents()
+        t = np.arange(n_steps) * dt
+        return people["xy"][None] + t[:, None, None] * people["vel"][None], people["radius"]
+
+    def observe(self, frame, step: int) -> None:
+        """The sweep rendered at sim step `step`."""
+        T = self.env.T_world_sensor
+        last = self.last_sweep_step  # the first sweep has no tracks to move: any dt serves
+        self.perceiver.update(frame.points, T, self.env.dt * (step - last) if last is not None else
+                              self.cfg.replan_period)
+        self.last_sweep_step = step
+        oldest = step - max(self.builder.frame_steps)
+        self.sweeps = {k: v for k, v in self.sweeps.items() if k >= oldest}
+        self.sweeps[step] = (frame, T)
+
+    def replan(self, step: int) -> None:
+        """Replan after sim step `step`, from the sweeps the predictor reads."""
+        env = self.env
+        pose = env.pose
+        sweeps = [self.sweeps.get(step - s, (None, None)) for s in self.builder.frame_steps]
+        obs = Observation(env.time, pose, [T for _, T in sweeps], env.dt, [f for f, _ in sweeps])
+        sogm = self.builder.predict(obs, self.perceiver)
+        maps = compute_risk(sogm, self.cfg.risk, self.grid, stamp=env.time, pose=pose)
+        centres = cell_centres_world(pose, self.grid)
+        ij = np.rint((centres - self.map.origin) / self.map.resolution).astype(int)
+        h, w = self.global_ctg.shape
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
+        terminal = np.full(centres.shape[:2], np.inf)
+        terminal[inside] = self.global_ctg[ij[inside][:, 1], ij[inside][:, 0]]
+        blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_disc)
+        hg = self.grid.size // 2
+        origin = (-hg * self.grid.dl, -hg * self.grid.dl)
+        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
+        self.latest = (path, pose, env.time)
+        self.pending.append(self.latest)
+        self.last_maps = maps
+
+    def command(self, current_velocity: np.ndarray) -> np.ndarray:
+        """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""
+        cfg, env = self.cfg, self.env
+        while self.pending and env.time >= self.pending[0][2] + cfg.latency - 1e-9:
+            self.driven = self.pending.pop(0)
+        if self.driven is None:
+            return np.zeros(2)
+        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+            return np.zeros(2)
+        p, pose, t_plan = self.driven
+        elapsed = env.time - t_plan
+        tt = np.clip(elapsed + cfg.lookahead, p.t[1], p.t[-1])
+        target = np.array([np.interp(tt, p.t, p.xy[:, 0]), np.interp(tt, p.t, p.xy[:, 1])])
+        target_w = robot_to_world(target[None], pose)[0]
+        v = (target_w - env.xy) / max(tt - elapsed, env.dt)
+        speed = np.hypot(*v)
+        if speed > cfg.planner.v_max:
+            v *= cfg.planner.v_max / speed
+        dv = v - current_velocity
+        lim = cfg.accel_max * env.dt
+        n = np.hypot(*dv)
+        return current_velocity + (dv * lim / n if n > lim else dv)
+
+
+def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
+                trace: EpisodeTrace | None = None) -> EpisodeResult:
+    """One closed-loop episode; deterministic for a seed. Fills `trace` when given."""
+    cfg = cfg or NavConfig()
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    nav = Navigator(env, predictor, cfg, run)
+    every = int(round(cfg.replan_period / env.dt))
+    if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
+        raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
+    for name in ("latency", "network_latency"):
+        value = getattr(cfg, name)
+        if value is not None and (value < 0 or abs(value / env.dt - round(value / env.dt)) > 1e-6):
+            raise SogmError(f"{name} {value} must be >= 0 and a multiple of the sim step {env.dt}")
+    frame_steps = nav.builder.frame_steps
+    n_steps = int(round(cfg.time_limit / env.dt))
+    vel = np.zeros(2)
+    collisions = risky = stopped = contact = 0
+    contacts = ContactLog(env.dt)
+    length, plan_s, replans, steps = 0.0, 0.0, 0, 0
+    success = False
+    if trace is not None:
+        trace.goal, trace.people_radius = env.goal.copy(), env.people()[1]
+        trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
+        trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
+    for k in range(n_steps):
+        # every sweep for the tracker, or at least those some replan reads
+        render = cfg.track_every_sweep or any((k + s + 1) % every == 0 for s in frame_steps)
+        prev = env.xy
+        frame = env.step(vel, render=render)
+        steps += 1
+        length += float(np.hypot(*(env.xy - prev)))
+        speed = float(np.hypot(*vel))
+        gaps = env.person_gaps()
+        pc = float(gaps.min(initial=np.inf))
+        collisions += pc < 0
+        if pc < 0 or contacts.touching:
+            people = env.sim.agents()
+            contacts.update(env.time, gaps, env.xy, env.pose[2], speed, people["xy"], people["vel"],
+                            people["heading"], env.sim.crowd.inattentive)
+        risky += pc < cfg.risk_margin
+        stopped += speed < 0.05
+        contact += env.static_clearance() < 0
+        if frame is not None:
+            nav.observe(frame, k)
+        if trace is not None:
+            trace.t.append(env.time)
+            trace.robot_xy.append(env.xy)
+            trace.people_xy.append(env.people()[0])
+        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+            success = True
+            break
+        if (k + 1) % every == 0:
+            t0 = time.perf_counter()
+            nav.replan(k)
+            plan_s += time.perf_counter() - t0
+            replans += 1
+            if trace is not None:
+                _record(trace, nav)
+        vel = nav.command(vel)
+    n = max(steps, 1)
+    return EpisodeResult(seed, env.crowd_level, predictor, int(env.sim.n_people), success,
+                         env.time if success else cfg.time_limit, 100.0 * collisions / n, 100.0 * risky / n,
+                         100.0 * stopped / n, 100.0 * contact / n, length, replans,
+                         1e3 * plan_s / max(replans, 1), contacts.events,
+                         1e3 * getattr(nav.builder, "network_s", 0.0) / max(replans, 1))
+
+
+def _record(trace: EpisodeTrace, nav: Navigator) -> None:
+    cm = Nav2Costmap.from_risk(nav.last_maps)
+    path, pose, t_plan = nav.latest
+    trace.replan_t.append(t_plan)
+    trace.replan_pose.append(pose.copy())
+    trace.plan_xy.append(robot_to_world(path.xy, pose))
+    trace.plan_t.append(path.t.copy())
+    trace.static_cost.append(cm.static_cost)
+    trace.dynamic_cost.append(cm.dynamic_cost[::trace.layer_stride])
