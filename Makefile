@@ -26,6 +26,7 @@ demo: install
 	$(BIN)/sogm demo --out runs/demo
 
 test: install
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
 # nav_compare.py, nav_contacts.py, flow_target.py and nav_velocity.py read results, logs and runs made by the others:

@@ -25,9 +25,9 @@ import numpy as np
 from sogm.annotate import annotate_log, annotation_labels, annotation_poses
 from sogm.annotate.frames import Trajectory, world_points
 from sogm.annotate.metrics import Confusion, ate, binary_confusion, sa_da
+from sogm.core.classes import Label
 from sogm.data.log import Log
 from sogm.simulator import simulate
-from sogm.core.classes import Label
 
 DUFOMAP_SETTINGS = ((0.1, 0.2, 1), (0.1, 0.1, 0))  # (resolution, d_s, d_p)
 

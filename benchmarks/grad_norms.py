@@ -30,10 +30,10 @@ def main() -> None:
     from torch.utils.data import DataLoader, Subset
 
     from sogm.labels.samples import AugmentConfig, SOGMDataset
-    from sogm.training.checkpoint import load_checkpoint
-    from sogm.model.batch import collate_for
-    from sogm.training.step import forward_loss, loss_generator
     from sogm.model import SOGMConfig, SOGMLoss, SOGMNet
+    from sogm.model.batch import collate_for
+    from sogm.training.checkpoint import load_checkpoint
+    from sogm.training.step import forward_loss, loss_generator
 
     config = SOGMConfig.from_dict(json.loads((args.run / "config.json").read_text()))
     meta = json.loads((args.run / "run.json").read_text())

@@ -20,10 +20,10 @@ import time
 import numpy as np
 import torch
 
-from sogm.simulator import simulate
-from sogm.model.kpconv import neighbor_limits_from_data
 from sogm.inference.predict import STAGES, Predictor, merge_frames
 from sogm.model import SOGMConfig, SOGMNet, preset
+from sogm.model.kpconv import neighbor_limits_from_data
+from sogm.simulator import simulate
 
 TARGETS_MS = {("small", "cpu"): 100.0, ("paper", "cuda"): 30.0}
 

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from kpconv import CONV_RADIUS, FIRST_DL, NUM_LAYERS, indoor_scan
+
 from sogm.core.allocator import retain_freed_memory
 
 ROOT = Path(__file__).resolve().parents[1]

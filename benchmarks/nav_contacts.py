@@ -99,12 +99,12 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--replan-period", type=float, default=None, help="s between replans (NavConfig's default)")
     args = ap.parse_args()
-    from sogm.core.grid import GridConfig
-    from sogm.simulator.robot import ROBOT_RADIUS
     from sogm.core.errors import SogmError
+    from sogm.core.grid import GridConfig
     from sogm.core.io import write_text
     from sogm.navigation.config import NavConfig
     from sogm.navigation.runner import read_episodes, run_many
+    from sogm.simulator.robot import ROBOT_RADIUS
     from sogm.viz.nav_view import load_trace
 
     try:

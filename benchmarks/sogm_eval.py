@@ -33,11 +33,11 @@ def main() -> int:
                     help="labels/poses of the inputs (auto: the annotation where the log has one)")
     args = ap.parse_args()
 
-    from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld
     from sogm.data.log import Log
+    from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld
+    from sogm.evaluation.evaluate import evaluate
     from sogm.labels.samples import SOGMDataset
     from sogm.labels.sogm_labels import build_sogm_labels, source_available
-    from sogm.evaluation.evaluate import evaluate
 
     if args.log is None:
         from sogm.simulator import simulate

@@ -20,8 +20,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from sogm.data.log import Log, stamp_name
 from sogm.core.classes import Label
+from sogm.data.log import Log, stamp_name
 from sogm.tracking.perception import PerceptionConfig, Tracker, track_clusters
 
 SKIP_FRAMES = 10

@@ -32,8 +32,8 @@ def main() -> None:
     ap.add_argument("--flow-horizon", type=float, default=1.0, help="s over which the target's motion is read")
     args = ap.parse_args()
 
-    from sogm.model.batch import collate_sogm
     from sogm.evaluation.evaluate import ModelMethod, held_out_dataset
+    from sogm.model.batch import collate_sogm
     from sogm.model.losses import flow_target
     from sogm.model.propagation import flow_cells
 

@@ -32,8 +32,16 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from kpconv import CONV_RADIUS, FIRST_DL, NUM_LAYERS, indoor_scan  # noqa: E402
 
-from sogm.model.kpconv import (KPFCNN, DeformableKPConv, KPConv, build_pyramid, grid_subsample, max_pool,  # noqa: E402
-                         neighbor_limits_from_data, radius_neighbors)
+from sogm.model.kpconv import (  # noqa: E402
+    KPFCNN,
+    DeformableKPConv,
+    KPConv,
+    build_pyramid,
+    grid_subsample,
+    max_pool,
+    neighbor_limits_from_data,
+    radius_neighbors,
+)
 
 failures: list[str] = []
 figures: dict[str, float] = {}
@@ -158,9 +166,9 @@ def check_sogm_network(device, raw) -> None:
     """The `paper` SOGM network: the same forward on the device and on the CPU, then its inference latency
     (Predictor, median of 30) and training steps per second with AMP (batch of 4 windows, median of 10)."""
     from sogm.inference.predict import Predictor
-    from sogm.training.step import amp_settings, forward_loss, make_optimizer
     from sogm.model import SOGMNet, preset
     from sogm.model.losses import SOGMLoss
+    from sogm.training.step import amp_settings, forward_loss, make_optimizer
 
     cfg = preset("paper")
     points, features, occupancy = sogm_input(raw, cfg)

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.data.log import Frame, Log
 from sogm.core.classes import Label
+from sogm.data.log import Frame, Log
 
 SENSOR_HEIGHT = 0.6
 

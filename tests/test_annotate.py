@@ -11,8 +11,8 @@ import pytest
 
 from sogm.annotate import annotate_log, annotation_labels, annotation_poses, is_annotated
 from sogm.annotate.metrics import Confusion, ate
-from sogm.data.log import Log
 from sogm.core.errors import SogmError
+from sogm.data.log import Log
 
 
 def _copy(log: Log, dst, with_poses: bool, frames: int | None = None) -> Log:
@@ -224,8 +224,7 @@ def test_odometry_registers_its_first_seconds_again_once_settled(tmp_path, monke
     """kiss-icp under-reads the first seconds of motion from an empty map: with a 16-beam lidar at 1.2 m in a
     crowd it was 0.37 m off there, and ray tracing saw through walls."""
     from sogm.annotate import odometry
-    from sogm.simulator import lidar
-    from sogm.simulator import simulate
+    from sogm.simulator import lidar, simulate
 
     rings = tuple(np.linspace(-15.0, 15.0, 16).round(4).tolist())
     monkeypatch.setitem(lidar.PRESETS, "vlp16_high",

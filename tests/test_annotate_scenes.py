@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from sogm.annotate import annotate_log, annotation_labels
+from sogm.core.classes import Label
+from sogm.core.io import save_npy
 from sogm.data.annotation import read_report
 from sogm.data.log import Frame, Log
-from sogm.core.io import save_npy
-from sogm.core.classes import Label
 
 G, P, M, D = int(Label.GROUND), int(Label.PERMANENT), int(Label.MOVABLE), int(Label.DYNAMIC)
 

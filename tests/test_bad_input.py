@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
+from sogm.core.errors import SogmError
+from sogm.data.log import Frame, Log, write_frame
+from sogm.data.ply import write_ply
+from sogm.data.poses import write_tum
 from sogm.importers.bags import write_bag
 from sogm.importers.files import write_kitti_bin
 from sogm.importers.pcd import write_pcd
 from sogm.importers.pointcloud2 import encode_pointcloud2
-from sogm.data.log import Frame, Log, write_frame
-from sogm.data.ply import write_ply
-from sogm.data.poses import write_tum
-from sogm.core.errors import SogmError
 
 
 def cloud(n=20, seed=0):

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from sogm.evaluation.calibrate import pooled_over_steps, smooth_thresholds
-from sogm.inference.calibration import Calibration, load_calibration
 from sogm.core.errors import SogmError
+from sogm.evaluation.calibrate import pooled_over_steps, smooth_thresholds
 from sogm.evaluation.metrics import SOGMMetrics
+from sogm.inference.calibration import Calibration, load_calibration
 
 
 def test_the_validation_threshold_lands_on_the_anchor_and_order_is_kept():

@@ -6,10 +6,19 @@ import numpy as np
 import pytest
 
 import sogm.commands.costmap as costmap_command
-from sogm.core.grid import GridConfig
-from sogm.costmap import (INSCRIBED, LETHAL, NO_INFORMATION, Nav2Costmap, RiskConfig, compute_risk, hysteresis,
-                          radial_kernel, temporal_kernel)
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.costmap import (
+    INSCRIBED,
+    LETHAL,
+    NO_INFORMATION,
+    Nav2Costmap,
+    RiskConfig,
+    compute_risk,
+    hysteresis,
+    radial_kernel,
+    temporal_kernel,
+)
 
 H = GridConfig().size
 

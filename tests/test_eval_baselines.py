@@ -7,11 +7,11 @@ import pytest
 import torch
 from synthetic_sogm_log import make_log
 
-from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
-from sogm.core.grid import GridConfig
-from sogm.labels.samples import SOGMDataset
-from sogm.evaluation.evaluate import evaluate
 from sogm.core.classes import Label
+from sogm.core.grid import GridConfig
+from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
+from sogm.evaluation.evaluate import evaluate
+from sogm.labels.samples import SOGMDataset
 
 GRID = GridConfig()
 

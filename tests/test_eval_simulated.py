@@ -7,12 +7,12 @@ import shutil
 import numpy as np
 import pytest
 
-from sogm.evaluation.baselines import ConstantVelocity, StaticWorld
 from sogm.core.grid import GridConfig
 from sogm.data.log import Log
+from sogm.evaluation.baselines import ConstantVelocity, StaticWorld
+from sogm.evaluation.evaluate import evaluate
 from sogm.labels.samples import SOGMDataset
 from sogm.labels.sogm_labels import build_sogm_labels, load_sogm
-from sogm.evaluation.evaluate import evaluate
 
 GRID = GridConfig(radius=16.0)  # 189 x 189 cells (22.7 m): the tiny log's people walk 6-10 m from the robot
 

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
+from sogm.core.errors import SogmError
+from sogm.data.log import Log
 from sogm.importers import detect_format, import_log
 from sogm.importers.bags import write_bag
 from sogm.importers.pointcloud2 import decode_pointcloud2, encode_pointcloud2
-from sogm.data.log import Log
-from sogm.core.errors import SogmError
 
 
 def velodyne_cloud(n: int, seed: int) -> dict:

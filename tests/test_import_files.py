@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.importers import detect_format, import_log
-from sogm.importers.files import write_kitti_bin
-from sogm.importers.pcd import lzf_decompress, read_pcd, write_pcd
 from sogm.data.log import Log
 from sogm.data.ply import write_ply
 from sogm.data.poses import write_tum
+from sogm.importers import detect_format, import_log
+from sogm.importers.files import write_kitti_bin
+from sogm.importers.pcd import lzf_decompress, read_pcd, write_pcd
 
 
 def cloud(n: int, seed: int, time: bool = True, ring: bool = True, intensity: bool = True) -> dict:
@@ -417,8 +417,8 @@ def test_stamps_from_file_names_in_every_common_convention(tmp_path, label, stem
 
 
 def test_stamps_in_an_unknown_unit_and_a_times_file_in_nanoseconds(tmp_path):
-    from sogm.importers.files import folder_source
     from sogm.core.errors import SogmError
+    from sogm.importers.files import folder_source
 
     with pytest.raises(SogmError, match="unit of the stamps"):  # 5 s or 5 ms apart: no lidar rate
         folder_source(names_folder(tmp_path, [str(2000000000 + 5 * k) for k in range(4)]))

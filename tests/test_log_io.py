@@ -8,10 +8,10 @@ import stat
 import numpy as np
 import pytest
 
+from sogm.core.errors import SogmError
 from sogm.data.log import Frame, Log, load_labels, read_frame, stamp_name, write_frame
 from sogm.data.ply import read_ply, write_ply
 from sogm.data.poses import interpolate_poses, read_kitti_poses, read_tum, write_tum
-from sogm.core.errors import SogmError
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:

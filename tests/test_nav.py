@@ -24,15 +24,39 @@ from sogm.data.log import Frame
 from sogm.navigation import predictors
 from sogm.navigation.config import NavConfig
 from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace, Navigator, run_episode
-from sogm.navigation.predictors import (DeepFlowSOGM, DeepLinSOGM, DeepSOGM, GtSOGM, LinSOGM, NoPreds, Observation,
-                                        Perceiver, carried_forward, fit_grid)
+from sogm.navigation.predictors import (
+    DeepFlowSOGM,
+    DeepLinSOGM,
+    DeepSOGM,
+    GtSOGM,
+    LinSOGM,
+    NoPreds,
+    Observation,
+    Perceiver,
+    carried_forward,
+    fit_grid,
+)
 from sogm.navigation.runner import episode_plan, read_episodes, run_many
 from sogm.navigation.simenv import NavSim
-from sogm.navigation.stats import (bootstrap_mean_ci, compare_table, contact_summary, crowd_table, paired_ratio,
-                                   paired_time_ratio, summarise)
+from sogm.navigation.stats import (
+    bootstrap_mean_ci,
+    compare_table,
+    contact_summary,
+    crowd_table,
+    paired_ratio,
+    paired_time_ratio,
+    summarise,
+)
 from sogm.planning.astar import cost_to_go
-from sogm.tracking.perception import (PerceptionConfig, StaticMap, Tracker, cluster, new_points, split_merged,
-                                      track_clusters)
+from sogm.tracking.perception import (
+    PerceptionConfig,
+    StaticMap,
+    Tracker,
+    cluster,
+    new_points,
+    split_merged,
+    track_clusters,
+)
 from sogm.viz.nav_view import load_trace, write_recording
 
 G = GridConfig()

@@ -11,8 +11,8 @@ from test_train import GRID, tiny_config
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 from sogm.cli import main as cli
-from sogm.labels.samples import SOGMDataset
 from sogm.inference.predict import STAGES, Predictor
+from sogm.labels.samples import SOGMDataset
 from sogm.model.batch import collate_for
 
 
@@ -241,8 +241,8 @@ def test_a_run_with_occupancy_history_reads_it_in_the_frame_and_batch_paths(trai
 def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_paths(trained, tmp_path, capsys):
     import json
 
-    from sogm.labels.tracks import build_tracks, frame_tracks
     from sogm.core.errors import SogmError
+    from sogm.labels.tracks import build_tracks, frame_tracks
 
     log, _ = trained
     run = train_one_step(log, tmp_path, {"track_velocity": True}, {"occupancy_input": True})

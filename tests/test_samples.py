@@ -9,12 +9,11 @@ import pytest
 import torch
 from synthetic_sogm_log import make_log, people_positions, robot_pose
 
-from sogm.core.grid import GridConfig
-from sogm.model.batch import collate_sogm
-from sogm.labels.samples import (AugmentConfig, SOGMDataset, dynamic_weighted_sampler,
-                                   merge_window, transform_grids)
-from sogm.core.errors import SogmError
 from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.labels.samples import AugmentConfig, SOGMDataset, dynamic_weighted_sampler, merge_window, transform_grids
+from sogm.model.batch import collate_sogm
 
 GRID = GridConfig()
 

@@ -7,9 +7,9 @@ import pytest
 from synthetic_sogm_log import make_log, people_positions, robot_pose
 
 from sogm.cli import main as cli_main
+from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.labels.sogm_labels import LabelParams, build_sogm_labels, cache_dir, load_future_valid, load_sogm
-from sogm.core.errors import SogmError
 
 GRID = GridConfig()
 
@@ -157,8 +157,8 @@ def test_cli_builds_every_session(tmp_path, capsys):
 
 
 def test_a_person_the_annotation_labelled_in_part_static_stays_dynamic():
-    from sogm.labels.sogm_labels import _frame_points_world
     from sogm.core.classes import Label
+    from sogm.labels.sogm_labels import _frame_points_world
 
     rng = np.random.default_rng(0)
     # a standing person: a 0.25 m disc of returns, one in five labelled permanent or movable by the annotation

@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 from synthetic_sogm_log import make_log, people_positions
 
+from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.labels.samples import SOGMDataset, augmentation_matrix
 from sogm.labels.sogm_labels import source_poses
-from sogm.labels.tracks import (TRACKS_FILE, build_tracks, frame_tracks, sensor_velocity_grid,
-                                  velocity_grid)
-from sogm.core.errors import SogmError
+from sogm.labels.tracks import TRACKS_FILE, build_tracks, frame_tracks, sensor_velocity_grid, velocity_grid
 
 GRID = GridConfig()
 WALKERS = np.array([[1.2, 0.0], [-1.0, 0.0], [0.0, 1.1], [0.0, 0.0]])  # synthetic_sogm_log's people

@@ -12,10 +12,9 @@ import pytest
 import torch
 from torch import nn
 
-from sogm.core.grid import GridConfig
 from sogm.core.errors import SogmError
-from sogm.model import (SOGMConfig, SOGMLoss, SOGMNet, UNet2D, merged_target, preset, project_max,
-                         propagation_mask)
+from sogm.core.grid import GridConfig
+from sogm.model import SOGMConfig, SOGMLoss, SOGMNet, UNet2D, merged_target, preset, project_max, propagation_mask
 from sogm.model.config import LossConfig, Net2DConfig
 from sogm.model.unet import fold_batchnorm
 

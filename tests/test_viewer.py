@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
-from sogm.data.log import Frame, Log
 from sogm.core.io import save_npy, save_npz
+from sogm.data.log import Frame, Log
 from sogm.viz import overview_png
 from sogm.viz.log_view import load_agents, session_poses, write_recording
 

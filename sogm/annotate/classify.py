@@ -12,10 +12,10 @@ Across sessions a static voxel of the mapping session is permanent unless anothe
 from __future__ import annotations
 
 import numpy as np
-
-from sogm.annotate.config import AnnotateConfig
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+
+from sogm.annotate.config import AnnotateConfig
 from sogm.annotate.voxels import ijk_to_key, key_to_ijk, lookup
 
 UNDECIDED, STATIC, DYNAMIC = 0, 1, 2

@@ -7,11 +7,10 @@ import functools
 import numpy as np
 from tqdm import tqdm
 
-from sogm.data.log import Session
-from sogm.core.errors import SogmError
 from sogm.annotate.align import align_to_map
-from sogm.annotate.frames import Trajectory
-from sogm.annotate.frames import world_points
+from sogm.annotate.frames import Trajectory, world_points
+from sogm.core.errors import SogmError
+from sogm.data.log import Session
 
 
 def kiss_config(max_range: float, min_range: float, deskew: bool):

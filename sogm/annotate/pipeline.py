@@ -14,23 +14,30 @@ from dataclasses import replace
 import numpy as np
 from tqdm import tqdm
 
-from sogm.data import annotation as out
-from sogm.annotate.classify import (DYNAMIC, STATIC, components, low_small_objects, permanent_candidates,
-                                    seen_free_elsewhere, voxel_state)
-from sogm.annotate.config import AnnotateConfig
-from sogm.annotate.morphology import vote
-from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
-from sogm.annotate.voxels import dilate, lookup, voxel_keys
-from sogm.data.log import Log
-from sogm.data.poses import write_tum
-from sogm.core.errors import SogmError
-from sogm.core.io import atomic_path, save_npy, write_json
-from sogm.core.classes import LABEL_NAMES, Label
-from sogm.core.workers import spawn_pool
 from sogm.annotate.align import align_to_map
+from sogm.annotate.classify import (
+    DYNAMIC,
+    STATIC,
+    components,
+    low_small_objects,
+    permanent_candidates,
+    seen_free_elsewhere,
+    voxel_state,
+)
+from sogm.annotate.config import AnnotateConfig
 from sogm.annotate.frames import world_points
 from sogm.annotate.level import level_poses, session_floor_planes
+from sogm.annotate.morphology import vote
+from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
 from sogm.annotate.odometry import estimate_poses
+from sogm.annotate.voxels import dilate, lookup, voxel_keys
+from sogm.core.classes import LABEL_NAMES, Label
+from sogm.core.errors import SogmError
+from sogm.core.io import atomic_path, save_npy, write_json
+from sogm.core.workers import spawn_pool
+from sogm.data import annotation as out
+from sogm.data.log import Log
+from sogm.data.poses import write_tum
 
 MAP_VERSION = 1
 

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 _LUT_PER_RAD = 180.0 / np.pi / 0.005
 _LUT_SIZE = int(np.pi * _LUT_PER_RAD) + 1
 

@@ -14,12 +14,11 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.commands import add_settings_arguments
+from sogm.core.errors import SogmError
 from sogm.core.settings import settings_from_args
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
-from sogm.core.errors import SogmError
-from sogm.data.log import Log
-from sogm.data.log import Session
+from sogm.data.log import Log, Session
 from sogm.inference.predict import Predictor
 from sogm.labels.samples import window_frames
 from sogm.labels.sogm_labels import source_poses

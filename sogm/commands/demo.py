@@ -15,9 +15,9 @@ from pathlib import Path
 import torch
 
 from sogm.commands import run_command
-from sogm.data.log import Log
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
+from sogm.data.log import Log
 from sogm.evaluation.metrics import MIN_BLOCKS
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from sogm.simulator.crowd import CROWDS
-from sogm.simulator.lidar import PRESETS
 from sogm.simulator.layouts import LAYOUTS
+from sogm.simulator.lidar import PRESETS
 from sogm.simulator.overview import overview_png
 from sogm.simulator.simulate import simulate
 

@@ -1,6 +1,7 @@
 """Process-wide memory allocator settings for repeated tensor work on the CPU."""
 
 from __future__ import annotations
+
 import ctypes
 import ctypes.util
 

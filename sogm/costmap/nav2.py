@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import binary_dilation
 
-from sogm.costmap.risk import RiskMaps
 from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path, save_npz
+from sogm.costmap.risk import RiskMaps
 
 FREE, MAX_NON_OBSTACLE, INSCRIBED, LETHAL, NO_INFORMATION = 0, 252, 253, 254, 255
 FRAME_ID = "base_link"

@@ -25,8 +25,8 @@ import numpy as np
 from scipy.ndimage import convolve1d
 from scipy.signal import fftconvolve
 
-from sogm.core.grid import GridConfig
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
 
 PERMANENT, MOVABLE, DYNAMIC = 0, 1, 2
 

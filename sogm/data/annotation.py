@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sogm.core.errors import SogmError
 from sogm.data.log import Log, stamp_name
 from sogm.data.poses import read_tum
-from sogm.core.errors import SogmError
 
 
 def as_log(log_or_path) -> Log:

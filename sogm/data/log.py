@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.data.ply import read_ply, write_ply
-from sogm.data.poses import read_tum, write_tum
 from sogm.core.errors import SogmError
 from sogm.core.io import save_npy, write_json
+from sogm.data.ply import read_ply, write_ply
+from sogm.data.poses import read_tum, write_tum
 
 ROLES = ("map", "run")
 

@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from sogm.core.errors import SogmError
 from sogm.core.io import write_text
-from scipy.spatial.transform import Slerp
 
 
 def matrices_to_tum(stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -31,12 +31,11 @@ from scipy.ndimage import gaussian_filter
 from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import DBSCAN
 
-from sogm.core.grid import GridConfig
 from sogm.core.classes import Label
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
 from sogm.data.log import Log
-from sogm.labels.sogm_labels import build_sogm_labels, load_sogm
-from sogm.labels.sogm_labels import source_poses
+from sogm.labels.sogm_labels import build_sogm_labels, load_sogm, source_poses
 from sogm.labels.tracks import frame_tracks, sensor_velocity_grid, session_tracks
 
 

@@ -24,26 +24,25 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import torch
-
-from sogm.core.grid import GridConfig
-from sogm.core.errors import SogmError
-from sogm.core.io import atomic_path, write_json
-from sogm.evaluation.metrics import MIN_BLOCKS, BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
-from sogm.data.log import Log
-from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
-from sogm.inference.predict import Predictor
-from sogm.labels.samples import SOGMDataset
-from sogm.model.batch import collate_for
-from sogm.labels.sogm_labels import source_available
 from torch.utils.data import ConcatDataset
 from tqdm import tqdm
+
+from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.io import atomic_path
+from sogm.data.log import Log
+from sogm.evaluation.baselines import ConstantVelocity, FutureSOGM, StaticWorld, TrackedVelocity
+from sogm.evaluation.metrics import MIN_BLOCKS, BlockHistograms, SOGMMetrics, to_json_safe, with_summaries
+from sogm.inference.predict import Predictor
+from sogm.labels.samples import SOGMDataset
+from sogm.labels.sogm_labels import source_available
+from sogm.model.batch import collate_for
 
 Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
 

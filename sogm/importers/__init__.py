@@ -16,12 +16,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from sogm.core.errors import SogmError
+from sogm.data.log import ROLES, Log, Session
 from sogm.importers.bags import bag_kind, bag_source
 from sogm.importers.files import FRAME_SUFFIXES, SessionSource, folder_source, utin3d_sources
 from sogm.importers.poses_in import PoseSource
 from sogm.importers.session_writer import ImportSummary, check_session_id, import_session, safe_id
-from sogm.data.log import ROLES, Log, Session
-from sogm.core.errors import SogmError
 
 FORMATS = ("auto", "folder", "utin3d", "rosbag", "ros2", "mcap")
 

@@ -14,9 +14,9 @@ from typing import Iterator
 
 import numpy as np
 
+from sogm.core.errors import SogmError
 from sogm.importers.files import RawFrame, SessionSource
 from sogm.importers.pointcloud2 import decode_pointcloud2
-from sogm.core.errors import SogmError
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 
@@ -151,7 +151,8 @@ def write_bag(path: str | Path, kind: str, clouds: list[tuple[float, dict]], top
     empty PointCloud2 topics (for testing topic choice). The bag (receive) time of each message is
     its stamp unless `receive_times` gives them. Returns the path."""
     from rosbags.rosbag1 import Writer as Writer1
-    from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)

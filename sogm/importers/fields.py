@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sogm.data.log import Frame
 from sogm.core.errors import SogmError
+from sogm.data.log import Frame
 
 TIME_NAMES = ("time", "t", "timestamp", "time_stamp", "offset_time")
 RING_NAMES = ("ring", "channel", "laser_id", "line")

@@ -17,11 +17,10 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from sogm.importers.pcd import read_pcd
-from sogm.data.ply import read_ply
 from sogm.core.errors import SogmError
-from sogm.core.io import read_input_bytes
-from sogm.core.io import write_bytes
+from sogm.core.io import read_input_bytes, write_bytes
+from sogm.data.ply import read_ply
+from sogm.importers.pcd import read_pcd
 
 FRAME_SUFFIXES = (".ply", ".pcd", ".bin")
 

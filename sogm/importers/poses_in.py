@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.data.poses import interpolate_poses, read_kitti_poses, read_tum
 from sogm.core.errors import SogmError
+from sogm.data.poses import interpolate_poses, read_kitti_poses, read_tum
 
 # A frame may lie this far outside the span of TUM pose stamps and still take the end pose.
 STAMP_TOLERANCE = 0.01

@@ -17,12 +17,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sogm.core.errors import SogmError
+from sogm.core.io import remove_stale_temporaries, write_json
+from sogm.data.log import Log, Session, read_frame, stamp_name, write_frame
 from sogm.importers.fields import fields_to_frame
 from sogm.importers.files import SessionSource
 from sogm.importers.poses_in import POSE_GAP, PoseSource
-from sogm.data.log import Log, Session, read_frame, stamp_name, write_frame
-from sogm.core.errors import SogmError
-from sogm.core.io import remove_stale_temporaries, write_json
 
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 

@@ -12,7 +12,6 @@ Python:
 from __future__ import annotations
 
 import json
-import sys
 import time
 import warnings
 from contextlib import contextmanager
@@ -24,15 +23,15 @@ from torch import nn
 
 from sogm.core.allocator import retain_freed_memory
 from sogm.core.errors import SogmError
-from sogm.model.config import SOGMConfig
-from sogm.model.network import SOGMNet
-from sogm.model.propagation import flow_cells
-from sogm.model.unet import fold_batchnorm
 from sogm.inference.calibration import load_calibration
 from sogm.labels.samples import history_occupancy, merge_window
 from sogm.labels.sogm_labels import source_poses
 from sogm.labels.tracks import sensor_velocity_grid
+from sogm.model.config import SOGMConfig
 from sogm.model.kpconv import build_pyramid
+from sogm.model.network import SOGMNet
+from sogm.model.propagation import flow_cells
+from sogm.model.unet import fold_batchnorm
 
 STAGES = ("pyramid", "3d", "2d", "propagation")
 ONEDNN_MIN_CHANNELS = 128  # 2D nets narrower than this run their convs without oneDNN

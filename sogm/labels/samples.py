@@ -33,12 +33,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.data.log import Log
-from sogm.labels.sogm_labels import (build_sogm_labels, load_sogm, read_cached, source_available,
-                                       source_labels, source_poses)
+from sogm.labels.sogm_labels import (
+    build_sogm_labels,
+    load_sogm,
+    read_cached,
+    source_available,
+    source_labels,
+    source_poses,
+)
 from sogm.labels.tracks import build_tracks, frame_tracks, sensor_velocity_grid
-from sogm.core.errors import SogmError
 
 
 @dataclass(frozen=True)

@@ -34,16 +34,14 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import uniform_filter
 from scipy.spatial import cKDTree
-
-from sogm.core.grid import GridConfig
-from sogm.data.log import Log
-from sogm.core.errors import SogmError
-from sogm.core.io import save_npz, write_json
-from sogm.core.classes import Label
-from sogm.data.annotation import annotation_labels
-from sogm.data.annotation import annotation_poses
-from sogm.data.annotation import is_annotated
 from tqdm import tqdm
+
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.io import save_npz, write_json
+from sogm.data.annotation import annotation_labels, annotation_poses, is_annotated
+from sogm.data.log import Log
 
 SOURCES = ("annotation", "gt")
 COUNT_CLIP = 10  # docs/pipeline.md, "The SOGM grid": the dynamic value is min(count, 10) / 10

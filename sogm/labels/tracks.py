@@ -18,16 +18,15 @@ from __future__ import annotations
 from dataclasses import asdict
 
 import numpy as np
-
-from sogm.core.grid import GridConfig
-from sogm.data.log import Log
-from sogm.core.errors import SogmError
-from sogm.core.io import atomic_path
-from sogm.core.classes import Label
-from sogm.tracking.perception import PerceptionConfig, Tracker, robot_xy_to_cells, track_clusters
-from sogm.labels.sogm_labels import cache_dir
-from sogm.labels.sogm_labels import source_fingerprint, source_labels, source_poses
 from tqdm import tqdm
+
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
+from sogm.core.io import atomic_path
+from sogm.data.log import Log
+from sogm.labels.sogm_labels import cache_dir, source_fingerprint, source_labels, source_poses
+from sogm.tracking.perception import PerceptionConfig, Tracker, robot_xy_to_cells, track_clusters
 
 TRACKS_FILE = "tracks.npz"
 TRACKED_LABELS = (Label.DYNAMIC,)

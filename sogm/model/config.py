@@ -9,8 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from sogm.core.grid import GridConfig
 from sogm.core.errors import SogmError
+from sogm.core.grid import GridConfig
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ import torch
 from torch import nn
 
 from sogm.model.config import SOGMConfig
+from sogm.model.kpconv import KPFCNN
 from sogm.model.projection import project_max
 from sogm.model.propagation import Propagation, flow_cells
 from sogm.model.unet import UNet2D, conv_bn
-from sogm.model.kpconv import KPFCNN
 
 
 @dataclass

@@ -8,7 +8,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
 NORMS = ("batch", "group", "none")
 
 

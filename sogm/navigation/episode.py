@@ -30,8 +30,19 @@ from sogm.core.io import save_npz
 from sogm.costmap.nav2 import Nav2Costmap, disc_footprint
 from sogm.costmap.risk import compute_risk, static_risk
 from sogm.navigation.config import NavConfig
-from sogm.navigation.predictors import (NETWORK_PREDICTORS, PREDICTORS, DeepFlowSOGM, DeepLinSOGM, DeepSOGM,
-                                        GtSOGM, LinSOGM, NoPreds, Observation, Perceiver, SogmBuilder)
+from sogm.navigation.predictors import (
+    NETWORK_PREDICTORS,
+    PREDICTORS,
+    DeepFlowSOGM,
+    DeepLinSOGM,
+    DeepSOGM,
+    GtSOGM,
+    LinSOGM,
+    NoPreds,
+    Observation,
+    Perceiver,
+    SogmBuilder,
+)
 from sogm.navigation.simenv import NavSim
 from sogm.planning.astar import cost_to_go
 from sogm.planning.spatiotemporal import SpatiotemporalPlanner

@@ -33,9 +33,18 @@ from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.costmap.nav2 import disc_footprint
 from sogm.inference.predict import Predictor
-from sogm.tracking.perception import (PerceptionConfig, StaticMap, Tracker, cell_centres_world, new_points,
-                                      obstacle_points, robot_xy_to_cells, track_clusters, world_to_robot,
-                                      yaw_rotation)
+from sogm.tracking.perception import (
+    PerceptionConfig,
+    StaticMap,
+    Tracker,
+    cell_centres_world,
+    new_points,
+    obstacle_points,
+    robot_xy_to_cells,
+    track_clusters,
+    world_to_robot,
+    yaw_rotation,
+)
 
 PREDICTORS = ("nopreds", "linsogm", "deepsogm", "deeplinsogm", "deepflowsogm", "gtsogm", "gtlinsogm", "gtblindsogm")
 NETWORK_PREDICTORS = ("deepsogm", "deeplinsogm", "deepflowsogm")  # those that need a trained run

@@ -11,10 +11,9 @@ import numpy as np
 from scipy.ndimage import binary_dilation
 
 from sogm.costmap.nav2 import disc_footprint
-from sogm.simulator import ROBOT_RADIUS, Simulation
 from sogm.planning.astar import cost_to_go
+from sogm.simulator import ROBOT_RADIUS, Simulation
 from sogm.tracking.perception import StaticMap
-
 
 # Bumped whenever a seed's episode changes (its world, start or goal), so that run_many does not resume a folder of
 # episodes of another version. 2: goals measured along paths the robot fits through

@@ -26,13 +26,13 @@ sweep against a plain heap Dijkstra on the same time-expanded graph (`heap_dijks
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import maximum_filter
 
 from sogm.core.errors import SogmError
-import heapq
 
 BLOCKED_COST = 1e4  # finite so that a robot already inside an obstacle still gets a way out
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from sogm.data.log import Log, Session, load_labels
+from sogm.core.classes import LABEL_COLORS, LABEL_NAMES
 from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path
-from sogm.core.classes import LABEL_COLORS, LABEL_NAMES
+from sogm.data.log import Log, Session, load_labels
 
 DISAGREE_COLOR = (255, 0, 255)
 POINT_RADIUS = 0.03

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.data.log import Log
-from sogm.core.io import atomic_path
 from sogm.core.classes import LABEL_COLORS, LABEL_NAMES
+from sogm.core.io import atomic_path
+from sogm.data.log import Log
 from sogm.viz.log_view import frame_labels, session_poses
 
 MAX_PIXELS = 1200  # longest image side

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.core.grid import GridConfig
 from sogm.core.classes import LABEL_COLORS, Label
+from sogm.core.grid import GridConfig
 from sogm.data.log import Log
 from sogm.evaluation.evaluate import ModelMethod
 from sogm.labels.samples import SOGMDataset

@@ -20,8 +20,13 @@ Where this differs from the original KPConv-PyTorch on purpose:
 - the deformable variant has no fitting/repulsion regularisers.
 """
 
-from sogm.model.kpconv.blocks import (NearestUpsampleBlock, ResnetBottleneckBlock, SimpleBlock, UnaryBlock,
-                                UpsampleUnaryBlock)
+from sogm.model.kpconv.blocks import (
+                                NearestUpsampleBlock,
+                                ResnetBottleneckBlock,
+                                SimpleBlock,
+                                UnaryBlock,
+                                UpsampleUnaryBlock,
+)
 from sogm.model.kpconv.kernel_dispositions import kernel_points
 from sogm.model.kpconv.neighbors import batch_index, radius_neighbors
 from sogm.model.kpconv.network import KPFCNN

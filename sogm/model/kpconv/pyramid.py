@@ -12,7 +12,6 @@ from sogm.core.errors import SogmError
 from sogm.model.kpconv.neighbors import cpu_single_thread, radius_neighbors, run_parallel
 from sogm.model.kpconv.subsampling import grid_subsample
 
-
 # Layer-0 points from which the searches run on threads: 2 threads took 1.08x the time of one for 3.6k points
 # (the `small` preset's input) and 0.65x for 38.5k (benchmarks/RESULTS.md)
 _PARALLEL_MIN_POINTS = 10_000
