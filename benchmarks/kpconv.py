@@ -113,7 +113,8 @@ def main() -> None:
 
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw.astype(np.float64)))
         t_o3d, down = best_of(lambda: cloud.voxel_down_sample(FIRST_DL), args.repeats)
-        line += f" | open3d voxel_down_sample {t_o3d * 1e3:.1f} ms ({len(down.points)} points) | ratio {t_sub / t_o3d:.2f}"
+        line += (f" | open3d voxel_down_sample {t_o3d * 1e3:.1f} ms ({len(down.points)} points)"
+                 f" | ratio {t_sub / t_o3d:.2f}")
     except ImportError:
         pass
     print(line)
@@ -174,8 +175,8 @@ def original_style_kpconv(q_pts, s_pts, neighbors, x, kpoints, weight, extent):
 
 
 def layer_benchmark(pts, lengths, device, repeats: int, width: int = 64, limit: int = 42) -> None:
-    """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42, the original KPConv's neighbour count at that layer), ours vs the
-    original-style formulation, forward and forward+backward."""
+    """One rigid KPConv 64 -> 64 on the layer-0 points (H = 42, the original KPConv's neighbour count at that layer),
+    ours vs the original-style formulation, forward and forward+backward."""
     from sogm.model.kpconv import KPConv
 
     pts_d = pts.to(device)

@@ -1,5 +1,5 @@
-"""sogm.model.kpconv of this checkout against the one of a git revision, side by side in one process: the default pyramid
-build and the default KP-FCNN forward+backward on the indoor scan of benchmarks/kpconv.py.
+"""sogm.model.kpconv of this checkout against the one of a git revision, side by side in one process: the default
+pyramid build and the default KP-FCNN forward+backward on the indoor scan of benchmarks/kpconv.py.
 
     .venv/bin/python benchmarks/kpconv_ab.py [REV] [--repeat 24] [--threads 2]   # REV: default HEAD
 

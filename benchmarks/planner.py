@@ -75,7 +75,8 @@ def main() -> None:
     t_risk, maps = timed(lambda: compute_risk(sogm), args.repeats, "risk")
     blocked = binary_dilation(maps.static_occ >= 0.5, structure=disc_footprint(0.3, 0.12))
     t_ctg, terminal = timed(lambda: cost_to_go(maps.static, goal, blocked, weight=cfg.w_static), args.repeats, "ctg")
-    t_plan, path = timed(lambda: planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked), args.repeats, "plan")
+    t_plan, path = timed(lambda: planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked), args.repeats,
+                         "plan")
     t_astar, p2 = timed(lambda: astar_2d(maps.static, (h // 2, h // 2), goal, blocked), args.repeats, "astar")
     t0, c0 = time.perf_counter(), time.process_time()
     ref = heap_dijkstra(planner, maps.dynamic, terminal, maps.static, blocked=blocked)
@@ -90,14 +91,16 @@ def main() -> None:
     rows = [("risk maps", t_risk, CPU["risk"], ""), ("cost-to-go (scipy)", t_ctg, CPU["ctg"], ""),
             ("sweep planner", t_plan, CPU["plan"], f"cost {path.cost:.4f}"),
             ("heap Dijkstra (peer)", t_heap, CPU["heap"],
-             f"cost {ref:.4f}; sweep {t_heap / t_plan:.0f}x faster, same optimum: {abs(ref - path.cost) < 1e-3 * max(1, ref)}"),
+             f"cost {ref:.4f}; sweep {t_heap / t_plan:.0f}x faster, "
+             f"same optimum: {abs(ref - path.cost) < 1e-3 * max(1, ref)}"),
             ("static 2D A* (peer)", t_astar, CPU["astar"], f"{p2.expanded} expansions"),
             ("full replan (risk + cost-to-go + sweep)", full, cpu_full, "")]
     print(f"{'stage':<42}{'wall ms':>9}{'Hz':>8}{'CPU ms':>9}{'CPU Hz':>8}")
     for name, wall, cpu, note in rows:
         print(f"{name:<42}{wall * 1e3:9.1f}{1 / wall:8.1f}{cpu * 1e3:9.1f}{1 / cpu:8.1f}  {note}")
     print(f"target >= 5 Hz full replanning: wall {'met' if 1 / full >= 5 else 'NOT met'} at load "
-          f"{os.getloadavg()[0]:.1f}; CPU-time rate {1 / cpu_full:.1f} Hz ({'met' if 1 / cpu_full >= 5 else 'NOT met'})")
+          f"{os.getloadavg()[0]:.1f}; CPU-time rate {1 / cpu_full:.1f} Hz "
+          f"({'met' if 1 / cpu_full >= 5 else 'NOT met'})")
 
 if __name__ == "__main__":
     main()

@@ -3,9 +3,9 @@
     .venv/bin/python benchmarks/propagation_ab.py [REV] [--repeat 60] [--threads 2]   # REV: default HEAD
 
 Both modules get the same weights (heads drawn non-zero, as in a trained run) and the same inputs, and are
-called alternately (each going first in every other pair), so a machine whose speed drifts between runs (+-20 % here) slows both alike. Prints the
-largest difference of their logits, each median time and the median of the paired ratios. oneDNN is off, as
-sogm.inference.predict runs narrow 2D nets.
+called alternately (each going first in every other pair), so a machine whose speed drifts between runs
+(+-20 % here) slows both alike. Prints the largest difference of their logits, each median time and the median
+of the paired ratios. oneDNN is off, as sogm.inference.predict runs narrow 2D nets.
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ def main() -> None:
         for _ in range(5):
             ours(x, init), theirs(x, init)
         for k in range(args.repeat):
-            for module, times in ((theirs, t_theirs), (ours, t_ours))[::1 if k % 2 else -1]:  # who goes first alternates
+            # who goes first alternates
+            for module, times in ((theirs, t_theirs), (ours, t_ours))[::1 if k % 2 else -1]:
                 t = time.perf_counter()
                 module(x, init)
                 times.append(time.perf_counter() - t)

@@ -68,7 +68,8 @@ def quality(s) -> None:
           f"{np.mean([np.any(x == 4) for x in labels]) * 100:.0f}%")
     print(f"  people walking speed median {np.median(speed[speed > 0.3]):.2f} m/s (max {speed.max():.2f}), "
           f"standing {np.mean(speed < 0.1) * 100:.0f}% of samples, min gap to robot {gap.min():.2f} m; robot "
-          f"{v_robot.min():.2f}-{v_robot.max():.2f} m/s, min clearance {world.clearance(P[:, :2, 3]).min() - ROBOT_RADIUS:.2f} m")
+          f"{v_robot.min():.2f}-{v_robot.max():.2f} m/s, "
+          f"min clearance {world.clearance(P[:, :2, 3]).min() - ROBOT_RADIUS:.2f} m")
 
 
 def main() -> None:
@@ -81,10 +82,12 @@ def main() -> None:
     print(f"load: {os.getloadavg()[0]:.2f} (1 min), cpus: {os.cpu_count()}, open3d {o3d.__version__}")
     for preset in args.preset:
         b = bench(preset, args.crowd, args.frames, args.seed)
-        print(f"[{preset} {b['crowd']}, {b['people']} people] step (sweep+crowd, no I/O): {1 / b['step_s']:.1f} frames/s, "
+        print(f"[{preset} {b['crowd']}, {b['people']} people] step (sweep+crowd, no I/O): "
+              f"{1 / b['step_s']:.1f} frames/s, "
               f"{b['rays'] / b['step_s'] / 1e6:.2f} M rays/s, CPU {b['cpu_s'] * 1e3:.1f} ms/frame (all threads), "
               f"{b['pts']:.0f} points/frame | "
-              f"bare static cast: {1 / b['cast_s']:.1f} frames/s (sim step = {b['step_s'] / b['cast_s']:.1f}x bare cast) | "
+              f"bare static cast: {1 / b['cast_s']:.1f} frames/s "
+              f"(sim step = {b['step_s'] / b['cast_s']:.1f}x bare cast) | "
               f"crowd step alone: {b['crowd_s'] * 1e3:.2f} ms")
     with tempfile.TemporaryDirectory() as d:
         t, c = time.perf_counter(), time.process_time()

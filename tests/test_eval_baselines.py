@@ -153,7 +153,8 @@ def test_present_repeated_keeps_the_static_channels_and_repeats_the_dynamic_one(
     pred = torch.rand(2, 5, 3, 4, 4)
     before = pred.clone()
     out = PresentRepeated(lambda samples: pred)([{}, {}])
-    assert torch.equal(out[:, :, :2], pred[:, :, :2]) and torch.equal(out[:, :, 2], pred[:, :1, 2].expand(-1, 5, -1, -1))
+    assert torch.equal(out[:, :, :2], pred[:, :, :2])
+    assert torch.equal(out[:, :, 2], pred[:, :1, 2].expand(-1, 5, -1, -1))
     assert torch.equal(pred, before)  # the wrapped method's own output is left as it was
 
 

@@ -60,13 +60,13 @@ def test_barycentres_means_and_majority_labels_match_a_per_voxel_reference(cloud
     # Rows are matched by their barycentre (one voxel each), not by rounded values: rounding can split two
     # float32 values a ulp apart.
     for b, n_out in enumerate(got_len.tolist()):
-        rows = [(p, f, int(l)) for e, p, f, l in want if e == b]
+        rows = [(p, f, int(label)) for e, p, f, label in want if e == b]
         mine_p = got_p[start:start + n_out].numpy()
         assert len(rows) == n_out
-        for p, f, l in rows:
+        for p, f, label in rows:
             k = int(np.argmin(np.abs(mine_p - p).max(1)))
             assert np.allclose(mine_p[k], p, atol=1e-5)
-            assert np.allclose(got_f[start + k].numpy(), f, atol=1e-4) and int(got_l[start + k]) == l
+            assert np.allclose(got_f[start + k].numpy(), f, atol=1e-4) and int(got_l[start + k]) == label
         start += n_out
 
 
@@ -100,7 +100,8 @@ def test_translating_an_element_translates_its_voxels(cloud, tx, tz):
 def test_one_barycentre_per_occupied_voxel_inside_the_element(cloud):
     pts, sizes, dl, _, _ = cloud
     out, lengths, _, _ = grid_subsample(torch.from_numpy(pts), torch.from_numpy(sizes), dl)
-    assert bool((lengths <= torch.from_numpy(sizes)).all()) and bool(((lengths > 0) == (torch.from_numpy(sizes) > 0)).all())
+    assert bool((lengths <= torch.from_numpy(sizes)).all())
+    assert bool(((lengths > 0) == (torch.from_numpy(sizes) > 0)).all())
     start = out_start = 0
     for n, m in zip(sizes.tolist(), lengths.tolist()):
         p, c = pts[start:start + n], out[out_start:out_start + m].numpy()

@@ -8,12 +8,12 @@ import torch
 from synthetic_sogm_log import make_log
 from test_train import GRID, tiny_config
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 from sogm.cli import main as cli
 from sogm.inference.predict import STAGES, Predictor
 from sogm.labels.samples import SOGMDataset
 from sogm.model.batch import collate_for
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from sogm.cli import main
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
 from sogm.data.log import Log
 from sogm.simulator import ROBOT_RADIUS, Simulation, World, simulate
-from sogm.core.errors import SogmError
-from sogm.core.classes import Label
 
 
 def _labels(session) -> np.ndarray:
@@ -147,7 +147,8 @@ def test_long_autopilot_tours_are_smooth(layout):
 def test_movable_objects_change_between_sessions_permanent_do_not(tiny_log):
     w0, w1 = (json.loads((s.root / "gt" / "world.json").read_text()) for s in tiny_log.sessions())
     perm = lambda w: [t for t in w["things"] if t["label"] == Label.PERMANENT]  # noqa: E731
-    mov = lambda w: {(t["uid"], tuple(np.round(t["footprint"][1:3], 3))) for t in w["things"] if t["label"] == Label.MOVABLE}  # noqa: E731
+    mov = lambda w: {(t["uid"], tuple(np.round(t["footprint"][1:3], 3)))  # noqa: E731
+                     for t in w["things"] if t["label"] == Label.MOVABLE}
     assert perm(w0) == perm(w1)
     m0, m1 = mov(w0), mov(w1)
     assert m0 and m1 and m0 != m1
@@ -201,9 +202,10 @@ def test_glass_lets_most_rays_through_and_windows_none():
     from sogm.simulator.robot import poses_from_xy_yaw
     from sogm.simulator.world import Part, Thing
 
-    glass = Thing("glass", int(Label.PERMANENT), 0.05, [Part(3.0, 0.0, 0.0, 3.0, 0.1, 3.0)], ("box", 3.0, 0.0, 0.1, 3.0, 0.0),
-                  transmit=0.8)
-    wall = Thing("wall", int(Label.PERMANENT), 0.6, [Part(6.0, 0.0, 0.0, 3.0, 0.1, 3.0)], ("box", 6.0, 0.0, 0.1, 3.0, 0.0))
+    glass = Thing("glass", int(Label.PERMANENT), 0.05, [Part(3.0, 0.0, 0.0, 3.0, 0.1, 3.0)],
+                  ("box", 3.0, 0.0, 0.1, 3.0, 0.0), transmit=0.8)
+    wall = Thing("wall", int(Label.PERMANENT), 0.6, [Part(6.0, 0.0, 0.0, 3.0, 0.1, 3.0)],
+                 ("box", 6.0, 0.0, 0.1, 3.0, 0.0))
     world = World("test", (-1.0, -4.0, 7.0, 4.0), [glass, wall], None, 0.3)
     lidar = Lidar(get_preset("vlp32"), world)
     C = lidar.preset.columns

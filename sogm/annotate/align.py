@@ -5,8 +5,8 @@ the run's start, placed at the run's own start and on a 1 m grid within `reach` 
 run is assumed to start near where the mapping session went: a dock, a door, a corridor it crossed; a run that
 started 2 m beside the map's path, with only the path's own points as places, found no candidate within ICP's
 reach and was labelled 45 % dynamic); each is scored by the share of
-probe points with a map point nearby. Candidates are scored and refined on vertical structure only (floors and ceilings fit
-at any yaw and would swamp the score); the winner is finished by ICP on all points, which also
+probe points with a map point nearby. Candidates are scored and refined on vertical structure only (floors and
+ceilings fit at any yaw and would swamp the score); the winner is finished by ICP on all points, which also
 settles height, roll and pitch.
 """
 

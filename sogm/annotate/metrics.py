@@ -46,7 +46,8 @@ class Confusion:
             siou = tp / max(tp + fp + fn_all, 1)
             ious.append(iou)
             strict.append(siou)
-            out[LABEL_NAMES[c]] = {"precision": float(tp / max(tp + fp, 1)), "recall": float(tp / max(tp + fn_decided, 1)),
+            out[LABEL_NAMES[c]] = {"precision": float(tp / max(tp + fp, 1)),
+                                   "recall": float(tp / max(tp + fn_decided, 1)),
                                    "iou": float(iou), "strict_iou": float(siou),
                                    "uncertain_share": float(m[c, 0] / max(m[c].sum(), 1)), "gt_points": int(m[c].sum())}
         out["miou"] = float(np.mean(ious))

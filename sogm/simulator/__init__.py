@@ -26,11 +26,11 @@ Stamps start at 1.75e9 s + one day per session index (they look like a real reco
 """
 
 from sogm.simulator.crowd import CROWDS
+from sogm.simulator.layouts import LAYOUTS
 from sogm.simulator.lidar import PRESETS, LidarPreset
 from sogm.simulator.robot import ROBOT_RADIUS
 from sogm.simulator.simulate import session_id, simulate
 from sogm.simulator.simulation import Simulation
-from sogm.simulator.layouts import LAYOUTS
 from sogm.simulator.world import World
 
 __all__ = ["simulate", "Simulation", "World", "PRESETS", "LidarPreset", "CROWDS", "LAYOUTS", "ROBOT_RADIUS",

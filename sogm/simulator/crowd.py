@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 import pyrvo
 
+from sogm.core.errors import SogmError
 from sogm.simulator.body import people_mesh
 from sogm.simulator.navgrid import NavGrid
-from sogm.core.errors import SogmError
 
 CROWDS = {"NONE": 0.0, "LOW": 2.0, "MEDIUM": 5.0, "HIGH": 10.0}  # people per 100 m^2 of free floor
 MAX_SPEED = 1.6
@@ -294,11 +294,13 @@ class Crowd:
             self.sim.set_agent_velocity(a, v)
 
     def interpolate(self, alpha: np.ndarray) -> CrowdState:
-        """States at fractions alpha (S,) in [0, 1] of the last step: fields (S, A, ...); linear, heading on the circle."""
+        """States at fractions alpha (S,) in [0, 1] of the last step: fields (S, A, ...); linear, heading on the
+        circle."""
         a, b = self.prev, self.state
         w = np.asarray(alpha, float)[:, None]
         dh = (b.heading - a.heading + np.pi) % (2 * np.pi) - np.pi
-        return CrowdState(a.xy[None] + w[..., None] * (b.xy - a.xy)[None], np.broadcast_to(b.vel, (len(w), *b.vel.shape)),
+        return CrowdState(a.xy[None] + w[..., None] * (b.xy - a.xy)[None],
+                          np.broadcast_to(b.vel, (len(w), *b.vel.shape)),
                           a.heading[None] + w * dh[None], a.phase[None] + w * (b.phase - a.phase)[None],
                           a.swing[None] + w * (b.swing - a.swing)[None])
 

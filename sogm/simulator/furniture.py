@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from sogm.simulator.world import RASTER, Part, Thing, World
-from sogm.core.errors import SogmError
 from sogm.core.classes import Label
-
+from sogm.core.errors import SogmError
+from sogm.simulator.world import RASTER, Part, Thing, World
 
 MOVABLE_KINDS = ("table", "chair", "box", "cart", "cabinet")
 
@@ -18,29 +17,35 @@ def make_movable(kind: str, x: float, y: float, yaw: float, rng: np.random.Gener
     """A movable thing of `kind` centred at (x, y). `dims` (from an earlier session) keeps its shape."""
     d = dict(dims or {})
     if kind == "table":
-        d.setdefault("hx", float(rng.uniform(0.4, 0.9))); d.setdefault("hy", float(rng.uniform(0.3, 0.45)))
-        d.setdefault("h", float(rng.uniform(0.7, 0.78))); d.setdefault("r", float(rng.uniform(0.05, 0.7)))
+        d.setdefault("hx", float(rng.uniform(0.4, 0.9)))
+        d.setdefault("hy", float(rng.uniform(0.3, 0.45)))
+        d.setdefault("h", float(rng.uniform(0.7, 0.78)))
+        d.setdefault("r", float(rng.uniform(0.05, 0.7)))
         hx, hy, h = d["hx"], d["hy"], d["h"]
         parts = [_local(x, y, yaw, 0, 0, h - 0.04, h, hx, hy)]
         parts += [_local(x, y, yaw, sx * (hx - 0.05), sy * (hy - 0.05), 0, h - 0.04, 0.025, 0.025)
                   for sx in (-1, 1) for sy in (-1, 1)]
     elif kind == "chair":
-        d.setdefault("s", float(rng.uniform(0.2, 0.25))); d.setdefault("r", float(rng.uniform(0.04, 0.4)))
+        d.setdefault("s", float(rng.uniform(0.2, 0.25)))
+        d.setdefault("r", float(rng.uniform(0.04, 0.4)))
         s = d["s"]
         parts = [_local(x, y, yaw, 0, 0, 0.42, 0.47, s, s), _local(x, y, yaw, -s + 0.02, 0, 0.47, 0.9, 0.02, s)]
         parts += [_local(x, y, yaw, sx * (s - 0.03), sy * (s - 0.03), 0, 0.42, 0.015, 0.015)
                   for sx in (-1, 1) for sy in (-1, 1)]
         hx = hy = s
     elif kind == "box":
-        d.setdefault("hx", float(rng.uniform(0.15, 0.4))); d.setdefault("hy", float(rng.uniform(0.15, 0.4)))
-        d.setdefault("h", float(rng.uniform(0.25, 0.9))); d.setdefault("r", float(rng.uniform(0.3, 0.7)))
+        d.setdefault("hx", float(rng.uniform(0.15, 0.4)))
+        d.setdefault("hy", float(rng.uniform(0.15, 0.4)))
+        d.setdefault("h", float(rng.uniform(0.25, 0.9)))
+        d.setdefault("r", float(rng.uniform(0.3, 0.7)))
         d.setdefault("stack", bool(rng.random() < 0.3))
         hx, hy, h = d["hx"], d["hy"], d["h"]
         parts = [_local(x, y, yaw, 0, 0, 0, h, hx, hy)]
         if d["stack"]:
             parts.append(_local(x, y, yaw + 0.2, 0.03, -0.02, h, h + 0.6 * h, 0.75 * hx, 0.75 * hy))
     elif kind == "cart":
-        d.setdefault("hx", float(rng.uniform(0.35, 0.55))); d.setdefault("hy", float(rng.uniform(0.25, 0.35)))
+        d.setdefault("hx", float(rng.uniform(0.35, 0.55)))
+        d.setdefault("hy", float(rng.uniform(0.25, 0.35)))
         d.setdefault("r", float(rng.uniform(0.2, 0.9)))
         hx, hy = d["hx"], d["hy"]
         parts = [_local(x, y, yaw, 0, 0, 0.15, 0.2, hx, hy), _local(x, y, yaw, 0, 0, 0.75, 0.8, hx, hy),
@@ -48,8 +53,10 @@ def make_movable(kind: str, x: float, y: float, yaw: float, rng: np.random.Gener
         parts += [_local(x, y, yaw, sx * (hx - 0.03), sy * (hy - 0.03), 0.0, 0.75, 0.015, 0.015)
                   for sx in (-1, 1) for sy in (-1, 1)]
     elif kind == "cabinet":
-        d.setdefault("hx", float(rng.uniform(0.3, 0.6))); d.setdefault("hy", float(rng.uniform(0.2, 0.3)))
-        d.setdefault("h", float(rng.uniform(1.0, 1.9))); d.setdefault("r", float(rng.uniform(0.1, 0.8)))
+        d.setdefault("hx", float(rng.uniform(0.3, 0.6)))
+        d.setdefault("hy", float(rng.uniform(0.2, 0.3)))
+        d.setdefault("h", float(rng.uniform(1.0, 1.9)))
+        d.setdefault("r", float(rng.uniform(0.1, 0.8)))
         hx, hy, h = d["hx"], d["hy"], d["h"]
         parts = [_local(x, y, yaw, 0, 0, 0.02, h, hx, hy)]
     else:
@@ -61,7 +68,8 @@ def make_movable(kind: str, x: float, y: float, yaw: float, rng: np.random.Gener
 
 def _local(x, y, yaw, lx, ly, z0, z1, hx, hy) -> Part:
     c, s = np.cos(yaw), np.sin(yaw)
-    return Part(float(x + c * lx - s * ly), float(y + s * lx + c * ly), float(z0), float(z1), float(hx), float(hy), float(yaw))
+    return Part(float(x + c * lx - s * ly), float(y + s * lx + c * ly), float(z0), float(z1), float(hx), float(hy),
+                float(yaw))
 
 
 def _fits(world: World, thing: Thing, keep_clear: np.ndarray, gap: float) -> bool:
@@ -183,5 +191,6 @@ def session_world(base: World, seed: int, session: int, density: float = 1.0) ->
 def _fresh(world: World) -> World:
     """Drop incrementally updated inflation masks: later queries recompute them exactly the same way
     whatever was asked before, so results never depend on call history (determinism)."""
-    world._cache = {k: v for k, v in world._cache.items() if k == "keep_clear" or (isinstance(k, tuple) and k[0] == "occ")}
+    world._cache = {k: v for k, v in world._cache.items()
+                    if k == "keep_clear" or (isinstance(k, tuple) and k[0] == "occ")}
     return world

@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from sogm.simulator.world import RASTER, Part, Thing, World
-from sogm.core.errors import SogmError
 from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.simulator.world import RASTER, Part, Thing, World
 
 LAYOUTS = ("office", "atrium", "hub", "warehouse")
 
@@ -112,7 +112,8 @@ def _pillar(rng, x, y, height, round_: bool | None = None) -> Thing:
     r = float(rng.uniform(0.18, 0.35))
     refl = float(rng.uniform(0.3, 0.8))
     if round_:
-        return Thing("pillar", int(Label.PERMANENT), refl, [Part(x, y, 0.0, height, r, r, 0.0, 16)], ("circle", x, y, r))
+        return Thing("pillar", int(Label.PERMANENT), refl, [Part(x, y, 0.0, height, r, r, 0.0, 16)],
+                     ("circle", x, y, r))
     return Thing("pillar", int(Label.PERMANENT), refl, [Part(x, y, 0.0, height, r, r)], ("box", x, y, r, r, 0.0))
 
 
@@ -177,13 +178,17 @@ def _atrium(rng: np.random.Generator, plan: _Plan, t: float) -> None:
             dw = rng.uniform(0.9, 1.6)
             dx = rng.uniform(x + 0.3, x + rw - dw - 0.3)
             if side == 0:
-                plan.room(x, -t - d, x + rw, -t); plan.door(dx, -t, dx + dw, 0)
+                plan.room(x, -t - d, x + rw, -t)
+                plan.door(dx, -t, dx + dw, 0)
             elif side == 1:
-                plan.room(x, h + t, x + rw, h + t + d); plan.door(dx, h, dx + dw, h + t)
+                plan.room(x, h + t, x + rw, h + t + d)
+                plan.door(dx, h, dx + dw, h + t)
             elif side == 2:
-                plan.room(-t - d, x, -t, x + rw); plan.door(-t, dx, 0, dx + dw)
+                plan.room(-t - d, x, -t, x + rw)
+                plan.door(-t, dx, 0, dx + dw)
             else:
-                plan.room(w + t, x, w + t + d, x + rw); plan.door(w, dx, w + t, dx + dw)
+                plan.room(w + t, x, w + t + d, x + rw)
+                plan.door(w, dx, w + t, dx + dw)
             x += rw + t
 
 
@@ -266,7 +271,8 @@ def permanent_world(seed: int, layout: str | None = None) -> World:
     t = float(_snap(rng.uniform(0.15, 0.3)))
     plan = _Plan()
     {"office": _office, "atrium": _atrium, "hub": _hub, "warehouse": _warehouse}[layout](rng, plan, t)
-    ceiling = None if layout == "atrium" and rng.random() < 0.5 else float(rng.uniform(2.6, 3.4) if layout != "atrium" else rng.uniform(5, 9))
+    ceiling = (None if layout == "atrium" and rng.random() < 0.5
+               else float(rng.uniform(2.6, 3.4) if layout != "atrium" else rng.uniform(5, 9)))
     height = ceiling if ceiling is not None else float(rng.uniform(2.5, 4.0))
     walls, bounds = _walls(plan, t, height, rng, np.random.default_rng([seed, 0x717]))
     things = walls + plan.things

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from sogm.core.errors import SogmError
 from sogm.core.classes import Label
+from sogm.core.errors import SogmError
 
 # VLP-32C laser elevations (deg), denser near the horizon; ring 0 is the lowest (as the Velodyne driver numbers them).
 _VLP32C_ELEVATIONS = [-25.0, -15.64, -11.31, -8.84, -7.25, -6.15, -5.33, -4.67, -4.0, -3.67, -3.33, -3.0,
@@ -236,7 +236,8 @@ class Lidar:
             ids = ids[closer]
             pid = people.owner[ph["primitive_ids"].numpy()[closer].astype(np.int64)]
             r_all[ids], hits["normal"][ids] = pt[closer], ph["primitive_normals"].numpy()[closer]
-            hits["label"][ids], hits["refl"][ids], hits["thing"][ids] = int(Label.DYNAMIC), people.reflectivity[pid], pid
+            hits["label"][ids], hits["refl"][ids] = int(Label.DYNAMIC), people.reflectivity[pid]
+            hits["thing"][ids] = pid
             hit_any[ids] = True
 
     def _sensor_effects(self, rays: np.ndarray, hits: dict, rng: np.random.Generator) -> Sweep:

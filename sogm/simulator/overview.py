@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sogm.data.log import Log
-from sogm.simulator.world import World
+from sogm.core.classes import LABEL_COLORS
 from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path
-from sogm.core.classes import LABEL_COLORS
+from sogm.data.log import Log
+from sogm.simulator.world import World
 
 
 def overview_png(log: Log | str | Path, out: str | Path, sweeps_per_session: int = 4, dpi: int = 80) -> Path:

@@ -6,8 +6,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.ndimage import gaussian_filter1d
 
-from sogm.simulator.navgrid import NavGrid
 from sogm.core.errors import SogmError
+from sogm.simulator.navgrid import NavGrid
 
 ROBOT_RADIUS = 0.3  # m, footprint used for collisions
 MIN_SPEED, MAX_SPEED = 0.5, 1.2  # cruising; slower only in tight corners and turn-arounds
@@ -205,7 +205,8 @@ def _timed_path(world, raw: np.ndarray, radius: float, v_nom: float, stop_start:
     curvature = np.abs(np.gradient(yaw)) / max(_length(p) / max(len(p) - 1, 1), 1e-6)
     v = np.clip(v_nom / (1.0 + 0.8 * gaussian_filter1d(curvature, 10.0, mode="nearest")), MIN_SPEED, MAX_SPEED)
     # tight corners (doors): slower still, so that the turn rate stays <= MAX_YAW_RATE
-    v = np.maximum(np.minimum(v, MAX_YAW_RATE / np.maximum(gaussian_filter1d(curvature, 2.0, mode="nearest"), 1e-6)), 0.2)
+    v = np.maximum(np.minimum(v, MAX_YAW_RATE / np.maximum(gaussian_filter1d(curvature, 2.0, mode="nearest"), 1e-6)),
+                   0.2)
     v = ndimage.minimum_filter1d(v, 21, mode="nearest")  # hold the slow speed around the corner (+-0.5 m)
     v = gaussian_filter1d(v, 6.0, mode="nearest")  # and ease in and out of it
     # stopping for a turn on the spot: decelerate at 0.3 m/s^2 (v^2 = 2 a d), never below 0.1 m/s

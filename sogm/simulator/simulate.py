@@ -8,14 +8,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.core.io import save_npy, save_npz
 from sogm.data.log import Log, Session, stamp_name
 from sogm.simulator.crowd import crowd_density
 from sogm.simulator.lidar import get_preset
 from sogm.simulator.robot import ROBOT_RADIUS
 from sogm.simulator.simulation import Simulation
-from sogm.core.errors import SogmError
-from sogm.core.io import save_npy, save_npz
-from sogm.core.classes import Label
 
 FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for SOGM futures)
 # Bumped whenever the same arguments would give different files: an older session is then re-simulated.
@@ -96,6 +96,6 @@ def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
     save_npz(session.root / "gt" / "agents.npz", **sim.tracks())
     sim.world.save(session.root / "gt" / "world.json")
     meta = {"role": "map" if s == 0 else "run", "source": "simulator", "sensor": lidar.meta(),
-            "simulator": params, "simulator_version": SIM_VERSION, "layout": sim.world.layout, "robot_radius": ROBOT_RADIUS,
-            "people": sim.n_people, "frames": frames}
+            "simulator": params, "simulator_version": SIM_VERSION, "layout": sim.world.layout,
+            "robot_radius": ROBOT_RADIUS, "people": sim.n_people, "frames": frames}
     session.write_meta(meta)

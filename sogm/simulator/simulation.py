@@ -13,18 +13,17 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from scipy import ndimage
 
+from sogm.core.errors import SogmError
 from sogm.data.log import Frame
-from sogm.simulator.crowd import Crowd, crowd_density
 from sogm.simulator.body import people_mesh
-from sogm.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
-from sogm.simulator.robot import (ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour,
-                                          poses_from_xy_yaw)
+from sogm.simulator.crowd import Crowd, crowd_density
 from sogm.simulator.furniture import session_world
 from sogm.simulator.layouts import permanent_world
+from sogm.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
+from sogm.simulator.robot import ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour, poses_from_xy_yaw
 from sogm.simulator.world import World
-from sogm.core.errors import SogmError
-from scipy import ndimage
 
 EPOCH = 1_750_000_000.0  # stamps look like a real recording's (float64 seconds)
 
@@ -118,7 +117,8 @@ class Simulation:
         self.stamp0 = session_stamp0(self.session_index)
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
-        self.track_t, self.track_xy, self.track_vel = [self.stamp0], [self.crowd.state.xy.copy()], [self.crowd.state.vel.copy()]
+        self.track_t, self.track_xy = [self.stamp0], [self.crowd.state.xy.copy()]
+        self.track_vel = [self.crowd.state.vel.copy()]
         self.track_heading = [self.crowd.state.heading.copy()]
 
     @property
@@ -238,7 +238,6 @@ class Simulation:
         if self.n_people == 0:
             return None
         C, bounds, lidar = self.preset.columns, self.lidar.slice_bounds, self.lidar
-        S, P = len(bounds) - 1, self.n_people
         a = bounds[:-1]
         alpha = 0.5 * (bounds[:-1] + bounds[1:]) / C  # (S,)
         st = self.crowd.interpolate(alpha)  # fields (S, P, ...)
@@ -275,7 +274,8 @@ class Simulation:
                 "tracks": len(self.track_t), "last_sweep": self.last_sweep}
 
     def restore(self, snap: dict) -> None:
-        self.k, self._xy, self._yaw, self._vel, self._tilt = snap["k"], snap["xy"].copy(), snap["yaw"], snap["vel"].copy(), snap["tilt"]
+        self.k, self._xy, self._yaw = snap["k"], snap["xy"].copy(), snap["yaw"]
+        self._vel, self._tilt = snap["vel"].copy(), snap["tilt"]
         self._rng_lidar.bit_generator.state = snap["lidar_rng"]
         self.crowd.restore(snap["crowd"])
         n = snap["tracks"]

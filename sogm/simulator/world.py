@@ -17,9 +17,9 @@ import numpy as np
 from scipy import ndimage
 
 import sogm.simulator.geometry as geometry
+from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json
-from sogm.core.classes import Label
 
 BLOCK_HEIGHT = 1.9  # parts whose bottom is below this block navigation (people and robot)
 RASTER = 0.1  # m, resolution of the free-space raster used to build walls

@@ -36,6 +36,6 @@ from sogm.model.kpconv.subsampling import grid_subsample
 
 __all__ = [
     "KPFCNN", "KPConv", "DeformableKPConv", "UnaryBlock", "SimpleBlock", "ResnetBottleneckBlock",
-    "NearestUpsampleBlock", "UpsampleUnaryBlock", "Pyramid", "build_pyramid", "neighbor_limits_from_data", "grid_subsample",
-    "radius_neighbors", "batch_index", "kernel_points", "max_pool", "nearest_upsample",
+    "NearestUpsampleBlock", "UpsampleUnaryBlock", "Pyramid", "build_pyramid", "neighbor_limits_from_data",
+    "grid_subsample", "radius_neighbors", "batch_index", "kernel_points", "max_pool", "nearest_upsample",
 ]
