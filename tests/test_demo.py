@@ -24,11 +24,13 @@ def test_the_report_says_how_sure_the_models_lead_is(tmp_path):
     check = {"baselines": ["static", "constant_velocity"], "ahead": 30, "steps": 31, "surely_ahead_s": [1.0] * 12,
              "surely_behind_s": [], "interval": {"level": 0.95, "block_s": 4.0, "blocks": 19}}
     (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
-    text = _summary_markdown(tmp_path)
+    split = {"train": ["s00_map", "s01_run"], "validation": "s02_run", "test": "s03_run"}
+    text = _summary_markdown(tmp_path, split)
+    assert "calibrated on s02_run" in text and "scored on s03_run" in text  # selected on one session, scored on another
     assert "| model | 0.200 | 0.100 | 0.100 | 0.100 | 0.150 |" in text
     assert ("ahead of static and constant_velocity at 30 of the 31 steps from 1 to 4 s. Its lead is sure (95 % "
             "interval above zero, 19 blocks of 4 s) at 12 of them, and its deficit at 0.") in text
     check["interval"]["blocks"] = 3  # a short held-out session
     (tmp_path / "metrics.json").write_text(json.dumps({"methods": {"model": ap}, "model_vs_baselines": check}))
-    text = _summary_markdown(tmp_path)
+    text = _summary_markdown(tmp_path, split)
     assert "31 steps from 1 to 4 s. Too few blocks of 4 s to say how sure (3, 10 needed)." in text

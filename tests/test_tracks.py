@@ -23,17 +23,24 @@ def log(tmp_path_factory):
     return make_log(tmp_path_factory.mktemp("tracks") / "log", sessions=1, frames=16)
 
 
-def test_each_person_of_a_session_gets_its_true_velocity_and_the_rest_is_not_tracked(log):
+BOX = np.array([-1.0, -2.0])  # synthetic_sogm_log's movable box
+
+
+def test_each_person_gets_their_true_velocity_the_box_stands_still_and_the_map_is_not_tracked(log):
+    """What is tracked is what lies off the static map (ground, permanent) in each sweep: people and the box."""
     tracks = build_tracks(log, "s00", "gt")
     assert len(tracks["offsets"]) == 16 + 1
     xy, v = frame_tracks(tracks, 0)
     assert len(xy) > 0 and not v.any()  # a track's first sweep has no velocity yet
     for i in (5, 12):
         xy, v = frame_tracks(tracks, i)
-        people = people_positions(i / 10)
-        nearest = np.argmin(np.hypot(*(xy[:, None] - people[None]).transpose(2, 0, 1)), axis=1)
-        assert np.hypot(*(xy - people[nearest]).T).max() < 0.4  # only people's points: no wall, box or ground
-        assert np.abs(v - WALKERS[nearest]).max() < 0.15  # the one standing still reads 0 (under moving_speed)
+        things = np.vstack([people_positions(i / 10), BOX])
+        nearest = np.argmin(np.hypot(*(xy[:, None] - things[None]).transpose(2, 0, 1)), axis=1)
+        reach = np.where(nearest == len(things) - 1, 0.6, 0.4)  # the box is 0.8 m across, a person 0.5 m
+        assert (np.hypot(*(xy - things[nearest]).T) < reach).all()  # no wall, pillar or ground
+        assert (nearest == len(things) - 1).any()
+        expected = np.vstack([WALKERS, [0.0, 0.0]])[nearest]
+        assert np.abs(v - expected).max() < 0.15  # the one standing still and the box read 0 (under moving_speed)
 
 
 def test_the_velocity_grid_moves_positions_and_velocities_with_the_sensor_and_the_augmentation():

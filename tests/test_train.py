@@ -8,7 +8,6 @@ import json
 import os
 import signal
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -185,12 +184,27 @@ def test_a_validation_world_of_its_own_trains_on_every_session_of_the_training_l
     assert any("val/total" in x for x in val)
 
 
-def test_validation_targets_are_simulator_truth_where_every_session_has_it(log):
-    assert validation_target([log], ["s01"], "annotation", "auto") == "gt"
-    assert validation_target([log], ["s01"], "annotation", "annotation") == "annotation"
-    real = SimpleNamespace(select=lambda chosen: [s for s in ["r0"] if s in chosen],
-                           session=lambda s: SimpleNamespace(has_gt=lambda: False))
-    assert validation_target([log, real], ["s01", "r0"], "annotation", "auto") == "annotation"
+def test_validation_targets_are_the_training_labels_unless_truth_is_asked_for(log):
+    assert validation_target([log], ["s01"], "gt", None) == "gt"
+    assert validation_target([log], ["s01"], "annotation", "gt") == "gt"  # the research option, asked for
+    with pytest.raises(SogmError, match="no 'annotation' labels"):  # never truth in silence
+        validation_target([log], ["s01"], "annotation", None)
+
+
+def test_test_sessions_are_neither_trained_nor_validated_on(tmp_path):
+    log = make_log(tmp_path / "log", sessions=4, frames=4)
+    train_keys, val = split_sessions([log], None, ["s03"])
+    assert val == [log.session_key("s02")] and log.session_key("s03") not in train_keys
+    assert train_keys == [log.session_key(s) for s in ("s00", "s01")]
+    with pytest.raises(SogmError, match="both validation and test"):
+        split_sessions([log], ["s03"], ["s03"])
+    with pytest.raises(SogmError, match="unknown test"):
+        split_sessions([log], None, ["s09"])
+    train([log.root], tmp_path / "r", tiny_config(epochs=1), source="gt", test_sessions=["s03"], progress=False,
+          max_steps=1)
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert info["test_sessions"] == ["s03"] and info["val_sessions"] == [log.session_key("s02")]
+    assert not any(k.endswith("s03") for k in info["train_sessions"])
 
 
 def test_the_default_split_holds_out_one_session_of_one_log(tmp_path):

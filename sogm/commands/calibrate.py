@@ -26,13 +26,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "pooled: best F of the window's pooled histograms")
     p.add_argument("--min-precision", type=float, default=0.0,
                    help="raise thresholds whose cells are less than this share occupied on validation")
+    p.add_argument("--target", choices=("annotation", "gt"), default=None,
+                   help="labels the forecast is fitted to (default: those that chose the run's checkpoint, its "
+                        "training labels; gt, simulator truth, is a research option)")
     p.add_argument("--device", default=None)
 
 
 def run(args: argparse.Namespace) -> int:
     cal, info = fit_calibration(args.run, args.logs or None, args.sessions, checkpoint=args.checkpoint,
                                 beta=args.beta, anchor=args.anchor, smooth_steps=args.smooth_steps,
-                                smooth=args.smooth, min_precision=args.min_precision, device=args.device)
+                                smooth=args.smooth, min_precision=args.min_precision, target=args.target,
+                                device=args.device)
     path = Path(args.run) / CALIBRATION_FILE
     write_json(path, {**cal.to_dict(), "fitted_on": info})
     dyn, recall = cal.thresholds[:, -1], np.array(info["recall"], float)[:, -1]
@@ -41,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     shown = ", ".join(f"{k * 0.1:.1f} s {dyn[k]:.2f}" for k in steps)
     covered = ", ".join(f"{k * 0.1:.1f} s {recall[k]:.2f} / {precision[k]:.2f}" for k in steps)
     names = ", ".join(Log.short_name(s) for s in info["sessions"])
-    print(f"calibrate: {info['n_frames']} frames of {names}; dynamic thresholds {shown} "
+    print(f"calibrate: {info['n_frames']} frames of {names} ({info['target']} labels); dynamic thresholds {shown} "
           f"-> {cal.anchor}; written to {path}")
     print(f"calibrate: at the thresholds, recall / precision of the true future dynamic cells: {covered}")
     return 0

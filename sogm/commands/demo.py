@@ -64,6 +64,8 @@ def training_processes(run_dir: Path) -> int:
 
 
 def run(args) -> int:
+    if args.sessions < 3:
+        raise SogmError(f"--sessions must be >= 3 (training, validation and test sessions), got {args.sessions}")
     if args.fast:
         args.sessions, args.frames = min(args.sessions, 3), min(args.frames, 40)
         args.train_minutes, args.nav_episodes = min(args.train_minutes, 1.5), min(args.nav_episodes, 1)
@@ -88,21 +90,26 @@ def run(args) -> int:
         if any(s.has_gt() for s in Log(log_dir).sessions()):
             sogm("sogm-labels", log_dir, "--source", "gt")
 
-    def held_out() -> str:
-        # the last run session is never trained on: it is the evaluation session
+    def validation() -> str:
+        # chooses best.pt and fits the calibration, on the annotation's labels: no simulator truth
+        return Log(log_dir).session_ids()[-2]
+
+    def test() -> str:
+        # neither trained nor validated on: the session the report scores
         return Log(log_dir).session_ids()[-1]
 
     def train():
         resume = ["--resume"] if (run_dir / "config.json").exists() else []
         sogm("train", log_dir, "--preset", "small", "--out", run_dir, "--max-minutes", args.train_minutes,
-             "--val-sessions", held_out(), "--seed", args.seed, "--processes", training_processes(run_dir), *resume)
+             "--val-sessions", validation(), "--test-sessions", test(), "--seed", args.seed,
+             "--processes", training_processes(run_dir), *resume)
 
     def evaluate():
-        sogm("eval", run_dir, log_dir, "--sessions", held_out(), "--json", report / "metrics.json",
+        sogm("eval", run_dir, log_dir, "--sessions", test(), "--json", report / "metrics.json",
              "--png", report / "ap_vs_horizon.png", *(["--max-frames", 12] if args.fast else []))
 
     def costmaps():
-        sid = held_out()
+        sid = test()
         n = len(Log(log_dir).session(sid))
         sogm("costmap", run_dir, log_dir / "sessions" / sid, "--poses", "annotation",
              "--index", n // 3, n // 2, "--out", report / "costmaps")
@@ -126,18 +133,23 @@ def run(args) -> int:
         stages.run(name, fn)
         summary.setdefault("stages", {})[name] = (stages.dir / name).read_text().strip()
 
+    summary["split"] = {"train": Log(log_dir).session_ids()[:-2], "validation": validation(), "test": test()}
     write_json(report / "summary.json", summary)
-    write_text(report / "SUMMARY.md", _summary_markdown(report))
+    write_text(report / "SUMMARY.md", _summary_markdown(report, summary["split"]))
     print(f"[demo] report in {report}")
     return 0
 
 
-def _summary_markdown(report: Path) -> str:
-    lines = ["# sogm demo report", ""]
+def _summary_markdown(report: Path, split: dict) -> str:
+    lines = ["# sogm demo report", "",
+             f"Trained on {', '.join(split['train'])}; best.pt chosen and the forecast calibrated on "
+             f"{split['validation']} (against the annotation's labels, no simulator truth); scored on "
+             f"{split['test']}, a session used for nothing else, against the simulator's truth.", ""]
     metrics = report / "metrics.json"
     if metrics.exists():
         m = json.loads(metrics.read_text())
-        lines += ["## Dynamic AP (held-out session)", "", "| method | 1 s | 2 s | 3 s | 4 s | mean 0.1-4 s |",
+        lines += [f"## Dynamic AP (test session {split['test']})", "",
+                  "| method | 1 s | 2 s | 3 s | 4 s | mean 0.1-4 s |",
                   "|---|---|---|---|---|---|"]
         for method, chans in m.get("methods", {}).items():
             s = chans.get("dynamic", {}).get("summary", {}).get("ap", {})

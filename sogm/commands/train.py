@@ -50,9 +50,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-logs", nargs="+", metavar="LOG",
                    help="validate on these logs (worlds never trained on) and train on every session of LOGS")
     p.add_argument("--source", default="annotation", choices=("annotation", "gt"), help="which labels to learn")
-    p.add_argument("--val-target", default="auto", choices=("auto", "annotation", "gt"),
-                   help="labels of the validation SOGMs that choose best.pt (auto: simulator truth where the "
-                        "validation sessions have it, as sogm eval; else --source)")
+    p.add_argument("--test-sessions", help="comma-separated sessions neither trained nor validated on (kept for "
+                                           "reporting; ID or LOG/ID as --val-sessions)")
+    p.add_argument("--val-target", default=None, choices=("annotation", "gt"),
+                   help="labels of the validation SOGMs that choose best.pt (default: --source; gt, simulator "
+                        "truth, is a research option that a user's own logs cannot have)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint, with its own config")
@@ -91,10 +93,11 @@ def run(args) -> int:
     else:
         config, epochs = config_from_args(args), None  # --epochs is in the config
     val = None if args.val_sessions is None else [s for s in args.val_sessions.split(",") if s]
+    test = [s for s in (args.test_sessions or "").split(",") if s]
     train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source,
           seed=args.seed, resume=args.resume, device=args.device, max_minutes=args.max_minutes,
           max_steps=args.max_steps, workers=args.workers, progress=not args.no_progress, epochs=epochs,
-          val_target=args.val_target)
+          val_target=args.val_target, test_sessions=test)
     return 0
 
 

@@ -64,30 +64,40 @@ def pooled_over_steps(metrics, window: int):
     return out
 
 
+def _validation_data(run: Path, logs, sessions, target: str | None) -> tuple[list, list, str, str]:
+    """(logs, sessions, input labels, target labels) to fit on: by default the run's validation sessions, read
+    with the run's training labels and scored against the labels that chose its checkpoint (run.json)."""
+    info_path = run / "run.json"
+    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    if (logs is None or sessions is None) and not info:
+        raise SogmError("run has no run.json; pass LOG... and --sessions", run)
+    logs = logs or info.get("val_logs") or info["logs"]
+    sessions = sessions or info.get("val_sessions")
+    if not sessions:
+        raise SogmError("the run has no validation sessions; pass --sessions", run)
+    source = info.get("source", "annotation")
+    return logs, sessions, source, target or info.get("val_target") or source
+
+
 def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: str = "best", beta: float = 1.0,
                     anchor: float = 0.5, smooth_steps: int = 5, smooth: str = "median", min_precision: float = 0.0,
-                    device: str | None = None, batch_size: int = 4, progress: bool = True) -> tuple[Calibration, dict]:
-    """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json).
+                    target: str | None = None, device: str | None = None, batch_size: int = 4,
+                    progress: bool = True) -> tuple[Calibration, dict]:
+    """Fit on `sessions` of `logs` (default: the run's validation sessions and logs, from run.json), against
+    `target` labels (default: those that chose the run's checkpoint, its training labels unless it was trained
+    with --val-target gt; "gt", simulator truth, is a research option).
 
-    -> (the calibration, a summary {"sessions", "n_frames", "best_f", "thresholds_raw"})."""
+    -> (the calibration, a summary {"sessions", "target", "n_frames", "best_f", "thresholds_raw", ...})."""
     run = Path(run)
     if beta <= 0 or not 0 < anchor < 1 or not 0 <= min_precision < 1:
         raise SogmError(f"need beta > 0, 0 < anchor < 1 and 0 <= min_precision < 1, got {beta}, {anchor}, "
                         f"{min_precision}")
     if smooth not in SMOOTHING:
         raise SogmError(f"smooth must be one of {SMOOTHING}, got {smooth!r}")
-    if logs is None or sessions is None:
-        info_path = run / "run.json"
-        if not info_path.exists():
-            raise SogmError("run has no run.json; pass LOG... and --sessions", run)
-        info = json.loads(info_path.read_text())
-        logs = logs or info.get("val_logs") or info["logs"]
-        sessions = sessions or info["val_sessions"]
-        if not sessions:
-            raise SogmError("the run has no validation sessions; pass --sessions", run)
+    logs, sessions, source, target = _validation_data(run, logs, sessions, target)
     model = ModelMethod(run, device=device, checkpoint=checkpoint)
     grid = model.grid
-    dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl)
+    dataset, _, _ = held_out_dataset(logs, sessions, grid, model.predictor.config.backbone.first_dl, source, target)
     acc, _, n, _ = accumulate({"model": model}, dataset, batch_size=batch_size, progress=progress, grid=grid)
     metrics = acc["model"]
     best, raw = metrics.best_fbeta(beta)
@@ -101,8 +111,8 @@ def fit_calibration(run: str | Path, logs=None, sessions=None, *, checkpoint: st
     # what the calibrated forecast calls occupied (>= anchor, lethal in the nav2 layers): how much of the true
     # future it covers (recall) and how much of it is right (precision)
     precision, recall = metrics.at_thresholds(cal.thresholds)
-    return cal, {"sessions": list(sessions), "n_frames": n, "smooth": smooth, "smooth_steps": smooth_steps,
-                 "min_precision": min_precision,
+    return cal, {"sessions": list(sessions), "target": target, "n_frames": n, "smooth": smooth,
+                 "smooth_steps": smooth_steps, "min_precision": min_precision,
                  "best_f": best.tolist(), "thresholds_raw": raw.tolist(),
                  "precision": precision.tolist(), "recall": recall.tolist()}
 

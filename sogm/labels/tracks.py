@@ -6,11 +6,13 @@ gets that tracker's output as two more 2D input grids: the velocity (vx, vy) in 
 frame, that each point of the current sweep inherits from its track (zero while the track is young or slow),
 averaged per cell.
 
-Which points are tracked: what moves. The navigator tracks the points off its static map; a labelled session
-has its labels, so training and evaluation track the points labelled dynamic (movable things stand still within
-a session, and merged into a walker's cluster they would only corrupt its centroid), with the same tracker,
-frame by frame over the whole session, and cache the result per session (log/sogm/<session>/<source>/
-tracks.npz, rebuilt when the labels, the poses or the tracker's settings change).
+Which points are tracked: those off the static map, as the navigator does, so that what a sweep's tracks say
+comes from that sweep and the ones before it. In a labelled session the map is the permanent structure and
+the ground; every other point in the blocking height band (PerceptionConfig.z_min .. z_max above the floor) is
+tracked, furniture and people alike (furniture stands still, and its tracks stay slow). The per-point
+"dynamic" label is not used: it is decided from the whole session, the future included. Training and evaluation
+run the same tracker frame by frame over the session and cache the result per session
+(log/sogm/<session>/<source>/tracks.npz, rebuilt when the labels, the poses or the tracker's settings change).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from sogm.labels.sogm_labels import cache_dir, source_fingerprint, source_labels
 from sogm.tracking.perception import PerceptionConfig, Tracker, robot_xy_to_cells, track_clusters
 
 TRACKS_FILE = "tracks.npz"
-TRACKED_LABELS = (Label.DYNAMIC,)
+MAP_LABELS = (Label.GROUND, Label.PERMANENT)  # the static map; every other point in the height band is tracked
 
 
 class SweepTracker:
@@ -85,12 +87,12 @@ def _tracks_file(log: Log, session_id: str, source: str):
 
 def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: PerceptionConfig | None = None,
                  progress: bool = False) -> dict:
-    """Track the dynamic points of every frame of a session; cache and return
+    """Track the points off the static map of every frame of a session; cache and return
     {"offsets": (F + 1,), "xy": (M, 2) world, "v": (M, 2) world velocity, "fingerprint": str}.
 
     Frame i's points are xy[offsets[i]:offsets[i + 1]] (one per 0.06 m cell, to keep the file small)."""
     cfg = cfg or PerceptionConfig()
-    fingerprint = f"{source_fingerprint(log, session_id, source)} {[int(v) for v in TRACKED_LABELS]} {asdict(cfg)}"
+    fingerprint = f"{source_fingerprint(log, session_id, source)} off-map {[int(v) for v in MAP_LABELS]} {asdict(cfg)}"
     path = _tracks_file(log, session_id, source)
     if path.exists():
         try:
@@ -114,8 +116,8 @@ def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: Per
         labels = source_labels(log, session_id, i, source)
         if len(labels) != len(frame):
             raise SogmError(f"{len(labels)} labels for {len(frame)} points", session.frame_path(i))
-        keep = np.isin(labels, np.asarray(TRACKED_LABELS, labels.dtype))
-        p = frame.points[keep].astype(np.float64) @ poses[i][:3, :3].T + poses[i][:3, 3]
+        p = frame.points.astype(np.float64) @ poses[i][:3, :3].T + poses[i][:3, 3]
+        p = p[~np.isin(labels, np.asarray(MAP_LABELS, labels.dtype)) & (p[:, 2] > cfg.z_min) & (p[:, 2] < cfg.z_max)]
         dt = stamps[i] - stamps[i - 1] if i else 0.1
         v = tracker.update(p[:, :2], dt)
         _, first = np.unique(np.floor(p[:, :2] / 0.06).astype(np.int64), axis=0, return_index=True)

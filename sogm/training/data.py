@@ -12,19 +12,27 @@ from sogm.model.config import SOGMConfig
 from sogm.model.kpconv import neighbor_limits_from_data
 
 
-def split_sessions(logs: list[Log], val_sessions: list[str] | None) -> tuple[list[str], list[str]]:
+def split_sessions(logs: list[Log], val_sessions: list[str] | None,
+                   test_sessions: list[str] | None = None) -> tuple[list[str], list[str]]:
     """(training sessions, validation sessions), as Log.select reads them. val_sessions: "ID" holds out that
-    session of every log, "LOG/ID" one log's; default: the last session of the last log, and of no other log."""
-    keys = [lg.session_key(s) for lg in logs for s in lg.session_ids()]
+    session of every log, "LOG/ID" one log's; default: the last session of the last log that is not a test
+    session. test_sessions: read by neither (they are for reporting only)."""
+    test = {lg.session_key(s) for lg in logs for s in lg.select(test_sessions or [])}
+    unknown = [v for v in test_sessions or [] if not any(lg.select([v]) for lg in logs)]
+    if unknown:
+        raise SogmError(f"unknown test session(s) {unknown}", logs[0].root)
+    keys = [lg.session_key(s) for lg in logs for s in lg.session_ids() if lg.session_key(s) not in test]
     if not keys:
         raise SogmError("the logs hold no sessions", logs[0].root / "sessions")
     if val_sessions is None:
-        val_sessions = [logs[-1].session_key(logs[-1].session_ids()[-1])] if len(keys) > 1 else []
+        val_sessions = [keys[-1]] if len(keys) > 1 else []
     unknown = [v for v in val_sessions if not any(lg.select([v]) for lg in logs)]
     if unknown:
         have = sorted({s for lg in logs for s in lg.session_ids()})
         raise SogmError(f"unknown validation session(s) {unknown} (have: {', '.join(have)})", logs[0].root)
     held = {lg.session_key(s) for lg in logs for s in lg.select(val_sessions)}
+    if held & test:
+        raise SogmError(f"session(s) {sorted(held & test)} are both validation and test sessions", logs[0].root)
     train = [k for k in keys if k not in held]
     if not train:
         raise SogmError("every session is held out for validation; nothing left to train on", logs[0].root)
@@ -47,12 +55,14 @@ def split_worlds(logs: list[Log], val_logs: list[Log], val_sessions: list[str] |
     return train_ids, val_ids
 
 
-def validation_target(logs: list[Log], val_ids: list[str], source: str, choice: str) -> str:
-    """The label source of the validation targets ("auto": gt where every validation session has it)."""
-    if choice != "auto":
-        return choice
-    sessions = [(log, s) for log in logs for s in log.select(val_ids)]
-    return "gt" if sessions and all(source_available(log, s, "gt") for log, s in sessions) else source
+def validation_target(logs: list[Log], val_ids: list[str], source: str, choice: str | None) -> str:
+    """The label source of the validation targets that choose best.pt: the training labels (`source`) unless
+    asked otherwise. Simulator truth ("gt") is a research option: a user's logs have none."""
+    choice = choice or source
+    missing = [s for log in logs for s in log.select(val_ids) if not source_available(log, s, choice)]
+    if missing:
+        raise SogmError(f"validation session(s) {missing} have no {choice!r} labels", logs[0].root)
+    return choice
 
 
 def calibrate_neighbor_limits(config: SOGMConfig, dataset, n_samples: int = 8) -> SOGMConfig:

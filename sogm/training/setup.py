@@ -38,7 +38,8 @@ class RunPlan:
     source: str
     val_sessions: list[str] | None
     val_logs: list[str | Path] | None  # a validation world of its own; None: held-out sessions of the logs
-    val_target: str
+    val_target: str | None  # None: the training labels
+    test_sessions: list[str] | None = None  # never read: kept for reporting
 
 
 @dataclass
@@ -68,7 +69,8 @@ class Trainer:
 
 
 def plan_run(run: Path, config: SOGMConfig | None, d: Dist, *, resume: bool, seed: int, source: str,
-             val_sessions, val_logs, val_target: str, epochs: int | None) -> RunPlan:
+             val_sessions, val_logs, val_target: str | None, epochs: int | None,
+             test_sessions: list[str] | None = None) -> RunPlan:
     """The plan from the arguments, or on resume from the run's config.json and run.json; `epochs` extends it."""
     config_path = run / "config.json"
     if resume:
@@ -81,6 +83,7 @@ def plan_run(run: Path, config: SOGMConfig | None, d: Dist, *, resume: bool, see
             seed, source, val_sessions = info["seed"], info["source"], info["val_sessions"]
             val_logs = info.get("val_logs")
             val_target = info.get("val_target", source)  # a run.json without val_target validated on its source
+            test_sessions = info.get("test_sessions")
     elif config is None:
         config = preset("small")
     if epochs is not None and epochs != config.train.epochs:  # extending a run does not change its past
@@ -89,7 +92,7 @@ def plan_run(run: Path, config: SOGMConfig | None, d: Dist, *, resume: bool, see
             write_json(config_path, config.to_dict())
     if not resume and (run / "checkpoints" / "last.pt").exists():
         raise SogmError("run already has checkpoints; pass --resume to continue it or choose a new --out", run)
-    return RunPlan(config, seed, source, val_sessions, val_logs, val_target)
+    return RunPlan(config, seed, source, val_sessions, val_logs, val_target, test_sessions)
 
 
 def choose_sessions(logs: list, plan: RunPlan, run: Path) -> tuple[RunPlan, list[str], list[str], list]:
@@ -99,9 +102,11 @@ def choose_sessions(logs: list, plan: RunPlan, run: Path) -> tuple[RunPlan, list
         val_paths = plan.val_logs
         val_objs = [Log(p) for p in val_paths]
         train_ids, val_ids = split_worlds(log_objs, val_objs, plan.val_sessions, run)
+        if plan.test_sessions:
+            train_ids = split_sessions(log_objs, [], plan.test_sessions)[0]
     else:
         val_objs, val_paths = log_objs, logs
-        train_ids, val_ids = split_sessions(log_objs, plan.val_sessions)
+        train_ids, val_ids = split_sessions(log_objs, plan.val_sessions, plan.test_sessions)
     val_target = validation_target(val_objs, val_ids, plan.source, plan.val_target)
     return dataclasses.replace(plan, val_target=val_target), train_ids, val_ids, val_paths
 
@@ -136,7 +141,7 @@ def write_run_files(run: Path, config: SOGMConfig, logs: list, plan: RunPlan, tr
                                   "seed": plan.seed, "train_sessions": train_ids, "val_sessions": val_ids,
                                   "val_logs": [str(Path(p).resolve()) for p in plan.val_logs] if plan.val_logs
                                   else None,
-                                  "val_target": plan.val_target,
+                                  "val_target": plan.val_target, "test_sessions": plan.test_sessions or [],
                                   "world_size": world_size})
 
 
@@ -155,15 +160,15 @@ def build_model(config: SOGMConfig, dev: torch.device, d: Dist) -> dict:
 
 
 def setup(logs: list, out, config: SOGMConfig | None, *, val_sessions, source: str, seed: int, resume: bool,
-          device: str | None, workers: int, progress: bool, epochs: int | None, val_target: str,
-          val_logs) -> Trainer:
+          device: str | None, workers: int, progress: bool, epochs: int | None, val_target: str | None,
+          val_logs, test_sessions: list[str] | None = None) -> Trainer:
     """Join the process group, settle the run's plan, write config.json / run.json (new runs), build the data
     and the network. The arguments are train()'s."""
     run = Path(out)
     d, dev = setup_distributed(device)
     retain_freed_memory()  # pyramids (in forked workers too) and steps reuse their memory instead of faulting it in
     plan = plan_run(run, config, d, resume=resume, seed=seed, source=source, val_sessions=val_sessions,
-                    val_logs=val_logs, val_target=val_target, epochs=epochs)
+                    val_logs=val_logs, val_target=val_target, epochs=epochs, test_sessions=test_sessions)
     plan, train_ids, val_ids, val_paths = choose_sessions(logs, plan, run)
     seed_everything(plan.seed)  # the model's initial weights depend on the seed only (DDP also broadcasts rank 0's)
     train_ds, val_ds = build_datasets(logs, val_paths, train_ids, val_ids, plan, d)

@@ -32,18 +32,19 @@ from sogm.training.setup import Trainer, distribute, setup
 def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = None, *, val_sessions=None,
           source: str = "annotation", seed: int = 0, resume: bool = False, device: str | None = None,
           max_minutes: float | None = None, max_steps: int | None = None, workers: int = 0,
-          progress: bool = True, epochs: int | None = None, val_target: str = "auto",
-          val_logs: list[str | Path] | None = None) -> dict:
+          progress: bool = True, epochs: int | None = None, val_target: str | None = None,
+          val_logs: list[str | Path] | None = None, test_sessions: list[str] | None = None) -> dict:
     """Train (or resume) a run in `out`; returns a summary dict. See the module docstring.
 
-    val_target: labels of the validation SOGMs, which pick best.pt: "auto" takes simulator truth where every
-    validation session has it (as `sogm eval` does), else `source`.
+    val_target: labels of the validation SOGMs, which pick best.pt: None takes `source` (the labels a user's
+    own logs have); "gt" (simulator truth) is a research option, named wherever a result uses it.
+    test_sessions: sessions neither trained nor validated on, kept for reporting (recorded in run.json).
     val_logs: validate on these logs (val_sessions of them, default all) and train on every session of `logs`.
     A world never trained on judges checkpoints as other unseen worlds will; a held-out session of a training
     world shares its walls and furniture with the training sessions, and rewards fitting them."""
     tr = setup(logs, out, config, val_sessions=val_sessions, source=source, seed=seed, resume=resume,
                device=device, workers=workers, progress=progress, epochs=epochs, val_target=val_target,
-               val_logs=val_logs)
+               val_logs=val_logs, test_sessions=test_sessions)
     p = restore(tr) if resume else Progress()
     distribute(tr)
     metrics_log = MetricsLog(tr.run, tr.d.main, p.global_step if resume else None)
