@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of people who do not avoid the robot (sogm nav uses 0.25)")
     parser.add_argument("--with-poses", action="store_true",
                         help="also write poses.txt (true poses) for pipelines that are given poses")
+    parser.add_argument("--no-gt", action="store_true",
+                        help="leave no simulator truth (no gt/ folders): a log as a user's robot records it")
     parser.add_argument("--overview", type=str, default=None, metavar="PNG",
                         help="also draw a top-down overview of every session (world, paths, labelled sweeps)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -32,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     log = simulate(args.out, sessions=args.sessions, frames=args.frames, seed=args.seed, preset=args.preset,
                    crowd=args.crowd, progress=not args.quiet, with_poses=args.with_poses, layout=args.layout,
-                   inattentive=args.inattentive)
+                   inattentive=args.inattentive, gt=not args.no_gt)
     for s in log.sessions():
         m = s.meta
         print(f"{s.id}: {len(s)} frames, {m.get('people', '?')} people, layout {m.get('layout', '?')}")

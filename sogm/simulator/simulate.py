@@ -28,7 +28,7 @@ def session_id(index: int) -> str:
 
 def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 0, preset: str = "vlp32",
              crowd: str = "MEDIUM", progress: bool = True, with_poses: bool = False,
-             layout: str | None = None, inattentive: float = 0.0) -> Log:
+             layout: str | None = None, inattentive: float = 0.0, gt: bool = True) -> Log:
     """Simulate `sessions` sessions of `frames` sweeps each into the log at `out`; returns the Log.
 
     Session 0 is the mapping session (few or no people), the rest are runs. Same arguments give
@@ -36,6 +36,7 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
     with_poses=True also writes poses.txt (a copy of the true poses) for the "poses given" case.
     inattentive: the share of people who do not avoid the robot (sogm.simulator.crowd), as in
     `sogm nav`; with 0 nobody ever walks into the logging robot.
+    gt=False leaves no truth behind (no gt/ folder): a log as a user's robot records it.
     """
     if sessions < 1 or frames < 1:
         raise SogmError(f"need sessions >= 1 and frames >= 1, got sessions={sessions}, frames={frames}")
@@ -51,12 +52,12 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
         sid = session_id(s)
         params = {"seed": int(seed), "frames": int(frames), "preset": preset, "crowd": str(crowd).upper(),
                   "session_index": s, "with_poses": bool(with_poses), "layout": layout,
-                  "inattentive": float(inattentive)}
+                  "inattentive": float(inattentive), "gt": bool(gt)}
         root = log.root / "sessions" / sid
         if (root / "meta.json").exists():
             old = Session(root).meta
-            if old.get("simulator") is not None:  # logs from before the option had nobody inattentive
-                old["simulator"] = {"inattentive": 0.0, **old["simulator"]}
+            if old.get("simulator") is not None:  # logs from before these options: nobody inattentive, truth kept
+                old["simulator"] = {"inattentive": 0.0, "gt": True, **old["simulator"]}
             if old.get("simulator") == params and old.get("simulator_version") == SIM_VERSION:
                 bar.update(frames)
                 continue
@@ -98,4 +99,6 @@ def _simulate_session(session: Session, params: dict, lidar, bar) -> None:
     meta = {"role": "map" if s == 0 else "run", "source": "simulator", "sensor": lidar.meta(),
             "simulator": params, "simulator_version": SIM_VERSION, "layout": sim.world.layout,
             "robot_radius": ROBOT_RADIUS, "people": sim.n_people, "frames": frames}
+    if not params["gt"]:  # written like every session, so the sweeps are the same, then left out
+        shutil.rmtree(session.root / "gt")
     session.write_meta(meta)
