@@ -1,7 +1,13 @@
 #!/usr/bin/env bash
-# The simulated data behind the issue-5 and issue-6 figures in benchmarks/RESULTS.md (from the session of
-# 2026-12-17 on): 14 training worlds and 4 held-out ones. ~20 min on 2 cores.
-#     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D,E,F}
+# The simulated data behind benchmarks/RESULTS.md, in three disjoint splits of worlds (seeds):
+#   DIR/train/      14 worlds that runs train on;
+#   DIR/heldout/    4 validation worlds (seeds 12-15): checkpoint selection, calibration and every recipe or
+#                   default choice are made on these (they are also what the older tables report);
+#   DIR/test/       4 test worlds (seeds 40-43), used only to report the tables, never to choose anything.
+# Navigation episodes split the same way: seeds 0-203 (`sogm nav --seed 0`) for choices, and seeds from 10000
+# (`sogm nav --seed 10000`) for the test tables only.
+# ~25 min on 2 cores.
+#     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D,E,F}, DIR/test/log{T0..T3}
 # TRAIN_INATTENTIVE=F makes that fraction of the training worlds' people walk on without avoiding the robot
 # (`sogm simulate --inattentive`, as in the navigation benchmark's crowds); the held-out worlds stay as they are.
 set -euo pipefail
@@ -25,10 +31,14 @@ crowds=(MEDIUM HIGH LOW HIGH MEDIUM HIGH MEDIUM HIGH LOW HIGH MEDIUM HIGH)
 for i in $(seq 0 11); do
     make_log "$dir/train/logG$i" $((20 + i)) 3 120 "${crowds[$i]}"
 done
-# held out: worlds (seeds) never trained on; evaluated against simulator truth
+# validation: worlds (seeds) never trained on; scored against simulator truth
 inattentive=0
 make_log "$dir/heldout/logC2" 12 2 100 MEDIUM gt
 make_log "$dir/heldout/logD" 13 3 100 HIGH gt
-# added in the session of 2026-12-17 (second): more held-out frames, at the two other crowd levels
 make_log "$dir/heldout/logE" 14 3 150 LOW gt
 make_log "$dir/heldout/logF" 15 3 150 MEDIUM gt
+# test: worlds nothing is chosen on, one per crowd level and a second MEDIUM; scored against simulator truth
+make_log "$dir/test/logT0" 40 3 150 LOW gt
+make_log "$dir/test/logT1" 41 3 150 MEDIUM gt
+make_log "$dir/test/logT2" 42 3 150 HIGH gt
+make_log "$dir/test/logT3" 43 3 150 MEDIUM gt
