@@ -43,6 +43,19 @@ TINY = {"backbone": {"first_features": 8, "num_layers": 2}, "net2d": {"channels"
         "train": {"batch_size": 1, "steps_per_epoch": 2, "epochs": 1, "val_batches": 2}}
 
 
+def annotate_and_train(log: Path, tmp_path: Path, steps: int) -> Path:
+    """annotate -> sogm-labels -> a tiny run validated on s01_run, s02_run kept for testing -> its calibration."""
+    sogm("annotate", log, "--workers", 1, "--quiet")
+    sogm("sogm-labels", log)
+    config = tmp_path / "tiny.json"
+    config.write_text(json.dumps({"preset": "small", **TINY}))
+    run = tmp_path / "run"
+    sogm("train", log, "--config", config, "--out", run, "--val-sessions", "s01_run", "--test-sessions", "s02_run",
+         "--max-steps", steps, "--no-progress")
+    sogm("calibrate", run)
+    return run
+
+
 def test_a_log_without_truth_goes_from_import_to_costmaps_and_a_report(tmp_path, watch):
     sim = tmp_path / "sim"
     sogm("simulate", "--out", sim, "--sessions", 3, "--frames", 24, "--seed", 2, "--crowd", "HIGH", "--no-gt",
@@ -52,16 +65,9 @@ def test_a_log_without_truth_goes_from_import_to_costmaps_and_a_report(tmp_path,
     log = tmp_path / "log"
     for s in sorted((sim / "sessions").iterdir()):  # a user's folders of frames
         sogm("import", s / "frames", log, "--session-id", s.name)
-    sogm("annotate", log, "--workers", 1, "--quiet")
-    sogm("sogm-labels", log)
-    config = tmp_path / "tiny.json"
-    config.write_text(json.dumps({"preset": "small", **TINY}))
-    run = tmp_path / "run"
-    sogm("train", log, "--config", config, "--out", run, "--val-sessions", "s01_run", "--test-sessions", "s02_run",
-         "--max-steps", 2, "--no-progress")
+    run = annotate_and_train(log, tmp_path, steps=2)
     info = json.loads((run / "run.json").read_text())
     assert info["val_target"] == "annotation" and info["test_sessions"] == ["s02_run"]
-    sogm("calibrate", run)
     assert json.loads((run / "calibration.json").read_text())["fitted_on"]["target"] == "annotation"
     sogm("predict", run, log, "--session", "s02_run", "--frame", 10)
     sogm("costmap", run, log / "sessions" / "s02_run", "--poses", "annotation", "--index", 10, "--no-png",
@@ -77,14 +83,7 @@ def test_with_truth_present_only_scoring_reads_it(tmp_path, watch):
     log = tmp_path / "log"
     sogm("simulate", "--out", log, "--sessions", 3, "--frames", 16, "--seed", 3, "--quiet")
     watch.clear()  # the simulator writes the truth; from here on nothing may read it but the scoring
-    sogm("annotate", log, "--workers", 1, "--quiet")
-    sogm("sogm-labels", log)
-    config = tmp_path / "tiny.json"
-    config.write_text(json.dumps({"preset": "small", **TINY}))
-    run = tmp_path / "run"
-    sogm("train", log, "--config", config, "--out", run, "--val-sessions", "s01_run", "--test-sessions", "s02_run",
-         "--max-steps", 1, "--no-progress")
-    sogm("calibrate", run)
+    run = annotate_and_train(log, tmp_path, steps=1)
     assert not watch, "selection or calibration read simulator truth:\n" + "\n".join(watch[:20])
     sogm("eval", run, log, "--sessions", "s02_run", "--json", tmp_path / "metrics.json", "--max-frames", 2,
          "--methods", "model")
