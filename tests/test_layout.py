@@ -25,6 +25,7 @@ LAYERS = [
     ["costmap"],
     ["planning"],
     ["navigation"],
+    ["learch"],
     ["viz"],
     ["commands"],
     ["cli"],
