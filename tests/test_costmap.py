@@ -163,19 +163,23 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
 
     # a stand-in for the trained run, so the test needs none
     monkeypatch.setattr(costmap_command, "Predictor", FakePredictor)
-    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o")]) == 0
+
+    def costmap(session: str, *args: str) -> int:
+        return main(["costmap", "myrun", str(log.root), "--session", session, *args])
+
+    assert costmap("s1", "--index", "3", "--no-png", "--out", str(tmp_path / "o")) == 0
     assert seen["run"] == "myrun" and seen["stamps"] == pytest.approx([100.1, 100.2, 100.3])
     assert seen["x"] == pytest.approx([0.1, 0.2, 0.3])
     c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000003.npz")  # named by the frame index
     assert c.stamp == pytest.approx(100.3) and np.allclose(c.robot_pose, [0.3, 0, 0])
     seen.clear()
-    assert main(["costmap", "myrun", str(s.root), "--index", "1", "--out", str(tmp_path / "o2")]) == 2
+    assert costmap("s1", "--index", "1", "--out", str(tmp_path / "o2")) == 2
     assert "each of the 2 steps" in capsys.readouterr().err and not seen  # refused before the run is loaded
     FakePredictor.window = 5  # a run trained on 0.4 s: frame 3 has only 3 earlier frames
-    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o4")]) == 2
+    assert costmap("s1", "--index", "3", "--out", str(tmp_path / "o4")) == 2
     assert "each of the 4 steps" in capsys.readouterr().err and not seen
     FakePredictor.window, FakePredictor.history = 3, (5, 3)  # history sweeps before the session are None
-    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--no-png", "--out", str(tmp_path / "o5")]) == 0
+    assert costmap("s1", "--index", "3", "--no-png", "--out", str(tmp_path / "o5")) == 0
     assert seen["stamps"][0] is None and seen["stamps"][1:] == pytest.approx([100.0, 100.1, 100.2, 100.3])
 
     # a 20 Hz lidar: the window is chosen by stamp, every other sweep, as in training
@@ -184,16 +188,19 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
         fast.write_frame(Frame(200.0 + 0.05 * i, np.random.default_rng(i).normal(size=(50, 3)).astype(np.float32)))
     fast.write_poses(200.0 + 0.05 * np.arange(7), np.repeat(np.eye(4)[None], 7, 0))
     FakePredictor.window, FakePredictor.history = 3, ()
-    assert main(["costmap", "myrun", str(fast.root), "--index", "6", "--no-png", "--out", str(tmp_path / "o20")]) == 0
+    assert costmap("s20", "--index", "6", "--no-png", "--out", str(tmp_path / "o20")) == 0
     assert seen["stamps"] == pytest.approx([200.1, 200.2, 200.3])
     seen.clear()
     # a run that reads tracked velocities needs labelled points to track: the log's own poses have none
     FakePredictor.tracked = True
-    assert main(["costmap", "myrun", str(s.root), "--index", "3", "--out", str(tmp_path / "o6")]) == 2
+    assert costmap("s1", "--index", "3", "--out", str(tmp_path / "o6")) == 2
     assert "--poses annotation" in capsys.readouterr().err and not (tmp_path / "o6").exists()
     FakePredictor.tracked = False
     seen.clear()
-    # the log instead of one of its sessions: the path is named, nothing is loaded or written
-    assert main(["costmap", "myrun", str(tmp_path / "log"), "--out", str(tmp_path / "o3")]) == 2
+    # a session the log does not have: named, nothing is loaded or written
+    assert main(["costmap", "myrun", str(tmp_path / "log"), "--session", "s9", "--out", str(tmp_path / "o3")]) == 2
     err = capsys.readouterr().err
-    assert str(tmp_path / "log") in err and "no frames/" in err and not seen and not (tmp_path / "o3").exists()
+    assert "s9" in err and not seen and not (tmp_path / "o3").exists()
+    # every N-th frame
+    assert costmap("s1", "--every", "3", "--no-png", "--out", str(tmp_path / "o7")) == 0
+    assert sorted(p.name for p in (tmp_path / "o7").iterdir()) == ["costmap_000003.npz"]  # frame 0 has no window

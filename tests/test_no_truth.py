@@ -70,7 +70,7 @@ def test_a_log_without_truth_goes_from_import_to_costmaps_and_a_report(tmp_path,
     assert info["val_target"] == "annotation" and info["test_sessions"] == ["s02_run"]
     assert json.loads((run / "calibration.json").read_text())["fitted_on"]["target"] == "annotation"
     sogm("predict", run, log, "--session", "s02_run", "--frame", 10)
-    sogm("costmap", run, log / "sessions" / "s02_run", "--poses", "annotation", "--index", 10, "--no-png",
+    sogm("costmap", run, log, "--session", "s02_run", "--poses", "annotation", "--index", 10, "--no-png",
          "--out", tmp_path / "costmaps")
     assert (tmp_path / "costmaps" / "costmap_000010.npz").exists()
     sogm("eval", run, log, "--sessions", "s02_run", "--json", tmp_path / "metrics.json", "--max-frames", 2)

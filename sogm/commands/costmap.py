@@ -1,6 +1,6 @@
 """`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM, DIR/costmap_<frame index, 6 digits>).
 
-    sogm costmap RUN FRAMES --out DIR [--index I ...]   predict with a trained run on a session's frames
+    sogm costmap RUN LOG --session ID --out DIR [--index I ... | --every N]   predict with a trained run
     sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
                                                         optional 'stamps' (N,), 'poses' (N,3) x,y,yaw)
 """
@@ -18,7 +18,7 @@ from sogm.core.errors import SogmError
 from sogm.core.settings import settings_from_args
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
-from sogm.data.log import Log, Session
+from sogm.data.log import Log
 from sogm.inference.predict import Predictor
 from sogm.labels.samples import window_frames
 from sogm.labels.sogm_labels import source_poses
@@ -27,9 +27,12 @@ from sogm.labels.tracks import frame_tracks, session_tracks
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("run", nargs="?", help="trained run directory (sogm.inference.predict.Predictor.from_run)")
-    p.add_argument("frames", nargs="?", help="a log session directory (sessions/<id>) with frames/ and poses.txt")
-    p.add_argument("--sogm", type=Path, help="npz with precomputed SOGMs instead of RUN FRAMES")
-    p.add_argument("--index", type=int, nargs="*", help="frame indices to predict at (default: the last frame)")
+    p.add_argument("log", nargs="?", type=Path, help="the log holding the session (as `sogm predict`)")
+    p.add_argument("--session", help="session id of LOG")
+    p.add_argument("--sogm", type=Path, help="npz with precomputed SOGMs instead of RUN LOG --session ID")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--index", type=int, nargs="*", help="frame indices to predict at (default: the last frame)")
+    which.add_argument("--every", type=int, metavar="N", help="every N-th frame of the session, from its first")
     p.add_argument("--poses", choices=("log", "annotation", "gt"), default=None,
                    help="poses that merge the frames (default: the session's poses.txt, else the annotation's)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -67,29 +70,35 @@ def _load_sogms(path: Path):
     return ((i, sogm[i], float(stamps[i]), poses[i]) for i in range(n))
 
 
-def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: str | None = None):
+def _predict_sogms(run: str, log: Log, session_id: str, indices: list[int] | None, which: str | None = None,
+                   every: int | None = None):
     """Checks the run, the session and the indices first (a mistake fails before any work), then -> a generator
-    of (sogm, stamp, pose)."""
-    session = Session(Path(frames_dir))
-    session.stamps  # noqa: B018  reads frames/: a path that is no session fails here, named
+    of (sogm, stamp, pose). every: every N-th frame, leaving out those without the run's window of sweeps."""
+    session = log.session(session_id)
+    session.stamps  # noqa: B018  reads frames/: a session without frames fails here, named
     which = which or ("log" if (session.root / "poses.txt").exists() else "annotation")
     if which == "log":
         poses = session.poses()
         if poses is None:
             raise SogmError("session has no poses.txt (run `sogm annotate` or pass --poses)", session.root)
-    else:  # a session directory sits at <log>/sessions/<id>
-        poses = source_poses(Log(session.root.parent.parent), session.id, which)
+    else:
+        poses = source_poses(log, session.id, which)
     grid = Predictor.run_config(run).grid  # the window the run was trained on
-    indices = [len(session) - 1] if not indices else indices
+    indices = list(range(0, len(session), every)) if every else indices or [len(session) - 1]
     windows = {}
     for i in indices:
         if not 0 <= i < len(session):
             raise SogmError(f"index {i} must be in 0 .. {len(session) - 1}", session.root)
-        windows[i] = window_frames(session.stamps, i, grid, session.root)  # checked before any prediction
+        try:
+            windows[i] = window_frames(session.stamps, i, grid, session.root)  # checked before any prediction
+        except SogmError:
+            if not every:
+                raise
+    indices = [i for i in indices if i in windows]
     predictor = Predictor.from_run(run)
     tracks = None
     if grid.track_velocity:  # built (or failing) before any prediction
-        tracks = session_tracks(Log(session.root.parent.parent), session.id, which)
+        tracks = session_tracks(log, session.id, which)
 
     def predictions():
         for i in indices:
@@ -104,14 +113,17 @@ def _predict_sogms(run: str, frames_dir: str, indices: list[int] | None, which: 
 def run(args: argparse.Namespace) -> int:
     cfg = RiskConfig(**{k: getattr(args, k) for k in RiskConfig().__dict__})
     cfg = settings_from_args(cfg, args.config, args.set)
+    if args.every is not None and args.every < 1:
+        raise SogmError(f"--every must be >= 1, got {args.every}")
     if args.sogm is not None:
-        if args.run or args.frames:
-            raise SogmError("give either RUN FRAMES or --sogm, not both")
+        if args.run or args.log:
+            raise SogmError("give either RUN LOG --session ID or --sogm, not both")
         source, what = _load_sogms(args.sogm), str(args.sogm)
-    elif args.run and args.frames:
-        source, what = _predict_sogms(args.run, args.frames, args.index, args.poses), f"{args.run} on {args.frames}"
+    elif args.run and args.log and args.session:
+        source = _predict_sogms(args.run, Log(args.log), args.session, args.index, args.poses, args.every)
+        what = f"{args.run} on {args.log} session {args.session}"
     else:
-        raise SogmError("need RUN FRAMES (a trained run and a session directory) or --sogm FILE.npz")
+        raise SogmError("need RUN LOG --session ID (a trained run and a session of a log) or --sogm FILE.npz")
     written = 0
     for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
         maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)

@@ -111,7 +111,7 @@ def run(args) -> int:
     def costmaps():
         sid = test()
         n = len(Log(log_dir).session(sid))
-        sogm("costmap", run_dir, log_dir / "sessions" / sid, "--poses", "annotation",
+        sogm("costmap", run_dir, log_dir, "--session", sid, "--poses", "annotation",
              "--index", n // 3, n // 2, "--out", report / "costmaps")
 
     def navigate():
