@@ -150,9 +150,12 @@ def test_pose_stamps_matching_no_frame(small):
 
 def test_missing_and_broken_frames(small, tmp_path):
     log, s = small
-    s.frame_path(5).write_bytes(s.frame_path(5).read_bytes()[:500])  # truncated frame
-    with pytest.raises(SogmError, match=r"\.ply.*truncated"):
+    for i in range(0, 20, 2):  # 10 of 20 truncated: skipped (tests/test_bad_sweeps.py); one more is too many
+        s.frame_path(i).write_bytes(s.frame_path(i).read_bytes()[:500])
+    s.frame_path(19).write_bytes(s.frame_path(19).read_bytes()[:500])
+    with pytest.raises(SogmError, match=rf"session '{s.id}': 11 of 20 sweeps are empty or unreadable.*truncated"):
         annotate_log(log, progress=False)
+    assert not log.annotation_dir.exists()  # refused before any work
     for p in (s.root / "frames").glob("*.ply"):
         p.unlink()
     with pytest.raises(SogmError, match="no frames"):

@@ -148,7 +148,7 @@ def test_static_lidar_without_optional_fields(tmp_path):
 
 def test_a_parked_lidar_whose_odometry_jitters_never_moves():
     # 120 sweeps of centimetre odometry noise add up to ~0.3 m of path; the sensor never got 0.1 m away
-    from sogm.annotate.pipeline import never_moves
+    from sogm.annotate.report import never_moves
 
     poses = np.tile(np.eye(4), (120, 1, 1))
     poses[:, :3, 3] = np.random.default_rng(0).normal(0, 0.002, (120, 3))

@@ -16,6 +16,12 @@ Stages (sogm.annotate.pipeline), each reading back what the previous one wrote, 
 4. labels per point: ground by height, permanent near the map, dynamic where the session saw the voxel
    free in >= 5 % of its observations, movable where static, then a neighbourhood vote (morphology.py).
 
+Around the stages: sweeps that cannot be read (0 points, a truncated or corrupt file, NaN coordinates) are left out
+of their session (sogm.data.log.Session.skipped) and counted in its report; a session whose frames changed since
+its annotation (annotation/<sid>/frames.json) is annotated again, and the map with it (changes.py); each report
+says how well the ray tracing went: the inferred sensor model, the share of ray-traced voxels it cleared, and a
+warning where the labels are likely poor (report.py).
+
 Differences from the original, on purpose: the margin grows with incidence angle (no hard grazing cut
 alone), queries off every ring's beam cone are not observed (floors and ceilings between widely spaced
 rings), the permanent map takes static structure from every session (not only the mapping session, whose

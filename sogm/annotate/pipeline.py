@@ -15,6 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.annotate.align import align_to_map
+from sogm.annotate.changes import frames_record, redo_changed_sessions
 from sogm.annotate.classify import (
     DYNAMIC,
     STATIC,
@@ -30,6 +31,7 @@ from sogm.annotate.level import level_poses, session_floor_planes
 from sogm.annotate.morphology import vote
 from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
 from sogm.annotate.odometry import estimate_poses
+from sogm.annotate.report import median_range, sanity, session_warnings, skipped_record
 from sogm.annotate.voxels import dilate, lookup, voxel_keys
 from sogm.core.classes import LABEL_NAMES, Label
 from sogm.core.errors import SogmError
@@ -116,15 +118,6 @@ def _trace_timings(log: Log, sid: str) -> dict:
     return {"voxels_s": float(t[0]), "ray_tracing_s": float(t[1])}
 
 
-SHORT_SESSION = 20  # frames: 2 s at 10 Hz (shorter sessions are ray traced frame by frame: config.trace_stride)
-
-
-def never_moves(poses: np.ndarray, reach: float = 0.1) -> bool:
-    """Whether the sensor never got `reach` m from where it started: odometry noise adds up to a path length for
-    a lidar that never moved (0.3 m over 120 sweeps), but not to a distance."""
-    return len(poses) == 0 or float(np.linalg.norm(poses[:, :3, 3] - poses[:1, :3, 3], axis=1).max()) < reach
-
-
 # ---- stage 1: poses ------------------------------------------------------------------------------
 def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float, list]:
     t0 = time.perf_counter()
@@ -189,6 +182,7 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
             poses, h, n_floor = levelled[sid]
             info.update(floor_height=h, frames_with_floor=n_floor)
         write_json(out.session_dir(log, sid) / "poses.json", info)
+        write_json(out.frames_path(log, sid), frames_record(s))
         write_tum(out.poses_path(log, sid), s.stamps, poses)  # written last: marks the poses done
 
 
@@ -337,6 +331,18 @@ def label_frame(f, pw: np.ndarray, tr: SessionTrace, vlab: np.ndarray, vscore: n
     return lab
 
 
+def _label_timings(log: Log, sid: str, info: dict, labels_s: float) -> dict:
+    timings = dict(_trace_timings(log, sid), labels_s=labels_s)
+    cross = out.session_dir(log, sid) / "cross.npz"
+    if cross.exists():
+        with np.load(cross) as d:
+            timings["map_check_s"] = float(d["seconds"])
+    for k in ("odometry_s", "alignment_s"):
+        if k in info:
+            timings[k] = info[k]
+    return timings
+
+
 def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = True) -> dict:
     log = Log(root)
     t0 = time.perf_counter()
@@ -354,45 +360,27 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
     scfg = _session_cfg(cfg, info)
     src = FrameSource(session, poses, budget_mb=0)
     counts = np.zeros(len(Label), np.int64)
+    ranges = np.full(len(session), np.nan)
     for i in tqdm(range(len(session)), desc=f"labels {sid}", disable=not progress, leave=False):
         f, pw = src.get(i)
         lab = label_frame(f, pw, tr, vlab, vscore, scfg, static_label)
         counts += np.bincount(lab, minlength=len(Label))
+        ranges[i] = median_range(f.points, cfg.min_range)
         save_npy(out.labels_path(log, sid, f.stamp), lab)
-    t_lab = time.perf_counter() - t0
-    timings = dict(_trace_timings(log, sid), labels_s=t_lab)
-    cross = out.session_dir(log, sid) / "cross.npz"
-    if cross.exists():
-        with np.load(cross) as d:
-            timings["map_check_s"] = float(d["seconds"])
-    for k in ("odometry_s", "alignment_s"):
-        if k in info:
-            timings[k] = info[k]
+    timings = _label_timings(log, sid, info, time.perf_counter() - t0)
     total = sum(timings.values())
-    warnings = []
-    if single:
-        warnings.append("single-session log: movable (3) needs other sessions to tell it from permanent; "
-                        "static points of this session are labelled permanent")
-    if info.get("alignment_fitness", 1.0) < 0.3:
-        warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
-    for gap in info.get("odometry_gaps", []):
-        weak = "; weak, check the labels" if gap["join_fitness"] < 0.3 else ""
-        warnings.append(f"{gap['gap_s']:.2f} s without frames before stamp {gap['stamp']:.3f}: odometry restarted "
-                        f"and joined by ICP (fitness {gap['join_fitness']:.2f}{weak})")
+    checks, poor = sanity(tr, float(np.nanmedian(ranges)) if np.isfinite(ranges).any() else float("nan"))
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
-    if len(session) < SHORT_SESSION:
-        warnings.append(f"only {len(session)} frames: a moving thing is labelled dynamic where other frames saw its "
-                        "place empty, and a short session has few such frames; expect few dynamic labels")
-    if never_moves(poses):
-        warnings.append("the sensor never moves (static lidar): free space comes from one viewpoint only")
     n = int(counts.sum())
     report = {
         "session": sid, "role": session.role, "frames": len(session), "points": n,
+        "skipped_frames": len(session.skipped), "skipped": skipped_record(session),
         "counts": {LABEL_NAMES[k]: int(c) for k, c in enumerate(counts)},
         "shares": {LABEL_NAMES[k]: round(float(c) / max(n, 1), 5) for k, c in enumerate(counts)},
         "poses": info, "travel_m": round(travel, 3), "timings_s": {k: round(v, 4) for k, v in timings.items()},
-        "frames_per_s": round(len(session) / max(total, 1e-9), 3), "warnings": warnings,
-        "sensor": tr.sensor.to_dict(), "voxels": int(len(tr.keys)), "config": cfg.to_dict(),
+        "frames_per_s": round(len(session) / max(total, 1e-9), 3),
+        "warnings": session_warnings(session, info, poses, single) + poor,
+        "sensor": tr.sensor.to_dict(), "sanity": checks, "voxels": int(len(tr.keys)), "config": cfg.to_dict(),
     }
     write_json(out.report_path(log, sid), report)  # last: marks the session finished
     return report
@@ -422,6 +410,7 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
         sess = log.session(s)
         sess.meta
         sess.stamps
+    redo_changed_sessions(log)
     targets = [session] if session is not None else sids
     todo = [s for s in targets if not out.is_annotated(log, s)]
     if todo:

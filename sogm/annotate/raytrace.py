@@ -38,7 +38,9 @@ class SensorModel:
         return 2 * np.pi / self.n_azimuth
 
     def to_dict(self) -> dict:
-        return {"ring_elevations_deg": np.degrees(self.ring_centres).round(3).tolist(), "n_azimuth": self.n_azimuth}
+        """What the report records of the inferred sensor model."""
+        return {"ring_elevations_deg": np.degrees(self.ring_centres).round(3).tolist(), "n_rings": self.n_rings,
+                "n_azimuth": self.n_azimuth, "azimuth_step_deg": round(float(np.degrees(self.azimuth_step)), 4)}
 
     def bins(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sensor-frame (N, 3) -> (range (N,), flat bin index (N,) (-1 outside the vertical field of view),

@@ -26,7 +26,20 @@ def run(args: argparse.Namespace) -> int:
                            progress=not args.quiet, force=args.force, config=config)
     for sid, r in reports.items():
         shares = " ".join(f"{k} {100 * v:.1f}%" for k, v in r["shares"].items())
-        print(f"{sid}: {r['frames']} frames, {r['points']} points: {shares}  ({r['frames_per_s']:.1f} frames/s)")
+        skipped = f" ({r['skipped_frames']} sweeps skipped)" if r.get("skipped_frames") else ""
+        print(f"{sid}: {r['frames']} frames{skipped}, {r['points']} points: {shares}  "
+              f"({r['frames_per_s']:.1f} frames/s)")
+        if "sanity" in r:  # reports from before the sanity checks lack it
+            print(f"  {_sanity_line(r['sensor'], r['sanity'])}")
         for w in r["warnings"]:
             print(f"  warning: {w}")
     return 0
+
+
+def _sanity_line(sensor: dict, sanity: dict) -> str:
+    """The inferred sensor model and how much the ray tracing cleared, in one line."""
+    rng, width = sanity.get("median_range_m"), sanity.get("azimuth_bin_m")
+    at = f", {width:.3f} m at the median range of {rng:.1f} m" if rng is not None and width is not None else ""
+    return (f"sensor model: {sensor.get('n_rings', len(sensor['ring_elevations_deg']))} rings x {sensor['n_azimuth']} "
+            f"azimuth bins ({360 / sensor['n_azimuth']:.3f} deg{at}); {100 * sanity['cleared_share']:.2f} % of "
+            f"{sanity['traced_voxels']} ray-traced voxels seen free at least once")

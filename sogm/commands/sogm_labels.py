@@ -22,7 +22,12 @@ def run(args: argparse.Namespace) -> int:
     for root in args.logs:
         log = Log(root)
         sids = args.sessions if args.sessions else log.session_ids()
+        for sid in sids:  # a session of mostly bad sweeps (or none) fails here, before any work
+            log.session(sid).stamps
         for sid in sids:
             out = build_sogm_labels(log, sid, source=args.source, force=args.force)
-            print(f"sogm-labels: {log.root} session {sid} ({args.source}): {len(log.session(sid))} frames -> {out}")
+            session = log.session(sid)
+            skipped = session.skipped
+            note = f" ({len(skipped)} sweeps skipped, empty or unreadable)" if skipped else ""
+            print(f"sogm-labels: {log.root} session {sid} ({args.source}): {len(session)} frames{note} -> {out}")
     return 0

@@ -5,6 +5,8 @@ annotation/
     map/meta.json                what built it: sessions, config, counts
     <session-id>/poses.txt       T_world_sensor at every frame stamp, TUM (given or estimated + aligned)
     <session-id>/poses.json      where the poses came from (given / kiss-icp), alignment fitness
+    <session-id>/frames.json     the frames annotated (Session.fingerprint) and the sweeps skipped as unreadable;
+                                 a session whose frames no longer match it is annotated again
     <session-id>/trace.npz       cached occupancy statistics of the session (internal)
     <session-id>/labels/<stamp>.npy   uint8 per point, index-aligned with the frame (sogm.core.classes.Label)
     <session-id>/report.json     counts per class, timings, warnings; written last: the session is finished
@@ -18,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sogm.core.errors import SogmError
-from sogm.data.log import Log, stamp_name
+from sogm.data.log import Log, Session, stamp_name
 from sogm.data.poses import read_tum
 
 
@@ -36,6 +38,10 @@ def map_dir(log: Log) -> Path:
 
 def labels_path(log: Log, session_id: str, stamp: float) -> Path:
     return session_dir(log, session_id) / "labels" / f"{stamp_name(stamp)}.npy"
+
+
+def frames_path(log: Log, session_id: str) -> Path:
+    return session_dir(log, session_id) / "frames.json"
 
 
 def poses_path(log: Log, session_id: str) -> Path:
@@ -58,10 +64,11 @@ def read_report(log, session_id: str) -> dict:
     return json.loads(p.read_text())
 
 
-def annotation_labels(log, session_id: str, i: int) -> np.ndarray:
-    """(N_i,) uint8 labels of the i-th frame (stamp order) of a session, index-aligned with its points."""
+def annotation_labels(log, session_id: str, i: int, session: Session | None = None) -> np.ndarray:
+    """(N_i,) uint8 labels of the i-th frame (stamp order) of a session, index-aligned with its points.
+    `session`: the session's Session, when the caller holds one (its frame list is not read again)."""
     log = as_log(log)
-    session = log.session(session_id)
+    session = session if session is not None else log.session(session_id)
     if not is_annotated(log, session_id):
         raise SogmError("session is not annotated (no report.json); run `sogm annotate`",
                         report_path(log, session_id))
@@ -80,5 +87,6 @@ def annotation_poses(log, session_id: str) -> np.ndarray:
     p = poses_path(log, session_id)
     stamps, poses = read_tum(p)
     if len(stamps) != len(session) or np.abs(stamps - session.stamps).max() > 1e-4:
-        raise SogmError(f"annotation poses do not match the session's {len(session)} frames", p)
+        raise SogmError(f"annotation poses do not match the session's {len(session)} frames (its frames changed "
+                        "since it was annotated: rerun `sogm annotate`)", p)
     return poses

@@ -10,11 +10,20 @@
         poses.txt           true T_world_sensor
         agents.npz          pedestrian tracks (see sogm.simulator)
 Stamps are float64 seconds; a frame's file name is its stamp with 6 decimals.
+
+Bad sweeps: a frame file that cannot be read as a frame (0 points, truncated or corrupt, NaN coordinates) is left
+out of its session, which then reads as if that sweep had not been recorded (a gap in the stamps); the session
+lists it in `skipped` and prints a warning once per process. A session with more than MAX_BAD_SHARE of its sweeps
+bad is an error naming it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import multiprocessing
+import sys
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +35,9 @@ from sogm.data.ply import read_ply, write_ply
 from sogm.data.poses import read_tum, write_tum
 
 ROLES = ("map", "run")
+MAX_BAD_SHARE = 0.5  # a session with more of its sweeps empty or unreadable than this is refused
+_CHECKED: dict[tuple, tuple[str | None, int]] = {}  # (path, size, mtime, inode) -> (problem or None, content crc)
+_WARNED: set = set()  # (session root, skipped files) already warned about in this process
 
 
 def stamp_name(stamp: float) -> str:
@@ -96,6 +108,30 @@ def read_frame(path: str | Path, stamp: float | None = None) -> Frame:
     return frame.validate(path)
 
 
+def check_frame(path: str | Path, stamp: float) -> tuple[str | None, int]:
+    """Whether a frame file reads as a valid frame -> (None, a CRC of its contents) or (the problem, 0).
+
+    Remembered per process by the file's size, modification time and inode, so that a session's frame list costs
+    one read of every frame per process."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError as e:
+        return f"cannot read: {e.strerror}", 0
+    key = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+    if key not in _CHECKED:
+        try:
+            f = read_frame(path, stamp)
+        except SogmError as e:
+            _CHECKED[key] = (e.problem, 0)
+        else:
+            crc = 0
+            for a in (f.points, f.time, f.ring, f.intensity):
+                crc = zlib.crc32(b"-" if a is None else np.ascontiguousarray(a).tobytes(), crc)
+            _CHECKED[key] = (None, crc)
+    return _CHECKED[key]
+
+
 def load_labels(path: str | Path, n_points: int | None = None) -> np.ndarray | None:
     """(N,) uint8 per-point labels from a .npy file, None when it does not exist; SogmError if corrupt
     or (given n_points) not one label per point."""
@@ -121,6 +157,8 @@ class Session:
         self.id = self.root.name
         self._stamps: np.ndarray | None = None
         self._names: list[str] = []
+        self._crcs: list[int] = []
+        self._skipped: list[tuple[str, str]] = []
 
     # ---- reading -------------------------------------------------------------------------
     @property
@@ -144,7 +182,7 @@ class Session:
 
     @property
     def stamps(self) -> np.ndarray:
-        """Frame stamps, sorted (float64)."""
+        """Stamps of the readable frames, sorted (float64); bad sweeps are left out (see `skipped`)."""
         if self._stamps is None:
             d = self.root / "frames"
             if not d.is_dir():
@@ -163,9 +201,43 @@ class Session:
             dup = [a for a, b in zip(pairs, pairs[1:]) if a[0] == b[0]]
             if dup:
                 raise SogmError(f"two frame files have stamp {dup[0][0]:.6f}", d / f"{dup[0][1]}.ply")
-            self._stamps = np.array([s for s, _ in pairs])
-            self._names = [n for _, n in pairs]
+            checks = [check_frame(d / f"{n}.ply", t) for t, n in pairs]
+            self._skipped = [(f"{n}.ply", c[0]) for (_, n), c in zip(pairs, checks) if c[0] is not None]
+            if len(self._skipped) > MAX_BAD_SHARE * len(pairs):
+                name, problem = self._skipped[0]
+                raise SogmError(f"session {self.id!r}: {len(self._skipped)} of {len(pairs)} sweeps are empty or "
+                                f"unreadable (first {name}: {problem})", d)
+            good = [(p, c[1]) for p, c in zip(pairs, checks) if c[0] is None]
+            self._stamps = np.array([t for (t, _), _ in good])
+            self._names = [n for (_, n), _ in good]
+            self._crcs = [c for _, c in good]
+            self._warn_skipped(len(pairs))
         return self._stamps
+
+    @property
+    def skipped(self) -> list[tuple[str, str]]:
+        """(file name, problem) of every frame file left out of the session as unreadable, in stamp order."""
+        self.stamps
+        return list(self._skipped)
+
+    def fingerprint(self) -> str:
+        """A hash of the frames the session holds (names and contents of the readable ones): it changes when frames
+        are added, removed or changed, not when an unreadable one is removed."""
+        h = hashlib.sha1()
+        self.stamps
+        for name, crc in zip(self._names, self._crcs):
+            h.update(f"{name} {crc:08x}\n".encode())
+        return h.hexdigest()
+
+    def _warn_skipped(self, n_files: int) -> None:
+        """One warning per process (the main one: a pool's workers would repeat it) for the sweeps left out."""
+        key = (str(self.root.resolve()), tuple(self._skipped))
+        if not self._skipped or key in _WARNED or multiprocessing.parent_process() is not None:
+            return
+        _WARNED.add(key)
+        listed = "; ".join(f"{n}: {p}" for n, p in self._skipped[:3]) + ("; ..." if len(self._skipped) > 3 else "")
+        print(f"warning: session {self.id!r} ({self.root}): skipped {len(self._skipped)} of {n_files} sweeps, empty "
+              f"or unreadable ({listed})", file=sys.stderr)
 
     def frame_path(self, i: int) -> Path:
         self.stamps

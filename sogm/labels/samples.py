@@ -202,13 +202,22 @@ def history_occupancy(clouds: Sequence[np.ndarray | None], to_current: Sequence[
     return np.log1p(occupancy).reshape(len(clouds), h, h)
 
 
+def warn_skipped_sweeps(skipped: dict[str, list]) -> None:
+    """One warning line for the sweeps a dataset's sessions left out as unreadable ({LOG/ID: [(file, problem)]})."""
+    if skipped:
+        per = ", ".join(f"{Log.short_name(k)}: {len(v)}" for k, v in skipped.items())
+        print(f"warning: dataset: {sum(map(len, skipped.values()))} sweeps skipped, empty or unreadable ({per}): "
+              f"no sample reads them, as if they had not been recorded", file=sys.stderr)
+
+
 class SOGMDataset(torch.utils.data.Dataset):
     """Samples of every usable frame of the chosen sessions (see the module docstring for an item's fields).
 
     logs: Log objects or roots. source: labels and poses of the inputs ("annotation" or "gt").
     target_source: labels of the target SOGM (default: source). sessions: the sessions to use, as Log.select
     reads them (default: every session of each log that has labels of both sources). The SOGM caches are built
-    on construction if missing.
+    on construction if missing. Sweeps that cannot be read are left out of their sessions (Session.skipped): no
+    sample reads them, and `skipped_sweeps` lists them per session.
     """
 
     def __init__(self, logs: Sequence[Log | str | Path] | Log | str | Path, source: str = "annotation",
@@ -226,6 +235,8 @@ class SOGMDataset(torch.utils.data.Dataset):
         self._sessions: list[tuple[Log, str, np.ndarray]] = []  # (log, sid, poses)
         self._session_objs = []  # Session per slot: it caches its frame list (no directory scan per item)
         self._tracks = []  # per slot: the session's tracked points (build_tracks), with grid.track_velocity
+        # LOG/ID (Log.session_key) -> (file, problem) of the sweeps left out as unreadable (Session.skipped)
+        self.skipped_sweeps: dict[str, list[tuple[str, str]]] = {}
         index: list[tuple[int, int, np.ndarray]] = []  # (session slot, frame i, input frame indices)
         skipped: list[str] = []  # sessions without one full input window
         for log in self.logs:
@@ -239,6 +250,8 @@ class SOGMDataset(torch.utils.data.Dataset):
                     build_sogm_labels(log, sid, source=src, grid=grid, progress=progress)
                 session = log.session(sid)
                 stamps = session.stamps
+                if session.skipped:
+                    self.skipped_sweeps[log.session_key(sid)] = session.skipped
                 poses = source_poses(log, sid, self.source)
                 slot = len(self._sessions)
                 self._sessions.append((log, sid, poses))
@@ -263,6 +276,7 @@ class SOGMDataset(torch.utils.data.Dataset):
             if missing:
                 raise SogmError(f"session(s) {', '.join(missing)} not found in "
                                 f"{', '.join(str(lg.root) for lg in self.logs)}")
+        warn_skipped_sweeps(self.skipped_sweeps)
         if skipped:
             why = (f"no frame has a sweep within {0.5 * grid.dt:g} s of each of the {grid.n_input_frames - 1} steps "
                    f"of {grid.dt:g} s before it (the input window needs a lidar of at least {1 / grid.dt:g} Hz)")
@@ -295,7 +309,7 @@ class SOGMDataset(torch.utils.data.Dataset):
         clouds, labels = [], []
         for j in frames:
             frame = session.read_frame(int(j))
-            lab = source_labels(log, sid, int(j), self.source)
+            lab = source_labels(log, sid, int(j), self.source, session)
             if len(lab) != len(frame):
                 raise SogmError(f"{len(lab)} labels for {len(frame)} points", session.frame_path(int(j)))
             clouds.append(frame.points)

@@ -18,7 +18,9 @@ the per-frame `valid` mask (their dynamic channel is 0); the static average uses
 Step 0 is always valid.
 
 Cache: <log>/sogm/<session-id>/<source>/frame_<i:06d>.npz (static float16 (2, H, W), dynamic counts uint8
-(41, H, W), valid bool (41,)), and params.json (the settings the cache was built with). Every file is written
+(41, H, W), valid bool (41,)), and params.json (the settings the cache was built with, and the sweeps skipped).
+Frame i is the session's i-th readable frame: sweeps that cannot be read are left out of the session
+(sogm.data.log.Session.skipped), as if not recorded. Every file is written
 atomically; a rerun skips the frames already there; different settings, or changed source labels (a new
 annotation: see source_fingerprint), rebuild the session.
 """
@@ -41,7 +43,7 @@ from sogm.core.errors import SogmError
 from sogm.core.grid import GridConfig
 from sogm.core.io import save_npz, write_json
 from sogm.data.annotation import annotation_labels, annotation_poses, is_annotated
-from sogm.data.log import Log
+from sogm.data.log import Log, Session
 
 SOURCES = ("annotation", "gt")
 COUNT_CLIP = 10  # docs/pipeline.md, "The SOGM grid": the dynamic value is min(count, 10) / 10
@@ -96,16 +98,17 @@ def source_poses(log: Log, session_id: str, source: str) -> np.ndarray:
     return np.asarray(annotation_poses(log, session_id), np.float64)
 
 
-def source_labels(log: Log, session_id: str, i: int, source: str) -> np.ndarray:
-    """(N_i,) uint8 Label of every point of frame i, index-aligned with the frame."""
+def source_labels(log: Log, session_id: str, i: int, source: str, session: Session | None = None) -> np.ndarray:
+    """(N_i,) uint8 Label of every point of frame i, index-aligned with the frame. `session`: the session's
+    Session, when the caller holds one (its frame list is not read again)."""
     _check_source(source)
-    session = log.session(session_id)
+    session = session if session is not None else log.session(session_id)
     if source == "gt":
         labels = session.gt_labels(i)
         if labels is None:
             raise SogmError(f"no gt labels for frame {i}", session.root / "gt" / "labels")
         return labels
-    return np.asarray(annotation_labels(log, session_id, i))
+    return np.asarray(annotation_labels(log, session_id, i, session))
 
 
 def source_fingerprint(log: Log, session_id: str, source: str) -> str:
@@ -132,9 +135,15 @@ def label_grid(grid: GridConfig | dict) -> dict:
     return json.loads(json.dumps(d))  # through JSON, as params.json reads back (tuples become lists)
 
 
-def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: int, fingerprint: str) -> dict:
-    return json.loads(json.dumps({"version": CACHE_VERSION, "grid": label_grid(grid), "params": asdict(params),
-                                  "source": source, "n_frames": n_frames, "source_fingerprint": fingerprint}))
+def _params_dict(grid: GridConfig, params: LabelParams, source: str, n_frames: int, fingerprint: str,
+                 skipped: list[str] = ()) -> dict:
+    """params.json: what the cache was built with; `skipped`, the sweeps left out as unreadable (recorded only
+    where there are some, so that caches of clean sessions read as before)."""
+    d = {"version": CACHE_VERSION, "grid": label_grid(grid), "params": asdict(params), "source": source,
+         "n_frames": n_frames, "source_fingerprint": fingerprint}
+    if skipped:
+        d["skipped_frames"] = list(skipped)
+    return json.loads(json.dumps(d))
 
 
 # ---- per-frame point sets ----------------------------------------------------------------------------------
@@ -273,7 +282,8 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
     stamps = session.stamps
     n = len(stamps)
     out = cache_dir(log, session_id, source)
-    want = _params_dict(grid, params, source, n, source_fingerprint(log, session_id, source))
+    want = _params_dict(grid, params, source, n, source_fingerprint(log, session_id, source),
+                        [name for name, _ in session.skipped])
     params_file = out / "params.json"
     have = None
     if params_file.exists():
@@ -303,8 +313,9 @@ def build_sogm_labels(log: Log | str | Path, session_id: str, source: str = "ann
                disable=not progress, leave=False)
     for j in bar:
         frame = session.read_frame(int(j))
-        world_pts[j], world_ch[j] = _frame_points_world(frame.points, source_labels(log, session_id, int(j), source),
-                                                        poses[j], grid, params, session.frame_path(int(j)),
+        labels = source_labels(log, session_id, int(j), source, session)
+        world_pts[j], world_ch[j] = _frame_points_world(frame.points, labels, poses[j], grid, params,
+                                                        session.frame_path(int(j)),
                                                         params.relabel_static_islands and source == "annotation")
     for i in tqdm(todo, desc=f"sogm-labels {session_id} ({source})", unit="frame", disable=not progress):
         static, dynamic, valid = frame_sogm(world_pts, world_ch, poses, stamps, i, grid, params)

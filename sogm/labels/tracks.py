@@ -113,7 +113,7 @@ def build_tracks(log: Log, session_id: str, source: str = "annotation", cfg: Per
         frames = tqdm(frames, desc=f"tracks {log.root.name}/{session_id}", leave=False)
     for i in frames:
         frame = session.read_frame(i)
-        labels = source_labels(log, session_id, i, source)
+        labels = source_labels(log, session_id, i, source, session)
         if len(labels) != len(frame):
             raise SogmError(f"{len(labels)} labels for {len(frame)} points", session.frame_path(i))
         p = frame.points.astype(np.float64) @ poses[i][:3, :3].T + poses[i][:3, 3]
