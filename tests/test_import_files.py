@@ -445,3 +445,192 @@ def test_per_point_times_from_another_clock_are_re_based_and_meaningless_ones_dr
     assert s.read_frame(3).time is None  # 40 s within one sweep: no deskewing rather than a wrong one
     assert any("re-based" in w and "(3 frames)" in w for w in summary.warnings)
     assert any("dropped" in w and "(1 frames)" in w for w in summary.warnings)
+
+
+# ---- organised range images (.npy / .npz) --------------------------------------------------------
+def range_image(seed: int, rows: int = 4, cols: int = 5) -> np.ndarray:
+    """(rows, cols, 6) = x, y, z, intensity, range, label; a few cells without a return."""
+    rng = np.random.default_rng(seed)
+    a = np.zeros((rows, cols, 6))
+    a[..., :3] = rng.uniform(1, 20, (rows, cols, 3))
+    a[..., 3] = rng.uniform(0, 255, (rows, cols))
+    a[..., 4] = np.linalg.norm(a[..., :3], axis=-1)
+    a[..., 5] = rng.integers(0, 11, (rows, cols))
+    a[0, 0] = 0.0  # no return, as SqueezeSeg-style arrays write it: every channel 0
+    a[1, 2, 4] = 0.0  # range 0 (xyz left over): no return
+    a[2, 3, :3] = np.nan  # NaN coordinates: no return
+    a[3, 1, :3] = 0.0  # a point at the origin: no return
+    return a
+
+
+def has_return(a: np.ndarray) -> np.ndarray:
+    return (a[..., 4] > 0) & np.isfinite(a[..., :3]).all(-1) & (np.abs(a[..., :3]).sum(-1) > 0)
+
+
+def test_range_images_fields_rings_stamps_and_kept_labels(tmp_path):
+    from sogm.importers.arrays import read_kept
+
+    src = tmp_path / "sweeps"
+    src.mkdir()
+    stamps_ns = [1565340174233512000 + k * 100_000_000 + 17 for k in range(3)]
+    arrays = [range_image(k) for k in range(3)]
+    for t, a in zip(stamps_ns, arrays):
+        np.save(src / f"{t}.npy", a)
+    assert detect_format(src) == "npy"
+    (summary,) = import_log(src, tmp_path / "log")
+    assert summary.format == "npy" and summary.fields == ["x", "y", "z", "ring", "intensity"]
+    assert summary.written == 3 and summary.dropped == 3 * 4 and summary.kept == ["label", "row", "col"]
+    s = Log(tmp_path / "log").session("sweeps")
+    np.testing.assert_allclose(s.stamps, np.array(stamps_ns) * 1e-9, rtol=0, atol=1e-6)
+    assert s.meta["sensor"]["rings"] == 4 and s.meta["range_image"]["channels"][5] == "label"
+    for k, a in enumerate(arrays):
+        f, kept = s.read_frame(k), read_kept(s, k)
+        keep = has_return(a)
+        rows, cols = np.nonzero(keep)  # row-major: the order of the frame's points
+        np.testing.assert_allclose(f.points, a[keep][:, :3], rtol=1e-6)
+        np.testing.assert_array_equal(f.ring, rows)  # rows are the rings
+        np.testing.assert_allclose(f.intensity, a[keep][:, 3], rtol=1e-6)
+        assert f.time is None
+        np.testing.assert_array_equal(kept["row"], rows)
+        np.testing.assert_array_equal(kept["col"], cols)
+        np.testing.assert_array_equal(kept["label"], a[keep][:, 5])  # labels kept, index-aligned with the points
+        assert (s.root / "import" / f"{s.frame_path(k).stem}.npz").is_file()
+
+
+def test_range_images_npz_fields_option_and_a_ring_channel(tmp_path, capsys):
+    from sogm.importers.arrays import read_kept
+
+    src = tmp_path / "npz"
+    src.mkdir()
+    for k in range(3):
+        a = range_image(k, rows=4, cols=6)
+        b = np.concatenate([a[..., [4, 0, 1, 2]], np.full(a.shape[:2] + (1,), 7.0), a[..., [5, 3]]], axis=-1)
+        b[..., 4] = 3 - np.arange(4)[:, None]  # a ring channel: rows counted from the bottom
+        np.savez(src / f"{10 + 0.1 * k:.1f}.npz", b.astype(np.float32))
+    fields = "range,x,y,z,laser_id,semantic,_"
+    assert main(["import", str(src), str(tmp_path / "log"), "--fields", fields]) == 0
+    assert "kept semantic row col per point" in capsys.readouterr().out
+    s = Log(tmp_path / "log").session("npz")
+    a = range_image(1, rows=4, cols=6)
+    keep = has_return(a)
+    f, kept = s.read_frame(1), read_kept(s, 1)
+    np.testing.assert_allclose(f.points, a[keep][:, :3], rtol=1e-6)
+    np.testing.assert_array_equal(f.ring, 3 - np.nonzero(keep)[0])  # the named ring channel, not the row
+    assert f.intensity is None  # the skipped channel ('_') was the intensity
+    np.testing.assert_array_equal(kept["semantic"], a[keep][:, 5].astype(np.float32))
+    assert s.meta["range_image"]["kept"] == ["semantic", "row", "col"]
+
+
+def test_range_image_folders_become_one_session_in_stamp_order(tmp_path):
+    root = tmp_path / "drive"
+    stamps = 1565340174000000000 + 100_000_000 * np.arange(6)
+    for k, t in enumerate(stamps):
+        d = root / ("train" if k in (0, 1, 3, 4) else "val")
+        d.mkdir(parents=True, exist_ok=True)
+        np.save(d / f"{t}.npy", range_image(k))
+    assert main(["import", str(root / "train"), str(root / "val"), str(tmp_path / "log")]) == 0  # SRC SRC LOG
+    s = Log(tmp_path / "log").session("drive")  # named by the folders' parent
+    np.testing.assert_allclose(s.stamps, stamps * 1e-9, rtol=0, atol=1e-6)
+    assert len(s) == 6 and " + " in s.meta["source"]
+    np.testing.assert_allclose(s.read_frame(2).points, range_image(2)[has_return(range_image(2))][:, :3], rtol=1e-6)
+    (again,) = import_log([root / "train", root / "val"], tmp_path / "log")  # a rerun finds them written
+    assert (again.already, again.written) == (6, 0)
+    np.save(root / "val" / f"{stamps[1]}.npy", range_image(9))  # one stamp in both folders
+    from sogm.core.errors import SogmError
+
+    with pytest.raises(SogmError, match=f"non-monotonic stamps: .*{stamps[1]}.npy"):
+        import_log([root / "train", root / "val"], tmp_path / "log2")
+    with pytest.raises(SogmError, match="several sources make one session only"):
+        import_log([root / "train", root / "val"], tmp_path / "log3", fmt="utin3d")
+
+
+@pytest.mark.parametrize("what, problem", [
+    ("two_d", "expected a range image (rows, cols, channels)"),
+    ("other_shape", "the folder's range images are (4, 5, 6)"),
+    ("truncated", "not a readable numpy array"),
+    ("two_arrays", "holds 2 arrays"),
+    ("empty", "empty file"),
+    ("objects", "holds Python objects"),
+    ("garbage", "not a .npy file"),
+])
+def test_bad_range_image_files_are_named(tmp_path, capsys, what, problem):
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(3):
+        np.save(src / f"{1.0 + 0.1 * k:.1f}.npy", range_image(k))
+    bad = src / ("1.3.npz" if what == "two_arrays" else "1.3.npy")
+    if what == "two_d":
+        for p in src.glob("*.npy"):
+            p.unlink()
+        np.save(bad, np.ones((10, 6)))
+    elif what == "other_shape":
+        np.save(bad, range_image(3, rows=4, cols=6))
+    elif what == "truncated":
+        np.save(bad, range_image(3))
+        bad.write_bytes(bad.read_bytes()[:300])
+    elif what == "two_arrays":
+        np.savez(bad, a=range_image(3), b=range_image(4))
+    elif what == "empty":
+        bad.write_bytes(b"")
+    elif what == "objects":
+        np.save(bad, np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    elif what == "garbage":
+        bad.write_text("x y z\n1 2 3\n")
+    assert main(["import", str(src), str(tmp_path / "log")]) == 2
+    err = capsys.readouterr().err
+    last = err.strip().split("\n")[-1].split("\r")[-1]  # after the progress bar: one line naming the file
+    assert str(bad) in last and problem in last
+    assert not (tmp_path / "log" / "sessions").exists() or not any((tmp_path / "log" / "sessions").iterdir())
+
+
+def test_range_image_channels_and_fields_checked(tmp_path, capsys):
+    from sogm.core.errors import SogmError
+    from sogm.importers.arrays import parse_fields
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(2):
+        np.save(src / f"{1.0 + 0.1 * k:.1f}.npy", np.ones((2, 3, 7)))
+    assert main(["import", str(src), str(tmp_path / "log")]) == 2
+    assert "7 channels and no default for them: name them with --fields" in capsys.readouterr().err
+    assert main(["import", str(src), str(tmp_path / "log"), "--fields", "x,y,z,intensity,range,label"]) == 2
+    assert "has 7 channels but --fields names 6" in capsys.readouterr().err
+    for text, problem in [("x,y,intensity", "must name x, y and z"), ("x,y,z,x", "names 'x' twice"),
+                          ("x,y,z,row", "reserved"), ("x,y,z,2d", "not a channel name")]:
+        with pytest.raises(SogmError, match=problem):
+            parse_fields(text)
+    ply = tmp_path / "ply"
+    ply.mkdir()
+    write_ply(ply / "1.000000.ply", cloud(5, 0))
+    assert main(["import", str(ply), str(tmp_path / "log"), "--fields", "x,y,z"]) == 2
+    assert "--fields names the channels of range images" in capsys.readouterr().err
+
+
+def test_a_range_image_without_returns_among_many_is_skipped_and_counted(tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(4):
+        a = range_image(k)
+        if k == 2:
+            a[..., :3] = np.nan  # a sweep of NaN: no return anywhere
+        np.save(src / f"{1.0 + 0.1 * k:.1f}.npy", a)
+    (summary,) = import_log(src, tmp_path / "log")
+    assert (summary.written, summary.empty) == (3, 1)
+    assert any("1.2.npy" in w and "no point with a return" in w for w in summary.warnings)
+    assert len(Log(tmp_path / "log").session("src")) == 3
+
+
+def test_kitti_folders_with_their_own_times_become_one_session(tmp_path):
+    """Several folders of .bin frames, each with its times.txt (frame numbers restart in each): one session."""
+    times = {"a": [0.0, 0.1, 0.25], "b": [0.35, 0.45]}
+    for name, ts in times.items():
+        d = tmp_path / "seq" / name
+        d.mkdir(parents=True)
+        for k in range(len(ts)):
+            f = cloud(20, 10 * len(name) + k, time=False, ring=False)
+            write_kitti_bin(d / f"{k:06d}.bin", np.column_stack([f["x"], f["y"], f["z"]]), f["intensity"])
+        np.savetxt(d / "times.txt", ts)
+    (summary,) = import_log([tmp_path / "seq" / "b", tmp_path / "seq" / "a"], tmp_path / "log")
+    s = Log(tmp_path / "log").session("seq")
+    np.testing.assert_allclose(s.stamps, times["a"] + times["b"])
+    assert summary.written == 5 and s.meta["format"] == "folder/kitti"

@@ -16,7 +16,7 @@ from sogm.core.errors import SogmError
 # name -> (module, one-line help). One place to see every command; a module is imported only when it runs.
 COMMANDS = {
     "simulate": ("sogm.commands.simulate", "simulate a world and write a log with ground truth"),
-    "import": ("sogm.commands.import_log", "convert .ply/.pcd/.bin folders, UTIn3D runs or bags into a log"),
+    "import": ("sogm.commands.import_log", "convert .ply/.pcd/.bin/.npy folders, UTIn3D runs or bags into a log"),
     "view": ("sogm.commands.view", "write a rerun recording of a log, its annotation and SOGMs"),
     "annotate": ("sogm.commands.annotate", "label every point of a log by ray tracing free space"),
     "sogm-labels": ("sogm.commands.sogm_labels", "build and cache SOGM labels from annotated logs"),

@@ -1,4 +1,5 @@
-"""`sogm import SRC LOG`: convert a folder of frames, a UTIn3D root, a ROS 1/2 bag or an MCAP file into a log."""
+"""`sogm import SRC [SRC ...] LOG`: convert a folder of frames or of range-image arrays (.npy), a UTIn3D root, a
+ROS 1/2 bag or an MCAP file into a log; several folders of one recording become one session."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ from sogm.importers import FORMATS, import_log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", type=Path, help="folder of frames, UTIn3D root, .bag, ROS 2 bag folder or .mcap")
+    p.add_argument("src", type=Path, nargs="+",
+                   help="folder of frames (.ply/.pcd/.bin) or range images (.npy/.npz), UTIn3D root, .bag, ROS 2 "
+                        "bag folder or .mcap; several folders (train/ val/) become one session, in stamp order")
     p.add_argument("out", type=Path, help="log folder to create or add sessions to")
     p.add_argument("--format", default="auto", choices=FORMATS, help="source format (default: detect)")
     p.add_argument("--topic", help="PointCloud2 topic of a bag (default: the only one)")
@@ -21,13 +24,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--role", choices=ROLES, help="session role (default: map if the log has none, else run)")
     p.add_argument("--rate", type=float, default=10.0,
                    help="frame rate for frames named by number without times.txt (default 10 Hz)")
+    p.add_argument("--fields", metavar="NAMES",
+                   help="range images: the channels' names, comma-separated, '_' to skip one (default by channel "
+                        "count: 6 = x,y,z,intensity,range,label; 5 = x,y,z,intensity,range; 4 = x,y,z,intensity; "
+                        "3 = x,y,z); channels that are no point field are kept in import/<stamp>.npz")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.rate <= 0:
         raise SogmError(f"--rate must be positive, got {args.rate}")
     summaries = import_log(args.src, args.out, args.format, args.topic, args.poses, args.session_id,
-                           args.role, args.rate)
+                           args.role, args.rate, args.fields)
     for s in summaries:
         lines = s.lines()
         shown = [ln for ln in lines if not ln.startswith("warning:")]

@@ -2,14 +2,18 @@
 
 Formats (`--format auto` picks by what SRC is):
     folder   a folder of .ply / .pcd / KITTI .bin frames (stamps from times.txt or the file names)
+    npy      a folder of organised range images: .npy (or one-array .npz) files (rows, cols, C); --fields names
+             the channels, rows become rings, extra channels (labels) are kept in import/<stamp>.npz
     utin3d   runs/<date>/velodyne_frames/<stamp>.ply; every run becomes a session named <date>
     rosbag   a ROS 1 .bag file
     ros2     a ROS 2 bag folder (metadata.yaml + .db3)
     mcap     a ROS 2 bag folder with mcap storage, or a bare .mcap file
-Bags import one sensor_msgs/PointCloud2 topic (--topic; default the only one).
+Bags import one sensor_msgs/PointCloud2 topic (--topic; default the only one). Several SRC folders (folder
+and npy formats) become one session, their frames in stamp order (train/ and val/ of one drive).
 
 Roles: a session is "map" when the log has no map session yet (the first of several UTIn3D runs),
-else "run"; --role forces one role. Points without a return (NaN/inf, or at the origin) are dropped and counted.
+else "run"; --role forces one role. Points without a return (NaN/inf, at the origin, or range 0) are dropped and
+counted.
 """
 
 from __future__ import annotations
@@ -18,12 +22,14 @@ from pathlib import Path
 
 from sogm.core.errors import SogmError
 from sogm.data.log import ROLES, Log, Session
+from sogm.importers.arrays import ARRAY_SUFFIXES, array_source, parse_fields
 from sogm.importers.bags import bag_kind, bag_source
-from sogm.importers.files import FRAME_SUFFIXES, SessionSource, folder_source, utin3d_sources
+from sogm.importers.files import FRAME_SUFFIXES, SessionSource, folder_source, source_name, utin3d_sources
 from sogm.importers.poses_in import PoseSource
 from sogm.importers.session_writer import ImportSummary, check_session_id, import_session, safe_id
 
-FORMATS = ("auto", "folder", "utin3d", "rosbag", "ros2", "mcap")
+FORMATS = ("auto", "folder", "npy", "utin3d", "rosbag", "ros2", "mcap")
+MULTI_FOLDER_FORMATS = ("folder", "npy")
 
 __all__ = ["FORMATS", "ImportSummary", "detect_format", "import_log"]
 
@@ -39,20 +45,31 @@ def detect_format(src: Path) -> str:
         if (src / "velodyne_frames").is_dir() or (src / "runs").is_dir() or any(
                 (p / "velodyne_frames").is_dir() for p in src.iterdir() if p.is_dir()):
             return "utin3d"
-        if any(p.suffix.lower() in FRAME_SUFFIXES for p in src.iterdir()) or (src / "velodyne").is_dir():
+        suffixes = {p.suffix.lower() for p in src.iterdir() if not p.name.startswith(".")}
+        if suffixes & set(FRAME_SUFFIXES) or (src / "velodyne").is_dir():
             return "folder"
-        raise SogmError(f"unknown format: folder has no frame files ({', '.join(FRAME_SUFFIXES)}), "
+        if suffixes & set(ARRAY_SUFFIXES):
+            return "npy"
+        raise SogmError(f"unknown format: folder has no frame files ({', '.join(FRAME_SUFFIXES + ARRAY_SUFFIXES)}), "
                         "no runs/, and no metadata.yaml", src)
     raise SogmError(f"unknown format {src.suffix!r} (expected a folder, .bag, .mcap or a ROS 2 bag folder)", src)
 
 
-def _sources(src: Path, fmt: str, topic: str | None, rate: float) -> list[SessionSource]:
-    if topic is not None and fmt in ("folder", "utin3d"):
+def _sources(srcs: list[Path], fmt: str, topic: str | None, rate: float,
+             fields: tuple[str, ...] | None) -> list[SessionSource]:
+    src = srcs[0]
+    if topic is not None and fmt in ("folder", "npy", "utin3d"):
         raise SogmError(f"--topic applies to bags, not to the {fmt} format", src)
-    if fmt == "folder":
-        if not src.is_dir():
-            raise SogmError("--format folder needs a folder", src)
-        return [folder_source(src, rate)]
+    if fields is not None and fmt != "npy":
+        raise SogmError(f"--fields names the channels of range images (.npy/.npz), not of the {fmt} format", src)
+    if len(srcs) > 1 and fmt not in MULTI_FOLDER_FORMATS:
+        raise SogmError(f"several sources make one session only for the {' and '.join(MULTI_FOLDER_FORMATS)} "
+                        f"formats, not {fmt}: import them one at a time", src)
+    if fmt in MULTI_FOLDER_FORMATS:
+        bad = next((s for s in srcs if not s.is_dir()), None)
+        if bad is not None:
+            raise SogmError(f"--format {fmt} needs a folder", bad)
+        return [folder_source(srcs, rate) if fmt == "folder" else array_source(srcs, fields, rate)]
     if fmt == "utin3d":
         if not src.is_dir():
             raise SogmError("--format utin3d needs a folder", src)
@@ -65,31 +82,56 @@ def _sources(src: Path, fmt: str, topic: str | None, rate: float) -> list[Sessio
     raise SogmError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})", src)
 
 
-def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str | None = None,
+def _format_of(srcs: list[Path], fmt: str) -> str:
+    for s in srcs:
+        if not s.exists():
+            raise SogmError("source not found", s)
+    if fmt != "auto":
+        return fmt
+    found = [detect_format(s) for s in srcs]
+    if len(set(found)) > 1:
+        raise SogmError(f"the sources are of different formats ({', '.join(sorted(set(found)))})", srcs[0].parent)
+    return found[0]
+
+
+def _kitti_poses_in_lidar_frame(pose_source: PoseSource, srcs: list[Path], source: SessionSource) -> None:
+    if len(srcs) > 1:
+        raise SogmError("KITTI poses are one row per frame of one folder; give TUM poses (matched by stamp) "
+                        "for several folders", pose_source.path)
+    src = srcs[0]
+    seq = src.parent if src.name == "velodyne" else src  # sequences/NN/{velodyne/, calib.txt}
+    if (seq / "calib.txt").is_file():
+        pose_source.in_lidar_frame(seq / "calib.txt")
+    else:
+        source.notes.append(f"KITTI poses taken as the lidar's own (no calib.txt in {seq}; KITTI "
+                            "odometry's poses/NN.txt are the camera's and need its Tr)")
+
+
+def import_log(src: str | Path | list, out: str | Path, fmt: str = "auto", topic: str | None = None,
                poses: str | Path | None = None, session_id: str | None = None, role: str | None = None,
-               rate: float = 10.0) -> list[ImportSummary]:
-    """Import SRC into the log at OUT (created if needed); returns one summary per session."""
-    src, out = Path(src), Path(out)
+               rate: float = 10.0, fields: str | tuple[str, ...] | None = None) -> list[ImportSummary]:
+    """Import SRC (a path, or several folders that make one session) into the log at OUT (created if needed);
+    returns one summary per session. `fields`: the channel names of range images ("x,y,z,intensity,range,label")."""
+    srcs = [Path(src)] if isinstance(src, (str, Path)) else [Path(s) for s in src]
+    out = Path(out)
+    if not srcs:
+        raise SogmError("no source given")
     if role is not None and role not in ROLES:
         raise SogmError(f"role must be one of {ROLES}, got {role!r}")
-    if not src.exists():
-        raise SogmError("source not found", src)
-    fmt = detect_format(src) if fmt == "auto" else fmt
-    sources = _sources(src, fmt, topic, rate)
+    fields = parse_fields(fields) if isinstance(fields, str) else fields
+    fmt = _format_of(srcs, fmt)
+    sources = _sources(srcs, fmt, topic, rate, fields)
+    if len(srcs) > 1:
+        sources[0].name = source_name(srcs)
     if session_id is not None:
         check_session_id(session_id)
         if len(sources) > 1:
-            raise SogmError(f"--session-id names one session but SRC holds {len(sources)} runs", src)
+            raise SogmError(f"--session-id names one session but SRC holds {len(sources)} runs", srcs[0])
     if poses is not None and len(sources) > 1:
-        raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", src)
+        raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", srcs[0])
     pose_source = PoseSource(poses) if poses is not None else None
     if pose_source is not None and pose_source.kind == "kitti" and fmt == "folder":
-        seq = src.parent if src.name == "velodyne" else src  # sequences/NN/{velodyne/, calib.txt}
-        if (seq / "calib.txt").is_file():
-            pose_source.in_lidar_frame(seq / "calib.txt")
-        else:
-            sources[0].notes.append(f"KITTI poses taken as the lidar's own (no calib.txt in {seq}; KITTI "
-                                    "odometry's poses/NN.txt are the camera's and need its Tr)")
+        _kitti_poses_in_lidar_frame(pose_source, srcs, sources[0])
     if out.exists() and not out.is_dir():
         raise SogmError("output exists and is not a folder", out)
     if out.exists() and not (out / "sessions").is_dir() and any(out.iterdir()):
@@ -98,7 +140,7 @@ def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str |
 
     ids = [session_id or safe_id(s.name) for s in sources]
     if len(set(ids)) != len(ids):
-        raise SogmError("runs give repeated session ids", src)
+        raise SogmError("runs give repeated session ids", srcs[0])
     existing = {}
     for sid in log.session_ids():
         if (log.root / "sessions" / sid / "meta.json").is_file():
@@ -110,5 +152,3 @@ def import_log(src: str | Path, out: str | Path, fmt: str = "auto", topic: str |
         have_map |= r == "map"
         summaries.append(import_session(log, s, sid, r, pose_source))
     return summaries
-
-

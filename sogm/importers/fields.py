@@ -6,8 +6,11 @@ field conventions live in one place:
     time | t | timestamp | ...      per-point time; relative or absolute -> seconds since the frame stamp
     ring | channel | laser_id       laser index -> uint16
     intensity | reflectivity | ...  -> float32
+    range                           only marks no-return (0 or non-finite); not kept
 Points without a return are dropped and counted: a non-finite value in any kept field (organised clouds mark
-no-return with NaN) or a point at the sensor's origin (Ouster drivers write no-return as 0, 0, 0).
+no-return with NaN), a point at the sensor's origin (Ouster drivers write no-return as 0, 0, 0) or a range of 0
+(Ouster's `range`, range images). Other fields are ignored here; `Converted.keep` says which points were kept,
+for a source that keeps some of them beside the frame.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ from sogm.data.log import Frame
 TIME_NAMES = ("time", "t", "timestamp", "time_stamp", "offset_time")
 RING_NAMES = ("ring", "channel", "laser_id", "line")
 INTENSITY_NAMES = ("intensity", "reflectivity", "i", "remission")
+RANGE_NAMES = ("range",)
+FRAME_FIELD_NAMES = ("x", "y", "z") + TIME_NAMES + RING_NAMES + INTENSITY_NAMES + RANGE_NAMES
 
 # A float time field whose values exceed this is absolute (seconds since the epoch), not relative.
 _ABSOLUTE_SECONDS = 1e5
@@ -41,6 +46,7 @@ class Converted:
     n_in: int  # points in the source
     n_dropped: int  # points without a return removed (non-finite, or at the origin)
     notes: tuple[str, ...] = ()  # what was made of implausible fields (the same text for every such frame)
+    keep: np.ndarray | None = None  # (n_in,) bool: the source points that became the frame's, in order
 
 
 def _first(fields: dict, names: tuple[str, ...]) -> tuple[str | None, np.ndarray | None]:
@@ -110,6 +116,10 @@ def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> 
     keep = np.isfinite(xyz).all(axis=1)
     with np.errstate(invalid="ignore"):
         keep &= np.square(xyz).sum(1) >= _NO_RETURN_RANGE ** 2
+    _, rng = _first(fields, RANGE_NAMES)
+    if rng is not None:
+        rng = np.asarray(rng, np.float64)
+        keep &= np.isfinite(rng) & (rng != 0)
 
     _, t = _first(fields, TIME_NAMES)
     time, time_note = (None, None) if t is None else plausible_time(relative_time(np.asarray(t), stamp))
@@ -138,9 +148,9 @@ def fields_to_frame(fields: dict[str, np.ndarray], stamp: float, where: str) -> 
     n_keep = int(keep.sum())
     notes = () if time_note is None else (time_note,)
     if n_keep == 0:
-        return Converted(None, n_in, n_in, notes)
+        return Converted(None, n_in, n_in, notes, keep)
     sel = lambda a: None if a is None else a[keep]  # noqa: E731
     frame = Frame(float(stamp), xyz[keep].astype(np.float32), sel(time), sel(ring), sel(intensity))
     if not np.isfinite(frame.points).all():  # finite in float64 but overflowing float32
         raise SogmError("point coordinates overflow float32", where)
-    return Converted(frame.validate(where), n_in, n_in - n_keep, notes)
+    return Converted(frame.validate(where), n_in, n_in - n_keep, notes, keep)

@@ -5,7 +5,8 @@ the file names: `<seconds>.ply` (any decimals), `<seconds>_<nanoseconds>.ply`, `
 ROS 2's pcl_ros writes them (nanoseconds not zero-padded: told apart from decimals by which reading gives the
 steadier frame rate), whole numbers in s, ms, us or ns (the unit whose median frame spacing is 0.01-2 s; ns
 from 1e17 on) or, for plain frame numbers below 1e9 like KITTI's `000042.bin`, `index / rate`.
-A times.txt in ms, us or ns is read the same way.
+A times.txt in ms, us or ns is read the same way. Several folders (say train/ and val/ of one drive) make one
+sequence: each folder's times.txt, or the names of all of them read together, then sorted by stamp.
 """
 
 from __future__ import annotations
@@ -45,6 +46,9 @@ class SessionSource:
     frames: Callable[[], Iterator[RawFrame]]
     stamps: np.ndarray | None = None  # known before reading, for checking poses up front
     notes: list[str] = field(default_factory=list)  # warnings to print with the summary
+    aside: tuple[str, ...] = ()  # raw fields kept beside each frame (import/<stamp>.npz), index-aligned with it
+    sensor: dict = field(default_factory=dict)  # what the source knows of the sensor (over meta.json's estimate)
+    meta: dict = field(default_factory=dict)  # more for meta.json (the source's layout)
 
 
 def read_kitti_bin(path: str | Path) -> dict[str, np.ndarray]:
@@ -182,42 +186,96 @@ def check_increasing(stamps: np.ndarray, where: str | Path, names: list[str]) ->
                         f"{names[k]} ({stamps[k]:.6f})", where)
 
 
-def folder_source(src: Path, rate: float = 10.0, name: str | None = None) -> SessionSource:
-    """A folder of frame files (one suffix), ordered by stamp."""
-    src = Path(src)
-    d = _frame_dir(src)
+@dataclass
+class FrameListing:
+    """The frame files of one or more folders, in stamp order, with their stamps."""
+
+    files: list[Path]
+    stamps: np.ndarray
+    notes: list[str]
+    suffixes: list[str]  # the frame file types found (lower case)
+
+
+def _folder_files(src: Path, suffixes: tuple[str, ...]) -> tuple[Path, list[Path]]:
+    d = _frame_dir(src) if suffixes == FRAME_SUFFIXES else src
     # hidden files are no frames: macOS "._NAME" copies on USB drives, temporaries of interrupted writes
-    files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in FRAME_SUFFIXES
-             and not p.name.startswith(".")]
+    files = [p for p in d.iterdir() if p.is_file() and p.suffix.lower() in suffixes and not p.name.startswith(".")]
     if not files:
-        raise SogmError(f"no frame files ({', '.join(FRAME_SUFFIXES)}) in folder", d)
-    suffixes = sorted({p.suffix.lower() for p in files})
-    if len(suffixes) > 1:
-        raise SogmError(f"folder mixes frame types {', '.join(suffixes)}; keep one type per folder", d)
+        raise SogmError(f"no frame files ({', '.join(suffixes)}) in folder", d)
+    return d, files
+
+
+def _times_file(d: Path) -> Path | None:
     beside = [d / "times.txt"] + ([d.parent / "times.txt"] if d.name == "velodyne" else [])  # KITTI: sequences/NN/
-    times = next((p for p in beside if p.is_file()), None)
-    notes = []
+    return next((p for p in beside if p.is_file()), None)
+
+
+def _folder_stamps(d: Path, files: list[Path], rate: float, times: Path | None) -> tuple[list, np.ndarray, list]:
+    """One folder's files in stamp order, their stamps (times.txt, else the names) and notes."""
     if times is not None:
-        files.sort(key=_file_order)
+        files = sorted(files, key=_file_order)
         stamps, notes = _read_times(times, len(files))
         check_increasing(stamps, times, [f"line {i + 1} ({files[i].name})" for i in range(len(files))])
-    else:
-        stamps, notes = _stamps_from_names(files, rate)
-        order = np.argsort(stamps, kind="stable")
-        files, stamps = [files[i] for i in order], stamps[order]
-        check_increasing(stamps, d, [p.name for p in files])
+        return files, stamps, notes
+    stamps, notes = _stamps_from_names(files, rate)
+    order = np.argsort(stamps, kind="stable")
+    return [files[i] for i in order], stamps[order], notes
+
+
+def frame_listing(srcs: Path | list[Path], rate: float = 10.0, suffixes: tuple[str, ...] = FRAME_SUFFIXES,
+                  one_type: bool = True) -> FrameListing:
+    """The frame files of SRC folders (several folders become one sequence), ordered by stamp; stamps from each
+    folder's times.txt, else from the file names (read together over all the folders). `one_type`: files of
+    one suffix only."""
+    srcs = [Path(srcs)] if isinstance(srcs, (str, Path)) else [Path(s) for s in srcs]
+    found = [_folder_files(s, suffixes) for s in srcs]
+    types = sorted({p.suffix.lower() for _, f in found for p in f})
+    if one_type and len(types) > 1:
+        where = found[0][0] if len(found) == 1 else found[0][0].parent
+        raise SogmError(f"folder mixes frame types {', '.join(types)}; keep one type per folder", where)
+    times = [_times_file(d) for d, _ in found]
+    if len(found) == 1 or any(t is not None for t in times):
+        parts = [_folder_stamps(d, f, rate, t) for (d, f), t in zip(found, times)]
+        files = [p for f, _, _ in parts for p in f]
+        stamps = np.concatenate([s for _, s, _ in parts])
+        notes = list(dict.fromkeys(n for _, _, ns in parts for n in ns))
+    else:  # whole-number names are read in one unit over all the folders
+        files, stamps, notes = _folder_stamps(found[0][0], [p for _, f in found for p in f], rate, None)
+    order = np.argsort(stamps, kind="stable")
+    files, stamps = [files[i] for i in order], stamps[order]
+    where = found[0][0] if len(found) == 1 else found[0][0].parent
+    names = [p.name if len(found) == 1 else f"{p.parent.name}/{p.name}" for p in files]
+    if len(found) > 1 or times[0] is None:
+        check_increasing(stamps, where, names)
     rounded = np.round(stamps, 6)
     if np.any(np.diff(rounded) <= 0):
         k = int(np.argmax(np.diff(rounded) <= 0))
-        raise SogmError(f"stamps of {files[k].name} and {files[k + 1].name} agree to the microsecond", d)
+        raise SogmError(f"stamps of {names[k]} and {names[k + 1]} agree to the microsecond", where)
+    return FrameListing(files, stamps, notes, types)
+
+
+def source_name(srcs: list[Path]) -> str:
+    """The default session name of SRC folders: the folder's name; several folders beside one another (train/,
+    val/): their parent's."""
+    full = [Path(s).absolute() for s in srcs]
+    if len(full) > 1 and len({s.parent for s in full}) == 1:
+        return full[0].parent.name
+    return Path(srcs[0]).name
+
+
+def folder_source(src: Path | list[Path], rate: float = 10.0, name: str | None = None) -> SessionSource:
+    """A folder of frame files (one suffix), or several such folders as one session, ordered by stamp."""
+    srcs = [Path(src)] if isinstance(src, (str, Path)) else [Path(s) for s in src]
+    listing = frame_listing(srcs, rate)
+    files, stamps = listing.files, listing.stamps
 
     def frames() -> Iterator[RawFrame]:
         for p, s in zip(files, stamps):
             yield RawFrame(float(s), str(p), lambda p=p: read_points_file(p))
 
-    fmt = {".ply": "ply", ".pcd": "pcd", ".bin": "kitti"}[suffixes[0]]
-    return SessionSource(name or src.name, str(src.resolve()), f"folder/{fmt}", len(files), frames,
-                         stamps=stamps, notes=notes)
+    fmt = {".ply": "ply", ".pcd": "pcd", ".bin": "kitti"}[listing.suffixes[0]]
+    return SessionSource(name or source_name(srcs), " + ".join(str(s.resolve()) for s in srcs), f"folder/{fmt}",
+                         len(files), frames, stamps=stamps, notes=listing.notes)
 
 
 def utin3d_runs(src: Path) -> list[Path]:

@@ -4,6 +4,10 @@ A new session is built in `<log>/.import/<id>/` and renamed to `<log>/sessions/<
 every frame, the poses and meta.json are written, so a failed import leaves no session that looks
 complete. Rerunning the same import skips frames that are already written (in the staging folder
 or in the finished session).
+
+A source may keep raw fields beside its frames (`SessionSource.aside`; range images keep their extra channels,
+such as labels, and each point's pixel): `import/<stamp>.npz` in the session, one array per field, index-aligned
+with the frame's points. It is written before its frame, so a written frame always has it.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.core.errors import SogmError
-from sogm.core.io import remove_stale_temporaries, write_json
+from sogm.core.io import remove_stale_temporaries, save_npz, write_json
 from sogm.data.log import Log, Session, read_frame, stamp_name, write_frame
 from sogm.importers.fields import fields_to_frame
 from sogm.importers.files import SessionSource
@@ -42,6 +46,7 @@ class ImportSummary:
     points: int = 0
     dropped: int = 0  # points without a return removed
     fields: list[str] = field(default_factory=list)
+    kept: list[str] = field(default_factory=list)  # raw fields kept beside the frames (import/<stamp>.npz)
     poses: str = "none"
     warnings: list[str] = field(default_factory=list)
 
@@ -55,7 +60,9 @@ class ImportSummary:
         if skipped:
             out.append("skipped " + ", ".join(skipped))
         if self.dropped:
-            out.append(f"dropped {self.dropped} points without a return (non-finite or at the origin)")
+            out.append(f"dropped {self.dropped} points without a return (non-finite, at the origin or range 0)")
+        if self.kept:
+            out.append(f"kept {' '.join(self.kept)} per point in {self.path / 'import'}/<stamp>.npz")
         if self.out_of_order:
             out.append(f"{self.out_of_order} frames arrived out of stamp order (stored in stamp order)")
         return out + [f"warning: {w}" for w in self.warnings]
@@ -70,6 +77,11 @@ def check_session_id(session_id: str) -> str:
 def safe_id(name: str) -> str:
     s = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._-")
     return s or "session"
+
+
+def aside_path(session_root: Path, name: str) -> Path:
+    """Where the raw fields kept beside frame `name` (its stamp_name) are: import/<stamp>.npz."""
+    return Path(session_root) / "import" / f"{name}.npz"
 
 
 def _sensor_stats(session_root: Path, names: list[str], stamps: np.ndarray) -> dict:
@@ -104,8 +116,9 @@ def _work_folder(log: Log, src: SessionSource, session_id: str) -> Path:
     if final.exists():
         raise SogmError("exists but is not a complete session (no meta.json); remove it or choose another "
                         "--session-id", final)
-    if (staging / "frames").is_dir():  # resuming: a killed import can leave a half-written frame
-        remove_stale_temporaries(staging / "frames")
+    for sub in ("frames", "import"):  # resuming: a killed import can leave a half-written frame
+        if (staging / sub).is_dir():
+            remove_stale_temporaries(staging / sub)
     ident_path = staging / "import.json"
     if ident_path.is_file() and json.loads(ident_path.read_text()) != identity:
         raise SogmError(f"an unfinished import of another source is in {staging}; remove it to start over",
@@ -138,7 +151,8 @@ def _write_frames(src: SessionSource, work: Path, summary: ImportSummary) -> tup
             summary.already += 1
             frame = read_frame(path, raw.stamp)
         else:
-            conv = fields_to_frame(raw.load(), raw.stamp, raw.where)
+            fields_in = raw.load()
+            conv = fields_to_frame(fields_in, raw.stamp, raw.where)
             for note in conv.notes:
                 field_notes[note] = field_notes.get(note, 0) + 1
             if conv.frame is None:
@@ -147,6 +161,8 @@ def _write_frames(src: SessionSource, work: Path, summary: ImportSummary) -> tup
                 continue
             summary.dropped += conv.n_dropped
             frame = conv.frame
+            if src.aside:
+                save_npz(aside_path(work, name), **{k: np.asarray(fields_in[k])[conv.keep] for k in src.aside})
             write_frame(path, frame)
             summary.written += 1
         summary.points += len(frame)
@@ -168,7 +184,7 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
     if poses is not None and src.stamps is not None:
         poses.for_frames(src.stamps, np.arange(len(src.stamps)))  # fail before writing any frame
 
-    summary = ImportSummary(session_id, final, src.source, src.format)
+    summary = ImportSummary(session_id, final, src.source, src.format, kept=list(src.aside))
     summary.warnings += src.notes
     names, stamps, indices, fields = _write_frames(src, work, summary)
     if not names:
@@ -188,8 +204,8 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
                                     f"{poses.path}: their poses are interpolated across the gap")
         summary.poses = f"{len(stamps_arr)} ({poses.describe()})"
     meta = {"role": role, "source": src.source, "format": src.format,
-            "sensor": _sensor_stats(work, names, stamps_arr), "fields": summary.fields,
-            "frames": len(names), "stamps": [float(stamps_arr[0]), float(stamps_arr[-1])]}
+            "sensor": {**_sensor_stats(work, names, stamps_arr), **src.sensor}, "fields": summary.fields,
+            "frames": len(names), "stamps": [float(stamps_arr[0]), float(stamps_arr[-1])], **src.meta}
     session.write_meta(meta)
     if work == staging:
         (staging / "import.json").unlink()
