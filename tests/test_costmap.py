@@ -204,3 +204,151 @@ def test_costmap_cli_with_a_run_reads_the_runs_window_of_frames_and_their_poses(
     # every N-th frame
     assert costmap("s1", "--every", "3", "--no-png", "--out", str(tmp_path / "o7")) == 0
     assert sorted(p.name for p in (tmp_path / "o7").iterdir()) == ["costmap_000003.npz"]  # frame 0 has no window
+
+
+# ---- the costmaps' frame: the lidar-centred SOGM through the mount, in the levelled base frame ------------------
+def _pose(x=0.0, y=0.0, z=0.0, yaw=0.0, pitch=0.0):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [0.0, pitch, yaw]).as_matrix()
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def test_without_a_mount_the_costmaps_are_those_of_the_lidar_grid():
+    from sogm.costmap.frames import costmap_in_base
+
+    s = _sogm()
+    world = _pose(1.0, 2.0, 0.6, yaw=0.4)
+    cm = costmap_in_base(s, world, None, stamp=3.0)
+    ref = Nav2Costmap.from_risk(compute_risk(s, stamp=3.0, pose=np.array([1.0, 2.0, 0.4])))
+    np.testing.assert_array_equal(cm.static_cost, ref.static_cost)
+    np.testing.assert_array_equal(cm.dynamic_cost, ref.dynamic_cost)
+    np.testing.assert_allclose(cm.origin, ref.origin)
+    np.testing.assert_allclose(cm.robot_pose, [1.0, 2.0, 0.4])
+    assert cm.frame_id == "base_link"
+
+
+def test_a_mount_offset_moves_the_origin_and_a_turned_mount_turns_the_grid():
+    from sogm.costmap.frames import costmap_in_base
+
+    s = _sogm()
+    ref = costmap_in_base(s, np.eye(4))
+    mount = _pose(0.3, -0.2, 0.5)
+    world_base = _pose(4.0, 1.0, 0.0, yaw=1.0)
+    cm = costmap_in_base(s, world_base @ mount, mount, frame_id="base_footprint")
+    np.testing.assert_array_equal(cm.static_cost, ref.static_cost)  # same cells; the grid sits at the lidar
+    np.testing.assert_allclose(cm.origin, ref.origin + [0.3, -0.2, 0.0])
+    np.testing.assert_allclose(cm.robot_pose, [4.0, 1.0, 1.0])  # the base frame's pose, not the lidar's
+    assert cm.frame_id == "base_footprint"
+    # the lidar turned 90 degrees to the left on the robot: its x axis is the robot's y axis
+    cm = costmap_in_base(s, _pose(yaw=np.pi / 2), _pose(yaw=np.pi / 2))
+    np.testing.assert_allclose(cm.static_risk, np.rot90(ref.static_risk, -1), atol=1e-5)
+    np.testing.assert_allclose(cm.dynamic_risk, np.rot90(ref.dynamic_risk, -1, axes=(1, 2)), atol=1e-5)
+    assert LETHAL in cm.dynamic_cost[0, 20:24, 45:49]  # the person at lidar x < 0 ... now at robot y < 0
+    assert NO_INFORMATION not in cm.static_cost  # a quarter turn maps the square onto itself
+    # at 30 degrees the corners of the robot's grid see nothing of the lidar's
+    cm = costmap_in_base(s, _pose(yaw=np.pi / 6), _pose(yaw=np.pi / 6))
+    assert np.all(cm.static_cost[0, 0] == NO_INFORMATION) and np.all(cm.dynamic_cost[:, 0, 0] == NO_INFORMATION)
+    assert cm.static_cost[H // 2, H // 2] != NO_INFORMATION
+
+
+def test_the_costmaps_are_levelled():
+    from sogm.costmap.frames import costmap_in_base, level
+
+    s = _sogm()
+    tilted = _pose(0.0, 0.0, 0.5, pitch=np.radians(25))  # a lidar pitched down on a level robot
+    cm = costmap_in_base(s, tilted, tilted)
+    assert cm.origin[2] == 0 and np.allclose(cm.robot_pose, 0)
+    # the lidar's x-y plane is tilted: its rows of cells land closer together on the floor plane, so the wall
+    # at lidar y = (10 - 47) dl stays there, and the person's cells along x move in by cos(25 deg)
+    assert np.all(cm.static_cost[10, 20:-20] == LETHAL)
+    np.testing.assert_allclose(level(_pose(1, 2, 3, yaw=0.3, pitch=0.2)), _pose(1, 2, 3, yaw=0.3), atol=1e-12)
+
+
+def test_occupancy_grid_values_follow_nav2():
+    from sogm.costmap.ros_export import occupancy_values
+
+    v = occupancy_values(np.arange(256, dtype=np.uint8))
+    assert v.dtype == np.int8
+    assert (v[0], v[1], v[126], v[252], v[253], v[254], v[255]) == (0, 1, 49, 98, 99, 100, -1)
+    assert np.all(np.diff(v[:255].astype(int)) >= 0) and v[:253].max() == 98
+
+
+def test_costmap_mcap_round_trip_with_rosbags(tmp_path):
+    from rosbags.highlevel import AnyReader
+
+    from sogm.costmap.ros_export import layer_topic, occupancy_values, write_costmap_mcap
+
+    cm = Nav2Costmap.from_risk(compute_risk(_sogm(), stamp=100.25, pose=np.array([1.0, -1.0, 0.5])))
+    cm.static_cost = np.arange(H * H).reshape(H, H).astype(np.uint8)  # every value
+    counts = write_costmap_mcap(tmp_path / "cm", [cm], horizons=(0.0, 1.5, 9.0), world_frame="map")
+    assert counts == {"/sogm/static": 1, layer_topic(0.0): 1, layer_topic(1.5): 1, "/sogm/robot_pose": 1}
+    assert layer_topic(1.5) == "/sogm/dynamic/t1_5s"  # no layer 9 s ahead: the SOGM ends at 4 s
+    with AnyReader([tmp_path / "cm"]) as reader:
+        msgs = {c.topic: reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()}
+    grid = msgs["/sogm/static"]
+    assert grid.header.frame_id == "base_link" and (grid.info.width, grid.info.height) == (H, H)
+    assert grid.header.stamp.sec == 100 and grid.header.stamp.nanosec == 250_000_000
+    np.testing.assert_array_equal(grid.data, occupancy_values(cm.static_cost).ravel())
+    assert grid.info.origin.position.x == pytest.approx(-47.5 * 0.12)
+    later = msgs[layer_topic(1.5)]
+    assert later.info.map_load_time.sec == 101 and later.info.map_load_time.nanosec == 750_000_000
+    np.testing.assert_array_equal(later.data, occupancy_values(cm.dynamic_cost[15]).ravel())
+    p = msgs["/sogm/robot_pose"]
+    assert p.header.frame_id == "map" and (p.pose.position.x, p.pose.position.y) == (1.0, -1.0)
+
+
+def test_nav2_map_files(tmp_path):
+    import yaml
+    from PIL import Image
+
+    from sogm.costmap.ros_export import Map2D, write_nav2_map
+
+    pixels = np.full((4, 6), 205, np.uint8)
+    pixels[0, 0], pixels[3, 5] = 0, 254  # row 0 is the lowest y
+    write_nav2_map(tmp_path, Map2D(pixels, np.array([-1.0, 2.0]), 0.05))
+    meta = yaml.safe_load((tmp_path / "map.yaml").read_text())
+    assert meta == {"image": "map.pgm", "mode": "trinary", "resolution": 0.05, "origin": [-1.0, 2.0, 0.0],
+                    "negate": 0, "occupied_thresh": 0.65, "free_thresh": 0.1}
+    img = np.asarray(Image.open(tmp_path / "map.pgm"))
+    assert img.shape == (4, 6) and img[-1, 0] == 0 and img[0, -1] == 254  # the image's last row is the origin's
+
+
+def test_costmap_cli_applies_the_sessions_mount(tmp_path, monkeypatch):
+    import types
+
+    from sogm.cli import main
+    from sogm.data.log import Frame, Log
+
+    log = Log(tmp_path / "log", create=True)
+    mount = _pose(0.3, 0.1, 0.4)
+    s = log.new_session("s1", {"role": "run", "T_base_lidar": mount.tolist(),
+                               "frame_ids": {"lidar": "velodyne", "base": "base_link", "odometry": "odom"}})
+    for i in range(3):
+        s.write_frame(Frame(100.0 + 0.1 * i, np.random.default_rng(i).normal(size=(50, 3)).astype(np.float32)))
+    s.write_poses(100.0 + 0.1 * np.arange(3), np.repeat((_pose(2.0, 0.0, 0.0) @ mount)[None], 3, 0))
+
+    class FakePredictor:
+        @classmethod
+        def run_config(cls, run):
+            return types.SimpleNamespace(grid=GridConfig())
+
+        @classmethod
+        def from_run(cls, run):
+            return cls()
+
+        def predict_frames(self, frames, poses, tracks=None):
+            return _sogm()
+
+        def for_risk(self, probs):
+            return probs
+
+    monkeypatch.setattr(costmap_command, "Predictor", FakePredictor)
+    assert main(["costmap", "run", str(log.root), "--session", "s1", "--no-png", "--out", str(tmp_path / "o"),
+                 "--mcap", str(tmp_path / "mcap")]) == 0
+    c = Nav2Costmap.load_npz(tmp_path / "o" / "costmap_000002.npz")
+    np.testing.assert_allclose(c.origin, [0.3 - 47.5 * 0.12, 0.1 - 47.5 * 0.12, 0.0])
+    np.testing.assert_allclose(c.robot_pose, [2.0, 0.0, 0.0], atol=1e-9)
+    assert (tmp_path / "mcap" / "metadata.yaml").exists()

@@ -167,3 +167,115 @@ def test_several_busy_topics_need_a_choice(tmp_path, capsys):
     assert main(["import", str(tmp_path / "two"), str(tmp_path / "log"), "--topic", "/status"]) == 2
     assert "is std_msgs/msg/String" in capsys.readouterr().err
     assert main(["import", str(tmp_path / "two"), str(tmp_path / "log"), "--topic", "/b"]) == 0
+
+
+# ---- frames: the lidar's mount (/tf_static) and the robot's odometry (/tf, /odom) ------------------------------
+def pose(x, y, z, yaw=0.0, roll=0.0):
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [roll, 0.0, yaw]).as_matrix()
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+MOUNT = pose(0.3, 0.0, 0.5, yaw=np.pi / 2, roll=0.02)
+CLOUD_STAMPS = [10.0, 10.1, 10.2, 10.3]
+
+
+def odometry_at(t: float) -> np.ndarray:
+    """T_odom_base: driving along x at 1 m/s, turning at 0.5 rad/s."""
+    return pose(t - 10.0, 0.2 * (t - 10.0), 0.0, yaw=0.5 * (t - 10.0))
+
+
+def framed_bag(tmp_path, name="framed", static=True, tf=True, odom=False, odom_stamps=None, **kw):
+    clouds = [(t, encode_pointcloud2(velodyne_cloud(40, k))) for k, t in enumerate(CLOUD_STAMPS)]
+    stamps = odom_stamps if odom_stamps is not None else np.arange(9.95, 10.36, 0.05)
+    return write_bag(tmp_path / name, "mcap", clouds, frame_id="velodyne",
+                     tf_static=[("base_link", "velodyne", MOUNT)] if static else [],
+                     tf=[(t, "odom", "base_link", odometry_at(t)) for t in stamps] if tf else [],
+                     odometry=[(t, "odom", "base_link", odometry_at(t)) for t in stamps] if odom else [], **kw)
+
+
+def test_the_mount_and_tf_odometry_are_recorded_and_give_the_poses(tmp_path):
+    bag = framed_bag(tmp_path)
+    (summary,) = import_log(bag, tmp_path / "plain")  # default: recorded, not used as poses
+    s = Log(tmp_path / "plain").session("framed")
+    assert s.poses() is None and s.meta["odometry"]["used_as_poses"] is None
+    assert s.meta["frame_ids"] == {"lidar": "velodyne", "base": "base_link", "odometry": "odom"}
+    np.testing.assert_allclose(s.meta["T_base_lidar"], MOUNT, atol=1e-8)
+    assert s.meta["odometry"]["available"]["tf"] == {"topic": "/tf", "frame": "odom", "child_frame": "base_link",
+                                                     "messages": 9}
+    (summary,) = import_log(bag, tmp_path / "posed", odometry="tf")
+    s = Log(tmp_path / "posed").session("framed")
+    assert "odometry odom -> base_link from /tf" in summary.poses and s.meta["odometry"]["used_as_poses"] == "tf"
+    want = np.stack([odometry_at(t) @ MOUNT for t in CLOUD_STAMPS])  # T_odom_lidar; the points stay in the lidar's
+    np.testing.assert_allclose(s.poses(), want, atol=1e-6)
+    np.testing.assert_array_equal(s.read_frame(0).points[:, 0], velodyne_cloud(40, 0)["x"])
+
+
+def test_odometry_messages_on_odom_and_a_localised_root(tmp_path):
+    bag = framed_bag(tmp_path, "od", tf=False, odom=True)
+    (summary,) = import_log(bag, tmp_path / "log", odometry="auto")  # no /tf: auto takes /odom
+    s = Log(tmp_path / "log").session("od")
+    assert s.meta["odometry"]["used_as_poses"] == "odom" and s.meta["odometry"]["available"]["odom"]["topic"] == "/odom"
+    np.testing.assert_allclose(s.poses()[2], odometry_at(10.2) @ MOUNT, atol=1e-6)
+    # a localisation's map -> odom on /tf: the poses are in the root of the tree, `map`
+    clouds = [(t, encode_pointcloud2(velodyne_cloud(40, k))) for k, t in enumerate(CLOUD_STAMPS)]
+    shift = pose(5.0, -2.0, 0.0, yaw=0.3)
+    tf = [(t, "odom", "base_link", odometry_at(t)) for t in np.arange(9.95, 10.36, 0.05)]
+    tf += [(t, "map", "odom", shift) for t in (9.9, 10.5)]
+    bag = write_bag(tmp_path / "loc", "ros2", clouds, frame_id="velodyne", tf_static=[("base_link", "velodyne", MOUNT)],
+                    tf=tf)
+    import_log(bag, tmp_path / "log2", odometry="tf")
+    s = Log(tmp_path / "log2").session("loc")
+    assert s.meta["frame_ids"]["odometry"] == "map"
+    np.testing.assert_allclose(s.poses()[1], shift @ odometry_at(10.1) @ MOUNT, atol=1e-6)
+
+
+def test_without_a_mount_or_odometry_it_says_so(tmp_path, capsys):
+    bag = framed_bag(tmp_path, "bare", static=False)
+    (summary,) = import_log(bag, tmp_path / "log")
+    s = Log(tmp_path / "log").session("bare")
+    assert s.meta["T_base_lidar"] is None and s.meta["frame_ids"]["base"] is None
+    assert any("no static transform base_link -> velodyne" in w for w in summary.warnings)
+    with pytest.raises(SogmError, match="no tf odometry of the base frame"):
+        import_log(bag, tmp_path / "log2", odometry="tf")
+    (summary,) = import_log(bag, tmp_path / "log3", odometry="auto")  # nothing to use: annotation estimates them
+    assert Log(tmp_path / "log3").session("bare").poses() is None
+    # another base frame name, and the CLI
+    other = framed_bag(tmp_path, "foot", tf=False)
+    assert main(["import", str(other), str(tmp_path / "log4"), "--base-frame", "velodyne"]) == 0
+    np.testing.assert_allclose(Log(tmp_path / "log4").session("foot").meta["T_base_lidar"], np.eye(4))
+    capsys.readouterr()
+    from sogm.data.log import Frame, write_frame
+
+    folder = tmp_path / "frames"
+    write_frame(folder / "1.000000.ply", Frame(1.0, np.ones((5, 3), np.float32)))
+    assert main(["import", str(folder), str(tmp_path / "log5"), "--odometry", "tf"]) == 2
+    assert "--odometry" in capsys.readouterr().err
+
+
+def test_odometry_that_misses_frames_is_left_to_the_annotation_under_auto(tmp_path):
+    bag = framed_bag(tmp_path, "late", odom_stamps=np.arange(10.15, 10.36, 0.05))  # starts after the first sweeps
+    (summary,) = import_log(bag, tmp_path / "log", odometry="auto")
+    s = Log(tmp_path / "log").session("late")
+    assert s.poses() is None and s.meta["odometry"]["used_as_poses"] is None
+    assert any("does not cover every frame" in w for w in summary.warnings)
+    with pytest.raises(SogmError, match="outside the odometry's stamps"):
+        import_log(bag, tmp_path / "log2", odometry="tf")
+
+
+def test_frame_tree_lookups():
+    from sogm.importers.tf import FrameTree
+
+    tree = FrameTree()
+    tree.add("base_link", "velodyne", MOUNT)
+    tree.add("base_link", "imu", pose(0, 0, 0.1))
+    for t in (0.0, 1.0):
+        tree.add("odom", "base_link", pose(t, 0, 0, yaw=t), stamp=t)
+    np.testing.assert_allclose(tree.lookup("velodyne", "imu", [0.0])[0], np.linalg.inv(MOUNT) @ pose(0, 0, 0.1))
+    mid = tree.lookup("odom", "velodyne", [0.5])[0]  # interpolated: linear translation, slerp rotation
+    np.testing.assert_allclose(mid, pose(0.5, 0, 0, yaw=0.5) @ MOUNT, atol=1e-9)
+    assert tree.root("velodyne") == "odom" and tree.lookup("odom", "nowhere", [0.0]) is None
+    assert tree.is_static_path("base_link", "velodyne") and not tree.is_static_path("odom", "velodyne")

@@ -1,5 +1,9 @@
 """`sogm costmap`: SOGMs -> risk maps -> nav2 costmaps (npz + PNG per SOGM, DIR/costmap_<frame index, 6 digits>).
 
+With a run, the costmaps are in the session's levelled base frame: its meta.json's mount T_base_lidar (a bag's
+/tf_static; the identity for logs without one, whose lidar is the robot frame) is applied where the lidar-centred
+SOGM becomes costmaps (sogm.costmap.frames). `--mcap DIR` also writes the layers as OccupancyGrid messages.
+
     sogm costmap RUN LOG --session ID --out DIR [--index I ... | --every N]   predict with a trained run
     sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
                                                         optional 'stamps' (N,), 'poses' (N,3) x,y,yaw)
@@ -16,8 +20,10 @@ from tqdm import tqdm
 from sogm.commands import add_settings_arguments
 from sogm.core.errors import SogmError
 from sogm.core.settings import settings_from_args
+from sogm.costmap.frames import costmap_in_base, session_mount
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
+from sogm.costmap.ros_export import HORIZONS, write_costmap_mcap
 from sogm.data.log import Log
 from sogm.inference.predict import Predictor
 from sogm.labels.samples import window_frames
@@ -37,13 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="poses that merge the frames (default: the session's poses.txt, else the annotation's)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-png", action="store_true", help="write only the npz files")
+    p.add_argument("--mcap", type=Path, metavar="DIR",
+                   help="also write the layers as nav_msgs/OccupancyGrid messages: a ROS 2 bag (MCAP) folder")
+    p.add_argument("--horizons", type=float, nargs="+", default=list(HORIZONS),
+                   help="with --mcap: the dynamic layers written, s ahead (default 0 1 2 3 4)")
     for name, default in RiskConfig().__dict__.items():
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=default, help=f"RiskConfig.{name}")
     add_settings_arguments(p, "risk map (sogm.costmap.risk.RiskConfig)")
-
-
-def _yaw_pose(T: np.ndarray) -> np.ndarray:
-    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
 
 
 def _load_sogms(path: Path):
@@ -106,7 +112,7 @@ def _predict_sogms(run: str, log: Log, session_id: str, indices: list[int] | Non
             frames = [session.read_frame(j) if j >= 0 else None for j in window]
             sogm = predictor.predict_frames(frames, poses[np.maximum(window, 0)],
                                             None if tracks is None else frame_tracks(tracks, i))
-            yield i, predictor.for_risk(sogm), float(session.stamps[i]), _yaw_pose(poses[i])
+            yield i, predictor.for_risk(sogm), float(session.stamps[i]), poses[i]
     return predictions()
 
 
@@ -119,18 +125,33 @@ def run(args: argparse.Namespace) -> int:
         if args.run or args.log:
             raise SogmError("give either RUN LOG --session ID or --sogm, not both")
         source, what = _load_sogms(args.sogm), str(args.sogm)
+        to_costmap = lambda sogm, stamp, pose: Nav2Costmap.from_risk(compute_risk(sogm, cfg, stamp=stamp,  # noqa: E731
+                                                                                  pose=pose))
     elif args.run and args.log and args.session:
-        source = _predict_sogms(args.run, Log(args.log), args.session, args.index, args.poses, args.every)
+        log = Log(args.log)
+        source = _predict_sogms(args.run, log, args.session, args.index, args.poses, args.every)
         what = f"{args.run} on {args.log} session {args.session}"
+        mount, frame_id = session_mount(log.session(args.session).meta)  # the lidar on the robot (identity: none)
+        to_costmap = lambda sogm, stamp, pose: costmap_in_base(sogm, pose, mount, stamp, cfg, frame_id)  # noqa: E731
     else:
         raise SogmError("need RUN LOG --session ID (a trained run and a session of a log) or --sogm FILE.npz")
-    written = 0
-    for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
-        maps = compute_risk(sogm, cfg, stamp=stamp, pose=pose)
-        cm = Nav2Costmap.from_risk(maps)
-        cm.save_npz(args.out / f"costmap_{i:06d}.npz")
-        if not args.no_png:
-            cm.save_png(args.out / f"costmap_{i:06d}.png")
-        written += 1
-    print(f"read {what}; wrote {written} costmap(s) (npz{'' if args.no_png else ' + png'}) to {args.out}")
+    written = []
+
+    def costmaps():
+        for i, sogm, stamp, pose in tqdm(source, desc="costmaps", unit="sogm"):  # i: the frame (or SOGM) index
+            cm = to_costmap(sogm, stamp, pose)
+            cm.save_npz(args.out / f"costmap_{i:06d}.npz")
+            if not args.no_png:
+                cm.save_png(args.out / f"costmap_{i:06d}.png")
+            written.append(cm.frame_id)
+            yield cm
+
+    if args.mcap is not None:
+        write_costmap_mcap(args.mcap, costmaps(), args.horizons)
+    else:
+        for _ in costmaps():
+            pass
+    frame = f" in frame {written[0]}" if written else ""
+    print(f"read {what}; wrote {len(written)} costmap(s) (npz{'' if args.no_png else ' + png'}){frame} to {args.out}"
+          + (f", and their OccupancyGrid layers to {args.mcap}" if args.mcap is not None else ""))
     return 0

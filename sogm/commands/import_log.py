@@ -9,7 +9,8 @@ from pathlib import Path
 
 from sogm.core.errors import SogmError
 from sogm.data.log import ROLES
-from sogm.importers import FORMATS, import_log
+from sogm.importers import FORMATS, ODOMETRY, import_log
+from sogm.importers.bags import BASE_FRAME
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -20,6 +21,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default="auto", choices=FORMATS, help="source format (default: detect)")
     p.add_argument("--topic", help="PointCloud2 topic of a bag (default: the only one)")
     p.add_argument("--poses", type=Path, help="TUM (t x y z qx qy qz qw) or KITTI (3x4 rows) T_world_sensor")
+    p.add_argument("--odometry", default="none", choices=ODOMETRY,
+                   help="bags: write the robot's odometry (/tf, or nav_msgs/Odometry on /odom), composed with the "
+                        "lidar's mount from /tf_static, as the session's poses.txt (auto: /tf, else /odom, where "
+                        "the bag has them and they cover every frame; default none: sogm annotate estimates them)")
+    p.add_argument("--base-frame", default=BASE_FRAME,
+                   help="bags: the robot frame the lidar's mount (/tf_static) is read against (default base_link)")
     p.add_argument("--session-id", help="session id (default: the source's name; UTIn3D: each run's date)")
     p.add_argument("--role", choices=ROLES, help="session role (default: map if the log has none, else run)")
     p.add_argument("--rate", type=float, default=10.0,
@@ -34,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rate <= 0:
         raise SogmError(f"--rate must be positive, got {args.rate}")
     summaries = import_log(args.src, args.out, args.format, args.topic, args.poses, args.session_id,
-                           args.role, args.rate, args.fields)
+                           args.role, args.rate, args.fields, args.odometry, args.base_frame)
     for s in summaries:
         lines = s.lines()
         shown = [ln for ln in lines if not ln.startswith("warning:")]

@@ -17,7 +17,10 @@ Layout of the npz written by `Nav2Costmap.save_npz` (see docs/costmap.md), every
     frame_id      str ()             "base_link": the robot frame at `stamp` (fixed for all layers)
 Row r of a layer is y index r, column c is x index c, so `cost.ravel()` (row-major, starting at the origin and
 running along +x first) is exactly nav2_msgs/msg/Costmap.data with size_x = W, size_y = H; for a
-nav_msgs/OccupancyGrid, map values first (0..252 -> 0..99, 253/254 -> 100, 255 -> -1).
+nav_msgs/OccupancyGrid, map values first as nav2's costmap publisher does (sogm.costmap.ros_export.occupancy_values:
+0 -> 0, 1..252 -> 1..98, 253 -> 99, 254 -> 100, 255 -> -1), which write_costmap_mcap does.
+Where the grid is (the lidar-centred SOGM grid moved through the lidar's mount into the levelled base frame):
+sogm.costmap.frames.
 """
 
 from __future__ import annotations

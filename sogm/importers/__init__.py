@@ -11,6 +11,10 @@ Formats (`--format auto` picks by what SRC is):
 Bags import one sensor_msgs/PointCloud2 topic (--topic; default the only one). Several SRC folders (folder
 and npy formats) become one session, their frames in stamp order (train/ and val/ of one drive).
 
+Bags also give the lidar's mount on the robot (/tf_static: T_base_lidar, recorded in meta.json) and the robot's
+odometry (/tf, or nav_msgs/Odometry): `odometry` ("auto", "tf" or "odom"; "none" by default) writes it, composed
+with the mount, as the session's poses.txt (T_odom_lidar), as `--poses FILE` would (sogm.importers.tf).
+
 Roles: a session is "map" when the log has no map session yet (the first of several UTIn3D runs),
 else "run"; --role forces one role. Points without a return (NaN/inf, at the origin, or range 0) are dropped and
 counted.
@@ -23,15 +27,16 @@ from pathlib import Path
 from sogm.core.errors import SogmError
 from sogm.data.log import ROLES, Log, Session
 from sogm.importers.arrays import ARRAY_SUFFIXES, array_source, parse_fields
-from sogm.importers.bags import bag_kind, bag_source
+from sogm.importers.bags import BASE_FRAME, bag_kind, bag_source
 from sogm.importers.files import FRAME_SUFFIXES, SessionSource, folder_source, source_name, utin3d_sources
 from sogm.importers.poses_in import PoseSource
 from sogm.importers.session_writer import ImportSummary, check_session_id, import_session, safe_id
 
 FORMATS = ("auto", "folder", "npy", "utin3d", "rosbag", "ros2", "mcap")
+ODOMETRY = ("none", "auto", "tf", "odom")  # where a bag session's poses.txt comes from (none: sogm annotate)
 MULTI_FOLDER_FORMATS = ("folder", "npy")
 
-__all__ = ["FORMATS", "ImportSummary", "detect_format", "import_log"]
+__all__ = ["FORMATS", "ODOMETRY", "ImportSummary", "detect_format", "import_log"]
 
 
 def detect_format(src: Path) -> str:
@@ -56,7 +61,7 @@ def detect_format(src: Path) -> str:
 
 
 def _sources(srcs: list[Path], fmt: str, topic: str | None, rate: float,
-             fields: tuple[str, ...] | None) -> list[SessionSource]:
+             fields: tuple[str, ...] | None, base_frame: str = BASE_FRAME) -> list[SessionSource]:
     src = srcs[0]
     if topic is not None and fmt in ("folder", "npy", "utin3d"):
         raise SogmError(f"--topic applies to bags, not to the {fmt} format", src)
@@ -78,7 +83,7 @@ def _sources(srcs: list[Path], fmt: str, topic: str | None, rate: float,
         found = bag_kind(src)
         if found is None or (found != fmt and {found, fmt} != {"ros2", "mcap"}):
             raise SogmError(f"not a {fmt} bag" + (f" (looks like {found})" if found else ""), src)
-        return [bag_source(src, fmt, topic)]
+        return [bag_source(src, fmt, topic, base_frame)]
     raise SogmError(f"unknown format {fmt!r} (choose from {', '.join(FORMATS)})", src)
 
 
@@ -107,11 +112,34 @@ def _kitti_poses_in_lidar_frame(pose_source: PoseSource, srcs: list[Path], sourc
                             "odometry's poses/NN.txt are the camera's and need its Tr)")
 
 
+def _odometry_poses(source: SessionSource, choice: str, where: Path):
+    """The bag's odometry as the session's poses (sogm.importers.tf.TransformPoses), or None."""
+    if choice not in ODOMETRY:
+        raise SogmError(f"odometry must be one of {', '.join(ODOMETRY)}, got {choice!r}")
+    if choice == "none":
+        return None
+    have = source.odometry
+    name = next((k for k in ("tf", "odom") if k in have), None) if choice == "auto" else choice
+    if name is None:
+        return None
+    if name not in have:
+        what = ", ".join(f"{k} ({v.topic}: {v.root} -> {v.base})" for k, v in have.items()) or "none"
+        raise SogmError(f"no {name} odometry of the base frame in the source (odometry found: {what}; the mount "
+                        f"base -> lidar must be in /tf_static)", where)
+    poses = have[name]
+    poses.optional = choice == "auto"  # auto: where it does not cover every frame, the annotation estimates them
+    source.meta["odometry"]["used_as_poses"] = name
+    return poses
+
+
 def import_log(src: str | Path | list, out: str | Path, fmt: str = "auto", topic: str | None = None,
                poses: str | Path | None = None, session_id: str | None = None, role: str | None = None,
-               rate: float = 10.0, fields: str | tuple[str, ...] | None = None) -> list[ImportSummary]:
+               rate: float = 10.0, fields: str | tuple[str, ...] | None = None, odometry: str = "none",
+               base_frame: str = BASE_FRAME) -> list[ImportSummary]:
     """Import SRC (a path, or several folders that make one session) into the log at OUT (created if needed);
-    returns one summary per session. `fields`: the channel names of range images ("x,y,z,intensity,range,label")."""
+    returns one summary per session. `fields`: the channel names of range images ("x,y,z,intensity,range,label").
+    Bags: `base_frame` is the robot frame the lidar's mount is read against, and `odometry` ("auto", "tf",
+    "odom") writes the bag's odometry as poses.txt ("auto": where it has some and it covers every frame)."""
     srcs = [Path(src)] if isinstance(src, (str, Path)) else [Path(s) for s in src]
     out = Path(out)
     if not srcs:
@@ -120,7 +148,13 @@ def import_log(src: str | Path | list, out: str | Path, fmt: str = "auto", topic
         raise SogmError(f"role must be one of {ROLES}, got {role!r}")
     fields = parse_fields(fields) if isinstance(fields, str) else fields
     fmt = _format_of(srcs, fmt)
-    sources = _sources(srcs, fmt, topic, rate, fields)
+    if odometry not in ODOMETRY:
+        raise SogmError(f"odometry must be one of {', '.join(ODOMETRY)}, got {odometry!r}")
+    if odometry != "none" and fmt not in ("rosbag", "ros2", "mcap"):
+        raise SogmError(f"--odometry reads a bag's /tf or /odom, not the {fmt} format", srcs[0])
+    if odometry != "none" and poses is not None:
+        raise SogmError("give the poses either as --poses FILE or from the bag's --odometry, not both", srcs[0])
+    sources = _sources(srcs, fmt, topic, rate, fields, base_frame)
     if len(srcs) > 1:
         sources[0].name = source_name(srcs)
     if session_id is not None:
@@ -129,7 +163,7 @@ def import_log(src: str | Path | list, out: str | Path, fmt: str = "auto", topic
             raise SogmError(f"--session-id names one session but SRC holds {len(sources)} runs", srcs[0])
     if poses is not None and len(sources) > 1:
         raise SogmError(f"--poses is for one session but SRC holds {len(sources)} runs", srcs[0])
-    pose_source = PoseSource(poses) if poses is not None else None
+    pose_source = PoseSource(poses) if poses is not None else _odometry_poses(sources[0], odometry, srcs[0])
     if pose_source is not None and pose_source.kind == "kitti" and fmt == "folder":
         _kitti_poses_in_lidar_frame(pose_source, srcs, sources[0])
     if out.exists() and not out.is_dir():

@@ -49,6 +49,8 @@ class SessionSource:
     aside: tuple[str, ...] = ()  # raw fields kept beside each frame (import/<stamp>.npz), index-aligned with it
     sensor: dict = field(default_factory=dict)  # what the source knows of the sensor (over meta.json's estimate)
     meta: dict = field(default_factory=dict)  # more for meta.json (the source's layout)
+    # poses the source offers instead of a pose file, by name (bags: "tf", "odom"; sogm.importers.tf.TransformPoses)
+    odometry: dict = field(default_factory=dict)
 
 
 def read_kitti_bin(path: str | Path) -> dict[str, np.ndarray]:

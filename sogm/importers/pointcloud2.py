@@ -11,11 +11,16 @@ DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "
 
 
 def decode_pointcloud2(msg, where: str) -> dict[str, np.ndarray]:
-    """PointCloud2 message -> {field name: (height * width,) array}, rows of an organised cloud
-    flattened in order. Honors field offsets and datatypes, point_step, row_step padding and
-    is_bigendian. Fields with count > 1 keep their first element; repeated names keep the first."""
+    """PointCloud2 message (rosbags' or rclpy's: data as an array, bytes or array('B')) -> {field name:
+    (height * width,) array}, rows of an organised cloud flattened in order. Honors field offsets and datatypes,
+    point_step, row_step padding and is_bigendian. Fields with count > 1 keep their first element; repeated names
+    keep the first."""
     h, w, step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
-    data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
+    raw = msg.data
+    if isinstance(raw, (bytes, bytearray, memoryview)) or hasattr(raw, "typecode"):  # rclpy: array('B') or bytes
+        data = np.frombuffer(raw, np.uint8)
+    else:
+        data = np.asarray(raw, dtype=np.uint8).reshape(-1)
     if h * w == 0:
         return {f.name: np.zeros(0, DATATYPES.get(int(f.datatype), "f4")) for f in msg.fields}
     if step <= 0:

@@ -197,6 +197,14 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
     summary.fields = ["x", "y", "z"] + [k for k in ("time", "ring", "intensity") if k in fields]
 
     session = Session(work)
+    if poses is not None and getattr(poses, "optional", False):  # odometry chosen by --odometry auto
+        try:
+            poses.for_frames(stamps_arr, indices_arr, n_source=summary.read)
+        except SogmError as e:
+            summary.warnings.append(f"the odometry does not cover every frame, so the poses are left to `sogm "
+                                    f"annotate` ({e})")
+            src.meta.get("odometry", {})["used_as_poses"] = None
+            poses = None
     if poses is not None:
         session.write_poses(stamps_arr, poses.for_frames(stamps_arr, indices_arr, n_source=summary.read))
         if gaps := poses.frames_in_gaps(stamps_arr):
