@@ -7,6 +7,12 @@ alignment) and report its ATE. Prints a markdown table and writes the figures as
 
     python benchmarks/annotation.py --quick          # 1 seed, both presets, MEDIUM, 2 x 40 frames
     python benchmarks/annotation.py                  # 3 seeds, both presets, LOW/MEDIUM/HIGH, 3 x 100 frames
+    python benchmarks/annotation.py --conditions     # conditions of real recordings (CONDITIONS), 2 x 40 frames
+
+--conditions simulates each condition of real recordings (xyz-only sweeps, ground removed upstream, a cropped range,
+a fixed sensor, a robot that parks, a sparse 16-beam sensor, 5 and 20 Hz, and the issue's recording: a fixed
+lidar, xyz only, ground removed) and prints, per case, ours and DUFOMap's best setting side by side: AA, the
+people's points labelled dynamic (DA), the static points labelled dynamic, and frames/s.
 """
 
 from __future__ import annotations
@@ -26,10 +32,26 @@ from sogm.annotate import annotate_log, annotation_labels, annotation_poses
 from sogm.annotate.frames import Trajectory, world_points
 from sogm.annotate.metrics import Confusion, ate, binary_confusion, sa_da
 from sogm.core.classes import Label
+from sogm.data import annotation as out
 from sogm.data.log import Log
 from sogm.simulator import simulate
+from sogm.simulator.lidar import get_preset
 
 DUFOMAP_SETTINGS = ((0.1, 0.2, 1), (0.1, 0.1, 0))  # (resolution, d_s, d_p)
+# Conditions of real recordings: name -> (lidar preset, sogm.simulator.simulate options)
+CONDITIONS = {
+    "default (vlp32, ring + time)": ("vlp32", {}),
+    "xyz only (deskewed)": ("vlp32", {"fields": "xyz"}),
+    "ground removed": ("vlp32", {"ground": False}),
+    "cropped at 8 m": ("vlp32", {"crop": 8.0}),
+    "fixed sensor": ("vlp32", {"fixed": True}),
+    "parks half the session": ("vlp32", {"park": True}),
+    "sparse 16-beam": ("sparse16", {}),
+    "5 Hz": ("vlp32", {"rate_hz": 5.0}),
+    "20 Hz": ("vlp32", {"rate_hz": 20.0}),
+    "fixed, xyz, no ground (the issue's)": ("vlp32", {"fixed": True, "fields": "xyz", "ground": False}),
+    "fixed sparse16, xyz, no ground": ("sparse16", {"fixed": True, "fields": "xyz", "ground": False}),
+}
 
 
 def cpu_seconds() -> float:
@@ -38,9 +60,10 @@ def cpu_seconds() -> float:
     return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
 
 
-def scene_log(cache: Path, seed: int, preset: str, crowd: str, sessions: int, frames: int) -> Log:
-    return simulate(cache / f"{preset}_{crowd}_s{seed}_{sessions}x{frames}", sessions=sessions, frames=frames,
-                    seed=seed, preset=preset, crowd=crowd, progress=False, with_poses=True)
+def scene_log(cache: Path, seed: int, preset: str, crowd: str, sessions: int, frames: int, **options) -> Log:
+    tag = "".join(f"_{k}-{v}" for k, v in sorted(options.items()))
+    return simulate(cache / f"{preset}_{crowd}_s{seed}_{sessions}x{frames}{tag}", sessions=sessions, frames=frames,
+                    seed=seed, preset=preset, crowd=crowd, progress=False, with_poses=True, **options)
 
 
 def without_poses(log: Log, dst: Path) -> Log:
@@ -66,11 +89,13 @@ def run_dufomap(log: Log, setting, threads: int) -> dict:
     from dufomap import dufomap
 
     counts = np.zeros(4, np.int64)
-    seconds, cpu, frames = 0.0, 0.0, 0
+    seconds, cpu, frames, read_cpu = 0.0, 0.0, 0, 0.0
     for s in log.sessions():
+        c0 = cpu_seconds()
         poses = s.poses()
         traj = Trajectory(s.stamps, poses)
         clouds = [world_points(s.read_frame(i), poses[i], traj) for i in range(len(s))]
+        read_cpu += cpu_seconds() - c0  # reading and deskewing the frames, which ours counts and this does not
         t0, c0 = time.perf_counter(), cpu_seconds()
         m = dufomap(*setting, num_threads=threads)
         for i, pw in enumerate(clouds):
@@ -83,14 +108,16 @@ def run_dufomap(log: Log, setting, threads: int) -> dict:
         for i, p in enumerate(preds):
             counts += binary_confusion(s.gt_labels(i) == Label.DYNAMIC, p == 1)
     out = sa_da(*counts)
-    out.update(setting=list(setting), ms_per_frame=1e3 * seconds / frames, cpu_ms_per_frame=1e3 * cpu / frames)
+    out.update(setting=list(setting), ms_per_frame=1e3 * seconds / frames, cpu_ms_per_frame=1e3 * cpu / frames,
+               read_cpu_ms_per_frame=1e3 * read_cpu / frames)
     return out
 
 
 def bench_scene(log: Log, args, estimated: bool) -> dict:
     frames = sum(len(s) for s in log.sessions())
+    shutil.rmtree(log.annotation_dir, ignore_errors=True)  # what force=True does, outside the timing
     t0, c0 = time.perf_counter(), cpu_seconds()
-    annotate_log(log, workers=args.workers, progress=False, force=True)
+    annotate_log(log, workers=args.workers, progress=False)
     wall, cpu = time.perf_counter() - t0, cpu_seconds() - c0
     # frames/s on 2 idle cores, from the CPU time actually spent (the shared machine is loaded).
     row = {"frames": frames, "seconds": wall, "frames_per_s": frames / wall, "cpu_ms_per_frame": 1e3 * cpu / frames,
@@ -98,6 +125,67 @@ def bench_scene(log: Log, args, estimated: bool) -> dict:
     if estimated:
         row["ate"] = ate([annotation_poses(log, s.id) for s in log.sessions()], [s.gt_poses() for s in log.sessions()])
     return row
+
+
+def sensor_summary(log: Log) -> str:
+    """How the annotation modelled the sensor (report.json's sensor block), in a few words."""
+    sensor = out.read_report(log, log.session_ids()[-1]).get("sensor", {})
+    rows = f"{sensor.get('n_rings', '?')} rows x {sensor.get('n_azimuth', '?')}"
+    return f"{sensor.get('rows_from', 'rings')}: {rows} ({sensor.get('azimuth_step_deg', 0):.2f} deg)"
+
+
+def condition_row(name: str, preset: str, options: dict, args, cache: Path) -> dict:
+    """One case: simulate (sessions of args.seconds, whatever the lidar's rate), annotate, DUFOMap's best setting."""
+    rate = options.get("rate_hz") or get_preset(preset).rate_hz
+    log = scene_log(cache, args.seeds[0] if args.seeds else 0, preset, args.crowds[0] if args.crowds else "MEDIUM",
+                    args.sessions or 2, int(round(args.seconds * rate)), **options)
+    ours = bench_scene(log, args, False)
+    duf = max((run_dufomap(log, st, args.dufomap_threads) for st in DUFOMAP_SETTINGS), key=lambda d: d["AA"])
+    points = np.mean([len(s.read_frame(i)) for s in log.sessions() for i in range(0, len(s), 10)])
+    o = ours["ours"]
+    row = {"case": name, "preset": preset, "options": options, "points_per_sweep": float(points),
+           "sensor": sensor_summary(log), "ours": {"AA": o["AA"], "DA": o["DA"], "static_fp": 100 - o["SA"],
+                                                  "frames_per_s": ours["frames_per_s"],
+                                                  "cpu_ms_per_frame": ours["cpu_ms_per_frame"]},
+           "dufomap": {"AA": duf["AA"], "DA": duf["DA"], "static_fp": 100 - duf["SA"],
+                       "frames_per_s": 1e3 / duf["ms_per_frame"], "cpu_ms_per_frame": duf["cpu_ms_per_frame"],
+                       "read_cpu_ms_per_frame": duf["read_cpu_ms_per_frame"], "setting": duf["setting"]}}
+    fixed = options.get("fixed", False)
+    # speed on the CPU time each spent (the machine may be shared): ours end to end, from reading the frames to
+    # writing the labels; DUFOMap's integration and segmentation of frames already read and deskewed
+    row["quality_met"] = bool(o["AA"] >= max(duf["AA"], 85.0)
+                              and (not fixed or (o["DA"] >= 80 and 100 - o["SA"] <= 2)))
+    row["speed_met"] = bool(ours["cpu_ms_per_frame"] <= duf["cpu_ms_per_frame"])
+    return row
+
+
+def run_conditions(args, cache: Path) -> None:
+    cases = [c for c in CONDITIONS if not args.cases or any(k.lower() in c.lower() for k in args.cases)]
+    print(f"# annotation under real-recording conditions, {args.sessions or 2} sessions x {args.seconds:g} s, "
+          f"{args.crowds[0] if args.crowds else 'MEDIUM'} crowd, poses given, workers {args.workers}, DUFOMap threads "
+          f"{args.dufomap_threads}; load: "
+          f"{subprocess.run(['uptime'], capture_output=True, text=True).stdout.strip()}")
+    rows = []
+    for name in cases:
+        preset, options = CONDITIONS[name]
+        rows.append(condition_row(name, preset, options, args, cache))
+        r = rows[-1]
+        print(f"{name}: AA {r['ours']['AA']:.1f} vs DUFOMap {r['dufomap']['AA']:.1f}", flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+    print("\n| case | points / sweep | sensor model (ours) | AA ours / DUFOMap | people dynamic % ours / DUFOMap "
+          "| static dynamic % ours / DUFOMap | frames/s wall ours / DUFOMap | CPU ms per frame ours / DUFOMap "
+          "(+ reading and deskewing the frames) | DUFOMap setting | AA >= DUFOMap's and 85 (fixed: people >= 80 %, "
+          "static <= 2 %) | CPU per frame <= DUFOMap's |")
+    print("|" + "---|" * 11)
+    for r in rows:
+        o, d = r["ours"], r["dufomap"]
+        print(f"| {r['case']} | {r['points_per_sweep']:.0f} | {r['sensor']} | {o['AA']:.1f} / {d['AA']:.1f} "
+              f"| {o['DA']:.1f} / {d['DA']:.1f} | {o['static_fp']:.2f} / {d['static_fp']:.2f} "
+              f"| {o['frames_per_s']:.1f} / {d['frames_per_s']:.1f} | {o['cpu_ms_per_frame']:.0f} / "
+              f"{d['cpu_ms_per_frame']:.0f} ({d['cpu_ms_per_frame'] + d['read_cpu_ms_per_frame']:.0f}) "
+              f"| {', '.join(map(str, d['setting']))} | {'yes' if r['quality_met'] else 'no'} "
+              f"| {'yes' if r['speed_met'] else 'no'} |")
 
 
 def main() -> None:
@@ -114,7 +202,16 @@ def main() -> None:
     ap.add_argument("--frames", type=int)
     ap.add_argument("--estimated-crowds", nargs="+", default=["MEDIUM"],
                     help="crowds whose scenes are also annotated with estimated poses (seed of the first only)")
+    ap.add_argument("--conditions", action="store_true",
+                    help="the conditions of real recordings (CONDITIONS) instead of the preset x crowd grid")
+    ap.add_argument("--cases", nargs="+", help="with --conditions: only the cases whose name holds one of these")
+    ap.add_argument("--seconds", type=float, default=4.0,
+                    help="with --conditions: seconds per session (frames = seconds x the lidar's rate)")
+    ap.add_argument("--dufomap-threads", type=int, default=2)
     args = ap.parse_args()
+    if args.conditions:
+        run_conditions(args, Path(args.cache) / "conditions")
+        return
     if args.quick:
         seeds, crowds, sessions, frames = [0], ["MEDIUM"], 2, 40
     else:

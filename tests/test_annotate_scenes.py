@@ -27,9 +27,12 @@ def _box(cx, cy, z0, z1, hx, hy):
     return o3d.t.geometry.TriangleMesh.from_legacy(m)
 
 
-def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_fields=True, seed=0) -> Log:
+def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_fields=True, seed=0,
+                    jitter_deg=0.0, radial_walker=False) -> Log:
     """A 12 x 8 m room, 3 m walls. Objects (instance name -> class) written to gt/objects.json;
-    gt/labels hold the class per point and gt/instances the object index per point."""
+    gt/labels hold the class per point and gt/instances the object index per point.
+    jitter_deg: every beam's elevation moved by up to this much, anew in every sweep (a pattern without rings);
+    radial_walker: one more person, walking straight away from the static sensor's place, along its beams."""
     import open3d as o3d
 
     rng = np.random.default_rng(seed)
@@ -50,6 +53,9 @@ def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_f
         stamps, poses = [], []
         for i in range(frames):
             u = i / (frames - 1)
+            if jitter_deg:
+                Ej = E + np.radians(rng.uniform(-jitter_deg, jitter_deg, E.shape))
+                dirs = np.stack([np.cos(Ej) * np.cos(A), np.cos(Ej) * np.sin(A), np.sin(Ej)], -1).reshape(-1, 3)
             t = 1000.0 * s + 0.1 * i
             pose = np.eye(4)
             pose[:3, 3] = [6.0, 3.0, 0.6] if static_sensor else [2.0 + 7.0 * u, 2.5 + 0.5 * s, 0.6]
@@ -60,6 +66,8 @@ def build_scene_log(root, sessions=2, frames=24, static_sensor=False, optional_f
             people = [("walker", D, _box(10.0 - 7.0 * u, 1.5, 0, 1.75, 0.22, 0.22)),  # present from frame 0
                       ("stander", D, _box(5.0 + 4.0 * stand, 5.0, 0, 1.7, 0.22, 0.22)),  # still, then walks
                       ("wall_hugger", D, _box(2.0 + 8.0 * u, 7.63, 0, 1.7, 0.22, 0.22))]  # 0.15 m off wall_n
+            if radial_walker:
+                people.append(("radial", D, _box(6.8 + 4.4 * u, 3.0, 0, 1.75, 0.22, 0.22)))
             scene = o3d.t.geometry.RaycastingScene()
             all_objs = objs + people
             for _, _, mesh in all_objs:
@@ -144,6 +152,22 @@ def test_static_lidar_without_optional_fields(tmp_path):
     for w in ("wall_s", "wall_n", "wall_w", "wall_e"):
         assert share(obj[w], P) > 0.9, (w, obj[w])
     assert read_report(log, "s0")["counts"]["movable"] == 0  # needs other sessions: none claimed
+
+
+def test_a_static_lidar_without_rings_and_a_person_walking_along_its_beams(tmp_path):
+    """x y z only, beams anywhere within 0.8 deg of where they were (rings 1.3 deg apart blur into each other): the
+    range image is an elevation grid. Someone walking straight away from the lidar sweeps a slab along its beams,
+    which the session's accumulated voxels see as a wall edge-on: it is cleared all the same."""
+    log = build_scene_log(tmp_path, sessions=1, frames=20, static_sensor=True, optional_fields=False,
+                          jitter_deg=0.8, radial_walker=True)
+    rep = annotate_log(log, progress=False)["s0"]
+    assert rep["sensor"]["rows"] == "grid" and rep["sanity"]["volume_share"] > 0.01, rep["sensor"]
+    obj = per_object(log)
+    for person in ("walker", "wall_hugger", "radial"):
+        assert share(obj[person], D) > 0.8, (person, obj[person])
+    for w in ("wall_s", "wall_n", "wall_w", "wall_e"):
+        assert share(obj[w], P) > 0.9, (w, obj[w])
+        assert share(obj[w], D) < 0.01, (w, obj[w])
 
 
 def test_a_parked_lidar_whose_odometry_jitters_never_moves():

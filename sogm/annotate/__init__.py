@@ -10,7 +10,11 @@ Stages (sogm.annotate.pipeline), each reading back what the previous one wrote, 
    that aligns each run to the mapping session (align.py);
 2. per session, every frame deskewed into the world and accumulated into 0.1 m voxels; a ground height
    grid (ground.py); every non-ground voxel observed in (every other) frame's polar range image
-   (raytrace.py): free / occupied counts (occupancy.py);
+   (raytrace.py): free / occupied counts (occupancy.py). The range image is fitted to the returns themselves:
+   one row per ring (the ring field, else clusters of elevations) and columns at the spacing of neighbouring
+   returns within a ring, or, where the elevations form no rings (solid-state patterns, rings blurred by
+   deskewing), an elevation grid at the returns' nearest-neighbour spacing, looked up over each query's footprint.
+   Voxels whose neighbourhood fills a volume (a person's accumulated path) are traced without an incidence angle;
 3. the permanent map: every session's static voxels minus those any session saw free; low, small,
    free-standing objects whose top was seen (space above them seen free) are furniture (classify.py);
 4. labels per point: ground by height, permanent near the map, dynamic where the session saw the voxel
@@ -19,8 +23,9 @@ Stages (sogm.annotate.pipeline), each reading back what the previous one wrote, 
 Around the stages: sweeps that cannot be read (0 points, a truncated or corrupt file, NaN coordinates) are left out
 of their session (sogm.data.log.Session.skipped) and counted in its report; a session whose frames changed since
 its annotation (annotation/<sid>/frames.json) is annotated again, and the map with it (changes.py); each report
-says how well the ray tracing went: the inferred sensor model, the share of ray-traced voxels it cleared, and a
-warning where the labels are likely poor (report.py).
+says how well the ray tracing went: the inferred sensor model and how it was found (report["sensor"]: rows
+"rings" or "grid", rows_from, azimuth_from, angular_spacing_deg), the share of ray-traced voxels it cleared and of
+those traced as volumes, and a warning where the labels are likely poor (report.py).
 
 Differences from the original, on purpose: the margin grows with incidence angle (no hard grazing cut
 alone), queries off every ring's beam cone are not observed (floors and ceilings between widely spaced

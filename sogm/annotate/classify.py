@@ -21,14 +21,22 @@ from sogm.annotate.voxels import ijk_to_key, key_to_ijk, lookup
 UNDECIDED, STATIC, DYNAMIC = 0, 1, 2
 
 
-def voxel_state(free: np.ndarray, occ: np.ndarray, cfg: AnnotateConfig) -> np.ndarray:
-    """(V,) free and occupied counts -> (V,) uint8 state UNDECIDED / STATIC / DYNAMIC."""
+def voxel_state(free: np.ndarray, occ: np.ndarray, cfg: AnnotateConfig, volume: np.ndarray | None = None
+                ) -> np.ndarray:
+    """(V,) free and occupied counts -> (V,) uint8 state UNDECIDED / STATIC / DYNAMIC.
+
+    volume (V,) bool: voxels traced without an incidence angle (their neighbourhood fills a volume,
+    occupancy.tracing_normals); with nothing to protect them from being cleared at grazing incidence, they are
+    dynamic only when seen free in cfg.volume_free_ratio of their observations (a person's path is seen free in
+    most of them, clutter cleared by a beam that grazes it or by pose error in a few)."""
     n = free + occ
     ratio = free / np.maximum(n, 1)
     enough = n >= cfg.min_observations
     state = np.full(len(free), UNDECIDED, np.uint8)
     state[enough & (ratio <= cfg.static_free_ratio)] = STATIC
-    state[enough & (free >= cfg.min_free) & (ratio >= cfg.dynamic_free_ratio)] = DYNAMIC
+    need = cfg.dynamic_free_ratio if volume is None else np.where(volume, cfg.volume_free_ratio,
+                                                                    cfg.dynamic_free_ratio)
+    state[enough & (free >= cfg.min_free) & (ratio >= need)] = DYNAMIC
     return state
 
 

@@ -14,11 +14,20 @@ class AnnotateConfig:
     margin_est_poses: float = 0.12  # m, added to margin_abs when the poses were estimated (odometry error)
     margin_bins: float = 2.0  # angular margin in azimuth bins (beam width, bin quantisation), times the range
     grazing_deg: float = 75.0  # surfaces seen at a larger incidence angle are never cleared
+    # voxels whose neighbourhood fills a volume (smallest covariance eigenvalue over their sum above this; a surface
+    # is ~0, a filled volume up to 1/3) have no incidence angle: a person's accumulated path, never a wall
+    volume_spread: float = 0.1
+    # such a voxel is dynamic when seen free in this share of its observations; with estimated poses in at least
+    # volume_free_ratio_est_poses (pose error passes beams through porous clutter, chairs and carts, now and then)
+    volume_free_ratio: float = 0.05
+    volume_free_ratio_est_poses: float = 0.5
     min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored
     # estimated poses: roll, pitch and height from the floor each sweep sees (sogm.annotate.level); for robots
     # that drive on one floor. False keeps the odometry's (ramps, several floors). Given poses are never changed.
     level_floor: bool = True
-    trace_stride: int = 2  # ray trace every k-th frame (10 Hz frames are redundant); all frames below 20 k
+    # ray trace every k-th frame of a 10 Hz lidar (its frames are redundant), scaled with the rate (every 4th at
+    # 20 Hz, every one at 5 Hz); all frames of a session shorter than 20 strides
+    trace_stride: int = 2
     # --- ground ----------------------------------------------------------------------------------
     ground_cell: float = 0.5  # m, cell of the ground height grid
     ground_band: float = 0.12  # m, points of near-horizontal surfaces this close above the ground are ground

@@ -39,6 +39,20 @@ class Trajectory:
         return out
 
 
+def rotate(points: np.ndarray, rot: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
+    """points (N, 3) @ rot (3, 3) (+ shift (3,)), column by column: the same as the matrix product, but without
+    BLAS, whose threads slow a (N, 3) x (3, 3) product down tenfold on a busy machine."""
+    out = np.empty((len(points), 3), np.result_type(points, rot))
+    for k in range(3):
+        col = out[:, k]
+        np.multiply(points[:, 0], rot[0, k], out=col)
+        col += points[:, 1] * rot[1, k]
+        col += points[:, 2] * rot[2, k]
+        if shift is not None:
+            col += shift[k]
+    return out
+
+
 def world_points(frame: Frame, pose: np.ndarray, traj: Trajectory | None, time_slices: int = 32) -> np.ndarray:
     """(N, 3) float64 world points of a frame whose stamp pose is `pose` (4, 4).
 
@@ -48,7 +62,7 @@ def world_points(frame: Frame, pose: np.ndarray, traj: Trajectory | None, time_s
     p = frame.points.astype(np.float64)
     t = frame.time
     if traj is None or t is None or len(traj.stamps) < 2 or np.ptp(t) <= 0:
-        return p @ pose[:3, :3].T + pose[:3, 3]
+        return rotate(p, pose[:3, :3].T, pose[:3, 3])
     lo, hi = float(t.min()), float(t.max())
     edges = np.linspace(lo, hi, time_slices + 1)
     edges[-1] = np.inf
@@ -63,7 +77,7 @@ def world_points(frame: Frame, pose: np.ndarray, traj: Trajectory | None, time_s
     for k in range(time_slices):
         a_, b_ = bounds[k], bounds[k + 1]
         if b_ > a_:
-            out[a_:b_] = src[a_:b_] @ poses[k, :3, :3].T + poses[k, :3, 3]
+            out[a_:b_] = rotate(src[a_:b_], poses[k, :3, :3].T, poses[k, :3, 3])
     if order is not None:
         res = np.empty_like(out)
         res[order] = out
@@ -73,4 +87,4 @@ def world_points(frame: Frame, pose: np.ndarray, traj: Trajectory | None, time_s
 
 def to_sensor(points_world: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(N, 3) world -> (N, 3) in the sensor frame of `pose` (4, 4)."""
-    return (points_world - pose[:3, 3]) @ pose[:3, :3]
+    return rotate(points_world - pose[:3, 3], pose[:3, :3])

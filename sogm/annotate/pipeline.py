@@ -29,10 +29,18 @@ from sogm.annotate.config import AnnotateConfig
 from sogm.annotate.frames import world_points
 from sogm.annotate.level import level_poses, session_floor_planes
 from sogm.annotate.morphology import vote
-from sogm.annotate.occupancy import FrameSource, SessionTrace, flat_normals, observe, trace_session
+from sogm.annotate.occupancy import (
+    FrameSource,
+    SessionTrace,
+    clear_frame_cache,
+    flat_normals,
+    observe,
+    trace_session,
+    volume_voxels,
+)
 from sogm.annotate.odometry import estimate_poses
-from sogm.annotate.report import median_range, sanity, session_warnings, skipped_record
-from sogm.annotate.voxels import dilate, lookup, voxel_keys
+from sogm.annotate.report import median_range, never_moves, sanity, session_warnings, skipped_record
+from sogm.annotate.voxels import lookup, near, voxel_keys
 from sogm.core.classes import LABEL_NAMES, Label
 from sogm.core.errors import SogmError
 from sogm.core.io import atomic_path, save_npy, write_json
@@ -83,10 +91,12 @@ def _poses_info(log: Log, sid: str) -> dict:
 
 
 def _session_cfg(cfg: AnnotateConfig, info: dict) -> AnnotateConfig:
-    """Estimated poses carry centimetres of error: wider ray-tracing margins."""
+    """Estimated poses carry centimetres of error: wider ray-tracing margins, and voxels traced without an incidence
+    angle (occupancy.tracing_normals) must be seen free more often to count as dynamic."""
     if info.get("source") == "given":
         return cfg
-    return replace(cfg, margin_abs=cfg.margin_abs + cfg.margin_est_poses)
+    return replace(cfg, margin_abs=cfg.margin_abs + cfg.margin_est_poses,
+                   volume_free_ratio=max(cfg.volume_free_ratio, cfg.volume_free_ratio_est_poses))
 
 
 def save_npz(path, **arrays) -> None:
@@ -247,7 +257,8 @@ def ensure_map(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None:
     keys, pts, nrm, origin = [], [], [], []
     for k, s in enumerate(sids):
         tr = _load_trace(log, s)
-        c = permanent_candidates(voxel_state(tr.free, tr.occ, cfg), tr.hits, tr.ground)
+        c = permanent_candidates(voxel_state(tr.free, tr.occ, cfg, volume_voxels(tr.spread, cfg)), tr.hits,
+                                 tr.ground)
         keys.append(tr.keys[c]), pts.append(tr.centroids[c]), nrm.append(tr.normals[c])
         origin.append(np.full(int(c.sum()), k))
     keys, pts, nrm, origin = map(np.concatenate, (keys, pts, nrm, origin))
@@ -299,8 +310,8 @@ def load_map(log: Log) -> dict:
 # ---- stage 3: labels of one session --------------------------------------------------------------
 def _voxel_labels(tr: SessionTrace, perm_keys: np.ndarray, cfg: AnnotateConfig, single: bool):
     """(V,) uint8 label per session voxel and (V,) float score for the vote (1 dynamic, 0 static, nan)."""
-    state = voxel_state(tr.free, tr.occ, cfg)
-    near_perm = lookup(dilate(perm_keys, 1), tr.keys) >= 0
+    state = voxel_state(tr.free, tr.occ, cfg, volume_voxels(tr.spread, cfg))
+    near_perm = near(perm_keys, tr.keys, 1)
     lab = np.full(len(tr.keys), Label.UNCERTAIN, np.uint8)
     lab[state == STATIC] = Label.PERMANENT if single else Label.MOVABLE
     lab[state == DYNAMIC] = Label.DYNAMIC
@@ -315,13 +326,16 @@ def _voxel_labels(tr: SessionTrace, perm_keys: np.ndarray, cfg: AnnotateConfig, 
 
 
 def label_frame(f, pw: np.ndarray, tr: SessionTrace, vlab: np.ndarray, vscore: np.ndarray,
-                cfg: AnnotateConfig, static_label: int) -> np.ndarray:
-    """(N,) uint8 labels of one frame from its world points (N, 3) and the session's voxel decisions."""
+                cfg: AnnotateConfig, static_label: int, vflat: np.ndarray | None = None) -> np.ndarray:
+    """(N,) uint8 labels of one frame from its world points (N, 3) and the session's voxel decisions
+    (vflat: flat_normals of the session's voxels, when the caller has them)."""
     idx = lookup(tr.keys, voxel_keys(pw, cfg.voxel))
     lab = np.where(idx >= 0, vlab[np.maximum(idx, 0)], Label.UNCERTAIN).astype(np.uint8)
-    flat = np.zeros(len(pw), bool) if len(tr.keys) == 0 else flat_normals(tr.normals[np.maximum(idx, 0)], cfg)
+    if vflat is None:
+        vflat = flat_normals(tr.normals, cfg)
+    flat = np.zeros(len(pw), bool) if len(tr.keys) == 0 else vflat[np.maximum(idx, 0)]
     lab[tr.ground_model.is_ground(pw, cfg.ground_band, flat, cfg.ground_tight)] = Label.GROUND
-    near = np.linalg.norm(f.points, axis=1) < cfg.min_range
+    near = np.einsum("ij,ij->i", f.points, f.points) < cfg.min_range ** 2
     lab[near] = Label.UNCERTAIN
     new = np.flatnonzero(~near & ((lab == Label.DYNAMIC) | (lab == Label.MOVABLE) | (lab == Label.UNCERTAIN)
                                   | ((lab == Label.PERMANENT) & np.isfinite(vscore[np.maximum(idx, 0)]))))
@@ -355,21 +369,23 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
         tr = _load_trace(log, sid)
     m = load_map(log)
     single = len(log.session_ids()) == 1
-    vlab, vscore = _voxel_labels(tr, m["permanent_keys"], cfg, single)
-    static_label = Label.PERMANENT if single else Label.MOVABLE
     scfg = _session_cfg(cfg, info)
+    vlab, vscore = _voxel_labels(tr, m["permanent_keys"], scfg, single)
+    static_label = Label.PERMANENT if single else Label.MOVABLE
+    vflat = flat_normals(tr.normals, cfg)
     src = FrameSource(session, poses, budget_mb=0)
     counts = np.zeros(len(Label), np.int64)
     ranges = np.full(len(session), np.nan)
     for i in tqdm(range(len(session)), desc=f"labels {sid}", disable=not progress, leave=False):
         f, pw = src.get(i)
-        lab = label_frame(f, pw, tr, vlab, vscore, scfg, static_label)
+        lab = label_frame(f, pw, tr, vlab, vscore, scfg, static_label, vflat)
         counts += np.bincount(lab, minlength=len(Label))
         ranges[i] = median_range(f.points, cfg.min_range)
         save_npy(out.labels_path(log, sid, f.stamp), lab)
     timings = _label_timings(log, sid, info, time.perf_counter() - t0)
     total = sum(timings.values())
-    checks, poor = sanity(tr, float(np.nanmedian(ranges)) if np.isfinite(ranges).any() else float("nan"))
+    checks, poor = sanity(tr, float(np.nanmedian(ranges)) if np.isfinite(ranges).any() else float("nan"),
+                          cfg.volume_spread, never_moves(poses))
     travel = float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()) if len(poses) > 1 else 0.0
     n = int(counts.sum())
     report = {
@@ -422,6 +438,7 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
             pool.map(label_session, [(str(log.root), s, cfg, progress) for s in todo])
         finally:
             pool.close()
+            clear_frame_cache()
         if progress:
             print(f"annotated {len(todo)} session(s) of {log.root} in {time.perf_counter() - t0:.1f} s "
                   f"-> {log.annotation_dir}")

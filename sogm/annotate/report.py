@@ -4,7 +4,8 @@ The sanity checks say when the labels are likely poor although nothing failed:
 - almost nothing cleared: under MIN_CLEARED_SHARE of the ray-traced voxels (the session's non-ground voxels) were
   ever seen free. A static world clears 1-4 % of them (edges, range noise), people's paths far more; a sensor model
   that does not fit the lidar (its beams miss the voxels) clears next to nothing, and nothing can then be labelled
-  dynamic.
+  dynamic. A sensor that never moves clears nothing where nothing moved: it is warned about only when it also
+  observed under half of the voxels.
 - a coarse range image: an azimuth bin wider than a person (PERSON_WIDTH) at the session's median range cannot see
   the floor between or behind people, so the space they leave is not cleared either.
 """
@@ -27,16 +28,21 @@ def never_moves(poses: np.ndarray, reach: float = 0.1) -> bool:
     return len(poses) == 0 or float(np.linalg.norm(poses[:, :3, 3] - poses[:1, :3, 3], axis=1).max()) < reach
 
 
-def median_range(points: np.ndarray, min_range: float) -> float:
-    """The median range (m) of a sweep's returns beyond min_range; nan without any."""
-    r = np.linalg.norm(points, axis=1)
+def median_range(points: np.ndarray, min_range: float, every: int = 7) -> float:
+    """The median range (m) of a sweep's returns beyond min_range (of every `every`-th return: it is a typical
+    range for the sanity checks, not a measurement); nan without any."""
+    p = points[::every] if len(points) >= 20 * every else points
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
     r = r[r >= min_range]
     return float(np.median(r)) if len(r) else float("nan")
 
 
-def sanity(tr: SessionTrace, typical_range: float) -> tuple[dict, list[str]]:
+def sanity(tr: SessionTrace, typical_range: float, volume_spread: float = 0.1, static_sensor: bool = False
+           ) -> tuple[dict, list[str]]:
     """The ray tracing's sanity (report["sanity"]) and the warnings it gives, from the session's statistics and
-    the median range of its returns (m)."""
+    the median range of its returns (m). volume_share: the ray-traced voxels whose neighbourhood fills a volume
+    (config volume_spread), traced without an incidence angle: mostly people's paths. A sensor that never moves
+    (static_sensor) and saw most voxels clears nothing where nothing moved: no warning then."""
     traced = ~tr.ground
     free, occ = tr.free[traced], tr.occ[traced]
     n_traced = int(traced.sum())
@@ -49,8 +55,10 @@ def sanity(tr: SessionTrace, typical_range: float) -> tuple[dict, list[str]]:
            "free_observation_share": round(float(free.sum()) / max(float(free.sum() + occ.sum()), 1.0), 5),
            "median_range_m": round(typical_range, 3) if np.isfinite(typical_range) else None,
            "azimuth_bin_m": round(bin_m, 4) if np.isfinite(bin_m) else None}
+    if tr.spread is not None:
+        out["volume_share"] = round(float((tr.spread[traced] > volume_spread).mean()) if n_traced else 0.0, 5)
     warnings = []
-    if n_traced and share < MIN_CLEARED_SHARE:
+    if n_traced and share < MIN_CLEARED_SHARE and not (static_sensor and observed >= 0.5 * n_traced):
         warnings.append(f"likely poor annotation: only {100 * share:.2f} % of the {n_traced} ray-traced voxels "
                         f"were ever seen free (a static world clears 1-4 %): free space was hardly found, "
                         f"so almost nothing can be labelled dynamic; check the sensor model "

@@ -45,6 +45,20 @@ def dilate(keys: np.ndarray, radius: int = 1) -> np.ndarray:
     return np.unique(ijk_to_key((ijk[:, None, :] + offs[None]).reshape(-1, 3)))
 
 
+def near(sorted_keys: np.ndarray, keys: np.ndarray, radius: int = 1) -> np.ndarray:
+    """(M,) bool: a voxel of `sorted_keys` (sorted, unique) lies within `radius` cells (Chebyshev) of each key;
+    the same as lookup(dilate(sorted_keys, radius), keys) >= 0, without building the dilated set."""
+    out = np.zeros(len(keys), bool)
+    if len(sorted_keys) == 0 or len(keys) == 0:
+        return out
+    r = np.arange(-radius, radius + 1)
+    ijk = key_to_ijk(keys)
+    for o in np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3):
+        todo = np.flatnonzero(~out)
+        out[todo] = lookup(sorted_keys, ijk_to_key(ijk[todo] + o)) >= 0
+    return out
+
+
 class VoxelAccumulator:
     """Accumulates points of many frames into voxels: centroid and the number of frames that hit each voxel.
 

@@ -40,6 +40,10 @@ def _sanity_line(sensor: dict, sanity: dict) -> str:
     """The inferred sensor model and how much the ray tracing cleared, in one line."""
     rng, width = sanity.get("median_range_m"), sanity.get("azimuth_bin_m")
     at = f", {width:.3f} m at the median range of {rng:.1f} m" if rng is not None and width is not None else ""
-    return (f"sensor model: {sensor.get('n_rings', len(sensor['ring_elevations_deg']))} rings x {sensor['n_azimuth']} "
-            f"azimuth bins ({360 / sensor['n_azimuth']:.3f} deg{at}); {100 * sanity['cleared_share']:.2f} % of "
-            f"{sanity['traced_voxels']} ray-traced voxels seen free at least once")
+    n_rows = sensor.get("n_rings", len(sensor.get("ring_elevations_deg", [])))
+    grid = sensor.get("rows") == "grid"  # the elevations formed no rings
+    rows = f"{n_rows} elevation rows of {sensor.get('row_step_deg', 0):.3f} deg" if grid else f"{n_rows} rings"
+    found = f", rows from the {sensor['rows_from']}" if "rows_from" in sensor else ""
+    return (f"sensor model: {rows} x {sensor['n_azimuth']} azimuth bins ({360 / sensor['n_azimuth']:.3f} deg{at}"
+            f"{found}); {100 * sanity['cleared_share']:.2f} % of {sanity['traced_voxels']} ray-traced voxels seen free "
+            "at least once")

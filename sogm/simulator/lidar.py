@@ -9,7 +9,7 @@ dark or grazing surfaces (a simple received-power model); no-returns are dropped
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
@@ -60,13 +60,35 @@ PRESETS = {
     # Ouster numbers its beams from the top: ring 0 is +45 deg
     "os0-64": LidarPreset("os0-64", tuple(np.round(np.linspace(45.0, -45.0, 64), 4).tolist()), 1024, 10.0, 0.3, 50.0,
                           0.6, 0.02, 0.005, 8),
+    # A sparse sensor: 16 beams 2 deg apart (a VLP-16's), 1.2 deg columns, 4-5k points per sweep indoors
+    "sparse16": LidarPreset("sparse16", tuple(float(e) for e in range(-15, 16, 2)), 300, 10.0, 0.3, 30.0, 0.6, 0.02,
+                            0.005, 10),
 }
 
 
+def with_rate(preset: LidarPreset, rate_hz: float) -> LidarPreset:
+    """The preset spinning at another rate: a spinning lidar fires at a fixed rate, so its columns per revolution
+    scale with the period (a VLP-32C gives 3600 columns at 5 Hz, 900 at 20 Hz), and people are re-posed in as many
+    slices per second as before. Named NAME@RATEhz (what get_preset reads back)."""
+    if not (np.isfinite(rate_hz) and 1.0 <= rate_hz <= 50.0):
+        raise SogmError(f"lidar rate must be within 1-50 Hz, got {rate_hz}")
+    scale = preset.rate_hz / rate_hz
+    return replace(preset, name=f"{preset.name}@{rate_hz:g}hz", rate_hz=float(rate_hz),
+                   columns=int(round(preset.columns * scale)), slices=max(4, int(round(preset.slices * scale))))
+
+
 def get_preset(name: str) -> LidarPreset:
-    if name not in PRESETS:
-        raise SogmError(f"unknown lidar preset {name!r} (choose from {', '.join(PRESETS)})")
-    return PRESETS[name]
+    """A preset by name; NAME@RATEhz is that preset at another rate (with_rate)."""
+    base, _, rate = name.partition("@")
+    if base not in PRESETS or (rate and not rate.endswith("hz")):
+        raise SogmError(f"unknown lidar preset {name!r} (choose from {', '.join(PRESETS)}, or NAME@RATEhz)")
+    if not rate:
+        return PRESETS[base]
+    try:
+        hz = float(rate[:-2])
+    except ValueError:
+        raise SogmError(f"unknown lidar preset {name!r}: the rate after @ is not a number") from None
+    return with_rate(PRESETS[base], hz)
 
 
 BAND = 200.0  # m between the copies of the people of successive slices (> any sensor's range)
@@ -101,6 +123,7 @@ class Lidar:
 
     def __init__(self, preset: LidarPreset, world):
         self.preset = preset
+        self.last_poses: np.ndarray | None = None  # (C, 4, 4) column poses of the last sweep
         el = np.deg2rad(np.asarray(preset.elevations_deg))
         # clockwise spin starting behind the sensor
         az = np.pi - 2 * np.pi * np.arange(preset.columns) / preset.columns
@@ -146,6 +169,7 @@ class Lidar:
         poses (C, 4, 4): T_world_sensor at each column's time (self.col_time after the stamp).
         people: the bodies of every slice in one mesh (see PeopleBatch), or None.
         """
+        self.last_poses = poses  # for writers that deskew the sweep (sogm.simulator.simulate)
         rays = self._rays(poses)
         hits = self._cast(rays)
         self._through_glass(rays, hits, rng)
