@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from sogm.simulator.crowd import CROWDS
+from sogm.simulator.crowd import BEHAVIOURS, CROWDS
 from sogm.simulator.layouts import LAYOUTS
 from sogm.simulator.lidar import PRESETS
 from sogm.simulator.overview import overview_png
@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="vlp32", help="lidar model")
     parser.add_argument("--crowd", type=str.upper, choices=[c for c in CROWDS], default="MEDIUM",
                         help="pedestrian density in run sessions")
+    parser.add_argument("--crowd-behaviour", choices=BEHAVIOURS, default="random",
+                        help="random: people walk between random points of each session; intent: the building's "
+                             "routines (places of interest, queues, groups), the same in every session of a seed")
     parser.add_argument("--layout", choices=LAYOUTS, default=None, help="layout family (default: chosen by seed)")
     parser.add_argument("--inattentive", type=float, default=0.0,
                         help="share of people who do not avoid the robot (sogm nav uses 0.25)")
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     log = simulate(args.out, sessions=args.sessions, frames=args.frames, seed=args.seed, preset=args.preset,
                    crowd=args.crowd, progress=not args.quiet, with_poses=args.with_poses, layout=args.layout,
                    inattentive=args.inattentive, gt=not args.no_gt, fields=args.fields, ground=not args.no_ground,
-                   crop=args.crop, fixed=args.fixed, park=args.park, rate_hz=args.rate)
+                   crop=args.crop, fixed=args.fixed, park=args.park, rate_hz=args.rate,
+                   crowd_behaviour=args.crowd_behaviour)
     for s in log.sessions():
         m = s.meta
         print(f"{s.id}: {len(s)} frames, {m.get('people', '?')} people, layout {m.get('layout', '?')}")

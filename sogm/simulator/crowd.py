@@ -16,9 +16,13 @@ import pyrvo
 
 from sogm.core.errors import SogmError
 from sogm.simulator.body import people_mesh
+from sogm.simulator.intent import Intent
 from sogm.simulator.navgrid import NavGrid
+from sogm.simulator.places import Routines
 
 CROWDS = {"NONE": 0.0, "LOW": 2.0, "MEDIUM": 5.0, "HIGH": 10.0}  # people per 100 m^2 of free floor
+# random: goals drawn at random in each session's free space; intent: the building's routines (sogm.simulator.intent)
+BEHAVIOURS = ("random", "intent")
 MAX_SPEED = 1.6
 _DIRS = np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
                   np.sin(np.linspace(0, 2 * np.pi, 32, endpoint=False))], -1)
@@ -26,6 +30,12 @@ _DIRS = np.stack([np.cos(np.linspace(0, 2 * np.pi, 32, endpoint=False)),
 
 def _xy(v) -> tuple[float, float]:
     return (v.x, v.y)
+
+
+def check_behaviour(name: str) -> str:
+    if name not in BEHAVIOURS:
+        raise SogmError(f"unknown crowd behaviour {name!r} (choose from {', '.join(BEHAVIOURS)})")
+    return name
 
 
 def crowd_density(name: str) -> float:
@@ -50,9 +60,11 @@ class Crowd:
     """A seeded crowd in one session's world. `step(dt, robot_xy, robot_vel)` advances it."""
 
     def __init__(self, world, n: int, rng: np.random.Generator, dt: float, robot_xy: np.ndarray,
-                 robot_radius: float, n_poi: int = 24, focus: np.ndarray | None = None, inattentive: float = 0.0):
+                 robot_radius: float, n_poi: int = 24, focus: np.ndarray | None = None, inattentive: float = 0.0,
+                 routines: Routines | None = None):
         """focus (M, 2): where the robot will be (its route); part of the crowd starts and walks near it.
-        inattentive: the fraction of people who do not avoid the robot."""
+        inattentive: the fraction of people who do not avoid the robot. routines: the building's (sogm.simulator.
+        places), for a crowd with intent; None walks between random points of interest (the random-goal crowd)."""
         if not 0.0 <= inattentive <= 1.0:
             raise SogmError(f"inattentive must be a fraction in [0, 1], got {inattentive}")
         self.world, self.rng, self.dt, self.n = world, rng, dt, n
@@ -112,6 +124,8 @@ class Crowd:
         self.inattentive = rng.random(n) < inattentive if inattentive > 0 else np.zeros(n, bool)
         self.best_remaining, self.stall = np.full(n, np.inf), np.zeros(n)  # headway towards the goal
         self.state = CrowdState(xy, np.zeros((n, 2)), heading, rng.uniform(0, 2 * np.pi, n), np.zeros(n))
+        # drawn after everything above, so that both behaviours have the same people, starts and robot
+        self.intent = Intent(self, routines) if routines is not None else None
         self._init_orca(robot_xy, robot_radius)
 
     # ---- set-up ---------------------------------------------------------------------------
@@ -195,10 +209,9 @@ class Crowd:
         rem = np.where(np.isfinite(rem), rem, direct)
         return out, rem
 
-    def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> CrowdState:
-        """Advance by dt; returns the new state (the previous one is kept in self.prev)."""
-        st, n, dt, rng = self.state, self.n, self.dt, self.rng
-        direction, remaining = self._wayfinding(st.xy)
+    def _random_goals(self, remaining: np.ndarray) -> None:
+        """The random-goal crowd's arrivals and give-ups: a pause at the goal, then any point of interest 4 m off."""
+        dt, rng = self.dt, self.rng
         lead = self.leader
         walking = self.wait_left <= 0
         arrived = lead & (remaining < 0.6) & walking
@@ -213,6 +226,18 @@ class Crowd:
             choices = np.flatnonzero(np.hypot(*(self.poi - self.poi[self.goal[a]]).T) > 4.0)
             self.goal[a] = int(rng.choice(choices)) if len(choices) else int(rng.integers(len(self.poi)))
             self.best_remaining[a], self.stall[a] = np.inf, 0.0
+
+    def step(self, robot_xy: np.ndarray, robot_vel: np.ndarray) -> CrowdState:
+        """Advance by dt; returns the new state (the previous one is kept in self.prev)."""
+        st, n, dt = self.state, self.n, self.dt
+        direction, remaining = self._wayfinding(st.xy)
+        hold = None
+        if self.intent is None:
+            self._random_goals(remaining)
+        else:
+            hold = self.intent.update(remaining)
+            direction = direction * self.intent.pace(st.xy, remaining)[:, None]
+        lead = self.leader
         members = ~lead
         self.goal[members] = self.goal[self.group[members]]
         self.wait_left[members] = self.wait_left[self.group[members]]
@@ -227,6 +252,8 @@ class Crowd:
             cap = self.pref_speed[f] * 1.15
             pref[f] = pf * np.minimum(1.0, cap / np.maximum(sp, 1e-9))[:, None]
         pref[waiting] = 0.0
+        if hold is not None:  # waiting in line, the whole group
+            pref[hold[self.group]] = 0.0
         for a in range(n):
             self.sim.set_agent_pref_velocity(a, (float(pref[a, 0]), float(pref[a, 1])))
         self.sim.set_agent_position(self.robot_id, (float(robot_xy[0]), float(robot_xy[1])))
@@ -280,7 +307,8 @@ class Crowd:
                 ((self.sim.get_agent_position(a), self.sim.get_agent_velocity(a)) for a in ids)]
         return {"state": self.state, "prev": getattr(self, "prev", None), "wait_left": self.wait_left.copy(),
                 "goal": self.goal.copy(), "rng": self.rng.bit_generator.state, "orca": orca, "dt": self.dt,
-                "best_remaining": self.best_remaining.copy(), "stall": self.stall.copy()}
+                "best_remaining": self.best_remaining.copy(), "stall": self.stall.copy(),
+                "intent": None if self.intent is None else self.intent.snapshot()}
 
     def restore(self, snap: dict) -> None:
         """Return exactly to a snapshot: stepping on from here repeats what followed it."""
@@ -288,6 +316,8 @@ class Crowd:
         self.wait_left, self.goal = snap["wait_left"].copy(), snap["goal"].copy()
         self.best_remaining, self.stall = snap["best_remaining"].copy(), snap["stall"].copy()
         self.rng.bit_generator.state = snap["rng"]
+        if self.intent is not None:
+            self.intent.restore(snap["intent"])
         self.set_time_step(snap["dt"])
         for a, (p, v) in enumerate(snap["orca"]):
             self.sim.set_agent_position(a, p)

@@ -28,12 +28,18 @@ class _Plan:
         self.free: list[tuple[float, float, float, float]] = []
         self.keep_clear: list[tuple[float, float, float, float]] = []
         self.things: list[Thing] = []
+        # places of interest (kind, x, y): where people go (sogm.simulator.places); recording them draws nothing
+        self.places: list[tuple[str, float, float]] = []
+
+    def place(self, kind: str, x: float, y: float) -> None:
+        self.places.append((kind, float(x), float(y)))
 
     def room(self, x0, y0, x1, y1):
         self.free.append(tuple(_snap(v) for v in (min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))))
 
     def door(self, x0, y0, x1, y1, margin: float = 0.9):
         self.room(x0, y0, x1, y1)
+        self.place("door", (x0 + x1) / 2, (y0 + y1) / 2)
         self.keep_clear.append((min(x0, x1) - margin, min(y0, y1) - margin, max(x0, x1) + margin, max(y0, y1) + margin))
 
 
@@ -124,6 +130,8 @@ def _office(rng: np.random.Generator, plan: _Plan, t: float) -> None:
     depth_lo, depth_hi = rng.uniform(4.0, 6.5), rng.uniform(4.0, 6.5)
     plan.room(0, 0, length, cw)
     plan.keep_clear.append((0, cw / 2 - 0.5, length, cw / 2 + 0.5))
+    plan.place("corridor_end", 0.8, cw / 2)
+    plan.place("corridor_end", length - 0.8, cw / 2)
     for side in (-1, 1):
         depth = depth_lo if side < 0 else depth_hi
         ya, yb = (cw + t, cw + t + depth) if side > 0 else (-t - depth, -t)
@@ -133,6 +141,8 @@ def _office(rng: np.random.Generator, plan: _Plan, t: float) -> None:
             if length - x - wroom < 2.5:
                 wroom = length - x
             plan.room(x, ya, x + wroom, yb)
+            for k in range(1 + (wroom > 5.5)):  # desks: one or two per room, towards its far wall
+                plan.place("desk", x + wroom * (k + 1) / (2 + (wroom > 5.5)), (ya + yb) / 2 + side * 0.15 * depth)
             dw = rng.uniform(0.9, 1.5)
             dx = rng.uniform(x + 0.3, x + wroom - dw - 0.3)
             plan.door(dx, -t, dx + dw, 0) if side < 0 else plan.door(dx, cw, dx + dw, cw + t)
@@ -145,6 +155,7 @@ def _office(rng: np.random.Generator, plan: _Plan, t: float) -> None:
     if rng.random() < 0.5:  # a lobby at one end of the corridor
         lx = -rng.uniform(4, 7)
         plan.room(lx, -depth_lo - t, 0, cw + t + depth_hi)
+        plan.place("hall", lx / 2, cw / 2)
 
 
 def _atrium(rng: np.random.Generator, plan: _Plan, t: float) -> None:
@@ -166,6 +177,10 @@ def _atrium(rng: np.random.Generator, plan: _Plan, t: float) -> None:
         fhx, fhy = (hx, hy) if yaw == 0 else (hy, hx)
         plan.things.append(Thing("counter", int(Label.PERMANENT), float(rng.uniform(0.2, 0.7)),
                                  [Part(cx, cy, 0.0, hz, hx, hy, yaw)], ("box", cx, cy, fhx, fhy, 0.0)))
+        for s in (-1, 1):  # people are served on both long sides
+            plan.place("counter", *((cx, cy + s * (fhy + 0.55)) if fhx >= fhy else (cx + s * (fhx + 0.55), cy)))
+    plan.place("hall", w / 2, 1.5)
+    plan.place("hall", w / 2, h - 1.5)
     # side rooms along one or two walls
     for side in rng.choice(4, size=rng.integers(1, 3), replace=False):
         d = rng.uniform(3.5, 5.5)
@@ -189,6 +204,8 @@ def _atrium(rng: np.random.Generator, plan: _Plan, t: float) -> None:
             else:
                 plan.room(w + t, x, w + t + d, x + rw)
                 plan.door(w, dx, w + t, dx + dw)
+            r0, r1, r2, r3 = plan.free[-2]  # the room just added (its door came after it)
+            plan.place("desk", (r0 + r2) / 2, (r1 + r3) / 2)
             x += rw + t
 
 
@@ -196,6 +213,7 @@ def _hub(rng: np.random.Generator, plan: _Plan, t: float) -> None:
     """A central hall with 3-4 corridors radiating out, ending in rooms or dead ends."""
     s = rng.uniform(8, 12)
     plan.room(-s / 2, -s / 2, s / 2, s / 2)
+    plan.place("hall", 0.0, 0.0)
     for _ in range(rng.integers(1, 4)):
         plan.things.append(_pillar(rng, float(rng.uniform(-s / 3, s / 3)), float(rng.uniform(-s / 3, s / 3)), 4.0))
     dirs = rng.choice(4, size=rng.integers(3, 5), replace=False)
@@ -213,6 +231,10 @@ def _hub(rng: np.random.Generator, plan: _Plan, t: float) -> None:
             rects.append(("room", s / 2 + cl + t, off - rw / 2, s / 2 + cl + t + rd, off + rw / 2))
         c, si = [(1, 0), (0, 1), (-1, 0), (0, -1)][d]
         rot = lambda x, y: (c * x - si * y, si * x + c * y)  # noqa: E731
+        # a corridor leads to a room (a desk in it) or ends at a lift, where people wait
+        plan.place("corridor_end" if has_room else "lift", *rot(s / 2 + cl - 0.8, off))
+        if has_room:
+            plan.place("desk", *rot(s / 2 + cl + t + rd / 2, off))
         for kind, a, b, cc, dd in rects:
             (p, q), (r_, u) = rot(a, b), rot(cc, dd)
             (plan.door if kind == "door" else plan.room)(p, q, r_, u)
@@ -248,15 +270,20 @@ def _warehouse(rng: np.random.Generator, plan: _Plan, t: float) -> None:
                                       0.45 * (b - a) / nb, gd))
             plan.things.append(Thing("shelf", int(Label.PERMANENT), float(rng.uniform(0.2, 0.7)), parts,
                                      ("box", cx, cy, hx, hy, 0.0)))
+            plan.place("shelf", cx, y - 0.55)  # picking from the shelf's two fronts
+            plan.place("shelf", cx, y + depth + 0.55)
         if mid is not None:
             plan.keep_clear.append((mid - cross / 2, y - 0.3, mid + cross / 2, y + depth + 0.3))
         y += depth + aisle
     plan.keep_clear.append((0, 0, w, margin - 0.4))
     plan.keep_clear.append((0, h - margin + 0.4, w, h))
+    for px, py in ((1.0, margin / 2), (w - 1.0, margin / 2), (1.0, h - margin / 2), (w - 1.0, h - margin / 2)):
+        plan.place("corridor_end", px, py)  # the main aisles' ends (loading bays)
     rw, rd = rng.uniform(4, 6), rng.uniform(3.5, 5)  # an office in a corner, door onto the hall
     plan.room(w + t, 0, w + t + rd, rw)
     dy = rng.uniform(0.4, rw - 1.5)
     plan.door(w, dy, w + t, dy + 1.0)
+    plan.place("desk", w + t + rd / 2, rw / 2)
 
 
 def permanent_world(seed: int, layout: str | None = None) -> World:
@@ -282,4 +309,5 @@ def permanent_world(seed: int, layout: str | None = None) -> World:
                             [Part((x0 + x1) / 2, (y0 + y1) / 2, ceiling, ceiling + 0.1, (x1 - x0) / 2, (y1 - y0) / 2)]))
     world = World(layout, bounds, things, ceiling, float(rng.uniform(0.15, 0.5)), seed, list(plan.free))
     world._cache["keep_clear"] = np.array(plan.keep_clear, float).reshape(-1, 4)
+    world._cache["places"] = list(plan.places)  # sogm.simulator.places reads them
     return world

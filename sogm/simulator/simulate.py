@@ -12,7 +12,7 @@ from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.core.io import save_npy, save_npz
 from sogm.data.log import Frame, Log, Session, stamp_name
-from sogm.simulator.crowd import crowd_density
+from sogm.simulator.crowd import check_behaviour, crowd_density
 from sogm.simulator.lidar import get_preset
 from sogm.simulator.robot import ROBOT_RADIUS
 from sogm.simulator.simulation import Simulation
@@ -21,7 +21,8 @@ FUTURE_HORIZON = 4.0  # s of pedestrian tracks recorded past the last frame (for
 # Bumped whenever the same arguments would give different files: an older session is then re-simulated.
 SIM_VERSION = 5
 FIELDS = ("all", "xyzi", "xyz")
-CONDITION_DEFAULTS = {"fields": "all", "ground": True, "crop": None, "fixed": False, "park": False, "rate_hz": None}
+CONDITION_DEFAULTS = {"fields": "all", "ground": True, "crop": None, "fixed": False, "park": False, "rate_hz": None,
+                      "crowd_behaviour": "random"}
 
 
 def session_id(index: int) -> str:
@@ -32,7 +33,7 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
              crowd: str = "MEDIUM", progress: bool = True, with_poses: bool = False,
              layout: str | None = None, inattentive: float = 0.0, gt: bool = True, fields: str = "all",
              ground: bool = True, crop: float | None = None, fixed: bool = False, park: bool = False,
-             rate_hz: float | None = None) -> Log:
+             rate_hz: float | None = None, crowd_behaviour: str = "random") -> Log:
     """Simulate `sessions` sessions of `frames` sweeps each into the log at `out`; returns the Log.
 
     Session 0 is the mapping session (few or no people), the rest are runs. Same arguments give
@@ -41,6 +42,8 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
     inattentive: the share of people who do not avoid the robot (sogm.simulator.crowd), as in
     `sogm nav`; with 0 nobody ever walks into the logging robot.
     gt=False leaves no truth behind (no gt/ folder): a log as a user's robot records it.
+    crowd_behaviour: "random" (goals drawn at random per session) or "intent" (the building's routines: places of
+    interest, queues, groups, the same routines in every session of a seed; sogm.simulator.intent).
 
     Conditions of real recordings (the sweeps are rendered the same, then changed as a driver or an upstream
     filter would; gt labels stay index-aligned):
@@ -54,6 +57,7 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
         raise SogmError(f"need sessions >= 1 and frames >= 1, got sessions={sessions}, frames={frames}")
     lidar = get_preset(preset if rate_hz is None else f"{preset}@{float(rate_hz):g}hz")
     crowd_density(crowd)
+    check_behaviour(crowd_behaviour)
     if fields not in FIELDS:
         raise SogmError(f"fields must be one of {', '.join(FIELDS)}, got {fields!r}")
     if crop is not None and not (np.isfinite(crop) and crop > lidar.min_range):
@@ -73,7 +77,8 @@ def simulate(out: str | Path, sessions: int = 3, frames: int = 100, seed: int = 
                   "inattentive": float(inattentive), "gt": bool(gt)}
         # conditions only where asked for: the parameters (and meta.json) of every earlier option stay as they were
         extra = {"fields": fields, "ground": bool(ground), "crop": None if crop is None else float(crop),
-                 "fixed": bool(fixed), "park": bool(park), "rate_hz": None if rate_hz is None else float(rate_hz)}
+                 "fixed": bool(fixed), "park": bool(park), "rate_hz": None if rate_hz is None else float(rate_hz),
+                 "crowd_behaviour": crowd_behaviour}
         params.update({k: v for k, v in extra.items() if v != CONDITION_DEFAULTS[k]})
         root = log.root / "sessions" / sid
         if (root / "meta.json").exists():
@@ -110,7 +115,8 @@ def _simulation(params: dict, lidar, frames: int) -> Simulation:
     fixed = params.get("fixed", False)
     sim = Simulation(params["seed"], lidar.name, params["crowd"], s, autopilot=True,
                      duration=frames * lidar.period + FUTURE_HORIZON, layout=params["layout"],
-                     inattentive=params["inattentive"], **({"vibration_deg": 0.0} if fixed else {}))
+                     inattentive=params["inattentive"], crowd_behaviour=params.get("crowd_behaviour", "random"),
+                     **({"vibration_deg": 0.0} if fixed else {}))
     if fixed:  # on a tripod at the robot's start: the tour's first pose, for ever
         sim.trajectory = _HeldTour(sim.trajectory, 0.0, np.inf)
     elif params.get("park", False):  # drives a quarter of the session, stands for half of it, drives on

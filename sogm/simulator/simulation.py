@@ -18,10 +18,11 @@ from scipy import ndimage
 from sogm.core.errors import SogmError
 from sogm.data.log import Frame
 from sogm.simulator.body import people_mesh
-from sogm.simulator.crowd import Crowd, crowd_density
+from sogm.simulator.crowd import Crowd, check_behaviour, crowd_density
 from sogm.simulator.furniture import session_world
 from sogm.simulator.layouts import permanent_world
 from sogm.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
+from sogm.simulator.places import routines
 from sogm.simulator.robot import ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour, poses_from_xy_yaw
 from sogm.simulator.world import World
 
@@ -52,13 +53,15 @@ class Simulation:
     last_sweep / last_labels, tracks(). snapshot()/restore() and future_people() for look-ahead.
     The robot is not stopped by walls or people: check collides() / min_clearance() after each step.
     People treat the robot as one more ORCA agent (radius ROBOT_RADIUS + 0.15 m), except a fraction
-    `inattentive` of them, who ignore it (sogm.simulator.crowd).
+    `inattentive` of them, who ignore it (sogm.simulator.crowd). crowd_behaviour: "random" (goals drawn at random
+    in each session's free space) or "intent" (the building's routines, the same in every session of a seed:
+    sogm.simulator.intent).
     """
 
     def __init__(self, seed: int = 0, preset: str = "vlp32", crowd: str = "MEDIUM", session_index: int = 1,
                  drive: str = "twist", autopilot: bool = False, duration: float = 60.0,
                  n_people: int | None = None, layout: str | None = None, vibration_deg: float = 0.15,
-                 inattentive: float = 0.0):
+                 inattentive: float = 0.0, crowd_behaviour: str = "random"):
         if drive not in ("twist", "xy"):
             raise SogmError(f"drive must be 'twist' or 'xy', got {drive!r}")
         if session_index < 0:
@@ -74,6 +77,7 @@ class Simulation:
         self.autopilot, self.duration = autopilot, float(duration)
         self.vibration_deg = float(vibration_deg)
         self.inattentive = float(inattentive)
+        self.crowd_behaviour = check_behaviour(crowd_behaviour)
         free_area = float(self.world.free_component(0.45)[0].sum()) * 0.01
         if n_people is None:
             rng = np.random.default_rng([self.seed, 0xBEE, self.session_index])
@@ -113,7 +117,8 @@ class Simulation:
         # part of the crowd starts and walks near where the robot will drive (its first 15 s)
         focus = self._xy[None] if self.trajectory is None else self.trajectory.at(np.arange(0.0, 15.0, 1.0))[0]
         self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS, focus=focus,
-                           inattentive=self.inattentive)
+                           inattentive=self.inattentive,
+                           routines=routines(self.base_world, self.seed) if self.crowd_behaviour == "intent" else None)
         self.stamp0 = session_stamp0(self.session_index)
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
