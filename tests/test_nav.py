@@ -60,6 +60,10 @@ from sogm.tracking.perception import (
 from sogm.viz.nav_view import load_trace, write_recording
 
 G = GridConfig()
+# The robot that knows its world exactly (the simulator's map and pose): the tests of the loop itself, fast and exact;
+# the robot's own map and pose are tests/test_localisation.py's
+EXACT = {"map_source": "true", "pose_source": "true"}
+EXACT_ARGS = ["--map-source", "true", "--pose-source", "true"]
 
 
 def _blob(centre, n=40, r=0.2, seed=0):
@@ -286,7 +290,7 @@ def test_the_coarse_oracle_rollout_moves_inattentive_people_as_fast_as_the_exact
 
 def test_short_episode_and_its_replay(tmp_path):
     tr = EpisodeTrace()
-    r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5, replan_period=0.4), trace=tr)
+    r = run_episode(4, "HIGH", "linsogm", NavConfig(time_limit=1.5, replan_period=0.4, **EXACT), trace=tr)
     assert r.replans == 3 and not r.success and r.time_to_finish == 1.5  # every 0.4 s
     assert 0 <= r.collision_ratio <= r.risk_ratio <= 100 and r.path_length > 0.1
     assert len(tr.plan_xy) == 3 and tr.dynamic_cost[0].shape == (9, G.size, G.size)
@@ -318,7 +322,7 @@ def test_the_navigator_renders_and_hands_a_network_the_sweeps_of_its_window(monk
             return probs
 
     monkeypatch.setattr(predictors, "Predictor", FakePredictor)
-    r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0, replan_period=0.4), run="run")
+    r = run_episode(4, "LOW", "deepsogm", NavConfig(time_limit=2.0, replan_period=0.4, **EXACT), run="run")
     assert r.replans == 5 and len(calls) == 5  # every 0.4 s, each with the run's 3 sweeps in place
     for k, (stamps, poses) in enumerate(calls):
         step = 4 * (k + 1) - 1  # the sim step the replan follows
@@ -334,7 +338,7 @@ def test_the_tracker_reads_every_lidar_sweep_whatever_the_replan_period(monkeypa
         dts = []
         monkeypatch.setattr(Perceiver, "update", lambda self, p, T, dt: (dts.append(dt), update(self, p, T, dt)))
         r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=2.0, replan_period=0.4,
-                                                              track_every_sweep=every_sweep))
+                                                              track_every_sweep=every_sweep, **EXACT))
         assert r.replans == 5
         assert len(dts) == (20 if every_sweep else 5)
         assert np.allclose(dts[1:], step)  # the first sweep has no track to move on
@@ -350,7 +354,7 @@ def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
         return out
 
     monkeypatch.setattr(Navigator, "command", logged)
-    r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=1.6, replan_period=0.2, latency=0.3))
+    r = run_episode(4, "LOW", "linsogm", NavConfig(time_limit=1.6, replan_period=0.2, latency=0.3, **EXACT))
     assert r.replans == 8
     for t, t_plan in driven:
         if t < 0.2 + 0.3 - 1e-9:  # the first plan (from the sweep at 0.2 s) is not driven yet: the robot stands
@@ -359,14 +363,14 @@ def test_the_robot_drives_a_plan_only_once_its_latency_has_passed(monkeypatch):
             assert t - 0.3 - 0.2 < t_plan + 1e-9 <= t - 0.3 + 2e-9
     assert driven[-1][1] is not None
     with pytest.raises(SogmError, match="latency"):
-        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, latency=0.15))
+        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, latency=0.15, **EXACT))
     with pytest.raises(SogmError, match="network_latency"):
-        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, network_latency=-0.1))
+        run_episode(4, "LOW", "nopreds", NavConfig(time_limit=0.5, network_latency=-0.1, **EXACT))
 
 
 def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW",
-            "--out", str(tmp_path)]
+            "--out", str(tmp_path)] + EXACT_ARGS
     assert main(args) == 0
     recorded = tmp_path / "nopreds" / "config.json"
     settings = json.loads(recorded.read_text())
@@ -378,7 +382,7 @@ def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
 
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     args = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW",
-            "--out", str(tmp_path)]
+            *EXACT_ARGS, "--out", str(tmp_path)]
     assert main(args) == 0
     ep = json.loads((tmp_path / "nopreds" / "0000_LOW.json").read_text())
     assert ep["replans"] == 4 and ep["predictor"] == "nopreds" and ep["contacts"] == []
@@ -386,7 +390,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert (tmp_path / "metrics.png").read_bytes()[:4] == b"\x89PNG"
     assert main(args) == 0  # resumes from the json without rerunning
     # two episodes in two processes: the same results as one process, episode for episode
-    two = ["nav", "--episodes", "2", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW"]
+    two = ["nav", "--episodes", "2", "--predictor", "nopreds", "--time-limit", "0.9", "--crowd", "LOW", *EXACT_ARGS]
     assert main(two + ["--out", str(tmp_path / "one")]) == 0
     assert main(two + ["--out", str(tmp_path / "two"), "--workers", "2"]) == 0
     same = [[replace(r, plan_ms=0.0) for r in read_episodes(tmp_path / d / "nopreds")] for d in ("one", "two")]
@@ -397,7 +401,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     del old["episode_version"]  # a folder from before the episodes' goals changed
     recorded.write_text(json.dumps(old))
     with pytest.raises(SogmError, match="episode version 1"):
-        run_many("nopreds", [(0, "LOW")], NavConfig(time_limit=0.9), tmp_path)
+        run_many("nopreds", [(0, "LOW")], NavConfig(time_limit=0.9, **EXACT), tmp_path)
     assert main(["nav", "--episodes", "1", "--predictor", "deepsogm", "--out", str(tmp_path / "d")]) == 2
     assert main(["nav", "--episodes", "0", "--out", str(tmp_path / "z")]) == 2
     # a run that is not one is refused before a folder is made or a worker starts
@@ -410,7 +414,7 @@ def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
     assert main(args[:-2] + ["--out", str(tmp_path / "n"), "--replan-period", "0"]) == 2
 
 
-QUICK = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW"]
+QUICK = ["nav", "--episodes", "1", "--predictor", "nopreds", "--time-limit", "0.5", "--crowd", "LOW", *EXACT_ARGS]
 
 
 def test_nav_settings_from_a_file_and_set_reach_the_episodes(tmp_path):
@@ -455,7 +459,7 @@ def test_nav_workers_end_with_a_killed_parent(tmp_path):
     """`sogm nav --workers 2` killed outright (SIGKILL, as by a job scheduler) leaves no worker running."""
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "sogm.cli", "nav", "--episodes", "6", "--predictor", "nopreds", "--crowd", "LOW",
-           "--workers", "2", "--out", str(out)]
+           "--workers", "2", *EXACT_ARGS, "--out", str(out)]
     parent = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     children = []
@@ -761,7 +765,7 @@ def test_the_constant_velocity_oracle_moves_everyone_on_at_their_true_velocity()
     env = NavSim(5, "HIGH", inattentive=0.5)
     for _ in range(10):  # let people get walking
         env.step(np.zeros(2), render=False)
-    nav = Navigator(env, "gtlinsogm", NavConfig())
+    nav = Navigator(env, "gtlinsogm", NavConfig(**EXACT))
     xy, radius = nav.future_at_constant_velocity(21, 0.1)
     now = env.sim.agents()
     assert xy.shape == (21, env.sim.n_people, 2) and np.array_equal(radius, now["radius"])
@@ -776,7 +780,7 @@ def test_the_robot_blind_oracle_is_the_crowd_s_own_future_without_the_robot():
     env = NavSim(5, "HIGH", inattentive=0.25)
     for _ in range(10):
         env.step(np.zeros(2), render=False)
-    nav = Navigator(env, "gtblindsogm", NavConfig())
+    nav = Navigator(env, "gtblindsogm", NavConfig(**EXACT))
     blind, radius = nav.future_without_robot(41, 0.1)
     assert blind.shape == (41, env.sim.n_people, 2) and np.allclose(blind[0], env.people()[0])
     with_robot, _ = env.true_future(41, np.repeat(env.xy[None], 41, 0))

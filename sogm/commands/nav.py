@@ -3,6 +3,10 @@
 Runs every predictor on the same episodes (sogm.navigation.runner.run_many: resumable, one json per episode under
 DIR/<predictor>/) and writes DIR/table.md, summary.json and metrics.png.
 
+What the robot knows: by default its map is the annotation of a mapping session of the building (built once per
+world and cached under --map-cache, DIR/maps by default) and its pose comes from its lidar; `--map-source true
+--pose-source true` (or `--set map_source=true --set pose_source=true`) gives it the simulator's map and pose.
+
 Settings: the flags below set the common NavConfig fields; `--config FILE` (JSON, e.g. configs/nav.json) and
 `--set section.field=value` (repeatable) reach every field, the nested planner, risk and perception sections
 included, and apply after the flags, --set last:
@@ -17,7 +21,7 @@ from pathlib import Path
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
 from sogm.core.settings import settings_from_args
-from sogm.navigation.config import CROWD_LEVELS, NavConfig
+from sogm.navigation.config import CROWD_LEVELS, MAP_SOURCES, POSE_SOURCES, NavConfig
 from sogm.navigation.predictors import NETWORK_PREDICTORS, PREDICTORS
 from sogm.navigation.runner import episode_plan, plot, run_many
 from sogm.navigation.stats import summarise, table
@@ -45,6 +49,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(NavConfig.observed_present)")
     p.add_argument("--track-at-replans", action="store_true",
                    help="the tracker reads only the sweeps the replans read (NavConfig.track_every_sweep off)")
+    p.add_argument("--map-source", choices=MAP_SOURCES, default=NavConfig.map_source,
+                   help="the robot's map: the annotation of a mapping session of the building, or the simulator's "
+                        "static map of the episode (NavConfig.map_source)")
+    p.add_argument("--pose-source", choices=POSE_SOURCES, default=NavConfig.pose_source,
+                   help="the robot's pose: lidar localisation against its map, or the simulator's "
+                        "(NavConfig.pose_source)")
+    p.add_argument("--map-cache", type=Path, metavar="DIR",
+                   help="folder of the worlds' prior maps, shared by every run of the same worlds (default: OUT/maps)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm nav-view)")
     p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -59,7 +71,8 @@ def nav_config(args: argparse.Namespace) -> NavConfig:
     """The NavConfig of the flags, then --config, then --set."""
     cfg = NavConfig(time_limit=args.time_limit, replan_period=args.replan_period, latency=args.latency,
                     network_latency=args.network_latency, inattentive=args.inattentive,
-                    observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans)
+                    observed_present=not args.network_present_only, track_every_sweep=not args.track_at_replans,
+                    map_source=args.map_source, pose_source=args.pose_source)
     return settings_from_args(cfg, args.config, args.set)
 
 
@@ -70,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
     cfg = nav_config(args)
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
-    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers) for p in args.predictor}
+    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache)
+               for p in args.predictor}
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)
     write_text(args.out / "table.md", text + "\n")

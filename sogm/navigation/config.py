@@ -10,10 +10,13 @@ from dataclasses import dataclass, field
 
 from sogm.core.errors import SogmError
 from sogm.costmap.risk import RiskConfig
+from sogm.navigation.localisation import LocalisationConfig
 from sogm.planning.spatiotemporal import PlannerConfig
 from sogm.tracking.perception import PerceptionConfig
 
 CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
+MAP_SOURCES = ("annotation", "true")
+POSE_SOURCES = ("lidar", "true")
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,19 @@ class NavConfig:
     # the tracker reads every lidar sweep, as a robot's would; False: only the sweeps some replan reads, so that
     # its tracks step a replan period at a time (a reference for how much the sweep rate matters)
     track_every_sweep: bool = True
+    # What the robot knows (docs/navigation.md). Its map: "annotation", the permanent map of a mapping session of
+    # the building, annotated by sogm annotate (sogm.navigation.prior_map), or "true", the simulator's static map
+    # of this very session, moved furniture included. Its pose: "lidar", kiss-icp odometry corrected against that
+    # map (sogm.navigation.localisation), or "true", the simulator's. The defaults are what a user's robot has;
+    # map_source=true with pose_source=true is the ablation of a robot that knows its world exactly.
+    map_source: str = "annotation"
+    pose_source: str = "lidar"
+    # sweeps (10 Hz) of the mapping session that map_source "annotation" annotates: 40 s of touring from the dock
+    mapping_frames: int = 400
+    # map_source "annotation": the lidar clears the map cells it keeps seeing through (furniture moved since the
+    # mapping session; sogm.navigation.map_update). False keeps the prior map as it was annotated
+    map_clearing: bool = True
+    localisation: LocalisationConfig = field(default_factory=LocalisationConfig)
 
     def __post_init__(self):
         # multiples of the sim step are checked by run_episode, which knows the step
@@ -65,5 +81,11 @@ class NavConfig:
             bad.append(f"oracle_stride must be >= 1, got {self.oracle_stride}")
         if not 0.0 <= self.inattentive <= 1.0:
             bad.append(f"inattentive must be a fraction in [0, 1], got {self.inattentive}")
+        if self.map_source not in MAP_SOURCES:
+            bad.append(f"map_source must be one of {', '.join(MAP_SOURCES)}, got {self.map_source!r}")
+        if self.pose_source not in POSE_SOURCES:
+            bad.append(f"pose_source must be one of {', '.join(POSE_SOURCES)}, got {self.pose_source!r}")
+        if self.mapping_frames < 20:
+            bad.append(f"mapping_frames must be >= 20 (2 s of mapping), got {self.mapping_frames}")
         if bad:
             raise SogmError("NavConfig: " + "; ".join(bad))

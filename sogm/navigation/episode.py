@@ -30,6 +30,8 @@ from sogm.core.io import save_npz
 from sogm.costmap.nav2 import Nav2Costmap, disc_footprint
 from sogm.costmap.risk import compute_risk, static_risk
 from sogm.navigation.config import NavConfig
+from sogm.navigation.localisation import LidarLocaliser
+from sogm.navigation.map_update import SeenThrough
 from sogm.navigation.predictors import (
     NETWORK_PREDICTORS,
     PREDICTORS,
@@ -43,10 +45,16 @@ from sogm.navigation.predictors import (
     Perceiver,
     SogmBuilder,
 )
+from sogm.navigation.prior_map import PriorMap, default_map_cache, prior_map, true_map
 from sogm.navigation.simenv import NavSim
 from sogm.planning.astar import cost_to_go
 from sogm.planning.spatiotemporal import SpatiotemporalPlanner
 from sogm.tracking.perception import StaticMap, cell_centres_world, robot_to_world
+
+# the global cost-to-go through the robot's blocked cells, where its map holds no way to the goal: this many times
+# the cost of a metre at static risk 1 (Navigator.cost_to_go)
+SOFT_BLOCKED = 100.0
+MAP_UPDATE_PERIOD = 1.0  # s: the cost-to-go is recomputed at most this often after the lidar cleared map cells
 
 
 @dataclass
@@ -68,6 +76,18 @@ class EpisodeResult:
     # of plan_ms, the network's (DeepSOGM, DeepLinSOGM); with NavConfig.network_latency the network runs beside
     # the planner, whose own time is then plan_ms - network_ms
     network_ms: float = 0.0
+    # what the robot knew (NavConfig.map_source, pose_source; episodes from before they existed knew the truth)
+    map_source: str = "true"
+    pose_source: str = "true"
+    # the believed pose against the true one over the episode's steps (0 with pose_source "true"): position (m)
+    # and yaw (deg), mean and max
+    position_error_mean: float = 0.0
+    position_error_max: float = 0.0
+    yaw_error_mean: float = 0.0
+    yaw_error_max: float = 0.0
+    localisation_ms: float = 0.0  # mean CPU time of localisation per sweep (one thread does it)
+    localisation_ms_max: float = 0.0
+    map_fixes: float = 0.0  # % of the scan-to-map registrations that fitted and corrected the odometry
 
 
 class ContactLog:
@@ -133,9 +153,12 @@ class EpisodeTrace:
     map_origin: np.ndarray | None = None  # world xy of cell (0, 0)'s centre
     map_resolution: float = 0.12
     dt: float = 0.1  # s between dynamic layers before striding
+    believed_xy: list = field(default_factory=list)  # per step, where the robot believed it was (world)
+    true_map_occupied: np.ndarray | None = None  # the simulator's static map (map_occupied is the robot's)
 
     def save(self, path: Path) -> None:
         save_npz(path, t=np.array(self.t), robot_xy=np.array(self.robot_xy), people_xy=np.array(self.people_xy),
+                 believed_xy=np.array(self.believed_xy), true_map_occupied=self.true_map_occupied,
                  people_radius=self.people_radius, goal=self.goal, replan_t=np.array(self.replan_t),
                  replan_pose=np.array(self.replan_pose), plan_xy=np.array(self.plan_xy),
                  plan_t=np.array(self.plan_t), static_cost=np.array(self.static_cost),
@@ -176,9 +199,12 @@ class Navigator:
         self.builder = make_builder(predictor, m, self, run, cfg)
         self.perceiver = Perceiver(m, cfg.perception)
         self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
-        goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
-        self.global_ctg = cost_to_go(static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution), goal_cell,
-                                     env.robot_blocked, m.resolution, weight=cfg.planner.w_static)
+        # a prior map (NavSim.use_map with its voxels) is kept up with what the lidar sees through
+        voxels = getattr(env, "map_voxels", None)
+        self.clearing = SeenThrough(m, voxels, cfg.perception.z_min, cfg.perception.z_max) if (
+            voxels is not None and cfg.map_clearing) else None
+        self.map_changed, self.ctg_time = False, env.time
+        self.global_ctg = self.cost_to_go()
         self.robot_disc = disc_footprint(env.robot_radius, self.grid.dl)
         # plans as (TimedPath in the robot frame at plan time, that pose, plan time)
         self.latest = None  # the last one made
@@ -187,6 +213,31 @@ class Navigator:
         self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
         self.last_sweep_step = None
         self.last_maps = None
+
+    def cost_to_go(self) -> np.ndarray:
+        """(H, W) the static cost-to-go to the goal on the robot's map (the planner's terminal cost). Where that map
+        holds no way from the robot to the goal (a prior map's furniture that has gone since, on the way, at the start
+        or at the goal), its blocked cells are passable at SOFT_BLOCKED times the cost, so that the robot sets off
+        and its lidar can clear them; the simulator's own map always has a way."""
+        env, m, cfg = self.env, self.map, self.cfg
+        risk = static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution)
+        goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
+        ctg = cost_to_go(risk, goal_cell, env.robot_blocked, m.resolution, weight=cfg.planner.w_static)
+        here = np.rint((env.xy - m.origin) / m.resolution).astype(int)[::-1]
+        inside = (0 <= here[0] < ctg.shape[0]) and (0 <= here[1] < ctg.shape[1])
+        if inside and np.isfinite(ctg[here[0], here[1]]):
+            return ctg
+        soft = risk + SOFT_BLOCKED / cfg.planner.w_static * env.robot_blocked
+        return cost_to_go(soft, goal_cell, None, m.resolution, weight=cfg.planner.w_static)
+
+    def update_map(self) -> None:
+        """After the lidar cleared cells of the robot's map: its blocked cells and cost-to-go again, at most once a
+        second (a cost-to-go over a building takes ~50 ms)."""
+        if not self.map_changed or self.env.time - self.ctg_time < MAP_UPDATE_PERIOD - 1e-9:
+            return
+        self.env.use_map(self.map)
+        self.global_ctg = self.cost_to_go()
+        self.map_changed, self.ctg_time = False, self.env.time
 
     # The GtSOGM oracle: the true future, with the robot moving on its current plan.
     def future_for_oracle(self, n_steps: int, dt: float):
@@ -198,7 +249,7 @@ class Navigator:
             local = np.stack([np.interp(t, tp, path.xy[:, 0]), np.interp(t, tp, path.xy[:, 1])], -1)
             robot_xy = robot_to_world(local, pose)
         else:
-            robot_xy = np.repeat(env.xy[None], n_steps, 0)
+            robot_xy = np.repeat(env.true_xy[None], n_steps, 0)
         return env.true_future(n_steps, robot_xy, self.cfg.oracle_stride)
 
     def future_without_robot(self, n_steps: int, dt: float):
@@ -217,6 +268,8 @@ class Navigator:
         last = self.last_sweep_step  # the first sweep has no tracks to move: any dt serves
         self.perceiver.update(frame.points, T, self.env.dt * (step - last) if last is not None else
                               self.cfg.replan_period)
+        if self.clearing is not None and self.clearing.update(frame.points, T):
+            self.map_changed = True
         self.last_sweep_step = step
         oldest = step - max(self.builder.frame_steps)
         self.sweeps = {k: v for k, v in self.sweeps.items() if k >= oldest}
@@ -225,6 +278,7 @@ class Navigator:
     def replan(self, step: int) -> None:
         """Replan after sim step `step`, from the sweeps the predictor reads."""
         env = self.env
+        self.update_map()
         pose = env.pose
         sweeps = [self.sweeps.get(step - s, (None, None)) for s in self.builder.frame_steps]
         obs = Observation(env.time, pose, [T for _, T in sweeps], env.dt, [f for f, _ in sweeps])
@@ -268,11 +322,31 @@ class Navigator:
         return current_velocity + (dv * lim / n if n > lim else dv)
 
 
+def robot_knowledge(env: NavSim, cfg: NavConfig, map_cache: Path | None = None) -> PriorMap | None:
+    """Give the robot of `env` its map and pose source (NavConfig.map_source, pose_source): a prior map from the
+    annotation of the building's mapping session (cached under map_cache, sogm.navigation.prior_map), a lidar
+    localiser from the known start. -> the prior map, None with map_source "true"."""
+    prior = None
+    if cfg.map_source == "annotation":
+        prior = prior_map(map_cache or default_map_cache(), env.seed, cfg.preset, cfg.mapping_frames)
+        m, band = env.true_map, (cfg.perception.z_min, cfg.perception.z_max)
+        robot_map = prior.static_map(m.origin, m.occupied.shape, m.resolution, *band)
+        env.use_map(robot_map, prior.movable_voxels(robot_map, *band))
+    if cfg.pose_source == "lidar":
+        points = prior.points if prior is not None else true_map(env.sim.world).points
+        lidar = env.sim.preset
+        env.use_localiser(LidarLocaliser(env.true_pose, points, lidar.height, lidar.max_range, lidar.min_range,
+                                         env.dt, cfg.localisation, seed=env.seed))
+    return prior
+
+
 def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
-                trace: EpisodeTrace | None = None) -> EpisodeResult:
-    """One closed-loop episode; deterministic for a seed. Fills `trace` when given."""
+                trace: EpisodeTrace | None = None, map_cache: Path | None = None) -> EpisodeResult:
+    """One closed-loop episode; deterministic for a seed. Fills `trace` when given. map_cache: the folder of
+    prior maps (map_source "annotation"; sogm.navigation.prior_map.default_map_cache by default)."""
     cfg = cfg or NavConfig()
     env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    robot_knowledge(env, cfg, map_cache)
     nav = Navigator(env, predictor, cfg, run)
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
@@ -284,39 +358,28 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     frame_steps = nav.builder.frame_steps
     n_steps = int(round(cfg.time_limit / env.dt))
     vel = np.zeros(2)
-    collisions = risky = stopped = contact = 0
-    contacts = ContactLog(env.dt)
-    length, plan_s, replans, steps = 0.0, 0.0, 0, 0
+    m = _Measures(env.dt)
+    plan_s, replans = 0.0, 0
     success = False
     if trace is not None:
         trace.goal, trace.people_radius = env.goal.copy(), env.people()[1]
         trace.map_occupied, trace.map_origin = env.static_map.occupied, env.static_map.origin
         trace.map_resolution, trace.dt = env.static_map.resolution, nav.grid.dt
+        trace.true_map_occupied = env.true_map.occupied
     for k in range(n_steps):
         # every sweep for the tracker, or at least those some replan reads
         render = cfg.track_every_sweep or any((k + s + 1) % every == 0 for s in frame_steps)
-        prev = env.xy
+        prev = env.true_xy
         frame = env.step(vel, render=render)
-        steps += 1
-        length += float(np.hypot(*(env.xy - prev)))
-        speed = float(np.hypot(*vel))
-        gaps = env.person_gaps()
-        pc = float(gaps.min(initial=np.inf))
-        collisions += pc < 0
-        if pc < 0 or contacts.touching:
-            people = env.sim.agents()
-            contacts.update(env.time, gaps, env.xy, env.pose[2], speed, people["xy"], people["vel"],
-                            people["heading"], env.sim.crowd.inattentive)
-        risky += pc < cfg.risk_margin
-        stopped += speed < 0.05
-        contact += env.static_clearance() < 0
+        m.step(env, prev, vel, cfg.risk_margin)
         if frame is not None:
             nav.observe(frame, k)
         if trace is not None:
             trace.t.append(env.time)
-            trace.robot_xy.append(env.xy)
+            trace.robot_xy.append(env.true_xy)
+            trace.believed_xy.append(env.xy)
             trace.people_xy.append(env.people()[0])
-        if np.hypot(*(env.goal - env.xy)) < cfg.goal_tolerance:
+        if np.hypot(*(env.goal - env.true_xy)) < cfg.goal_tolerance:
             success = True
             break
         if (k + 1) % every == 0:
@@ -327,12 +390,52 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
             if trace is not None:
                 _record(trace, nav)
         vel = nav.command(vel)
-    n = max(steps, 1)
+    n = max(m.steps, 1)
     return EpisodeResult(seed, env.crowd_level, predictor, int(env.sim.n_people), success,
-                         env.time if success else cfg.time_limit, 100.0 * collisions / n, 100.0 * risky / n,
-                         100.0 * stopped / n, 100.0 * contact / n, length, replans,
-                         1e3 * plan_s / max(replans, 1), contacts.events,
-                         1e3 * getattr(nav.builder, "network_s", 0.0) / max(replans, 1))
+                         env.time if success else cfg.time_limit, 100.0 * m.collisions / n, 100.0 * m.risky / n,
+                         100.0 * m.stopped / n, 100.0 * m.contact / n, m.length, replans,
+                         1e3 * plan_s / max(replans, 1), m.contacts.events,
+                         1e3 * getattr(nav.builder, "network_s", 0.0) / max(replans, 1),
+                         cfg.map_source, cfg.pose_source, **m.localisation(env.localiser))
+
+
+class _Measures:
+    """What an episode measures at each step, on the true robot: collisions, risk, stops, wall contacts, path
+    length, contacts; and the believed pose's error."""
+
+    def __init__(self, dt: float):
+        self.collisions = self.risky = self.stopped = self.contact = self.steps = 0
+        self.length = 0.0
+        self.contacts = ContactLog(dt)
+        self.errors = []  # (m, rad) per step
+
+    def step(self, env: NavSim, prev: np.ndarray, vel: np.ndarray, risk_margin: float) -> None:
+        self.steps += 1
+        self.length += float(np.hypot(*(env.true_xy - prev)))
+        speed = float(np.hypot(*vel))
+        gaps = env.person_gaps()
+        pc = float(gaps.min(initial=np.inf))
+        self.collisions += pc < 0
+        if pc < 0 or self.contacts.touching:
+            people = env.sim.agents()
+            self.contacts.update(env.time, gaps, env.true_xy, env.true_pose[2], speed, people["xy"], people["vel"],
+                                 people["heading"], env.sim.crowd.inattentive)
+        self.risky += pc < risk_margin
+        self.stopped += speed < 0.05
+        self.contact += env.static_clearance() < 0
+        if env.localiser is not None:
+            self.errors.append(env.pose_error())
+
+    def localisation(self, localiser) -> dict:
+        """The EpisodeResult fields of the pose error and the localiser's cost (zeros without a localiser)."""
+        if localiser is None or not self.errors:
+            return {}
+        e = np.array(self.errors)
+        ms = np.array(localiser.ms)
+        return {"position_error_mean": float(e[:, 0].mean()), "position_error_max": float(e[:, 0].max()),
+                "yaw_error_mean": float(np.degrees(e[:, 1].mean())), "yaw_error_max": float(np.degrees(e[:, 1].max())),
+                "localisation_ms": float(ms.mean()), "localisation_ms_max": float(ms.max()),
+                "map_fixes": 100.0 * localiser.accepted / max(localiser.registrations, 1)}
 
 
 def _record(trace: EpisodeTrace, nav: Navigator) -> None:

@@ -45,11 +45,12 @@ def _calibration_record(run: str) -> dict | None:
 
 
 def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
-             traces: bool = False, workers: int = 1) -> list[EpisodeResult]:
+             traces: bool = False, workers: int = 1, map_cache: Path | None = None) -> list[EpisodeResult]:
     """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused.
     out/<predictor>/config.json records the settings; resuming with other settings is refused. `workers` > 1
     runs episodes in that many processes, the cores shared among them; every episode is seeded, so the results
-    are the same as in one process."""
+    are the same as in one process. map_cache: the folder of the worlds' prior maps (map_source "annotation"),
+    out/maps by default, shared by every predictor (and process) that runs the same worlds."""
     if workers < 1:
         raise SogmError(f"workers must be >= 1, got {workers}")
     if predictor in NETWORK_PREDICTORS:  # before anything is written or any worker starts
@@ -60,7 +61,9 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
         record_settings(out / predictor / "config.json", predictor, cfg, run)
     paths = [None if out is None else out / predictor / f"{seed:04d}_{crowd}.json" for seed, crowd in plan]
     done = {i: read_episode(p) for i, p in enumerate(paths) if p is not None and p.exists()}
-    jobs = [(seed, crowd, predictor, cfg, run, traces, paths[i]) for i, (seed, crowd) in enumerate(plan)
+    if map_cache is None and out is not None:
+        map_cache = out / "maps"
+    jobs = [(seed, crowd, predictor, cfg, run, traces, paths[i], map_cache) for i, (seed, crowd) in enumerate(plan)
             if i not in done]
     bar = tqdm(total=len(plan), initial=len(done), desc=f"nav {predictor}", unit="ep")
     results = []
@@ -85,7 +88,7 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
         old = json.loads(recorded.read_text())
         if old.get("episode_version", 1) != EPISODE_VERSION:
             raise SogmError(f"these episodes are of episode version {old.get('episode_version', 1)} and this "
-                            f"sogm runs version {EPISODE_VERSION}, whose goals differ; choose a new --out", recorded)
+                            f"sogm runs version {EPISODE_VERSION}, whose episodes differ; choose a new --out", recorded)
         if _with_new_fields(old) != settings:
             raise SogmError("these episodes were run with other settings; choose a new --out or delete this "
                             "file", recorded)
@@ -130,9 +133,9 @@ def _with_new_fields(recorded: dict) -> dict:
 
 def _episode_job(job) -> EpisodeResult:
     """One episode of run_many, written to its json (and trace) when it has a path."""
-    seed, crowd, predictor, cfg, run, traces, path = job
+    seed, crowd, predictor, cfg, run, traces, path, map_cache = job
     tr = EpisodeTrace() if traces else None
-    r = run_episode(seed, crowd, predictor, cfg, run, tr)
+    r = run_episode(seed, crowd, predictor, cfg, run, tr, map_cache)
     if path is not None:
         if tr is not None:
             tr.save(path.with_suffix(".trace.npz"))

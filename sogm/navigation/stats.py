@@ -70,7 +70,21 @@ def summarise(results: list[EpisodeResult]) -> dict:
             "stopped_ratio": mean([r.stopped_ratio for r in results]),
             "static_contact_ratio": mean([r.static_contact_ratio for r in results]),
             "plan_ms": mean([r.plan_ms for r in results]), "network_ms": mean([r.network_ms for r in results]),
-            **contact_summary(results)}
+            **contact_summary(results), **localisation_summary(results)}
+
+
+def localisation_summary(results: list[EpisodeResult]) -> dict:
+    """What the robot knew (the episodes' map and pose sources, joined where they differ) and, over the episodes,
+    the mean and the largest of its pose error (m, deg) and the mean and largest CPU time of localisation per
+    sweep (ms)."""
+    join = lambda key: "/".join(sorted({getattr(r, key) for r in results}))  # noqa: E731
+    return {"map_source": join("map_source"), "pose_source": join("pose_source"),
+            "position_error_mean": float(np.mean([r.position_error_mean for r in results])),
+            "position_error_max": float(max(r.position_error_max for r in results)),
+            "yaw_error_mean": float(np.mean([r.yaw_error_mean for r in results])),
+            "yaw_error_max": float(max(r.yaw_error_max for r in results)),
+            "localisation_ms": float(np.mean([r.localisation_ms for r in results])),
+            "localisation_ms_max": float(max(r.localisation_ms_max for r in results))}
 
 
 def contact_summary(results: list[EpisodeResult]) -> dict:
@@ -86,15 +100,20 @@ def contact_summary(results: list[EpisodeResult]) -> dict:
 
 def table(summaries: dict[str, dict]) -> str:
     head = ("| predictor | episodes | success % | collision ratio % (95 % interval) | risk ratio % | time to finish s "
-            "| time stopped % | wall contact % | contacts (% from behind) | replan ms (of it the network) |")
-    lines = [head, "|" + "---|" * 10]
+            "| time stopped % | wall contact % | contacts (% from behind) | replan ms (of it the network) "
+            "| map, pose | pose error m, deg (max) | localisation CPU ms a sweep (max) |")
+    lines = [head, "|" + "---|" * 13]
     for name, s in summaries.items():
         lo, hi = s.get("collision_ratio_ci95", (float("nan"),) * 2)
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.1f} | {s['collision_ratio']:.2f} "
                      f"({lo:.2f}-{hi:.2f}) | {s['risk_ratio']:.2f} | {s['time_to_finish']:.2f} | "
                      f"{s['stopped_ratio']:.1f} | {s['static_contact_ratio']:.2f} | {s.get('contacts', 0)} "
                      f"({s.get('contacts_from_behind', float('nan')):.0f}) | {s['plan_ms']:.0f} "
-                     f"({s.get('network_ms', 0.0):.0f}) |")
+                     f"({s.get('network_ms', 0.0):.0f}) "
+                     f"| {s.get('map_source', 'true')}, {s.get('pose_source', 'true')} "
+                     f"| {s.get('position_error_mean', 0.0):.3f}, {s.get('yaw_error_mean', 0.0):.2f} "
+                     f"({s.get('position_error_max', 0.0):.2f}, {s.get('yaw_error_max', 0.0):.1f}) "
+                     f"| {s.get('localisation_ms', 0.0):.1f} ({s.get('localisation_ms_max', 0.0):.0f}) |")
     return "\n".join(lines)
 
 
