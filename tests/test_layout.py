@@ -26,13 +26,15 @@ LAYERS = [
     ["planning"],
     ["navigation"],
     ["learch"],
+    ["rl"],
     ["viz"],
     ["commands"],
     ["cli"],
 ]
 LAYER = {stage: i for i, stages in enumerate(LAYERS) for stage in stages}
 # Third-party packages that are slow to import or optional; only these may be imported inside a function.
-LAZY_OK = {"open3d", "kiss_icp", "rosbags", "matplotlib", "rerun", "torch", "mcap", "dufomap", "sklearn", "tqdm"}
+LAZY_OK = {"open3d", "kiss_icp", "rosbags", "matplotlib", "rerun", "torch", "mcap", "dufomap", "sklearn", "tqdm",
+           "stable_baselines3", "cma"}
 MAX_FUNCTION_LINES = 80
 
 

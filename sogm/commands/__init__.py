@@ -28,6 +28,7 @@ COMMANDS = {
     "nav": ("sogm.commands.nav", "closed-loop navigation among simulated crowds"),
     "nav-view": ("sogm.commands.nav_view", "replay a navigation episode's trace in rerun"),
     "learch": ("sogm.commands.learch", "learn a planner's cost from demonstrations (dynamic LEARCH)"),
+    "rl": ("sogm.commands.rl", "learned navigation policies: PPO training, evaluation, reward search"),
     "demo": ("sogm.commands.demo", "the main job: simulate, annotate, train, evaluate, report"),
     "run": ("sogm.commands.run", "a recording (bags) to costmaps and a nav2 map for ROS tools, in one command"),
 }

@@ -1,0 +1,159 @@
+"""A trained policy in the full simulator (`sogm nav --policy POLICY.zip`): the same episode as `sogm nav`'s
+(NavSim: world, crowd, start, goal), the 3D lidar's sweeps instead of the planar scan.
+
+The scan is the sweep's returns between 0.15 and 1.9 m above the floor (the tracker's obstacle band), projected to
+the plane and binned into the policy's beams (the nearest return per beam; max_range where none falls), which sees
+the outlines the fast environment's "footprint" geometry holds. The forecast observation uses the people the sweep
+returned from (its labels), at their true velocity, or the oracle's rollout. The robot knows its true pose; the
+differential drive steps the simulator with drive "twist". As in NavEnv, a step that would take the robot's disc
+into an obstacle is not driven (a bumper). Episodes are measured as sogm.navigation.episode measures them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.core.io import write_json
+from sogm.navigation.config import NavConfig
+from sogm.navigation.episode import ContactLog, EpisodeResult
+from sogm.navigation.runner import read_episode
+from sogm.navigation.simenv import NavSim
+from sogm.rl import forecast
+from sogm.rl.config import EnvConfig
+from sogm.rl.env import accelerate, command, move, observation, world_velocity
+from sogm.rl.train import load_policy
+
+BAND = (0.15, 1.9)  # m above the floor, as sogm.tracking.perception's obstacle band
+
+
+def sweep_scan(points: np.ndarray, sensor_height: float, beams: int, max_range: float) -> np.ndarray:
+    """(B,) ranges of a sweep's points (N, 3) in the sensor frame: the nearest in-band return per beam (beam i at
+    2 pi i / B counter-clockwise from the sensor's x axis), max_range where none."""
+    z = points[:, 2] + sensor_height
+    p = points[(z >= BAND[0]) & (z <= BAND[1])]
+    out = np.full(beams, float(max_range))
+    if len(p):
+        r = np.hypot(p[:, 0], p[:, 1])
+        beam = np.rint(np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi / beams)).astype(int) % beams
+        np.minimum.at(out, beam, np.minimum(r, max_range))
+    return out
+
+
+def policy_name(policy: Path) -> str:
+    """A row name for a policy file: ppo-<its folder> for a training folder's policy.zip, else ppo-<its stem>."""
+    policy = Path(policy)
+    return f"ppo-{policy.parent.name if policy.stem == 'policy' else policy.stem}"
+
+
+def episode_config(cfg: EnvConfig, nav: NavConfig) -> EnvConfig:
+    """The policy's environment on `sogm nav`'s episodes: nav's time limit, goal and crowd settings."""
+    return dataclasses.replace(cfg, time_limit=nav.time_limit, goal_distance=nav.goal_distance,
+                               goal_tolerance=nav.goal_tolerance, inattentive=nav.inattentive, preset=nav.preset)
+
+
+def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str) -> EpisodeResult:
+    """One `sogm nav` episode driven by the policy in the full simulator."""
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    r, sim = cfg.robot, env.sim
+    if r.drive == "diff":
+        sim.drive = "twist"  # Simulation reads it at every step: (v, w) commands from here on
+    vel, dt = np.zeros(2), env.dt
+    frame = sim.step((0.0, 0.0), render=True)  # the first sweep, standing still
+    m = _Measures(dt)
+    spent, success = 0.0, False
+    for k in range(int(round(cfg.time_limit / dt))):
+        pose = env.true_pose
+        scan = sweep_scan(frame.points, sim.preset.height, cfg.scan.beams, cfg.scan.max_range)
+        grid = _forecast(cfg, env, pose, vel) if cfg.forecast.source != "none" else None
+        t0 = time.perf_counter()
+        action, _ = model.predict(observation(cfg, scan, pose, vel, env.goal, grid), deterministic=True)
+        spent += time.perf_counter() - t0
+        vel = accelerate(r, vel, command(r, action, pose[2]), dt)
+        nxt, _ = move(r, pose[:2], pose[2], vel, dt)
+        if float(sim.world.clearance(nxt[None])[0]) < r.radius:  # the bumper
+            vel = np.zeros(2)
+        prev = env.true_xy
+        wv = world_velocity(r, pose[2], vel)
+        frame = sim.step((float(vel[0]), float(vel[1])) if r.drive == "diff" else (float(wv[0]), float(wv[1])))
+        m.step(env, prev, float(np.hypot(*wv)))
+        if np.hypot(*(env.goal - env.true_xy)) < cfg.goal_tolerance:
+            success = True
+            break
+    n = max(m.steps, 1)
+    return EpisodeResult(seed, env.crowd_level, name, int(sim.n_people), success,
+                         env.time if success else cfg.time_limit, 100.0 * m.collisions / n, 100.0 * m.risky / n,
+                         100.0 * m.stopped / n, 100.0 * m.contact / n, m.length, m.steps,
+                         1e3 * spent / n, m.contacts.events)
+
+
+def _forecast(cfg: EnvConfig, env: NavSim, pose: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    f, crowd = cfg.forecast, env.sim.crowd
+    centres = forecast.grid_centres(f)
+    if f.source == "oracle":
+        fut = forecast.oracle_futures(f, env, pose[:2], world_velocity(cfg.robot, pose[2], vel), env.dt)
+        return forecast.draw(centres, f, pose, fut, crowd.radius)
+    sw = env.sim.last_sweep
+    seen = np.unique(sw.instance[sw.labels == Label.DYNAMIC]) if sw is not None else np.zeros(0, int)
+    fut = forecast.linear_futures(f, crowd.state.xy, crowd.state.vel, seen)
+    return forecast.draw(centres, f, pose, fut, crowd.radius[seen])
+
+
+class _Measures:
+    """sogm nav's per-step metrics (sogm.navigation.episode) on the true robot."""
+
+    def __init__(self, dt: float):
+        self.steps = self.collisions = self.risky = self.stopped = self.contact = 0
+        self.length = 0.0
+        self.contacts = ContactLog(dt)
+        self.margin = NavConfig.risk_margin
+
+    def step(self, env: NavSim, prev: np.ndarray, speed: float) -> None:
+        self.steps += 1
+        self.length += float(np.hypot(*(env.true_xy - prev)))
+        gaps = env.person_gaps()
+        nearest = float(gaps.min(initial=np.inf))
+        self.collisions += nearest < 0
+        self.risky += nearest < self.margin
+        self.stopped += speed < 0.05
+        self.contact += env.static_clearance() < 0
+        if nearest < 0 or self.contacts.touching:
+            a = env.sim.agents()
+            self.contacts.update(env.time, gaps, env.true_xy, env.true_pose[2], speed, a["xy"], a["vel"],
+                                 a["heading"], env.sim.crowd.inattentive)
+
+
+def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, out: Path | None,
+                    progress: bool = True) -> tuple[str, list[EpisodeResult]]:
+    """`sogm nav --policy`: the policy on every episode of the plan, each written to OUT/<name>/<seed>_<crowd>.json
+    as it ends and reused by a rerun (OUT/<name>/config.json records the policy and settings; others are
+    refused). -> (the row's name, the results in plan order)."""
+    model, cfg = load_policy(policy)
+    cfg = episode_config(cfg, nav)
+    name = policy_name(policy)
+    folder = None if out is None else Path(out) / name
+    if folder is not None:
+        settings = json.loads(json.dumps({"policy": str(Path(policy).resolve()), "env": asdict(cfg)}))
+        recorded = folder / "config.json"
+        if recorded.exists() and json.loads(recorded.read_text()) != settings:
+            raise SogmError("these episodes were run with another policy or settings; choose a new --out", recorded)
+        write_json(recorded, settings)
+    results = []
+    for seed, crowd in tqdm(plan, desc=f"nav {name}", unit="ep", disable=not progress):
+        path = None if folder is None else folder / f"{seed:04d}_{crowd}.json"
+        if path is not None and path.exists():
+            results.append(read_episode(path))
+            continue
+        r = run_policy_episode(model, cfg, seed, crowd, name)
+        if path is not None:
+            write_json(path, asdict(r))
+        results.append(r)
+    return name, results

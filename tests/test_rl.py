@@ -1,0 +1,156 @@
+"""sogm.rl: the fast navigation environment (Gymnasium's checker, termination and truncation, reward terms, the
+planar scan against the 3D simulator's lidar), PPO end to end, the policy in the full simulator, and the reward
+search's resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from sogm.core.classes import Label
+from sogm.core.errors import SogmError
+from sogm.navigation.config import NavConfig
+from sogm.rl.config import EnvConfig, ForecastConfig, RobotConfig
+from sogm.rl.env import NavEnv
+from sogm.rl.evaluate import evaluate, summary
+from sogm.rl.full_sim import run_policy_many, sweep_scan
+from sogm.rl.raycast import cast, static_scene
+from sogm.rl.rewards import TERMS
+from sogm.rl.search import SearchConfig, run_search
+from sogm.rl.train import PPOConfig, load_policy, train
+from sogm.simulator import Simulation
+
+SMALL = EnvConfig(seed=1000, episodes=2, cache=2)
+TINY_PPO = PPOConfig(envs=2, n_steps=64, batch_size=64, n_epochs=1, net_arch=(32, 32))
+
+
+@pytest.mark.parametrize("cfg", [SMALL, dataclasses.replace(SMALL, forecast=ForecastConfig(source="linear"),
+                                                            robot=RobotConfig(drive="holonomic"))])
+def test_gymnasium_env_checker_passes(cfg):
+    check_env(NavEnv(cfg), skip_render_check=True)
+
+
+def test_time_limit_truncates_and_the_goal_terminates():
+    env = NavEnv(dataclasses.replace(SMALL, time_limit=0.5))
+    env.reset(seed=0)
+    ends = [env.step(np.array([-0.33, 0.0]))[2:4] for _ in range(5)]  # v = 0: standing still
+    assert ends[:4] == [(False, False)] * 4 and ends[4] == (False, True)
+    env = NavEnv(dataclasses.replace(SMALL, goal_tolerance=100.0))
+    env.reset(seed=0)
+    _, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert terminated and not truncated and info["success"] and info["reward_terms"]["goal"] == 10.0
+
+
+def test_a_collision_terminates_in_training_and_is_counted_in_evaluation():
+    for end in (True, False):
+        env = NavEnv(dataclasses.replace(SMALL, terminate_on_collision=end))
+        env.reset(seed=0, options={"episode": (1002, "HIGH")})
+        env.xy = env.ep.nav.sim.crowd.state.xy[0] + 0.05  # the robot inside someone
+        _, _, terminated, truncated, info = env.step(np.zeros(2))
+        assert info["collided"] and terminated == end and not truncated
+        if end:
+            assert info["reward_terms"]["collision"] == -10.0 and not info["success"]
+
+
+def test_reward_terms_are_logged_per_episode_and_sum_to_the_return():
+    env = NavEnv(dataclasses.replace(SMALL, time_limit=4.0, reward=dataclasses.replace(
+        SMALL.reward, time=0.01, social=0.5)))
+    env.reset(seed=3)
+    total, info, done = 0.0, {}, False
+    rng = np.random.default_rng(0)
+    while not done:
+        _, r, term, trunc, info = env.step(rng.uniform(-1, 1, 2))
+        total += r
+        done = term or trunc
+    assert set(info["reward_terms"]) == set(TERMS)
+    assert sum(info["reward_terms"].values()) == pytest.approx(total, abs=1e-9)
+    assert info["reward_terms"]["time"] == pytest.approx(-0.01 * info["measures"]["steps"])
+
+
+def _sweep_at_rest(seed: int) -> tuple[Simulation, np.ndarray]:
+    sim = Simulation(seed=seed, crowd="LOW", session_index=1, drive="xy", vibration_deg=0.0, inattentive=0.25)
+    T = sim.robot_pose.copy()
+    sim.step((0.0, 0.0), render=True)
+    return sim, np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+@pytest.mark.parametrize("seed", [10000, 10001])
+def test_planar_scan_agrees_with_the_3d_lidar_horizontal_ring(seed):
+    """The 'slice' scan against the VLP-32C's 0-degree ring at the same pose and world, one beam per column: the
+    static returns agree within 5 cm (the sensor's range noise is 1.5 cm), glass panes aside (the 3D lidar sees
+    through most of them)."""
+    sim, pose = _sweep_at_rest(seed)
+    sw, C = sim.last_sweep, sim.preset.columns
+    scene = static_scene(sim.world, "slice", sim.preset.height)
+    ranges, hit = cast(pose[:2], pose[2], C, sim.preset.max_range, scene)
+    sel = (sw.ring == list(sim.preset.elevations_deg).index(0.0)) & (sw.labels != Label.DYNAMIC)
+    beam = (C // 2 - np.rint(sw.time[sel] * C / sim.dt).astype(int)) % C  # column azimuth pi - 2 pi c / C
+    glass = (hit[beam] >= 0) & scene.glass[np.maximum(hit[beam], 0)]
+    d = np.abs(ranges[beam] - np.hypot(sw.points[sel, 0], sw.points[sel, 1]))[~glass]
+    assert len(d) > 0.8 * C
+    assert np.median(d) < 0.02 and np.mean(d < 0.05) > 0.99
+
+
+def test_footprint_scan_matches_the_3d_sweep_seen_in_the_obstacle_band():
+    """What `sogm nav --policy` feeds a policy (the sweep's in-band returns per beam) against the fast
+    environment's footprint scan with people's discs: most beams within 15 cm (tables read by their tops in 3D and
+    their footprint in 2D; people's bodies against their discs)."""
+    sim, pose = _sweep_at_rest(10000)
+    a = sim.agents()
+    planar, _ = cast(pose[:2], pose[2], 360, 8.0, static_scene(sim.world), np.column_stack([a["xy"], a["radius"]]))
+    from_3d = sweep_scan(sim.last_sweep.points, sim.preset.height, 360, 8.0)
+    assert np.mean(np.abs(planar - from_3d) < 0.15) > 0.85
+
+
+def test_ppo_trains_saves_loads_evaluates_and_runs_in_the_full_simulator(tmp_path):
+    cfg = dataclasses.replace(SMALL, time_limit=3.0)
+    policy = train(tmp_path / "run", cfg, 256, TINY_PPO, checkpoint_every=128, progress=False)
+    assert policy.is_file() and json.loads(policy.with_suffix(".json").read_text())["steps"] >= 256
+    assert len(list((tmp_path / "run" / "checkpoints").glob("ppo_*_steps.zip"))) >= 2
+    assert list((tmp_path / "run" / "tb").rglob("events.out.tfevents.*"))
+    # a rerun with more steps resumes from the latest checkpoint
+    train(tmp_path / "run", cfg, 384, TINY_PPO, checkpoint_every=128, progress=False)
+    model, loaded = load_policy(policy)
+    assert model.num_timesteps >= 384 and loaded == cfg
+    results = evaluate(model, loaded, [(10000, "LOW"), (10001, "MEDIUM")], progress=False)
+    s = summary(results)
+    assert [r.seed for r in results] == [10000, 10001] and 0 <= s["success_ci95"][0] <= s["success_ci95"][1] <= 100
+    nav = NavConfig(time_limit=1.0)
+    name, rs = run_policy_many(policy, [(10000, "LOW")], nav, tmp_path / "nav", progress=False)
+    assert name == "ppo-run" and rs[0].replans == 10 and (tmp_path / "nav" / name / "10000_LOW.json").is_file()
+    again = run_policy_many(policy, [(10000, "LOW")], nav, tmp_path / "nav", progress=False)[1]  # read back
+    assert [(r.seed, r.path_length, r.plan_ms) for r in again] == [(r.seed, r.path_length, r.plan_ms) for r in rs]
+
+
+def test_a_corrupt_policy_is_refused_with_its_name(tmp_path):
+    bad = tmp_path / "policy.zip"
+    bad.write_bytes(b"not a zip")
+    bad.with_suffix(".json").write_text(json.dumps({"env": {}}))
+    with pytest.raises(SogmError, match="policy.zip"):
+        load_policy(bad)
+    with pytest.raises(SogmError, match="robot.drive"):
+        EnvConfig(robot=RobotConfig(drive="tank"))
+
+
+def test_reward_search_records_reflection_and_resumes(tmp_path):
+    env = dataclasses.replace(SMALL, time_limit=2.0)
+    ppo = dataclasses.replace(TINY_PPO, envs=1, n_steps=32, batch_size=32)
+    search = SearchConfig(generations=1, population=2, steps=64, episodes=1)
+    best = run_search(tmp_path, search, env, ppo, progress=False)
+    state = json.loads((tmp_path / "search.json").read_text())
+    first, second = state["candidates"]
+    assert first["reward"]["goal"] == env.reward.goal  # the hand reward is measured first
+    assert set(first["reflection"]) >= set(TERMS) | {"success"} and best["fitness"] is not None
+    log = tmp_path / "candidates" / "000" / "episodes.jsonl"
+    kept = log.read_text()
+    second["fitness"] = None  # as if interrupted before the second candidate's evaluation
+    (tmp_path / "search.json").write_text(json.dumps(state))
+    run_search(tmp_path, search, env, ppo, progress=False)
+    again = json.loads((tmp_path / "search.json").read_text())["candidates"]
+    assert log.read_text() == kept and again[1]["fitness"] is not None and again[1]["reward"] == second["reward"]
+    with pytest.raises(SogmError, match="other settings"):
+        run_search(tmp_path, dataclasses.replace(search, steps=65), env, ppo, progress=False)
