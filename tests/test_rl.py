@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from sogm.commands import run_command
 from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.navigation.config import NavConfig
+from sogm.navigation.runner import read_episode
 from sogm.rl.config import EnvConfig, ForecastConfig, RobotConfig
 from sogm.rl.env import NavEnv
 from sogm.rl.evaluate import evaluate, summary
@@ -122,8 +124,12 @@ def test_ppo_trains_saves_loads_evaluates_and_runs_in_the_full_simulator(tmp_pat
     nav = NavConfig(time_limit=1.0)
     name, rs = run_policy_many(policy, [(10000, "LOW")], nav, tmp_path / "nav", progress=False)
     assert name == "ppo-run" and rs[0].replans == 10 and (tmp_path / "nav" / name / "10000_LOW.json").is_file()
-    again = run_policy_many(policy, [(10000, "LOW")], nav, tmp_path / "nav", progress=False)[1]  # read back
-    assert [(r.seed, r.path_length, r.plan_ms) for r in again] == [(r.seed, r.path_length, r.plan_ms) for r in rs]
+    # `sogm nav --policy` on the same episode reads it back, and tables it as a planner's row
+    assert run_command(["nav", "--policy", str(policy), "--episodes", "1", "--seed", "10000", "--crowd", "LOW",
+                        "--time-limit", "1", "--out", str(tmp_path / "nav")]) == 0
+    again = read_episode(tmp_path / "nav" / name / "10000_LOW.json")
+    assert (again.path_length, again.plan_ms) == (rs[0].path_length, rs[0].plan_ms)
+    assert "| ppo-run | 1 |" in (tmp_path / "nav" / "table.md").read_text()
 
 
 def test_a_corrupt_policy_is_refused_with_its_name(tmp_path):

@@ -7,6 +7,9 @@ What the robot knows: by default its map is the annotation of a mapping session 
 world and cached under --map-cache, DIR/maps by default) and its pose comes from its lidar; `--map-source true
 --pose-source true` (or `--set map_source=true --set pose_source=true`) gives it the simulator's map and pose.
 
+A trained policy: `--policy POLICY.zip` (sogm rl train) drives the same episodes in the full simulator, with the
+simulator's pose (sogm.rl.full_sim); without --predictor, only the policies run.
+
 Settings: the flags below set the common NavConfig fields; `--config FILE` (JSON, e.g. configs/nav.json) and
 `--set section.field=value` (repeatable) reach every field, the nested planner, risk and perception sections
 included, and apply after the flags, --set last:
@@ -25,11 +28,12 @@ from sogm.navigation.config import CROWD_LEVELS, MAP_SOURCES, POSE_SOURCES, NavC
 from sogm.navigation.predictors import NETWORK_PREDICTORS, PREDICTORS
 from sogm.navigation.runner import episode_plan, plot, run_many
 from sogm.navigation.stats import summarise, table
+from sogm.rl.full_sim import run_policy_many
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=6, help="episodes per predictor (crowd levels cycle)")
-    p.add_argument("--predictor", nargs="+", default=["nopreds"], choices=PREDICTORS)
+    p.add_argument("--predictor", nargs="+", choices=PREDICTORS, help="default: nopreds, or none with --policy")
     p.add_argument("--run", help="trained run directory (for deepsogm and deeplinsogm)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--seed", type=int, default=0, help="first episode seed")
@@ -57,6 +61,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(NavConfig.pose_source)")
     p.add_argument("--map-cache", type=Path, metavar="DIR",
                    help="folder of the worlds' prior maps, shared by every run of the same worlds (default: OUT/maps)")
+    p.add_argument("--policy", type=Path, nargs="+", metavar="POLICY.zip",
+                   help="also drive the episodes with trained policies (sogm rl train) in the full simulator")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm nav-view)")
     p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -77,6 +83,8 @@ def nav_config(args: argparse.Namespace) -> NavConfig:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.predictor is None:
+        args.predictor = [] if args.policy else ["nopreds"]
     if args.episodes < 1:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
@@ -85,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache)
                for p in args.predictor}
+    for policy in args.policy or ():
+        name, rows = run_policy_many(policy, plan, cfg, args.out)
+        results[name] = rows
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)
     write_text(args.out / "table.md", text + "\n")
