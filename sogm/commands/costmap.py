@@ -3,6 +3,8 @@
 With a run, the costmaps are in the session's levelled base frame: its meta.json's mount T_base_lidar (a bag's
 /tf_static; the identity for logs without one, whose lidar is the robot frame) is applied where the lidar-centred
 SOGM becomes costmaps (sogm.costmap.frames). `--mcap DIR` also writes the layers as OccupancyGrid messages.
+`--cost learned.json` also writes a learned cost's maps beside each (DIR/costmap_<index>_learned.npz + .png;
+sogm.learch.costmap describes them).
 
     sogm costmap RUN LOG --session ID --out DIR [--index I ... | --every N]   predict with a trained run
     sogm costmap --sogm FILE.npz --out DIR              use precomputed SOGMs (key 'sogm': (T,3,H,W) or (N,T,3,H,W);
@@ -20,7 +22,7 @@ from tqdm import tqdm
 from sogm.commands import add_settings_arguments
 from sogm.core.errors import SogmError
 from sogm.core.settings import settings_from_args
-from sogm.costmap.frames import costmap_in_base, session_mount
+from sogm.costmap.frames import costmap_in_base, session_mount, sogm_in_base
 from sogm.costmap.nav2 import Nav2Costmap
 from sogm.costmap.risk import RiskConfig, compute_risk
 from sogm.costmap.ros_export import HORIZONS, write_costmap_mcap
@@ -29,6 +31,8 @@ from sogm.inference.predict import Predictor
 from sogm.labels.samples import window_frames
 from sogm.labels.sogm_labels import source_poses
 from sogm.labels.tracks import frame_tracks, session_tracks
+from sogm.learch.cost import LearnedCost
+from sogm.learch.costmap import LearnedCostmap
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="poses that merge the frames (default: the session's poses.txt, else the annotation's)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--no-png", action="store_true", help="write only the npz files")
+    p.add_argument("--cost", type=Path, metavar="FILE",
+                   help="a learned cost (sogm learch train): also write its cost maps beside the hand-set ones "
+                        "(costmap_<index>_learned.npz and .png, sogm.learch.costmap)")
     p.add_argument("--mcap", type=Path, metavar="DIR",
                    help="also write the layers as nav_msgs/OccupancyGrid messages: a ROS 2 bag (MCAP) folder")
     p.add_argument("--horizons", type=float, nargs="+", default=list(HORIZONS),
@@ -121,18 +128,21 @@ def run(args: argparse.Namespace) -> int:
     cfg = settings_from_args(cfg, args.config, args.set)
     if args.every is not None and args.every < 1:
         raise SogmError(f"--every must be >= 1, got {args.every}")
+    cost = LearnedCost.load(args.cost) if args.cost is not None else None  # a bad file fails before any work
     if args.sogm is not None:
         if args.run or args.log:
             raise SogmError("give either RUN LOG --session ID or --sogm, not both")
         source, what = _load_sogms(args.sogm), str(args.sogm)
         to_costmap = lambda sogm, stamp, pose: Nav2Costmap.from_risk(compute_risk(sogm, cfg, stamp=stamp,  # noqa: E731
                                                                                   pose=pose))
+        in_base = lambda sogm, pose: (sogm, None)  # noqa: E731  the costmap grid is the SOGM's
     elif args.run and args.log and args.session:
         log = Log(args.log)
         source = _predict_sogms(args.run, log, args.session, args.index, args.poses, args.every)
         what = f"{args.run} on {args.log} session {args.session}"
         mount, frame_id = session_mount(log.session(args.session).meta)  # the lidar on the robot (identity: none)
         to_costmap = lambda sogm, stamp, pose: costmap_in_base(sogm, pose, mount, stamp, cfg, frame_id)  # noqa: E731
+        in_base = lambda sogm, pose: sogm_in_base(sogm, pose, mount)[:2]  # noqa: E731  the costmap grid's cells
     else:
         raise SogmError("need RUN LOG --session ID (a trained run and a session of a log) or --sogm FILE.npz")
     written = []
@@ -143,6 +153,12 @@ def run(args: argparse.Namespace) -> int:
             cm.save_npz(args.out / f"costmap_{i:06d}.npz")
             if not args.no_png:
                 cm.save_png(args.out / f"costmap_{i:06d}.png")
+            if cost is not None:
+                base, unknown = in_base(sogm, pose)
+                learned = LearnedCostmap.from_sogm(cost, base, cm, unknown, str(args.cost))
+                learned.save_npz(args.out / f"costmap_{i:06d}_learned.npz")
+                if not args.no_png:
+                    learned.save_png(args.out / f"costmap_{i:06d}_learned.png")
             written.append(cm.frame_id)
             yield cm
 
@@ -153,5 +169,6 @@ def run(args: argparse.Namespace) -> int:
             pass
     frame = f" in frame {written[0]}" if written else ""
     print(f"read {what}; wrote {len(written)} costmap(s) (npz{'' if args.no_png else ' + png'}){frame} to {args.out}"
+          + (f", each with the learned cost of {args.cost} beside it (_learned)" if cost is not None else "")
           + (f", and their OccupancyGrid layers to {args.mcap}" if args.mcap is not None else ""))
     return 0

@@ -10,6 +10,8 @@ world and cached under --map-cache, DIR/maps by default) and its pose comes from
 A trained policy: `--policy POLICY.zip` (sogm rl train) drives the same episodes in the full simulator, with the
 simulator's pose (sogm.rl.full_sim); without --predictor, only the policies run.
 
+A learned cost: `--cost learned.json` (sogm learch train) plans through it instead of the hand-set cost.
+
 Settings: the flags below set the common NavConfig fields; `--config FILE` (JSON, e.g. configs/nav.json) and
 `--set section.field=value` (repeatable) reach every field, the nested planner, risk and perception sections
 included, and apply after the flags, --set last:
@@ -24,6 +26,7 @@ from pathlib import Path
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
 from sogm.core.settings import settings_from_args
+from sogm.learch.nav import with_learned_cost
 from sogm.navigation.config import CROWD_LEVELS, MAP_SOURCES, POSE_SOURCES, NavConfig
 from sogm.navigation.predictors import NETWORK_PREDICTORS, PREDICTORS
 from sogm.navigation.runner import episode_plan, plot, run_many
@@ -61,6 +64,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(NavConfig.pose_source)")
     p.add_argument("--map-cache", type=Path, metavar="DIR",
                    help="folder of the worlds' prior maps, shared by every run of the same worlds (default: OUT/maps)")
+    p.add_argument("--cost", type=Path, metavar="FILE",
+                   help="plan through a learned cost (a learned.json of `sogm learch train`) instead of the hand-set "
+                        "one; it brings its planner and risk settings (NavConfig.cost, docs/learch.md)")
     p.add_argument("--policy", type=Path, nargs="+", metavar="POLICY.zip",
                    help="also drive the episodes with trained policies (sogm rl train) in the full simulator")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm nav-view)")
@@ -89,9 +95,9 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
-    cfg = nav_config(args)
+    cfg, planner = with_learned_cost(nav_config(args), args.cost)  # planner None: the hand-set cost
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
-    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache)
+    results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache, planner)
                for p in args.predictor}
     for policy in args.policy or ():
         name, rows = run_policy_many(policy, plan, cfg, args.out)

@@ -1,7 +1,8 @@
 """`sogm view LOG --out FILE.rrd`: a headless rerun recording of a log (and optionally a PNG overview).
 
 With --run RUN the SOGMs of a trained run are added to the same recording by
-`sogm.viz.sogm_view.log_run(rec, log, run_dir, session_ids, max_frames)`.
+`sogm.viz.sogm_view.log_run(rec, log, run_dir, session_ids, max_frames)`; with --cost FILE (a learned cost) also the
+hand-set and the learned cost of each predicted SOGM, side by side (sogm.viz.cost_view).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import argparse
 from pathlib import Path
 
 from sogm.core.errors import SogmError
+from sogm.learch.cost import LearnedCost
 from sogm.viz.log_view import write_recording
 from sogm.viz.overview import overview_png
 from sogm.viz.sogm_view import log_run
@@ -22,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-frames", type=int, help="show at most N evenly spaced frames per session")
     p.add_argument("--png", type=Path, help="also write a top-down PNG overview of the (first or map) session")
     p.add_argument("--run", type=Path, help="a trained run folder: add its predicted and true SOGMs")
+    p.add_argument("--cost", type=Path, metavar="FILE",
+                   help="with --run: a learned cost (sogm learch train), shown beside the hand-set cost")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,7 +35,11 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError("recording file must end in .rrd", args.out)
     if args.run is not None and not args.run.is_dir():
         raise SogmError("run folder not found", args.run)
-    extra = [] if args.run is None else [lambda rec, log: log_run(rec, log, args.run, args.session, args.max_frames)]
+    if args.cost is not None and args.run is None:
+        raise SogmError("--cost shows a learned cost of a run's SOGMs: give --run RUN too")
+    cost = LearnedCost.load(args.cost) if args.cost is not None else None  # a bad file fails before any work
+    extra = [] if args.run is None else [lambda rec, log: log_run(rec, log, args.run, args.session, args.max_frames,
+                                                                  cost)]
     shown = write_recording(args.log, args.out, args.session, args.max_frames, extra=extra)
     print(f"read {args.log}: {len(shown)} session(s)" + (f" and run {args.run}" if args.run else ""))
     for s in shown:

@@ -95,6 +95,21 @@ def resample_to_base(sogm: np.ndarray, A: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.clip(out, 0.0, 1.0).reshape(sogm.shape), outside
 
 
+def sogm_in_base(sogm: np.ndarray, T_world_lidar: np.ndarray, T_base_lidar: np.ndarray | None = None,
+                 dl: float = 0.12) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+    """One SOGM (T, 3, H, W) on the lidar-centred grid -> (the SOGM on the costmap grid of the levelled base
+    frame, resampled only where the mount turns it; the (H, W) mask of its cells outside the source grid, None if
+    none; the levelled frame's (x, y, yaw) in the world; b, the lidar's (x, y) in it: the grid's centre)."""
+    T_base_lidar = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
+    T_world_L, T_L_lidar = lidar_in_levelled_base(np.asarray(T_world_lidar, float), T_base_lidar)
+    A, b, identity = _plane_map(T_L_lidar, sogm.shape[-1], dl)
+    unknown = None
+    if not identity:
+        sogm, unknown = resample_to_base(np.asarray(sogm, np.float32), A)
+        unknown = unknown if unknown.any() else None
+    return sogm, unknown, np.array([T_world_L[0, 3], T_world_L[1, 3], yaw_of(T_world_L)]), b
+
+
 def costmap_in_base(sogm: np.ndarray, T_world_lidar: np.ndarray, T_base_lidar: np.ndarray | None = None,
                     stamp: float = 0.0, config: RiskConfig | None = None, frame_id: str = FRAME_ID,
                     grid: GridConfig | None = None) -> Nav2Costmap:
@@ -102,14 +117,7 @@ def costmap_in_base(sogm: np.ndarray, T_world_lidar: np.ndarray, T_base_lidar: n
     risk maps and nav2 costmaps in the levelled base frame (module docstring). T_base_lidar: the mount
     (None: the identity). grid: the SOGM's GridConfig (default: the standard one)."""
     grid = grid or GridConfig()
-    T_base_lidar = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
-    T_world_L, T_L_lidar = lidar_in_levelled_base(np.asarray(T_world_lidar, float), T_base_lidar)
-    A, b, identity = _plane_map(T_L_lidar, sogm.shape[-1], grid.dl)
-    unknown = None
-    if not identity:
-        sogm, unknown = resample_to_base(np.asarray(sogm, np.float32), A)
-        unknown = unknown if unknown.any() else None
-    pose = np.array([T_world_L[0, 3], T_world_L[1, 3], yaw_of(T_world_L)])
+    sogm, unknown, pose, b = sogm_in_base(sogm, T_world_lidar, T_base_lidar, grid.dl)
     maps = compute_risk(sogm, config or RiskConfig(), grid, stamp=stamp, pose=pose)
     cm = Nav2Costmap.from_risk(maps, unknown=unknown)
     cm.origin = cm.origin + np.array([b[0], b[1], 0.0])

@@ -7,6 +7,8 @@
     experts.py    synthetic experts in the simulator, driven by a hidden cost
     sources.py    demonstrations from logs: simulated pedestrians, a robot's own trajectory
     train.py      dynamic LEARCH: examples, the functional gradient, its projection, filtering, evaluation
+    nav.py        a cost file in the navigator (`sogm nav --cost`): its NavConfig and planner
+    costmap.py    learned cost maps beside the hand-set ones (`sogm costmap --cost`)
 """
 
 from sogm.learch.config import LearchConfig

@@ -162,17 +162,27 @@ class LearnedCost:
             weights = np.asarray(d["weights"], np.float64)
             planner = apply_settings(PlannerConfig(), d.get("planner", {}), where)
             risk = apply_settings(RiskConfig(), d.get("risk", {}), where)
-        except (KeyError, TypeError, ValueError) as e:
+        except KeyError as e:
+            raise SogmError(f"corrupt learned cost: no field {e}", where) from None
+        except (TypeError, ValueError) as e:
             raise SogmError(f"corrupt learned cost: {e}", where) from None
         except SogmError as e:
             raise SogmError(e.problem, where) from None
-        if weights.shape != (len(features) + len(tree_features),) or not np.isfinite(weights).all():
+        if weights.shape != (len(features) + len(tree_features),):
             raise SogmError(f"{weights.shape[0] if weights.ndim else 0} weights for {len(features)} features and "
-                            f"{len(tree_features)} tree features (or not finite)", where)
+                            f"{len(tree_features)} tree features", where)
+        if not np.isfinite(weights).all():
+            bad = [n for n, w in zip(list(features) + [f"tree_{i}" for i in range(len(tree_features))], weights)
+                   if not np.isfinite(w)]
+            raise SogmError(f"weights not finite: {', '.join(bad)}", where)
         n = len(features)
         for t in tree_features + [t for _, t in trees]:
             if (t.feature[t.left >= 0] >= n).any():
                 raise SogmError(f"a tree splits on feature index >= {n}", where)
+            if not (np.isfinite(t.value).all() and np.isfinite(t.threshold[t.left >= 0]).all()):
+                raise SogmError("a tree holds a value or threshold that is not finite", where)
+        if not all(np.isfinite(eta) for eta, _ in trees):
+            raise SogmError("a tree's eta is not finite", where)
         return cls(features, weights, tree_features, trees, planner, risk, d.get("settings", {}),
                    d.get("history", {}))
 
@@ -188,17 +198,20 @@ class LearnedCost:
         return cls.from_json(d, path)
 
 
-def space_for(cost: LearnedCost, sogm: np.ndarray, dl: float = 0.12, valid: np.ndarray | None = None) -> StateSpace:
-    """The StateSpace of an SOGM with the settings the cost was learned with."""
+def space_for(cost: LearnedCost, sogm: np.ndarray, dl: float = 0.12, valid: np.ndarray | None = None,
+              half: int | None = None) -> StateSpace:
+    """The StateSpace of an SOGM with the settings the cost was learned with (half: see state_space)."""
     s = cost.settings
     return state_space(sogm, cost.features, cost.planner, cost.risk, dl, valid, s.get("visible_range"),
-                       s.get("person_threshold", 0.3), s.get("distance_cap", 2.0))
+                       s.get("person_threshold", 0.3), s.get("distance_cap", 2.0), half)
 
 
-def state_cost(cost: LearnedCost, sogm: np.ndarray, dl: float = 0.12) -> tuple[np.ndarray, StateSpace]:
+def state_cost(cost: LearnedCost, sogm: np.ndarray, dl: float = 0.12,
+               half: int | None = None) -> tuple[np.ndarray, StateSpace]:
     """The learned cost of every state of one SOGM (T, 3, H, W): (K, h, w) seconds, positive, on the lattice
-    (the SOGM grid cropped to the horizon's reach; StateSpace.half), and that StateSpace (blocked cells etc.)."""
-    space = space_for(cost, sogm, dl)
+    (the SOGM grid cropped to the horizon's reach, StateSpace.half; or `half` cells each side of the centre, H // 2
+    for the whole grid), and that StateSpace (blocked cells etc.)."""
+    space = space_for(cost, sogm, dl, half=half)
     return cost.state_cost(space, cost.settings.get("alternate_cost", 1.0)), space
 
 

@@ -167,16 +167,17 @@ class StateSpace:
 
 def state_space(sogm: np.ndarray, names, planner: PlannerConfig, risk: RiskConfig | None = None, dl: float = 0.12,
                 valid: np.ndarray | None = None, visible_range: float | None = None, person_threshold: float = 0.3,
-                distance_cap: float = 2.0) -> StateSpace:
+                distance_cap: float = 2.0, half: int | None = None) -> StateSpace:
     """Every feature of every state of one SOGM (T, 3, H, W) on the planner's lattice.
 
     valid (T,) bool: the SOGM layers that hold a forecast (a step reading an invalid layer is not visible).
-    visible_range: m from the robot beyond which no state is visible (None: the whole grid, 8 m)."""
+    visible_range: m from the robot beyond which no state is visible (None: the whole grid, 8 m).
+    half: the lattice's half-width in cells (default: what the horizon can reach; H // 2: the whole grid)."""
     risk = risk or RiskConfig()
     sogm = np.asarray(sogm, np.float32)
     ctx = FeatureContext(sogm, compute_risk(sogm, risk), planner, dl, person_threshold, distance_cap)
     k, (h, w) = planner.n_steps, sogm.shape[2:]
-    half = lattice_half(planner, dl, min(h, w))
+    half = lattice_half(planner, dl, min(h, w)) if half is None else min(int(half), min(h, w) // 2)
     space = StateSpace(np.empty(0), np.empty(0), np.empty(0), half, dl=dl)
     cols = []
     for name in check_features(names):

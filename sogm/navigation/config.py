@@ -67,6 +67,11 @@ class NavConfig:
     # mapping session; sogm.navigation.map_update). False keeps the prior map as it was annotated
     map_clearing: bool = True
     localisation: LocalisationConfig = field(default_factory=LocalisationConfig)
+    # the path of a learned cost (a learned.json of `sogm learch train`) that the robot plans through instead of
+    # the hand-set risk-to-cost mapping and planner weights; None: the hand-set cost. Navigation does not read the
+    # file: the command builds its planner (sogm.learch.LearnedPlanner) and hands it to run_episode / run_many,
+    # and this field records which cost the episodes used (config.json; with the file's sha256)
+    cost: str | None = None
 
     def __post_init__(self):
         # multiples of the sim step are checked by run_episode, which knows the step

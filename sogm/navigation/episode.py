@@ -88,6 +88,9 @@ class EpisodeResult:
     localisation_ms: float = 0.0  # mean CPU time of localisation per sweep (one thread does it)
     localisation_ms_max: float = 0.0
     map_fixes: float = 0.0  # % of the scan-to-map registrations that fitted and corrected the odometry
+    # m, the smallest gap between the robot's disc and a person's over the episode (negative: they overlapped;
+    # nan for episodes from before it was measured)
+    min_person_gap: float = float("nan")
 
 
 class ContactLog:
@@ -190,7 +193,8 @@ def make_builder(name: str, static_map: StaticMap, env, run: str | None, cfg: Na
 class Navigator:
     """The robot's brain for one episode: global cost-to-go, perception, SOGM, risk, plan, command."""
 
-    def __init__(self, env, predictor: str, cfg: NavConfig, run: str | None = None, grid: GridConfig | None = None):
+    def __init__(self, env, predictor: str, cfg: NavConfig, run: str | None = None, grid: GridConfig | None = None,
+                 planner=None):
         self.env, self.cfg, self.grid = env, cfg, grid or GridConfig()
         m = env.static_map
         if abs(m.resolution - self.grid.dl) > 1e-9:
@@ -198,7 +202,9 @@ class Navigator:
         self.map = m
         self.builder = make_builder(predictor, m, self, run, cfg)
         self.perceiver = Perceiver(m, cfg.perception)
-        self.planner = SpatiotemporalPlanner(cfg.planner, self.grid.dl)
+        # planner: the hand-set cost's by default; one with `plan_sogm` (sogm.learch.LearnedPlanner, a learned
+        # cost: NavConfig.cost) prices the states from the SOGM itself
+        self.planner = planner if planner is not None else SpatiotemporalPlanner(cfg.planner, self.grid.dl)
         # a prior map (NavSim.use_map with its voxels) is kept up with what the lidar sees through
         voxels = getattr(env, "map_voxels", None)
         self.clearing = SeenThrough(m, voxels, cfg.perception.z_min, cfg.perception.z_max) if (
@@ -293,7 +299,10 @@ class Navigator:
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_disc)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)
-        path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
+        if hasattr(self.planner, "plan_sogm"):
+            path = self.planner.plan_sogm(sogm, maps, terminal, blocked=blocked, origin=origin)
+        else:
+            path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.latest = (path, pose, env.time)
         self.pending.append(self.latest)
         self.last_maps = maps
@@ -341,13 +350,15 @@ def robot_knowledge(env: NavSim, cfg: NavConfig, map_cache: Path | None = None) 
 
 
 def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = None, run: str | None = None,
-                trace: EpisodeTrace | None = None, map_cache: Path | None = None) -> EpisodeResult:
+                trace: EpisodeTrace | None = None, map_cache: Path | None = None, planner=None) -> EpisodeResult:
     """One closed-loop episode; deterministic for a seed. Fills `trace` when given. map_cache: the folder of
-    prior maps (map_source "annotation"; sogm.navigation.prior_map.default_map_cache by default)."""
+    prior maps (map_source "annotation"; sogm.navigation.prior_map.default_map_cache by default). planner: the
+    learned cost's (NavConfig.cost; e.g. sogm.learch.LearnedPlanner.from_file(cfg.cost)), None for the hand-set."""
     cfg = cfg or NavConfig()
+    check_planner(cfg, planner)
     env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
     robot_knowledge(env, cfg, map_cache)
-    nav = Navigator(env, predictor, cfg, run)
+    nav = Navigator(env, predictor, cfg, run, planner=planner)
     every = int(round(cfg.replan_period / env.dt))
     if every < 1 or abs(every * env.dt - cfg.replan_period) > 1e-6:
         raise SogmError(f"replan_period {cfg.replan_period} must be a multiple of the sim step {env.dt}")
@@ -396,7 +407,18 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
                          100.0 * m.stopped / n, 100.0 * m.contact / n, m.length, replans,
                          1e3 * plan_s / max(replans, 1), m.contacts.events,
                          1e3 * getattr(nav.builder, "network_s", 0.0) / max(replans, 1),
-                         cfg.map_source, cfg.pose_source, **m.localisation(env.localiser))
+                         cfg.map_source, cfg.pose_source, **m.localisation(env.localiser),
+                         min_person_gap=m.min_gap)
+
+
+def check_planner(cfg: NavConfig, planner) -> None:
+    """A learned cost's planner comes with NavConfig.cost naming its file, and only then: the episodes record the
+    cost they used, and a planner alone would go unrecorded."""
+    if cfg.cost is not None and planner is None:
+        raise SogmError(f"NavConfig.cost names a learned cost ({cfg.cost}) but no planner was given: build it "
+                        "with sogm.learch.LearnedPlanner.from_file (sogm nav --cost does)")
+    if planner is not None and cfg.cost is None:
+        raise SogmError("a planner was given without NavConfig.cost naming its learned cost file")
 
 
 class _Measures:
@@ -406,6 +428,7 @@ class _Measures:
     def __init__(self, dt: float):
         self.collisions = self.risky = self.stopped = self.contact = self.steps = 0
         self.length = 0.0
+        self.min_gap = float("inf")
         self.contacts = ContactLog(dt)
         self.errors = []  # (m, rad) per step
 
@@ -415,6 +438,7 @@ class _Measures:
         speed = float(np.hypot(*vel))
         gaps = env.person_gaps()
         pc = float(gaps.min(initial=np.inf))
+        self.min_gap = min(self.min_gap, pc)
         self.collisions += pc < 0
         if pc < 0 or self.contacts.touching:
             people = env.sim.agents()

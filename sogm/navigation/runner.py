@@ -8,6 +8,7 @@ refused rather than mixed into one table.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict
@@ -22,7 +23,7 @@ from sogm.core.workers import spawn_pool
 from sogm.inference.calibration import CALIBRATION_FILE
 from sogm.inference.predict import Predictor
 from sogm.navigation.config import CROWD_LEVELS, NavConfig
-from sogm.navigation.episode import EpisodeResult, EpisodeTrace, run_episode
+from sogm.navigation.episode import EpisodeResult, EpisodeTrace, check_planner, run_episode
 from sogm.navigation.predictors import NETWORK_PREDICTORS
 from sogm.navigation.simenv import EPISODE_VERSION
 
@@ -45,14 +46,17 @@ def _calibration_record(run: str) -> dict | None:
 
 
 def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: Path | None, run: str | None = None,
-             traces: bool = False, workers: int = 1, map_cache: Path | None = None) -> list[EpisodeResult]:
+             traces: bool = False, workers: int = 1, map_cache: Path | None = None,
+             planner=None) -> list[EpisodeResult]:
     """Episodes with resume: each result is written to out/<predictor>/<seed>_<crowd>.json and reused.
     out/<predictor>/config.json records the settings; resuming with other settings is refused. `workers` > 1
     runs episodes in that many processes, the cores shared among them; every episode is seeded, so the results
     are the same as in one process. map_cache: the folder of the worlds' prior maps (map_source "annotation"),
-    out/maps by default, shared by every predictor (and process) that runs the same worlds."""
+    out/maps by default, shared by every predictor (and process) that runs the same worlds. planner: a learned
+    cost's, with NavConfig.cost naming its file (sogm.navigation.episode.run_episode)."""
     if workers < 1:
         raise SogmError(f"workers must be >= 1, got {workers}")
+    check_planner(cfg, planner)
     if predictor in NETWORK_PREDICTORS:  # before anything is written or any worker starts
         if not run:
             raise SogmError(f"predictor {predictor} needs a trained run")
@@ -63,8 +67,8 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
     done = {i: read_episode(p) for i, p in enumerate(paths) if p is not None and p.exists()}
     if map_cache is None and out is not None:
         map_cache = out / "maps"
-    jobs = [(seed, crowd, predictor, cfg, run, traces, paths[i], map_cache) for i, (seed, crowd) in enumerate(plan)
-            if i not in done]
+    jobs = [(seed, crowd, predictor, cfg, run, traces, paths[i], map_cache, planner)
+            for i, (seed, crowd) in enumerate(plan) if i not in done]
     bar = tqdm(total=len(plan), initial=len(done), desc=f"nav {predictor}", unit="ep")
     results = []
     for r in _run_jobs(jobs, workers):  # in plan order; each episode is written as it ends
@@ -83,6 +87,8 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
                 "episode_version": EPISODE_VERSION}
     if deep and (calibration := _calibration_record(run)) is not None:
         settings["calibration"] = calibration
+    if cfg.cost is not None:  # the learned cost's content: a file retrained in place is another cost
+        settings["cost_sha256"] = _sha256(Path(cfg.cost))
     settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
     if recorded.exists():
         old = json.loads(recorded.read_text())
@@ -93,6 +99,13 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
             raise SogmError("these episodes were run with other settings; choose a new --out or delete this "
                             "file", recorded)
     write_json(recorded, settings)
+
+
+def _sha256(path: Path) -> str:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as e:
+        raise SogmError(f"cannot read the learned cost: {e.strerror}", path) from None
 
 
 def _run_jobs(jobs: list, workers: int):
@@ -133,9 +146,9 @@ def _with_new_fields(recorded: dict) -> dict:
 
 def _episode_job(job) -> EpisodeResult:
     """One episode of run_many, written to its json (and trace) when it has a path."""
-    seed, crowd, predictor, cfg, run, traces, path, map_cache = job
+    seed, crowd, predictor, cfg, run, traces, path, map_cache, planner = job
     tr = EpisodeTrace() if traces else None
-    r = run_episode(seed, crowd, predictor, cfg, run, tr, map_cache)
+    r = run_episode(seed, crowd, predictor, cfg, run, tr, map_cache, planner)
     if path is not None:
         if tr is not None:
             tr.save(path.with_suffix(".trace.npz"))

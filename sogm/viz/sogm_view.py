@@ -22,6 +22,8 @@ from sogm.data.log import Log
 from sogm.evaluation.evaluate import ModelMethod
 from sogm.labels.samples import SOGMDataset
 from sogm.labels.sogm_labels import source_available
+from sogm.learch.cost import LearnedCost
+from sogm.viz.cost_view import log_costs
 
 STATIC_COLORS = np.array([LABEL_COLORS[Label.PERMANENT], LABEL_COLORS[Label.MOVABLE]], np.float32)
 DYNAMIC_COLOR = np.array(LABEL_COLORS[Label.DYNAMIC], np.float32)
@@ -86,11 +88,12 @@ def _set_time(rec, frame: int, stamp: float | None) -> None:
 
 def log_sogm_sequence(rec, predicted, target=None, grid: GridConfig = GridConfig(), frames=None, stamps=None,
                       entity: str = "sogm", threshold: float = 0.1, z_per_second: float = 1.0,
-                      images: bool = True, points: bool = True) -> dict:
+                      images: bool = True, points: bool = True, cost: LearnedCost | None = None) -> dict:
     """Log predicted (and true) SOGMs of a sequence of frames into a rerun RecordingStream.
 
     predicted, target: (F, T, 3, H, W) or a single (T, 3, H, W) (numpy or torch); frames: (F,) frame indices
-    for the "frame" timeline (default 0..F-1); stamps: (F,) seconds for the "stamp" timeline.
+    for the "frame" timeline (default 0..F-1); stamps: (F,) seconds for the "stamp" timeline. cost: a learned
+    cost, whose cost of the predicted SOGM is shown beside the hand-set one (<entity>/cost/, sogm.viz.cost_view).
     -> {"frames": F, "points": {name: points logged}}.
     """
     import rerun as rr
@@ -119,6 +122,8 @@ def log_sogm_sequence(rec, predicted, target=None, grid: GridConfig = GridConfig
                 now, future = sogm_images(a[f])
                 rec.log(f"{entity}/{name}/now", rr.Image(now))
                 rec.log(f"{entity}/{name}/future", rr.Image(future))
+        if cost is not None:
+            log_costs(rec, entity, layers["predicted"][f], cost, grid.dl)
     return {"frames": n, "points": counts}
 
 
@@ -142,9 +147,11 @@ def log_method_on_session(rec, dataset, method, session_id: str, max_frames: int
                              entity or f"world/{session_id}/robot/sogm", **kwargs)
 
 
-def log_run(rec, log, run_dir: str | Path, session_ids=None, max_frames: int | None = None) -> list[dict]:
+def log_run(rec, log, run_dir: str | Path, session_ids=None, max_frames: int | None = None,
+            cost: LearnedCost | None = None) -> list[dict]:
     """The SOGMs a trained run predicts for each session, beside the true ones (gt where the log has it, else the
-    annotation), under world/<session>/robot/sogm (used by `sogm view --run`)."""
+    annotation), under world/<session>/robot/sogm (used by `sogm view --run`); with a learned cost, the hand-set
+    and the learned cost of the predicted SOGMs beside them."""
     log = log if isinstance(log, Log) else Log(log)
     model = ModelMethod(run_dir)
     shown = []
@@ -153,5 +160,5 @@ def log_run(rec, log, run_dir: str | Path, session_ids=None, max_frames: int | N
         target = "gt" if source_available(log, sid, "gt") else "annotation"
         ds = SOGMDataset([log], source=source, target_source=target, grid=model.grid, sessions=[sid],
                          input_dl=model.predictor.config.backbone.first_dl)
-        shown.append({"session": sid, **log_method_on_session(rec, ds, model, sid, max_frames)})
+        shown.append({"session": sid, **log_method_on_session(rec, ds, model, sid, max_frames, cost=cost)})
     return shown
