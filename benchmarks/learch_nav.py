@@ -17,10 +17,11 @@ default) gives the robot the simulator's map and pose (NavConfig map_source, pos
 that keeps the episodes affordable; "own" its annotated map and lidar localisation.
 
 Prints and writes OUT/table.md and OUT/summary.json: per cost, success, the collision ratio with its bootstrap
-interval, time to finish, path length, the smallest gap to people; and learned / hand-set as paired ratios with
-intervals (collisions over all episodes; time and path length over the episodes both reached), with the issue's
-acceptance: at least as safe (the learned collision ratio within the hand-set's interval or below) and more
-efficient (time or path length below 1).
+interval, time to finish, path length, the smallest gap to people (and, as a reference, the experts' own hidden
+cost planning the robot); and learned / hand-set as paired ratios with intervals (collisions over all episodes,
+and their paired difference; time and path length over the episodes both reached), with the issue's acceptance:
+at least as safe (the learned collision ratio within the hand-set's interval or below) and more efficient (time
+or path length below 1).
 """
 
 from __future__ import annotations
@@ -55,6 +56,17 @@ def learned_cost(out: Path) -> Path:
     return path
 
 
+def hidden_cost(out: Path) -> Path:
+    """OUT/hidden.json: the hidden cost that drove the experts (sogm.learch.experts.DEFAULT_HIDDEN)."""
+    from sogm.learch.cost import LearnedCost
+    from sogm.learch.experts import DEFAULT_HIDDEN
+
+    path = out / "hidden.json"
+    if not path.exists():
+        LearnedCost.linear(DEFAULT_HIDDEN).save(path)
+    return path
+
+
 def both_reached(a: list, b: list) -> tuple[list, list]:
     """The episodes of a and b that both reached the goal, in a's order."""
     ok = {(r.seed, r.crowd) for r in a if r.success} & {(r.seed, r.crowd) for r in b if r.success}
@@ -74,11 +86,21 @@ def row(name: str, rs: list) -> str:
             f"({np.nanmin(gaps):.2f}) | {s['plan_ms']:.0f} |")
 
 
+def paired_difference(a: list, b: list, key: str, n: int = 4000, seed: int = 0) -> tuple[float, float, float]:
+    """mean(a.key - b.key) over the episodes both ran and its bootstrap interval (episodes resampled in pairs):
+    defined where b's mean is 0, as a ratio is not."""
+    bk = {(r.seed, r.crowd): getattr(r, key) for r in b}
+    d = np.array([getattr(r, key) - bk[(r.seed, r.crowd)] for r in a if (r.seed, r.crowd) in bk])
+    means = d[np.random.default_rng(seed).integers(0, len(d), (n, len(d)))].mean(1)
+    return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
+
+
 def compare(hand: list, learned: list) -> tuple[list[str], dict]:
     """The paired ratios learned / hand-set and the acceptance."""
     from sogm.navigation.stats import paired_ratio, paired_time_ratio, summarise
 
     coll = paired_ratio(learned, hand, "collision_ratio")
+    diff = paired_difference(learned, hand, "collision_ratio")
     t = paired_time_ratio(learned, hand)
     a, b = both_reached(learned, hand)
     length = paired_ratio(a, b, "path_length")
@@ -86,14 +108,16 @@ def compare(hand: list, learned: list) -> tuple[list[str], dict]:
     safe = sl["collision_ratio"] <= sh["collision_ratio_ci95"][1]
     efficient = t[0] < 1 or length[0] < 1
     lines = [f"- learned / hand-set, paired over the episodes: collisions {coll[0]:.2f}x "
-             f"({coll[1]:.2f}-{coll[2]:.2f}); "
+             f"({coll[1]:.2f}-{coll[2]:.2f}; nan: the hand-set's are 0), collision ratio learned - hand-set "
+             f"{diff[0]:+.2f} percentage points ({diff[1]:+.2f} to {diff[2]:+.2f}); "
              f"time to finish {t[0]:.3f}x ({t[1]:.3f}-{t[2]:.3f}, {t[3]} episodes both reached); path length "
              f"{length[0]:.3f}x ({length[1]:.3f}-{length[2]:.3f}, the same episodes)",
              f"- acceptance: at least as safe (learned collisions {sl['collision_ratio']:.2f} % within the hand-set's "
              f"interval {sh['collision_ratio_ci95'][0]:.2f}-{sh['collision_ratio_ci95'][1]:.2f} % or below): "
              f"{'met' if safe else 'not met'}; more efficient (time or path length below 1x): "
              f"{'met' if efficient else 'not met'}"]
-    ratios = {"collision": coll, "time": t, "path_length": length, "safe": bool(safe), "efficient": bool(efficient)}
+    ratios = {"collision": coll, "collision_difference": diff, "time": t, "path_length": length, "safe": bool(safe),
+              "efficient": bool(efficient)}
     return lines, ratios
 
 
@@ -106,6 +130,8 @@ def main() -> None:
     ap.add_argument("--predictor", default="linsogm")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--knowledge", choices=("exact", "own"), default="exact")
+    ap.add_argument("--no-hidden", action="store_true",
+                    help="leave out the reference row of the experts' own hidden cost (DEFAULT_HIDDEN)")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from sogm.core.io import write_json, write_text
@@ -123,10 +149,17 @@ def main() -> None:
     learned_cfg, planner = with_learned_cost(cfg, cost)
     learned = run_many(args.predictor, plan, learned_cfg, args.out / "learned", workers=args.workers,
                        map_cache=cache, planner=planner)
+    rows = [row("hand-set cost", hand), row(f"learned ({cost.name})", learned)]
+    if not args.no_hidden:  # what the demonstrators themselves would do: the learned cost's target
+        hidden = hidden_cost(args.out)
+        hidden_cfg, hidden_planner = with_learned_cost(cfg, hidden)
+        rows.append(row("the experts' hidden cost", run_many(args.predictor, plan, hidden_cfg, args.out / "hidden",
+                                                             workers=args.workers, map_cache=cache,
+                                                             planner=hidden_planner)))
     head = (f"| {args.predictor}, {args.episodes} episodes from seed {args.seed} | episodes | success % | collision "
             "ratio % (95 % interval) | episodes with a contact | risk ratio % | time to finish s | path length m "
             "(reached) | min gap to people m, mean (worst) | replan ms |")
-    lines = [head, "|" + "---|" * 10, row("hand-set cost", hand), row(f"learned ({cost.name})", learned), ""]
+    lines = [head, "|" + "---|" * 10, *rows, ""]
     extra, ratios = compare(hand, learned)
     weights = json.loads(Path(cost).read_text())
     named = zip(weights["weight_names"], weights["weights"])
