@@ -18,10 +18,25 @@ against where they really go, at 0.5, 1, 2 and 4 s:
                         motion followed best; then walked down that field at their present speed, turning from
                         the present velocity with a 2 s time constant (planning-based prediction)
 
+Learnt from the building's past sessions (--past-sessions, 3 by default: sessions 2-4 of the same world, of
+--seconds each, their true tracks as a perfect tracker would log them; the forecasts are scored on session 1;
+benchmarks/building_prior.py):
+    building flows      per 0.5 m cell and 45 deg heading bin, how the velocity of people walking there that way
+                        changed over the next 0.5 s, added to the present velocity (constant velocity where the
+                        cell was never walked that way)
+    inferred places     goals among the places where people stood still for 1 s or more (clustered), the one whose
+                        field the last 1 s of motion followed best, more visited ones first; walked down its field at
+                        the present speed, slowing on the last metre and stopping there, as much as the guess is sure
+    learnt destinations the same, the goal scored by where people walking through the cell that way went next
+    learnt routines     the same, the goal scored by which place people went to after the place they last stood at
+
+Both crowd behaviours (--crowd-behaviour random intent) are forecast by default, and printed side by side with
+intervals from resampling whole worlds.
+
 The truth is the simulator with the robot standing at its start (people make way for it as for anyone).
 Walkers are the people moving faster than 0.3 m/s at the forecast's start, sampled every 0.5 s.
 
-    .venv/bin/python benchmarks/forecast_floor.py [--episodes 12] [--seed 100] [--seconds 60]     # ~1 min
+    .venv/bin/python benchmarks/forecast_floor.py [--episodes 12] [--seed 100] [--seconds 60]     # ~10 min
     .venv/bin/python benchmarks/forecast_floor.py --nav OUT --episodes 204 [--forecast inferred]     # 9-10 min
 
 With --nav the robot navigates (sogm nav's episodes, replanning every 0.2 s, latency 0.1 s) with one of the
@@ -36,11 +51,13 @@ import os
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from sogm.navigation.config import NavConfig
 from sogm.navigation.episode import Navigator
 from sogm.navigation.runner import episode_plan, run_many
 from sogm.navigation.stats import summarise, table
+from sogm.simulator.crowd import BEHAVIOURS
 
 HORIZONS = (0.5, 1.0, 2.0, 4.0)  # s
 N_STEPS = 41  # the SOGM horizon: 4 s at the simulator's 0.1 s
@@ -165,46 +182,148 @@ def inferred_goals(fields, static_map, xy_hist, vel_hist, dt, relaxation=2.0, n_
     return np.stack(out)
 
 
-def episode_errors(seed: int, crowd_level: str, seconds: float) -> dict[str, np.ndarray]:
-    """{forecast: (N_STEPS, walkers) displacement error (m)} over one world's samples."""
-    from sogm.navigation.simenv import NavSim
+def place_fields(static_map, points: np.ndarray) -> np.ndarray:
+    """(M, H, W) shortest-path distance (m) to each of the points (M, 2) over the map's free space."""
+    from scipy.ndimage import binary_dilation
 
-    env = NavSim(seed, crowd_level)
-    dt, crowd = env.dt, env.sim.crowd
+    from sogm.costmap.nav2 import disc_footprint
+    from sogm.planning.astar import cost_to_go
+
+    blocked = binary_dilation(static_map.occupied, structure=disc_footprint(0.25, static_map.resolution))
+    free = np.argwhere(~blocked)
+    ij = np.rint((points - static_map.origin) / static_map.resolution).astype(int)[:, ::-1]
+    cells = [tuple(free[np.argmin(np.abs(free - c).sum(1))]) for c in ij]  # the nearest free cell of each
+    zero = np.zeros(blocked.shape)
+    return np.stack([cost_to_go(zero, c, blocked, static_map.resolution, weight=0.0) for c in cells]).astype(np.float32)
+
+
+def inferred_places(fields, log_prior, static_map, xy_hist, vel_hist, dt, follow_weight=1.0, relaxation=1.0,
+                    n_steps=N_STEPS):
+    """Goals among the places learnt from past sessions (fields (M, H, W)): the most likely one given the last L
+    states (L, N, 2), scored by how well the motion followed its field (summed cosines, times follow_weight) plus
+    log_prior (M, N) (the places' visit shares, or where people walking here this way went next); then walked down
+    that field at the present speed, slowing on the last metre, stopping there."""
+    follow = 0.0
+    for p, v in zip(xy_hist, vel_hist):
+        speed = np.hypot(v[:, 0], v[:, 1])
+        follow = follow + (downhill(fields, static_map, p) * (v / np.maximum(speed, 1e-6)[:, None])[None]).sum(-1) \
+            * (speed > WALKING)[None]
+    score = follow_weight * follow + log_prior
+    goal, rows = np.argmax(score, 0), np.arange(xy_hist.shape[1])
+    # as sure as the posterior of the best place: an unsure guess stays nearer constant velocity
+    sure = (1.0 / np.exp(score - score.max(0, keepdims=True)).sum(0))[:, None]
+    p, v, out = xy_hist[-1].copy(), vel_hist[-1].copy(), [xy_hist[-1].copy()]
+    speed = np.hypot(v[:, 0], v[:, 1])[:, None]
+    h, w = static_map.occupied.shape
+    for _ in range(n_steps - 1):
+        ij = np.rint((p - static_map.origin) / static_map.resolution).astype(int)
+        left = fields[goal, np.clip(ij[:, 1], 0, h - 1), np.clip(ij[:, 0], 0, w - 1)]
+        slow = np.clip(np.where(np.isfinite(left), left, 9.0) - 0.3, 0.0, 1.0)[:, None]
+        wish = downhill(fields[goal], static_map, p)[rows, rows] * speed * slow
+        v = v + sure * (wish - v) * min(1.0, dt / relaxation)
+        p = p + v * dt
+        out.append(p.copy())
+    return np.stack(out)
+
+
+def session(seed: int, crowd_level: str, behaviour: str, index: int):
+    """The simulated session the forecasts are scored on (index 1: sogm nav's episode world, the robot at its start)
+    or learnt from (other indices), and its static map as the robot sees it (NavSim's)."""
+    from sogm.simulator import Simulation
+    from sogm.tracking.perception import StaticMap
+
+    sim = Simulation(seed=seed, preset="vlp32", crowd=crowd_level, session_index=index, drive="xy",
+                     crowd_behaviour=behaviour)
+    return sim, StaticMap(*sim.occupancy_grid(0.12), 0.12)
+
+
+def tracks(sim, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T, A, 2) people's xy and velocity over `steps` steps, the robot standing."""
+    xy, vel = [], []
+    for _ in range(steps):
+        people = sim.agents()
+        xy.append(people["xy"])
+        vel.append(people["vel"])
+        sim.step((0.0, 0.0), render=False)
+    return np.stack(xy), np.stack(vel)
+
+
+def building_prior(seed: int, crowd_level: str, behaviour: str, seconds: float, sessions=(2, 3, 4)) -> dict:
+    """What past sessions of the building show (true tracks of `sessions`, none of them the one scored)."""
+    from building_prior import Destinations, FlowPrior, Transitions, learnt_places
+
+    flows, xys, vels = None, [], []
+    for index in sessions:
+        sim, _ = session(seed, crowd_level, behaviour, index)
+        xy, vel = tracks(sim, int(round(seconds / sim.dt)))
+        flows = flows or FlowPrior(sim.world.bounds, dt=sim.dt)
+        flows.fit(xy, vel)
+        xys.append(xy)
+        vels.append(vel)
+    places, share = learnt_places(np.concatenate(xys, 1), np.concatenate(vels, 1), sim.dt)  # sessions side by side
+    destinations = Destinations(FlowPrior(sim.world.bounds, cell=1.5, dt=sim.dt), places, share)
+    transitions = Transitions(places, share)
+    for xy, vel in zip(xys, vels):
+        destinations.fit(xy, vel, sim.dt)
+        transitions.fit(xy, vel, sim.dt)
+    return {"flows": flows, "places": places, "share": share, "destinations": destinations,
+            "transitions": transitions}
+
+
+def _rollouts(crowd, people, dt):
+    """The forecasts that need the live crowd (its ORCA model or its true goals) at the forecast's start."""
+    return (interactions(crowd, people["xy"], people["vel"], dt), intent(crowd, people["xy"], people["vel"], dt),
+            intent(crowd, people["xy"], people["vel"], dt, relaxation=0.5))
+
+
+def episode_errors(seed: int, crowd_level: str, seconds: float, behaviour: str = "random",
+                   prior: dict | None = None) -> dict[str, np.ndarray]:
+    """{forecast: (N_STEPS, walkers) displacement error (m)} over one world's samples. prior: building_prior's,
+    for the forecasts that learn from the building's past sessions."""
+    sim, static_map = session(seed, crowd_level, behaviour, 1)
+    dt, crowd = sim.dt, sim.crowd
     steps, every, lag = int(round(seconds / dt)), int(round(0.5 / dt)), int(round(0.5 / dt))
     history = int(round(1.0 / dt))  # s of motion the goal inference reads
     xy_hist, vel_hist, forecasts = [], [], []
     for k in range(steps + N_STEPS):
-        people = env.sim.agents()
+        people = sim.agents()
         xy_hist.append(people["xy"])
         vel_hist.append(people["vel"])
         if max(lag + 2, history) <= k < steps and k % every == 0:  # the rollouts need the crowd as it is now
-            forecasts.append((k, interactions(crowd, people["xy"], people["vel"], dt),
-                              intent(crowd, people["xy"], people["vel"], dt),
-                              intent(crowd, people["xy"], people["vel"], dt, relaxation=0.5)))
-        env.step(np.zeros(2), render=False)
+            forecasts.append((k, *_rollouts(crowd, people, dt)))
+        sim.step((0.0, 0.0), render=False)
     xy_hist, vel_hist = np.stack(xy_hist), np.stack(vel_hist)
-    radius = env.sim.agents()["radius"]
-    fields = goal_fields(env.static_map, 40, np.random.default_rng(seed))
+    radius = sim.agents()["radius"]
+    fields = goal_fields(static_map, 40, np.random.default_rng(seed))
+    learnt = None if prior is None or not len(prior["places"]) else place_fields(static_map, prior["places"])
+    last = None if learnt is None else prior["transitions"].last_place(xy_hist, vel_hist, dt)
     errors: dict[str, list] = {}
     for k, f_interactions, f_intent, f_relaxed in forecasts:
         xy, vel = xy_hist[k], vel_hist[k]
-        walking = np.hypot(vel[:, 0], vel[:, 1]) > WALKING
-        if not walking.any():
+        w = np.hypot(vel[:, 0], vel[:, 1]) > WALKING
+        if not w.any():
             continue
         # turn rate: heading change between the velocities over the last 0.2 s, now and 0.5 s ago
         v_now = (xy_hist[k] - xy_hist[k - 2]) / (2 * dt)
         v_then = (xy_hist[k - lag] - xy_hist[k - lag - 2]) / (2 * dt)
         dh = (np.arctan2(v_now[:, 1], v_now[:, 0]) - np.arctan2(v_then[:, 1], v_then[:, 0]) + np.pi) % (2 * np.pi)
         rate = np.where(np.hypot(v_then[:, 0], v_then[:, 1]) > WALKING, (dh - np.pi) / (lag * dt), 0.0)
-        w = walking
+        past = slice(k - history + 1, k + 1)
         forecast = {"constant velocity": constant_velocity(xy[w], vel[w], dt),
                     "constant turn": constant_turn(xy[w], vel[w], rate[w], dt),
-                    "off the walls": off_the_walls(xy[w], vel[w], radius[w], env.static_map, dt),
+                    "off the walls": off_the_walls(xy[w], vel[w], radius[w], static_map, dt),
                     "interactions": f_interactions[:, w], "intent": f_intent[:, w],
                     "intent from the present velocity": f_relaxed[:, w],
-                    "inferred goals": inferred_goals(fields, env.static_map, xy_hist[k - history + 1:k + 1, w],
-                                                     vel_hist[k - history + 1:k + 1, w], dt)}
+                    "inferred goals": inferred_goals(fields, static_map, xy_hist[past, w], vel_hist[past, w], dt)}
+        if prior is not None:
+            forecast["building flows"] = prior["flows"].forecast(xy[w], vel[w], dt, N_STEPS)
+            if learnt is not None:
+                hist = (static_map, xy_hist[past, w], vel_hist[past, w], dt)
+                share = np.log(np.maximum(prior["share"], 1e-6))[:, None]
+                forecast["inferred places"] = inferred_places(learnt, share, *hist)
+                forecast["learnt destinations"] = inferred_places(
+                    learnt, prior["destinations"].log_prob(xy[w], vel[w]), *hist, follow_weight=0.3)
+                forecast["learnt routines"] = inferred_places(learnt, prior["transitions"].log_prob(last[k, w]), *hist)
         truth = xy_hist[k:k + N_STEPS, w]
         for name, f in forecast.items():
             errors.setdefault(name, []).append(np.hypot(*(f - truth).transpose(2, 0, 1)))
@@ -240,6 +359,12 @@ def main() -> None:
     ap.add_argument("--forecast", choices=("intent", "inferred"), default="intent",
                     help="with --nav: intent from the present velocity, or inferred goals")
     ap.add_argument("--workers", type=int, default=2, help="with --nav")
+    ap.add_argument("--crowd-behaviour", nargs="+", choices=BEHAVIOURS, default=list(BEHAVIOURS),
+                    help="the crowds to forecast (random: goals at random per session; intent: the building's "
+                         "routines); several print side by side")
+    ap.add_argument("--past-sessions", type=int, default=3,
+                    help="sessions of each building (of --seconds each, other than the one scored) that the learnt "
+                         "forecasts learn from; 0: none (no learnt rows)")
     args = ap.parse_args()
     if args.nav:
         os.environ[NAV_VARIABLE] = args.forecast
@@ -249,18 +374,33 @@ def main() -> None:
                                                   args.nav / args.forecast, workers=args.workers))}
         print(table(rows))
         return
+    behaviours = {b: pooled_errors(args, b) for b in args.crowd_behaviour}
+    for behaviour, pooled in behaviours.items():
+        print_table(behaviour, pooled, args.episodes)
+    if len(behaviours) > 1:
+        print_side_by_side(behaviours, np.random.default_rng(0))
+
+
+def pooled_errors(args, behaviour: str) -> dict[str, list]:
+    """{forecast: [(N_STEPS, walkers) per world]} over the episodes' worlds, with this crowd behaviour."""
     pooled: dict[str, list] = {}
-    for seed, crowd in episode_plan(args.episodes, args.seed):
-        errors = episode_errors(seed, crowd, args.seconds)
+    for seed, crowd in tqdm(episode_plan(args.episodes, args.seed), desc=f"worlds ({behaviour})", unit="world"):
+        prior = building_prior(seed, crowd, behaviour, args.seconds, tuple(range(2, 2 + args.past_sessions))) \
+            if args.past_sessions else None
+        errors = episode_errors(seed, crowd, args.seconds, behaviour, prior)
         for name, e in errors.items():
             pooled.setdefault(name, []).append(e)
         cv = errors["constant velocity"]
-        print(f"world {seed} {crowd}: {cv.shape[1]} walker samples, constant velocity off by "
-              f"{cv[10].mean():.2f} m at 1 s", flush=True)
+        tqdm.write(f"world {seed} {crowd} ({behaviour}): {cv.shape[1]} walker samples, constant velocity off by "
+                   f"{cv[10].mean():.2f} m at 1 s")
+    return pooled
+
+
+def print_table(behaviour: str, pooled: dict[str, list], episodes: int) -> None:
     idx = [int(round(h / 0.1)) for h in HORIZONS]
     cv = np.concatenate(pooled["constant velocity"], 1)
-    print(f"\n{cv.shape[1]} walker samples over {args.episodes} worlds; mean (median) error in m, and the mean "
-          "against constant velocity's")
+    print(f"\n{behaviour} crowds: {cv.shape[1]} walker samples over {episodes} worlds; mean (median) error in m, "
+          "and the mean against constant velocity's")
     print("| forecast | " + " | ".join(f"{h:g} s" for h in HORIZONS) + " | "
           + " | ".join(f"/ CV at {h:g} s" for h in HORIZONS) + " |")
     print("|---|" + "---|" * (2 * len(HORIZONS)))
@@ -270,6 +410,35 @@ def main() -> None:
         ratios = [f"{e[i].mean() / cv[i].mean():.2f}x" for i in idx]
         print(f"| {name} | " + " | ".join(cells) + " | " + " | ".join(ratios) + " |")
 
+
+def ratio_interval(errors: list, cv: list, step: int, rng, n: int = 1000) -> tuple[float, float, float]:
+    """Mean error / constant velocity's at `step`, with a 95 % interval from resampling whole worlds (paired)."""
+    e = np.array([[x[step].sum(), x.shape[1]] for x in errors])
+    c = np.array([x[step].sum() for x in cv])
+    pick = rng.integers(0, len(e), (n, len(e)))
+    boot = e[pick, 0].sum(1) / c[pick].sum(1)
+    return e[:, 0].sum() / c.sum(), *np.percentile(boot, [2.5, 97.5])
+
+
+def print_side_by_side(behaviours: dict[str, dict], rng) -> None:
+    """The forecasts' error against constant velocity's, at 1, 2 and 4 s, one behaviour beside the other."""
+    steps = (10, 20, 40)
+    names = [n for n in next(iter(behaviours.values())) if n != "constant velocity"]
+    print("\nmean error / constant velocity's (95 % interval, resampling worlds)")
+    print("| forecast | " + " | ".join(f"{b}: {s / 10:g} s" for b in behaviours for s in steps) + " |")
+    print("|---|" + "---|" * (len(steps) * len(behaviours)))
+    cv_cells = []
+    for b, pooled in behaviours.items():
+        cv = np.concatenate(pooled["constant velocity"], 1)
+        cv_cells += [f"{cv[s].mean():.3f} m" for s in steps]
+    print("| constant velocity (its error) | " + " | ".join(cv_cells) + " |")
+    for name in names:
+        cells = []
+        for pooled in behaviours.values():
+            for s in steps:
+                r, lo, hi = ratio_interval(pooled[name], pooled["constant velocity"], s, rng)
+                cells.append(f"{r:.2f}x ({lo:.2f}-{hi:.2f})")
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 if __name__ == "__main__":
     main()

@@ -1,9 +1,11 @@
 """Simulator speed: frames/s and rays/s per preset, with a breakdown (static cast, people, crowd, writing).
 
     .venv/bin/python benchmarks/simulator.py [--frames 60] [--preset vlp32] [--crowd MEDIUM]
+        [--crowd-behaviour random intent]
 
 Peers measured in the same run: the bare open3d cast of the same rays against the static scene
-(the floor for any ray-casting simulator), and the full `simulate()` including file writing.
+(the floor for any ray-casting simulator), and the full `simulate()` including file writing; each crowd behaviour
+(random-goal and intent crowds, sogm.simulator.intent) side by side.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import numpy as np
 import open3d as o3d
 
 from sogm.simulator import Simulation, simulate
+from sogm.simulator.crowd import BEHAVIOURS
 
 
-def bench(preset: str, crowd: str, frames: int, seed: int) -> dict:
-    sim = Simulation(seed, preset, crowd, session_index=1, autopilot=True, duration=frames * 0.1 + 5)
+def bench(preset: str, crowd: str, frames: int, seed: int, behaviour: str = "random") -> dict:
+    sim = Simulation(seed, preset, crowd, session_index=1, autopilot=True, duration=frames * 0.1 + 5,
+                     crowd_behaviour=behaviour)
     sim.step()  # warm-up
     t, c = time.perf_counter(), time.process_time()
     n_pts = 0
@@ -78,11 +82,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--preset", nargs="*", default=["vlp32", "os0-64"])
     ap.add_argument("--crowd", default="MEDIUM")
+    ap.add_argument("--crowd-behaviour", nargs="+", choices=BEHAVIOURS, default=list(BEHAVIOURS))
     args = ap.parse_args()
     print(f"load: {os.getloadavg()[0]:.2f} (1 min), cpus: {os.cpu_count()}, open3d {o3d.__version__}")
-    for preset in args.preset:
-        b = bench(preset, args.crowd, args.frames, args.seed)
-        print(f"[{preset} {b['crowd']}, {b['people']} people] step (sweep+crowd, no I/O): "
+    for preset, behaviour in [(p, b) for p in args.preset for b in args.crowd_behaviour]:
+        b = bench(preset, args.crowd, args.frames, args.seed, behaviour)
+        print(f"[{preset} {b['crowd']} {behaviour}, {b['people']} people] step (sweep+crowd, no I/O): "
               f"{1 / b['step_s']:.1f} frames/s, "
               f"{b['rays'] / b['step_s'] / 1e6:.2f} M rays/s, CPU {b['cpu_s'] * 1e3:.1f} ms/frame (all threads), "
               f"{b['pts']:.0f} points/frame | "
@@ -90,16 +95,22 @@ def main() -> None:
               f"(sim step = {b['step_s'] / b['cast_s']:.1f}x bare cast) | "
               f"crowd step alone: {b['crowd_s'] * 1e3:.2f} ms")
     with tempfile.TemporaryDirectory() as d:
-        t, c = time.perf_counter(), time.process_time()
-        simulate(d, sessions=1, frames=args.frames, seed=args.seed, preset="vlp32", crowd=args.crowd, progress=False)
-        total, cpu = time.perf_counter() - t, time.process_time() - c
-        log = simulate(d + "/q", sessions=2, frames=args.frames, seed=args.seed, crowd=args.crowd, progress=False)
-        quality(log.session("s01_run"))
+        for behaviour in args.crowd_behaviour:
+            t, c = time.perf_counter(), time.process_time()
+            simulate(f"{d}/{behaviour}", sessions=1, frames=args.frames, seed=args.seed, preset="vlp32",
+                     crowd=args.crowd, progress=False, crowd_behaviour=behaviour)
+            total, cpu = time.perf_counter() - t, time.process_time() - c
+            print(f"simulate(sessions=1, frames={args.frames}, vlp32, {behaviour}) end to end incl. world, planning, "
+                  f"writing: {total:.2f} s = {args.frames / total:.1f} frames/s (CPU {cpu / args.frames * 1e3:.1f} "
+                  "ms/frame)")
+        for behaviour in args.crowd_behaviour:
+            log = simulate(f"{d}/q_{behaviour}", sessions=2, frames=args.frames, seed=args.seed, crowd=args.crowd,
+                           progress=False, crowd_behaviour=behaviour)
+            print(f"{behaviour} crowd:", end=" ")
+            quality(log.session("s01_run"))
         t = time.perf_counter()
         simulate(d + "/b", sessions=2, frames=20, seed=0, preset="vlp32", crowd="MEDIUM", progress=False)
         tiny = time.perf_counter() - t
-    print(f"simulate(sessions=1, frames={args.frames}, vlp32) end to end incl. world, planning, writing: "
-          f"{total:.2f} s = {args.frames / total:.1f} frames/s (CPU {cpu / args.frames * 1e3:.1f} ms/frame)")
     print(f"tiny_log fixture simulate(sessions=2, frames=20): {tiny:.2f} s")
 
 
