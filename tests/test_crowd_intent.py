@@ -136,3 +136,15 @@ def test_simulate_records_the_behaviour_and_refuses_unknown_ones(tmp_path):
         simulate(tmp_path / "x", sessions=1, frames=1, progress=False, crowd_behaviour="herd")
     with pytest.raises(SogmError, match="other arguments"):  # a random-goal log is not silently turned into another
         simulate(tmp_path / "r", sessions=1, frames=2, seed=3, crowd="LOW", progress=False, crowd_behaviour="intent")
+
+
+def test_people_slow_down_through_doors():
+    sim, log = _run(0, crowd="HIGH", steps=400, layout="office")  # rooms off a corridor, each behind a door
+    doors = sim.crowd.intent.routines.doors
+    xy = np.concatenate([s["xy"] for s in log])
+    speed = np.hypot(*np.concatenate([s["vel"] for s in log]).T)
+    d = np.min(np.hypot(xy[:, None, 0] - doors[None, :, 0], xy[:, None, 1] - doors[None, :, 1]), 1)
+    walking = speed > 0.3
+    at_door, away = walking & (d < 0.5), walking & (d > 2.5)
+    assert at_door.sum() > 30, at_door.sum()
+    assert np.median(speed[at_door]) < 0.85 * np.median(speed[away])
