@@ -95,8 +95,8 @@ def paired_difference(a: list, b: list, key: str, n: int = 4000, seed: int = 0) 
     return float(d.mean()), float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))
 
 
-def compare(hand: list, learned: list) -> tuple[list[str], dict]:
-    """The paired ratios learned / hand-set and the acceptance."""
+def compare(hand: list, learned: list, name: str = "learned") -> tuple[list[str], dict]:
+    """The paired ratios `name` / hand-set and the acceptance."""
     from sogm.navigation.stats import paired_ratio, paired_time_ratio, summarise
 
     coll = paired_ratio(learned, hand, "collision_ratio")
@@ -107,12 +107,14 @@ def compare(hand: list, learned: list) -> tuple[list[str], dict]:
     sh, sl = summarise(hand), summarise(learned)
     safe = sl["collision_ratio"] <= sh["collision_ratio_ci95"][1]
     efficient = t[0] < 1 or length[0] < 1
-    lines = [f"- learned / hand-set, paired over the episodes: collisions {coll[0]:.2f}x "
-             f"({coll[1]:.2f}-{coll[2]:.2f}; nan: the hand-set's are 0), collision ratio learned - hand-set "
+    lines = [f"- {name} / hand-set, paired over the episodes: collisions {coll[0]:.2f}x "
+             f"({coll[1]:.2f}-{coll[2]:.2f}; inf or nan where the hand-set's are 0), collision ratio {name} - "
+             "hand-set "
              f"{diff[0]:+.2f} percentage points ({diff[1]:+.2f} to {diff[2]:+.2f}); "
              f"time to finish {t[0]:.3f}x ({t[1]:.3f}-{t[2]:.3f}, {t[3]} episodes both reached); path length "
              f"{length[0]:.3f}x ({length[1]:.3f}-{length[2]:.3f}, the same episodes)",
-             f"- acceptance: at least as safe (learned collisions {sl['collision_ratio']:.2f} % within the hand-set's "
+             f"- acceptance ({name}): at least as safe ({name} collisions {sl['collision_ratio']:.2f} % within the "
+             "hand-set's "
              f"interval {sh['collision_ratio_ci95'][0]:.2f}-{sh['collision_ratio_ci95'][1]:.2f} % or below): "
              f"{'met' if safe else 'not met'}; more efficient (time or path length below 1x): "
              f"{'met' if efficient else 'not met'}"]
@@ -150,17 +152,17 @@ def main() -> None:
     learned = run_many(args.predictor, plan, learned_cfg, args.out / "learned", workers=args.workers,
                        map_cache=cache, planner=planner)
     rows = [row("hand-set cost", hand), row(f"learned ({cost.name})", learned)]
+    extra, ratios = compare(hand, learned)
     if not args.no_hidden:  # what the demonstrators themselves would do: the learned cost's target
-        hidden = hidden_cost(args.out)
-        hidden_cfg, hidden_planner = with_learned_cost(cfg, hidden)
-        rows.append(row("the experts' hidden cost", run_many(args.predictor, plan, hidden_cfg, args.out / "hidden",
-                                                             workers=args.workers, map_cache=cache,
-                                                             planner=hidden_planner)))
+        hidden_cfg, hidden_planner = with_learned_cost(cfg, hidden_cost(args.out))
+        hidden = run_many(args.predictor, plan, hidden_cfg, args.out / "hidden", workers=args.workers,
+                          map_cache=cache, planner=hidden_planner)
+        rows.append(row("the experts' hidden cost", hidden))
+        extra += compare(hand, hidden, "hidden")[0][:1]
     head = (f"| {args.predictor}, {args.episodes} episodes from seed {args.seed} | episodes | success % | collision "
             "ratio % (95 % interval) | episodes with a contact | risk ratio % | time to finish s | path length m "
             "(reached) | min gap to people m, mean (worst) | replan ms |")
     lines = [head, "|" + "---|" * 10, *rows, ""]
-    extra, ratios = compare(hand, learned)
     weights = json.loads(Path(cost).read_text())
     named = zip(weights["weight_names"], weights["weights"])
     lines += extra + ["- learned weights: " + ", ".join(f"{n} {w:+.2f}" for n, w in named),
