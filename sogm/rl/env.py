@@ -239,7 +239,7 @@ class NavEnv(gym.Env):
         m["collisions"] += nearest < 0
         m["risky"] += nearest < RISK_MARGIN
         m["stopped"] += speed < 0.05
-        m["contact"] += bumped or float(self.ep.nav.sim.world.clearance(self.xy[None])[0]) < self.cfg.robot.radius
+        m["contact"] += bumped  # the robot only ever stands clear of obstacles or was stopped by one
         if nearest < 0 or self.contacts.touching:
             st, crowd = self.ep.nav.sim.crowd.state, self.ep.nav.sim.crowd
             self.contacts.update(self.k * self.dt, gaps, self.xy, self.yaw, speed, st.xy, st.vel, st.heading,

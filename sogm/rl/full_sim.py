@@ -79,12 +79,13 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str) 
         spent += time.perf_counter() - t0
         vel = accelerate(r, vel, command(r, action, pose[2]), dt)
         nxt, _ = move(r, pose[:2], pose[2], vel, dt)
-        if float(sim.world.clearance(nxt[None])[0]) < r.radius:  # the bumper
+        bumped = float(sim.world.clearance(nxt[None])[0]) < r.radius
+        if bumped:  # the bumper
             vel = np.zeros(2)
         prev = env.true_xy
         wv = world_velocity(r, pose[2], vel)
         frame = sim.step((float(vel[0]), float(vel[1])) if r.drive == "diff" else (float(wv[0]), float(wv[1])))
-        m.step(env, prev, float(np.hypot(*wv)))
+        m.step(env, prev, float(np.hypot(*wv)), bumped)
         if np.hypot(*(env.goal - env.true_xy)) < cfg.goal_tolerance:
             success = True
             break
@@ -116,7 +117,9 @@ class _Measures:
         self.contacts = ContactLog(dt)
         self.margin = NavConfig.risk_margin
 
-    def step(self, env: NavSim, prev: np.ndarray, speed: float) -> None:
+    def step(self, env: NavSim, prev: np.ndarray, speed: float, bumped: bool) -> None:
+        """bumped: the bumper held the robot back this step, which counts as touching the obstacle (as NavEnv
+        counts it)."""
         self.steps += 1
         self.length += float(np.hypot(*(env.true_xy - prev)))
         gaps = env.person_gaps()
@@ -124,7 +127,7 @@ class _Measures:
         self.collisions += nearest < 0
         self.risky += nearest < self.margin
         self.stopped += speed < 0.05
-        self.contact += env.static_clearance() < 0
+        self.contact += bumped or env.static_clearance() < 0
         if nearest < 0 or self.contacts.touching:
             a = env.sim.agents()
             self.contacts.update(env.time, gaps, env.true_xy, env.true_pose[2], speed, a["xy"], a["vel"],
