@@ -25,6 +25,7 @@ from sogm.rl.rewards import TERMS
 from sogm.rl.search import SearchConfig, run_search
 from sogm.rl.train import PPOConfig, load_policy, train
 from sogm.simulator import Simulation
+from sogm.viz.nav_view import load_trace
 
 SMALL = EnvConfig(seed=1000, episodes=2, cache=2)
 TINY_PPO = PPOConfig(envs=2, n_steps=64, batch_size=64, n_epochs=1, net_arch=(32, 32))
@@ -124,12 +125,14 @@ def test_ppo_trains_saves_loads_evaluates_and_runs_in_the_full_simulator(tmp_pat
     nav = NavConfig(time_limit=1.0)
     name, rs = run_policy_many(policy, [(10000, "LOW")], nav, tmp_path / "nav", progress=False)
     assert name == "ppo-run" and rs[0].replans == 10 and (tmp_path / "nav" / name / "10000_LOW.json").is_file()
-    # `sogm nav --policy` on the same episode reads it back, and tables it as a planner's row
-    assert run_command(["nav", "--policy", str(policy), "--episodes", "1", "--seed", "10000", "--crowd", "LOW",
-                        "--time-limit", "1", "--out", str(tmp_path / "nav")]) == 0
+    # `sogm nav --policy` reads that episode back, runs the next with its trace, and tables them as a planner's row
+    assert run_command(["nav", "--policy", str(policy), "--episodes", "2", "--seed", "10000", "--crowd", "LOW",
+                        "--time-limit", "1", "--trace", "--out", str(tmp_path / "nav")]) == 0
     again = read_episode(tmp_path / "nav" / name / "10000_LOW.json")
     assert (again.path_length, again.plan_ms) == (rs[0].path_length, rs[0].plan_ms)
-    assert "| ppo-run | 1 |" in (tmp_path / "nav" / "table.md").read_text()
+    assert "| ppo-run | 2 |" in (tmp_path / "nav" / "table.md").read_text()
+    trace = load_trace(tmp_path / "nav" / name / "10001_LOW.trace.npz")  # what sogm nav-view replays
+    assert trace["robot_xy"].shape == (10, 2) and len(trace["replan_t"]) == 0
 
 
 def test_a_corrupt_policy_is_refused_with_its_name(tmp_path):

@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache, planner)
                for p in args.predictor}
     for policy in args.policy or ():
-        name, rows = run_policy_many(policy, plan, cfg, args.out)
+        name, rows = run_policy_many(policy, plan, cfg, args.out, traces=args.trace)
         results[name] = rows
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)

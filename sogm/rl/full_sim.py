@@ -24,7 +24,7 @@ from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json
 from sogm.navigation.config import NavConfig
-from sogm.navigation.episode import ContactLog, EpisodeResult
+from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace
 from sogm.navigation.runner import read_episode
 from sogm.navigation.simenv import NavSim
 from sogm.rl import forecast
@@ -60,9 +60,16 @@ def episode_config(cfg: EnvConfig, nav: NavConfig) -> EnvConfig:
                                goal_tolerance=nav.goal_tolerance, inattentive=nav.inattentive, preset=nav.preset)
 
 
-def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str) -> EpisodeResult:
-    """One `sogm nav` episode driven by the policy in the full simulator."""
+def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
+                       trace: EpisodeTrace | None = None) -> EpisodeResult:
+    """One `sogm nav` episode driven by the policy in the full simulator; fills `trace` (for sogm nav-view: the
+    robot, the people and the map; a policy makes no plans) when given."""
     env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    if trace is not None:
+        trace.goal, trace.people_radius, trace.dt = env.goal.copy(), env.people()[1], env.dt
+        m0 = env.true_map
+        trace.map_occupied, trace.map_origin, trace.map_resolution = m0.occupied, m0.origin, m0.resolution
+        trace.true_map_occupied = m0.occupied
     r, sim = cfg.robot, env.sim
     if r.drive == "diff":
         sim.drive = "twist"  # Simulation reads it at every step: (v, w) commands from here on
@@ -86,6 +93,11 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str) 
         wv = world_velocity(r, pose[2], vel)
         frame = sim.step((float(vel[0]), float(vel[1])) if r.drive == "diff" else (float(wv[0]), float(wv[1])))
         m.step(env, prev, float(np.hypot(*wv)), bumped)
+        if trace is not None:
+            trace.t.append(env.time)
+            trace.robot_xy.append(env.true_xy)
+            trace.believed_xy.append(env.true_xy)
+            trace.people_xy.append(env.people()[0])
         if np.hypot(*(env.goal - env.true_xy)) < cfg.goal_tolerance:
             success = True
             break
@@ -135,10 +147,11 @@ class _Measures:
 
 
 def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, out: Path | None,
-                    progress: bool = True) -> tuple[str, list[EpisodeResult]]:
+                    progress: bool = True, traces: bool = False) -> tuple[str, list[EpisodeResult]]:
     """`sogm nav --policy`: the policy on every episode of the plan, each written to OUT/<name>/<seed>_<crowd>.json
     as it ends and reused by a rerun (OUT/<name>/config.json records the policy and settings; others are
-    refused). -> (the row's name, the results in plan order)."""
+    refused), with its trace beside it (<seed>_<crowd>.trace.npz) when `traces`. -> (the row's name, the results
+    in plan order)."""
     model, cfg = load_policy(policy)
     cfg = episode_config(cfg, nav)
     name = policy_name(policy)
@@ -155,8 +168,11 @@ def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, o
         if path is not None and path.exists():
             results.append(read_episode(path))
             continue
-        r = run_policy_episode(model, cfg, seed, crowd, name)
+        tr = EpisodeTrace() if traces and path is not None else None
+        r = run_policy_episode(model, cfg, seed, crowd, name, tr)
         if path is not None:
+            if tr is not None:
+                tr.save(path.with_suffix(".trace.npz"))
             write_json(path, asdict(r))
         results.append(r)
     return name, results
