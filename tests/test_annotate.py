@@ -236,3 +236,44 @@ def test_odometry_registers_its_first_seconds_again_once_settled(tmp_path, monke
     s = log.sessions()[0]
     poses, _ = odometry.estimate_poses(s, progress=False)
     assert ate([poses], [s.gt_poses()])["ate_max"] < 0.25
+
+
+def _drifting_odometry(gt: np.ndarray, scale: float, yaw_deg: float) -> np.ndarray:
+    """Wheel odometry of a true trajectory: each step's translation `scale` times too long and turned yaw_deg more,
+    in an odometry frame of its own (rotated and shifted from the world's)."""
+    from scipy.spatial.transform import Rotation
+
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix()
+    start = np.eye(4)
+    start[:3, :3], start[:3, 3] = Rotation.from_euler("z", 40, degrees=True).as_matrix(), [3.0, -2.0, 0.1]
+    odo = [start @ gt[0]]
+    for a, b in zip(gt[:-1], gt[1:]):
+        step = np.linalg.inv(a) @ b
+        step[:3, 3] *= scale
+        odo.append(odo[-1] @ step @ turn)
+    return np.stack(odo)
+
+
+def test_the_robot_s_odometry_carries_kiss_icp_across_a_long_gap_and_the_lidar_corrects_its_drift(tmp_path):
+    """A session with the robot's odometry (odometry.txt, as a bag import writes it): kiss-icp starts every sweep
+    from the odometry's motion, so 3 s without sweeps is bridged instead of joined by ICP, and the poses are the
+    lidar's, not the odometry's (8 % too long a step and a 0.4 degree turn per sweep: the lidar halves the error)."""
+    from sogm.annotate.odometry import estimate_poses
+    from sogm.simulator import simulate
+
+    log = simulate(tmp_path / "log", sessions=1, frames=60, seed=4, preset="vlp32", crowd="LOW")
+    s = log.sessions()[0]
+    gt = s.gt_poses()
+    s.write_odometry(s.stamps, _drifting_odometry(gt, 1.08, 0.4))
+    for i in range(10, 40):
+        s.frame_path(i).unlink()
+    keep = np.r_[0:10, 40:60]
+    s = log.sessions()[0]
+    poses, gaps = estimate_poses(s, progress=False)
+    assert len(gaps) == 1 and gaps[0]["bridged_by"] == "odometry" and abs(gaps[0]["gap_s"] - 3.1) < 0.01, gaps
+    odometry_error = ate([s.odometry()], [gt[keep]])["ate_max"]
+    lidar_error = ate([poses], [gt[keep]])["ate_max"]
+    assert odometry_error > 0.2 and lidar_error < min(0.12, odometry_error / 2), (odometry_error, lidar_error)
+    _, gaps = estimate_poses(s, progress=False, motion_prior=False)  # the ablation: the old way at the gap
+    assert "join_fitness" in gaps[0]

@@ -66,7 +66,7 @@ def spoilt(sim, tmp_path_factory):
     return log, reports, [paths[i] for i in BAD]
 
 
-def test_a_session_leaves_out_bad_sweeps_and_warns_once(tmp_path, capsys):
+def test_a_session_leaves_out_bad_sweeps_and_warns_once(tmp_path, caplog):
     log = Log(tmp_path, create=True)
     s = log.new_session("a", {"role": "map"})
     rng = np.random.default_rng(0)
@@ -79,15 +79,16 @@ def test_a_session_leaves_out_bad_sweeps_and_warns_once(tmp_path, capsys):
     assert len(s) == 4 and np.allclose(s.stamps, [1.0, 1.1, 1.3, 1.5])
     assert [n for n, _ in s.skipped] == ["1.200000.ply", "1.400000.ply"]
     assert "empty frame" in s.skipped[0][1] and "truncated PLY" in s.skipped[1][1]
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "session 'a'" in err and "skipped 2 of 6 sweeps" in err
-    assert len(log.session("a")) == 4 and not capsys.readouterr().err  # once per process
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == 1 and "session 'a'" in warned[0] and "skipped 2 of 6 sweeps" in warned[0]
+    caplog.clear()
+    assert len(log.session("a")) == 4 and not caplog.records  # once per process
     assert s.fingerprint() != fp  # two frames fewer
     (s.root / "frames" / "1.200000.ply").unlink()  # removing a bad sweep changes nothing
     assert log.session("a").fingerprint() == s.fingerprint()
 
 
-def test_annotate_labels_and_dataset_skip_and_count_the_bad_sweeps(spoilt, capsys):
+def test_annotate_labels_and_dataset_skip_and_count_the_bad_sweeps(spoilt, capsys, caplog):
     log, reports, bad = spoilt
     run = log.session("s01_run")
     assert len(run) == 27 and [n for n, _ in run.skipped] == [p.name for p in bad]
@@ -116,9 +117,10 @@ def test_annotate_labels_and_dataset_skip_and_count_the_bad_sweeps(spoilt, capsy
     printed = capsys.readouterr().out
     assert "s01_run: 27 frames (3 sweeps skipped)" in printed and "warning: 3 of 30 sweeps skipped" in printed
     # the training / evaluation dataset: no sample reads a bad sweep, and it says how many it left out
+    caplog.clear()
     ds = SOGMDataset([log])
     assert ds.skipped_sweeps == {log.session_key("s01_run"): run.skipped}
-    assert "dataset: 3 sweeps skipped" in capsys.readouterr().err
+    assert "dataset: 3 sweeps skipped" in caplog.text
     bad_stamps = {float(p.stem) for p in bad}
     for k in range(len(ds)):
         slot, i, frames, _ = ds._index[k]
@@ -129,7 +131,7 @@ def test_annotate_labels_and_dataset_skip_and_count_the_bad_sweeps(spoilt, capsy
     assert np.allclose(item["meta"]["input_times"], [-0.2, -0.1, 0.0], atol=0.02)
 
 
-def test_a_session_whose_frames_changed_is_annotated_again(spoilt, tmp_path, capsys):
+def test_a_session_whose_frames_changed_is_annotated_again(spoilt, tmp_path, caplog):
     """As on a real log: the annotation of the run was interrupted (no report), then a sweep was removed by hand."""
     src, _, _ = spoilt
     shutil.copytree(src.root, tmp_path / "log", copy_function=shutil.copy2)
@@ -139,9 +141,8 @@ def test_a_session_whose_frames_changed_is_annotated_again(spoilt, tmp_path, cap
     out.report_path(log, "s01_run").unlink()
     files(log.session("s01_run"))[3].unlink()  # a good sweep
     assert frames_changed(log, "s01_run") and not frames_changed(log, "s00_map")
-    capsys.readouterr()
     reports = annotate_log(log, progress=False)
-    assert "frames of session(s) s01_run changed" in capsys.readouterr().err
+    assert "frames of session(s) s01_run changed" in caplog.text
     assert reports["s01_run"]["frames"] == 26 and reports["s01_run"]["skipped_frames"] == 3
     assert len(annotation_poses(log, "s01_run")) == 26 and is_annotated(log, "s00_map")
     assert all(p.stat().st_mtime_ns == t for p, t in kept.items())  # the mapping session's poses and statistics

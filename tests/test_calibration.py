@@ -100,14 +100,14 @@ def test_the_precision_floor_is_the_lowest_score_whose_called_cells_are_that_oft
     assert m.lowest_threshold_with_precision(0.99)[1, 2] == 1.0  # noise reaches no such precision: nothing is
 
 
-def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, capsys):
+def test_the_file_round_trips_and_a_stale_or_broken_one_is_handled(tmp_path, caplog):
     cal = Calibration(np.array([[0.4, np.nan, 0.0]]), anchor=0.5, beta=2.0, checkpoint_step=7)  # 0: all occupied
     (tmp_path / "calibration.json").write_text(json.dumps(cal.to_dict()))
     back = load_calibration(tmp_path, checkpoint_step=7)
     assert back.beta == 2.0 and np.array_equal(back.thresholds, cal.thresholds, equal_nan=True)
     assert np.isfinite(back.apply(np.full((1, 3, 2, 2), 0.2))).all()
     assert load_calibration(tmp_path, checkpoint_step=9) is None
-    assert "fitted for step 7" in capsys.readouterr().out
+    assert "fitted for step 7" in caplog.text
     assert load_calibration(tmp_path / "nothing") is None
     (tmp_path / "calibration.json").write_text(json.dumps({"thresholds": [[1.5]]}))
     with pytest.raises(SogmError, match="calibration.json"):

@@ -202,6 +202,9 @@ def test_the_mount_and_tf_odometry_are_recorded_and_give_the_poses(tmp_path):
     (summary,) = import_log(bag, tmp_path / "plain")  # default: recorded, not used as poses
     s = Log(tmp_path / "plain").session("framed")
     assert s.poses() is None and s.meta["odometry"]["used_as_poses"] is None
+    # kept as the annotation's motion prior instead: T_odom_lidar at every frame
+    assert s.meta["odometry"]["motion_prior"] == "tf" and "motion prior" in summary.poses
+    np.testing.assert_allclose(s.odometry(), np.stack([odometry_at(t) @ MOUNT for t in CLOUD_STAMPS]), atol=1e-6)
     assert s.meta["frame_ids"] == {"lidar": "velodyne", "base": "base_link", "odometry": "odom"}
     np.testing.assert_allclose(s.meta["T_base_lidar"], MOUNT, atol=1e-8)
     assert s.meta["odometry"]["available"]["tf"] == {"topic": "/tf", "frame": "odom", "child_frame": "base_link",
@@ -260,7 +263,7 @@ def test_odometry_that_misses_frames_is_left_to_the_annotation_under_auto(tmp_pa
     bag = framed_bag(tmp_path, "late", odom_stamps=np.arange(10.15, 10.36, 0.05))  # starts after the first sweeps
     (summary,) = import_log(bag, tmp_path / "log", odometry="auto")
     s = Log(tmp_path / "log").session("late")
-    assert s.poses() is None and s.meta["odometry"]["used_as_poses"] is None
+    assert s.poses() is None and s.meta["odometry"]["used_as_poses"] is None and s.odometry() is None
     assert any("does not cover every frame" in w for w in summary.warnings)
     with pytest.raises(SogmError, match="outside the odometry's stamps"):
         import_log(bag, tmp_path / "log2", odometry="tf")

@@ -228,10 +228,10 @@ def test_a_predictions_window_is_chosen_by_stamp_whatever_the_lidar_rate():
         window_frames(0.2 * np.arange(10), 9, grid, "s")  # 5 Hz: no sweep 0.1 s back
 
 
-def test_sessions_of_a_lidar_too_slow_for_the_window_are_named(tmp_path, capsys):
+def test_sessions_of_a_lidar_too_slow_for_the_window_are_named(tmp_path, caplog):
     slow = make_log(tmp_path / "slow", sessions=1, frames=12, rate=5.0)
     with pytest.raises(SogmError, match=r"at least 10 Hz.*slow/sessions/s00 \(median frame spacing 0.2 s\)"):
         SOGMDataset([slow], source="gt", grid=GRID, progress=False)
     ok = make_log(tmp_path / "ok", sessions=1, frames=12)
     ds = SOGMDataset([ok, slow], source="gt", grid=GRID, progress=False)
-    assert len(ds) == 10 and "slow/sessions/s00" in capsys.readouterr().err
+    assert len(ds) == 10 and "slow/sessions/s00" in caplog.text

@@ -7,9 +7,9 @@ annotation was made from (sogm.data.log.Session.fingerprint); a rerun compares i
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
-import sys
 
 import numpy as np
 
@@ -18,6 +18,8 @@ from sogm.core.errors import SogmError
 from sogm.data import annotation as out
 from sogm.data.log import Log, Session
 from sogm.data.poses import read_tum
+
+logger = logging.getLogger(__name__)
 
 
 def frames_record(session: Session) -> dict:
@@ -66,9 +68,8 @@ def redo_changed_sessions(log: Log) -> list[str]:
     if not changed:
         return []
     map_sid = log.map_session().id
-    print(f"warning: annotate: the frames of session(s) {', '.join(changed)} changed since they were annotated: "
-          f"{'everything' if map_sid in changed else 'those sessions and the map'} is annotated again",
-          file=sys.stderr)
+    logger.warning(f"annotate: the frames of session(s) {', '.join(changed)} changed since they were annotated: "
+                   f"{'everything' if map_sid in changed else 'those sessions and the map'} is annotated again")
     _discard(out.map_dir(log))  # first: every session's labels read it
     for s in sids:
         out.report_path(log, s).unlink(missing_ok=True)

@@ -22,6 +22,9 @@ class AnnotateConfig:
     volume_free_ratio: float = 0.05
     volume_free_ratio_est_poses: float = 0.5
     min_range: float = 0.4  # m, returns closer than this (the robot itself) are ignored
+    # estimated poses: kiss-icp starts each sweep from the robot's odometry (the session's odometry.txt, a bag's /tf
+    # or /odom) where it has one, and bridges gaps in the stamps with it; False: from its own constant-velocity guess
+    odometry_prior: bool = True
     # estimated poses: roll, pitch and height from the floor each sweep sees (sogm.annotate.level); for robots
     # that drive on one floor. False keeps the odometry's (ramps, several floors). Given poses are never changed.
     level_floor: bool = True

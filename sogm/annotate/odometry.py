@@ -59,14 +59,17 @@ def deskew_instant() -> float:
     return float(np.clip(5.0 - out[0, 0], 0.0, 1.0))
 
 
-def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = True) -> tuple[np.ndarray, list]:
+def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = True,
+                   motion_prior: bool = True) -> tuple[np.ndarray, list]:
     """(N, 4, 4) T_world_sensor at each frame stamp, world = the first frame's sensor frame; and one dict per
-    gap in the stamps ({"stamp", "gap_s", "join_fitness"}).
+    gap in the stamps ({"stamp", "gap_s", "join_fitness"}, or "bridged_by": "odometry").
 
     kiss-icp deskews each sweep to one instant of it and reports the pose there (`deskew_instant`); the poses are
-    moved back to the frame stamps by constant-velocity interpolation between neighbouring sweeps. At a gap, odometry
-    starts afresh and the part after the gap is joined to the part before by the coarse-search ICP that aligns
-    sessions (align_to_map)."""
+    moved back to the frame stamps by constant-velocity interpolation between neighbouring sweeps. Where the
+    session has the robot's odometry (odometry.txt) and `motion_prior`, kiss-icp starts each sweep's registration
+    and deskew from the odometry's motion instead of guessing it from the last sweep, and gaps in the stamps are
+    bridged by it. Without, at a gap, odometry starts afresh and the part after the gap is joined to the part before
+    by the coarse-search ICP that aligns sessions (align_to_map)."""
     from kiss_icp.kiss_icp import KissICP
 
     n = len(session)
@@ -75,7 +78,10 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
         np.percentile(np.linalg.norm(first.points, axis=1), 99.5))
     have_time = first.time is not None and np.ptp(first.time) > 0
     stamps = session.stamps
-    bounds = [0, *odometry_gaps(stamps).tolist(), n]
+    prior = session.odometry() if motion_prior else None
+    prior = None if prior is None or n < 2 else Trajectory(stamps, prior)
+    gap_at = odometry_gaps(stamps).tolist()
+    bounds = [0, n] if prior is not None else [0, *gap_at, n]
     instant = deskew_instant()
     at, poses = np.zeros(n), np.zeros((n, 4, 4))  # at: the time each pose is for
     bar = tqdm(total=n, desc=f"odometry {session.id}", disable=not progress, leave=False)
@@ -84,15 +90,19 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
         for i in range(a, b):
             f = first if i == 0 else session.read_frame(i)
             t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
+            if prior is not None and i > a:
+                _predict_from_odometry(odo, prior, stamps, i)
             odo.register_frame(f.points.astype(np.float64), t)
             poses[i] = odo.last_pose
             at[i] = f.stamp + (t.min() + instant * np.ptp(t) if len(t) else 0.0)
             bar.update()
-        _register_start_again(session, poses, a, b, kiss_config(max_range, min_range, have_time))
+        settled = min([g for g in gap_at if g > a] + [b])  # the start again reads contiguous sweeps only
+        _register_start_again(session, poses, a, settled, kiss_config(max_range, min_range, have_time))
     bar.close()
     if not np.isfinite(poses).all():
         raise SogmError("kiss-icp diverged (non-finite pose)", session.root / "frames")
-    gaps = []
+    gaps = [] if prior is None else [{"stamp": float(stamps[i]), "gap_s": float(stamps[i] - stamps[i - 1]),
+                                      "bridged_by": "odometry"} for i in gap_at]
     for a, b in zip(bounds[1:-1], bounds[2:]):
         T, fit = _join(session, poses, a, b)
         poses[a:b] = T @ poses[a:b]
@@ -100,6 +110,19 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     if n == 1 or not have_time:
         return poses, gaps
     return Trajectory(at, poses).at(stamps), gaps  # interpolated inside, constant velocity before the first
+
+
+def _predict_from_odometry(odo, prior: Trajectory, stamps: np.ndarray, i: int) -> None:
+    """Set kiss-icp up to register sweep i from the odometry: it predicts the sweep at last_pose @ last_delta and
+    deskews it with last_delta, so last_delta becomes the odometry's motion over one sweep period up to stamp i,
+    and last_pose is moved so that the prediction is the odometry's motion from stamp i - 1 to i (they differ
+    across a gap in the stamps)."""
+    period = float(np.median(np.diff(stamps)))
+    before, last, now = prior.at(np.array([stamps[i] - period, stamps[i - 1], stamps[i]]))
+    sweep = np.linalg.inv(before) @ now
+    step = np.linalg.inv(last) @ now
+    odo.last_pose = odo.last_pose @ step @ np.linalg.inv(sweep)
+    odo.last_delta = sweep
 
 
 def _register_start_again(session: Session, poses: np.ndarray, a: int, b: int, config) -> None:

@@ -7,6 +7,7 @@ killed midway and rerun computes from the very same inputs and gives the same la
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 import time
 from dataclasses import replace
@@ -48,6 +49,8 @@ from sogm.core.workers import spawn_pool
 from sogm.data import annotation as out
 from sogm.data.log import Log
 from sogm.data.poses import write_tum
+
+logger = logging.getLogger(__name__)
 
 MAP_VERSION = 1
 
@@ -129,9 +132,10 @@ def _trace_timings(log: Log, sid: str) -> dict:
 
 
 # ---- stage 1: poses ------------------------------------------------------------------------------
-def _odometry_job(root: str, sid: str, min_range: float, progress: bool) -> tuple[np.ndarray, float, list]:
+def _odometry_job(root: str, sid: str, min_range: float, progress: bool,
+                  prior: bool) -> tuple[np.ndarray, float, list]:
     t0 = time.perf_counter()
-    poses, gaps = estimate_poses(Log(root).session(sid), min_range, progress)
+    poses, gaps = estimate_poses(Log(root).session(sid), min_range, progress, prior)
     return poses, time.perf_counter() - t0, gaps
 
 
@@ -155,7 +159,8 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
     given = {s: log.session(s).poses() for s in sids}  # validates every poses.txt (SogmError names the file)
     all_given = all(given[s] is not None for s in sids)
     est = [s for s in todo if given[s] is None]
-    results = dict(zip(est, _pmap(_odometry_job, [(str(log.root), s, cfg.min_range, progress) for s in est],
+    results = dict(zip(est, _pmap(_odometry_job, [(str(log.root), s, cfg.min_range, progress, cfg.odometry_prior)
+                                                  for s in est],
                                   workers)))
     levelled = {}  # sid -> (poses, floor height, frames that saw the floor)
     floor_height = None
@@ -174,6 +179,8 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
     for sid in todo:
         s = log.session(sid)
         info = {"source": "given" if given[sid] is not None else "kiss-icp"}
+        if given[sid] is None and cfg.odometry_prior and (s.root / "odometry.txt").exists():
+            info["motion_prior"] = "odometry.txt"
         poses = given[sid] if given[sid] is not None else results[sid][0]
         if sid in results:
             info["odometry_s"] = results[sid][1]
@@ -440,6 +447,6 @@ def annotate_log(log_or_path, workers: int = 1, session: str | None = None, prog
             pool.close()
             clear_frame_cache()
         if progress:
-            print(f"annotated {len(todo)} session(s) of {log.root} in {time.perf_counter() - t0:.1f} s "
-                  f"-> {log.annotation_dir}")
+            logger.info(f"annotated {len(todo)} session(s) of {log.root} in {time.perf_counter() - t0:.1f} s "
+                        f"-> {log.annotation_dir}")
     return {s: out.read_report(log, s) for s in targets}

@@ -91,6 +91,8 @@ def session_warnings(session: Session, info: dict, poses: np.ndarray, single: bo
     if info.get("alignment_fitness", 1.0) < 0.3:
         warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
     for gap in info.get("odometry_gaps", []):
+        if gap.get("bridged_by"):  # the robot's odometry carried kiss-icp across it: nothing to check
+            continue
         weak = "; weak, check the labels" if gap["join_fitness"] < 0.3 else ""
         warnings.append(f"{gap['gap_s']:.2f} s without frames before stamp {gap['stamp']:.3f}: odometry restarted "
                         f"and joined by ICP (fitness {gap['join_fitness']:.2f}{weak})")

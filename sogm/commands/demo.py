@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import torch
 
 from sogm.commands import run_command
+from sogm.commands.stages import Stages
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
 from sogm.data.log import Log
@@ -30,26 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-minutes", type=float, default=15.0, help="training time budget")
     p.add_argument("--nav-episodes", type=int, default=4, help="navigation episodes per predictor")
     p.add_argument("--fast", action="store_true", help="tiny end-to-end run for CI (a few minutes)")
-
-
-class Stages:
-    """Markers that make the main job resumable stage by stage."""
-
-    def __init__(self, out: Path):
-        self.dir = out / ".stages"
-
-    def done(self, name: str) -> bool:
-        return (self.dir / name).exists()
-
-    def run(self, name: str, fn) -> None:
-        if self.done(name):
-            print(f"[demo] {name}: already done, skipping")
-            return
-        t0 = time.perf_counter()
-        print(f"[demo] {name} ...", flush=True)
-        fn()
-        write_text(self.dir / name, f"{time.perf_counter() - t0:.1f} s\n")
-        print(f"[demo] {name}: done in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
 def training_processes(run_dir: Path) -> int:
@@ -72,7 +52,6 @@ def run(args) -> int:
     out: Path = args.out
     log_dir, run_dir, report = out / "log", out / "train", out / "report"
     report.mkdir(parents=True, exist_ok=True)
-    stages = Stages(out)
     summary: dict = {"args": {k: str(v) for k, v in vars(args).items()}}
 
     def sogm(*argv) -> None:
@@ -129,6 +108,7 @@ def run(args) -> int:
                   ("calibrate", lambda: sogm("calibrate", run_dir)),  # on the run's validation session
                   ("costmaps", costmaps),
                   ("navigate", navigate), ("render", render)]
+    stages = Stages(out, "demo", [name for name, _ in stage_list])
     for name, fn in stage_list:
         stages.run(name, fn)
         summary.setdefault("stages", {})[name] = (stages.dir / name).read_text().strip()

@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from sogm.commands import run_command
 from sogm.commands.demo import training_processes
+from sogm.commands.stages import Stages
 from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
 from sogm.costmap.live import Latencies, replay_session, session_live
@@ -85,27 +85,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--processes", type=int, help="training processes (default: 2 on a CPU with 2 threads, else 1)")
     p.add_argument("--device", help="cpu, cuda, ... (default: cuda when available)")
     p.add_argument("--seed", type=int, default=0)
-
-
-class Stages:
-    """Markers in OUT/.stages/ that make `sogm run` resumable stage by stage, with progress per stage."""
-
-    def __init__(self, out: Path):
-        self.dir = out / ".stages"
-
-    def run(self, name: str, fn) -> None:
-        k = f"{STAGES.index(name) + 1}/{len(STAGES)}"
-        if (self.dir / name).exists():
-            print(f"[run] {k} {name}: already done, skipping", flush=True)
-            return
-        t0 = time.perf_counter()
-        print(f"[run] {k} {name} ...", flush=True)
-        fn()
-        write_text(self.dir / name, f"{time.perf_counter() - t0:.1f} s\n")
-        print(f"[run] {k} {name}: done in {time.perf_counter() - t0:.1f} s", flush=True)
-
-    def seconds(self) -> dict:
-        return {n: (self.dir / n).read_text().strip() for n in STAGES if (self.dir / n).exists()}
 
 
 def _session_name(src: Path) -> str:
@@ -191,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     _check_out(out, args, ids)
     log_dir, run_dir = out / "log", out / "train"
     plan = split(ids)
-    stages = Stages(out)
+    stages = Stages(out, "run", STAGES)
 
     def sogm(*argv) -> None:
         rc = run_command([str(a) for a in argv if a is not None])
@@ -396,6 +375,6 @@ def summary_markdown(out: Path, log: Log, run_dir: Path, plan: dict, seconds: di
 
 
 def write_summary(out: Path, log_dir: Path, run_dir: Path, plan: dict, args) -> None:
-    text, data = summary_markdown(out, Log(log_dir), run_dir, plan, Stages(out).seconds())
+    text, data = summary_markdown(out, Log(log_dir), run_dir, plan, Stages(out, "run", STAGES).seconds())
     write_json(out / "summary.json", data)
     write_text(out / "SUMMARY.md", text)

@@ -22,6 +22,7 @@ import torch
 import torch.multiprocessing as mp
 
 from sogm.core.errors import SogmError
+from sogm.core.logs import console_logging
 from sogm.model.config import PRESETS, SOGMConfig, preset
 from sogm.training.config_files import apply_sets, load_config
 from sogm.training.train import train
@@ -122,6 +123,7 @@ def _local_process(rank: int, args, port: int, threads: int) -> None:
     os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(args.processes),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(threads)
+    console_logging()  # a spawned process: the messages shown as in the parent
     try:
         run(args)
     except SogmError as e:

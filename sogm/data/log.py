@@ -5,6 +5,8 @@
     frames/<stamp>.ply    points in the sensor frame: x y z (float32), time (float32, s since stamp),
                           ring (uint16), intensity (float32); time/ring/intensity are optional
     poses.txt             optional, TUM, T_world_sensor at each frame stamp
+    odometry.txt          optional, TUM, T_odom_sensor at each frame stamp: the robot's odometry (a bag's /tf
+                          or /odom), the annotation's motion prior where there is no poses.txt
     gt/                   simulator truth, never read by the pipeline:
         labels/<stamp>.npy  uint8 per point (sogm.core.classes.Label), index-aligned with the frame
         poses.txt           true T_world_sensor
@@ -21,8 +23,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import multiprocessing
-import sys
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +35,8 @@ from sogm.core.errors import SogmError
 from sogm.core.io import save_npy, write_json
 from sogm.data.ply import read_ply, write_ply
 from sogm.data.poses import read_tum, write_tum
+
+logger = logging.getLogger(__name__)
 
 ROLES = ("map", "run")
 MAX_BAD_SHARE = 0.5  # a session with more of its sweeps empty or unreadable than this is refused
@@ -236,8 +240,8 @@ class Session:
             return
         _WARNED.add(key)
         listed = "; ".join(f"{n}: {p}" for n, p in self._skipped[:3]) + ("; ..." if len(self._skipped) > 3 else "")
-        print(f"warning: session {self.id!r} ({self.root}): skipped {len(self._skipped)} of {n_files} sweeps, empty "
-              f"or unreadable ({listed})", file=sys.stderr)
+        logger.warning(f"session {self.id!r} ({self.root}): skipped {len(self._skipped)} of {n_files} sweeps, empty "
+                       f"or unreadable ({listed})")
 
     def frame_path(self, i: int) -> Path:
         self.stamps
@@ -253,6 +257,12 @@ class Session:
     def poses(self) -> np.ndarray | None:
         """(N, 4, 4) T_world_sensor for every frame, or None when the log has no poses.txt."""
         p = self.root / "poses.txt"
+        return self._poses_for_frames(p) if p.exists() else None
+
+    def odometry(self) -> np.ndarray | None:
+        """(N, 4, 4) T_odom_sensor for every frame from the robot's odometry (odometry.txt), or None. Not poses to
+        map with (odometry drifts): the annotation's kiss-icp reads it as its motion prior."""
+        p = self.root / "odometry.txt"
         return self._poses_for_frames(p) if p.exists() else None
 
     def gt_poses(self) -> np.ndarray | None:
@@ -298,6 +308,9 @@ class Session:
 
     def write_poses(self, stamps: np.ndarray, poses: np.ndarray, gt: bool = False) -> None:
         write_tum(self.root / ("gt/poses.txt" if gt else "poses.txt"), stamps, poses)
+
+    def write_odometry(self, stamps: np.ndarray, poses: np.ndarray) -> None:
+        write_tum(self.root / "odometry.txt", stamps, poses)
 
     def write_gt_labels(self, stamp: float, labels: np.ndarray) -> None:
         save_npy(self.root / "gt" / "labels" / f"{stamp_name(stamp)}.npy", np.asarray(labels, np.uint8))

@@ -23,6 +23,7 @@ earlier evaluation of the same frames (they do not depend on the run, and consta
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -43,6 +44,8 @@ from sogm.inference.predict import Predictor
 from sogm.labels.samples import SOGMDataset
 from sogm.labels.sogm_labels import source_available
 from sogm.model.batch import collate_for
+
+logger = logging.getLogger(__name__)
 
 Method = Callable[[list], torch.Tensor]  # samples -> (B, 41, 3, H, W) probabilities
 
@@ -394,8 +397,8 @@ def held_out_dataset(logs, sessions: list[str] | None, grid: GridConfig, input_d
         datasets.append(SOGMDataset([log], source=inputs, target_source=target, grid=grid, sessions=sids,
                                     input_dl=input_dl, progress=True))
         sources[str(log.root)] = {"input": inputs, "target": target, "sessions": sids}
-        print(f"eval: {log.root}: sessions {', '.join(sids)}; inputs from {inputs}, target from {target}; "
-              f"{len(datasets[-1])} frames")
+        logger.info(f"eval: {log.root}: sessions {', '.join(sids)}; inputs from {inputs}, target from {target}; "
+                    f"{len(datasets[-1])} frames")
     if not datasets:
         raise SogmError(f"none of the sessions {sessions} is in {', '.join(map(str, logs))}")
     return ConcatDataset(datasets), sources, annotated

@@ -175,6 +175,24 @@ def _write_frames(src: SessionSource, work: Path, summary: ImportSummary) -> tup
     return names, stamps, indices, fields
 
 
+def _write_motion_prior(src: SessionSource, session: Session, stamps: np.ndarray, indices: np.ndarray,
+                        summary: ImportSummary) -> None:
+    """A session without poses keeps the source's odometry (/tf, else /odom) as odometry.txt, the motion prior of
+    the annotation's kiss-icp, where it covers every frame."""
+    name = next((k for k in ("tf", "odom") if k in src.odometry), None)
+    if name is None:
+        return
+    odometry = src.odometry[name]
+    try:
+        session.write_odometry(stamps, odometry.for_frames(stamps, indices, n_source=summary.read))
+    except SogmError as e:
+        summary.warnings.append(f"the odometry does not cover every frame, so kiss-icp estimates the poses without "
+                                f"it ({e})")
+        return
+    src.meta.setdefault("odometry", {})["motion_prior"] = name
+    summary.poses = f"none; odometry.txt from {odometry.describe()} (the annotation's motion prior)"
+
+
 def import_session(log: Log, src: SessionSource, session_id: str, role: str,
                    poses: PoseSource | None = None) -> ImportSummary:
     """Import `src` as session `session_id` of `log`; see the module docstring."""
@@ -211,6 +229,8 @@ def import_session(log: Log, src: SessionSource, session_id: str, role: str,
             summary.warnings.append(f"{gaps} frames lie between pose stamps more than {POSE_GAP:g} s apart in "
                                     f"{poses.path}: their poses are interpolated across the gap")
         summary.poses = f"{len(stamps_arr)} ({poses.describe()})"
+    else:
+        _write_motion_prior(src, session, stamps_arr, indices_arr, summary)
     meta = {"role": role, "source": src.source, "format": src.format,
             "sensor": {**_sensor_stats(work, names, stamps_arr), **src.sensor}, "fields": summary.fields,
             "frames": len(names), "stamps": [float(stamps_arr[0]), float(stamps_arr[-1])], **src.meta}

@@ -12,12 +12,15 @@ The file RUN/calibration.json records the checkpoint step it was fitted for; a P
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from sogm.core.errors import SogmError
+
+logger = logging.getLogger(__name__)
 
 CALIBRATION_FILE = "calibration.json"
 SMOOTHING = ("median", "pooled")
@@ -72,8 +75,8 @@ def load_calibration(run: str | Path, checkpoint_step: int | None = None) -> Cal
     except json.JSONDecodeError as e:
         raise SogmError(f"cannot parse calibration: {e}", path) from None
     if checkpoint_step is not None and cal.checkpoint_step is not None and cal.checkpoint_step != checkpoint_step:
-        print(f"calibration: {path} was fitted for step {cal.checkpoint_step}, the checkpoint is at step "
-              f"{checkpoint_step}; ignored (rerun `sogm calibrate`)")
+        logger.warning(f"calibration: {path} was fitted for step {cal.checkpoint_step}, the checkpoint is at step "
+                       f"{checkpoint_step}; ignored (rerun `sogm calibrate`)")
         return None
     return cal
 

@@ -24,7 +24,7 @@ resampled bilinearly; cells that the rotation brings in from outside the origina
 
 from __future__ import annotations
 
-import sys
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -45,6 +45,8 @@ from sogm.labels.sogm_labels import (
     source_poses,
 )
 from sogm.labels.tracks import build_tracks, frame_tracks, sensor_velocity_grid
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -206,8 +208,8 @@ def warn_skipped_sweeps(skipped: dict[str, list]) -> None:
     """One warning line for the sweeps a dataset's sessions left out as unreadable ({LOG/ID: [(file, problem)]})."""
     if skipped:
         per = ", ".join(f"{Log.short_name(k)}: {len(v)}" for k, v in skipped.items())
-        print(f"warning: dataset: {sum(map(len, skipped.values()))} sweeps skipped, empty or unreadable ({per}): "
-              f"no sample reads them, as if they had not been recorded", file=sys.stderr)
+        logger.warning(f"dataset: {sum(map(len, skipped.values()))} sweeps skipped, empty or unreadable ({per}): "
+                       f"no sample reads them, as if they had not been recorded")
 
 
 class SOGMDataset(torch.utils.data.Dataset):
@@ -282,7 +284,7 @@ class SOGMDataset(torch.utils.data.Dataset):
                    f"of {grid.dt:g} s before it (the input window needs a lidar of at least {1 / grid.dt:g} Hz)")
             if not index:
                 raise SogmError(f"{why}: {'; '.join(skipped)}")
-            print(f"warning: sessions skipped, {why}: {'; '.join(skipped)}", file=sys.stderr)
+            logger.warning(f"sessions skipped, {why}: {'; '.join(skipped)}")
         if not index:
             raise SogmError(f"no usable frames (need {grid.n_input_frames} consecutive frames and labels of source "
                             f"{self.source!r}) in {', '.join(str(lg.root) for lg in self.logs)}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import signal
 import sys
 import threading
@@ -21,6 +22,8 @@ from sogm.training.setup import Trainer
 from sogm.training.step import LOSS_KEYS, forward_loss, loss_generator
 from sogm.training.validation import validate
 
+logger = logging.getLogger(__name__)
+
 FINISHED = "finished"  # why a run stopped that nothing stopped early; while it is the reason, training goes on
 
 
@@ -39,6 +42,7 @@ class StopFlag:
         if self.set:  # a second Ctrl-C: stop now
             raise KeyboardInterrupt
         self.set = True
+        # print, not logging: this runs in a signal handler, where logging's locks could deadlock
         print("\nsogm train: stopping after this step (again to abort)", file=sys.stderr)
 
     def restore(self) -> None:
@@ -132,8 +136,8 @@ def end_epoch(tr: Trainer, p: Progress, metrics_log: MetricsLog) -> None:
     if tr.d.main:
         shown = ", ".join(f"{k} {v:.4f}" for k, v in values.items() if k.startswith("val/") and
                           ("total" in k or "ap" in k))
-        print(f"epoch {p.epoch}/{tr.config.train.epochs} step {p.global_step}: {shown or 'no validation sessions'}",
-              file=sys.stderr)
+        logger.info(f"epoch {p.epoch}/{tr.config.train.epochs} step {p.global_step}: "
+                    f"{shown or 'no validation sessions'}")
 
 
 def run_epoch(tr: Trainer, p: Progress, limits: Limits, metrics_log: MetricsLog) -> str:

@@ -14,7 +14,7 @@ restores checkpoints, epoch.py runs an epoch's steps and closes it with validati
 
 from __future__ import annotations
 
-import sys
+import logging
 import time
 from pathlib import Path
 
@@ -27,6 +27,8 @@ from sogm.training.checkpoint import Progress, restore
 from sogm.training.epoch import FINISHED, Limits, StopFlag, run_epoch
 from sogm.training.metrics_log import MetricsLog
 from sogm.training.setup import Trainer, distribute, setup
+
+logger = logging.getLogger(__name__)
 
 
 def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = None, *, val_sessions=None,
@@ -64,10 +66,9 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
 def announce(tr: Trainer) -> None:
     if tr.d.main:
         names = lambda keys: ", ".join(map(Log.short_name, keys)) or "none"  # noqa: E731
-        print(f"sogm train: {len(tr.train_ds)} training frames ({names(tr.train_ids)}), "
-              f"{len(tr.val_ds) if tr.val_ds else 0} validation frames ({names(tr.val_ids)}), "
-              f"preset {tr.config.preset}, device {tr.dev}, {tr.d.world_size} process(es); writing {tr.run}",
-              file=sys.stderr)
+        logger.info(f"sogm train: {len(tr.train_ds)} training frames ({names(tr.train_ids)}), "
+                    f"{len(tr.val_ds) if tr.val_ds else 0} validation frames ({names(tr.val_ids)}), "
+                    f"preset {tr.config.preset}, device {tr.dev}, {tr.d.world_size} process(es); writing {tr.run}")
 
 
 def finish(tr: Trainer, p: Progress, stopped: str) -> dict:
@@ -82,8 +83,8 @@ def finish(tr: Trainer, p: Progress, stopped: str) -> dict:
         summary["rank_checksums"] = sums
     if d.main:
         write_json(tr.run / "summary.json", summary)
-        print(f"sogm train: {stopped} at epoch {p.epoch}, step {p.global_step} after {60 * summary['minutes']:.0f} s; "
-              f"checkpoints in {tr.run / 'checkpoints'}", file=sys.stderr)
+        logger.info(f"sogm train: {stopped} at epoch {p.epoch}, step {p.global_step} after "
+                    f"{60 * summary['minutes']:.0f} s; checkpoints in {tr.run / 'checkpoints'}")
     if d.enabled:
         dist.barrier()
         dist.destroy_process_group()
