@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--odometry", default="none", choices=ODOMETRY,
                    help="bags: write the robot's odometry (/tf, or nav_msgs/Odometry on /odom), composed with the "
                         "lidar's mount from /tf_static, as the session's poses.txt (auto: /tf, else /odom, where "
-                        "the bag has them and they cover every frame; default none: sogm annotate estimates them)")
+                        "the bag has them and they cover every frame; default none: sogm annotate estimates them, "
+                        "with the odometry, where there is one, as kiss-icp's motion prior: odometry.txt)")
     p.add_argument("--base-frame", default=BASE_FRAME,
                    help="bags: the robot frame the lidar's mount (/tf_static) is read against (default base_link)")
     p.add_argument("--session-id", help="session id (default: the source's name; UTIn3D: each run's date)")

@@ -67,7 +67,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--base-frame", default=BASE_FRAME, help="the robot frame the lidar is mounted on (/tf_static)")
     p.add_argument("--odometry", default="auto", choices=ODOMETRY,
                    help="poses from the bag's /tf or /odom (with the mount) instead of kiss-icp; auto: for a "
-                        "single bag that has them (several bags have an odometry frame each: kiss-icp aligns them)")
+                        "single bag that has them (several bags have an odometry frame each: kiss-icp aligns them); "
+                        "where kiss-icp estimates the poses, the odometry is its motion prior (odometry.txt)")
     p.add_argument("--weights", type=Path, help="a sogm checkpoint (.pt) or run folder: use it, skip training")
     p.add_argument("--train-minutes", type=float, default=15.0, help="training time budget (default 15)")
     p.add_argument("--max-steps", type=int, help="also stop training after this many steps")
