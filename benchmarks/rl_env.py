@@ -60,7 +60,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=4.0, help="per measurement")
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--vec", type=int, default=4, help="environments in one process")
-    p.add_argument("--processes", type=int, default=2, help="environments in worker processes (0: skip)")
+    p.add_argument("--processes", type=int, default=2, help="environments in worker processes (under 2: skip)")
     a = p.parse_args()
     import dataclasses
 

@@ -25,20 +25,21 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 def load(path: Path):
     """(model, EnvConfig) of a policy file or a training folder's checkpoint."""
-    from stable_baselines3 import PPO
-
     from sogm.core.errors import SogmError
-    from sogm.core.settings import apply_settings
-    from sogm.rl.config import EnvConfig
-    from sogm.rl.train import load_policy
+    from sogm.rl.train import check_observation, env_from_settings, load_model, load_policy
 
     if path.with_suffix(".json").is_file():
         return load_policy(path)
     settings = path.parent.parent / "settings.json"
     if path.parent.name != "checkpoints" or not settings.is_file():
         raise SogmError("neither a policy with its json nor a checkpoint of a training folder", path)
-    cfg = apply_settings(EnvConfig(), json.loads(settings.read_text())["env"], settings)
-    return PPO.load(str(path), device="cpu"), cfg
+    try:
+        cfg = env_from_settings(json.loads(settings.read_text())["env"], settings)
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise SogmError(f"not a training folder's settings ({type(e).__name__}: {e})", settings) from None
+    model = load_model(path)
+    check_observation(model, cfg, path)
+    return model, cfg
 
 
 def main() -> None:

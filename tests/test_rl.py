@@ -19,11 +19,11 @@ from sogm.navigation.runner import read_episode
 from sogm.rl.config import EnvConfig, ForecastConfig, RobotConfig
 from sogm.rl.env import NavEnv
 from sogm.rl.evaluate import evaluate, summary
-from sogm.rl.full_sim import run_policy_many, sweep_scan
+from sogm.rl.full_sim import BAND, deskew, run_policy_many, sweep_scan
 from sogm.rl.raycast import cast, static_scene
 from sogm.rl.rewards import TERMS
 from sogm.rl.search import SearchConfig, run_search
-from sogm.rl.train import PPOConfig, load_policy, train
+from sogm.rl.train import PPOConfig, load_model, load_policy, train
 from sogm.simulator import Simulation
 from sogm.viz.nav_view import load_trace
 
@@ -109,6 +109,24 @@ def test_footprint_scan_matches_the_3d_sweep_seen_in_the_obstacle_band():
     assert np.mean(np.abs(planar - from_3d) < 0.15) > 0.85
 
 
+@pytest.mark.parametrize("drive, cmd", [("diff", (0.5, -3.5)), ("holonomic", (0.6, 0.5))])
+def test_a_moving_sweep_deskewed_to_its_end_matches_the_planar_scan_there(drive, cmd):
+    """A sweep's points are each in the sensor's frame at their own time: moved by the step's commanded motion to
+    its end, they see what the planar scan sees from the end pose (turning at 3.5 rad/s, a third of the raw
+    sweep's beams agree)."""
+    sim = Simulation(seed=10000, crowd="LOW", session_index=1, drive="twist" if drive == "diff" else "xy",
+                     vibration_deg=0.0, inattentive=0.25)
+    sim.step((0.0, 0.0), render=True)
+    frame = sim.step(cmd, render=True)
+    T, a = sim.robot_pose, sim.agents()
+    yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+    planar, _ = cast(T[:2, 3], yaw, 360, 8.0, static_scene(sim.world), np.column_stack([a["xy"], a["radius"]]))
+    z = frame.points[:, 2] + sim.preset.height
+    k = (z >= BAND[0]) & (z <= BAND[1])
+    moved = deskew(frame.points[k], frame.time[k], RobotConfig(drive=drive), np.array(cmd), yaw, sim.dt)
+    assert np.mean(np.abs(planar - sweep_scan(moved, sim.preset.height, 360, 8.0, None)) < 0.15) > 0.85
+
+
 def test_ppo_trains_saves_loads_evaluates_and_runs_in_the_full_simulator(tmp_path):
     cfg = dataclasses.replace(SMALL, time_limit=3.0)
     policy = train(tmp_path / "run", cfg, 256, TINY_PPO, checkpoint_every=128, progress=False)
@@ -133,6 +151,45 @@ def test_ppo_trains_saves_loads_evaluates_and_runs_in_the_full_simulator(tmp_pat
     assert "| ppo-run | 2 |" in (tmp_path / "nav" / "table.md").read_text()
     trace = load_trace(tmp_path / "nav" / name / "10001_LOW.trace.npz")  # what sogm nav-view replays
     assert trace["robot_xy"].shape == (10, 2) and len(trace["replan_t"]) == 0
+    # a success on the first step takes one step's time in both simulators, as sogm nav counts it
+    near = NavConfig(time_limit=1.0, goal_tolerance=50.0)
+    _, (full,) = run_policy_many(policy, [(10000, "LOW")], near, None, progress=False)
+    fast = evaluate(model, dataclasses.replace(loaded, goal_tolerance=50.0), [(10000, "LOW")], progress=False)
+    assert full.success and full.time_to_finish == pytest.approx(0.1) == fast[0].time_to_finish
+    _refuses_stale_episodes(tmp_path, policy, cfg, name)
+
+
+def _refuses_stale_episodes(tmp_path, policy, cfg, name):
+    """A policy.zip retrained in place is another policy: its old episodes are not reused; a corrupt config.json
+    is named."""
+    train(tmp_path / "run", cfg, 512, TINY_PPO, checkpoint_every=128, progress=False)
+    with pytest.raises(SogmError, match="another policy file"):
+        run_policy_many(policy, [(10000, "LOW")], NavConfig(time_limit=1.0), tmp_path / "nav", progress=False)
+    (tmp_path / "nav" / name / "config.json").write_text("{")
+    with pytest.raises(SogmError, match="config.json"):
+        run_policy_many(policy, [(10000, "LOW")], NavConfig(time_limit=1.0), tmp_path / "nav", progress=False)
+
+
+def _log_steps(folder):
+    return [json.loads(line)["steps"] for line in (folder / "episodes.jsonl").read_text().splitlines()]
+
+
+def test_a_resumed_training_logs_forward_and_a_finished_one_keeps_its_newest_policy(tmp_path):
+    cfg, out = dataclasses.replace(SMALL, time_limit=1.0), tmp_path / "run"
+    policy = train(out, cfg, 256, TINY_PPO, checkpoint_every=128, progress=False)
+    # as if stopped past its last checkpoint: no policy.zip, and episodes logged after the checkpoint
+    policy.unlink()
+    policy.with_suffix(".json").unlink()
+    with open(out / "episodes.jsonl", "a") as log:
+        log.write(json.dumps({"steps": 300, "success": False, "episode": [1000, "LOW"], "terms": {}}) + "\n")
+    train(out, cfg, 384, TINY_PPO, checkpoint_every=256, progress=False)
+    steps = _log_steps(out)
+    assert steps == sorted(steps) and max(steps) > 256 and 300 not in steps
+    kept = policy.read_bytes()
+    assert json.loads(policy.with_suffix(".json").read_text())["steps"] == 384
+    # the latest checkpoint has 256 steps and policy.zip 384: a rerun asking for 256 keeps policy.zip
+    train(out, cfg, 256, TINY_PPO, checkpoint_every=256, progress=False)
+    assert policy.read_bytes() == kept and json.loads(policy.with_suffix(".json").read_text())["steps"] == 384
 
 
 def test_a_corrupt_policy_is_refused_with_its_name(tmp_path):
@@ -143,6 +200,26 @@ def test_a_corrupt_policy_is_refused_with_its_name(tmp_path):
         load_policy(bad)
     with pytest.raises(SogmError, match="robot.drive"):
         EnvConfig(robot=RobotConfig(drive="tank"))
+    bad.with_suffix(".json").write_text(json.dumps({"env": {"robot": {"drive": "tank"}}}))
+    with pytest.raises(SogmError, match=r"policy\.json.*robot\.drive"):
+        load_policy(bad)
+    with pytest.raises(SogmError, match="horizons"):
+        EnvConfig(forecast=ForecastConfig(source="linear", horizons=(-1.0, 2.0)))
+
+
+def test_a_truncated_or_mismatched_policy_is_refused_with_its_name(tmp_path):
+    policy = train(tmp_path / "run", dataclasses.replace(SMALL, time_limit=1.0), 128, TINY_PPO,
+                   checkpoint_every=128, progress=False)
+    cut = tmp_path / "cut" / "ppo_128_steps.zip"
+    cut.parent.mkdir()
+    cut.write_bytes(policy.read_bytes()[: policy.stat().st_size // 2])
+    with pytest.raises(SogmError, match="ppo_128_steps.zip"):
+        load_model(cut)
+    meta = json.loads(policy.with_suffix(".json").read_text())
+    meta["env"]["forecast"]["source"] = "linear"  # another observation than the network reads
+    policy.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(SogmError, match="shape"):
+        load_policy(policy)
 
 
 def test_reward_search_records_reflection_and_resumes(tmp_path):

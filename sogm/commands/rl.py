@@ -27,7 +27,7 @@ from sogm.rl.config import DRIVES, FORECASTS, EnvConfig
 from sogm.rl.evaluate import evaluate, plot_success, summary, table
 from sogm.rl.full_sim import policy_name
 from sogm.rl.search import PROPOSERS, SearchConfig, run_search
-from sogm.rl.train import PPOConfig, latest_checkpoint, load_policy, train
+from sogm.rl.train import PPOConfig, check_observation, checkpoints, load_model, load_policy, train
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -83,7 +83,7 @@ def _eval(args: argparse.Namespace) -> int:
         write_json(out / name / f"{r.seed:04d}_{r.crowd}.json", asdict(r))
     summaries = {name: summary(results)}
     if args.checkpoints:
-        summaries.update(_checkpoint_curve(args.policy, cfg, plan, out, summaries[name]))
+        summaries.update(_checkpoint_curve(args.policy, cfg, plan, out))
     text = table(summaries)
     write_text(out / "table.md", text + "\n")
     write_json(out / "summary.json", summaries)
@@ -92,28 +92,28 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _checkpoint_curve(policy: Path, cfg: EnvConfig, plan, out: Path, final: dict) -> dict:
+def _checkpoint_curve(policy: Path, cfg: EnvConfig, plan, out: Path) -> dict:
     """Every checkpoint of the policy's training folder on the same episodes: success vs training steps."""
-    from stable_baselines3 import PPO  # slow to import
-
-    found = sorted(policy.parent.glob("checkpoints/ppo_*_steps.zip"), key=lambda p: int(p.stem.split("_")[1]))
+    found = checkpoints(policy.parent / "checkpoints")
     if not found:
         raise SogmError("no checkpoints beside the policy (DIR/checkpoints/ppo_<steps>_steps.zip)", policy.parent)
     rows, curve = {}, []
-    for ckpt in found:
-        steps = int(ckpt.stem.split("_")[1])
-        s = summary(evaluate(PPO.load(str(ckpt), device="cpu"), cfg, plan, f"checkpoint {steps}"))
+    for steps, ckpt in found:
+        model = load_model(ckpt)
+        check_observation(model, cfg, ckpt)
+        s = summary(evaluate(model, cfg, plan, f"checkpoint {steps}"))
         rows[f"checkpoint {steps}"] = s
         curve.append((steps, s["success_rate"], *s["success_ci95"]))
-    _, last = latest_checkpoint(policy.parent / "checkpoints")
     plot_success(curve, out / "success_vs_steps.png", f"{policy_name(policy)}: {len(plan)} episodes from seed "
-                                                         f"{plan[0][0]}, last checkpoint {last}")
+                                                         f"{plan[0][0]}, last checkpoint {found[-1][0]}")
     return rows
 
 
 def run(args: argparse.Namespace) -> int:
     if args.action == "eval":
         return _eval(args)
+    if args.envs < 1:
+        raise SogmError(f"--envs must be >= 1, got {args.envs}")
     cfg = _env_config(args)
     ppo = dataclasses.replace(PPOConfig(), envs=args.envs, seed=args.ppo_seed)
     if args.action == "train":

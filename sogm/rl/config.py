@@ -88,6 +88,7 @@ class EnvConfig:
     goal_tolerance: float = NavConfig.goal_tolerance  # m
     inattentive: float = NavConfig.inattentive
     preset: str = NavConfig.preset  # the lidar, for the scan's height in "slice" geometry
+    risk_margin: float = NavConfig.risk_margin  # m: a person this close to the disc makes a risky step (measured)
     terminate_on_collision: bool = True  # False: a collision is counted, and the robot goes on (evaluation)
     cache: int = 24  # episodes (worlds, crowds) each environment keeps in memory
     new_world: float = 0.3  # probability that a reset builds an episode not in the cache
@@ -106,10 +107,14 @@ class EnvConfig:
             bad.append(f"scan needs beams >= 4, max_range > 0 and geometry in {SCAN_GEOMETRIES}, got {s}")
         if f.source not in FORECASTS or f.cells < 2 or f.resolution <= 0 or not f.horizons:
             bad.append(f"forecast needs source in {FORECASTS}, cells >= 2, resolution > 0, horizons, got {f}")
+        elif not all(h > 0 for h in f.horizons):
+            bad.append(f"forecast.horizons must be > 0 s ahead, got {f.horizons}")
         if any(w < 0 for w in vars(self.reward).values()):
             bad.append(f"reward weights and ranges must be >= 0, got {self.reward}")
         if self.episodes < 1 or self.cache < 1 or not 0 <= self.new_world <= 1 or self.time_limit <= 0:
             bad.append("episodes and cache must be >= 1, new_world in [0, 1], time_limit > 0")
+        if self.risk_margin < 0:
+            bad.append(f"risk_margin must be >= 0, got {self.risk_margin}")
         if not set(c.upper() for c in self.crowds) <= set(CROWD_LEVELS) or not self.crowds:
             bad.append(f"crowds must be among {', '.join(CROWD_LEVELS)}, got {self.crowds}")
         if bad:

@@ -35,7 +35,6 @@ from sogm.simulator.robot import integrate_twist
 from sogm.tracking.perception import yaw_rotation
 
 GOAL_SCALE = 10.0  # m: the goal distance's observation is d / GOAL_SCALE, clipped to [0, 10]
-RISK_MARGIN = 0.3  # m, as NavConfig.risk_margin: a person this close to the disc is a risky step
 
 
 def observation(cfg: EnvConfig, scan: np.ndarray, pose: np.ndarray, vel: np.ndarray, goal: np.ndarray,
@@ -52,6 +51,12 @@ def observation(cfg: EnvConfig, scan: np.ndarray, pose: np.ndarray, vel: np.ndar
     if grid is not None:
         parts.append(grid.ravel())
     return np.concatenate(parts).astype(np.float32)
+
+
+def observation_size(cfg: EnvConfig) -> int:
+    """The observation vector's length: scan, goal (3), velocity (2) and the forecast grids."""
+    f = cfg.forecast
+    return cfg.scan.beams + 5 + (0 if f.source == "none" else len(f.horizons) * f.cells * f.cells)
 
 
 def command(r: RobotConfig, action, yaw: float) -> np.ndarray:
@@ -116,9 +121,9 @@ class NavEnv(gym.Env):
         self.cache: OrderedDict = OrderedDict()
         self.dt = get_preset(cfg.preset).period
         self.limit = int(round(cfg.time_limit / self.dt))
-        f, b = cfg.forecast, cfg.scan.beams
-        self.grid_size = 0 if f.source == "none" else len(f.horizons) * f.cells * f.cells
-        self.centres = forecast.grid_centres(f)
+        b = cfg.scan.beams
+        self.grid_size = observation_size(cfg) - b - 5
+        self.centres = forecast.grid_centres(cfg.forecast)
         low = np.concatenate([np.zeros(b), [0.0, -1.0, -1.0, -1.0, -1.0], np.zeros(self.grid_size)])
         high = np.concatenate([np.ones(b), [10.0, 1.0, 1.0, 1.0, 1.0], np.ones(self.grid_size)])
         self.observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -203,13 +208,14 @@ class NavEnv(gym.Env):
         cmd = self.command(action)
         self.vel = self._accelerate(cmd)
         crowd, world = self.ep.nav.sim.crowd, self.ep.nav.sim.world
-        crowd.step(self.xy, self.world_velocity())  # as Simulation.step: people see the robot's velocity
         prev = self.xy
         xy, yaw = self._move()
         bumped = float(world.clearance(xy[None])[0]) < self.cfg.robot.radius
         if bumped:  # a bumper: the robot stays where it was, stopped
             self.vel = np.zeros(2)
-        else:
+        # as Simulation.step: people see the robot's velocity (after the bumper, as in sogm nav --policy)
+        crowd.step(prev, self.world_velocity())
+        if not bumped:
             self.xy, self.yaw = xy, yaw
         self.k += 1
         people = self._people()
@@ -237,7 +243,7 @@ class NavEnv(gym.Env):
         m["length"] += float(np.hypot(*(self.xy - prev)))
         nearest = float(gaps.min(initial=np.inf))
         m["collisions"] += nearest < 0
-        m["risky"] += nearest < RISK_MARGIN
+        m["risky"] += nearest < self.cfg.risk_margin
         m["stopped"] += speed < 0.05
         m["contact"] += bumped  # the robot only ever stands clear of obstacles or was stopped by one
         if nearest < 0 or self.contacts.touching:

@@ -1,17 +1,22 @@
 """A trained policy in the full simulator (`sogm nav --policy POLICY.zip`): the same episode as `sogm nav`'s
 (NavSim: world, crowd, start, goal), the 3D lidar's sweeps instead of the planar scan.
 
-The scan is the sweep's returns between 0.15 and 1.9 m above the floor (the tracker's obstacle band), projected to
-the plane and binned into the policy's beams (the nearest return per beam; max_range where none falls), which sees
-the outlines the fast environment's "footprint" geometry holds. The forecast observation uses the people the sweep
-returned from (its labels), at their true velocity, or the oracle's rollout. The robot knows its true pose; the
+The scan, for a "footprint" policy, is the sweep's returns between 0.15 and 1.9 m above the floor (the tracker's
+obstacle band), projected to the plane and binned into the policy's beams (the nearest return per beam; max_range
+where none falls), which sees the outlines the fast environment's "footprint" geometry holds; for a "slice" policy,
+the returns of the lidar's horizontal (0 degree) ring, the world cut at the lidar's height. Each point is first
+moved from the sensor's pose at its own time to the pose at the sweep's end (the commanded motion over the step),
+where the policy is given the scan. The forecast observation uses the people the sweep returned from (its
+labels), at their true velocity (an oracle perception), or the oracle's rollout. The robot knows its true pose; the
 differential drive steps the simulator with drive "twist". As in NavEnv, a step that would take the robot's disc
-into an obstacle is not driven (a bumper). Episodes are measured as sogm.navigation.episode measures them.
+into an obstacle is not driven (a bumper), and the crowd sees the robot's velocity after the bumper. Episodes are
+measured as sogm.navigation.episode measures them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import time
 from dataclasses import asdict
@@ -26,26 +31,71 @@ from sogm.core.io import write_json
 from sogm.navigation.config import NavConfig
 from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace
 from sogm.navigation.runner import read_episode
-from sogm.navigation.simenv import NavSim
+from sogm.navigation.simenv import EPISODE_VERSION, NavSim
 from sogm.rl import forecast
-from sogm.rl.config import EnvConfig
+from sogm.rl.config import EnvConfig, RobotConfig
 from sogm.rl.env import accelerate, command, move, observation, world_velocity
 from sogm.rl.train import load_policy
+from sogm.simulator.robot import integrate_twist
+from sogm.tracking.perception import yaw_rotation
 
 BAND = (0.15, 1.9)  # m above the floor, as sogm.tracking.perception's obstacle band
 
 
-def sweep_scan(points: np.ndarray, sensor_height: float, beams: int, max_range: float) -> np.ndarray:
-    """(B,) ranges of a sweep's points (N, 3) in the sensor frame: the nearest in-band return per beam (beam i at
-    2 pi i / B counter-clockwise from the sensor's x axis), max_range where none."""
-    z = points[:, 2] + sensor_height
-    p = points[(z >= BAND[0]) & (z <= BAND[1])]
+def sweep_scan(points: np.ndarray, sensor_height: float, beams: int, max_range: float,
+               band: tuple[float, float] | None = BAND) -> np.ndarray:
+    """(B,) ranges of a sweep's points (N, 3) in the sensor frame: the nearest return per beam (beam i at
+    2 pi i / B counter-clockwise from the sensor's x axis) among those `band` m above the floor (all with None),
+    max_range where none."""
+    p = points
+    if band is not None:
+        z = points[:, 2] + sensor_height
+        p = points[(z >= band[0]) & (z <= band[1])]
     out = np.full(beams, float(max_range))
     if len(p):
         r = np.hypot(p[:, 0], p[:, 1])
         beam = np.rint(np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi / beams)).astype(int) % beams
         np.minimum.at(out, beam, np.minimum(r, max_range))
     return out
+
+
+def deskew(points: np.ndarray, t: np.ndarray, r: RobotConfig, driven: np.ndarray, yaw: float,
+           dt: float) -> np.ndarray:
+    """Points (N, 3), each in the sensor frame at its time t (N,) s into a step of length dt driven at `driven`
+    ((v, w) for the differential drive, the world velocity for the disc, whose heading `yaw` holds through the
+    step) -> the same points in the sensor frame at the step's end."""
+    out = np.array(points, np.float64)
+    t = np.asarray(t, np.float64)
+    if r.drive == "holonomic":  # a translation at a fixed heading: the sensor moves on by vel (dt - t)
+        out[:, :2] -= (dt - t)[:, None] * (yaw_rotation(yaw).T @ np.asarray(driven, float))
+        return out
+    # the sensor's pose at t and at dt, both in its pose at the step's start
+    xy_t, th_t = integrate_twist(np.zeros(2), 0.0, float(driven[0]), float(driven[1]), t)
+    (xy_e,), (th_e,) = integrate_twist(np.zeros(2), 0.0, float(driven[0]), float(driven[1]), np.array([dt]))
+    c, s = np.cos(th_t), np.sin(th_t)
+    q = np.column_stack([c * out[:, 0] - s * out[:, 1], s * out[:, 0] + c * out[:, 1]]) + xy_t - xy_e
+    ce, se = np.cos(th_e), np.sin(th_e)
+    out[:, 0], out[:, 1] = ce * q[:, 0] + se * q[:, 1], -se * q[:, 0] + ce * q[:, 1]
+    return out
+
+
+def policy_scan(cfg: EnvConfig, sim, frame, driven: np.ndarray, yaw: float) -> np.ndarray:
+    """The policy's scan (B,) from a step's sweep (`frame`, driven at `driven`, ending at heading `yaw`): its
+    obstacle band ("footprint") or its horizontal ring ("slice"), deskewed to the step's end."""
+    if cfg.scan.geometry == "slice":
+        keep = frame.ring == _horizontal_ring(sim.preset)
+    else:
+        z = frame.points[:, 2] + sim.preset.height
+        keep = (z >= BAND[0]) & (z <= BAND[1])
+    pts = deskew(frame.points[keep], frame.time[keep], cfg.robot, driven, yaw, sim.dt)
+    return sweep_scan(pts, sim.preset.height, cfg.scan.beams, cfg.scan.max_range, band=None)
+
+
+def _horizontal_ring(preset) -> int:
+    rings = [i for i, e in enumerate(preset.elevations_deg) if abs(e) < 1e-6]
+    if not rings:
+        raise SogmError(f"a 'slice' policy needs a horizontal ring, and lidar {preset.name!r} has none")
+    return rings[0]
 
 
 def policy_name(policy: Path) -> str:
@@ -55,8 +105,9 @@ def policy_name(policy: Path) -> str:
 
 
 def episode_config(cfg: EnvConfig, nav: NavConfig) -> EnvConfig:
-    """The policy's environment on `sogm nav`'s episodes: nav's time limit, goal and crowd settings."""
+    """The policy's environment on `sogm nav`'s episodes: nav's time limit, goal, crowd and risk margin."""
     return dataclasses.replace(cfg, time_limit=nav.time_limit, goal_distance=nav.goal_distance,
+                               risk_margin=nav.risk_margin,
                                goal_tolerance=nav.goal_tolerance, inattentive=nav.inattentive, preset=nav.preset)
 
 
@@ -74,12 +125,13 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
     if r.drive == "diff":
         sim.drive = "twist"  # Simulation reads it at every step: (v, w) commands from here on
     vel, dt = np.zeros(2), env.dt
-    frame = sim.step((0.0, 0.0), render=True)  # the first sweep, standing still
-    m = _Measures(dt)
+    frame = _first_sweep(sim)
+    driven = np.zeros(2)  # what the last step was driven at: its sweep's motion
+    m = _Measures(dt, cfg.risk_margin)
     spent, success = 0.0, False
-    for k in range(int(round(cfg.time_limit / dt))):
+    for _ in range(int(round(cfg.time_limit / dt))):
         pose = env.true_pose
-        scan = sweep_scan(frame.points, sim.preset.height, cfg.scan.beams, cfg.scan.max_range)
+        scan = policy_scan(cfg, sim, frame, driven, pose[2])
         grid = _forecast(cfg, env, pose, vel) if cfg.forecast.source != "none" else None
         t0 = time.perf_counter()
         action, _ = model.predict(observation(cfg, scan, pose, vel, env.goal, grid), deterministic=True)
@@ -87,11 +139,12 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
         vel = accelerate(r, vel, command(r, action, pose[2]), dt)
         nxt, _ = move(r, pose[:2], pose[2], vel, dt)
         bumped = float(sim.world.clearance(nxt[None])[0]) < r.radius
-        if bumped:  # the bumper
+        if bumped:  # the bumper, before the crowd's step: people see the robot stopped (as in NavEnv)
             vel = np.zeros(2)
         prev = env.true_xy
         wv = world_velocity(r, pose[2], vel)
-        frame = sim.step((float(vel[0]), float(vel[1])) if r.drive == "diff" else (float(wv[0]), float(wv[1])))
+        driven = vel.copy() if r.drive == "diff" else wv
+        frame = sim.step((float(driven[0]), float(driven[1])))
         m.step(env, prev, float(np.hypot(*wv)), bumped)
         if trace is not None:
             trace.t.append(env.time)
@@ -106,6 +159,17 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
                          env.time if success else cfg.time_limit, 100.0 * m.collisions / n, 100.0 * m.risky / n,
                          100.0 * m.stopped / n, 100.0 * m.contact / n, m.length, m.steps,
                          1e3 * spent / n, m.contacts.events)
+
+
+def _first_sweep(sim):
+    """The sweep the policy starts from, standing still, with the simulation left at its start (time 0, the
+    crowd as it begins), so that the episode's clock and steps count as NavEnv's and sogm nav's do."""
+    snap = sim.snapshot()
+    frame = sim.step((0.0, 0.0), render=True)
+    sweep = sim.last_sweep
+    sim.restore(snap)
+    sim.last_sweep = sweep  # the linear forecast reads the people it returned from
+    return frame
 
 
 def _forecast(cfg: EnvConfig, env: NavSim, pose: np.ndarray, vel: np.ndarray) -> np.ndarray:
@@ -123,11 +187,11 @@ def _forecast(cfg: EnvConfig, env: NavSim, pose: np.ndarray, vel: np.ndarray) ->
 class _Measures:
     """sogm nav's per-step metrics (sogm.navigation.episode) on the true robot."""
 
-    def __init__(self, dt: float):
+    def __init__(self, dt: float, risk_margin: float):
         self.steps = self.collisions = self.risky = self.stopped = self.contact = 0
         self.length = 0.0
         self.contacts = ContactLog(dt)
-        self.margin = NavConfig.risk_margin
+        self.margin = risk_margin
 
     def step(self, env: NavSim, prev: np.ndarray, speed: float, bumped: bool) -> None:
         """bumped: the bumper held the robot back this step, which counts as touching the obstacle (as NavEnv
@@ -149,19 +213,15 @@ class _Measures:
 def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, out: Path | None,
                     progress: bool = True, traces: bool = False) -> tuple[str, list[EpisodeResult]]:
     """`sogm nav --policy`: the policy on every episode of the plan, each written to OUT/<name>/<seed>_<crowd>.json
-    as it ends and reused by a rerun (OUT/<name>/config.json records the policy and settings; others are
-    refused), with its trace beside it (<seed>_<crowd>.trace.npz) when `traces`. -> (the row's name, the results
-    in plan order)."""
+    as it ends and reused by a rerun (OUT/<name>/config.json records the policy file, its content's sha256, the
+    settings and the episode version; others are refused), with its trace beside it (<seed>_<crowd>.trace.npz)
+    when `traces`. -> (the row's name, the results in plan order)."""
     model, cfg = load_policy(policy)
     cfg = episode_config(cfg, nav)
     name = policy_name(policy)
     folder = None if out is None else Path(out) / name
     if folder is not None:
-        settings = json.loads(json.dumps({"policy": str(Path(policy).resolve()), "env": asdict(cfg)}))
-        recorded = folder / "config.json"
-        if recorded.exists() and json.loads(recorded.read_text()) != settings:
-            raise SogmError("these episodes were run with another policy or settings; choose a new --out", recorded)
-        write_json(recorded, settings)
+        _record_settings(folder / "config.json", Path(policy), cfg)
     results = []
     for seed, crowd in tqdm(plan, desc=f"nav {name}", unit="ep", disable=not progress):
         path = None if folder is None else folder / f"{seed:04d}_{crowd}.json"
@@ -176,3 +236,32 @@ def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, o
             write_json(path, asdict(r))
         results.append(r)
     return name, results
+
+
+def _record_settings(recorded: Path, policy: Path, cfg: EnvConfig) -> None:
+    """Write a policy's episodes' settings, refusing a folder run with another policy (a policy.zip retrained in
+    place is another policy: its sha256 differs), other settings or another episode version."""
+    settings = json.loads(json.dumps({"policy": str(policy.resolve()), "policy_sha256": _sha256(policy),
+                                      "env": asdict(cfg), "episode_version": EPISODE_VERSION}))
+    if recorded.exists():
+        try:
+            old = json.loads(recorded.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise SogmError(f"corrupt settings of these episodes ({e}); delete it or choose a new --out",
+                            recorded) from None
+        if not isinstance(old, dict) or old.get("episode_version", 1) != EPISODE_VERSION:
+            raise SogmError(f"these episodes are of another episode version than this sogm's {EPISODE_VERSION}; "
+                            "choose a new --out", recorded)
+        if old.get("policy_sha256") != settings["policy_sha256"]:
+            raise SogmError(f"these episodes were run with another policy file (its content differs from "
+                            f"{policy}'s now: retrained?); choose a new --out", recorded)
+        if old != settings:
+            raise SogmError("these episodes were run with another policy or settings; choose a new --out", recorded)
+    write_json(recorded, settings)
+
+
+def _sha256(path: Path) -> str:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as e:
+        raise SogmError(f"cannot read the policy: {e.strerror}", path) from None

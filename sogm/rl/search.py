@@ -9,7 +9,7 @@ DIR/candidates/<id>/) and evaluated in the fast environment on the choice split'
 
 (failed episodes count the time limit). Its reflection, Eureka's per-term statistics, is what each reward term
 summed to per training episode: the mean over each fifth of the training, and the min, mean and max, with the
-success rate and episode lengths alongside. DIR/search.json holds every candidate and is rewritten as each one
+success rate alongside. DIR/search.json holds every candidate and is rewritten as each one
 ends; a rerun resumes: finished candidates are kept, unfinished ones resume from their checkpoints.
 
 The proposer is an interface (Proposer.propose(history, n) -> n reward dicts). CMAProposer rebuilds its CMA-ES
@@ -99,6 +99,8 @@ class CMAProposer:
         xs = es.ask()
         if not history:  # the first generation measures the hand reward itself on the same budget
             xs[0] = np.array(x0)
+        # CMA-ES is told the points it sampled, not the rewards' rounded and switched-off fields
+        self.last_points = [[float(v) for v in x] for x in xs]
         return [from_unit(x) for x in xs]
 
 
@@ -129,7 +131,7 @@ def fitness(s: dict, time_limit: float, results) -> float:
 
 
 def reflection(episodes_log: Path) -> dict:
-    """Per reward term (and success, episode length): its per-episode sum's mean over each fifth of the training,
+    """Per reward term (and success): its per-episode sum's mean over each fifth of the training,
     and its min, mean and max: what Eureka feeds back to its proposer."""
     rows = [json.loads(line) for line in Path(episodes_log).read_text().splitlines() if line.strip()]
     if not rows:
@@ -151,11 +153,14 @@ def _read_state(path: Path, settings: dict) -> list[dict]:
         return []
     try:
         state = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SogmError(f"corrupt search state ({e})", path) from None
-    if state.get("settings") != settings:
+        records, recorded = state["candidates"], state["settings"]
+        if not all(isinstance(r, dict) and {"id", "generation", "reward", "x", "fitness"} <= set(r) for r in records):
+            raise ValueError("a candidate lacks id, generation, reward, x or fitness")
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as e:
+        raise SogmError(f"corrupt search state ({type(e).__name__}: {e}); delete it to start again", path) from None
+    if recorded != settings:
         raise SogmError("this search ran with other settings; choose a new --out or delete it", path)
-    return state["candidates"]
+    return records
 
 
 def run_search(out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig | None = None,
@@ -173,8 +178,10 @@ def run_search(out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig | No
         gen = [r for r in records if r["generation"] == g]
         if not gen:  # propose the generation and record it before training any of it
             finished = [r for r in records if r.get("fitness") is not None]
-            gen = [{"id": len(records) + i, "generation": g, "reward": rw, "x": to_unit({**asdict(RewardConfig()),
-                    **rw}), "fitness": None} for i, rw in enumerate(proposer.propose(finished, cfg.population))]
+            rewards = proposer.propose(finished, cfg.population)
+            xs = getattr(proposer, "last_points", None) or [to_unit({**asdict(RewardConfig()), **rw}) for rw in rewards]
+            gen = [{"id": len(records) + i, "generation": g, "reward": rw, "x": x, "fitness": None}
+                   for i, (rw, x) in enumerate(zip(rewards, xs))]
             records += gen
             write_json(state_path, {"settings": settings, "candidates": records})
         for rec in gen:
