@@ -16,10 +16,10 @@ from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.navigation.config import NavConfig
 from sogm.navigation.runner import read_episode
-from sogm.rl.config import EnvConfig, ForecastConfig, RobotConfig
+from sogm.rl.config import EnvConfig, ForecastConfig, RobotConfig, ScanConfig
 from sogm.rl.env import NavEnv
 from sogm.rl.evaluate import evaluate, summary
-from sogm.rl.full_sim import BAND, deskew, run_policy_many, sweep_scan
+from sogm.rl.full_sim import BAND, deskew, policy_scan, run_policy_many, sweep_scan
 from sogm.rl.raycast import cast, static_scene
 from sogm.rl.rewards import TERMS
 from sogm.rl.search import SearchConfig, run_search
@@ -107,6 +107,22 @@ def test_footprint_scan_matches_the_3d_sweep_seen_in_the_obstacle_band():
     planar, _ = cast(pose[:2], pose[2], 360, 8.0, static_scene(sim.world), np.column_stack([a["xy"], a["radius"]]))
     from_3d = sweep_scan(sim.last_sweep.points, sim.preset.height, 360, 8.0)
     assert np.mean(np.abs(planar - from_3d) < 0.15) > 0.85
+
+
+def test_the_full_simulator_gives_each_scan_geometry_its_own_scan():
+    """A 'slice' policy reads the lidar's horizontal ring, a 'footprint' one the obstacle band: each agrees best
+    with the planar scan of its own geometry."""
+    sim, pose = _sweep_at_rest(10000)
+    a = sim.agents()
+    people = np.column_stack([a["xy"], a["radius"]])
+    agree = {}
+    for geo in ("slice", "footprint"):
+        got = policy_scan(EnvConfig(scan=ScanConfig(geometry=geo)), sim, sim.last_sweep, np.zeros(2), pose[2])
+        for planar in ("slice", "footprint"):
+            want, _ = cast(pose[:2], pose[2], 360, 8.0, static_scene(sim.world, planar, sim.preset.height), people)
+            agree[geo, planar] = np.mean(np.abs(got - want) < 0.15)
+    assert agree["slice", "slice"] > max(0.85, agree["slice", "footprint"])
+    assert agree["footprint", "footprint"] > max(0.85, agree["footprint", "slice"])
 
 
 @pytest.mark.parametrize("drive, cmd", [("diff", (0.5, -3.5)), ("holonomic", (0.6, 0.5))])
