@@ -7,7 +7,7 @@
     Destinations    per 1.5 m cell and heading bin, which learnt place the people walking there stopped at next
     Transitions     which learnt place people went to after which
 
-Both are fitted on tracks (t, xy, vel) of sessions other than the one forecast: here the simulator's true tracks,
+All four are fitted on tracks (t, xy, vel) of sessions other than the one forecast: here the simulator's true tracks,
 as a perfect tracker would log them.
 """
 

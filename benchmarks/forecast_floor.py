@@ -227,8 +227,9 @@ def inferred_places(fields, log_prior, static_map, xy_hist, vel_hist, dt, follow
 
 
 def session(seed: int, crowd_level: str, behaviour: str, index: int):
-    """The simulated session the forecasts are scored on (index 1: sogm nav's episode world, the robot at its start)
-    or learnt from (other indices), and its static map as the robot sees it (NavSim's)."""
+    """The simulated session the forecasts are scored on (index 1: the world and robot start of sogm nav's episode
+    for this seed, with this crowd behaviour and no inattentive people; the robot stands at its start) or learnt
+    from (other indices), and its true static map at 0.12 m (NavSim's true_map)."""
     from sogm.simulator import Simulation
     from sogm.tracking.perception import StaticMap
 
@@ -381,40 +382,44 @@ def main() -> None:
         print_side_by_side(behaviours, np.random.default_rng(0))
 
 
-def pooled_errors(args, behaviour: str) -> dict[str, list]:
-    """{forecast: [(N_STEPS, walkers) per world]} over the episodes' worlds, with this crowd behaviour."""
-    pooled: dict[str, list] = {}
+def pooled_errors(args, behaviour: str) -> dict[str, dict]:
+    """{forecast: {world seed: (N_STEPS, walkers)}} over the episodes' worlds, with this crowd behaviour (a learnt
+    forecast is missing from the worlds whose past sessions gave it nothing to learn)."""
+    pooled: dict[str, dict] = {}
     for seed, crowd in tqdm(episode_plan(args.episodes, args.seed), desc=f"worlds ({behaviour})", unit="world"):
         prior = building_prior(seed, crowd, behaviour, args.seconds, tuple(range(2, 2 + args.past_sessions))) \
             if args.past_sessions else None
         errors = episode_errors(seed, crowd, args.seconds, behaviour, prior)
         for name, e in errors.items():
-            pooled.setdefault(name, []).append(e)
+            pooled.setdefault(name, {})[seed] = e
         cv = errors["constant velocity"]
         tqdm.write(f"world {seed} {crowd} ({behaviour}): {cv.shape[1]} walker samples, constant velocity off by "
                    f"{cv[10].mean():.2f} m at 1 s")
     return pooled
 
 
-def print_table(behaviour: str, pooled: dict[str, list], episodes: int) -> None:
+def print_table(behaviour: str, pooled: dict[str, dict], episodes: int) -> None:
     idx = [int(round(h / 0.1)) for h in HORIZONS]
-    cv = np.concatenate(pooled["constant velocity"], 1)
+    cv = np.concatenate(list(pooled["constant velocity"].values()), 1)
     print(f"\n{behaviour} crowds: {cv.shape[1]} walker samples over {episodes} worlds; mean (median) error in m, "
           "and the mean against constant velocity's")
     print("| forecast | " + " | ".join(f"{h:g} s" for h in HORIZONS) + " | "
           + " | ".join(f"/ CV at {h:g} s" for h in HORIZONS) + " |")
     print("|---|" + "---|" * (2 * len(HORIZONS)))
     for name, es in pooled.items():
-        e = np.concatenate(es, 1)
+        e = np.concatenate(list(es.values()), 1)
+        cv_same = np.concatenate([pooled["constant velocity"][seed] for seed in es], 1)  # on the same worlds
         cells = [f"{e[i].mean():.3f} ({np.median(e[i]):.3f})" for i in idx]
-        ratios = [f"{e[i].mean() / cv[i].mean():.2f}x" for i in idx]
+        ratios = [f"{e[i].mean() / cv_same[i].mean():.2f}x" for i in idx]
         print(f"| {name} | " + " | ".join(cells) + " | " + " | ".join(ratios) + " |")
 
 
-def ratio_interval(errors: list, cv: list, step: int, rng, n: int = 1000) -> tuple[float, float, float]:
-    """Mean error / constant velocity's at `step`, with a 95 % interval from resampling whole worlds (paired)."""
-    e = np.array([[x[step].sum(), x.shape[1]] for x in errors])
-    c = np.array([x[step].sum() for x in cv])
+def ratio_interval(errors: dict, cv: dict, step: int, rng, n: int = 1000) -> tuple[float, float, float]:
+    """Mean error / constant velocity's at `step`, with a 95 % interval from resampling whole worlds, paired by
+    world seed (over the worlds the forecast has)."""
+    seeds = sorted(errors)
+    e = np.array([[errors[s][step].sum(), errors[s].shape[1]] for s in seeds])
+    c = np.array([cv[s][step].sum() for s in seeds])
     pick = rng.integers(0, len(e), (n, len(e)))
     boot = e[pick, 0].sum(1) / c[pick].sum(1)
     return e[:, 0].sum() / c.sum(), *np.percentile(boot, [2.5, 97.5])
@@ -423,19 +428,22 @@ def ratio_interval(errors: list, cv: list, step: int, rng, n: int = 1000) -> tup
 def print_side_by_side(behaviours: dict[str, dict], rng) -> None:
     """The forecasts' error against constant velocity's, at 1, 2 and 4 s, one behaviour beside the other."""
     steps = (10, 20, 40)
-    names = [n for n in next(iter(behaviours.values())) if n != "constant velocity"]
+    names = list(dict.fromkeys(n for pooled in behaviours.values() for n in pooled if n != "constant velocity"))
     print("\nmean error / constant velocity's (95 % interval, resampling worlds)")
     print("| forecast | " + " | ".join(f"{b}: {s / 10:g} s" for b in behaviours for s in steps) + " |")
     print("|---|" + "---|" * (len(steps) * len(behaviours)))
     cv_cells = []
     for b, pooled in behaviours.items():
-        cv = np.concatenate(pooled["constant velocity"], 1)
+        cv = np.concatenate(list(pooled["constant velocity"].values()), 1)
         cv_cells += [f"{cv[s].mean():.3f} m" for s in steps]
     print("| constant velocity (its error) | " + " | ".join(cv_cells) + " |")
     for name in names:
         cells = []
         for pooled in behaviours.values():
             for s in steps:
+                if name not in pooled:  # a learnt forecast this behaviour's worlds gave nothing to learn
+                    cells.append("-")
+                    continue
                 r, lo, hi = ratio_interval(pooled[name], pooled["constant velocity"], s, rng)
                 cells.append(f"{r:.2f}x ({lo:.2f}-{hi:.2f})")
         print(f"| {name} | " + " | ".join(cells) + " |")
