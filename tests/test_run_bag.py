@@ -260,3 +260,25 @@ def test_given_weights_make_a_run_folder(ran, tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(SogmError, match="cannot read the weights"):
         install_weights(tmp_path / "junk.pt", tmp_path / "r3")
+    with pytest.raises(SogmError, match="shipped weights: "):
+        install_weights(tmp_path / "nowhere.pt", tmp_path / "r4")
+
+
+def test_exported_weights_load_without_unpickling_and_predict_as_the_run(ran, tmp_path):
+    """`sogm export` writes the run's weights as plain tensors: torch.load(weights_only=True) reads them, they
+    hold the run's config and what --about said, and a run folder made from them predicts as the run does."""
+    import torch
+
+    from sogm.commands.run import install_weights
+
+    trained = ran["out"] / "train"
+    (tmp_path / "about.json").write_text(json.dumps({"trained_on": "test bag"}))
+    assert main(["export", str(trained), str(tmp_path / "w.pt"), "--about", str(tmp_path / "about.json")]) == 0
+    ck = torch.load(tmp_path / "w.pt", weights_only=True)
+    assert ck["about"] == {"trained_on": "test bag"} and ck["global_step"] == 2 and "optimizer" not in ck
+    info = install_weights(tmp_path / "w.pt", tmp_path / "run")
+    assert info["about"] == {"trained_on": "test bag"}
+    a, b = Predictor.from_run(trained), Predictor.from_run(tmp_path / "run")
+    for x, y in zip(a.model.state_dict().values(), b.model.state_dict().values()):
+        assert torch.equal(x, y)
+    assert main(["export", str(tmp_path / "nothing"), str(tmp_path / "x.pt")]) == 2

@@ -21,6 +21,7 @@ COMMANDS = {
     "annotate": ("sogm.commands.annotate", "label every point of a log by ray tracing free space"),
     "sogm-labels": ("sogm.commands.sogm_labels", "build and cache SOGM labels from annotated logs"),
     "train": ("sogm.commands.train", "train a SOGM network"),
+    "export": ("sogm.commands.export", "write a run's best weights as one small file to share (sogm run --weights)"),
     "eval": ("sogm.commands.eval", "evaluate a trained run against baselines"),
     "predict": ("sogm.commands.predict", "predict SOGMs for a frame window, with latency breakdown"),
     "calibrate": ("sogm.commands.calibrate", "fit a run's forecast to the risk maps' scale on its validation sessions"),

@@ -53,6 +53,7 @@ from sogm.importers import ODOMETRY
 from sogm.importers.bags import BASE_FRAME, bag_kind
 from sogm.importers.session_writer import safe_id
 from sogm.inference.predict import Predictor
+from sogm.inference.shipped import weights_path
 from sogm.model.config import PRESETS
 
 TRACE_MIN_COSTMAPS = 20  # fewer costmaps than this are predicted untraced
@@ -69,7 +70,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="poses from the bag's /tf or /odom (with the mount) instead of kiss-icp; auto: for a "
                         "single bag that has them (several bags have an odometry frame each: kiss-icp aligns them); "
                         "where kiss-icp estimates the poses, the odometry is its motion prior (odometry.txt)")
-    p.add_argument("--weights", type=Path, help="a sogm checkpoint (.pt) or run folder: use it, skip training")
+    p.add_argument("--weights", metavar="NAME_OR_PATH",
+                   help="weights to use instead of training: a shipped name (small: trained on simulated worlds), "
+                        "a file of `sogm export`, a checkpoint (.pt) or a run folder")
     p.add_argument("--train-minutes", type=float, default=15.0, help="training time budget (default 15)")
     p.add_argument("--max-steps", type=int, help="also stop training after this many steps")
     p.add_argument("--preset", default="small", choices=sorted(PRESETS), help="network and training preset")
@@ -121,7 +124,8 @@ def split(ids: list[str]) -> dict:
 def _check_out(out: Path, args, ids: list[str]) -> None:
     """OUT/run_args.json: a rerun into OUT must read the same sources."""
     record = {"sources": [str(s.resolve()) for s in args.src], "sessions": ids, "topic": args.topic,
-              "base_frame": args.base_frame, "weights": None if args.weights is None else str(args.weights.resolve())}
+              "base_frame": args.base_frame,
+              "weights": None if args.weights is None else str(weights_path(args.weights).resolve())}
     path = out / "run_args.json"
     if path.exists():
         have = json.loads(path.read_text())
@@ -131,8 +135,19 @@ def _check_out(out: Path, args, ids: list[str]) -> None:
         write_json(path, record)
 
 
-def install_weights(weights: Path, run_dir: Path) -> dict:
-    """Make run_dir a run folder holding the given weights: config.json and checkpoints/best.pt."""
+def _load_weights(src: Path):
+    """A file of `sogm export` loads as plain tensors and numbers; a training checkpoint (with its RNG states) only
+    with weights_only=False: a run folder or checkpoint the user made and trusts."""
+    try:
+        return torch.load(src, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - torch's unpickling errors have several types
+        return torch.load(src, map_location="cpu", weights_only=False)
+
+
+def install_weights(weights: str | Path, run_dir: Path) -> dict:
+    """Make run_dir a run folder holding the given weights (a shipped name, a file or a run folder): config.json
+    and checkpoints/best.pt."""
+    weights = weights_path(weights)
     src = weights
     if weights.is_dir():
         src = next((weights / "checkpoints" / n for n in ("best.pt", "last.pt")
@@ -142,7 +157,7 @@ def install_weights(weights: Path, run_dir: Path) -> dict:
     if not src.is_file():
         raise SogmError("no such weights file", src)
     try:
-        ck = torch.load(src, map_location="cpu", weights_only=False)
+        ck = _load_weights(src)
     except Exception as e:  # noqa: BLE001 - torch raises many types on a bad file
         raise SogmError(f"cannot read the weights: {e}", src) from None
     config = ck.get("config") if isinstance(ck, dict) else None
@@ -154,7 +169,7 @@ def install_weights(weights: Path, run_dir: Path) -> dict:
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     write_json(run_dir / "config.json", config)
     shutil.copyfile(src, run_dir / "checkpoints" / "best.pt")
-    info = {"weights_from": str(src.resolve()), "global_step": ck.get("global_step")}
+    info = {"weights_from": str(src.resolve()), "global_step": ck.get("global_step"), "about": ck.get("about")}
     write_json(run_dir / "weights.json", info)
     return info
 

@@ -6,6 +6,7 @@ and the position in the epoch, so that a resumed run continues exactly where the
 
 from __future__ import annotations
 
+import json
 import math
 import random
 import time
@@ -109,3 +110,22 @@ def restore(tr: Trainer) -> Progress:
         raise SogmError(f"checkpoint was written by {ck.get('world_size', 1)} processes, resuming with "
                         f"{d.world_size} would not continue exactly", path)
     return p
+
+
+def export_weights(run_dir: Path, out: Path, about: dict | None = None) -> dict:
+    """A run's best weights as a file to share (what `sogm run --weights` and `sogm export` take): the weight
+    average where the run kept one, else the live weights, the run's config, its step and `about` (where the
+    weights come from and how they score). Only tensors, numbers and strings, so that
+    torch.load(path, weights_only=True) reads it: no optimiser, no RNG states, nothing to unpickle."""
+    run_dir = Path(run_dir)
+    src = next((run_dir / "checkpoints" / n for n in ("best.pt", "last.pt") if (run_dir / "checkpoints" / n).is_file()),
+               None)
+    if src is None or not (run_dir / "config.json").is_file():
+        raise SogmError("not a run folder with config.json and checkpoints/best.pt or last.pt", run_dir)
+    ck = load_checkpoint(src, torch.device("cpu"))
+    state = ck.get("ema") or ck["model"]
+    config = json.loads((run_dir / "config.json").read_text())
+    slim = {"model": {k: v.detach().clone() for k, v in state.items()}, "config": config,
+            "global_step": int(ck.get("global_step") or 0), "about": json.loads(json.dumps(about or {}))}
+    save_checkpoint(Path(out), **slim)
+    return {"from": str(src), "global_step": slim["global_step"], "tensors": len(slim["model"])}

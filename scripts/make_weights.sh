@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# The shipped weights sogm/weights/small.pt (`sogm run --weights small`), rebuilt from scratch:
+#     bash scripts/make_weights.sh DATA OUT [MINUTES]
+# DATA is make_data.sh's folder (built here where missing). The `small` preset trains on the 14 training worlds
+# (DATA/train), best.pt is chosen on their s03_run sessions against the annotation's labels (no simulator truth),
+# and the run is scored on the 4 test worlds (DATA/test, never used to choose anything) against the simulator's
+# truth, beside the baselines. The file keeps that score ("about") and sogm/weights/small.json repeats it.
+# On a 2-core CPU: make_data ~25 min, training MINUTES (default 60; the recipe stops at 2097 steps), scoring ~15 min.
+set -euo pipefail
+data=${1:?usage: make_weights.sh DATA OUT [MINUTES]}
+out=${2:?usage: make_weights.sh DATA OUT [MINUTES]}
+minutes=${3:-60}
+here=$(cd "$(dirname "$0")/.." && pwd)
+sogm=${SOGM:-$here/.venv/bin/sogm}
+bash "$here/scripts/make_data.sh" "$data"
+train=("$data"/train/logA2 "$data"/train/logB2 "$data"/train/logG{0..11})
+resume=()
+[ -e "$out/run/checkpoints/last.pt" ] && resume=(--resume)
+"$sogm" train "${train[@]}" --preset small --out "$out/run" --max-steps 2097 --max-minutes "$minutes" --seed 0 \
+    --val-sessions s03_run --workers 1 --processes 2 --no-progress "${resume[@]}"
+[ -e "$out/eval_test.json" ] || "$sogm" eval "$out/run" "$data"/test/logT{0..3} --json "$out/eval_test.json"
+"$here/.venv/bin/python" - "$out" <<'PY'
+import json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+run = json.loads((out / "run" / "summary.json").read_text())
+ev = json.loads((out / "eval_test.json").read_text())
+about = {"preset": "small", "trained_on": "scripts/make_data.sh train split: 14 simulated worlds (seeds 10, 11, 20-31)",
+         "selected_on": "s03_run of the training worlds, against the annotation's labels (no simulator truth)",
+         "scored_on": "the test split: 4 simulated worlds (seeds 40-43), against the simulator's truth",
+         "global_step": run.get("global_step"), "minutes": run.get("minutes"), "test": ev}
+(out / "about.json").write_text(json.dumps(about, indent=2) + "\n")
+PY
+"$sogm" export "$out/run" "$here/sogm/weights/small.pt" --about "$out/about.json"
+cp "$out/about.json" "$here/sogm/weights/small.json"
