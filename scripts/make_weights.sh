@@ -25,10 +25,14 @@ from pathlib import Path
 out = Path(sys.argv[1])
 run = json.loads((out / "run" / "summary.json").read_text())
 ev = json.loads((out / "eval_test.json").read_text())
+hs = ev["horizons_s"]
+at = {f"{h:g} s": min(range(len(hs)), key=lambda i: abs(hs[i] - h)) for h in (1.0, 2.0, 3.0, 4.0)}
+ap = {m: {k: round(c["dynamic"]["ap"][i], 3) for k, i in at.items()} for m, c in ev["methods"].items()}
 about = {"preset": "small", "trained_on": "scripts/make_data.sh train split: 14 simulated worlds (seeds 10, 11, 20-31)",
          "selected_on": "s03_run of the training worlds, against the annotation's labels (no simulator truth)",
-         "scored_on": "the test split: 4 simulated worlds (seeds 40-43), against the simulator's truth",
-         "global_step": run.get("global_step"), "minutes": run.get("minutes"), "test": ev}
+         "scored_on": "the test split: 4 simulated worlds (seeds 40-43), every session, against the simulator's truth",
+         "trained_steps": run.get("global_step"), "minutes": round(run.get("minutes", 0), 1),
+         "test_frames": ev["n_frames"], "test_dynamic_ap": ap, "made_by": "scripts/make_weights.sh"}
 (out / "about.json").write_text(json.dumps(about, indent=2) + "\n")
 PY
 "$sogm" export "$out/run" "$here/sogm/weights/small.pt" --about "$out/about.json"
