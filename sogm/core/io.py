@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -85,3 +86,12 @@ def read_input_bytes(path: str | Path) -> bytes:
     if not data:
         raise SogmError("empty file", path)
     return data
+
+
+def file_sha256(path: Path, what: str) -> str:
+    """The hex sha256 of a file's content (a run records it to refuse a file changed in place); `what` names the
+    file in the error."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as e:
+        raise SogmError(f"cannot read the {what}: {e.strerror}", path) from None

@@ -8,7 +8,6 @@ refused rather than mixed into one table.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import asdict
@@ -18,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sogm.core.errors import SogmError
-from sogm.core.io import atomic_path, write_json
+from sogm.core.io import atomic_path, file_sha256, write_json
 from sogm.core.workers import spawn_pool
 from sogm.inference.calibration import CALIBRATION_FILE
 from sogm.inference.predict import Predictor
@@ -88,7 +87,7 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
     if deep and (calibration := _calibration_record(run)) is not None:
         settings["calibration"] = calibration
     if cfg.cost is not None:  # the learned cost's content: a file retrained in place is another cost
-        settings["cost_sha256"] = _sha256(Path(cfg.cost))
+        settings["cost_sha256"] = file_sha256(Path(cfg.cost), "learned cost")
     settings = json.loads(json.dumps(settings))  # tuples as lists, as they read back
     if recorded.exists():
         old = json.loads(recorded.read_text())
@@ -99,13 +98,6 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
             raise SogmError("these episodes were run with other settings; choose a new --out or delete this "
                             "file", recorded)
     write_json(recorded, settings)
-
-
-def _sha256(path: Path) -> str:
-    try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
-    except OSError as e:
-        raise SogmError(f"cannot read the learned cost: {e.strerror}", path) from None
 
 
 def _run_jobs(jobs: list, workers: int):

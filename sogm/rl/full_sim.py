@@ -16,7 +16,6 @@ measured as sogm.navigation.episode measures them.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 from dataclasses import asdict
@@ -27,7 +26,7 @@ from tqdm import tqdm
 
 from sogm.core.classes import Label
 from sogm.core.errors import SogmError
-from sogm.core.io import write_json
+from sogm.core.io import file_sha256, write_json
 from sogm.navigation.config import NavConfig
 from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace
 from sogm.navigation.runner import read_episode
@@ -241,7 +240,7 @@ def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, o
 def _record_settings(recorded: Path, policy: Path, cfg: EnvConfig) -> None:
     """Write a policy's episodes' settings, refusing a folder run with another policy (a policy.zip retrained in
     place is another policy: its sha256 differs), other settings or another episode version."""
-    settings = json.loads(json.dumps({"policy": str(policy.resolve()), "policy_sha256": _sha256(policy),
+    settings = json.loads(json.dumps({"policy": str(policy.resolve()), "policy_sha256": file_sha256(policy, "policy"),
                                       "env": asdict(cfg), "episode_version": EPISODE_VERSION}))
     if recorded.exists():
         try:
@@ -258,10 +257,3 @@ def _record_settings(recorded: Path, policy: Path, cfg: EnvConfig) -> None:
         if old != settings:
             raise SogmError("these episodes were run with another policy or settings; choose a new --out", recorded)
     write_json(recorded, settings)
-
-
-def _sha256(path: Path) -> str:
-    try:
-        return hashlib.sha256(path.read_bytes()).hexdigest()
-    except OSError as e:
-        raise SogmError(f"cannot read the policy: {e.strerror}", path) from None
