@@ -22,9 +22,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from sogm.core.errors import SogmError
+from sogm.planning.astar import grid_edges
 from sogm.planning.spatiotemporal import BLOCKED_COST, PlannerConfig, SpatiotemporalPlanner, TimedPath
-
-_MOVES = np.array([(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)])
 
 
 class StateCostPlanner(SpatiotemporalPlanner):
@@ -96,17 +95,7 @@ def local_terminal(static: np.ndarray, blocked: np.ndarray, goal_xy: np.ndarray,
     goal_inside = 0 <= gr < h and 0 <= gc < w
     if goal_inside:
         blocked[gr, gc] = False  # a goal next to a wall is still reachable (as in cost_to_go)
-    rows, cols = np.mgrid[0:h, 0:w]
-    src, dst, wts = [], [], []
-    for dr, dc in _MOVES:
-        r2, c2 = rows + dr, cols + dc
-        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
-        a_r, a_c, b_r, b_c = rows[ok], cols[ok], r2[ok], c2[ok]
-        keep = ~blocked[a_r, a_c] & ~blocked[b_r, b_c]
-        a_r, a_c, b_r, b_c = a_r[keep], a_c[keep], b_r[keep], b_c[keep]
-        src.append(a_r * w + a_c)
-        dst.append(b_r * w + b_c)
-        wts.append(np.hypot(dr, dc) * dl * (1.0 + weight * 0.5 * (static[a_r, a_c] + static[b_r, b_c])))
+    src, dst, wts = grid_edges(static, blocked, dl, weight)
     if goal_inside:
         entry, cost = np.array([gr * w + gc]), np.zeros(1)
     else:  # every free cell of the grid's edge, then the straight line to the goal

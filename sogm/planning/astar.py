@@ -91,6 +91,24 @@ def astar_2d(risk: np.ndarray, start, goal, blocked: np.ndarray | None = None, d
     return GridPath(cells, g[goal_i], len(closed))
 
 
+def grid_edges(risk: np.ndarray, blocked: np.ndarray, dl: float, weight: float) -> tuple[list, list, list]:
+    """The 8-connected moves between free cells of a grid, as lists (one array per move direction) of source cell,
+    destination cell (flat indices) and cost: the move's length (m) times 1 + weight * the mean risk of its ends."""
+    h, w = risk.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    src, dst, wts = [], [], []
+    for (dr, dc), length in zip(_MOVES, _LENGTHS):
+        r2, c2 = rows + dr, cols + dc
+        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+        a_r, a_c, b_r, b_c = rows[ok], cols[ok], r2[ok], c2[ok]
+        free = ~blocked[a_r, a_c] & ~blocked[b_r, b_c]
+        a_r, a_c, b_r, b_c = a_r[free], a_c[free], b_r[free], b_c[free]
+        src.append(a_r * w + a_c)
+        dst.append(b_r * w + b_c)
+        wts.append(length * dl * (1.0 + weight * 0.5 * (risk[a_r, a_c] + risk[b_r, b_c])))
+    return src, dst, wts
+
+
 def cost_to_go(risk: np.ndarray, goal, blocked: np.ndarray | None = None, dl: float = 0.12,
                weight: float = 10.0) -> np.ndarray:
     """(H, W) cost (m, risk-weighted, as astar_2d) from every cell to goal; inf where unreachable.
@@ -102,17 +120,7 @@ def cost_to_go(risk: np.ndarray, goal, blocked: np.ndarray | None = None, dl: fl
     gr, gc = _check(risk, goal, "goal")
     blocked = np.zeros((h, w), bool) if blocked is None else np.asarray(blocked, bool).copy()
     blocked[gr, gc] = False
-    rows, cols = np.mgrid[0:h, 0:w]
-    src, dst, wts = [], [], []
-    for (dr, dc), length in zip(_MOVES, _LENGTHS):
-        r2, c2 = rows + dr, cols + dc
-        ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
-        a_r, a_c, b_r, b_c = rows[ok], cols[ok], r2[ok], c2[ok]
-        ok2 = ~blocked[a_r, a_c] & ~blocked[b_r, b_c]
-        a_r, a_c, b_r, b_c = a_r[ok2], a_c[ok2], b_r[ok2], b_c[ok2]
-        src.append(a_r * w + a_c)
-        dst.append(b_r * w + b_c)
-        wts.append(length * dl * (1.0 + weight * 0.5 * (risk[a_r, a_c] + risk[b_r, b_c])))
+    src, dst, wts = grid_edges(risk, blocked, dl, weight)
     graph = coo_matrix((np.concatenate(wts), (np.concatenate(src), np.concatenate(dst))), shape=(h * w, h * w))
     # The edge set is symmetric, so distances from the goal equal distances to it.
     dist = dijkstra(graph.tocsr(), directed=True, indices=gr * w + gc)
