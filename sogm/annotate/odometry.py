@@ -80,6 +80,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     stamps = session.stamps
     prior = session.odometry() if motion_prior else None
     prior = None if prior is None or n < 2 else Trajectory(stamps, prior)
+    period = float(np.median(np.diff(stamps))) if prior is not None else 0.0  # s between sweeps
     gap_at = odometry_gaps(stamps).tolist()
     bounds = [0, n] if prior is not None else [0, *gap_at, n]
     instant = deskew_instant()
@@ -91,7 +92,7 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
             f = first if i == 0 else session.read_frame(i)
             t = f.time.astype(np.float64) if (have_time and f.time is not None) else np.zeros(0)
             if prior is not None and i > a:
-                _predict_from_odometry(odo, prior, stamps, i)
+                _predict_from_odometry(odo, prior, stamps, i, period)
             odo.register_frame(f.points.astype(np.float64), t)
             poses[i] = odo.last_pose
             at[i] = f.stamp + (t.min() + instant * np.ptp(t) if len(t) else 0.0)
@@ -112,12 +113,11 @@ def estimate_poses(session: Session, min_range: float = 0.4, progress: bool = Tr
     return Trajectory(at, poses).at(stamps), gaps  # interpolated inside, constant velocity before the first
 
 
-def _predict_from_odometry(odo, prior: Trajectory, stamps: np.ndarray, i: int) -> None:
+def _predict_from_odometry(odo, prior: Trajectory, stamps: np.ndarray, i: int, period: float) -> None:
     """Set kiss-icp up to register sweep i from the odometry: it predicts the sweep at last_pose @ last_delta and
     deskews it with last_delta, so last_delta becomes the odometry's motion over one sweep period up to stamp i,
     and last_pose is moved so that the prediction is the odometry's motion from stamp i - 1 to i (they differ
     across a gap in the stamps)."""
-    period = float(np.median(np.diff(stamps)))
     before, last, now = prior.at(np.array([stamps[i] - period, stamps[i - 1], stamps[i]]))
     sweep = np.linalg.inv(before) @ now
     step = np.linalg.inv(last) @ now
