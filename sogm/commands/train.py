@@ -13,13 +13,16 @@ A resumed run keeps its own config.json (only --epochs extends it).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import socket
 import sys
+import threading
 from pathlib import Path
 
 import torch
 import torch.multiprocessing as mp
+from tqdm import tqdm
 
 from sogm.core.errors import SogmError
 from sogm.core.logs import console_logging
@@ -124,8 +127,15 @@ def _local_process(rank: int, args, port: int, threads: int) -> None:
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(threads)
     console_logging()  # a spawned process: the messages shown as in the parent
+    tqdm.set_lock(threading.RLock())  # not tqdm's default multiprocessing lock, which os._exit below would leak
     try:
         run(args)
     except SogmError as e:
         print(f"sogm train (process {rank}): {e}", file=sys.stderr)
         sys.exit(2)
+    # the run's files are written and closed: skip the interpreter's teardown, where library threads left
+    # joinable (gloo's) can abort a process that has finished its work
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)

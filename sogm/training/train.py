@@ -14,6 +14,7 @@ restores checkpoints, epoch.py runs an epoch's steps and closes it with validati
 
 from __future__ import annotations
 
+import gc
 import logging
 import time
 from pathlib import Path
@@ -24,6 +25,7 @@ from sogm.core.io import write_json
 from sogm.data.log import Log
 from sogm.model.config import SOGMConfig
 from sogm.training.checkpoint import Progress, restore
+from sogm.training.distributed import unwrap
 from sogm.training.epoch import FINISHED, Limits, StopFlag, run_epoch
 from sogm.training.metrics_log import MetricsLog
 from sogm.training.setup import Trainer, distribute, setup
@@ -87,5 +89,9 @@ def finish(tr: Trainer, p: Progress, stopped: str) -> dict:
                     f"{60 * summary['minutes']:.0f} s; checkpoints in {tr.run / 'checkpoints'}")
     if d.enabled:
         dist.barrier()
+        # the DDP wrapper holds the gloo group and its threads: freed now, not at interpreter exit, where a
+        # still-joinable thread aborts the process ("terminate called without an active exception")
+        tr.model = unwrap(tr.model)
+        gc.collect()
         dist.destroy_process_group()
     return summary
