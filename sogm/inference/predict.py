@@ -201,7 +201,8 @@ class Predictor:
             if self.model.flow_head is not None:
                 self.last_flow = flow_cells(state[:, :2])
             clock.lap("2d")
-            probs = torch.sigmoid(self._stage("propagate", clock, state, init_logits))
+            logits = self.model.with_tracker(self._stage("propagate", clock, state, init_logits), occupancy)
+            probs = torch.sigmoid(logits)
         clock.lap("propagation")
         return probs
 

@@ -52,6 +52,9 @@ class Net2DConfig:
     # also feed the U-Net each input frame's point count per cell (log1p): motion at the grid's resolution even
     # when the 3D points are subsampled coarser than the grid
     occupancy_input: bool = False
+    # with grid.track_velocity: the dynamic forecast is a learnt per-step blend of the network's own and the
+    # tracker's (its moving cells carried on at their velocity), starting as the tracker's (.tracker_prior)
+    tracker_prior: bool = False
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,7 @@ class LossConfig:
     # with net2d.advect: Huber loss of the t = 0 motion field against the target's own motion (losses.flow_target)
     # where people are, its centroid shift over flow_steps steps within flow_window cells; 0 turns it off
     w_flow: float = 0.0
+    w_blend: float = 1.0  # with net2d.tracker_prior: BCE of the blended dynamic forecast (trains the blend only)
     flow_steps: int = 4
     flow_window: int = 8
     # mean-shift passes that re-read the target's shift with a (2 flow_refine_window + 1)^2 box, about a person's
@@ -131,6 +135,8 @@ class SOGMConfig:
         if self.grid.track_velocity and not self.net2d.occupancy_input:
             raise ValueError("grid.track_velocity reaches the network as two grids beside the occupancy: it needs "
                              "net2d.occupancy_input")
+        if self.net2d.tracker_prior and not self.grid.track_velocity:
+            raise ValueError("net2d.tracker_prior blends in the tracker's forecast: it needs grid.track_velocity")
 
     def replace(self, **sections) -> "SOGMConfig":
         """A copy with whole sections or fields of sections replaced: replace(train={"epochs": 3})."""

@@ -91,7 +91,7 @@ class SOGMLoss(torch.nn.Module):
     def forward(self, out, labels3d: torch.Tensor, sogm: torch.Tensor, future_valid: torch.Tensor,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        logits = out.sogm.float()
+        logits = (out.sogm if out.own is None else out.own).float()  # the network's own forecast
         sogm = sogm.to(logits.dtype)
         class_w = torch.tensor(cfg.class_weights, device=logits.device)[:, None, None]  # (3, 1, 1)
         pos_w = torch.tensor(cfg.pos_weights, device=logits.device)[:, None, None]
@@ -131,4 +131,13 @@ class SOGMLoss(torch.nn.Module):
             err = F.smooth_l1_loss(out.flow.float(), target, reduction="none", beta=0.5).sum(1)
             flow = (err * mask).sum() / mask.sum().clamp(min=1)
             total = total + cfg.w_flow * flow
-        return {"total": total, **terms, "flow": flow.detach()}
+        blend = logits.new_zeros(())
+        if out.own is not None:  # net2d.tracker_prior: the blend's own BCE, every step (its inputs are detached)
+            dyn_valid = future_valid[:, :, None, None].to(logits.device)
+            bce = F.binary_cross_entropy_with_logits(out.sogm[:, :, -1].float(), sogm[:, :, -1], reduction="none",
+                                                     pos_weight=pos_w[-1])
+            weights = torch.cat([torch.ones(1, device=logits.device),
+                                 step_weights(bce.shape[1] - 1, cfg, logits.device)])
+            blend = (bce * weights[:, None, None] * dyn_valid).sum() / dyn_valid.expand_as(bce).sum().clamp(min=1)
+            total = total + cfg.w_blend * blend
+        return {"total": total, **terms, "flow": flow.detach(), "blend": blend.detach()}

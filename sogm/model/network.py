@@ -1,4 +1,5 @@
-"""SOGMNet: KP-FCNN -> max-pool projection -> 2D U-Net -> initial/merged heads -> 40 propagation steps."""
+"""SOGMNet: KP-FCNN -> max-pool projection -> 2D U-Net -> initial/merged heads -> 40 propagation steps
+(-> with net2d.tracker_prior, a blend of the dynamic forecast with the tracker's)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from sogm.model.config import SOGMConfig
 from sogm.model.kpconv import KPFCNN
 from sogm.model.projection import project_max
 from sogm.model.propagation import Propagation, flow_cells
+from sogm.model.tracker_prior import TrackerBlend
 from sogm.model.unet import UNet2D, conv_bn
 
 
@@ -22,6 +24,8 @@ class SOGMOutput:
     sogm: torch.Tensor  # (B, 41, 3, H, W): step 0 from the initial head, 1..40 from propagation
     merged: torch.Tensor  # (B, 3, H, W): static channels + max over the future of the dynamic one
     flow: torch.Tensor | None = None  # (B, 2, H, W) with advect: the t = 0 motion field, cells per step (x, y)
+    # with tracker_prior: the network's own forecast before the blend (what its loss terms train); `sogm` is blended
+    own: torch.Tensor | None = None
 
 
 def build_backbone(config: SOGMConfig) -> nn.Module:
@@ -63,6 +67,7 @@ class SOGMNet(nn.Module):
                                        n2.shared_propagation, n2.bottleneck_ratio, n2.bn_momentum, n2.per_step_norm,
                                        n2.norm, n2.advect, n2.prop_stride, n2.keep_present,
                                        n2.keep_by_speed)
+        self.blend = TrackerBlend(config.grid.n_steps) if n2.tracker_prior else None
 
     # The three stages are separate so that inference can time them one by one.
     def encode3d(self, features: torch.Tensor, pyramid) -> tuple[torch.Tensor, torch.Tensor]:
@@ -99,8 +104,20 @@ class SOGMNet(nn.Module):
         """-> (B, 41, 3, H, W): the initial logits followed by the 40 propagated steps."""
         return torch.cat([init_logits[:, None], self.propagation(state, init_logits)], dim=1)
 
+    def with_tracker(self, sogm: torch.Tensor, occupancy: torch.Tensor | None) -> torch.Tensor:
+        """propagate's (B, 41, 3, H, W) logits with the dynamic channel blended with the tracker's forecast
+        (net2d.tracker_prior; the velocity grids are occupancy's last two); unchanged without it."""
+        if self.blend is None:
+            return sogm
+        g = self.config.grid
+        dynamic = self.blend(sogm[:, :, -1], occupancy[:, -2:].to(sogm.device), g.dt, g.dl).to(sogm.dtype)
+        return torch.cat([sogm[:, :, :-1], dynamic[:, :, None]], 2)
+
     def forward(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor | None = None) -> SOGMOutput:
         point_features, logits3d = self.encode3d(features, pyramid)
         state, init_logits, merged = self.decode2d(point_features, pyramid, occupancy)
         flow = flow_cells(state[:, :2]) if self.flow_head is not None else None
-        return SOGMOutput(logits3d, self.propagate(state, init_logits), merged, flow)
+        own = self.propagate(state, init_logits)
+        if self.blend is None:
+            return SOGMOutput(logits3d, own, merged, flow)
+        return SOGMOutput(logits3d, self.with_tracker(own, occupancy), merged, flow, own)

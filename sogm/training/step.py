@@ -10,7 +10,7 @@ from sogm.core.errors import SogmError
 from sogm.model.config import SOGMConfig
 from sogm.training.distributed import unwrap
 
-LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop", "flow")
+LOSS_KEYS = ("total", "ce3d", "bce_init", "bce_merged", "bce_prop", "flow", "blend")
 
 
 def amp_settings(device: torch.device, enabled: bool) -> tuple[bool, torch.dtype]:
