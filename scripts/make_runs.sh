@@ -18,6 +18,9 @@ here=$(cd "$(dirname "$0")/.." && pwd)
 sogm=${SOGM:-$here/.venv/bin/sogm}
 export SOGM=$sogm
 cfg=$here/configs
+# `small` blends the tracker's forecast in since 2026-12-25 (net2d.tracker_prior); the runs measured before that
+# are rebuilt with the recipe of their day: no_tracker_prior.json, or these settings after their config file
+before_prior=(--set grid.track_velocity=false --set net2d.tracker_prior=false)
 
 want() {  # RUN: is it asked for (no RUN given: every run)
     [ ${#wanted[@]} -eq 0 ] && return 0
@@ -36,12 +39,18 @@ mkdir -p "$out"
 
 # Forecast: the shipped recipe, two seeds (2026-12-20)
 if want runC0 && ! done_run runC0; then
-    "$sogm" train "${train[@]}" --preset small --out "$out/runC0" \
+    "$sogm" train "${train[@]}" --config "$cfg/no_tracker_prior.json" --out "$out/runC0" \
         --max-steps 2097 --max-minutes 85 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runC1 && ! done_run runC1; then
-    "$sogm" train "${train[@]}" --preset small --out "$out/runC1" \
+    "$sogm" train "${train[@]}" --config "$cfg/no_tracker_prior.json" --out "$out/runC1" \
         --max-steps 2097 --max-minutes 85 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+fi
+
+# Forecast: today's `small` (the tracker's forecast blended in), the main job's 15 minutes of training (2026-12-25)
+if want runP0 && ! done_run runP0; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runP0" \
+        --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 
 # Navigation: the same recipe on training worlds with inattentive people (runC0i), calibrated at a precision
@@ -52,7 +61,7 @@ if want runC0i || want runC0if; then
     TRAIN_INATTENTIVE=0.25 bash "$here/scripts/make_data.sh" "$data/inattentive"
     itrain=("$data"/inattentive/train/logA2 "$data"/inattentive/train/logB2 "$data"/inattentive/train/logG{0..11})
     if ! done_run runC0i; then
-        "$sogm" train "${itrain[@]}" --preset small --out "$out/runC0i" \
+        "$sogm" train "${itrain[@]}" --config "$cfg/no_tracker_prior.json" --out "$out/runC0i" \
             --max-steps 2097 --max-minutes 85 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
     fi
     if want runC0if && [ ! -e "$out/runC0if/calibration.json" ]; then
@@ -65,11 +74,11 @@ fi
 # Forecast, options that ship off by default (2026-12-17 and 2026-12-18), each beside its same-seed small run.
 # The journal's runE0, runH0, runV0 and runR0 stopped at 55 min; the steps below are where they stopped.
 if want runE0 && ! done_run runE0; then
-    "$sogm" train "${train[@]}" --preset small --out "$out/runE0" \
+    "$sogm" train "${train[@]}" --config "$cfg/no_tracker_prior.json" --out "$out/runE0" \
         --max-steps 2028 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runE1 && ! done_run runE1; then
-    "$sogm" train "${train[@]}" --preset small --out "$out/runE1" \
+    "$sogm" train "${train[@]}" --config "$cfg/no_tracker_prior.json" --out "$out/runE1" \
         --max-steps 2149 --max-minutes 120 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runK0 && ! done_run runK0; then
@@ -85,19 +94,19 @@ if want runKD0 && ! done_run runKD0; then
         --max-steps 2028 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runH0 && ! done_run runH0; then
-    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH0" \
+    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH0" "${before_prior[@]}" \
         --max-steps 2510 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runH1 && ! done_run runH1; then
-    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH1" \
+    "$sogm" train "${train[@]}" --config "$cfg/history.json" --out "$out/runH1" "${before_prior[@]}" \
         --max-steps 2140 --max-minutes 120 --seed 1 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runV0 && ! done_run runV0; then
-    "$sogm" train "${train[@]}" --config "$cfg/five_frames.json" --out "$out/runV0" \
+    "$sogm" train "${train[@]}" --config "$cfg/five_frames.json" --out "$out/runV0" "${before_prior[@]}" \
         --max-steps 2209 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 if want runR0 && ! done_run runR0; then
-    "$sogm" train "${train[@]}" --config "$cfg/flow_refine.json" --out "$out/runR0" \
+    "$sogm" train "${train[@]}" --config "$cfg/flow_refine.json" --out "$out/runR0" "${before_prior[@]}" \
         --max-steps 2403 --max-minutes 120 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
 echo "runs in $out"

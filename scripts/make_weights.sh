@@ -5,7 +5,8 @@
 # (DATA/train), best.pt is chosen on their s03_run sessions against the annotation's labels (no simulator truth),
 # and the run is scored on the 4 test worlds (DATA/test, never used to choose anything) against the simulator's
 # truth, beside the baselines. The file keeps that score ("about") and sogm/weights/small.json repeats it.
-# On a 2-core CPU: make_data ~25 min, training MINUTES (default 60; the recipe stops at 2097 steps), scoring ~15 min.
+# The run stops at 1137 steps, what the main job's 15 minutes of training reached on a quiet 2-core CPU (MINUTES,
+# default 60, is only a cap). On a 2-core CPU: make_data ~25 min, training ~15 min, scoring ~8 min.
 set -euo pipefail
 data=${1:?usage: make_weights.sh DATA OUT [MINUTES]}
 out=${2:?usage: make_weights.sh DATA OUT [MINUTES]}
@@ -16,7 +17,7 @@ bash "$here/scripts/make_data.sh" "$data"
 train=("$data"/train/logA2 "$data"/train/logB2 "$data"/train/logG{0..11})
 resume=()
 [ -e "$out/run/checkpoints/last.pt" ] && resume=(--resume)
-"$sogm" train "${train[@]}" --preset small --out "$out/run" --max-steps 2097 --max-minutes "$minutes" --seed 0 \
+"$sogm" train "${train[@]}" --preset small --out "$out/run" --max-steps 1137 --max-minutes "$minutes" --seed 0 \
     --val-sessions s03_run --workers 1 --processes 2 --no-progress "${resume[@]}"
 [ -e "$out/eval_test.json" ] || "$sogm" eval "$out/run" "$data"/test/logT{0..3} --json "$out/eval_test.json"
 "$here/.venv/bin/python" - "$out" <<'PY'

@@ -80,7 +80,7 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     from sogm.model.config import preset
     from sogm.model.network import SOGMNet
 
-    grid = GridConfig(radius=3.0, n_future=4)
+    grid = GridConfig(radius=3.0, n_future=4, track_velocity=True)
     config = preset("small").replace(grid=grid)
     run = tmp_path / "run"
     write_json(run / "config.json", config.to_dict())
@@ -91,8 +91,8 @@ def test_eval_scores_a_run_beside_the_baselines(tmp_path):
     out = tmp_path / "m.json"
     assert eval_main([str(run), str(log.root), "--json", str(out), "--max-frames", "1", "--batch-size", "1"]) == 0
     res = json.loads(out.read_text())
-    assert set(res["methods"]) == {"model", "model_present", "model_tracked", "static", "constant_velocity",
-                                   "tracked_velocity"}
+    assert set(res["methods"]) == {"model", "model_present", "model_own", "model_tracked", "static",
+                                   "constant_velocity", "tracked_velocity"}
     assert len(res["horizons_s"]) == 5 and res["grid"]["size"] == grid.size
     model = res["methods"]["model"]["dynamic"]
     assert len(model["ap"]) == 5 and all(0 <= v <= 1 for v in model["mse"] if v is not None)

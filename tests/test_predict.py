@@ -145,7 +145,7 @@ p = Predictor(SOGMNet(cfg), "cpu", retain_memory=sys.argv[1] == "1")
 h = cfg.grid.size
 pts = (torch.rand(4000, 3) - 0.5) * torch.tensor([14.0, 14.0, 2.0])
 feats = torch.nn.functional.one_hot(torch.randint(0, 3, (4000,)), 3).float()
-occ = torch.rand(3, h, h)
+occ = torch.rand(cfg.grid.n_occupancy, h, h)
 for _ in range(2):
     p.predict_points(pts, feats, occ)
 f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -272,3 +272,15 @@ def test_a_run_with_tracked_velocities_reads_them_in_the_frame_batch_and_cli_pat
     res = json.loads((tmp_path / "e.json").read_text())
     assert set(res["methods"]) == {"model", "tracked_velocity"}
     assert len(res["methods"]["tracked_velocity"]["dynamic"]["ap"]) == len(res["horizons_s"])
+
+
+def test_a_run_with_the_tracker_prior_is_scored_with_and_without_its_blend(trained, tmp_path):
+    import json
+
+    log, _ = trained
+    run = train_one_step(log, tmp_path, {"track_velocity": True}, {"occupancy_input": True, "tracker_prior": True})
+    assert cli(["eval", str(run), str(log.root), "--sessions", "s01", "--json", str(tmp_path / "e.json"),
+                "--methods", "model", "model_own", "tracked_velocity"]) == 0
+    res = json.loads((tmp_path / "e.json").read_text())["methods"]
+    assert set(res) == {"model", "model_own", "tracked_velocity"}
+    assert res["model"]["dynamic"]["mse"] != res["model_own"]["dynamic"]["mse"]  # the blend changes the forecast

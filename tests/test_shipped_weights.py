@@ -10,6 +10,7 @@ import torch
 
 from sogm.commands.run import install_weights
 from sogm.data.log import Frame
+from sogm.inference.network_tracks import NetworkTracks
 from sogm.inference.predict import Predictor
 from sogm.inference.shipped import SHIPPED_DIR, shipped_names, weights_path
 
@@ -37,6 +38,7 @@ def test_a_run_folder_from_the_shipped_weights_predicts(tmp_path):
         person = rng.normal([2.0 - 0.1 * step, 1.0, 0.3], [0.15, 0.15, 0.4], (200, 3))
         frames.append(Frame(100.0 - 0.1 * step, np.vstack([walls, person]).astype(np.float32)))
         poses.append(np.eye(4))
-    probs = p.predict_frames(frames, np.stack(poses))
+    # no labels here: the tracker it reads follows what its own 3D head sees (as a live robot's would)
+    probs = p.predict_frames(frames, np.stack(poses), tracker=NetworkTracks())
     assert tuple(probs.shape) == (grid.n_steps, 3, grid.size, grid.size)
     assert torch.isfinite(probs).all() and float(probs.min()) >= 0 and float(probs.max()) <= 1

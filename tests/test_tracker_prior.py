@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from test_unet2d import GRID, PointMLP, random_batch, tiny_config
@@ -111,3 +112,51 @@ def test_the_predictor_blends_as_the_network_does(trace):
     with torch.no_grad():
         want = torch.sigmoid(net(features, pyramid, occupancy[None]).sogm[0])
     assert torch.allclose(probs, want, atol=1e-5)
+
+
+def test_network_tracks_follow_what_the_network_calls_off_the_map():
+    from sogm.core.classes import Label
+    from sogm.inference.network_tracks import NetworkTracks
+
+    tracks = NetworkTracks()
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([np.full(40, 3.0), np.linspace(-2, 2, 40), np.full(40, 1.0)])
+    for i in range(8):
+        walker = np.array([-2.0 + 0.12 * i, 1.0, 1.0]) + rng.normal(0, 0.05, (30, 3))
+        points = np.concatenate([walker, wall])
+        labels = np.r_[np.full(30, Label.DYNAMIC), np.full(40, Label.PERMANENT)]
+        xy, v = tracks.update(points, labels, np.eye(4), 10.0 + 0.1 * i)
+    assert len(xy) == 30  # the walker alone: the wall is the map's
+    assert np.allclose(v.mean(0), [1.2, 0.0], atol=0.25)
+    again = tracks.update(points, labels, np.eye(4), 10.7)  # the same sweep: the same tracks, no second step
+    assert again[1] is v
+    with pytest.raises(SogmError, match="older"):
+        tracks.update(points, labels, np.eye(4), 10.5)
+
+
+def test_a_tracked_run_predicts_live_sweeps_with_the_tracker_fed_by_its_own_classes():
+    from sogm.data.log import Frame
+    from sogm.inference.network_tracks import NetworkTracks
+    from sogm.inference.predict import Predictor
+
+    cfg = tracked_config(advect=True, keep_present=True)
+    torch.manual_seed(0)
+    net = SOGMNet(cfg)
+    with torch.no_grad():  # a 3D head that calls every point dynamic, so that everything in the band is tracked
+        head = [m for m in net.backbone.modules() if isinstance(m, torch.nn.Linear)][-1]
+        head.bias.copy_(torch.tensor([-50.0, -50.0, -50.0, 50.0]))
+    predictor = Predictor(net, "cpu", trace=False)
+    rng = np.random.default_rng(1)
+    poses = np.repeat(np.eye(4)[None], 3, 0)
+    poses[:, 2, 3] = 0.5  # the sensor 0.5 m above the floor; the walker's points 0.1-0.9 m above the sensor
+    tracks, seen = NetworkTracks(), []
+    for i in range(6):
+        frames = [Frame(10.0 + 0.1 * (i + k), (np.array([-0.6 + 0.12 * (i + k), 0.2, 0.5])
+                                                + rng.normal(0, 0.04, (40, 3))).astype(np.float32))
+                  for k in range(3)]
+        probs = predictor.predict_frames(frames, poses, tracker=tracks)
+        seen.append(tracks.last[0])
+    assert seen == pytest.approx([10.2 + 0.1 * i for i in range(6)])  # stepped once per newest sweep
+    assert np.abs(tracks.last[2]).max() > 0.5  # the walker is tracked moving
+    # the same velocities handed over as tracks give the same forecast
+    assert torch.allclose(predictor.predict_frames(frames, poses, tracks=tracks.last[1:]), probs, atol=1e-6)

@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--png", type=Path, default=None, help="plot AP vs horizon per method here")
     parser.add_argument("--sessions", nargs="*", default=None, help="held-out session ids (default: all)")
     parser.add_argument("--methods", nargs="*", default=None,
-                        help="subset of: model model_present model_tracked static constant_velocity "
+                        help="subset of: model model_present model_own model_tracked static constant_velocity "
                              "tracked_velocity annotation_ceiling")
     parser.add_argument("--input-source", choices=("auto", "annotation", "gt"), default="auto")
     parser.add_argument("--target-source", choices=("auto", "annotation", "gt"), default="auto")

@@ -32,6 +32,7 @@ from sogm.costmap.risk import RiskConfig
 from sogm.data.log import Frame
 from sogm.importers.bags import bag_kind, bag_source
 from sogm.importers.fields import fields_to_frame
+from sogm.inference.network_tracks import NetworkTracks
 from sogm.labels.samples import window_frames
 
 
@@ -42,9 +43,8 @@ class LiveCostmaps:
                  frame_id: str = FRAME_ID):
         self.predictor, self.config = predictor, config or RiskConfig()
         self.grid = predictor.config.grid
-        if self.grid.track_velocity:
-            raise SogmError("live costmaps take runs that read sweeps only: this run also reads tracked velocities "
-                            "(grid.track_velocity)")
+        # a run that reads tracked velocities: the tracker follows what the network's own 3D head puts off the map
+        self.tracks = NetworkTracks() if self.grid.track_velocity else None
         self.T_base_lidar = np.eye(4) if T_base_lidar is None else np.asarray(T_base_lidar, float)
         self.frame_id = frame_id
         self.span = (max(self.grid.window_steps) + 1) * self.grid.dt  # s of sweeps a window reaches back
@@ -84,7 +84,7 @@ class LiveCostmaps:
             return None
         frames, poses = got
         t0, c0 = time.perf_counter(), time.process_time()
-        sogm = self.predictor.for_risk(self.predictor.predict_frames(frames, poses))
+        sogm = self.predictor.for_risk(self.predictor.predict_frames(frames, poses, tracker=self.tracks))
         t1 = time.perf_counter()
         cm = costmap_in_base(sogm, poses[-1], self.T_base_lidar, frames[-1].stamp, self.config, self.frame_id,
                              self.grid)

@@ -4,7 +4,8 @@ Target: the SOGM built from simulator truth where the log has gt/ (so annotation
 method), else the annotation-derived SOGM. Inputs (points, poses, the input-frame labels the baselines use):
 the annotation where the log is annotated, else simulator truth (only for logs that were never annotated).
 Methods: the run's model (sogm.inference.predict.Predictor; RUN = "none" scores the baselines only), the model's own
-present repeated over the horizon (model_present: what its forecast adds to its perception), static world,
+present repeated over the horizon (model_present: what its forecast adds to its perception), with
+net2d.tracker_prior the network's own forecast before its blend with the tracker's (model_own), static world,
 constant velocity, the navigator's tracker run over the session and extrapolated (tracked_velocity), the larger
 of the model's and the tracker's dynamic forecast per cell (model_tracked: the navigator's DeepLinSOGM), and the
 annotation-derived future SOGM (the ceiling; only on annotated logs).
@@ -90,6 +91,18 @@ class LargerDynamic:
         pred = self.first(samples).clone()
         pred[:, :, -1] = torch.maximum(pred[:, :, -1], self.second(samples)[:, :, -1].to(pred))
         return pred
+
+
+class OwnForecast:
+    """A run with net2d.tracker_prior without its blend: the network's own forecast of the same batch
+    (model_own), to show what the blend with the tracker adds."""
+
+    def __init__(self, remembered: Remembered, model: ModelMethod):
+        self.remembered, self.model = remembered, model
+
+    def __call__(self, samples: list) -> torch.Tensor:
+        self.remembered(samples)  # the model has run on this batch
+        return self.model.predictor.last_own.float().cpu()
 
 
 class PresentRepeated:
@@ -240,7 +253,7 @@ def plot_ap(results: dict, path: str | Path, title: str = "") -> None:
 
 
 BASELINES = ("static", "constant_velocity", "tracked_velocity")
-RUN_METHODS = ("model", "model_present", "model_tracked")  # those that depend on the run
+RUN_METHODS = ("model", "model_present", "model_own", "model_tracked")  # those that depend on the run
 LEADERS = ("model", "model_tracked")  # those compared with the baselines step by step
 
 
@@ -412,6 +425,8 @@ def eval_methods(model: ModelMethod | None, grid: GridConfig, annotated: bool,
     if model is not None:
         methods["model"] = Remembered(model)
         methods["model_present"] = PresentRepeated(methods["model"])
+        if model.predictor.config.net2d.tracker_prior:
+            methods["model_own"] = OwnForecast(methods["model"], model)
     methods["static"] = StaticWorld(grid)
     methods["constant_velocity"] = ConstantVelocity(grid)
     methods["tracked_velocity"] = Remembered(TrackedVelocity(grid))

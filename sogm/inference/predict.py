@@ -24,6 +24,7 @@ from torch import nn
 from sogm.core.allocator import retain_freed_memory
 from sogm.core.errors import SogmError
 from sogm.inference.calibration import load_calibration
+from sogm.inference.network_tracks import NetworkTracks
 from sogm.labels.samples import history_occupancy, merge_window
 from sogm.labels.sogm_labels import source_poses
 from sogm.labels.tracks import sensor_velocity_grid
@@ -147,6 +148,7 @@ class Predictor:
         self.last_latency: dict[str, float] = {}
         # a run with net2d.advect: the t = 0 motion field (B, 2, H, W) of the last prediction, cells per step (x, y)
         self.last_flow: torch.Tensor | None = None
+        self.last_own: torch.Tensor | None = None
 
     @staticmethod
     def run_config(run_dir: str | Path) -> SOGMConfig:
@@ -190,9 +192,15 @@ class Predictor:
         return probs if self.calibration is None else self.calibration.apply(probs)
 
     @torch.inference_mode()
-    def _run(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor, clock: _Clock) -> torch.Tensor:
+    def _run(self, features: torch.Tensor, pyramid, occupancy: torch.Tensor, clock: _Clock,
+             velocity_from=None) -> torch.Tensor:
+        """velocity_from: logits3d (N, 4) -> the (2, H, W) tracked velocities, which replace occupancy's last two
+        grids of a one-sample batch (the tracker fed with the network's own classes: predict_frames)."""
         features = features.to(self.device)
-        point_features, _ = self.model.encode3d(features, pyramid)
+        point_features, logits3d = self.model.encode3d(features, pyramid)
+        if velocity_from is not None:
+            occupancy = occupancy.clone()
+            occupancy[0, -2:] = torch.as_tensor(velocity_from(logits3d), dtype=occupancy.dtype)
         clock.lap("3d")
         # oneDNN's per-call setup outweighs the work of narrow 2D convs on the CPU (benchmarks/RESULTS.md)
         with _onednn(max(self.config.net2d.channels) >= ONEDNN_MIN_CHANNELS):
@@ -201,8 +209,10 @@ class Predictor:
             if self.model.flow_head is not None:
                 self.last_flow = flow_cells(state[:, :2])
             clock.lap("2d")
-            logits = self.model.with_tracker(self._stage("propagate", clock, state, init_logits), occupancy)
-            probs = torch.sigmoid(logits)
+            own = self._stage("propagate", clock, state, init_logits)
+            probs = torch.sigmoid(self.model.with_tracker(own, occupancy))
+            # with net2d.tracker_prior: the network's own forecast before the blend (sogm eval's model_own)
+            self.last_own = torch.sigmoid(own) if self.model.blend is not None else None
         clock.lap("propagation")
         return probs
 
@@ -246,9 +256,9 @@ class Predictor:
         return probs
 
     def predict_points(self, points: np.ndarray | torch.Tensor, features: np.ndarray | torch.Tensor,
-                       occupancy: np.ndarray | torch.Tensor) -> torch.Tensor:
+                       occupancy: np.ndarray | torch.Tensor, velocity_from=None) -> torch.Tensor:
         """Merged input points (N, 3) in the current sensor frame + one-hot features (N, 3) + the 2D input grids
-        (grid.n_occupancy, H, W) (merge_frames) -> (41, 3, H, W)."""
+        (grid.n_occupancy, H, W) (merge_frames) -> (41, 3, H, W). velocity_from: see _run."""
         b = self.config.backbone
         clock = _Clock(self.device)
         points = torch.as_tensor(points, dtype=torch.float32).to(self.device)
@@ -257,21 +267,33 @@ class Predictor:
             pyramid = build_pyramid(points, lengths, b.num_layers, b.first_dl, b.conv_radius, b.neighbor_limits)
         clock.lap("pyramid")
         probs = self._run(torch.as_tensor(features, dtype=torch.float32), pyramid,
-                          torch.as_tensor(occupancy, dtype=torch.float32)[None], clock)
+                          torch.as_tensor(occupancy, dtype=torch.float32)[None], clock, velocity_from)
         self.last_latency = {**{k: clock.ms.get(k, 0.0) for k in STAGES}, "total": sum(clock.ms.values())}
         return probs[0]
 
-    def predict_frames(self, frames, poses: np.ndarray, tracks=None) -> torch.Tensor:
+    def predict_frames(self, frames, poses: np.ndarray, tracks=None, tracker: NetworkTracks | None = None
+                       ) -> torch.Tensor:
         """The Frames of the run's grid.window_steps (oldest first; None for a history sweep that does not exist)
         and their (K, 4, 4) T_world_sensor (any pose where the frame is None) -> probabilities (41, 3, H, W).
-        tracks: the current sweep's tracked points, for a run with grid.track_velocity (merge_frames).
+        For a run with grid.track_velocity, either `tracks`, the current sweep's tracked points (merge_frames), or
+        `tracker`, fed with the current sweep's points that the network's own 3D head puts off the map (no
+        labels needed: a live robot).
 
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
-        points, features, occupancy = merge_frames(frames, poses, self.config.grid, self.config.backbone.first_dl,
-                                                   tracks)
+        grid = self.config.grid
+        velocity_from = None
+        if tracker is not None and grid.track_velocity:
+            tracks = (np.zeros((0, 2)), np.zeros((0, 2)))  # replaced after the 3D stage
+        points, features, occupancy = merge_frames(frames, poses, grid, self.config.backbone.first_dl, tracks)
+        if tracker is not None and grid.track_velocity:
+            current = features[:, -1] > 0
+
+            def velocity_from(logits3d):
+                labels = logits3d.argmax(1).cpu().numpy() + 1  # the 3D classes are Labels 1..4
+                return tracker.velocity_grid(points[current], labels[current], poses[-1], frames[-1].stamp, grid)
         merge_ms = 1000 * (time.perf_counter() - t0)
-        probs = self.predict_points(points, features, occupancy)
+        probs = self.predict_points(points, features, occupancy, velocity_from)
         self.last_latency["pyramid"] += merge_ms
         self.last_latency["total"] += merge_ms
         return probs

@@ -199,16 +199,21 @@ def small_config() -> SOGMConfig:
       that ranked people no higher than empty floor);
     - pos_weights / class_weights: people cover ~0.2 % of the grid; without weighting their channel the heads
       first learn "nobody anywhere".
+    - track_velocity + tracker_prior: the tracker's velocities as input, and the dynamic forecast a learnt blend
+      of the network's own and the tracker's (its own present carried on at the tracked velocity), starting as
+      the tracker's: 15 minutes of training were behind the tracker beyond ~1 s without it, and ahead of it at
+      every step of the test split with it (benchmarks/RESULTS.md, "Forecast").
     No normalisation in the 2D part: BatchNorm over batches of 2 drifted between train and eval mode.
     """
     return SOGMConfig(
         preset="small",
+        grid=GridConfig(track_velocity=True),
         # 0.3 m points and a 0.6 m conv radius (the paper's 2.5 x 0.24 m at layer 1): ~3x fewer points and ~2x fewer
         # neighbours than 0.24 m / 2.5, which is most of the 3D time on a CPU; the U-Net fills the 0.12 m grid.
         backbone=BackboneConfig(first_features=16, num_layers=3, first_dl=0.3, conv_radius=2.0),
         net2d=Net2DConfig(channels=(32, 32, 64), bottleneck_ratio=2, prop_channels=16, prop_blocks=1,
                           shared_propagation=True, norm="none", occupancy_input=True, advect=True, prop_stride=2,
-                          keep_present=True, keep_by_speed=True),
+                          keep_present=True, keep_by_speed=True, tracker_prior=True),
         # every pixel scored in the future steps, weighted like t = 0 (prop_mask below); w_prop 1 keeps the 40 future
         # steps from drowning the present, which they are built on
         # the flow loss: through the splatting the BCE only corrects a field that is already within a cell. Weight 3:
