@@ -787,3 +787,17 @@ def test_the_robot_blind_oracle_is_the_crowd_s_own_future_without_the_robot():
     far, _ = env.true_future(41, np.repeat(env.xy[None] + 500.0, 41, 0))
     # people make way for a robot standing among them, and for no robot at all the same as for one far away
     assert np.abs(with_robot - blind).max() > 0.05 and np.abs(far - blind).max() < 1e-9
+
+
+def test_episodes_can_run_among_people_with_routines():
+    from sogm.navigation.simenv import NavSim
+
+    random_crowd, intent = NavSim(7, "MEDIUM"), NavSim(7, "MEDIUM", crowd_behaviour="intent")
+    assert np.allclose(random_crowd.people()[0], intent.people()[0])  # the same people, starts and robot
+    assert np.allclose(random_crowd.xy, intent.xy) and np.allclose(random_crowd.goal, intent.goal)
+    for _ in range(30):
+        random_crowd.step(np.zeros(2), render=False)
+        intent.step(np.zeros(2), render=False)
+    assert not np.allclose(random_crowd.people()[0], intent.people()[0])  # they head for other places
+    with pytest.raises(SogmError, match="crowd_behaviour"):
+        NavConfig(crowd_behaviour="herd")

@@ -19,6 +19,7 @@ from sogm.core.errors import SogmError
 from sogm.core.io import write_json, write_text
 from sogm.data.log import Log
 from sogm.evaluation.metrics import MIN_BLOCKS
+from sogm.simulator.crowd import BEHAVIOURS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -27,6 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sessions", type=int, default=4, help="simulated sessions (1 mapping + runs)")
     p.add_argument("--frames", type=int, default=150, help="frames per session")
     p.add_argument("--crowd", default="MEDIUM", choices=["LOW", "MEDIUM", "HIGH"])
+    p.add_argument("--crowd-behaviour", default="intent", choices=BEHAVIOURS,
+                   help="people with the building's routines (default), or random goals; in the log and the episodes")
     p.add_argument("--train-minutes", type=float, default=15.0, help="training time budget")
     p.add_argument("--nav-episodes", type=int, default=4, help="navigation episodes per predictor")
     p.add_argument("--fast", action="store_true", help="tiny end-to-end run for CI (a few minutes)")
@@ -61,7 +64,7 @@ def run(args) -> int:
 
     def simulate():
         sogm("simulate", "--out", log_dir, "--sessions", args.sessions, "--frames", args.frames,
-             "--seed", args.seed, "--crowd", args.crowd)
+             "--seed", args.seed, "--crowd", args.crowd, "--crowd-behaviour", args.crowd_behaviour)
 
     def sogm_labels():
         # annotation SOGMs are what the network learns; gt SOGMs (simulator only) are the evaluation target
@@ -96,6 +99,7 @@ def run(args) -> int:
     def navigate():
         sogm("nav", "--episodes", args.nav_episodes, "--predictor", "nopreds", "linsogm", "deepsogm", "gtsogm",
              "--run", run_dir, "--out", report / "nav", "--seed", 1000 + args.seed,
+             "--set", f"crowd_behaviour={args.crowd_behaviour}",
              *(["--time-limit", 12, "--crowd", "LOW"] if args.fast else []))
 
     def render():
@@ -147,8 +151,11 @@ def _summary_markdown(report: Path, split: dict) -> str:
             elif i:
                 sure = (f" Its lead is sure (95 % interval above zero, {i['blocks']} blocks of {i['block_s']:g} s) at "
                         f"{len(check['surely_ahead_s'])} of them, and its deficit at {len(check['surely_behind_s'])}.")
-            lines += [f"The model is ahead of {names} at {check['ahead']} of the "
-                      f"{check['steps']} steps from 1 to 4 s.{sure}", ""]
+            if check["ahead"] == 0:
+                verdict = f"The model is behind at least one of {names} at every one of the {check['steps']} steps"
+            else:
+                verdict = f"The model is ahead of {names} at {check['ahead']} of the {check['steps']} steps"
+            lines += [f"{verdict} from 1 to 4 s.{sure}", ""]
     nav = report / "nav" / "table.md"
     if nav.exists():
         lines += ["## Navigation", "", nav.read_text(), ""]

@@ -12,6 +12,7 @@ from sogm.core.errors import SogmError
 from sogm.costmap.risk import RiskConfig
 from sogm.navigation.localisation import LocalisationConfig
 from sogm.planning.spatiotemporal import PlannerConfig
+from sogm.simulator.crowd import BEHAVIOURS
 from sogm.tracking.perception import PerceptionConfig
 
 CROWD_LEVELS = ("LOW", "MEDIUM", "HIGH")
@@ -45,6 +46,9 @@ class NavConfig:
     # fraction of people who do not avoid the robot (sogm.simulator.crowd): with every person
     # yielding as ORCA does, no predictor ever collides and the collision ratio compares nothing
     inattentive: float = 0.25
+    # the people's goals: "random" (drawn in the free space) or "intent" (the building's routines: places they
+    # visit at their own rates, lines, groups; sogm.simulator.intent), as `sogm simulate --crowd-behaviour`
+    crowd_behaviour: str = "random"
     # DeepSOGM: the last sweep's off-map points are occupied at t = 0 whatever the network says (predictors.py)
     observed_present: bool = True
     preset: str = "vlp32"
@@ -86,6 +90,8 @@ class NavConfig:
             bad.append(f"oracle_stride must be >= 1, got {self.oracle_stride}")
         if not 0.0 <= self.inattentive <= 1.0:
             bad.append(f"inattentive must be a fraction in [0, 1], got {self.inattentive}")
+        if self.crowd_behaviour not in BEHAVIOURS:
+            bad.append(f"crowd_behaviour must be one of {', '.join(BEHAVIOURS)}, got {self.crowd_behaviour!r}")
         if self.map_source not in MAP_SOURCES:
             bad.append(f"map_source must be one of {', '.join(MAP_SOURCES)}, got {self.map_source!r}")
         if self.pose_source not in POSE_SOURCES:

@@ -356,7 +356,8 @@ def run_episode(seed: int, crowd: str, predictor: str, cfg: NavConfig | None = N
     learned cost's (NavConfig.cost; e.g. sogm.learch.LearnedPlanner.from_file(cfg.cost)), None for the hand-set."""
     cfg = cfg or NavConfig()
     check_planner(cfg, planner)
-    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive,
+                 crowd_behaviour=cfg.crowd_behaviour)
     robot_knowledge(env, cfg, map_cache)
     nav = Navigator(env, predictor, cfg, run, planner=planner)
     every = int(round(cfg.replan_period / env.dt))

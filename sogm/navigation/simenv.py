@@ -39,12 +39,14 @@ class NavSim:
     """One episode's world. goal_distance: the goal is the free point whose path distance from the start, along
     paths the robot's disc fits through, is nearest to this (m); the robot starts where the simulator puts it
     (at least 0.3 m clear of the walls).
-    inattentive: the fraction of people who do not avoid the robot."""
+    inattentive: the fraction of people who do not avoid the robot. crowd_behaviour: "random" goals or the
+    building's routines ("intent"; sogm.simulator.simulation)."""
 
     def __init__(self, seed: int, crowd: str = "MEDIUM", preset: str = "vlp32", session_index: int = 1,
-                 goal_distance: float = 11.0, map_resolution: float = 0.12, inattentive: float = 0.0):
+                 goal_distance: float = 11.0, map_resolution: float = 0.12, inattentive: float = 0.0,
+                 crowd_behaviour: str = "random"):
         self.sim = Simulation(seed=seed, preset=preset, crowd=crowd, session_index=session_index, drive="xy",
-                              inattentive=inattentive)
+                              inattentive=inattentive, crowd_behaviour=crowd_behaviour)
         self.seed, self.crowd_level = seed, str(crowd).upper()
         occ, origin = self.sim.occupancy_grid(map_resolution)
         self.true_map = StaticMap(occ, origin, map_resolution)
