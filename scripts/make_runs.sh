@@ -52,6 +52,12 @@ if want runP0 && ! done_run runP0; then
     "$sogm" train "${train[@]}" --preset small --out "$out/runP0" \
         --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
 fi
+# the same training, best.pt and calibration chosen on simulator truth (what choosing without truth costs)
+if want runP0gt && ! done_run runP0gt; then
+    "$sogm" train "${train[@]}" --preset small --out "$out/runP0gt" --val-target gt \
+        --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
+    "$sogm" calibrate "$out/runP0gt" --target gt
+fi
 
 # Navigation: the same recipe on training worlds with inattentive people (runC0i), calibrated at a precision
 # floor of 0.1 (runC0if, what every DeepSOGM / DeepLinSOGM / DeepFlowSOGM row reads; 2026-12-22 to 2026-12-24)
