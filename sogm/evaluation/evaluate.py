@@ -102,7 +102,7 @@ class OwnForecast:
 
     def __call__(self, samples: list) -> torch.Tensor:
         self.remembered(samples)  # the model has run on this batch
-        return self.model.predictor.last_own.float().cpu()
+        return torch.sigmoid(self.model.predictor.last_own_logits.float()).cpu()
 
 
 class PresentRepeated:

@@ -148,7 +148,7 @@ class Predictor:
         self.last_latency: dict[str, float] = {}
         # a run with net2d.advect: the t = 0 motion field (B, 2, H, W) of the last prediction, cells per step (x, y)
         self.last_flow: torch.Tensor | None = None
-        self.last_own: torch.Tensor | None = None
+        self.last_own_logits: torch.Tensor | None = None
 
     @staticmethod
     def run_config(run_dir: str | Path) -> SOGMConfig:
@@ -211,8 +211,8 @@ class Predictor:
             clock.lap("2d")
             own = self._stage("propagate", clock, state, init_logits)
             probs = torch.sigmoid(self.model.with_tracker(own, occupancy))
-            # with net2d.tracker_prior: the network's own forecast before the blend (sogm eval's model_own)
-            self.last_own = torch.sigmoid(own) if self.model.blend is not None else None
+            # with net2d.tracker_prior: the network's own logits before the blend (sogm eval's model_own)
+            self.last_own_logits = own if self.model.blend is not None else None
         clock.lap("propagation")
         return probs
 
@@ -282,11 +282,12 @@ class Predictor:
         The merge (transform, crop, subsample) is counted in the 'pyramid' stage."""
         t0 = time.perf_counter()
         grid = self.config.grid
-        velocity_from = None
-        if tracker is not None and grid.track_velocity:
+        live = tracker is not None and grid.track_velocity
+        if live:
             tracks = (np.zeros((0, 2)), np.zeros((0, 2)))  # replaced after the 3D stage
         points, features, occupancy = merge_frames(frames, poses, grid, self.config.backbone.first_dl, tracks)
-        if tracker is not None and grid.track_velocity:
+        velocity_from = None
+        if live:
             current = features[:, -1] > 0
 
             def velocity_from(logits3d):

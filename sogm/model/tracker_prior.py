@@ -27,8 +27,8 @@ def filled_velocity(velocity: torch.Tensor) -> torch.Tensor:
     the network's present spreads a cell or so beyond the tracked points, and that edge should move with them."""
     v = velocity.float()
     moving = (torch.hypot(v[:, 0], v[:, 1]) > MOVING_SPEED).float()[:, None]
-    around = F.avg_pool2d(v * moving, 3, 1, 1) / F.avg_pool2d(moving, 3, 1, 1).clamp(min=1e-6)
-    return torch.where(moving > 0, v, around * (F.avg_pool2d(moving, 3, 1, 1) > 0))
+    around = F.avg_pool2d(v * moving, 3, 1, 1) / F.avg_pool2d(moving, 3, 1, 1).clamp(min=1e-6)  # 0 if none
+    return torch.where(moving > 0, v, around)
 
 
 def tracker_forecast(present: torch.Tensor, velocity: torch.Tensor, n_steps: int, dt: float,
