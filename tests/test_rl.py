@@ -256,3 +256,15 @@ def test_reward_search_records_reflection_and_resumes(tmp_path):
     assert log.read_text() == kept and again[1]["fitness"] is not None and again[1]["reward"] == second["reward"]
     with pytest.raises(SogmError, match="other settings"):
         run_search(tmp_path, dataclasses.replace(search, steps=65), env, ppo, progress=False)
+
+
+def test_reward_search_side_by_side_gives_the_serial_results(tmp_path):
+    env = dataclasses.replace(SMALL, time_limit=2.0)
+    ppo = dataclasses.replace(TINY_PPO, envs=1, n_steps=32, batch_size=32)
+    search = SearchConfig(generations=1, population=2, steps=64, episodes=1)
+    run_search(tmp_path / "serial", search, env, ppo, progress=False)
+    run_search(tmp_path / "parallel", search, env, ppo, progress=False, workers=2)
+    keys = ("id", "reward", "fitness", "success_rate", "reflection")
+    serial, parallel = (json.loads((tmp_path / d / "search.json").read_text())["candidates"]
+                        for d in ("serial", "parallel"))
+    assert [{k: c[k] for k in keys} for c in serial] == [{k: c[k] for k in keys} for c in parallel]

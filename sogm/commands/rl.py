@@ -3,7 +3,7 @@
     sogm rl train --out DIR --steps N [--checkpoint-every K] [--envs 4] [--forecast none|linear|oracle]
                   [--drive diff|holonomic] [--config FILE] [--set section.field=value ...]
     sogm rl eval --policy DIR/policy.zip [--episodes 60 --seed 10000] [--checkpoints] [--out EVAL]
-    sogm rl search --out DIR [--generations 3 --population 4 --steps 30000 --episodes 30 --seed 0]
+    sogm rl search --out DIR [--generations 3 --population 4 --steps 30000 --episodes 30 --seed 0] [--workers 2]
 
 Settings: the flags set the common EnvConfig fields; --config FILE and --set section.field=value (e.g. --set
 reward.goal=20 --set robot.v_max=2.0) reach every field, after the flags. `sogm nav --policy P.zip` runs a
@@ -53,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             s.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
                            help=f"SearchConfig.{f.name}")
     s.add_argument("--proposer", choices=PROPOSERS, default=SearchConfig.proposer)
+    s.add_argument("--workers", type=int, default=1, help="candidates trained side by side, one process each")
     _env_arguments(s)
 
 
@@ -122,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
               f"{args.out / 'tb'}")
         return 0
     search = SearchConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(SearchConfig)})
-    best = run_search(args.out, search, cfg, ppo)
+    best = run_search(args.out, search, cfg, ppo, workers=args.workers)
     print(f"best candidate {best['id']}: fitness {best['fitness']:.3f}, success {best['success_rate']:.1f} %, "
           f"policy {best['policy']}; all candidates in {args.out / 'search.json'}")
     return 0

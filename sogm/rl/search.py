@@ -10,7 +10,9 @@ DIR/candidates/<id>/) and evaluated in the fast environment on the choice split'
 (failed episodes count the time limit). Its reflection, Eureka's per-term statistics, is what each reward term
 summed to per training episode: the mean over each fifth of the training, and the min, mean and max, with the
 success rate alongside. DIR/search.json holds every candidate and is rewritten as each one
-ends; a rerun resumes: finished candidates are kept, unfinished ones resume from their checkpoints.
+ends; a rerun resumes: finished candidates are kept, unfinished ones resume from their checkpoints. With
+`workers` > 1 a generation's candidates train side by side, one process each (a candidate's result does not
+depend on where it ran: each is seeded by the PPO settings alone).
 
 The proposer is an interface (Proposer.propose(history, n) -> n reward dicts). CMAProposer rebuilds its CMA-ES
 state from the history, so that it too resumes; a proposer backed by an LLM would read the same history (its
@@ -21,6 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -164,10 +168,12 @@ def _read_state(path: Path, settings: dict) -> list[dict]:
 
 
 def run_search(out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig | None = None,
-               progress: bool = True) -> dict:
+               progress: bool = True, workers: int = 1) -> dict:
     """The search (module docstring); -> the best candidate's record. Resumable."""
     if cfg.generations < 1 or cfg.population < 2 or cfg.steps < 1 or cfg.episodes < 1:
         raise SogmError(f"search needs generations >= 1, population >= 2, steps and episodes >= 1, got {cfg}")
+    if workers < 1:
+        raise SogmError(f"workers must be >= 1, got {workers}")
     out, ppo = Path(out), ppo or PPOConfig()
     settings = json.loads(json.dumps({"search": asdict(cfg), "env": asdict(env), "ppo": asdict(ppo)}))
     state_path = out / "search.json"
@@ -184,10 +190,11 @@ def run_search(out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig | No
                    for i, (rw, x) in enumerate(zip(rewards, xs))]
             records += gen
             write_json(state_path, {"settings": settings, "candidates": records})
-        for rec in gen:
-            if rec["fitness"] is None:
-                _run_candidate(out, rec, cfg, env, ppo, plan)
-                write_json(state_path, {"settings": settings, "candidates": records})
+        bar.update(sum(r["fitness"] is not None for r in gen))
+        for rec, result in _run_candidates([r for r in gen if r["fitness"] is None], out, cfg, env, ppo, plan,
+                                           workers):
+            rec.update(result)
+            write_json(state_path, {"settings": settings, "candidates": records})
             bar.update()
     bar.close()
     best = max((r for r in records if r["fitness"] is not None), key=lambda r: r["fitness"])
@@ -195,8 +202,36 @@ def run_search(out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig | No
     return best
 
 
-def _run_candidate(out: Path, rec: dict, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig, plan) -> None:
-    """Train one candidate, evaluate it, and fill its record (fitness, summary, reflection, policy)."""
+def _run_candidates(todo: list[dict], out: Path, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig, plan,
+                    workers: int):
+    """Yield (record, its results) as each candidate of `todo` finishes, `workers` at a time."""
+    if workers == 1 or len(todo) < 2:
+        for rec in todo:
+            yield rec, _run_candidate(out, rec, cfg, env, ppo, plan)
+        return
+    # one BLAS thread per worker process (they read it as they start); the parent's setting is put back after
+    before = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=_spawn()) as pool:
+            jobs = {pool.submit(_run_candidate, out, rec, cfg, env, ppo, plan): rec for rec in todo}
+            for job in as_completed(jobs):
+                yield jobs[job], job.result()
+    finally:
+        if before is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = before
+
+
+def _spawn():
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")  # torch and pyrvo state is not fork-safe
+
+
+def _run_candidate(out: Path, rec: dict, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig, plan) -> dict:
+    """Train one candidate and evaluate it: -> the fields its record gets (fitness, summary, reflection, policy)."""
     reward = apply_settings(RewardConfig(), rec["reward"], "search candidate")
     env_c = dataclasses.replace(env, reward=reward)
     folder = out / "candidates" / f"{rec['id']:03d}"
@@ -204,7 +239,7 @@ def _run_candidate(out: Path, rec: dict, cfg: SearchConfig, env: EnvConfig, ppo:
     model, _ = load_policy(policy)
     results = evaluate(model, env_c, plan, f"candidate {rec['id']}", progress=False)
     s = summary(results)
-    rec.update({"fitness": fitness(s, env.time_limit, results), "success_rate": s["success_rate"],
-                "episodes_with_contact": s["episodes_with_contact"], "collision_ratio": s["collision_ratio"],
-                "time_to_finish": s["time_to_finish"], "policy": str(policy),
-                "reflection": reflection(folder / "episodes.jsonl")})
+    return {"fitness": fitness(s, env.time_limit, results), "success_rate": s["success_rate"],
+            "episodes_with_contact": s["episodes_with_contact"], "collision_ratio": s["collision_ratio"],
+            "time_to_finish": s["time_to_finish"], "policy": str(policy),
+            "reflection": reflection(folder / "episodes.jsonl")}
