@@ -47,6 +47,8 @@ CONDITIONS = {
     "fixed sensor": ("vlp32", {"fixed": True}),
     "parks half the session": ("vlp32", {"park": True}),
     "sparse 16-beam": ("sparse16", {}),
+    "solid-state, non-repetitive (Mid-360-like)": ("mid360", {}),
+    "solid-state, xyz only": ("mid360", {"fields": "xyz"}),
     "5 Hz": ("vlp32", {"rate_hz": 5.0}),
     "20 Hz": ("vlp32", {"rate_hz": 20.0}),
     "fixed, xyz, no ground (the issue's)": ("vlp32", {"fixed": True, "fields": "xyz", "ground": False}),

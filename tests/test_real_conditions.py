@@ -1,6 +1,6 @@
 """Annotation under the conditions of real recordings, each simulated small: sweeps with x y z only (no ring, time
 or intensity), the ground removed upstream, a cropped range, a fixed sensor, a robot that parks, a sparse 16-beam
-sensor, 5 and 20 Hz. Each case checks the labels against the simulator's truth (benchmarks/annotation.py
+sensor, a non-repetitive solid-state sensor, 5 and 20 Hz. Each case checks the labels against the simulator's truth (benchmarks/annotation.py
 --conditions runs the same cases larger, against DUFOMap) and what the report says of the sensor model."""
 
 from __future__ import annotations
@@ -126,3 +126,34 @@ def test_other_spin_rates(tmp_path, rate):
     _, reports, sc = annotated(tmp_path, rate_hz=rate)
     assert reports["s01_run"]["sensor"]["n_azimuth"] == round(300 * 10 / rate)
     assert sc["AA"] >= 85, sc
+
+
+@pytest.mark.parametrize("fields", ["all", "xyz"])
+def test_a_non_repetitive_solid_state_sensor(tmp_path, fields):
+    """A Livox Mid-360-like pattern: its lasers' elevations change every sweep, so they form no rings (the ring
+    field numbers 4 lasers that each cover the whole field of view), and the range image is an elevation grid at
+    the returns' spacing."""
+    log, reports, sc = annotated(tmp_path, "mid360", seconds=2.0, fields=fields)
+    s = log.sessions()[1]
+    a, b = s.read_frame(0), s.read_frame(1)
+    if fields == "all":
+        assert set(np.unique(a.ring)) == {0, 1, 2, 3}
+    el = np.degrees(np.arctan2(a.points[:, 2], np.hypot(a.points[:, 0], a.points[:, 1])))
+    assert len(np.unique(np.round(el / 0.05))) > 0.8 * 59 / 0.05  # no rings: nearly every 0.05 deg has a return
+    assert 15000 < len(a) <= 20000 and el.min() > -8.5 and el.max() < 53.5  # -7 to 52, deskewed
+    sensor = reports["s01_run"]["sensor"]
+    assert sensor["rows"] == "grid" and 0.3 < sensor["azimuth_step_deg"] < 1.0, sensor
+    assert sc["AA"] >= 85 and sc["static_fp"] <= 2, sc
+
+
+def test_the_solid_state_pattern_changes_every_sweep_and_replays_from_its_generator():
+    from sogm.simulator.lidar import Lidar
+    from sogm.simulator.simulation import _base_world
+
+    lidar = Lidar(get_preset("mid360"), _base_world(0, None))
+    drawn = []
+    for seed in (1, 2, 1):
+        lidar._draw_pattern(np.random.default_rng(seed))
+        drawn.append(lidar.dirs.copy())
+    assert drawn[0].shape == (1000, 20, 3) and np.allclose(np.linalg.norm(drawn[0], axis=-1), 1.0, atol=1e-5)
+    assert np.abs(drawn[0] - drawn[1]).max() > 0.01 and np.array_equal(drawn[0], drawn[2])

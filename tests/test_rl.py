@@ -193,6 +193,8 @@ def _log_steps(folder):
 def test_a_resumed_training_logs_forward_and_a_finished_one_keeps_its_newest_policy(tmp_path):
     cfg, out = dataclasses.replace(SMALL, time_limit=1.0), tmp_path / "run"
     policy = train(out, cfg, 256, TINY_PPO, checkpoint_every=128, progress=False)
+    logged = [json.loads(line)["episode"] for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert all(isinstance(seed, int) and crowd in ("LOW", "MEDIUM", "HIGH") for seed, crowd in logged)
     # as if stopped past its last checkpoint: no policy.zip, and episodes logged after the checkpoint
     policy.unlink()
     policy.with_suffix(".json").unlink()

@@ -13,8 +13,9 @@ Observation (a flat float32 Box): the scan / max_range (B), the goal's distance 
 sin in the robot frame (3), the velocity / its limits (2), and with a forecast the grid stack (H x G x G).
 Termination: the goal reached, or (terminate_on_collision) the robot's disc touching a person or an obstacle;
 truncation: time_limit. A robot that would enter an obstacle stays where it was, stopped (a bumper), in both
-cases. At an episode's end, info holds "reward_terms" (each term summed), "success", "collided", "episode" and
-"measures" (sogm nav's per-episode metrics).
+cases. At an episode's end, info holds "reward_terms" (each term summed), "success", "collided", "nav_episode"
+((seed, crowd); not "episode", which stable-baselines3's monitors fill with the return) and "measures" (sogm nav's
+per-episode metrics).
 """
 
 from __future__ import annotations
@@ -161,7 +162,7 @@ class NavEnv(gym.Env):
         self.contacts = ContactLog(self.dt)
         self.goal_dist = float(np.hypot(*(self.ep.goal - self.xy)))
         self.scan, self.hit = self._cast()
-        return self._observation(), {"episode": (self.ep.seed, self.ep.crowd)}
+        return self._observation(), {"nav_episode": (self.ep.seed, self.ep.crowd)}
 
     # ---- sensing -------------------------------------------------------------------------------
     def _people(self) -> np.ndarray:
@@ -259,8 +260,8 @@ class NavEnv(gym.Env):
                     "collision_ratio": 100.0 * m["collisions"] / n, "risk_ratio": 100.0 * m["risky"] / n,
                     "stopped_ratio": 100.0 * m["stopped"] / n, "static_contact_ratio": 100.0 * m["contact"] / n,
                     "path_length": m["length"], "contacts": list(self.contacts.events), "steps": self.k}
-        return {"reward_terms": dict(self.terms), "success": bool(reached), "episode": (self.ep.seed, self.ep.crowd),
-                "measures": measures}
+        return {"reward_terms": dict(self.terms), "success": bool(reached),
+                "nav_episode": (self.ep.seed, self.ep.crowd), "measures": measures}
 
 
 def make_vec_env(cfg: EnvConfig, n: int, seed: int = 0, processes: bool = False):

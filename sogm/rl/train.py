@@ -132,7 +132,7 @@ def _callbacks(out: Path, every: int, envs: int, total: int, start: int, progres
                     self.logger.record_mean(f"terms/{k}", v)
                 self.logger.record_mean("rollout/success", float(info["success"]))
                 self.log.write(json.dumps({"steps": int(self.num_timesteps), "success": info["success"],
-                                           "episode": list(info["episode"]), "terms": info["reward_terms"],
+                                           "episode": list(info["nav_episode"]), "terms": info["reward_terms"],
                                            "collision_ratio": info["measures"]["collision_ratio"]}) + "\n")
             if self.recent:
                 self.bar.set_postfix(success=f"{sum(self.recent) / len(self.recent):.2f}", refresh=False)

@@ -1,4 +1,7 @@
-"""A spinning lidar rendered by ray casting (open3d RaycastingScene), with a rolling sweep.
+"""A lidar rendered by ray casting (open3d RaycastingScene), with a rolling sweep: a spinning one (rings at fixed
+elevations), or a non-repetitive solid-state one (preset.pattern "non-repetitive": each column's beams land at other
+elevations and the columns at other azimuths in every sweep, as a Livox Mid-360's rosette does, so its returns
+form no rings and fill the field of view as sweeps accumulate).
 
 The static scene (ground, permanent, movable: one geometry each, so the geometry id is the class) is
 built once per session. Each sweep casts every ray against it from the sensor pose at that ray's own
@@ -35,10 +38,17 @@ class LidarPreset:
     range_sigma: float  # m
     dropout: float  # random no-return probability per ray
     slices: int  # azimuth slices in which people are re-posed during a sweep
+    pattern: str = "spinning"  # or "non-repetitive": the beams are drawn afresh each sweep (module docstring)
+    lasers: int = 0  # non-repetitive: the lasers the ring field numbers (each covers the whole field of view)
 
     @property
     def rings(self) -> int:
-        return len(self.elevations_deg)
+        """Beams per column (a spinning lidar's rings; a non-repetitive one's elevation bands)."""
+        return len(self.elevations_deg) - (1 if self.solid_state else 0)
+
+    @property
+    def solid_state(self) -> bool:
+        return self.pattern == "non-repetitive"
 
     @property
     def period(self) -> float:
@@ -46,6 +56,15 @@ class LidarPreset:
 
     def meta(self) -> dict:
         """The sensor block of a session's meta.json."""
+        if self.solid_state:
+            lo, hi = min(self.elevations_deg), max(self.elevations_deg)
+            return {"name": self.name, "pattern": self.pattern, "rings": self.lasers, "vfov_deg": [lo, hi],
+                    "points_per_sweep": self.columns * self.rings, "rate_hz": self.rate_hz,
+                    "min_range": self.min_range, "max_range": self.max_range, "height": self.height,
+                    "range_sigma": self.range_sigma,
+                    "spin": "clockwise in azimuth, sweep starts behind the sensor (-x); elevations non-repetitive",
+                    "points_frame": "sensor frame at each point's own time (not deskewed); time = seconds after "
+                                    "stamp; ring = the laser"}
         return {"name": self.name, "rings": self.rings,
                 "vfov_deg": [float(min(self.elevations_deg)), float(max(self.elevations_deg))],
                 "elevations_deg": [float(e) for e in self.elevations_deg], "columns": self.columns,
@@ -63,6 +82,10 @@ PRESETS = {
     # A sparse sensor: 16 beams 2 deg apart (a VLP-16's), 1.2 deg columns, 4-5k points per sweep indoors
     "sparse16": LidarPreset("sparse16", tuple(float(e) for e in range(-15, 16, 2)), 300, 10.0, 0.3, 30.0, 0.6, 0.02,
                             0.005, 10),
+    # A non-repetitive solid-state sensor like a Livox Mid-360: 360 x (-7 to 52) deg, 200k points/s (20k a
+    # sweep at 10 Hz), 4 lasers; elevations_deg are the edges of its 20 elevation bands (one beam each per column)
+    "mid360": LidarPreset("mid360", tuple(np.round(np.linspace(-7.0, 52.0, 21), 4).tolist()), 1000, 10.0, 0.1, 40.0,
+                          0.6, 0.02, 0.005, 10, "non-repetitive", 4),
 }
 
 
@@ -125,14 +148,12 @@ class Lidar:
         self.preset = preset
         self.last_poses: np.ndarray | None = None  # (C, 4, 4) column poses of the last sweep
         el = np.deg2rad(np.asarray(preset.elevations_deg))
+        if preset.solid_state:  # band centres until the first sweep draws its pattern
+            el = (el[1:] + el[:-1]) / 2
         # clockwise spin starting behind the sensor
         az = np.pi - 2 * np.pi * np.arange(preset.columns) / preset.columns
         self.col_time = (np.arange(preset.columns) / preset.columns * preset.period)  # (C,)
-        ce = np.cos(el)
-        self.azimuth, self.cos_el, self.sin_el = az, ce.astype(np.float32), np.sin(el).astype(np.float32)
-        # (C, R, 3) unit directions in the sensor frame
-        self.dirs = np.stack([ce[None, :] * np.cos(az)[:, None], ce[None, :] * np.sin(az)[:, None],
-                              np.broadcast_to(np.sin(el)[None, :], (preset.columns, len(el)))], -1).astype(np.float32)
+        self._set_beams(az, el[None, :])
         self.slice_bounds = np.linspace(0, preset.columns, preset.slices + 1).astype(int)
         self.column_slice = np.searchsorted(self.slice_bounds, np.arange(preset.columns), side="right") - 1
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -158,6 +179,27 @@ class Lidar:
             self._owner_offset[g] = off
             off += len(self.tri_thing[g])
 
+    def _set_beams(self, az: np.ndarray, el: np.ndarray) -> None:
+        """Column azimuths (C,) and beam elevations, (1, R) for fixed rings or (C, R): the (C, R, 3) unit
+        directions in the sensor frame."""
+        self.azimuth = az
+        self.cos_el, self.sin_el = np.cos(el).astype(np.float32), np.sin(el).astype(np.float32)
+        shape = (len(az), el.shape[1])
+        self.dirs = np.stack([self.cos_el * np.cos(az)[:, None], self.cos_el * np.sin(az)[:, None],
+                              np.broadcast_to(self.sin_el, shape)], -1).astype(np.float32)
+
+    def _draw_pattern(self, rng: np.random.Generator) -> None:
+        """A non-repetitive sweep's beams: the columns shifted by a random fraction of a column, and each column's
+        beam in elevation band j at a random elevation within it (drawn from the lidar's generator, so a restored
+        simulation snapshot renders the same sweeps)."""
+        p = self.preset
+        edges = np.deg2rad(np.asarray(p.elevations_deg))
+        C, R = p.columns, p.rings
+        shift = rng.random()
+        az = np.pi - 2 * np.pi * (np.arange(C) + shift) / C
+        el = edges[None, :-1] + rng.random((C, R)) * np.diff(edges)[None]
+        self._set_beams(az, el)
+
     def column_of_azimuth(self, az: np.ndarray) -> np.ndarray:
         """Fractional column index of sensor-frame azimuths (rad)."""
         C = self.preset.columns
@@ -170,6 +212,8 @@ class Lidar:
         people: the bodies of every slice in one mesh (see PeopleBatch), or None.
         """
         self.last_poses = poses  # for writers that deskew the sweep (sogm.simulator.simulate)
+        if self.preset.solid_state:
+            self._draw_pattern(rng)
         rays = self._rays(poses)
         hits = self._cast(rays)
         self._through_glass(rays, hits, rng)
@@ -185,9 +229,9 @@ class Lidar:
         rot = poses[:, :3, :3]
         if np.all(rot[:, 2, :2] == 0.0) and np.all(rot[:, :2, 2] == 0.0):  # yaw only: rotate the azimuths
             world_az = self.azimuth + np.arctan2(rot[:, 1, 0], rot[:, 0, 0])
-            rays[..., 3] = np.cos(world_az)[:, None] * self.cos_el[None]
-            rays[..., 4] = np.sin(world_az)[:, None] * self.cos_el[None]
-            rays[..., 5] = self.sin_el[None]
+            rays[..., 3] = np.cos(world_az)[:, None] * self.cos_el
+            rays[..., 4] = np.sin(world_az)[:, None] * self.cos_el
+            rays[..., 5] = self.sin_el
         else:
             rot32 = rot.astype(np.float32)
             for i in range(3):
@@ -289,5 +333,7 @@ class Lidar:
         inten = 255.0 * refl[keep] * (0.3 + 0.7 * cos_inc[keep]) + 2.0 * rng.standard_normal(len(idx), dtype=np.float32)
         inten = np.clip(inten, 0, 255)
         col, ring = np.divmod(idx, R)
+        if p.solid_state:  # the ring field numbers the lasers, which take the bands in turn
+            ring = (ring + col) % p.lasers
         return Sweep(pts, self.col_time[col].astype(np.float32), ring.astype(np.uint16),
                      np.round(inten).astype(np.float32), labels[keep].astype(np.uint8), thing[keep].astype(np.int32))
