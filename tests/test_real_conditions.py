@@ -1,7 +1,8 @@
 """Annotation under the conditions of real recordings, each simulated small: sweeps with x y z only (no ring, time
 or intensity), the ground removed upstream, a cropped range, a fixed sensor, a robot that parks, a sparse 16-beam
-sensor, a non-repetitive solid-state sensor, 5 and 20 Hz. Each case checks the labels against the simulator's truth (benchmarks/annotation.py
---conditions runs the same cases larger, against DUFOMap) and what the report says of the sensor model."""
+sensor, a non-repetitive solid-state sensor, 5 and 20 Hz. Each case checks the labels against the simulator's truth
+(benchmarks/annotation.py --conditions runs the same cases larger, against DUFOMap) and what the report says of the
+sensor model."""
 
 from __future__ import annotations
 
@@ -135,7 +136,7 @@ def test_a_non_repetitive_solid_state_sensor(tmp_path, fields):
     the returns' spacing."""
     log, reports, sc = annotated(tmp_path, "mid360", seconds=2.0, fields=fields)
     s = log.sessions()[1]
-    a, b = s.read_frame(0), s.read_frame(1)
+    a = s.read_frame(0)
     if fields == "all":
         assert set(np.unique(a.ring)) == {0, 1, 2, 3}
     el = np.degrees(np.arctan2(a.points[:, 2], np.hypot(a.points[:, 0], a.points[:, 1])))
