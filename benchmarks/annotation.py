@@ -10,9 +10,10 @@ alignment) and report its ATE. Prints a markdown table and writes the figures as
     python benchmarks/annotation.py --conditions     # conditions of real recordings (CONDITIONS), 2 x 40 frames
 
 --conditions simulates each condition of real recordings (xyz-only sweeps, ground removed upstream, a cropped range,
-a fixed sensor, a robot that parks, a sparse 16-beam sensor, 5 and 20 Hz, and the issue's recording: a fixed
-lidar, xyz only, ground removed) and prints, per case, ours and DUFOMap's best setting side by side: AA, the
-people's points labelled dynamic (DA), the static points labelled dynamic, and frames/s.
+a fixed sensor, a robot that parks, a sparse 16-beam sensor, a non-repetitive solid-state sensor, 5 and 20 Hz, a
+64-beam lidar on a car in a street with parked and moving cars, and the issue's recording: a fixed lidar, xyz only,
+ground removed) and prints, per case, ours and DUFOMap's best setting side by side: AA, the movers' points labelled
+dynamic (DA), the static points labelled dynamic, and frames/s; and ours' uncertain share, ground IoU and mIoU.
 """
 
 from __future__ import annotations
@@ -49,6 +50,9 @@ CONDITIONS = {
     "sparse 16-beam": ("sparse16", {}),
     "solid-state, non-repetitive (Mid-360-like)": ("mid360", {}),
     "solid-state, xyz only": ("mid360", {"fields": "xyz"}),
+    # 1.7 m up on a car driving a street crossing at 5-9 m/s, parked and moving cars (LOW: a street's free area
+    # is 20-25 times a room's, so MEDIUM would put 100+ people in it)
+    "car-mounted 64-beam, street": ("hdl64", {"layout": "street", "crowd": "LOW"}),
     "5 Hz": ("vlp32", {"rate_hz": 5.0}),
     "20 Hz": ("vlp32", {"rate_hz": 20.0}),
     "fixed, xyz, no ground (the issue's)": ("vlp32", {"fixed": True, "fields": "xyz", "ground": False}),
@@ -139,14 +143,18 @@ def sensor_summary(log: Log) -> str:
 def condition_row(name: str, preset: str, options: dict, args, cache: Path) -> dict:
     """One case: simulate (sessions of args.seconds, whatever the lidar's rate), annotate, DUFOMap's best setting."""
     rate = options.get("rate_hz") or get_preset(preset).rate_hz
-    log = scene_log(cache, args.seeds[0] if args.seeds else 0, preset, args.crowds[0] if args.crowds else "MEDIUM",
-                    args.sessions or 2, int(round(args.seconds * rate)), **options)
+    options = dict(options)
+    crowd = options.pop("crowd", args.crowds[0] if args.crowds else "MEDIUM")
+    log = scene_log(cache, args.seeds[0] if args.seeds else 0, preset, crowd, args.sessions or 2,
+                    int(round(args.seconds * rate)), **options)
     ours = bench_scene(log, args, False)
     duf = max((run_dufomap(log, st, args.dufomap_threads) for st in DUFOMAP_SETTINGS), key=lambda d: d["AA"])
     points = np.mean([len(s.read_frame(i)) for s in log.sessions() for i in range(0, len(s), 10)])
     o = ours["ours"]
     row = {"case": name, "preset": preset, "options": options, "points_per_sweep": float(points),
            "sensor": sensor_summary(log), "ours": {"AA": o["AA"], "DA": o["DA"], "static_fp": 100 - o["SA"],
+                                                  "uncertain_pct": 100 * o["uncertain_share"],
+                                                  "ground_iou": o["ground"]["iou"], "miou": o["miou"],
                                                   "frames_per_s": ours["frames_per_s"],
                                                   "cpu_ms_per_frame": ours["cpu_ms_per_frame"]},
            "dufomap": {"AA": duf["AA"], "DA": duf["DA"], "static_fp": 100 - duf["SA"],
@@ -176,14 +184,15 @@ def run_conditions(args, cache: Path) -> None:
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))
     print("\n| case | points / sweep | sensor model (ours) | AA ours / DUFOMap | people dynamic % ours / DUFOMap "
-          "| static dynamic % ours / DUFOMap | frames/s wall ours / DUFOMap | CPU ms per frame ours / DUFOMap "
-          "(+ reading and deskewing the frames) | DUFOMap setting | AA >= DUFOMap's and 85 (fixed: people >= 80 %, "
-          "static <= 2 %) | CPU per frame <= DUFOMap's |")
-    print("|" + "---|" * 11)
+          "| static dynamic % ours / DUFOMap | uncertain % | ground IoU | mIoU | frames/s wall ours / DUFOMap "
+          "| CPU ms per frame ours / DUFOMap (+ reading and deskewing the frames) | DUFOMap setting "
+          "| AA >= DUFOMap's and 85 (fixed: people >= 80 %, static <= 2 %) | CPU per frame <= DUFOMap's |")
+    print("|" + "---|" * 14)
     for r in rows:
         o, d = r["ours"], r["dufomap"]
         print(f"| {r['case']} | {r['points_per_sweep']:.0f} | {r['sensor']} | {o['AA']:.1f} / {d['AA']:.1f} "
               f"| {o['DA']:.1f} / {d['DA']:.1f} | {o['static_fp']:.2f} / {d['static_fp']:.2f} "
+              f"| {o['uncertain_pct']:.2f} | {o['ground_iou']:.3f} | {o['miou']:.3f} "
               f"| {o['frames_per_s']:.1f} / {d['frames_per_s']:.1f} | {o['cpu_ms_per_frame']:.0f} / "
               f"{d['cpu_ms_per_frame']:.0f} ({d['cpu_ms_per_frame'] + d['read_cpu_ms_per_frame']:.0f}) "
               f"| {', '.join(map(str, d['setting']))} | {'yes' if r['quality_met'] else 'no'} "

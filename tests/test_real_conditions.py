@@ -158,3 +158,25 @@ def test_the_solid_state_pattern_changes_every_sweep_and_replays_from_its_genera
         drawn.append(lidar.dirs.copy())
     assert drawn[0].shape == (1000, 20, 3) and np.allclose(np.linalg.norm(drawn[0], axis=-1), 1.0, atol=1e-5)
     assert np.abs(drawn[0] - drawn[1]).max() > 0.01 and np.array_equal(drawn[0], drawn[2])
+
+
+def test_a_car_mounted_64_beam_lidar_in_a_street(tmp_path):
+    """The street crossing: the car drives its lane at 5-9 m/s with the lidar 1.7 m up, past parked cars (movable:
+    half of them leave between sessions) and moving ones (dynamic, their instance ids after the people's)."""
+    log, reports, sc = annotated(tmp_path, "hdl64", seconds=2.0, layout="street", crowd="LOW")
+    s = log.sessions()[1]
+    P = s.gt_poses()
+    speed = np.linalg.norm(P[-1, :2, 3] - P[0, :2, 3]) / (s.stamps[-1] - s.stamps[0])
+    assert 5.0 <= speed <= 9.0 and abs(P[0, 2, 3] - 1.7) < 0.05
+    f, gt = s.read_frame(10), s.gt_labels(10)
+    assert 100_000 < len(f) < 135_000
+    inst = np.load(s.root / "gt" / "instances" / f"{s.stamps[10]:.6f}.npy")
+    people = np.load(s.root / "gt" / "agents.npz")["xy"].shape[1]
+    assert (inst >= people).any() and (gt[inst >= people] == Label.DYNAMIC).all()  # moving cars were seen
+    assert (gt == Label.MOVABLE).sum() > 5000  # parked cars
+    conf = Confusion()
+    for sess in log.sessions():
+        for i in range(len(sess)):
+            conf.add(sess.gt_labels(i), annotation_labels(log, sess.id, i))
+    out = conf.summary()
+    assert out["uncertain_share"] <= 0.10 and out["ground"]["iou"] >= 0.9 and sc["AA"] >= 85, (out, sc)

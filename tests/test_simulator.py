@@ -181,20 +181,20 @@ def test_rolling_sweep_times_and_geometry(tiny_log):
 
 
 def test_presets():
-    for preset, rings, lo, hi in (("vlp32", 32, -25, 15), ("os0-64", 64, -45, 45)):
+    for preset, rings, lo, hi in (("vlp32", 32, -25, 15), ("os0-64", 64, -45, 45), ("hdl64", 64, -24.33, 2.0)):
         sim = Simulation(seed=1, preset=preset, crowd="LOW", session_index=1)
         f = sim.step((0.5, 0.0))
         assert sim.preset.rings == rings and sim.preset.meta()["vfov_deg"] == [lo, hi]
         assert f.ring.max() == rings - 1 and len(f) > 0.3 * rings * sim.preset.columns
         r = np.linalg.norm(f.points, axis=1)
-        assert r.min() >= sim.preset.min_range - 0.05 and r.max() <= sim.preset.max_range + 0.1
+        assert r.min() >= sim.preset.min_range - 5 * sim.preset.range_sigma and r.max() <= sim.preset.max_range + 0.1
         assert len(sim.last_labels) == len(f)
         # each point lies on its ring's cone (the meta's elevation table is the truth)
         el = np.rad2deg(np.arctan2(f.points[:, 2], np.linalg.norm(f.points[:, :2], axis=1)))
         table = np.array(sim.preset.meta()["elevations_deg"])
         assert np.abs(el - table[f.ring]).max() < 1e-3
     with pytest.raises(SogmError):
-        Simulation(preset="hdl64")
+        Simulation(preset="hdl32")
 
 
 def test_glass_lets_most_rays_through_and_windows_none():
@@ -338,3 +338,39 @@ def test_inattentive_people_are_logged_and_older_logs_still_resume(tmp_path):
     assert frame.stat().st_mtime_ns == before
     with pytest.raises(SogmError, match="other arguments"):
         simulate(tmp_path / "old", sessions=2, frames=2, seed=3, progress=False, inattentive=0.5)
+
+
+def test_a_street_with_parked_and_moving_cars():
+    """The street layout: the recording car drives its own lane; other cars drive theirs at 4-11 m/s, never
+    nearer than GAP behind the car ahead; parked cars are movable, half of them gone the next session; a snapshot
+    restores the traffic exactly."""
+    from sogm.simulator.traffic import GAP
+
+    sim = Simulation(seed=4, preset="hdl64", crowd="NONE", session_index=1, autopilot=True, duration=6.0,
+                     layout="street")
+    traffic, lanes = sim.traffic, sim.base_world._cache["traffic"]["lanes"]
+    assert traffic.n >= 3 and len(lanes) == 4
+    start = sim.robot_pose[:2, 3]
+    assert abs(start[1] - lanes[0][0][1]) < 1e-6  # on the first lane, which no other car drives
+    snap = sim.snapshot()
+    moves = []
+    for _ in range(10):
+        before = traffic.at(np.array([1.0]))[0][0]
+        sim.step(render=False)
+        after = traffic.at(np.array([1.0]))[0][0]
+        moves.append(np.linalg.norm(after - before, axis=1))
+        for k in np.unique(traffic.lane):
+            s = np.sort(traffic.s[traffic.lane == k] % traffic.length[k])
+            if len(s) > 1:
+                assert np.diff(np.append(s, s[0] + traffic.length[k])).min() >= GAP - 1.2  # 1.1 m/step at most
+    step = np.concatenate(moves)
+    step = step[step < 5.0]  # not the cars that came back to their lane's start
+    assert step.max() <= 11.0 * 0.1 + 1e-6 and np.median(step) > 0.3
+    end = sim.snapshot()
+    sim.restore(snap)
+    for _ in range(10):
+        sim.step(render=False)
+    assert np.array_equal(sim.traffic.s, end["traffic"]["s"])
+    parked = [{t.uid for t in Simulation(seed=4, preset="hdl64", crowd="NONE", session_index=i, layout="street")
+               .world.things if t.name == "car"} for i in (0, 1)]
+    assert len(parked[0]) > 10 and 0.2 < len(parked[0] & parked[1]) / len(parked[0]) < 0.8

@@ -1,5 +1,5 @@
-"""Movable things (tables, chairs, boxes, carts, cabinets): placed per world, then kept, moved, removed
-or added between sessions, never blocking doors, aisles or the robot's free space."""
+"""Movable things (tables, chairs, boxes, carts, cabinets; parked cars in a street): placed per world, then kept,
+moved, removed or added between sessions, never blocking doors, aisles or the robot's free space."""
 
 from __future__ import annotations
 
@@ -52,6 +52,13 @@ def make_movable(kind: str, x: float, y: float, yaw: float, rng: np.random.Gener
                  _local(x, y, yaw, -hx + 0.02, 0, 0.8, 1.0, 0.02, hy)]
         parts += [_local(x, y, yaw, sx * (hx - 0.03), sy * (hy - 0.03), 0.0, 0.75, 0.015, 0.015)
                   for sx in (-1, 1) for sy in (-1, 1)]
+    elif kind == "car":  # a body above its wheels and a cabin; rays pass under it between the wheels
+        d.setdefault("hx", float(rng.uniform(1.9, 2.4)))
+        d.setdefault("hy", float(rng.uniform(0.85, 0.95)))
+        d.setdefault("h", float(rng.uniform(1.4, 1.7)))
+        d.setdefault("r", float(rng.uniform(0.1, 0.9)))
+        hx, hy, h = d["hx"], d["hy"], d["h"]
+        parts = car_parts(x, y, yaw, hx, hy, h)
     elif kind == "cabinet":
         d.setdefault("hx", float(rng.uniform(0.3, 0.6)))
         d.setdefault("hy", float(rng.uniform(0.2, 0.3)))
@@ -64,6 +71,14 @@ def make_movable(kind: str, x: float, y: float, yaw: float, rng: np.random.Gener
     t = Thing(kind, int(Label.MOVABLE), d["r"], parts, ("box", x, y, hx, hy, yaw), uid)
     t.dims = d  # type: ignore[attr-defined]  # kept in memory only, to re-create the same object elsewhere
     return t
+
+
+def car_parts(x, y, yaw, hx, hy, h) -> list[Part]:
+    """A car's boxes: four wheels, the body from 0.3 to 0.55 h, the cabin above it (a parked or a moving one)."""
+    parts = [_local(x, y, yaw, sx * (hx - 0.5), sy * (hy - 0.15), 0.0, 0.3, 0.3, 0.12)
+             for sx in (-1, 1) for sy in (-1, 1)]
+    return parts + [_local(x, y, yaw, 0, 0, 0.3, 0.55 * h, hx, hy),
+                    _local(x, y, yaw, -0.1 * hx, 0, 0.55 * h, h, 0.55 * hx, 0.92 * hy)]
 
 
 def _local(x, y, yaw, lx, ly, z0, z1, hx, hy) -> Part:
@@ -149,6 +164,8 @@ def session_world(base: World, seed: int, session: int, density: float = 1.0) ->
     Session 0 holds the base arrangement; later sessions keep, move, remove and add things (seeded by
     (seed, session)), as furniture moves between visits. `density` scales the number of things.
     """
+    if "traffic" in base._cache:
+        return _parked(base, seed, session)
     keep_clear = base._cache.get("keep_clear", np.zeros((0, 4)))
     base_things = _base_arrangement(base, seed, density)
     free_cells = int(base.free_component(0.45)[0].sum())
@@ -185,6 +202,26 @@ def session_world(base: World, seed: int, session: int, density: float = 1.0) ->
         nt = _try_place(world, rng, str(rng.choice(MOVABLE_KINDS)), 10000 * session + k, keep_clear)
         nw = _add(world, nt, floor) if nt is not None else None
         world = nw or world
+    return _fresh(world)
+
+
+def _parked(base: World, seed: int, session: int) -> World:
+    """A street's movables: cars in its parking slots. Session 0 fills 60 % of the slots; in each later session
+    half of those cars have left and other cars fill 30 % of the free slots (the same car keeps its shape)."""
+    slots = base._cache["traffic"]["parking"]
+    rng0 = np.random.default_rng([seed, 0xCA5])
+    cars = {i: make_movable("car", x, y, yaw + rng0.normal(0, 0.03), rng0, i)
+            for i, (x, y, yaw) in enumerate(slots) if rng0.random() < 0.6}
+    if session > 0:
+        rng = np.random.default_rng([seed, 0xCA5, session])
+        stay = {i: c for i, c in cars.items() if rng.random() < 0.5}
+        for i, (x, y, yaw) in enumerate(slots):
+            if i not in cars and rng.random() < 0.3:
+                stay[i] = make_movable("car", x, y, yaw + rng.normal(0, 0.03), rng, 10000 * session + i)
+        cars = stay
+    world = base
+    for i in sorted(cars):
+        world = world.with_thing(cars[i])
     return _fresh(world)
 
 

@@ -1,4 +1,5 @@
-"""Permanent structure: layout families (office, atrium, corridor hub, warehouse), chosen by seed.
+"""Permanent structure: layout families (office, atrium, corridor hub, warehouse), chosen by seed, and an outdoor
+street crossing (only when asked for: `layout="street"`).
 
 A layout is a union of free rectangles (rooms, corridors, door openings) plus permanent things
 (pillars, counters, shelves); walls of one thickness are generated around that union, so every family
@@ -14,7 +15,7 @@ from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.simulator.world import RASTER, Part, Thing, World
 
-LAYOUTS = ("office", "atrium", "hub", "warehouse")
+LAYOUTS = ("office", "atrium", "hub", "warehouse", "street")  # the seed picks among the first four
 
 
 def _snap(v: float) -> float:
@@ -286,6 +287,50 @@ def _warehouse(rng: np.random.Generator, plan: _Plan, t: float) -> None:
     plan.place("desk", w + t + rd / 2, rw / 2)
 
 
+def _street(rng: np.random.Generator, plan: _Plan, t: float) -> dict:
+    """Two streets crossing, between facades: two-lane roads with parking strips along the curbs, sidewalks with
+    poles and trees. Returns the lanes (start, end) of moving traffic and the parking slots (x, y, yaw) that
+    sogm.simulator.traffic fills."""
+    length, width = rng.uniform(70, 90), rng.uniform(18, 22)  # the main street along x, facade to facade
+    cross_at, cross_len, cross_w = rng.uniform(0.4, 0.6) * length, rng.uniform(50, 70), rng.uniform(16, 20)
+    road, lane = 2 * 3.2 + 2 * 2.2, 1.6  # two 3.2 m lanes and two 2.2 m parking strips; lane centre 1.6 m off
+    plan.room(0, -width / 2, length, width / 2)
+    plan.room(cross_at - cross_w / 2, -cross_len / 2, cross_at + cross_w / 2, cross_len / 2)
+    lanes = [((0.0, -lane), (length, -lane)), ((length, lane), (0.0, lane)),
+             ((cross_at + lane, -cross_len / 2), (cross_at + lane, cross_len / 2)),
+             ((cross_at - lane, cross_len / 2), (cross_at - lane, -cross_len / 2))]
+    slots = []
+    for along in np.arange(3.0, length - 3.0, 5.5):  # parallel parking, clear of the crossing
+        if abs(along - cross_at) > cross_w / 2 + 3.0:
+            slots += [(along, side * (road / 2 - 1.1), 0.0) for side in (-1, 1)]
+    for along in np.arange(-cross_len / 2 + 3.0, cross_len / 2 - 3.0, 5.5):
+        if abs(along) > width / 2 + 3.0:
+            slots += [(cross_at + side * (road / 2 - 1.1), along, np.pi / 2) for side in (-1, 1)]
+    plan.keep_clear += [(0, -road / 2, length, road / 2),
+                        (cross_at - road / 2, -cross_len / 2, cross_at + road / 2, cross_len / 2)]
+    # poles and trees on the sidewalks, 0.6 m from the curb
+    def kerb_things(points):
+        for x, y in points:
+            if rng.random() < 0.5:
+                plan.things.append(_pillar(rng, float(x), float(y), float(rng.uniform(4.0, 7.0)), round_=True))
+            else:  # a tree: a trunk, and a crown above head height that does not block the way
+                r, top = float(rng.uniform(1.2, 2.2)), float(rng.uniform(4.5, 7.0))
+                plan.things.append(Thing("tree", int(Label.PERMANENT), float(rng.uniform(0.2, 0.5)),
+                                         [Part(float(x), float(y), 0.0, 2.6, 0.15, 0.15, 0.0, 8),
+                                          Part(float(x), float(y), 2.6, top, r, r, 0.0, 8)],
+                                         ("circle", float(x), float(y), 0.15)))
+    off = road / 2 + 0.6
+    kerb_things([(a, side * off) for a in np.arange(rng.uniform(4, 10), length, rng.uniform(10, 16))
+                 for side in (-1, 1) if abs(a - cross_at) > cross_w / 2 + 1.0])
+    kerb_things([(cross_at + side * off, a) for a in np.arange(-cross_len / 2 + rng.uniform(4, 8), cross_len / 2,
+                                                                rng.uniform(10, 16))
+                 for side in (-1, 1) if abs(a) > width / 2 + 1.0])
+    for x, y in ((1.0, -width / 2 + 1.0), (1.0, width / 2 - 1.0), (length - 1.0, -width / 2 + 1.0),
+                 (length - 1.0, width / 2 - 1.0), (cross_at, -cross_len / 2 + 1.0), (cross_at, cross_len / 2 - 1.0)):
+        plan.place("corridor_end", x, y)  # where the sidewalks leave the scene
+    return {"lanes": lanes, "parking": slots}
+
+
 def permanent_world(seed: int, layout: str | None = None) -> World:
     """The permanent structure of world `seed` (shared by all sessions); layout family chosen by seed."""
     rng = np.random.default_rng([seed, 0x5106])
@@ -297,10 +342,14 @@ def permanent_world(seed: int, layout: str | None = None) -> World:
         raise SogmError(f"unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
     t = float(_snap(rng.uniform(0.15, 0.3)))
     plan = _Plan()
-    {"office": _office, "atrium": _atrium, "hub": _hub, "warehouse": _warehouse}[layout](rng, plan, t)
-    ceiling = (None if layout == "atrium" and rng.random() < 0.5
-               else float(rng.uniform(2.6, 3.4) if layout != "atrium" else rng.uniform(5, 9)))
-    height = ceiling if ceiling is not None else float(rng.uniform(2.5, 4.0))
+    build = {"office": _office, "atrium": _atrium, "hub": _hub, "warehouse": _warehouse, "street": _street}[layout]
+    traffic = build(rng, plan, t)
+    if layout == "street":  # open sky, facades of several storeys
+        ceiling, height = None, float(rng.uniform(9.0, 16.0))
+    else:
+        ceiling = (None if layout == "atrium" and rng.random() < 0.5
+                   else float(rng.uniform(2.6, 3.4) if layout != "atrium" else rng.uniform(5, 9)))
+        height = ceiling if ceiling is not None else float(rng.uniform(2.5, 4.0))
     walls, bounds = _walls(plan, t, height, rng, np.random.default_rng([seed, 0x717]))
     things = walls + plan.things
     if ceiling is not None:
@@ -310,4 +359,6 @@ def permanent_world(seed: int, layout: str | None = None) -> World:
     world = World(layout, bounds, things, ceiling, float(rng.uniform(0.15, 0.5)), seed, list(plan.free))
     world._cache["keep_clear"] = np.array(plan.keep_clear, float).reshape(-1, 4)
     world._cache["places"] = list(plan.places)  # sogm.simulator.places reads them
+    if traffic:
+        world._cache["traffic"] = traffic  # sogm.simulator.traffic reads the lanes and parking slots
     return world

@@ -82,6 +82,11 @@ PRESETS = {
     # A sparse sensor: 16 beams 2 deg apart (a VLP-16's), 1.2 deg columns, 4-5k points per sweep indoors
     "sparse16": LidarPreset("sparse16", tuple(float(e) for e in range(-15, 16, 2)), 300, 10.0, 0.3, 30.0, 0.6, 0.02,
                             0.005, 10),
+    # A 64-beam lidar on a car's roof (an HDL-64E's two blocks: +2 to -8.33 deg at 1/3 deg, -8.83 to -24.33 at
+    # 1/2 deg), 1.7 m up, 2000 columns: 120-128k returns a sweep outdoors
+    "hdl64": LidarPreset("hdl64", tuple(sorted(np.round(np.concatenate([np.linspace(2.0, -8.33, 32),
+                                                                        np.linspace(-8.83, -24.33, 32)]), 3).tolist())),
+                         2000, 10.0, 1.0, 120.0, 1.7, 0.02, 0.005, 10),
     # A non-repetitive solid-state sensor like a Livox Mid-360: 360 x (-7 to 52) deg, 200k points/s (20k a
     # sweep at 10 Hz), 4 lasers; elevations_deg are the edges of its 20 elevation bands (one beam each per column)
     "mid360": LidarPreset("mid360", tuple(np.round(np.linspace(-7.0, 52.0, 21), 4).tolist()), 1000, 10.0, 0.1, 40.0,
@@ -205,11 +210,12 @@ class Lidar:
         C = self.preset.columns
         return ((np.pi - az) * C / (2 * np.pi)) % C
 
-    def sweep(self, poses: np.ndarray, people: "PeopleBatch | None", rng: np.random.Generator) -> Sweep:
+    def sweep(self, poses: np.ndarray, people: "PeopleBatch | None", rng: np.random.Generator,
+              cars: "PeopleBatch | None" = None) -> Sweep:
         """Render one sweep.
 
         poses (C, 4, 4): T_world_sensor at each column's time (self.col_time after the stamp).
-        people: the bodies of every slice in one mesh (see PeopleBatch), or None.
+        people: the bodies of every slice in one mesh (see PeopleBatch), or None; cars: moving cars the same way.
         """
         self.last_poses = poses  # for writers that deskew the sweep (sogm.simulator.simulate)
         if self.preset.solid_state:
@@ -217,8 +223,9 @@ class Lidar:
         rays = self._rays(poses)
         hits = self._cast(rays)
         self._through_glass(rays, hits, rng)
-        if people is not None and len(people.columns):
-            self._hit_people(rays, hits, people)
+        for movers in (people, cars):
+            if movers is not None and len(movers.columns):
+                self._hit_people(rays, hits, movers)
         return self._sensor_effects(rays, hits, rng)
 
     def _rays(self, poses: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from sogm.simulator.layouts import permanent_world
 from sogm.simulator.lidar import BAND, Lidar, PeopleBatch, Sweep, get_preset
 from sogm.simulator.places import routines
 from sogm.simulator.robot import ROBOT_RADIUS, Trajectory, Vibration, integrate_twist, plan_tour, poses_from_xy_yaw
+from sogm.simulator.traffic import REACH, Traffic, lane_drive
 from sogm.simulator.world import World
 
 EPOCH = 1_750_000_000.0  # stamps look like a real recording's (float64 seconds)
@@ -99,7 +100,12 @@ class Simulation:
         rng_robot = np.random.default_rng(base + [2])
         rng_crowd = np.random.default_rng(base + [3])
         self.trajectory: Trajectory | None = None
-        if self.autopilot:
+        street = "traffic" in self.base_world._cache
+        if self.autopilot and street:  # a car: it drives its lane
+            self.trajectory = lane_drive(self.base_world, rng_robot, self.duration)
+            xy, yaw = self.trajectory.at(np.array([0.0]))
+            self._xy, self._yaw = xy[0], float(yaw[0])
+        elif self.autopilot:
             # every session leaves from the robot's home (a dock), as a deployed robot does: sessions
             # overlap where they start, which is what aligning them to the map needs
             start = self.home + rng_robot.normal(0, 0.3, 2)
@@ -119,6 +125,8 @@ class Simulation:
         self.crowd = Crowd(self.world, self.n_people, rng_crowd, self.dt, self._xy, ROBOT_RADIUS, focus=focus,
                            inattentive=self.inattentive,
                            routines=routines(self.base_world, self.seed) if self.crowd_behaviour == "intent" else None)
+        # a street's moving cars (none indoors)
+        self.traffic = Traffic(self.base_world, np.random.default_rng(base + [5])) if street else None
         self.stamp0 = session_stamp0(self.session_index)
         self.k = 0  # steps taken
         self.last_sweep: Sweep | None = None
@@ -220,11 +228,13 @@ class Simulation:
         vel = (xy[-1] - xy[0]) / self.dt
         stamp = self.stamp
         self.crowd.step(xy[0], vel)
+        if self.traffic is not None:
+            self.traffic.step(self.dt)
         frame = None
         if render:
             roll, pitch = self._vibration(self.time + self.lidar.col_time)
             poses = poses_from_xy_yaw(xy[:-1], yaw[:-1], self.preset.height, roll, pitch)
-            sw = self.lidar.sweep(poses, self._people_batch(xy, yaw), self._rng_lidar)
+            sw = self.lidar.sweep(poses, self._people_batch(xy, yaw), self._rng_lidar, self._car_batch(xy, yaw))
             self.last_sweep = sw
             frame = Frame(stamp, sw.points, sw.time, sw.ring, sw.intensity)
         self._xy, self._yaw, self._vel = xy[-1].copy(), float(yaw[-1]), vel
@@ -237,52 +247,79 @@ class Simulation:
         self.track_heading.append(self.crowd.state.heading.copy())
         return frame
 
+    def _slice_columns(self, xy: np.ndarray, yaw: np.ndarray, where: np.ndarray, reach: float):
+        """Which columns of each azimuth slice may hit which of P bodies at `where` (S, P, 2) (one pose per slice),
+        bodies that reach up to `reach` m from their centre: (hit (S, P, W), cols (S, W), dist (S, P))."""
+        C, bounds, lidar = self.preset.columns, self.lidar.slice_bounds, self.lidar
+        a = bounds[:-1]
+        rel = where - xy[a][:, None, :]  # (S, P, 2)
+        dist = np.hypot(rel[..., 0], rel[..., 1])
+        centre = lidar.column_of_azimuth(np.arctan2(rel[..., 1], rel[..., 0]) - yaw[a][:, None])
+        # half width of a body (incl. swinging arms and motion within the slice) + 1 deg
+        half = (np.arcsin(np.clip(reach / np.maximum(dist, 1e-3), 0, 1)) + np.deg2rad(1.0)) * C / (2 * np.pi)
+        width = int(np.max(np.diff(bounds)))
+        cols = a[:, None] + np.arange(width)[None]  # (S, W), may run past the slice: masked below
+        inside = cols < bounds[1:, None]
+        off = np.abs((cols[:, None, :] - centre[..., None] + C / 2) % C - C / 2)  # (S, P, W)
+        hit = (off <= half[..., None]) & inside[:, None, :] & (dist[..., None] < self.preset.max_range + reach)
+        return hit, cols, dist
+
+    def _batch(self, v, f, entry, k, who, hit, cols, dist, reflectivity, owner_offset: int = 0) -> PeopleBatch:
+        """Bodies posed per slice -> a PeopleBatch: each body lifted to its slice's band (the band follows each
+        vertex's triangles, not its position in the array: people_mesh groups vertices by part, not by body)."""
+        entry_of_vertex = np.zeros(len(v), np.int64)
+        entry_of_vertex[f.ravel()] = np.repeat(entry, 3)
+        v[:, 2] += (BAND * k[entry_of_vertex]).astype(np.float32)
+        col_hit = hit.any(1)  # (S, W)
+        dmin = np.where(hit, dist[..., None], np.inf).min(1)  # (S, W) nearest body in each column
+        order = np.argsort(cols[col_hit])
+        return PeopleBatch(v, f, owner_offset + who[entry], reflectivity, cols[col_hit][order], dmin[col_hit][order])
+
     def _people_batch(self, xy: np.ndarray, yaw: np.ndarray) -> PeopleBatch | None:
         """Everyone posed at each slice's mid time, and the columns where a ray can hit someone
         (people are small: most columns are never cast against them)."""
         if self.n_people == 0:
             return None
-        C, bounds, lidar = self.preset.columns, self.lidar.slice_bounds, self.lidar
-        a = bounds[:-1]
-        alpha = 0.5 * (bounds[:-1] + bounds[1:]) / C  # (S,)
-        st = self.crowd.interpolate(alpha)  # fields (S, P, ...)
-        rel = st.xy - xy[a][:, None, :]  # (S, P, 2)
-        dist = np.hypot(rel[..., 0], rel[..., 1])
-        centre = lidar.column_of_azimuth(np.arctan2(rel[..., 1], rel[..., 0]) - yaw[a][:, None])
-        # half width of a body (0.45 m incl. swinging arms and motion within the slice) + 1 deg
-        half = (np.arcsin(np.clip(0.45 / np.maximum(dist, 1e-3), 0, 1)) + np.deg2rad(1.0)) * C / (2 * np.pi)
-        width = int(np.max(np.diff(bounds)))
-        cols = a[:, None] + np.arange(width)[None]  # (S, W), may run past the slice: masked below
-        inside = cols < bounds[1:, None]
-        off = np.abs((cols[:, None, :] - centre[..., None] + C / 2) % C - C / 2)  # (S, P, W)
-        hit = (off <= half[..., None]) & inside[:, None, :] & (dist[..., None] < self.preset.max_range + 0.5)
+        bounds = self.lidar.slice_bounds
+        st = self.crowd.interpolate(0.5 * (bounds[:-1] + bounds[1:]) / self.preset.columns)  # fields (S, P, ...)
+        hit, cols, dist = self._slice_columns(xy, yaw, st.xy, 0.45)
         used = hit.any(2)  # (S, P)
         if not used.any():
             return None
         k, who = np.nonzero(used)
         v, f, owner = people_mesh(st.xy[k, who], st.heading[k, who], st.phase[k, who], st.swing[k, who],
                                   self.crowd.height[who], self.crowd.width[who])
-        # lift each body to its slice's band. people_mesh groups vertices by part (every body's limbs, then every
-        # body's trunk), not by body: the band follows each vertex's triangles, not its position in the array
-        entry_of_vertex = np.zeros(len(v), np.int64)
-        entry_of_vertex[f.ravel()] = np.repeat(owner, 3)
-        v[:, 2] += (BAND * k[entry_of_vertex]).astype(np.float32)
-        col_hit = hit.any(1)  # (S, W)
-        dmin = np.where(hit, dist[..., None], np.inf).min(1)  # (S, W) nearest body in each column
-        order = np.argsort(cols[col_hit])
-        return PeopleBatch(v, f, who[owner], self.crowd.reflectivity, cols[col_hit][order], dmin[col_hit][order])
+        return self._batch(v, f, owner, k, who, hit, cols, dist, self.crowd.reflectivity)
+
+    def _car_batch(self, xy: np.ndarray, yaw: np.ndarray) -> PeopleBatch | None:
+        """The street's moving cars as _people_batch poses people (instance ids after the people's)."""
+        if self.traffic is None or self.traffic.n == 0:
+            return None
+        bounds = self.lidar.slice_bounds
+        cxy, cyaw = self.traffic.at(0.5 * (bounds[:-1] + bounds[1:]) / self.preset.columns)
+        hit, cols, dist = self._slice_columns(xy, yaw, cxy, REACH)
+        used = hit.any(2)
+        if not used.any():
+            return None
+        k, who = np.nonzero(used)
+        v, f, entry = self.traffic.mesh(cxy[k, who], cyaw[k, who], who)
+        refl = np.concatenate([np.zeros(self.n_people, np.float32), self.traffic.reflectivity])
+        return self._batch(v, f, entry, k, who, hit, cols, dist - REACH + 0.45, refl, self.n_people)
 
     def snapshot(self) -> dict:
         """The session's full mutable state; restore(snapshot) returns to it exactly (e.g. after a look-ahead)."""
         return {"k": self.k, "xy": self._xy.copy(), "yaw": self._yaw, "vel": self._vel.copy(), "tilt": self._tilt,
                 "lidar_rng": self._rng_lidar.bit_generator.state, "crowd": self.crowd.snapshot(),
-                "tracks": len(self.track_t), "last_sweep": self.last_sweep}
+                "tracks": len(self.track_t), "last_sweep": self.last_sweep,
+                "traffic": None if self.traffic is None else self.traffic.snapshot()}
 
     def restore(self, snap: dict) -> None:
         self.k, self._xy, self._yaw = snap["k"], snap["xy"].copy(), snap["yaw"]
         self._vel, self._tilt = snap["vel"].copy(), snap["tilt"]
         self._rng_lidar.bit_generator.state = snap["lidar_rng"]
         self.crowd.restore(snap["crowd"])
+        if self.traffic is not None:
+            self.traffic.restore(snap["traffic"])
         n = snap["tracks"]
         del self.track_t[n:], self.track_xy[n:], self.track_vel[n:], self.track_heading[n:]
         self.last_sweep = snap["last_sweep"]
