@@ -52,10 +52,9 @@ def _moving_obstacle(h=15, t=41):
     return risk
 
 
-@pytest.mark.parametrize("risk_waiting", [1.0, 0.3])
-def test_sweep_is_exactly_the_time_expanded_dijkstra_optimum(risk_waiting):
+def test_sweep_is_exactly_the_time_expanded_dijkstra_optimum():
     rng = np.random.default_rng(0)
-    planner = SpatiotemporalPlanner(PlannerConfig(dt=0.3, horizon=1.8, risk_waiting=risk_waiting), dl=0.12)
+    planner = SpatiotemporalPlanner(PlannerConfig(dt=0.3, horizon=1.8), dl=0.12)
     for trial in range(3):
         dyn = _moving_obstacle() * rng.uniform(0.5, 1.0) + rng.uniform(0, 0.2, (41, 15, 15)).astype(np.float32)
         static = rng.uniform(0, 1, (15, 15)).astype(np.float32)
@@ -65,12 +64,10 @@ def test_sweep_is_exactly_the_time_expanded_dijkstra_optimum(risk_waiting):
         path = planner.plan(dyn, terminal, static, blocked=blocked)
         assert path.cost == pytest.approx(heap_dijkstra(planner, dyn, terminal, static, blocked=blocked), rel=1e-5)
         # the returned cells realise that cost
-        cell, per_m, risk = planner.cell_costs(dyn, static, blocked, terminal)
+        cell, per_m = planner.cell_costs(dyn, static, blocked, terminal)
         moves = np.diff(path.cells, axis=0)
         lengths = np.hypot(moves[:, 0], moves[:, 1]) * 0.12
-        still = (1.0 - risk_waiting) * (lengths == 0)
-        real = sum(cell[k, r, c] - still[k] * risk[k, r, c] + lengths[k] * per_m[r, c]
-                   for k, (r, c) in enumerate(path.cells[1:]))
+        real = sum(cell[k, r, c] + lengths[k] * per_m[r, c] for k, (r, c) in enumerate(path.cells[1:]))
         real += terminal[tuple(path.cells[-1])] / planner.cfg.v_max
         assert real == pytest.approx(path.cost, rel=1e-5)
 

@@ -62,7 +62,7 @@ class StateCostPlanner(SpatiotemporalPlanner):
             cell = cell + self.cfg.w_time * self.cfg.dt * (np.asarray(terminal) > 0).astype(np.float32)[None]
         if blocked is not None:
             cell = cell + BLOCKED_COST * np.asarray(blocked, np.float32)[None]
-        return cell, per_m, np.zeros_like(cell)  # a learned state cost has no risk part to discount while waiting
+        return cell, per_m
 
 
 def path_cost(state_cost: np.ndarray, cells: np.ndarray, inside: np.ndarray, xy: np.ndarray, terminal: np.ndarray,

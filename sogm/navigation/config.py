@@ -76,13 +76,6 @@ class NavConfig:
     # file: the command builds its planner (sogm.learch.LearnedPlanner) and hands it to run_episode / run_many,
     # and this field records which cost the episodes used (config.json; with the file's sha256)
     cost: str | None = None
-    # s: a robot that has made no headway towards its goal (its cost-to-go 0.5 m below the best so far) for this
-    # long weighs the people's risk half as much, for twice as long a third, and so on (patience / (patience +
-    # stuck)), as a person stuck in a crowd grows bolder; None: the same weight throughout
-    patience: float | None = None
-    # s per s and per m that a replan's path strays (beyond 0.3 m) from where the plan being driven would have
-    # been at the same time: a robot that keeps to its plan unless a new one is clearly better (0: off)
-    commitment: float = 0.0
 
     def __post_init__(self):
         # multiples of the sim step are checked by run_episode, which knows the step
@@ -93,10 +86,6 @@ class NavConfig:
                         "network_latency": 0.0 if self.network_latency is None else self.network_latency}
         bad = [f"{k} must be > 0, got {v}" for k, v in positive.items() if not v > 0]
         bad += [f"{k} must be >= 0, got {v}" for k, v in not_negative.items() if not v >= 0]
-        if not self.commitment >= 0:
-            bad.append(f"commitment must be >= 0, got {self.commitment}")
-        if self.patience is not None and not self.patience > 0:
-            bad.append(f"patience must be > 0 s (or None), got {self.patience}")
         if self.oracle_stride < 1:
             bad.append(f"oracle_stride must be >= 1, got {self.oracle_stride}")
         if not 0.0 <= self.inattentive <= 1.0:

@@ -49,7 +49,7 @@ from sogm.navigation.prior_map import PriorMap, default_map_cache, prior_map, tr
 from sogm.navigation.simenv import NavSim
 from sogm.planning.astar import cost_to_go
 from sogm.planning.spatiotemporal import SpatiotemporalPlanner
-from sogm.tracking.perception import StaticMap, cell_centres_world, robot_to_world, world_to_robot
+from sogm.tracking.perception import StaticMap, cell_centres_world, robot_to_world
 
 # the global cost-to-go through the robot's blocked cells, where its map holds no way to the goal: this many times
 # the cost of a metre at static risk 1 (Navigator.cost_to_go)
@@ -219,7 +219,6 @@ class Navigator:
         self.sweeps = {}  # sim step -> (Frame, T_world_sensor) of the sweeps the predictor may still read
         self.last_sweep_step = None
         self.last_maps = None
-        self.best_ctg, self.headway_t = np.inf, env.time  # NavConfig.patience: the last headway, and when
 
     def cost_to_go(self) -> np.ndarray:
         """(H, W) the static cost-to-go to the goal on the robot's map (the planner's terminal cost). Where that map
@@ -303,39 +302,10 @@ class Navigator:
         if hasattr(self.planner, "plan_sogm"):
             path = self.planner.plan_sogm(sogm, maps, terminal, blocked=blocked, origin=origin)
         else:
-            dynamic = maps.dynamic * self.risk_scale(terminal[hg, hg])
-            path = self.planner.plan(dynamic, terminal, maps.static, blocked=blocked, origin=origin,
-                                     extra=self.commitment_cost(pose, centres.shape[:2]))
+            path = self.planner.plan(maps.dynamic, terminal, maps.static, blocked=blocked, origin=origin)
         self.latest = (path, pose, env.time)
         self.pending.append(self.latest)
         self.last_maps = maps
-
-    def commitment_cost(self, pose: np.ndarray, shape: tuple[int, int]) -> np.ndarray | None:
-        """(K, H, W) the cost of straying from the plan being driven (NavConfig.commitment): per planning step,
-        commitment x dt x the metres beyond 0.3 m from where that plan would have the robot then. None when off or
-        before the first plan."""
-        w, plan = self.cfg.commitment, self.driven or self.latest
-        if not w or plan is None:
-            return None
-        path, plan_pose, t_plan = plan
-        cfg = self.planner.cfg
-        t = self.env.time - t_plan + np.arange(1, cfg.n_steps + 1) * cfg.dt
-        local = np.stack([np.interp(t, path.t, path.xy[:, 0]), np.interp(t, path.t, path.xy[:, 1])], -1)
-        here = world_to_robot(robot_to_world(local, plan_pose), pose)  # (K, 2) in the frame of this replan
-        hg, dl = shape[0] // 2, self.grid.dl
-        ax = (np.arange(shape[0]) - hg) * dl
-        d = np.hypot(ax[None, None, :] - here[:, 0, None, None], ax[None, :, None] - here[:, 1, None, None])
-        return (w * cfg.dt * np.maximum(d - 0.3, 0.0)).astype(np.float32)
-
-    def risk_scale(self, ctg_here: float) -> float:
-        """The weight of the people's risk now (NavConfig.patience): 1 while the robot makes headway (its cost-to-go
-        `ctg_here` 0.5 m below the best so far), then patience / (patience + s since the last headway)."""
-        now = self.env.time
-        if ctg_here < self.best_ctg - 0.5:
-            self.best_ctg, self.headway_t = ctg_here, now
-        if self.cfg.patience is None:
-            return 1.0
-        return self.cfg.patience / (self.cfg.patience + now - self.headway_t)
 
     def command(self, current_velocity: np.ndarray) -> np.ndarray:
         """World (vx, vy) towards the plan's point `lookahead` s ahead, speed- and acceleration-limited."""

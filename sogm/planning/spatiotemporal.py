@@ -48,18 +48,12 @@ class PlannerConfig:
     w_static: float = 4.0  # extra cost per metre at static risk 1 (also the weight of the terminal cost_to_go)
     w_time: float = 1.0  # s per s spent away from the goal
     map_dt: float = 0.1  # s between risk layers
-    # the share of the risk cost a step pays while the robot stands still (the (0, 0) move): below 1 the robot
-    # yields, standing aside to let people pass (most walk round a robot that stands still), instead of fleeing
-    # ahead of them
-    risk_waiting: float = 1.0
 
     def __post_init__(self):
         if self.v_max <= 0 or self.dt <= 0 or self.horizon < self.dt:
             raise SogmError(f"PlannerConfig needs v_max > 0, dt > 0 and horizon >= dt, got {self}")
         if abs(self.dt / self.map_dt - round(self.dt / self.map_dt)) > 1e-6:
             raise SogmError(f"PlannerConfig.dt ({self.dt}) must be a multiple of map_dt ({self.map_dt})")
-        if not 0.0 <= self.risk_waiting <= 1.0:
-            raise SogmError(f"PlannerConfig.risk_waiting must be in [0, 1], got {self.risk_waiting}")
 
     @property
     def n_steps(self) -> int:
@@ -119,11 +113,9 @@ class SpatiotemporalPlanner:
 
     def cell_costs(self, dynamic: np.ndarray, static: np.ndarray | None, blocked: np.ndarray | None,
                    terminal: np.ndarray | None = None):
-        """Per-step arrival cost (K, H, W), per-metre static cost (H, W) and the risk part of the arrival cost
-        (K, H, W), which a step standing still pays only risk_waiting of."""
+        """Per-step arrival cost (K, H, W) and per-metre static cost (H, W) of the objective."""
         cfg = self.cfg
-        risk = cfg.w_risk * cfg.dt * footprint_max(step_risk(dynamic, cfg), cfg.robot_radius, self.dl)
-        cell = risk
+        cell = cfg.w_risk * cfg.dt * footprint_max(step_risk(dynamic, cfg), cfg.robot_radius, self.dl)
         if terminal is not None:
             cell = cell + cfg.w_time * cfg.dt * (np.asarray(terminal) > 0).astype(np.float32)[None]
         if blocked is not None:
@@ -132,14 +124,13 @@ class SpatiotemporalPlanner:
         per_m = np.full((h, w), cfg.w_motion, np.float32)
         if static is not None:
             per_m = per_m + cfg.w_static * np.asarray(static, np.float32) / cfg.v_max
-        return cell.astype(np.float32), per_m, risk.astype(np.float32)
+        return cell.astype(np.float32), per_m
 
     def plan(self, dynamic: np.ndarray, terminal: np.ndarray, static: np.ndarray | None = None, start=None,
-             blocked: np.ndarray | None = None, origin=(0.0, 0.0), extra: np.ndarray | None = None) -> TimedPath:
+             blocked: np.ndarray | None = None, origin=(0.0, 0.0)) -> TimedPath:
         """dynamic (T, H, W) risk in [0, 1] (layer k at k * map_dt); terminal (H, W) remaining path cost (m, inf
         allowed); static (H, W) risk; start (row, col), the centre cell by default; blocked (H, W) bool;
-        origin: (x, y) of cell (0, 0)'s centre in the output frame; extra (K, H, W): more cost per step arriving at
-        a cell (e.g. for leaving the plan the robot follows)."""
+        origin: (x, y) of cell (0, 0)'s centre in the output frame."""
         cfg = self.cfg
         dynamic = np.asarray(dynamic, dtype=np.float32)
         if dynamic.ndim != 3 or terminal.shape != dynamic.shape[1:]:
@@ -149,10 +140,7 @@ class SpatiotemporalPlanner:
             raise SogmError(f"static risk has shape {static.shape}, expected {terminal.shape}")
         _, h, w = dynamic.shape
         sr, sc = (h // 2, w // 2) if start is None else (int(start[0]), int(start[1]))
-        cell_cost, per_m, risk = self.cell_costs(dynamic, static, blocked, terminal)
-        if extra is not None:
-            cell_cost = cell_cost + np.asarray(extra, np.float32)
-        waiting_discount = (1.0 - cfg.risk_waiting) * risk if cfg.risk_waiting < 1.0 else None
+        cell_cost, per_m = self.cell_costs(dynamic, static, blocked, terminal)
         lengths = np.hypot(self.moves[:, 0], self.moves[:, 1]) * self.dl
         n = int(np.abs(self.moves).max())
         inf = np.float32(np.inf)
@@ -166,8 +154,6 @@ class SpatiotemporalPlanner:
             for m, (dr, dc) in enumerate(self.moves):
                 # arriving at (r, c) by move (dr, dc) means coming from (r - dr, c - dc)
                 stacked[m] = padded[n - dr:n - dr + h, n - dc:n - dc + w] + lengths[m] * per_m
-            if waiting_discount is not None:  # moves[0] is (0, 0): standing still
-                stacked[0] -= waiting_discount[k]
             choices[k] = stacked.argmin(0)
             cost = np.take_along_axis(stacked, choices[k][None].astype(np.intp), 0)[0] + cell_cost[k]
         total = cost + np.asarray(terminal, np.float32) / cfg.v_max
@@ -193,9 +179,8 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal:
     """
     cfg = planner.cfg
     _, h, w = dynamic.shape
-    cell_cost, per_m, risk = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal)
-    cell_cost, per_m, risk = cell_cost.tolist(), per_m.tolist(), risk.tolist()
-    still = 1.0 - cfg.risk_waiting
+    cell_cost, per_m = planner.cell_costs(np.asarray(dynamic, np.float32), static, blocked, terminal)
+    cell_cost, per_m = cell_cost.tolist(), per_m.tolist()
     terminal = (np.asarray(terminal, np.float64) / cfg.v_max).tolist()
     steps = [(int(dr), int(dc), float(np.hypot(dr, dc) * planner.dl)) for dr, dc in planner.moves]
     s = (0, h // 2, w // 2) if start is None else (0, int(start[0]), int(start[1]))
@@ -210,12 +195,12 @@ def heap_dijkstra(planner: SpatiotemporalPlanner, dynamic: np.ndarray, terminal:
         if k == cfg.n_steps:
             done = min(done, g + terminal[r][c])
             continue
-        layer, layer_risk = cell_cost[k], risk[k]
+        layer = cell_cost[k]
         for dr, dc, length in steps:
             nr, nc = r + dr, c + dc
             if 0 <= nr < h and 0 <= nc < w:
                 nxt = (k + 1, nr, nc)
-                ng = g + length * per_m[nr][nc] + layer[nr][nc] - (still * layer_risk[nr][nc] if dr == dc == 0 else 0)
+                ng = g + length * per_m[nr][nc] + layer[nr][nc]
                 if ng < best.get(nxt, float("inf")):
                     best[nxt] = ng
                     heapq.heappush(heap, (ng, nxt))
