@@ -107,6 +107,17 @@ def test_directions_that_form_no_rings_are_traced_on_a_grid_at_their_spacing():
     assert occ.tolist() == [False, False, True, True, False, False]
 
 
+def test_a_wide_field_with_a_few_stray_returns_at_its_edge_is_not_taken_for_rings():
+    """A deskewed solid-state sweep: one band of elevations 60 deg wide, and a few returns just above it, lifted by
+    the deskew, which leave empty histogram bins between them; that is not five rings."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    az, el = rng.uniform(-np.pi, np.pi, n), np.radians(rng.uniform(-7.0, 52.0, n))
+    el[:12] = np.radians(np.repeat([52.2, 52.35, 52.5, 52.7], 3))
+    sweep = 6.0 * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], 1)
+    assert estimate_sensor([sweep], [None]).rows == "grid"
+
+
 def test_a_query_between_the_beams_of_a_sparse_pattern_is_not_observed():
     """On the grid a query looks only at the returns within its footprint: where a sparse pattern left a hole
     (no beam within 0.05 m of the query), nothing passed there, and the query is unknown, not free."""

@@ -136,6 +136,8 @@ def _elevation_centres_from_gaps(el: np.ndarray, resolution: float = np.radians(
     gaps = np.diff(centres)
     if gaps.min() < 0.25 * np.median(gaps):
         return None  # irregular: not a set of discrete rings
+    if (ends - starts).max() * resolution > 2 * np.median(gaps):
+        return None  # a wide band with a few stray bins beside it (a solid-state pattern), not thin rings
     return centres
 
 
