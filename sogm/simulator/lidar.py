@@ -188,10 +188,11 @@ class Lidar:
         """Column azimuths (C,) and beam elevations, (1, R) for fixed rings or (C, R): the (C, R, 3) unit
         directions in the sensor frame."""
         self.azimuth = az
-        self.cos_el, self.sin_el = np.cos(el).astype(np.float32), np.sin(el).astype(np.float32)
+        ce, se = np.cos(el), np.sin(el)
+        self.cos_el, self.sin_el = ce.astype(np.float32), se.astype(np.float32)
         shape = (len(az), el.shape[1])
-        self.dirs = np.stack([self.cos_el * np.cos(az)[:, None], self.cos_el * np.sin(az)[:, None],
-                              np.broadcast_to(self.sin_el, shape)], -1).astype(np.float32)
+        self.dirs = np.stack([ce * np.cos(az)[:, None], ce * np.sin(az)[:, None], np.broadcast_to(se, shape)],
+                             -1).astype(np.float32)
 
     def _draw_pattern(self, rng: np.random.Generator) -> None:
         """A non-repetitive sweep's beams: the columns shifted by a random fraction of a column, and each column's
