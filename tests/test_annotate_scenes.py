@@ -180,3 +180,25 @@ def test_a_parked_lidar_whose_odometry_jitters_never_moves():
     assert never_moves(poses)
     poses[60:, 0, 3] += 0.5  # it drove half a metre
     assert not never_moves(poses)
+
+
+def test_a_session_that_does_not_fit_the_map_is_left_out_of_it_and_labelled_on_its_own(tmp_path):
+    """A run recorded in another building (its poses estimated, as in a user's log): the alignment to the map
+    session fails even after re-aligning, so the run is left out of the shared map with an error and labelled
+    from its own sweeps; the runs that fit are labelled against the map as before."""
+    import shutil
+
+    from sogm.annotate.pipeline import WEAK_ALIGNMENT
+    from sogm.simulator import simulate
+
+    home = simulate(tmp_path / "home", sessions=2, frames=12, seed=0, preset="sparse16", progress=False)
+    other = simulate(tmp_path / "other", sessions=2, frames=12, seed=3, preset="sparse16", progress=False)
+    shutil.copytree(other.root / "sessions" / "s01_run", home.root / "sessions" / "s02_run")
+    reports = annotate_log(home.root, progress=False)
+    stray, fits = reports["s02_run"], reports["s01_run"]
+    assert stray["poses"]["excluded_from_map"] and stray["poses"]["alignment_fitness"] < WEAK_ALIGNMENT
+    assert "realigned" in stray["poses"] and any(w.startswith("ERROR") for w in stray["warnings"])
+    assert not fits["poses"].get("excluded_from_map") and fits["poses"]["alignment_fitness"] >= WEAK_ALIGNMENT
+    meta = json.loads((home.annotation_dir / "map" / "meta.json").read_text())
+    assert meta["excluded"] == ["s02_run"] and "s02_run" not in meta["removed_by_session"]
+    assert stray["counts"]["movable"] == 0 and stray["counts"]["permanent"] > 0  # its own static points

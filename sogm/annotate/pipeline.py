@@ -53,6 +53,9 @@ from sogm.data.poses import write_tum
 logger = logging.getLogger(__name__)
 
 MAP_VERSION = 1
+# a run whose sweeps fit the map session's this little after alignment (the share of its structure within 1.5
+# voxels of the map's; runs that fit score 0.5-0.8) is re-aligned, then left out of the shared map
+WEAK_ALIGNMENT = 0.3
 
 
 # ---- helpers -------------------------------------------------------------------------------------
@@ -145,6 +148,20 @@ def _session_cloud(log: Log, sid: str, poses: np.ndarray, max_frames: int = 30) 
     return np.vstack([world_points(s.read_frame(i), poses[i], None) for i in idx])
 
 
+def _align(log: Log, sid: str, poses: np.ndarray, target: np.ndarray, map_poses: np.ndarray, info: dict):
+    """A run's alignment to the map session (align_to_map): -> (T, fitness). A weak one is tried again with finer
+    yaws and more, more widely spread starting places, and more of them refined (info records it)."""
+    cloud = _session_cloud(log, sid, poses)
+    T, fit = align_to_map(cloud, poses[0, :3, 3], target, map_poses[:, :3, 3])
+    if fit < WEAK_ALIGNMENT:
+        T2, fit2 = align_to_map(cloud, poses[0, :3, 3], target, map_poses[:, :3, 3], yaw_step_deg=5.0,
+                                n_refine=12, spacing=0.5, reach=6.0)
+        info["realigned"] = {"fitness_before": fit, "fitness_after": fit2}
+        if fit2 > fit:
+            T, fit = T2, fit2
+    return T, fit
+
+
 def _level(log: Log, sid: str, poses: np.ndarray, floor_height: float | None):
     return level_poses(poses, session_floor_planes(log.session(sid)), floor_height)
 
@@ -190,9 +207,14 @@ def ensure_poses(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None
             if target is None:
                 target = _session_cloud(log, map_sid, map_poses)
             t0 = time.perf_counter()
-            T, fit = align_to_map(_session_cloud(log, sid, poses), poses[0, :3, 3], target, map_poses[:, :3, 3])
+            T, fit = _align(log, sid, poses, target, map_poses, info)
             poses = T @ poses
             info.update(aligned_to=map_sid, alignment_fitness=fit, alignment_s=time.perf_counter() - t0)
+            if fit < WEAK_ALIGNMENT:
+                info["excluded_from_map"] = True
+                logger.error(f"session {sid} of {log.root} does not fit the map session {map_sid} (alignment "
+                             f"fitness {fit:.2f}, under {WEAK_ALIGNMENT}, after re-aligning with more candidates): "
+                             "it is left out of the shared map and labelled from its own sweeps only")
         if sid in results and cfg.level_floor:
             if sid not in levelled:  # a run: levelled after its alignment, onto the map's floor height
                 levelled[sid] = _level(log, sid, poses, floor_height)
@@ -242,8 +264,14 @@ def _cross_job(root: str, sid: str, cfg: AnnotateConfig, cand: dict, progress: b
              probe_occ=o[len(novel):], seconds=np.array(time.perf_counter() - t0))
 
 
+def _excluded(log: Log) -> list[str]:
+    """The sessions left out of the shared map: their alignment to the map session failed (ensure_poses)."""
+    return [s for s in log.session_ids() if _poses_info(log, s).get("excluded_from_map")]
+
+
 def _map_meta(log: Log, cfg: AnnotateConfig) -> dict:
     return {"version": MAP_VERSION, "sessions": log.session_ids(), "map_session": log.map_session().id,
+            "excluded": _excluded(log),
             "config": cfg.to_dict()}
 
 
@@ -254,12 +282,13 @@ def ensure_map(log: Log, cfg: AnnotateConfig, workers, progress: bool) -> None:
     want = _map_meta(log, cfg)
     if (mdir / "map.npz").exists():
         have = json.loads((mdir / "meta.json").read_text()) if (mdir / "meta.json").exists() else {}
+        have.setdefault("excluded", [])  # maps from before sessions could be left out had none
         if {k: have.get(k) for k in want} != want:
             raise SogmError("annotation was built with other sessions or settings; rerun with --force",
                             mdir / "meta.json")
         return
     map_sid = want["map_session"]
-    sids = [map_sid] + [s for s in log.session_ids() if s != map_sid]
+    sids = [map_sid] + [s for s in log.session_ids() if s != map_sid and s not in want["excluded"]]
     _pmap(_trace_job, [(str(log.root), s, cfg, progress) for s in sids], workers)
     keys, pts, nrm, origin = [], [], [], []
     for k, s in enumerate(sids):
@@ -375,9 +404,11 @@ def label_session(root: str, sid: str, cfg: AnnotateConfig, progress: bool = Tru
         _trace_job(root, sid, cfg, progress)
         tr = _load_trace(log, sid)
     m = load_map(log)
-    single = len(log.session_ids()) == 1
+    # a session that does not fit the map is labelled as a log of its own: from its own sweeps, not the map
+    alone = bool(info.get("excluded_from_map"))
+    single = len(log.session_ids()) == 1 or alone
     scfg = _session_cfg(cfg, info)
-    vlab, vscore = _voxel_labels(tr, m["permanent_keys"], scfg, single)
+    vlab, vscore = _voxel_labels(tr, m["permanent_keys"][:0] if alone else m["permanent_keys"], scfg, single)
     static_label = Label.PERMANENT if single else Label.MOVABLE
     vflat = flat_normals(tr.normals, cfg)
     src = FrameSource(session, poses, budget_mb=0)

@@ -85,11 +85,13 @@ def session_warnings(session: Session, info: dict, poses: np.ndarray, single: bo
                                                                                     else "")
         warnings.append(f"{len(skipped)} of {len(session) + len(skipped)} sweeps skipped, empty or unreadable: "
                         f"{listed}")
-    if single:
+    if info.get("excluded_from_map"):
+        warnings.append(f"ERROR: the session does not fit the map session (alignment fitness "
+                        f"{info['alignment_fitness']:.2f} after re-aligning): left out of the shared map and labelled "
+                        "from its own sweeps only; movable is not told from permanent")
+    elif single:
         warnings.append("single-session log: movable (3) needs other sessions to tell it from permanent; "
                         "static points of this session are labelled permanent")
-    if info.get("alignment_fitness", 1.0) < 0.3:
-        warnings.append(f"weak alignment to the map session (fitness {info['alignment_fitness']:.2f})")
     for gap in info.get("odometry_gaps", []):
         if gap.get("bridged_by"):  # the robot's odometry carried kiss-icp across it: nothing to check
             continue
