@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sogm.simulator import geometry
+import sogm.simulator.geometry as geometry
 from sogm.simulator.furniture import car_parts
 from sogm.simulator.robot import Trajectory
 
