@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -213,7 +214,8 @@ def _run_candidates(todo: list[dict], out: Path, cfg: SearchConfig, env: EnvConf
     before = os.environ.get("OMP_NUM_THREADS")
     os.environ["OMP_NUM_THREADS"] = "1"
     try:
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=_spawn()) as pool:
+        # spawn: torch and pyrvo state is not fork-safe
+        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn")) as pool:
             jobs = {pool.submit(_run_candidate, out, rec, cfg, env, ppo, plan): rec for rec in todo}
             for job in as_completed(jobs):
                 yield jobs[job], job.result()
@@ -222,12 +224,6 @@ def _run_candidates(todo: list[dict], out: Path, cfg: SearchConfig, env: EnvConf
             os.environ.pop("OMP_NUM_THREADS", None)
         else:
             os.environ["OMP_NUM_THREADS"] = before
-
-
-def _spawn():
-    import multiprocessing
-
-    return multiprocessing.get_context("spawn")  # torch and pyrvo state is not fork-safe
 
 
 def _run_candidate(out: Path, rec: dict, cfg: SearchConfig, env: EnvConfig, ppo: PPOConfig, plan) -> dict:
