@@ -4,8 +4,8 @@ Each lane carries a few cars, each at its own cruising speed (4-11 m/s) and neve
 ahead; a car that reaches its lane's end comes back at the start, as if the street ran on beyond the scene.
 Cars neither see people nor each other at the crossing: the scenes are for annotation (what moves and what stays
 put, at a car's speed and size), not a traffic model. The first lane is the recording car's own (lane_drive), and
-no other car drives in it. They are rendered like people: posed at every azimuth
-slice's time and cast as dynamic returns, their instance ids after the people's.
+no other car drives in it. Cars are rendered like people: posed at every azimuth slice's time and cast as dynamic
+returns, their instance ids after the people's.
 """
 
 from __future__ import annotations
