@@ -261,7 +261,8 @@ class Simulation:
         cols = a[:, None] + np.arange(width)[None]  # (S, W), may run past the slice: masked below
         inside = cols < bounds[1:, None]
         off = np.abs((cols[:, None, :] - centre[..., None] + C / 2) % C - C / 2)  # (S, P, W)
-        hit = (off <= half[..., None]) & inside[:, None, :] & (dist[..., None] < self.preset.max_range + reach)
+        in_range = dist < self.preset.max_range + reach + 0.05  # people: the 0.5 m the simulator has always used
+        hit = (off <= half[..., None]) & inside[:, None, :] & in_range[..., None]
         return hit, cols, dist
 
     def _batch(self, v, f, entry, k, who, hit, cols, dist, reflectivity, owner_offset: int = 0) -> PeopleBatch:
