@@ -8,7 +8,9 @@ world and cached under --map-cache, DIR/maps by default) and its pose comes from
 --pose-source true` (or `--set map_source=true --set pose_source=true`) gives it the simulator's map and pose.
 
 A trained policy: `--policy POLICY.zip` (sogm rl train) drives the same episodes in the full simulator, with the
-simulator's pose (sogm.rl.full_sim); without --predictor, only the policies run.
+simulator's pose (sogm.rl.full_sim); without --predictor, only the policies run. `--policy-forecast tracker network`
+gives a policy trained with a forecast observation the tracker's or --run's network forecast of the sweeps in place
+of its own (rows ppo-NAME+tracker, ppo-NAME+network); "own" is the one it was trained with.
 
 A learned cost: `--cost learned.json` (sogm learch train) plans through it instead of the hand-set cost.
 
@@ -32,6 +34,7 @@ from sogm.navigation.predictors import NETWORK_PREDICTORS, PREDICTORS
 from sogm.navigation.runner import episode_plan, plot, run_many
 from sogm.navigation.stats import summarise, table
 from sogm.rl.full_sim import run_policy_many
+from sogm.rl.sweep_forecast import SOURCES as SWEEP_SOURCES
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -69,6 +72,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "one; it brings its planner and risk settings (NavConfig.cost, docs/learch.md)")
     p.add_argument("--policy", type=Path, nargs="+", metavar="POLICY.zip",
                    help="also drive the episodes with trained policies (sogm rl train) in the full simulator")
+    p.add_argument("--policy-forecast", nargs="+", choices=("own",) + SWEEP_SOURCES, default=["own"],
+                   help="the forecast a --policy reads: its own source, or the tracker's or --run's network forecast "
+                        "of the sweeps (one row per source)")
     p.add_argument("--trace", action="store_true", help="also save each episode's trace (for sogm nav-view)")
     p.add_argument("--workers", type=int, default=1, help="episodes run at once, in separate processes")
     p.add_argument("--config", type=Path, metavar="FILE",
@@ -95,13 +101,18 @@ def run(args: argparse.Namespace) -> int:
         raise SogmError(f"--episodes must be >= 1, got {args.episodes}")
     if needs_run := [p for p in args.predictor if p in NETWORK_PREDICTORS and not args.run]:
         raise SogmError(f"--predictor {needs_run[0]} needs --run RUN (a trained run directory)")
+    if args.policy and "network" in args.policy_forecast and not args.run:
+        raise SogmError("--policy-forecast network needs --run RUN (a trained run directory)")
     cfg, planner = with_learned_cost(nav_config(args), args.cost)  # planner None: the hand-set cost
     plan = episode_plan(args.episodes, args.seed, tuple(c.upper() for c in args.crowd))
     results = {p: run_many(p, plan, cfg, args.out, args.run, args.trace, args.workers, args.map_cache, planner)
                for p in args.predictor}
     for policy in args.policy or ():
-        name, rows = run_policy_many(policy, plan, cfg, args.out, traces=args.trace)
-        results[name] = rows
+        for source in args.policy_forecast:
+            name, rows = run_policy_many(policy, plan, cfg, args.out, traces=args.trace,
+                                         forecast_from=None if source == "own" else source, run=args.run,
+                                         workers=args.workers)
+            results[name] = rows
     summaries = {p: summarise(r) for p, r in results.items()}
     text = table(summaries)
     write_text(args.out / "table.md", text + "\n")

@@ -70,7 +70,7 @@ def run_many(predictor: str, plan: list[tuple[int, str]], cfg: NavConfig, out: P
             for i, (seed, crowd) in enumerate(plan) if i not in done]
     bar = tqdm(total=len(plan), initial=len(done), desc=f"nav {predictor}", unit="ep")
     results = []
-    for r in _run_jobs(jobs, workers):  # in plan order; each episode is written as it ends
+    for r in run_jobs(_episode_job, jobs, workers):  # in plan order; each episode is written as it ends
         results.append(r)
         bar.update()
     bar.close()
@@ -100,17 +100,18 @@ def record_settings(recorded: Path, predictor: str, cfg: NavConfig, run: str | N
     write_json(recorded, settings)
 
 
-def _run_jobs(jobs: list, workers: int):
-    """The results of _episode_job on each job, in order: here, or in `workers` processes sharing the cores."""
+def run_jobs(job_fn, jobs: list, workers: int):
+    """The results of job_fn (a module-level function) on each job, in order: here, or in `workers` processes
+    sharing the cores."""
     if workers == 1 or len(jobs) < 2:
-        yield from map(_episode_job, jobs)
+        yield from map(job_fn, jobs)
         return
     threads = str(max(1, (os.cpu_count() or 1) // workers))
     saved = {k: os.environ.get(k) for k in THREAD_VARIABLES}
     os.environ.update(dict.fromkeys(THREAD_VARIABLES, threads))  # the children's BLAS and torch pools
     try:
         with spawn_pool(min(workers, len(jobs))) as pool:
-            yield from pool.map(_episode_job, jobs)
+            yield from pool.map(job_fn, jobs)
     finally:
         for k, v in saved.items():
             if v is None:

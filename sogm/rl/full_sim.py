@@ -7,7 +7,9 @@ where none falls), which sees the outlines the fast environment's "footprint" ge
 the returns of the lidar's horizontal (0 degree) ring, the world cut at the lidar's height. Each point is first
 moved from the sensor's pose at its own time to the pose at the sweep's end (the commanded motion over the step),
 where the policy is given the scan. The forecast observation uses the people the sweep returned from (its
-labels), at their true velocity (an oracle perception), or the oracle's rollout. The robot knows its true pose; the
+labels), at their true velocity (an oracle perception), or the oracle's rollout; or, in place of the one the policy
+was trained on, the tracker's or a trained network's forecast of the sweeps (sogm.rl.sweep_forecast, `sogm nav
+--policy-forecast`). The crowd behaves as NavConfig.crowd_behaviour says. The robot knows its true pose; the
 differential drive steps the simulator with drive "twist". As in NavEnv, a step that would take the robot's disc
 into an obstacle is not driven (a bumper), and the crowd sees the robot's velocity after the bumper. Episodes are
 measured as sogm.navigation.episode measures them.
@@ -19,6 +21,7 @@ import dataclasses
 import json
 import time
 from dataclasses import asdict
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +30,15 @@ from tqdm import tqdm
 from sogm.core.classes import Label
 from sogm.core.errors import SogmError
 from sogm.core.io import file_sha256, write_json
+from sogm.inference.calibration import CALIBRATION_FILE
 from sogm.navigation.config import NavConfig
 from sogm.navigation.episode import ContactLog, EpisodeResult, EpisodeTrace
-from sogm.navigation.runner import read_episode
+from sogm.navigation.runner import read_episode, run_jobs
 from sogm.navigation.simenv import EPISODE_VERSION, NavSim
 from sogm.rl import forecast
 from sogm.rl.config import EnvConfig, RobotConfig
 from sogm.rl.env import accelerate, command, move, observation, world_velocity
+from sogm.rl.sweep_forecast import SweepForecast
 from sogm.rl.train import load_policy
 from sogm.simulator.robot import integrate_twist
 from sogm.tracking.perception import yaw_rotation
@@ -111,10 +116,16 @@ def episode_config(cfg: EnvConfig, nav: NavConfig) -> EnvConfig:
 
 
 def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
-                       trace: EpisodeTrace | None = None) -> EpisodeResult:
+                       trace: EpisodeTrace | None = None, nav: NavConfig | None = None,
+                       forecast_from: str | None = None, run: str | None = None) -> EpisodeResult:
     """One `sogm nav` episode driven by the policy in the full simulator; fills `trace` (for sogm nav-view: the
-    robot, the people and the map; a policy makes no plans) when given."""
-    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
+    robot, the people and the map; a policy makes no plans) when given. nav: the crowd's behaviour, and with
+    forecast_from ("tracker", "network" with its trained `run`) the perception and network latency of the forecast
+    read from the sweeps in place of the policy's own source."""
+    nav = nav or NavConfig()
+    env = NavSim(seed, crowd, cfg.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive,
+                 crowd_behaviour=nav.crowd_behaviour)
+    sweeps = None if forecast_from is None else SweepForecast(forecast_from, cfg.forecast, env, nav, run)
     if trace is not None:
         trace.goal, trace.people_radius, trace.dt = env.goal.copy(), env.people()[1], env.dt
         m0 = env.true_map
@@ -128,10 +139,14 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
     driven = np.zeros(2)  # what the last step was driven at: its sweep's motion
     m = _Measures(dt, cfg.risk_margin)
     spent, success = 0.0, False
-    for _ in range(int(round(cfg.time_limit / dt))):
+    for k in range(int(round(cfg.time_limit / dt))):
         pose = env.true_pose
         scan = policy_scan(cfg, sim, frame, driven, pose[2])
-        grid = _forecast(cfg, env, pose, vel) if cfg.forecast.source != "none" else None
+        if sweeps is not None:
+            sweeps.observe(frame, env.T_world_sensor, k, dt)
+            grid = sweeps.grids(k, env.time, pose, dt)
+        else:
+            grid = _forecast(cfg, env, pose, vel) if cfg.forecast.source != "none" else None
         t0 = time.perf_counter()
         action, _ = model.predict(observation(cfg, scan, pose, vel, env.goal, grid), deterministic=True)
         spent += time.perf_counter() - t0
@@ -157,7 +172,8 @@ def run_policy_episode(model, cfg: EnvConfig, seed: int, crowd: str, name: str,
     return EpisodeResult(seed, env.crowd_level, name, int(sim.n_people), success,
                          env.time if success else cfg.time_limit, 100.0 * m.collisions / n, 100.0 * m.risky / n,
                          100.0 * m.stopped / n, 100.0 * m.contact / n, m.length, m.steps,
-                         1e3 * spent / n, m.contacts.events)
+                         1e3 * spent / n, m.contacts.events,
+                         network_ms=0.0 if sweeps is None else 1e3 * sweeps.network_s / n)
 
 
 def _first_sweep(sim):
@@ -210,38 +226,70 @@ class _Measures:
 
 
 def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, out: Path | None,
-                    progress: bool = True, traces: bool = False) -> tuple[str, list[EpisodeResult]]:
+                    progress: bool = True, traces: bool = False, forecast_from: str | None = None,
+                    run: str | None = None, workers: int = 1) -> tuple[str, list[EpisodeResult]]:
     """`sogm nav --policy`: the policy on every episode of the plan, each written to OUT/<name>/<seed>_<crowd>.json
     as it ends and reused by a rerun (OUT/<name>/config.json records the policy file, its content's sha256, the
     settings and the episode version; others are refused), with its trace beside it (<seed>_<crowd>.trace.npz)
-    when `traces`. -> (the row's name, the results in plan order)."""
-    model, cfg = load_policy(policy)
+    when `traces`. forecast_from: "tracker" or "network" (with its `run`) reads the policy's forecast from the
+    sweeps (sogm.rl.sweep_forecast; the row is named <name>+<source>). workers: episodes run at once, in processes.
+    -> (the row's name, the results in plan order)."""
+    _, cfg = load_policy(policy)
     cfg = episode_config(cfg, nav)
-    name = policy_name(policy)
+    if forecast_from is not None and cfg.forecast.source == "none":
+        raise SogmError(f"--policy-forecast {forecast_from}: this policy reads no forecast (trained without "
+                        "--forecast)", policy)
+    name = policy_name(policy) + (f"+{forecast_from}" if forecast_from else "")
     folder = None if out is None else Path(out) / name
     if folder is not None:
-        _record_settings(folder / "config.json", Path(policy), cfg)
-    results = []
-    for seed, crowd in tqdm(plan, desc=f"nav {name}", unit="ep", disable=not progress):
-        path = None if folder is None else folder / f"{seed:04d}_{crowd}.json"
-        if path is not None and path.exists():
-            results.append(read_episode(path))
-            continue
-        tr = EpisodeTrace() if traces and path is not None else None
-        r = run_policy_episode(model, cfg, seed, crowd, name, tr)
-        if path is not None:
-            if tr is not None:
-                tr.save(path.with_suffix(".trace.npz"))
-            write_json(path, asdict(r))
-        results.append(r)
-    return name, results
+        _record_settings(folder / "config.json", Path(policy), cfg, nav, forecast_from, run)
+    paths = [None if folder is None else folder / f"{seed:04d}_{crowd}.json" for seed, crowd in plan]
+    done = {i: read_episode(p) for i, p in enumerate(paths) if p is not None and p.exists()}
+    jobs = [(str(policy), cfg, seed, crowd, name, traces, paths[i], nav, forecast_from, run)
+            for i, (seed, crowd) in enumerate(plan) if i not in done]
+    bar = tqdm(total=len(plan), initial=len(done), desc=f"nav {name}", unit="ep", disable=not progress)
+    new = []
+    for r in run_jobs(_policy_job, jobs, workers):  # each episode written as it ends
+        new.append(r)
+        bar.update()
+    bar.close()
+    fresh = iter(new)
+    return name, [done[i] if i in done else next(fresh) for i in range(len(plan))]
 
 
-def _record_settings(recorded: Path, policy: Path, cfg: EnvConfig) -> None:
+@lru_cache(maxsize=2)
+def _policy_model(policy: str, sha256: str):
+    """One loaded policy per process and file content (a policy retrained in place is loaded again)."""
+    return load_policy(Path(policy))[0]
+
+
+def _policy_job(job) -> EpisodeResult:
+    policy, cfg, seed, crowd, name, traces, path, nav, forecast_from, run = job
+    tr = EpisodeTrace() if traces and path is not None else None
+    model = _policy_model(policy, file_sha256(Path(policy), "policy"))
+    r = run_policy_episode(model, cfg, seed, crowd, name, tr, nav, forecast_from, run)
+    if path is not None:
+        if tr is not None:
+            tr.save(path.with_suffix(".trace.npz"))
+        write_json(path, asdict(r))
+    return r
+
+
+def _record_settings(recorded: Path, policy: Path, cfg: EnvConfig, nav: NavConfig, forecast_from: str | None,
+                     run: str | None) -> None:
     """Write a policy's episodes' settings, refusing a folder run with another policy (a policy.zip retrained in
-    place is another policy: its sha256 differs), other settings or another episode version."""
-    settings = json.loads(json.dumps({"policy": str(policy.resolve()), "policy_sha256": file_sha256(policy, "policy"),
-                                      "env": asdict(cfg), "episode_version": EPISODE_VERSION}))
+    place is another policy: its sha256 differs), other settings or another episode version. The crowd's behaviour
+    and a forecast read from the sweeps are recorded where they are not the defaults, so older folders resume."""
+    settings = {"policy": str(policy.resolve()), "policy_sha256": file_sha256(policy, "policy"), "env": asdict(cfg),
+                "episode_version": EPISODE_VERSION}
+    if nav.crowd_behaviour != "random":
+        settings["crowd_behaviour"] = nav.crowd_behaviour
+    if forecast_from is not None:
+        settings["forecast_from"] = {"source": forecast_from, "run": None if run is None else str(Path(run).resolve()),
+                                     "nav": asdict(nav)}
+        if run is not None and (calibration := Path(run) / CALIBRATION_FILE).exists():
+            settings["forecast_from"]["calibration_sha256"] = file_sha256(calibration, "calibration")
+    settings = json.loads(json.dumps(settings))
     if recorded.exists():
         try:
             old = json.loads(recorded.read_text())
