@@ -3,7 +3,9 @@
 #   DIR/train/      14 worlds that runs train on;
 #   DIR/heldout/    4 validation worlds (seeds 12-15): checkpoint selection, calibration and every recipe or
 #                   default choice are made on these (they are also what the older tables report);
-#   DIR/test/       4 test worlds (seeds 40-43), used only to report the tables, never to choose anything.
+#   DIR/test/       4 test worlds (seeds 40-43), used only to report the tables, never to choose anything;
+#   DIR/test_intent/ the same 4 buildings with crowds that follow their routines (--crowd-behaviour intent),
+#                   likewise only reported.
 # Navigation episodes split the same way: seeds 0-203 (`sogm nav --seed 0`) for choices, and seeds from 10000
 # (`sogm nav --seed 10000`) for the test tables only.
 # ~25 min on 2 cores.
@@ -17,7 +19,7 @@ make_log() {  # out seed sessions frames crowd [gt]
     [ -e "$1/.done" ] && return
     rm -rf "$1"
     "$sogm" simulate --out "$1" --seed "$2" --sessions "$3" --frames "$4" --crowd "$5" --inattentive "$inattentive" \
-        --quiet
+        --crowd-behaviour "$behaviour" --quiet
     "$sogm" annotate "$1" --workers 2 --quiet
     "$sogm" sogm-labels "$1" >/dev/null
     [ "${6:-}" = gt ] && "$sogm" sogm-labels "$1" --source gt >/dev/null
@@ -25,6 +27,7 @@ make_log() {  # out seed sessions frames crowd [gt]
     echo "$1 done"
 }
 inattentive=${TRAIN_INATTENTIVE:-0}
+behaviour=random
 make_log "$dir/train/logA2" 10 4 120 MEDIUM
 make_log "$dir/train/logB2" 11 3 120 HIGH
 crowds=(MEDIUM HIGH LOW HIGH MEDIUM HIGH MEDIUM HIGH LOW HIGH MEDIUM HIGH)
@@ -42,3 +45,9 @@ make_log "$dir/test/logT0" 40 3 150 LOW gt
 make_log "$dir/test/logT1" 41 3 150 MEDIUM gt
 make_log "$dir/test/logT2" 42 3 150 HIGH gt
 make_log "$dir/test/logT3" 43 3 150 MEDIUM gt
+# test, crowds with intent: the same buildings, people following their routines
+behaviour=intent
+levels=(LOW MEDIUM HIGH MEDIUM)
+for i in 0 1 2 3; do
+    make_log "$dir/test_intent/logI$i" $((40 + i)) 3 150 "${levels[$i]}" gt
+done
