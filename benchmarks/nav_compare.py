@@ -3,8 +3,10 @@
     .venv/bin/python benchmarks/nav_compare.py NAME=DIR[,DIR...] ... [--against NAME ...] [--out table.md]
 
 Each DIR is a predictor folder written by benchmarks/nav.py or `sogm nav` (OUT/<predictor>/, one json per
-episode); several DIRs under one NAME are pooled (e.g. the ranges from seeds 100 and 151). Only the episodes
-that every NAME ran (same seed and crowd) enter the table, so its rows compare like with like. Per row:
+episode); several DIRs under one NAME are pooled: ranges of other seeds (e.g. from seeds 100 and 151), or
+replicates of the same episodes (e.g. policies of two PPO seeds), where the k-th DIR of a NAME is paired with the
+k-th DIR of every other NAME (so give every NAME its replicates in the same order). Only the episodes that every
+NAME ran (same seed and crowd, and replicate) enter the table, so its rows compare like with like. Per row:
 success, collision ratio, the paired ratio of collisions against each `--against` name (default: the first
 NAME) with its bootstrap 95 % interval, time to finish, its ratio to the first `--against` name's on the
 episodes both reached the goal in, risk ratio and the contacts (% from behind the robot); then success,
@@ -34,7 +36,7 @@ def main() -> None:
         if not sep or not name or not dirs:
             raise SystemExit(f"nav_compare: {spec!r} is not NAME=DIR[,DIR...]")
         try:
-            rows[name] = [r for d in dirs.split(",") for r in read_episodes(Path(d))]
+            rows[name] = pooled([read_episodes(Path(d)) for d in dirs.split(",")])
         except SogmError as e:
             raise SystemExit(f"nav_compare: {e}") from None
     against = args.against if args.against is not None else [next(iter(rows))]
@@ -45,6 +47,25 @@ def main() -> None:
     print(text)
     if args.out:
         write_text(args.out, text + "\n")
+
+
+REPLICATE = 10**7  # seed offset per replicate DIR: the pairing keys on (seed, crowd), and episode seeds stay below
+
+
+def pooled(folders: list) -> list:
+    """The episodes of a NAME's DIRs; where DIRs hold the same episodes (replicates), the k-th one's seeds are
+    offset by k * REPLICATE, so that it pairs with the k-th replicate of the other NAMEs."""
+    from dataclasses import replace
+
+    seen, out = set(), []
+    for k, episodes in enumerate(folders):
+        keys = {(r.seed, r.crowd) for r in episodes}
+        if keys & seen:
+            episodes = [replace(r, seed=r.seed + k * REPLICATE) for r in episodes]
+            keys = {(r.seed, r.crowd) for r in episodes}
+        seen |= keys
+        out += episodes
+    return out
 
 
 if __name__ == "__main__":
