@@ -28,7 +28,7 @@ def main() -> None:
     from sogm.core.errors import SogmError
     from sogm.core.io import write_text
     from sogm.navigation.runner import read_episodes
-    from sogm.navigation.stats import compare_table, crowd_table
+    from sogm.navigation.stats import compare_table, crowd_table, pooled
 
     rows = {}
     for spec in args.rows:
@@ -47,25 +47,6 @@ def main() -> None:
     print(text)
     if args.out:
         write_text(args.out, text + "\n")
-
-
-REPLICATE = 10**7  # seed offset per replicate DIR: the pairing keys on (seed, crowd), and episode seeds stay below
-
-
-def pooled(folders: list) -> list:
-    """The episodes of a NAME's DIRs; where DIRs hold the same episodes (replicates), the k-th one's seeds are
-    offset by k * REPLICATE, so that it pairs with the k-th replicate of the other NAMEs."""
-    from dataclasses import replace
-
-    seen, out = set(), []
-    for k, episodes in enumerate(folders):
-        keys = {(r.seed, r.crowd) for r in episodes}
-        if keys & seen:
-            episodes = [replace(r, seed=r.seed + k * REPLICATE) for r in episodes]
-            keys = {(r.seed, r.crowd) for r in episodes}
-        seen |= keys
-        out += episodes
-    return out
 
 
 if __name__ == "__main__":

@@ -45,6 +45,7 @@ from sogm.navigation.stats import (
     crowd_table,
     paired_ratio,
     paired_time_ratio,
+    pooled,
     summarise,
 )
 from sogm.planning.astar import cost_to_go
@@ -752,6 +753,10 @@ def test_runs_written_apart_compare_on_their_common_episodes(tmp_path):
                                                      20, 1.0)], "b": b + [medium]})
     assert "| LOW (3) | MEDIUM (1) |" in per_crowd
     assert "| b | 100 / 1.00 / 0.0 | 0 / 3.00 / 40.0 |" in per_crowd
+    # replicates (the same episodes by policies of two training seeds) pair position by position
+    reps = {n: pooled([read_episodes(write(tmp_path / f"{n}{k}" / "p", [1, 2], v)) for k, v in enumerate(vals)])
+            for n, vals in (("r", (2.0, 4.0)), ("q", (1.0, 4.0)))}
+    assert "| r | 100.0 | 3.00 | 4 | 1.20x (1.00-2.00) |" in compare_table(reps, ["q"])
     with pytest.raises(SogmError, match="share no episode"):
         compare_table({"a": a, "c": read_episodes(write(tmp_path / "c" / "x", [7], 1.0))}, ["a"])
     with pytest.raises(SogmError, match="no episodes"):

@@ -7,6 +7,8 @@ in pairs.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from sogm.core.errors import SogmError
@@ -124,6 +126,22 @@ def common_episodes(rows: dict[str, list[EpisodeResult]]) -> dict[str, list[Epis
     if not common:
         raise SogmError("the rows share no episode (same seed and crowd)")
     return {k: [r for r in rs if (r.seed, r.crowd) in common] for k, rs in rows.items()}
+
+
+REPLICATE = 10**7  # seed offset per replicate: pairing keys on (seed, crowd), and episode seeds stay below it
+
+
+def pooled(folders: list[list[EpisodeResult]]) -> list[EpisodeResult]:
+    """The episodes of several folders as one row: ranges of other seeds are simply joined; where a folder repeats
+    episodes already there (a replicate: the same episodes by a policy of another training seed), the k-th
+    folder's seeds are offset by k * REPLICATE, so that it pairs with the k-th replicate of another row."""
+    seen, out = set(), []
+    for k, episodes in enumerate(folders):
+        if {(r.seed, r.crowd) for r in episodes} & seen:
+            episodes = [replace(r, seed=r.seed + k * REPLICATE) for r in episodes]
+        seen |= {(r.seed, r.crowd) for r in episodes}
+        out += episodes
+    return out
 
 
 def compare_table(rows: dict[str, list[EpisodeResult]], against: list[str]) -> str:
