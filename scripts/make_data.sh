@@ -12,6 +12,7 @@
 #     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D,E,F}, DIR/test/log{T0..T3}
 # TRAIN_INATTENTIVE=F makes that fraction of the training worlds' people walk on without avoiding the robot
 # (`sogm simulate --inattentive`, as in the navigation benchmark's crowds); the held-out worlds stay as they are.
+# TRAIN_BEHAVIOUR=intent gives the training worlds' people their building's routines (`--crowd-behaviour`).
 set -euo pipefail
 dir=${1:?usage: make_data.sh DIR}
 sogm=${SOGM:-$(dirname "$0")/../.venv/bin/sogm}
@@ -27,7 +28,7 @@ make_log() {  # out seed sessions frames crowd [gt]
     echo "$1 done"
 }
 inattentive=${TRAIN_INATTENTIVE:-0}
-behaviour=random
+behaviour=${TRAIN_BEHAVIOUR:-random}
 make_log "$dir/train/logA2" 10 4 120 MEDIUM
 make_log "$dir/train/logB2" 11 3 120 HIGH
 crowds=(MEDIUM HIGH LOW HIGH MEDIUM HIGH MEDIUM HIGH LOW HIGH MEDIUM HIGH)
@@ -36,6 +37,7 @@ for i in $(seq 0 11); do
 done
 # validation: worlds (seeds) never trained on; scored against simulator truth
 inattentive=0
+behaviour=random
 make_log "$dir/heldout/logC2" 12 2 100 MEDIUM gt
 make_log "$dir/heldout/logD" 13 3 100 HIGH gt
 make_log "$dir/heldout/logE" 14 3 150 LOW gt

@@ -58,6 +58,18 @@ if want runP0gt && ! done_run runP0gt; then
         --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run --workers 1 --processes 2 --no-progress
     "$sogm" calibrate "$out/runP0gt" --target gt
 fi
+# the same recipe on the training worlds with crowds that follow their buildings' routines (runI0), for the test
+# buildings with intent crowds; selected on its own logA2's s03_run, as runP0
+if want runI0 && ! done_run runI0; then
+    mkdir -p "$data/intent"
+    for split in heldout test test_intent; do
+        [ -e "$data/intent/$split" ] || ln -s "../$split" "$data/intent/$split"
+    done
+    TRAIN_BEHAVIOUR=intent bash "$here/scripts/make_data.sh" "$data/intent"
+    "$sogm" train "$data"/intent/train/logA2 "$data"/intent/train/logB2 "$data"/intent/train/logG{0..11} \
+        --preset small --out "$out/runI0" --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run \
+        --workers 1 --processes 2 --no-progress
+fi
 
 # Navigation: the same recipe on training worlds with inattentive people (runC0i), calibrated at a precision
 # floor of 0.1 (runC0if, what every DeepSOGM / DeepLinSOGM / DeepFlowSOGM row reads; 2026-12-22 to 2026-12-24)
