@@ -234,7 +234,7 @@ def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, o
     when `traces`. forecast_from: "tracker" or "network" (with its `run`) reads the policy's forecast from the
     sweeps (sogm.rl.sweep_forecast; the row is named <name>+<source>). workers: episodes run at once, in processes.
     -> (the row's name, the results in plan order)."""
-    _, cfg = load_policy(policy)
+    _, cfg = _loaded_policy(str(policy), file_sha256(Path(policy), "policy"))  # checked before any episode runs
     cfg = episode_config(cfg, nav)
     if forecast_from is not None and cfg.forecast.source == "none":
         raise SogmError(f"--policy-forecast {forecast_from}: this policy reads no forecast (trained without "
@@ -258,15 +258,16 @@ def run_policy_many(policy: Path, plan: list[tuple[int, str]], nav: NavConfig, o
 
 
 @lru_cache(maxsize=2)
-def _policy_model(policy: str, sha256: str):
-    """One loaded policy per process and file content (a policy retrained in place is loaded again)."""
-    return load_policy(Path(policy))[0]
+def _loaded_policy(policy: str, sha256: str):
+    """(model, EnvConfig) loaded once per process and file content (a policy retrained in place is loaded again):
+    the episodes run here share the parent's, each worker process loads its own."""
+    return load_policy(Path(policy))
 
 
 def _policy_job(job) -> EpisodeResult:
     policy, cfg, seed, crowd, name, traces, path, nav, forecast_from, run = job
     tr = EpisodeTrace() if traces and path is not None else None
-    model = _policy_model(policy, file_sha256(Path(policy), "policy"))
+    model, _ = _loaded_policy(policy, file_sha256(Path(policy), "policy"))
     r = run_policy_episode(model, cfg, seed, crowd, name, tr, nav, forecast_from, run)
     if path is not None:
         if tr is not None:
