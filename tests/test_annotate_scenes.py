@@ -6,15 +6,18 @@ only x, y, z (no time, ring or intensity)."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 
 from sogm.annotate import annotate_log, annotation_labels
+from sogm.annotate.pipeline import WEAK_ALIGNMENT
 from sogm.core.classes import Label
 from sogm.core.io import save_npy
 from sogm.data.annotation import read_report
 from sogm.data.log import Frame, Log
+from sogm.simulator import simulate
 
 G, P, M, D = int(Label.GROUND), int(Label.PERMANENT), int(Label.MOVABLE), int(Label.DYNAMIC)
 
@@ -186,11 +189,6 @@ def test_a_session_that_does_not_fit_the_map_is_left_out_of_it_and_labelled_on_i
     """A run recorded in another building (its poses estimated, as in a user's log): the alignment to the map
     session fails even after re-aligning, so the run is left out of the shared map with an error and labelled
     from its own sweeps; the runs that fit are labelled against the map as before."""
-    import shutil
-
-    from sogm.annotate.pipeline import WEAK_ALIGNMENT
-    from sogm.simulator import simulate
-
     home = simulate(tmp_path / "home", sessions=2, frames=12, seed=0, preset="sparse16", progress=False)
     other = simulate(tmp_path / "other", sessions=2, frames=12, seed=3, preset="sparse16", progress=False)
     shutil.copytree(other.root / "sessions" / "s01_run", home.root / "sessions" / "s02_run")
