@@ -6,9 +6,12 @@
 #   DIR/test/       4 test worlds (seeds 40-43), used only to report the tables, never to choose anything;
 #   DIR/test_intent/ the same 4 buildings with crowds that follow their routines (--crowd-behaviour intent),
 #                   likewise only reported.
+#   DIR/lifelong/   the same 4 buildings again with intent crowds, 8 longer sessions each: a building's past
+#                   (s00_map to s04_run) to learn it from, s05_run to choose on, s06_run and s07_run to report
+#                   (what a robot that keeps learning its building would have; scripts/make_runs.sh runL0).
 # Navigation episodes split the same way: seeds 0-203 (`sogm nav --seed 0`) for choices, and seeds from 10000
 # (`sogm nav --seed 10000`) for the test tables only.
-# ~25 min on 2 cores.
+# ~50 min on 2 cores.
 #     bash scripts/make_data.sh DIR      # DIR/train/log*, DIR/heldout/log{C2,D,E,F}, DIR/test/log{T0..T3}
 # TRAIN_INATTENTIVE=F makes that fraction of the training worlds' people walk on without avoiding the robot
 # (`sogm simulate --inattentive`, as in the navigation benchmark's crowds); the held-out worlds stay as they are.
@@ -52,4 +55,7 @@ behaviour=intent
 levels=(LOW MEDIUM HIGH MEDIUM)
 for i in 0 1 2 3; do
     make_log "$dir/test_intent/logI$i" $((40 + i)) 3 150 "${levels[$i]}" gt
+done
+for i in 0 1 2 3; do
+    make_log "$dir/lifelong/logL$i" $((40 + i)) 8 250 "${levels[$i]}" gt
 done

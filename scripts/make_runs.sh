@@ -62,7 +62,7 @@ fi
 # buildings with intent crowds; selected on its own logA2's s03_run, as runP0
 if want runI0 && ! done_run runI0; then
     mkdir -p "$data/intent"
-    for split in heldout test test_intent; do
+    for split in heldout test test_intent lifelong; do
         [ -e "$data/intent/$split" ] || ln -s "../$split" "$data/intent/$split"
     done
     TRAIN_BEHAVIOUR=intent bash "$here/scripts/make_data.sh" "$data/intent"
@@ -70,12 +70,26 @@ if want runI0 && ! done_run runI0; then
         --preset small --out "$out/runI0" --max-steps 1137 --max-minutes 60 --seed 0 --val-sessions s03_run \
         --workers 1 --processes 2 --no-progress
 fi
+# a robot that keeps learning its building: runP0 trained on, from its own weights, the past sessions of the 4 test
+# buildings (DATA/lifelong, s00_map to s04_run) for 1000 (runL0) or 2000 steps (runL1: runL0 continued, as training
+# is deterministic for a seed and a step count), chosen on their s05_run; s06_run and s07_run are kept to report
+for run_steps in runL0:1000 runL1:2000; do
+    name=${run_steps%:*}
+    if want "$name" && ! done_run "$name"; then
+        [ -e "$out/runP0/checkpoints/best.pt" ] || { echo "$name starts from runP0: train it first" >&2; exit 2; }
+        "$sogm" train "$data"/lifelong/logL{0..3} --init "$out/runP0" --out "$out/$name" --max-steps "${run_steps#*:}" \
+            --max-minutes 90 --seed 0 --val-sessions s05_run --test-sessions s06_run,s07_run --workers 1 \
+            --processes 2 --no-progress
+    fi
+done
 
 # Navigation: the same recipe on training worlds with inattentive people (runC0i), calibrated at a precision
 # floor of 0.1 (runC0if, what every DeepSOGM / DeepLinSOGM / DeepFlowSOGM row reads; 2026-12-22 to 2026-12-24)
 if want runC0i || want runC0if; then
     mkdir -p "$data/inattentive"
-    [ -e "$data/inattentive/heldout" ] || ln -s ../heldout "$data/inattentive/heldout"
+    for split in heldout test test_intent lifelong; do  # the same worlds as DATA's: not rebuilt
+        [ -e "$data/inattentive/$split" ] || ln -s "../$split" "$data/inattentive/$split"
+    done
     TRAIN_INATTENTIVE=0.25 bash "$here/scripts/make_data.sh" "$data/inattentive"
     itrain=("$data"/inattentive/train/logA2 "$data"/inattentive/train/logB2 "$data"/inattentive/train/logG{0..11})
     if ! done_run runC0i; then

@@ -117,6 +117,31 @@ def test_weight_average_follows_the_live_weights_with_the_ramped_decay():
         WeightAverage(live, decay=1.0)
 
 
+def test_a_new_run_starts_from_an_earlier_runs_weights_and_config(log, tmp_path):
+    """--init: a building's model learning its new sessions starts from the old weights, not from scratch."""
+    kw = dict(source="gt", seed=5, progress=False)
+    train([log.root], tmp_path / "old", tiny_config(ema_decay=0.9), **kw)
+    frozen = tiny_config(lr=0.0, epochs=1, steps_per_epoch=1)  # lr 0: the weights stay where they started
+    train([log.root], tmp_path / "new", frozen, init=tmp_path / "old", **kw)
+    train([log.root], tmp_path / "fresh", frozen, **kw)
+    params = [n for n, _ in SOGMNet(frozen).named_parameters()]
+    new, fresh = weights(tmp_path / "new"), weights(tmp_path / "fresh")
+    best = torch.load(tmp_path / "old" / "checkpoints" / "best.pt", weights_only=False)
+    old_state = best["ema"]
+    assert all(torch.equal(new[n], old_state[n]) for n in params)
+    assert not all(torch.equal(fresh[n], old_state[n]) for n in params)  # a fresh start is not the old weights
+    assert json.loads((tmp_path / "new" / "run.json").read_text())["init"]["step"] == best["global_step"]
+    # the command takes the earlier run's config, changed by --set
+    args = train_args("--init", str(tmp_path / "old"), "--set", "train.epochs=3")
+    saved = SOGMConfig.from_dict(json.loads((tmp_path / "old" / "config.json").read_text()))
+    assert config_from_args(args) == saved.replace(train={"epochs": 3})
+    wider = tiny_config().replace(net2d={"prop_channels": 16})
+    with pytest.raises(SogmError, match="do not fit"):
+        train([log.root], tmp_path / "wider", wider, init=tmp_path / "old", **kw)
+    with pytest.raises(SogmError, match="no such run folder"):
+        train([log.root], tmp_path / "none", frozen, init=tmp_path / "missing", **kw)
+
+
 def test_best_checkpoint_is_chosen_by_validation_dynamic_ap():
     better = {"val/total": 9.0, "val/dyn_ap_1s": 0.3, "val/dyn_ap_4s": 0.1}
     worse = {"val/total": 1.0, "val/dyn_ap_1s": 0.1, "val/dyn_ap_4s": 0.1}

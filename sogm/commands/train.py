@@ -4,6 +4,7 @@
     sogm train LOG... --out RUN --processes 2                        (DistributedDataParallel on this machine)
     torchrun --nproc_per_node 2 -m sogm.cli train LOG... --out RUN   (the same, or across nodes; gloo on CPU)
     sogm train LOG... --out RUN --resume [--epochs E]                (continue a run exactly; E extends it)
+    sogm train LOG... --out RUN --init EARLIER_RUN                   (start from an earlier run's weights)
 
 The config: --config FILE (configs/*.json, or a run's config.json; sogm.training.config_files), else
 --preset; then the shortcuts --lr, --batch-size, --steps-per-epoch, --epochs; then every --set, in order.
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from sogm.core.errors import SogmError
 from sogm.core.logs import console_logging
 from sogm.model.config import PRESETS, SOGMConfig, preset
+from sogm.training.checkpoint import initial_weights
 from sogm.training.config_files import apply_sets, load_config
 from sogm.training.train import train
 
@@ -59,6 +61,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-target", default=None, choices=("annotation", "gt"),
                    help="labels of the validation SOGMs that choose best.pt (default: --source; gt, simulator "
                         "truth, is a research option that a user's own logs cannot have)")
+    p.add_argument("--init", metavar="RUN_OR_WEIGHTS",
+                   help="start from these weights (a run folder's best, or a weights file of sogm export) and, "
+                        "without --config, their config: a model of a building's past sessions learning its "
+                        "new ones (fresh optimiser and step count; recorded in run.json)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint, with its own config")
@@ -72,9 +78,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args) -> SOGMConfig:
-    """--config FILE (else --preset), then the shortcuts (--lr, --batch-size, --steps-per-epoch, --epochs), then
-    the --set overrides in order."""
-    config = load_config(args.config, args.preset) if args.config else preset(args.preset)
+    """--config FILE (else --init's config, else --preset), then the shortcuts (--lr, --batch-size,
+    --steps-per-epoch, --epochs), then the --set overrides in order."""
+    if args.config:
+        config = load_config(args.config, args.preset)
+    elif args.init:
+        config = SOGMConfig.from_dict(initial_weights(args.init)[1], Path(args.init))
+    else:
+        config = preset(args.preset)
     shortcuts = {k: v for k, v in (("steps_per_epoch", args.steps_per_epoch), ("batch_size", args.batch_size),
                                    ("lr", args.lr), ("epochs", args.epochs)) if v is not None}
     if shortcuts:
@@ -101,7 +112,7 @@ def run(args) -> int:
     train(args.logs, args.out, config, val_sessions=val, val_logs=args.val_logs, source=args.source,
           seed=args.seed, resume=args.resume, device=args.device, max_minutes=args.max_minutes,
           max_steps=args.max_steps, workers=args.workers, progress=not args.no_progress, epochs=epochs,
-          val_target=args.val_target, test_sessions=test)
+          val_target=args.val_target, test_sessions=test, init=None if args.resume else args.init)
     return 0
 
 

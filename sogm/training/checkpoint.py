@@ -1,4 +1,5 @@
-"""Checkpoints: where a run stands, every RNG state, writing last.pt / best.pt and resuming from last.pt.
+"""Checkpoints: where a run stands, every RNG state, writing last.pt / best.pt, resuming from last.pt and
+starting a new run from another's weights.
 
 A checkpoint holds the model, the weight average, optimiser, scheduler, AMP scaler, every process's RNG states
 and the position in the epoch, so that a resumed run continues exactly where the checkpoint stopped.
@@ -112,20 +113,50 @@ def restore(tr: Trainer) -> Progress:
     return p
 
 
-def export_weights(run_dir: Path, out: Path, about: dict | None = None) -> dict:
-    """A run's best weights as a file to share (what `sogm run --weights` and `sogm export` take): the weight
-    average where the run kept one, else the live weights, the run's config, its step and `about` (where the
-    weights come from and how they score). Only tensors, numbers and strings, so that
-    torch.load(path, weights_only=True) reads it: no optimiser, no RNG states, nothing to unpickle."""
+def best_weights(run_dir: Path) -> tuple[Path, dict, dict, int]:
+    """(checkpoint file, weights, config dict, step) of a run's best.pt (else last.pt): the weight average where
+    the run kept one, else the live weights."""
     run_dir = Path(run_dir)
     src = next((run_dir / "checkpoints" / n for n in ("best.pt", "last.pt") if (run_dir / "checkpoints" / n).is_file()),
                None)
     if src is None or not (run_dir / "config.json").is_file():
         raise SogmError("not a run folder with config.json and checkpoints/best.pt or last.pt", run_dir)
     ck = load_checkpoint(src, torch.device("cpu"))
-    state = ck.get("ema") or ck["model"]
     config = json.loads((run_dir / "config.json").read_text())
+    return src, ck.get("ema") or ck["model"], config, int(ck.get("global_step") or 0)
+
+
+def initial_weights(path: str | Path) -> tuple[dict, dict, int]:
+    """(weights, config dict, step) to start a run from: a run folder's best weights or a weights file of
+    `sogm export` (what `sogm train --init` takes)."""
+    path = Path(path)
+    if path.is_dir():
+        return best_weights(path)[1:]
+    if not path.is_file():
+        raise SogmError("no such run folder or weights file", path)
+    ck = load_checkpoint(path, torch.device("cpu"))
+    if not isinstance(ck, dict) or not {"model", "config"} <= ck.keys():
+        raise SogmError("not a weights file (it needs the keys model and config: see sogm export)", path)
+    return ck["model"], ck["config"], int(ck.get("global_step") or 0)
+
+
+def start_from(tr: Trainer, state: dict, source: Path) -> None:
+    """Load `state` into a new run's network and its weight average (the optimiser starts afresh)."""
+    try:
+        tr.model.load_state_dict(state)
+    except RuntimeError as e:  # another network shape: the message lists the tensors that differ
+        raise SogmError(f"these weights do not fit the run's network: {str(e).splitlines()[0]}", source) from None
+    if tr.average is not None:
+        tr.average.model.load_state_dict(state)
+
+
+def export_weights(run_dir: Path, out: Path, about: dict | None = None) -> dict:
+    """A run's best weights as a file to share (what `sogm run --weights` and `sogm export` take): the weight
+    average where the run kept one, else the live weights, the run's config, its step and `about` (where the
+    weights come from and how they score). Only tensors, numbers and strings, so that
+    torch.load(path, weights_only=True) reads it: no optimiser, no RNG states, nothing to unpickle."""
+    src, state, config, step = best_weights(run_dir)
     slim = {"model": {k: v.detach().clone() for k, v in state.items()}, "config": config,
-            "global_step": int(ck.get("global_step") or 0), "about": json.loads(json.dumps(about or {}))}
+            "global_step": step, "about": json.loads(json.dumps(about or {}))}
     save_checkpoint(Path(out), **slim)
     return {"from": str(src), "global_step": slim["global_step"], "tensors": len(slim["model"])}

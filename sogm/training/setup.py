@@ -134,15 +134,16 @@ def build_datasets(logs: list, val_paths: list, train_ids: list[str], val_ids: l
 
 
 def write_run_files(run: Path, config: SOGMConfig, logs: list, plan: RunPlan, train_ids: list[str],
-                    val_ids: list[str], world_size: int) -> None:
-    """config.json (the whole config, neighbour limits included) and run.json (data, seed, split)."""
+                    val_ids: list[str], world_size: int, init_from: dict | None = None) -> None:
+    """config.json (the whole config, neighbour limits included) and run.json (data, seed, split, and the
+    weights it started from)."""
     write_json(run / "config.json", config.to_dict())
     write_json(run / "run.json", {"logs": [str(Path(p).resolve()) for p in logs], "source": plan.source,
                                   "seed": plan.seed, "train_sessions": train_ids, "val_sessions": val_ids,
                                   "val_logs": [str(Path(p).resolve()) for p in plan.val_logs] if plan.val_logs
                                   else None,
                                   "val_target": plan.val_target, "test_sessions": plan.test_sessions or [],
-                                  "world_size": world_size})
+                                  "world_size": world_size, "init": init_from})
 
 
 def build_model(config: SOGMConfig, dev: torch.device, d: Dist) -> dict:
@@ -161,7 +162,7 @@ def build_model(config: SOGMConfig, dev: torch.device, d: Dist) -> dict:
 
 def setup(logs: list, out, config: SOGMConfig | None, *, val_sessions, source: str, seed: int, resume: bool,
           device: str | None, workers: int, progress: bool, epochs: int | None, val_target: str | None,
-          val_logs, test_sessions: list[str] | None = None) -> Trainer:
+          val_logs, test_sessions: list[str] | None = None, init_from: dict | None = None) -> Trainer:
     """Join the process group, settle the run's plan, write config.json / run.json (new runs), build the data
     and the network. The arguments are train()'s."""
     run = Path(out)
@@ -174,7 +175,7 @@ def setup(logs: list, out, config: SOGMConfig | None, *, val_sessions, source: s
     train_ds, val_ds = build_datasets(logs, val_paths, train_ids, val_ids, plan, d)
     config = calibrate_neighbor_limits(plan.config, train_ds)  # the same on every rank (same samples)
     if d.main and not resume:
-        write_run_files(run, config, logs, plan, train_ids, val_ids, d.world_size)
+        write_run_files(run, config, logs, plan, train_ids, val_ids, d.world_size, init_from)
     t = config.train
     collate = collate_for(config)
     sampler = WeightedEpochSampler(sample_weights(train_ds, t.dynamic_weight), t.steps_per_epoch * t.batch_size,

@@ -24,7 +24,7 @@ import torch.distributed as dist
 from sogm.core.io import write_json
 from sogm.data.log import Log
 from sogm.model.config import SOGMConfig
-from sogm.training.checkpoint import Progress, restore
+from sogm.training.checkpoint import Progress, initial_weights, restore, start_from
 from sogm.training.distributed import unwrap
 from sogm.training.epoch import FINISHED, Limits, StopFlag, run_epoch
 from sogm.training.metrics_log import MetricsLog
@@ -37,7 +37,8 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
           source: str = "annotation", seed: int = 0, resume: bool = False, device: str | None = None,
           max_minutes: float | None = None, max_steps: int | None = None, workers: int = 0,
           progress: bool = True, epochs: int | None = None, val_target: str | None = None,
-          val_logs: list[str | Path] | None = None, test_sessions: list[str] | None = None) -> dict:
+          val_logs: list[str | Path] | None = None, test_sessions: list[str] | None = None,
+          init: str | Path | None = None) -> dict:
     """Train (or resume) a run in `out`; returns a summary dict. See the module docstring.
 
     val_target: labels of the validation SOGMs, which pick best.pt: None takes `source` (the labels a user's
@@ -45,10 +46,20 @@ def train(logs: list[str | Path], out: str | Path, config: SOGMConfig | None = N
     test_sessions: sessions neither trained nor validated on, kept for reporting (recorded in run.json).
     val_logs: validate on these logs (val_sessions of them, default all) and train on every session of `logs`.
     A world never trained on judges checkpoints as other unseen worlds will; a held-out session of a training
-    world shares its walls and furniture with the training sessions, and rewards fitting them."""
+    world shares its walls and furniture with the training sessions, and rewards fitting them.
+    init: start from these weights (a run folder or a weights file of `sogm export`) and, where `config` is None,
+    their config: a model of a building's past sessions learning its new ones. A resume ignores it (the run's
+    checkpoint has the weights)."""
+    state = None
+    if init is not None and not resume:
+        state, init_config, init_step = initial_weights(init)
+        config = config or SOGMConfig.from_dict(init_config)
     tr = setup(logs, out, config, val_sessions=val_sessions, source=source, seed=seed, resume=resume,
                device=device, workers=workers, progress=progress, epochs=epochs, val_target=val_target,
-               val_logs=val_logs, test_sessions=test_sessions)
+               val_logs=val_logs, test_sessions=test_sessions,
+               init_from=None if state is None else {"from": str(Path(init).resolve()), "step": init_step})
+    if state is not None:
+        start_from(tr, state, Path(init))
     p = restore(tr) if resume else Progress()
     distribute(tr)
     metrics_log = MetricsLog(tr.run, tr.d.main, p.global_step if resume else None)
