@@ -53,6 +53,7 @@ from sogm.tracking.perception import (
     PerceptionConfig,
     StaticMap,
     Tracker,
+    cell_centres_world,
     cluster,
     new_points,
     split_merged,
@@ -379,6 +380,11 @@ def test_episodes_run_before_a_new_setting_existed_resume(tmp_path):
     recorded.write_text(json.dumps(settings))
     assert main(args) == 0  # the new field's default is the old behaviour
     assert main(args + ["--latency", "0.1"]) == 2  # but another value is another experiment
+    # a field whose default changed the episodes reads as the behaviour before it: the route saw walls only
+    del settings["nav"]["crowd_route"]
+    recorded.write_text(json.dumps(settings))
+    assert main(args) == 2
+    assert main(args + ["--set", "crowd_route=0"]) == 0
 
 
 def test_nav_cli_quick_run_resumes_and_rejects_bad_requests(tmp_path):
@@ -806,3 +812,29 @@ def test_episodes_can_run_among_people_with_routines():
     assert not np.allclose(random_crowd.people()[0], intent.people()[0])  # they head for other places
     with pytest.raises(SogmError, match="crowd_behaviour"):
         NavConfig(crowd_behaviour="herd")
+
+
+def test_the_route_counts_people_who_stay_and_forgets_them_slowly():
+    env = NavSim(3, "LOW")
+    nav = Navigator(env, "nopreds", NavConfig(crowd_route=10.0, crowd_memory=5.0, **EXACT))
+    here = tuple(np.rint((env.xy - nav.map.origin) / nav.map.resolution).astype(int)[::-1])
+    walls_only = nav.global_ctg[here]
+    size = G.size
+    centres = cell_centres_world(env.pose, G)
+    ij = np.rint((centres - nav.map.origin) / nav.map.resolution).astype(int)
+    h, w = nav.crowd.shape
+    inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
+    passing = np.zeros((41, size, size), np.float32)
+    passing[0] = 1.0  # everyone around the robot now, nobody a tenth of a second later
+    nav.remember_crowd(passing, ij, inside)
+    passed_by = nav.cost_to_go()[here]
+    staying = np.ones((41, size, size), np.float32)
+    nav.remember_crowd(staying, ij, inside)
+    jammed = nav.cost_to_go()[here]
+    assert walls_only < passed_by < walls_only + 0.1 * (jammed - walls_only)
+    for _ in range(50):  # 5 s looking elsewhere: the jam fades to 1/e
+        env.step(np.zeros(2), render=False)
+    nav.remember_crowd(staying, ij, np.zeros_like(inside))
+    seen = ij[inside]
+    assert np.isclose(nav.crowd[seen[:, 1], seen[:, 0]].max(), np.exp(-1.0), rtol=1e-3)
+    assert walls_only < nav.cost_to_go()[here] < jammed

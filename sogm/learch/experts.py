@@ -141,7 +141,10 @@ def expert_demo(seed: int, crowd: str, hidden: LearnedCost, cfg: ExpertConfig | 
                 run: str | None = None) -> Demonstration:
     """One episode of a synthetic expert (seeded: the same arguments give the same demonstration)."""
     cfg = cfg or ExpertConfig()
-    nav = NavConfig(replan_period=cfg.replan_period, inattentive=cfg.inattentive, time_limit=cfg.time_limit)
+    # crowd_route 0: a demonstration's terminal is the walls' cost-to-go, as the learner's (the hidden cost prices
+    # the crowd)
+    nav = NavConfig(replan_period=cfg.replan_period, inattentive=cfg.inattentive, time_limit=cfg.time_limit,
+                    crowd_route=0.0)
     env = NavSim(seed, crowd, nav.preset, goal_distance=cfg.goal_distance, inattentive=cfg.inattentive)
     rng = np.random.default_rng([seed, 0x1EA6C])
     expert = ExpertNavigator(env, hidden, cfg, nav, rng, run)

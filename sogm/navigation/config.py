@@ -49,6 +49,13 @@ class NavConfig:
     # the people's goals: "random" (drawn in the free space) or "intent" (the building's routines: places they
     # visit at their own rates, lines, groups; sogm.simulator.intent), as `sogm simulate --crowd-behaviour`
     crowd_behaviour: str = "random"
+    # The global route counts people who stay: a metre through a cell whose forecast dynamic risk, averaged over
+    # the forecast's horizon, is 1 costs this many extra metres of the route (0: the route sees walls only). A jam
+    # a way round avoids is then priced beyond the local planner's 4 s horizon (Navigator.remember_crowd)
+    crowd_route: float = 10.0
+    # s: how long a crowd seen on the route is remembered after the robot looks away (exponential decay), so
+    # that the route does not swing back through a jam the moment it leaves the local grid
+    crowd_memory: float = 10.0
     # DeepSOGM: the last sweep's off-map points are occupied at t = 0 whatever the network says (predictors.py)
     observed_present: bool = True
     preset: str = "vlp32"
@@ -83,7 +90,9 @@ class NavConfig:
                     "goal_distance": self.goal_distance, "goal_tolerance": self.goal_tolerance,
                     "lookahead": self.lookahead, "accel_max": self.accel_max}
         not_negative = {"latency": self.latency, "risk_margin": self.risk_margin,
-                        "network_latency": 0.0 if self.network_latency is None else self.network_latency}
+                        "network_latency": 0.0 if self.network_latency is None else self.network_latency,
+                        "crowd_route": self.crowd_route}
+        positive["crowd_memory"] = self.crowd_memory
         bad = [f"{k} must be > 0, got {v}" for k, v in positive.items() if not v > 0]
         bad += [f"{k} must be >= 0, got {v}" for k, v in not_negative.items() if not v >= 0]
         if self.oracle_stride < 1:

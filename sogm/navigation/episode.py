@@ -210,6 +210,9 @@ class Navigator:
         self.clearing = SeenThrough(m, voxels, cfg.perception.z_min, cfg.perception.z_max) if (
             voxels is not None and cfg.map_clearing) else None
         self.map_changed, self.ctg_time = False, env.time
+        # (H, W) on the robot's map: the lasting crowd the route counts (NavConfig.crowd_route), and when it was seen
+        self.crowd = np.zeros(m.occupied.shape, np.float32)
+        self.crowd_time = env.time
         self.global_ctg = self.cost_to_go()
         self.robot_disc = disc_footprint(env.robot_radius, self.grid.dl)
         # plans as (TimedPath in the robot frame at plan time, that pose, plan time)
@@ -227,6 +230,8 @@ class Navigator:
         and its lidar can clear them; the simulator's own map always has a way."""
         env, m, cfg = self.env, self.map, self.cfg
         risk = static_risk(m.occupied.astype(np.float32), cfg.risk, m.resolution)
+        if cfg.crowd_route > 0:
+            risk = risk + cfg.crowd_route / cfg.planner.w_static * self.crowd
         goal_cell = np.rint((env.goal - m.origin) / m.resolution).astype(int)[::-1]
         ctg = cost_to_go(risk, goal_cell, env.robot_blocked, m.resolution, weight=cfg.planner.w_static)
         here = np.rint((env.xy - m.origin) / m.resolution).astype(int)[::-1]
@@ -237,13 +242,25 @@ class Navigator:
         return cost_to_go(soft, goal_cell, None, m.resolution, weight=cfg.planner.w_static)
 
     def update_map(self) -> None:
-        """After the lidar cleared cells of the robot's map: its blocked cells and cost-to-go again, at most once a
-        second (a cost-to-go over a building takes ~50 ms)."""
-        if not self.map_changed or self.env.time - self.ctg_time < MAP_UPDATE_PERIOD - 1e-9:
+        """After the lidar cleared cells of the robot's map, or with a crowd on the route: its blocked cells and
+        cost-to-go again, at most once a second (a cost-to-go over a building takes ~50 ms)."""
+        crowded = self.cfg.crowd_route > 0 and self.last_maps is not None
+        if not (self.map_changed or crowded) or self.env.time - self.ctg_time < MAP_UPDATE_PERIOD - 1e-9:
             return
-        self.env.use_map(self.map)
+        if self.map_changed:
+            self.env.use_map(self.map)
         self.global_ctg = self.cost_to_go()
         self.map_changed, self.ctg_time = False, self.env.time
+
+    def remember_crowd(self, dynamic: np.ndarray, ij: np.ndarray, inside: np.ndarray) -> None:
+        """Where the local grid lies on the robot's map, the crowd the route counts becomes the forecast's dynamic
+        risk averaged over its horizon (people who stay count, people passing through hardly); elsewhere what was
+        seen fades with NavConfig.crowd_memory."""
+        env = self.env
+        self.crowd *= np.float32(np.exp(-(env.time - self.crowd_time) / self.cfg.crowd_memory))
+        self.crowd_time = env.time
+        cells = ij[inside]
+        self.crowd[cells[:, 1], cells[:, 0]] = dynamic.mean(0)[inside]
 
     # The GtSOGM oracle: the true future, with the robot moving on its current plan.
     def future_for_oracle(self, n_steps: int, dt: float):
@@ -296,6 +313,8 @@ class Navigator:
         inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
         terminal = np.full(centres.shape[:2], np.inf)
         terminal[inside] = self.global_ctg[ij[inside][:, 1], ij[inside][:, 0]]
+        if self.cfg.crowd_route > 0:
+            self.remember_crowd(maps.dynamic, ij, inside)
         blocked = binary_dilation(maps.static_occ >= self.cfg.risk.lethal_probability, structure=self.robot_disc)
         hg = self.grid.size // 2
         origin = (-hg * self.grid.dl, -hg * self.grid.dl)

@@ -120,10 +120,15 @@ def run_jobs(job_fn, jobs: list, workers: int):
                 os.environ[k] = v
 
 
+# NavConfig fields added with a default that changes the episodes, at the value that gives the behaviour before
+OLD_BEHAVIOUR = {"crowd_route": 0.0}
+
+
 def _with_new_fields(recorded: dict) -> dict:
     """The recorded settings with the fields added to NavConfig since they were written, at their defaults: a new
-    field's default keeps the old behaviour, so episodes run before it existed resume."""
-    defaults = json.loads(json.dumps({"nav": asdict(NavConfig())}))
+    field's default keeps the old behaviour, so episodes run before it existed resume; a field whose default is
+    not the old behaviour reads as the value that was (OLD_BEHAVIOUR)."""
+    defaults = json.loads(json.dumps({"nav": asdict(NavConfig()) | OLD_BEHAVIOUR}))
 
     def fill(rec, new):
         out = dict(rec)
