@@ -838,3 +838,7 @@ def test_the_route_counts_people_who_stay_and_forgets_them_slowly():
     seen = ij[inside]
     assert np.isclose(nav.crowd[seen[:, 1], seen[:, 0]].max(), np.exp(-1.0), rtol=1e-3)
     assert walls_only < nav.cost_to_go()[here] < jammed
+    with pytest.raises(SogmError, match="crowd_route must be >= 0"):
+        NavConfig(crowd_route=-1.0)
+    with pytest.raises(SogmError, match="crowd_memory must be > 0"):
+        NavConfig(crowd_memory=0.0)

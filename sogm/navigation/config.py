@@ -88,11 +88,10 @@ class NavConfig:
         # multiples of the sim step are checked by run_episode, which knows the step
         positive = {"replan_period": self.replan_period, "time_limit": self.time_limit,
                     "goal_distance": self.goal_distance, "goal_tolerance": self.goal_tolerance,
-                    "lookahead": self.lookahead, "accel_max": self.accel_max}
+                    "lookahead": self.lookahead, "accel_max": self.accel_max, "crowd_memory": self.crowd_memory}
         not_negative = {"latency": self.latency, "risk_margin": self.risk_margin,
                         "network_latency": 0.0 if self.network_latency is None else self.network_latency,
                         "crowd_route": self.crowd_route}
-        positive["crowd_memory"] = self.crowd_memory
         bad = [f"{k} must be > 0, got {v}" for k, v in positive.items() if not v > 0]
         bad += [f"{k} must be >= 0, got {v}" for k, v in not_negative.items() if not v >= 0]
         if self.oracle_stride < 1:
